@@ -1,0 +1,103 @@
+"""LAS/LAZ points with GPS time (laspy + lazrs).
+
+Reading removes the coordinate offset in float64 *before* anything else touches the numbers:
+LAS stores scaled integers, so ``X * scale + (offset - origin)`` is exact to the scale.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from treeloc.errors import InputError
+
+GPS_TIME_FORMATS = (1, 3, 6, 7, 8)
+
+
+def read_points(
+    path: str | Path, origin: NDArray[np.float64] | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Read a LAS/LAZ file.
+
+    Parameters
+    ----------
+    path : the file.
+    origin : (3,) offset to subtract; default: the file's own LAS offset.
+
+    Returns
+    -------
+    xyz : (N, 3) float64, metres relative to ``origin``.
+    gps_time : (N,) float64.
+    origin : (3,) float64.
+    """
+    import laspy
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such file")
+    try:
+        las = laspy.read(path)
+    except Exception as exc:  # laspy raises many types for a corrupt file
+        raise InputError(path, f"not a readable LAS/LAZ file ({type(exc).__name__}: {exc})") from None
+    fmt = las.header.point_format.id
+    if fmt not in GPS_TIME_FORMATS:
+        raise InputError(path, f"LAS point format {fmt} has no GPS time (need one of {GPS_TIME_FORMATS})")
+    n = len(las.points)
+    if n == 0:
+        raise InputError(path, "holds no points")
+    scales = np.asarray(las.header.scales, dtype=np.float64)
+    offsets = np.asarray(las.header.offsets, dtype=np.float64)
+    if origin is None:
+        origin = offsets.copy()
+    origin = np.asarray(origin, dtype=np.float64)
+    xyz = np.empty((n, 3), dtype=np.float64)
+    for k, name in enumerate(("X", "Y", "Z")):
+        raw = np.asarray(las.points[name], dtype=np.float64)
+        xyz[:, k] = raw * scales[k] + (offsets[k] - origin[k])
+    gps_time = np.asarray(las.points["gps_time"], dtype=np.float64)
+    if not np.all(np.isfinite(gps_time)):
+        raise InputError(path, "GPS time holds NaN or inf")
+    return xyz, gps_time, origin
+
+
+def write_points(
+    path: str | Path,
+    xyz: NDArray[np.float64],
+    gps_time: NDArray[np.float64],
+    origin: NDArray[np.float64] | None = None,
+    scale: float = 0.001,
+    extra: dict[str, NDArray[np.generic]] | None = None,
+    point_format: int = 6,
+) -> None:
+    """Write points (``origin + xyz``) as LAS 1.4 (format 6 by default); LAZ if the name ends .laz.
+
+    The LAS offset is set to ``origin`` rounded to the metre, so coordinates keep full precision
+    (``scale``, default 1 mm) at UTM magnitudes. Written atomically: a temporary file, then rename.
+    """
+    import laspy
+
+    path = Path(path)
+    origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
+    version = "1.4" if point_format >= 6 else "1.2"
+    header = laspy.LasHeader(point_format=point_format, version=version)
+    header.offsets = np.round(origin)
+    header.scales = np.array([scale, scale, scale])
+    for name, values in (extra or {}).items():
+        header.add_extra_dim(laspy.ExtraBytesParams(name=name, type=np.asarray(values).dtype))
+    las = laspy.LasData(header)
+    shift = origin - np.round(origin)
+    las.X = np.round((xyz[:, 0] + shift[0]) / scale).astype(np.int64)
+    las.Y = np.round((xyz[:, 1] + shift[1]) / scale).astype(np.int64)
+    las.Z = np.round((xyz[:, 2] + shift[2]) / scale).astype(np.int64)
+    las.gps_time = np.asarray(gps_time, dtype=np.float64)
+    for name, values in (extra or {}).items():
+        las[name] = values
+    tmp = path.with_name(path.name + ".part" + path.suffix)
+    try:
+        las.write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
