@@ -1,0 +1,209 @@
+"""The ``treeloc`` command line: thin; heavy imports happen inside the commands.
+
+Every expected failure (bad input, existing output) is one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from treeloc import __version__
+from treeloc.errors import TreelocError
+
+app = typer.Typer(
+    name="treeloc",
+    help="Tree recognition and GPS-free localisation in orchards from 2D LiDAR.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+class Mode(str, Enum):
+    online = "online"
+    offline = "offline"
+
+
+class Direction(str, Enum):
+    known = "known"
+    unknown = "unknown"
+
+
+class SensorSide(str, Enum):
+    right = "right"
+    left = "left"
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"treeloc: error: {message}", err=True)
+    raise typer.Exit(2)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"treeloc {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")] = False,
+) -> None:
+    """Tree recognition and GPS-free localisation in orchards from 2D LiDAR."""
+
+
+def _progress(quiet: bool):  # type: ignore[no-untyped-def]
+    """A ``progress(iterable, label, total)`` wrapper showing a rich bar, or nothing."""
+    if quiet:
+        return None
+    from rich.progress import track
+
+    def wrap(it, label, total):  # type: ignore[no-untyped-def]
+        return track(it, description=label, total=total, transient=True, console=_console())
+
+    return wrap
+
+
+def _console():  # type: ignore[no-untyped-def]
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+SurveyArg = Annotated[Path, typer.Argument(help="A survey folder (points.laz + trajectory.csv), or a LAS/LAZ file with -t.")]
+TrajOpt = Annotated[Path | None, typer.Option("-t", "--trajectory", help="Trajectory CSV, when SURVEY names a points file.")]
+ConfigOpt = Annotated[Path | None, typer.Option("--config", help="JSON/YAML file of pipeline settings (see the saved config in a map).")]
+QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or summaries.")]
+SideOpt = Annotated[SensorSide, typer.Option("--sensor-side", help="Side the LiDAR looks to.")]
+
+
+@app.command("map")
+def map_cmd(
+    survey: SurveyArg,
+    output: Annotated[Path, typer.Option("-o", "--output", help="The map GeoPackage to write.")],
+    trajectory: TrajOpt = None,
+    config: ConfigOpt = None,
+    crs: Annotated[str | None, typer.Option("--crs", help="CRS of the survey frame, e.g. EPSG:32754 (default: unset).")] = None,
+    sensor_side: SideOpt = SensorSide.right,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing map.")] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Map a survey: row passes, 0.2 m slices, HSMM segmentation, one tree per segment -> GeoPackage."""
+    try:
+        from treeloc.app import run_map
+
+        summary = run_map(survey, output, trajectory, config, crs, 1 if sensor_side is SensorSide.right else -1, overwrite, _progress(quiet))
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(summary)
+
+
+@app.command("export")
+def export_cmd(
+    map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="A map written by `treeloc map`.")],
+    trees: Annotated[Path | None, typer.Option("--trees", help="Write the trees as CSV here.")] = None,
+    rows: Annotated[Path | None, typer.Option("--rows", help="Write the row passes as CSV here.")] = None,
+) -> None:
+    """Export a map's trees and row passes as CSV (contract columns)."""
+    if trees is None and rows is None:
+        _fail("nothing to export: give --trees and/or --rows")
+    try:
+        from treeloc.io.export import export_rows, export_trees
+        from treeloc.io.mapfile import read_map
+
+        m = read_map(map_path)
+        if trees is not None:
+            export_trees(trees, m)
+        if rows is not None:
+            export_rows(rows, m)
+    except TreelocError as exc:
+        _fail(str(exc))
+
+
+@app.command("localise")
+def localise_cmd(
+    survey: SurveyArg,
+    map_path: Annotated[Path, typer.Option("-m", "--map", help="The map GeoPackage to localise against.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="MATCHES.csv to write.")],
+    trajectory: TrajOpt = None,
+    mode: Annotated[Mode, typer.Option("--mode", help="online: filtering (forward); offline: smoothing (forward-backward).")] = Mode.offline,
+    direction: Annotated[Direction, typer.Option("--direction", help="known: the gear (forward/reverse) is read from the trajectory; unknown: either way along a row.")] = Direction.known,
+    start_row: Annotated[int | None, typer.Option("--start-row", help="Map row the vehicle starts in (default: anywhere, kidnapped).")] = None,
+    config: ConfigOpt = None,
+    sensor_side: SideOpt = SensorSide.right,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output.")] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Localise a survey's trees against a map by their height signatures (HMM over map trees)."""
+    try:
+        from treeloc.app import run_localise
+
+        summary = run_localise(
+            survey, map_path, output, trajectory, mode.value, direction.value, start_row, config,
+            1 if sensor_side is SensorSide.right else -1, overwrite, _progress(quiet),
+        )
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(summary)
+
+
+@app.command("calibrate")
+def calibrate_cmd(
+    map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="The map whose match likelihood is calibrated (updated in place, atomically).")],
+    surveys: Annotated[list[Path], typer.Argument(help="Repeat surveys of mapped rows.")],
+    config: ConfigOpt = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Calibrate the match likelihood L(d) from repeat surveys, without truth (long-sequence matches)."""
+    try:
+        from treeloc.app import run_calibrate
+
+        summary = run_calibrate(map_path, surveys, config, _progress(quiet))
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(summary)
+
+
+@app.command("experiment")
+def experiment_cmd(
+    name: Annotated[str, typer.Argument(help="table1, table2, fig4, fig5, fig11, fig12, segmentation, reverse, calibration, or all.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for plots and CSVs.")] = Path("experiments-out"),
+    seeds: Annotated[int, typer.Option("--seeds", min=1, help="Orchard seeds to run over.")] = 3,
+    small: Annotated[bool, typer.Option("--small", help="Tiny orchards (a quick check, not the paper's numbers).")] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Reproduce the paper's tables and figures on simulated surveys; prints ours beside the paper's."""
+    try:
+        from treeloc.experiments import run_experiment
+
+        run_experiment(name, output, seeds=seeds, small=small, quiet=quiet)
+    except TreelocError as exc:
+        _fail(str(exc))
+
+
+def _register_simulate() -> None:
+    try:
+        from treeloc.simulate.cli import simulate_cmd
+    except ImportError:  # the simulator is an optional part of an install
+        return
+    app.command("simulate")(simulate_cmd)
+
+
+_register_simulate()
+
+
+def main() -> None:
+    """Console entry point."""
+    try:
+        app()
+    except TreelocError as exc:  # a stage raised outside a command's own handler
+        typer.echo(f"treeloc: error: {exc}", err=True)
+        sys.exit(2)

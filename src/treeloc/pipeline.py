@@ -1,0 +1,231 @@
+"""The composer: survey -> row passes -> slices -> segmentation -> trees (paper 3.1-3.2).
+
+Every stage is a function of arrays; files are read and written by :mod:`treeloc.io` only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from treeloc.config import TreelocConfig
+from treeloc.ground import height_above_ground
+from treeloc.rows import RowPass, estimate_line_offset, find_row_passes, pass_points, row_coordinates
+from treeloc.segment import Segmentation, segment_row
+from treeloc.signatures import Signatures
+from treeloc.slices import SliceFeatures, compute_slices
+from treeloc.survey import Survey
+
+#: trunk hits: this band of heights above ground, metres
+TRUNK_BAND_M = (0.15, 0.9)
+
+Progress = Callable[[Iterable[int], str, int], Iterable[int]]
+
+
+def _no_progress(it: Iterable[int], _label: str, _total: int) -> Iterable[int]:
+    return it
+
+
+@dataclass(frozen=True)
+class PassResult:
+    """What one row pass yields.
+
+    Attributes
+    ----------
+    row : the pass.
+    line_offset_m : lateral offset of the scanned line (estimated).
+    features : per-slice height, volume and difference of moving averages.
+    segmentation : per-slice states and segments.
+    point_index : (n,) indices (into the survey) of the points kept in the pass's band.
+    point_s, point_lateral, point_height : (n,) their row coordinates and height above ground.
+    point_slice : (n,) slice of each kept point (-1 outside the pass).
+    """
+
+    row: RowPass
+    line_offset_m: float
+    features: SliceFeatures
+    segmentation: Segmentation
+    point_index: NDArray[np.int64]
+    point_s: NDArray[np.float64]
+    point_lateral: NDArray[np.float64]
+    point_height: NDArray[np.float64]
+    point_slice: NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class TreeTable:
+    """Trees found in a survey, columnar, in (row pass, index) order (paper 3.2).
+
+    All arrays have shape (K,). ``x, y`` are trunk estimates in the survey frame relative to the
+    survey origin (add ``origin`` for the survey-frame coordinates). ``slice_start/stop`` are the
+    half-open slice range of the tree within its pass.
+    """
+
+    tree_id: NDArray[np.int64]
+    row_id: NDArray[np.int64]
+    index: NDArray[np.int64]
+    x: NDArray[np.float64]
+    y: NDArray[np.float64]
+    s_m: NDArray[np.float64]
+    width: NDArray[np.float64]
+    height: NDArray[np.float64]
+    volume: NDArray[np.float64]
+    n_points: NDArray[np.int64]
+    small: NDArray[np.bool_]
+    time: NDArray[np.float64]
+    slice_start: NDArray[np.int64]
+    slice_stop: NDArray[np.int64]
+    height_signature: Signatures
+    volume_signature: Signatures
+
+    def __len__(self) -> int:
+        return int(self.tree_id.shape[0])
+
+
+@dataclass(frozen=True)
+class SurveyTrees:
+    """The mapping pipeline's result for one survey."""
+
+    survey: Survey
+    passes: list[PassResult]
+    trees: TreeTable
+    config: TreelocConfig
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def process_pass(survey: Survey, row: RowPass, idx: NDArray[np.int64], cfg: TreelocConfig) -> PassResult:
+    """Stages 1-3 for one pass: row coordinates, ground, band, slices, segmentation."""
+    xyz = survey.xyz[idx]
+    # 1. Along-row and lateral coordinates from the vehicle's own smoothed path.
+    s, lateral = row_coordinates(xyz[:, :2], row, survey.sensor_side)
+    # Height above a ground model of the pass, not raw z (terrain slopes and undulates).
+    height, _ground = height_above_ground(s, lateral, xyz[:, 2], cfg.ground)
+    # Keep the scanned line: a lateral band on the sensor side, estimated from the data.
+    offset = cfg.rows.line_offset_m or estimate_line_offset(lateral, height)
+    band = (lateral > cfg.rows.band_near_m) & (lateral < cfg.rows.band_far_factor * offset)
+    band &= (s >= 0.0) & (s <= row.length_m)
+    # 2. Slices of 0.2 m: max height, occupied-voxel volume, difference of moving averages.
+    features = compute_slices(s[band], lateral[band], height[band], cfg.slices, s_range=(0.0, row.length_m))
+    # 3. Explicit-duration HSMM segmentation into tree / gap / boundary / small tree.
+    segmentation = segment_row(features, cfg.segmentation)
+    kept_s = s[band]
+    slice_of = np.floor((kept_s - features.s0_m) / features.slice_width_m).astype(np.int64)
+    slice_of = np.where((slice_of >= 0) & (slice_of < features.height.shape[0]), slice_of, -1)
+    return PassResult(
+        row=row,
+        line_offset_m=float(offset),
+        features=features,
+        segmentation=segmentation,
+        point_index=idx[band],
+        point_s=kept_s,
+        point_lateral=lateral[band],
+        point_height=height[band],
+        point_slice=slice_of,
+    )
+
+
+def pass_trees(p: PassResult, survey: Survey, sensor_side: int) -> dict[str, NDArray[np.generic] | list[NDArray[np.float64]]]:
+    """Stage 4: each tree or small-tree segment becomes a tree with its signatures."""
+    f = p.features
+    starts, stops, small = p.segmentation.trees()
+    k = starts.shape[0]
+    order = np.argsort(p.point_slice, kind="stable")
+    sorted_slice = p.point_slice[order]
+    lo = np.searchsorted(sorted_slice, starts, side="left")
+    hi = np.searchsorted(sorted_slice, stops, side="left")
+    s_trunk = np.empty(k)
+    l_trunk = np.empty(k)
+    n_points = (hi - lo).astype(np.int64)
+    mean_time = np.empty(k)
+    for i in range(k):
+        sel = order[lo[i] : hi[i]]
+        h = p.point_height[sel]
+        centre = f.s0_m + 0.5 * (starts[i] + stops[i]) * f.slice_width_m
+        trunk = (h > TRUNK_BAND_M[0]) & (h < TRUNK_BAND_M[1])
+        trunk &= np.abs(p.point_lateral[sel] - p.line_offset_m) < 1.0
+        if np.count_nonzero(trunk) >= 3:
+            s_trunk[i] = float(np.median(p.point_s[sel][trunk]))
+            l_trunk[i] = float(np.median(p.point_lateral[sel][trunk]))
+        else:
+            s_trunk[i] = centre
+            l_trunk[i] = p.line_offset_m
+        mean_time[i] = float(survey.gps_time[p.point_index[sel]].mean()) if sel.size else np.nan
+    xy = p.row.to_xy(s_trunk, l_trunk, sensor_side)
+    heights = [f.height[a:b].astype(np.float64) for a, b in zip(starts, stops, strict=True)]
+    volumes = [f.volume[a:b].astype(np.float64) for a, b in zip(starts, stops, strict=True)]
+    return {
+        "x": xy[:, 0],
+        "y": xy[:, 1],
+        "s_m": s_trunk,
+        "width": (stops - starts) * f.slice_width_m,
+        "height": np.array([h.max() if h.size else 0.0 for h in heights]),
+        "volume": np.array([v.sum() for v in volumes]),
+        "n_points": n_points,
+        "small": small.astype(bool),
+        "time": mean_time,
+        "slice_start": starts.astype(np.int64),
+        "slice_stop": stops.astype(np.int64),
+        "heights": heights,
+        "volumes": volumes,
+    }
+
+
+def build_tree_table(per_pass: list[dict[str, NDArray[np.generic] | list[NDArray[np.float64]]]], rows: list[int]) -> TreeTable:
+    """Concatenate the passes' trees into one table with ids in (row, index) order."""
+    cols = ("x", "y", "s_m", "width", "height", "volume", "n_points", "small", "time", "slice_start", "slice_stop")
+    dtypes = {"n_points": np.int64, "small": np.bool_, "slice_start": np.int64, "slice_stop": np.int64}
+    out: dict[str, NDArray[np.generic]] = {}
+    for c in cols:
+        parts = [np.asarray(d[c]) for d in per_pass]
+        out[c] = np.concatenate(parts).astype(dtypes.get(c, np.float64)) if parts else np.empty(0, dtypes.get(c, np.float64))
+    row_id = np.concatenate([np.full(len(d["x"]), r, dtype=np.int64) for d, r in zip(per_pass, rows, strict=True)]) if per_pass else np.empty(0, np.int64)
+    index = np.concatenate([np.arange(len(d["x"]), dtype=np.int64) for d in per_pass]) if per_pass else np.empty(0, np.int64)
+    heights: list[NDArray[np.float64]] = [h for d in per_pass for h in d["heights"]]  # type: ignore[union-attr]
+    volumes: list[NDArray[np.float64]] = [v for d in per_pass for v in d["volumes"]]  # type: ignore[union-attr]
+    return TreeTable(
+        tree_id=np.arange(row_id.shape[0], dtype=np.int64),
+        row_id=row_id,
+        index=index,
+        height_signature=Signatures.from_list(heights),
+        volume_signature=Signatures.from_list(volumes),
+        **out,  # type: ignore[arg-type]
+    )
+
+
+def map_survey(survey: Survey, cfg: TreelocConfig | None = None, progress: Progress | None = None) -> SurveyTrees:
+    """Survey -> trees: the whole mapping pipeline (paper 3.1-3.2).
+
+    Parameters
+    ----------
+    survey : points and trajectory (see :func:`treeloc.io.survey.load_survey`).
+    cfg : settings; paper defaults if None.
+    progress : optional wrapper ``progress(iterable, label, total)`` for a progress bar.
+    """
+    import time
+
+    cfg = cfg or TreelocConfig()
+    progress = progress or _no_progress
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    # 3.1 Rows: passes of near-constant heading; points of turns are dropped.
+    rows = find_row_passes(survey.trajectory, cfg.rows)
+    which = pass_points(survey.gps_time, rows)
+    order = np.argsort(which, kind="stable")
+    bounds = np.searchsorted(which[order], np.arange(len(rows) + 1))
+    timings["rows"] = time.perf_counter() - t0
+    passes: list[PassResult] = []
+    for k in progress(range(len(rows)), "row passes", len(rows)):
+        idx = order[bounds[k] : bounds[k + 1]]
+        if idx.size == 0:
+            continue
+        passes.append(process_pass(survey, rows[k], idx, cfg))
+    timings["passes"] = time.perf_counter() - t0 - timings["rows"]
+    t1 = time.perf_counter()
+    # 3.2 Characterisation: one tree per tree/small segment, with its height signature.
+    per_pass = [pass_trees(p, survey, survey.sensor_side) for p in passes]
+    trees = build_tree_table(per_pass, [p.row.row_id for p in passes])
+    timings["trees"] = time.perf_counter() - t1
+    return SurveyTrees(survey=survey, passes=passes, trees=trees, config=cfg, timings=timings)
