@@ -81,7 +81,8 @@ class Signatures:
         values = np.concatenate([p.values for p in parts])
         shifts = np.cumsum([0] + [p.values.size for p in parts[:-1]])
         offsets = np.concatenate(
-            [np.zeros(1, dtype=np.int64)] + [p.offsets[1:] + s for p, s in zip(parts, shifts, strict=True)]
+            [np.zeros(1, dtype=np.int64)]
+            + [p.offsets[1:] + s for p, s in zip(parts, shifts, strict=True)]
         )
         return cls(values, offsets)
 

@@ -1,0 +1,472 @@
+"""HMM kernels over map trees: a sparse band transition operator and scaled forward / backward.
+
+Plain kernels, separate from the model that feeds them (like hmmlearn): they take a start
+distribution, per-step emission likelihoods and a transition operator, and know nothing of
+trees or signatures. The map model is in :mod:`treeloc.localise`.
+
+Transition operator (paper 3.3, Eq. 3-4 are lost from our copy; this is the form we use)
+----------------------------------------------------------------------------------------
+States are grouped in ``B`` blocks of ``N`` trees (B = 1 for the directed and undirected
+models, B = 2 for the mirrored one: block 0 = tree seen driving forwards, block 1 = driving
+backwards); state ``s = b * N + i``. Trees are in rows, each row a contiguous run of tree
+indices in scanning order. For a source state ``(b, i)`` in row ``[lo, hi)``::
+
+    A[(b, i), (b', i + k)] = W[b, b', k]          if lo <= i + k < hi,  k in [-K, K]
+    A[(b, i), e]          += o(b, i) / |E|         for every entry state e in E
+    o(b, i) = sum_{b', k : i + k outside [lo, hi)} W[b, b', k]   (the row-end overhang)
+
+with ``sum_{b', k} W[b, b', k] = 1`` so every row of A sums to 1. The overhang term is
+rank-one (``o`` times the uniform distribution over entries), so A is never materialised:
+``A^T alpha`` (predict) and ``A beta`` (backward) are O(S (2K+1)) numba kernels with O(S)
+memory. The weight builders below give the band:
+
+* directed:   W[k] = p_self (k=0), p_next (k=1), p_skip * r^(k-2) / Z (k=2..K), Z = sum r^(m-2);
+* undirected: W[0] = p_self, W[+-1] = p_next / 2, W[+-k] = p_skip r^(k-2) / (2 Z);
+* mirrored:   forward block moves +k with the directed W, backward block moves -k; with
+  probability p_turn the vehicle turns round: ``W[0, 1, -k] = W[1, 0, +k] = p_turn W[k]`` and
+  the in-block weights are scaled by ``1 - p_turn``.
+
+(p_self, p_next, p_skip are normalised to sum to 1.) Entries E: directed = first tree of
+every row; undirected = first and last tree of every row; mirrored = first tree of every row
+in the forward block and last tree of every row in the backward block.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Protocol
+
+import numba
+import numpy as np
+
+__all__ = [
+    "BandTransition",
+    "MotionWeights",
+    "TransitionKind",
+    "TransitionOperator",
+    "backward",
+    "forward",
+    "forward_backward",
+    "forward_backward_best",
+]
+
+
+class TransitionKind(StrEnum):
+    """Form of the band (see the module docstring)."""
+
+    DIRECTED = "directed"
+    UNDIRECTED = "undirected"
+    MIRRORED = "mirrored"
+
+
+@dataclass(frozen=True)
+class MotionWeights:
+    """Motion probabilities of one step (one observed tree).
+
+    Parameters
+    ----------
+    p_self : float
+        Stay on the same tree (a tree split in two by segmentation).
+    p_next : float
+        Move to the adjacent tree.
+    p_skip : float
+        Total probability of skipping to a tree 2..max_skip ahead (missed or merged trees).
+    skip_decay : float
+        Geometric ratio r between successive skip lengths.
+    max_skip : int
+        K, the longest move in trees (>= 1).
+    p_turn : float
+        Mirrored model only: probability of reversing direction at a step.
+    """
+
+    p_self: float = 0.05
+    p_next: float = 0.85
+    p_skip: float = 0.10
+    skip_decay: float = 0.3
+    max_skip: int = 4
+    p_turn: float = 0.0
+
+    def band(self) -> np.ndarray:
+        """(K+1,) directed weights for moves 0..K, summing to 1."""
+        k = int(self.max_skip)
+        if k < 1:
+            raise ValueError("max_skip must be >= 1")
+        if min(self.p_self, self.p_next, self.p_skip, self.skip_decay) < 0:
+            raise ValueError("motion probabilities must be >= 0")
+        w = np.zeros(k + 1)
+        w[0] = self.p_self
+        w[1] = self.p_next
+        if k >= 2:
+            geo = self.skip_decay ** np.arange(k - 1, dtype=np.float64)
+            w[2:] = self.p_skip * geo / geo.sum()
+        total = w.sum()
+        if total <= 0:
+            raise ValueError("motion probabilities sum to zero")
+        return w / total
+
+
+class TransitionOperator(Protocol):
+    """What the kernels need of a transition matrix A (S x S, rows sum to 1)."""
+
+    @property
+    def n_states(self) -> int: ...
+
+    def predict(self, alpha: np.ndarray) -> np.ndarray:
+        """``A^T alpha``: (S,) -> (S,)."""
+        ...
+
+    def backward(self, beta: np.ndarray) -> np.ndarray:
+        """``A beta``: (S,) -> (S,)."""
+        ...
+
+
+@dataclass(frozen=True)
+class BandTransition:
+    """Sparse banded transition operator with a rank-one row-end term (module docstring).
+
+    Parameters
+    ----------
+    n_trees : int
+        N, trees per block.
+    row_bounds : (R+1,) int64
+        Row r holds trees ``row_bounds[r]:row_bounds[r+1]``; 0 first, N last.
+    row_of : (N,) int32
+        Row index of every tree.
+    weights : (B, B, 2K+1) float64
+        ``weights[b, b2, k + K]`` = probability of moving from block b to block b2 by k trees.
+    entries : (E,) int64
+        Entry states (indices in [0, B*N)); overhang mass is spread evenly over them.
+    overhang : (B*N,) float64
+        Row-end overhang mass of every state.
+    """
+
+    n_trees: int
+    row_bounds: np.ndarray
+    row_of: np.ndarray
+    weights: np.ndarray
+    entries: np.ndarray
+    overhang: np.ndarray
+
+    @property
+    def n_blocks(self) -> int:
+        """B, number of blocks (1 or 2)."""
+        return int(self.weights.shape[0])
+
+    @property
+    def n_states(self) -> int:
+        """S = B * N."""
+        return self.n_blocks * self.n_trees
+
+    @property
+    def max_skip(self) -> int:
+        """K."""
+        return (self.weights.shape[2] - 1) // 2
+
+    @classmethod
+    def build(
+        cls, row_starts: np.ndarray, n_trees: int, weights: np.ndarray, entries: np.ndarray
+    ) -> BandTransition:
+        """General constructor.
+
+        Parameters
+        ----------
+        row_starts : (R,) int
+            Index of each row's first tree, strictly increasing, ``row_starts[0] == 0``.
+        n_trees : int
+            N.
+        weights : (B, B, 2K+1) float
+            Band weights; ``weights[b].sum() == 1`` for each b.
+        entries : (E,) int
+            Entry states.
+        """
+        bounds = _row_bounds(row_starts, n_trees)
+        w = np.ascontiguousarray(weights, dtype=np.float64)
+        if w.ndim != 3 or w.shape[0] != w.shape[1] or w.shape[2] % 2 != 1:
+            raise ValueError("weights must be (B, B, 2K+1)")
+        if np.any(w < 0) or not np.allclose(w.sum(axis=(1, 2)), 1.0, atol=1e-12):
+            raise ValueError("weights must be >= 0 and sum to 1 per source block")
+        ent = np.ascontiguousarray(entries, dtype=np.int64)
+        if ent.size == 0 or ent.min() < 0 or ent.max() >= w.shape[0] * n_trees:
+            raise ValueError("entries must be a non-empty set of valid states")
+        row_of = np.repeat(np.arange(bounds.size - 1, dtype=np.int32), np.diff(bounds))
+        over = _overhang(w, bounds, row_of, n_trees)
+        return cls(int(n_trees), bounds, row_of, w, ent, over)
+
+    @classmethod
+    def from_motion(
+        cls,
+        kind: TransitionKind,
+        row_starts: np.ndarray,
+        n_trees: int,
+        motion: MotionWeights,
+    ) -> BandTransition:
+        """The directed / undirected / mirrored band of the module docstring."""
+        kind = TransitionKind(kind)
+        band = motion.band()
+        k = band.size - 1
+        bounds = _row_bounds(row_starts, n_trees)
+        first = bounds[:-1]
+        last = bounds[1:] - 1
+        if kind is TransitionKind.DIRECTED:
+            w = np.zeros((1, 1, 2 * k + 1))
+            w[0, 0, k:] = band
+            entries = first
+        elif kind is TransitionKind.UNDIRECTED:
+            w = np.zeros((1, 1, 2 * k + 1))
+            w[0, 0, k] = band[0]
+            w[0, 0, k + 1 :] += band[1:] / 2
+            w[0, 0, :k] += band[1:][::-1] / 2
+            entries = np.concatenate([first, last])
+        else:
+            p_turn = float(motion.p_turn)
+            if not 0.0 <= p_turn <= 1.0:
+                raise ValueError("p_turn must be in [0, 1]")
+            w = np.zeros((2, 2, 2 * k + 1))
+            w[0, 0, k:] = (1 - p_turn) * band
+            w[1, 1, : k + 1] = (1 - p_turn) * band[::-1]
+            w[0, 1, : k + 1] = p_turn * band[::-1]
+            w[1, 0, k:] = p_turn * band
+            entries = np.concatenate([first, last + n_trees])
+        return cls.build(row_starts, n_trees, w, entries)
+
+    def predict(self, alpha: np.ndarray) -> np.ndarray:
+        """``A^T alpha`` (S,) -> (S,): the predicted state distribution of the next step."""
+        alpha = np.ascontiguousarray(alpha, dtype=np.float64)
+        out = _predict(alpha, self.weights, self.row_bounds, self.row_of, self.n_trees)
+        mass = float(np.dot(alpha, self.overhang))
+        _spread(out, self.entries, mass / self.entries.size)
+        return out
+
+    def backward(self, beta: np.ndarray) -> np.ndarray:
+        """``A beta`` (S,) -> (S,)."""
+        beta = np.ascontiguousarray(beta, dtype=np.float64)
+        mean_entry = float(beta[self.entries].sum()) / self.entries.size
+        return _backward(
+            beta,
+            self.weights,
+            self.row_bounds,
+            self.row_of,
+            self.n_trees,
+            self.overhang,
+            mean_entry,
+        )
+
+
+def _row_bounds(row_starts: np.ndarray, n_trees: int) -> np.ndarray:
+    starts = np.asarray(row_starts, dtype=np.int64).ravel()
+    if n_trees < 1 or starts.size == 0 or starts[0] != 0:
+        raise ValueError("need n_trees >= 1 and row_starts starting at 0")
+    bounds = np.append(starts, np.int64(n_trees))
+    if np.any(np.diff(bounds) <= 0):
+        raise ValueError("row_starts must be strictly increasing and below n_trees")
+    return bounds
+
+
+@numba.njit(cache=True, parallel=True)
+def _overhang(w, bounds, row_of, n):
+    nb = w.shape[0]
+    kk = (w.shape[2] - 1) // 2
+    out = np.zeros(nb * n)
+    for s in numba.prange(nb * n):
+        b = s // n
+        i = s - b * n
+        r = row_of[i]
+        lo = bounds[r]
+        hi = bounds[r + 1]
+        acc = 0.0
+        for b2 in range(nb):
+            for m in range(2 * kk + 1):
+                j = i + m - kk
+                if j < lo or j >= hi:
+                    acc += w[b, b2, m]
+        out[s] = acc
+    return out
+
+
+@numba.njit(cache=True, parallel=True)
+def _predict(alpha, w, bounds, row_of, n):
+    nb = w.shape[0]
+    kk = (w.shape[2] - 1) // 2
+    out = np.empty(nb * n)
+    for s in numba.prange(nb * n):
+        b = s // n
+        j = s - b * n
+        r = row_of[j]
+        lo = bounds[r]
+        hi = bounds[r + 1]
+        acc = 0.0
+        for b1 in range(nb):
+            base = b1 * n
+            for m in range(2 * kk + 1):
+                wt = w[b1, b, m]
+                if wt == 0.0:
+                    continue
+                i = j - (m - kk)
+                if i >= lo and i < hi:
+                    acc += wt * alpha[base + i]
+        out[s] = acc
+    return out
+
+
+@numba.njit(cache=True)
+def _spread(out, entries, share):
+    for e in entries:
+        out[e] += share
+
+
+@numba.njit(cache=True, parallel=True)
+def _backward(beta, w, bounds, row_of, n, overhang, mean_entry):
+    nb = w.shape[0]
+    kk = (w.shape[2] - 1) // 2
+    out = np.empty(nb * n)
+    for s in numba.prange(nb * n):
+        b = s // n
+        i = s - b * n
+        r = row_of[i]
+        lo = bounds[r]
+        hi = bounds[r + 1]
+        acc = overhang[s] * mean_entry
+        for b2 in range(nb):
+            base = b2 * n
+            for m in range(2 * kk + 1):
+                wt = w[b, b2, m]
+                if wt == 0.0:
+                    continue
+                j = i + m - kk
+                if j >= lo and j < hi:
+                    acc += wt * beta[base + j]
+        out[s] = acc
+    return out
+
+
+def _normalise(v: np.ndarray, t: int) -> float:
+    c = float(v.sum())
+    if not c > 0 or not np.isfinite(c):
+        raise FloatingPointError(f"step {t}: every state has zero (or non-finite) probability")
+    v /= c
+    return c
+
+
+def forward(
+    startprob: np.ndarray, likelihood: np.ndarray, transition: TransitionOperator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Scaled forward algorithm (filtering) [Rabiner 1989].
+
+    Parameters
+    ----------
+    startprob : (S,) float
+        Prior over states before the first observation.
+    likelihood : (T, S) float
+        Emission likelihoods ``p(o_t | state)`` (any positive scale per step).
+    transition : TransitionOperator
+        A, with rows summing to 1.
+
+    Returns
+    -------
+    alpha : (T, S) float64
+        Filtered posteriors ``p(state_t | o_0..t)`` (each row sums to 1).
+    log_scale : (T,) float64
+        ``log c_t``; ``log_scale.sum()`` is the log-likelihood of the sequence (plus whatever
+        per-step scale the caller removed from ``likelihood``).
+    """
+    lik = np.asarray(likelihood, dtype=np.float64)
+    n_t, n_s = lik.shape
+    alpha = np.empty((n_t, n_s))
+    log_scale = np.empty(n_t)
+    a = np.asarray(startprob, dtype=np.float64).copy()
+    for t in range(n_t):
+        if t > 0:
+            a = transition.predict(alpha[t - 1])
+        a *= lik[t]
+        log_scale[t] = np.log(_normalise(a, t))
+        alpha[t] = a
+    return alpha, log_scale
+
+
+def backward(
+    likelihood: np.ndarray, transition: TransitionOperator, log_scale: np.ndarray
+) -> np.ndarray:
+    """Scaled backward pass: (T, S) beta with ``beta[t] = A (lik[t+1] beta[t+1]) / c[t+1]``."""
+    lik = np.asarray(likelihood, dtype=np.float64)
+    n_t, n_s = lik.shape
+    scale = np.exp(np.asarray(log_scale, dtype=np.float64))
+    beta = np.empty((n_t, n_s))
+    beta[-1] = 1.0
+    for t in range(n_t - 2, -1, -1):
+        beta[t] = transition.backward(lik[t + 1] * beta[t + 1]) / scale[t + 1]
+    return beta
+
+
+def forward_backward(
+    startprob: np.ndarray, likelihood: np.ndarray, transition: TransitionOperator
+) -> tuple[np.ndarray, float]:
+    """Smoothed posteriors (forward-backward, Rabiner 1989).
+
+    Parameters
+    ----------
+    startprob : (S,) float
+    likelihood : (T, S) float
+    transition : TransitionOperator
+
+    Returns
+    -------
+    posterior : (T, S) float64
+        ``p(state_t | o_0..T-1)``, rows sum to 1.
+    log_likelihood : float
+        ``log p(o_0..T-1)`` (in the units of ``likelihood``).
+    """
+    alpha, log_scale = forward(startprob, likelihood, transition)
+    beta = backward(likelihood, transition, log_scale)
+    return alpha * beta, float(log_scale.sum())
+
+
+def forward_backward_best(
+    startprob: np.ndarray,
+    emission: Callable[[int], np.ndarray],
+    n_steps: int,
+    transition: TransitionOperator,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Forward-backward keeping only the most probable state per step.
+
+    Holds the (T, S) filtered table but no emission table: ``emission(t)`` is called twice per
+    step (forward and backward pass), so memory is T*S float64 plus O(S).
+
+    Parameters
+    ----------
+    startprob : (S,) float
+    emission : callable t -> (S,) float
+        Emission likelihoods of step t (must be the same on both calls).
+    n_steps : int
+        T.
+    transition : TransitionOperator
+
+    Returns
+    -------
+    best : (T,) int64
+        Argmax of the smoothed posterior at each step.
+    probability : (T,) float64
+        Its smoothed posterior.
+    log_likelihood : float
+    """
+    n_s = transition.n_states
+    alpha = np.empty((n_steps, n_s))
+    log_scale = np.empty(n_steps)
+    a = np.asarray(startprob, dtype=np.float64).copy()
+    for t in range(n_steps):
+        if t > 0:
+            a = transition.predict(alpha[t - 1])
+        a *= emission(t)
+        log_scale[t] = np.log(_normalise(a, t))
+        alpha[t] = a
+    best = np.empty(n_steps, dtype=np.int64)
+    prob = np.empty(n_steps)
+    beta = np.ones(n_s)
+    for t in range(n_steps - 1, -1, -1):
+        if t < n_steps - 1:
+            beta = transition.backward(emission(t + 1) * beta) / np.exp(log_scale[t + 1])
+        post = alpha[t] * beta
+        best[t] = int(np.argmax(post))
+        prob[t] = post[best[t]]
+    return best, prob, float(log_scale.sum())
