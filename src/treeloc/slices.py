@@ -1,0 +1,250 @@
+"""Slice features of one row side: height, voxel volume, difference of moving averages.
+
+Paper section 3.1 (NOTES stage 2): the row is quantised along the direction of travel into
+vertical slices 0.2 m wide. Per slice: the height is the maximum height above ground of its
+points; the volume is the number of occupied cubic voxels in the slice times the voxel volume;
+and, for the boundary state of the segmentation, the difference between a broad and a narrow
+moving average of the volume (a dip in local volume relative to its surroundings marks where
+two canopies meet; paper Fig. 4).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from scipy.ndimage import uniform_filter1d
+
+__all__ = ["SliceConfig", "SliceFeatures", "compute_slices", "moving_average", "slice_of"]
+
+
+class SliceConfig(BaseModel):
+    """Slicing and voxel parameters (paper 3.1).
+
+    Attributes
+    ----------
+    slice_width_m : float
+        Along-row width of a slice (paper: 0.2 m).
+    voxel_edge_m : float
+        Edge of the cubic voxels that measure volume (the paper does not say; 0.2 m).
+    dma_broad_m : float
+        Width of the broad moving-average window of volume (about half a tree: the local
+        surroundings of a slice).
+    dma_narrow_m : float
+        Width of the narrow moving-average window of volume (a few slices: the immediate
+        neighbourhood, wide enough to smooth single-slice noise).
+    volume_min_height_m : float
+        Points at or below this height above ground are ground returns: they count for the
+        slice's point count and height, not for its volume (a ground stripe would otherwise add
+        a constant to every slice).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    slice_width_m: float = Field(0.2, gt=0)
+    voxel_edge_m: float = Field(0.2, gt=0)
+    dma_broad_m: float = Field(2.2, gt=0)
+    dma_narrow_m: float = Field(0.6, gt=0)
+    volume_min_height_m: float = Field(0.1, ge=0)
+
+    @model_validator(mode="after")
+    def _windows_ordered(self) -> SliceConfig:
+        if self.dma_narrow_m >= self.dma_broad_m:
+            raise ValueError("dma_narrow_m must be smaller than dma_broad_m")
+        return self
+
+
+@dataclass(frozen=True)
+class SliceFeatures:
+    """Per-slice features of one row side.
+
+    Slice ``i`` covers along-row positions ``[s0_m + i * slice_width_m,
+    s0_m + (i + 1) * slice_width_m)``.
+
+    Attributes
+    ----------
+    s0_m : float
+        Along-row start of slice 0 (m).
+    slice_width_m : float
+        Slice width (m).
+    height : (T,) float64
+        Maximum height above ground of the slice's points (m), 0 where empty (and never
+        negative).
+    volume : (T,) float64
+        Occupied voxels times the voxel volume (m^3).
+    dma : (T,) float64
+        Broad minus narrow moving average of ``volume`` (m^3): positive where the local volume
+        is lower than its surroundings (a dip, where two canopies meet), negative on a bulge.
+    n_points : (T,) int64
+        Number of points in the slice.
+    """
+
+    s0_m: float
+    slice_width_m: float
+    height: np.ndarray
+    volume: np.ndarray
+    dma: np.ndarray
+    n_points: np.ndarray
+
+    @property
+    def n_slices(self) -> int:
+        """Number of slices ``T``."""
+        return int(self.height.shape[0])
+
+    def centres_m(self) -> np.ndarray:
+        """Along-row centre of each slice, (T,) metres."""
+        return self.s0_m + (np.arange(self.n_slices) + 0.5) * self.slice_width_m
+
+
+@numba.njit(cache=True)
+def _height_and_count(idx, height, n_slices):
+    h = np.zeros(n_slices)
+    n = np.zeros(n_slices, dtype=np.int64)
+    for i in range(idx.shape[0]):
+        k = idx[i]
+        n[k] += 1
+        if height[i] > h[k]:
+            h[k] = height[i]
+    return h, n
+
+
+def _window_slices(width_m: float, slice_width_m: float) -> int:
+    """An odd window length in slices close to ``width_m`` (at least 1)."""
+    half = int(round(width_m / slice_width_m / 2.0 - 0.5))
+    return 2 * max(half, 0) + 1
+
+
+def moving_average(x: np.ndarray, width_m: float, slice_width_m: float) -> np.ndarray:
+    """Centred moving average over an odd window of about ``width_m``, edges held constant.
+
+    Parameters
+    ----------
+    x : (T,) float64
+    width_m, slice_width_m : float
+        Window width and slice width (m).
+
+    Returns
+    -------
+    (T,) float64
+    """
+    x = np.asarray(x, dtype=np.float64)
+    if x.size == 0:
+        return x.copy()
+    return uniform_filter1d(x, size=_window_slices(width_m, slice_width_m), mode="nearest")
+
+
+def compute_slices(
+    s: np.ndarray,
+    lateral: np.ndarray,
+    height: np.ndarray,
+    cfg: SliceConfig | None = None,
+    s_range: tuple[float, float] | None = None,
+) -> SliceFeatures:
+    """Slice features of one row side (paper 3.1).
+
+    Parameters
+    ----------
+    s : (N,) float64
+        Along-row coordinate of each point (m).
+    lateral : (N,) float64
+        Lateral coordinate (m); points already restricted to the scanned line of trees.
+    height : (N,) float64
+        Height above ground (m).
+    cfg : SliceConfig, optional
+        Defaults to ``SliceConfig()``.
+    s_range : (float, float), optional
+        ``(s_start, s_end)`` of the slicing; points outside are ignored. Default: from
+        ``min(s)`` to ``max(s)``.
+
+    Returns
+    -------
+    SliceFeatures
+        ``T = ceil((s_end - s_start) / slice_width_m)`` slices (at least one when there are
+        points), starting at ``s_start``.
+
+    Notes
+    -----
+    Voxels are aligned with the slice start along the row, with lateral 0 and with height 0;
+    a voxel's along-row index is local to its slice, so a slice wider than a voxel holds
+    several voxel columns and no voxel straddles two slices. Occupancy is counted with
+    ``np.unique`` of packed int64 voxel keys (one sort, ~0.1 s for 1e6 points).
+    """
+    cfg = cfg or SliceConfig()
+    s = np.asarray(s, dtype=np.float64).ravel()
+    lateral = np.asarray(lateral, dtype=np.float64).ravel()
+    height = np.asarray(height, dtype=np.float64).ravel()
+    if not (s.shape == lateral.shape == height.shape):
+        raise ValueError(f"s, lateral, height differ in length: {s.shape}, {lateral.shape}, "
+                         f"{height.shape}")
+    if not (np.isfinite(s).all() and np.isfinite(lateral).all() and np.isfinite(height).all()):
+        raise ValueError("s, lateral and height must be finite")
+    w = cfg.slice_width_m
+    if s_range is None:
+        if s.size == 0:
+            empty = np.zeros(0)
+            return SliceFeatures(0.0, w, empty, empty.copy(), empty.copy(),
+                                 np.zeros(0, dtype=np.int64))
+        s_lo, s_hi = float(s.min()), float(s.max())
+    else:
+        s_lo, s_hi = float(s_range[0]), float(s_range[1])
+        if not s_hi > s_lo:
+            raise ValueError(f"s_range must be increasing, got {s_range}")
+    n_slices = max(1, int(np.ceil((s_hi - s_lo) / w - 1e-9)))
+
+    rel = (s - s_lo) / w
+    idx = np.floor(rel).astype(np.int64)
+    if s_range is None:
+        np.minimum(idx, n_slices - 1, out=idx)  # the point at max(s) closes the last slice
+        keep = None
+    else:
+        keep = (idx >= 0) & (idx < n_slices)
+        if not keep.all():
+            idx, rel, lateral, height = idx[keep], rel[keep], lateral[keep], height[keep]
+
+    h_max, n_pts = _height_and_count(idx, height, n_slices)
+
+    edge = cfg.voxel_edge_m
+    vox = height > cfg.volume_min_height_m
+    volume = np.zeros(n_slices)
+    if vox.any():
+        n_along = max(1, int(np.ceil(w / edge - 1e-9)))
+        iv = idx[vox]
+        a = np.clip(((rel[vox] - iv) * w / edge).astype(np.int64), 0, n_along - 1)
+        lat_i = np.floor(lateral[vox] / edge).astype(np.int64)
+        lat_i -= lat_i.min()
+        z_i = np.floor(height[vox] / edge).astype(np.int64)
+        n_lat = int(lat_i.max()) + 1
+        n_z = int(z_i.max()) + 1
+        per_slice = n_along * n_lat * n_z
+        keys = ((iv * n_along + a) * n_lat + lat_i) * n_z + z_i
+        occupied = np.unique(keys) // per_slice
+        volume = np.bincount(occupied, minlength=n_slices).astype(np.float64) * edge**3
+
+    dma = (moving_average(volume, cfg.dma_broad_m, w)
+           - moving_average(volume, cfg.dma_narrow_m, w))
+    return SliceFeatures(s0_m=s_lo, slice_width_m=w, height=h_max, volume=volume, dma=dma,
+                         n_points=n_pts)
+
+
+def slice_of(s: float | np.ndarray, features: SliceFeatures) -> int | np.ndarray:
+    """Index of the slice holding along-row position(s) ``s``.
+
+    Parameters
+    ----------
+    s : float or (N,) float64
+        Along-row positions (m).
+    features : SliceFeatures
+
+    Returns
+    -------
+    int or (N,) int64
+        Slice index, ``-1`` for positions outside ``[s0_m, s0_m + T * slice_width_m)``.
+    """
+    arr = np.asarray(s, dtype=np.float64)
+    idx = np.floor((arr - features.s0_m) / features.slice_width_m).astype(np.int64)
+    idx = np.where((idx >= 0) & (idx < features.n_slices), idx, -1)
+    if idx.ndim == 0:
+        return int(idx)
+    return idx
