@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+import treeloc.slices as slices_mod
 from treeloc.slices import SliceConfig, compute_slices, moving_average, slice_of
 
 
@@ -34,8 +35,11 @@ def _oracle(s, lat, h, cfg, s_lo, n_slices):
     return np.array(height), np.array(volume), np.array(count)
 
 
+@pytest.mark.parametrize("dense", [True, False])
 @pytest.mark.parametrize("seed", range(6))
-def test_against_oracle(seed):
+def test_against_oracle(seed, dense, monkeypatch):
+    if not dense:
+        monkeypatch.setattr(slices_mod, "_DENSE_VOXEL_LIMIT", 0)
     rng = np.random.default_rng(seed)
     n = int(rng.integers(1, 3000))
     s = rng.uniform(-3, 12, n)

@@ -110,6 +110,22 @@ def _height_and_count(idx, height, n_slices):
     return h, n
 
 
+@numba.njit(cache=True)
+def _count_occupied_dense(keys, per_slice, n_slices):
+    occ = np.zeros(n_slices * per_slice, dtype=np.bool_)
+    counts = np.zeros(n_slices, dtype=np.int64)
+    for i in range(keys.shape[0]):
+        k = keys[i]
+        if not occ[k]:
+            occ[k] = True
+            counts[k // per_slice] += 1
+    return counts
+
+
+# Above this many voxels in the slicing's bounding grid, count with a sort instead of a bitmap.
+_DENSE_VOXEL_LIMIT = 200_000_000
+
+
 def _window_slices(width_m: float, slice_width_m: float) -> int:
     """An odd window length in slices close to ``width_m`` (at least 1)."""
     half = int(round(width_m / slice_width_m / 2.0 - 0.5))
@@ -168,8 +184,9 @@ def compute_slices(
     -----
     Voxels are aligned with the slice start along the row, with lateral 0 and with height 0;
     a voxel's along-row index is local to its slice, so a slice wider than a voxel holds
-    several voxel columns and no voxel straddles two slices. Occupancy is counted with
-    ``np.unique`` of packed int64 voxel keys (one sort, ~0.1 s for 1e6 points).
+    several voxel columns and no voxel straddles two slices. Occupancy is counted on packed
+    int64 voxel keys: a bitmap over the bounding voxel grid (numba, one pass), or ``np.unique``
+    (one sort) when that grid would exceed 2e8 voxels.
     """
     cfg = cfg or SliceConfig()
     s = np.asarray(s, dtype=np.float64).ravel()
@@ -219,8 +236,11 @@ def compute_slices(
         n_z = int(z_i.max()) + 1
         per_slice = n_along * n_lat * n_z
         keys = ((iv * n_along + a) * n_lat + lat_i) * n_z + z_i
-        occupied = np.unique(keys) // per_slice
-        volume = np.bincount(occupied, minlength=n_slices).astype(np.float64) * edge**3
+        if n_slices * per_slice <= _DENSE_VOXEL_LIMIT:
+            counts = _count_occupied_dense(keys, per_slice, n_slices)
+        else:
+            counts = np.bincount(np.unique(keys) // per_slice, minlength=n_slices)
+        volume = counts.astype(np.float64) * edge**3
 
     dma = (moving_average(volume, cfg.dma_broad_m, w)
            - moving_average(volume, cfg.dma_narrow_m, w))
