@@ -427,6 +427,7 @@ def forward_backward_best(
     emission: Callable[[int], np.ndarray],
     n_steps: int,
     transition: TransitionOperator,
+    n_groups: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Forward-backward keeping only the most probable state per step.
 
@@ -441,11 +442,14 @@ def forward_backward_best(
     n_steps : int
         T.
     transition : TransitionOperator
+    n_groups : int, optional
+        If given (G, dividing S), the posterior is first summed over states ``s`` with the
+        same ``s mod G`` (e.g. the two directions of a tree) and the argmax is a group.
 
     Returns
     -------
     best : (T,) int64
-        Argmax of the smoothed posterior at each step.
+        Argmax of the smoothed posterior (or of the group posterior) at each step.
     probability : (T,) float64
         Its smoothed posterior.
     log_likelihood : float
@@ -467,6 +471,8 @@ def forward_backward_best(
         if t < n_steps - 1:
             beta = transition.backward(emission(t + 1) * beta) / np.exp(log_scale[t + 1])
         post = alpha[t] * beta
+        if n_groups is not None:
+            post = post.reshape(-1, n_groups).sum(axis=0)
         best[t] = int(np.argmax(post))
         prob[t] = post[best[t]]
     return best, prob, float(log_scale.sum())

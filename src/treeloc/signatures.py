@@ -30,6 +30,7 @@ __all__ = [
     "signature_difference",
     "signature_difference_many_vs_many",
     "signature_difference_one_vs_many",
+    "signature_difference_subset",
 ]
 
 
@@ -330,3 +331,24 @@ def descriptor_difference_one_vs_many(
         return signature_difference_one_vs_many(obs, sigs)
     one = Signatures.from_list([obs])
     return np.abs(scalar_descriptor(descriptor, sigs) - scalar_descriptor(descriptor, one)[0])
+
+
+@numba.njit(cache=True, parallel=True)
+def _one_vs_subset(obs, values, offsets, indices):
+    out = np.empty(indices.size, dtype=np.float64)
+    for m in numba.prange(indices.size):
+        j = indices[m]
+        out[m] = _aligned_l1(obs, values[offsets[j] : offsets[j + 1]])
+    return out
+
+
+def signature_difference_subset(
+    obs: np.ndarray, sigs: Signatures, indices: np.ndarray
+) -> np.ndarray:
+    """Eq. 2 between one observation and the signatures ``indices`` (M,) only: (M,) float64."""
+    idx = np.ascontiguousarray(indices, dtype=np.int64)
+    if idx.size and (idx.min() < 0 or idx.max() >= len(sigs)):
+        raise IndexError("signature_difference_subset: index out of range")
+    return _one_vs_subset(
+        np.ascontiguousarray(obs, dtype=np.float64), sigs.values, sigs.offsets, idx
+    )
