@@ -59,7 +59,7 @@ def test_against_oracle(seed, dense, monkeypatch):
     np.testing.assert_allclose(f.height, ref_h)
     np.testing.assert_allclose(f.volume, ref_v, atol=1e-12)
     np.testing.assert_array_equal(f.n_points, ref_n)
-    broad = np.convolve(np.pad(f.volume, 50, mode="edge"), np.ones(11) / 11, mode="same")[50:-50]
+    broad = np.convolve(np.pad(f.volume, 50, mode="edge"), np.ones(21) / 21, mode="same")[50:-50]
     narrow = np.convolve(np.pad(f.volume, 50, mode="edge"), np.ones(3) / 3, mode="same")[50:-50]
     np.testing.assert_allclose(f.dma, broad - narrow, atol=1e-12)
 

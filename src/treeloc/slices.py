@@ -45,7 +45,7 @@ class SliceConfig(BaseModel):
 
     slice_width_m: float = Field(0.2, gt=0)
     voxel_edge_m: float = Field(0.2, gt=0)
-    dma_broad_m: float = Field(2.2, gt=0)
+    dma_broad_m: float = Field(4.0, gt=0)
     dma_narrow_m: float = Field(0.6, gt=0)
     volume_min_height_m: float = Field(0.1, ge=0)
 

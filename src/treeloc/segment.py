@@ -1,0 +1,495 @@
+"""Tree segmentation of a row side: the orchard HSMM over slices (paper 3.1, NOTES stage 3).
+
+Two models share one explicit-duration HSMM kernel (:func:`treeloc.hsmm.hsmm_viterbi`):
+
+``Model.FOUR_STATE`` (the paper's orchard model)
+    States gap, tree, boundary, small tree. Transitions (paper Fig. 3 is lost; the natural
+    reading): gap -> tree | small; tree -> boundary | gap; boundary -> tree; small -> gap.
+    Durations: tree ~ Gaussian around the expected tree width (truncated to
+    ``[1, max_tree_width]`` slices and renormalised); small tree ~ short uniform; gap ~ uniform
+    with a notable minimum (stops gap/small-tree flicker); boundary = exactly 1 slice.
+    Observations (one feature per state, as the paper says): height drives gap and small tree,
+    volume drives tree, and the difference of moving averages of volume (``dma``: broad minus
+    narrow, positive in a local dip of volume) drives boundary.
+
+``Model.WELLINGTON3`` (baseline of Wellington et al. 2012 [4])
+    Height only, three states: gap, tree, boundary (no small tree state; the paper says its
+    own model differs from [4] by using volume and by adding the small tree). Transitions as
+    above without small: gap -> tree; tree -> boundary | gap; boundary -> tree. Each state's
+    likelihood is a Gaussian on slice height (a boundary is a slice of intermediate height,
+    the saddle between two crowns). [4] did not model gaps as uniform (the paper says so);
+    we give the baseline Gaussian gap durations centred on one tree width (a missing tree)
+    with a standard deviation of half a tree width. [4]'s exact parameters are not in our
+    copy of the paper.
+
+Every observation likelihood is a Gaussian on one feature, floored at
+``log_likelihood_floor`` per slice (a single outlying slice cannot veto a state). Gaussians
+are compared across features of different units (m, m^3), as in the paper, whose likelihoods
+were hand-tuned; :func:`fit_likelihoods` (ours) fits them by maximum likelihood from labelled
+slices instead.
+
+Both the first and the last segment of a row are end-censored (may be cut short by the ends
+of the data; the kernel then uses the duration survival function). A gap may be followed by
+another gap at a fixed small cost (``log 1e-3``): gaps longer than ``gap_max_m`` then remain
+possible, and runs of gap merge into one segment in the output.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import IntEnum, StrEnum
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from scipy.special import gammaln
+from scipy.stats import gamma as gamma_dist
+
+from treeloc.hsmm import hsmm_viterbi, segments_from_states
+from treeloc.slices import SliceFeatures, slice_of
+
+__all__ = [
+    "Family",
+    "Likelihood",
+    "Model",
+    "SegmentationConfig",
+    "Segmentation",
+    "State",
+    "duration_log_probs",
+    "fit_likelihoods",
+    "observation_log_likelihoods",
+    "segment_row",
+    "slice_majority_label",
+    "transition_log_probs",
+    "truth_states",
+]
+
+_GAP_SPLIT_LOG_PROB = float(np.log(1e-3))
+
+
+class State(IntEnum):
+    """Hidden states of the orchard model (paper 3.1)."""
+
+    GAP = 0
+    TREE = 1
+    BOUNDARY = 2
+    SMALL = 3
+
+
+class Model(StrEnum):
+    """Which segmentation model to run."""
+
+    FOUR_STATE = "four_state"
+    """The paper's orchard model: gap, tree, boundary, small tree; height, volume and dma."""
+    WELLINGTON3 = "wellington3"
+    """Baseline of Wellington et al. 2012: gap, tree, boundary; height only."""
+
+
+class Family(StrEnum):
+    """Distribution family of an observation likelihood."""
+
+    GAUSSIAN = "gaussian"
+    GAMMA = "gamma"
+    """For a positive feature (volume): vanishes at 0, so an empty slice is no tree."""
+
+
+class Likelihood(BaseModel):
+    """An observation likelihood on one slice feature, given by its mean and standard
+    deviation (units of that feature) and its family."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    mean: float
+    std: float = Field(gt=0)
+    family: Family = Family.GAUSSIAN
+
+    @model_validator(mode="after")
+    def _gamma_positive(self) -> Likelihood:
+        if self.family is Family.GAMMA and self.mean <= 0:
+            raise ValueError("a gamma likelihood needs a positive mean")
+        return self
+
+    def log_pdf(self, x: np.ndarray) -> np.ndarray:
+        """Log density at ``x`` (any shape); ``-inf`` outside the support."""
+        x = np.asarray(x, dtype=np.float64)
+        if self.family is Family.GAUSSIAN:
+            z = (x - self.mean) / self.std
+            return -0.5 * z * z - np.log(self.std * np.sqrt(2.0 * np.pi))
+        shape = (self.mean / self.std) ** 2
+        scale = self.std**2 / self.mean
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = ((shape - 1.0) * np.log(x) - x / scale - gammaln(shape)
+                   - shape * np.log(scale))
+        return np.where(x > 0, out, -np.inf)
+
+    def fitted(self, values: np.ndarray, min_std: float) -> Likelihood:
+        """Maximum-likelihood refit of the same family to ``values`` (at least two)."""
+        values = np.asarray(values, dtype=np.float64)
+        if self.family is Family.GAUSSIAN:
+            return self.model_copy(update={"mean": float(values.mean()),
+                                           "std": max(float(values.std()), min_std)})
+        pos = values[values > 0]
+        if pos.size < 2 or np.ptp(pos) == 0:
+            return self
+        shape, _, scale = gamma_dist.fit(pos, floc=0.0)
+        mean = shape * scale
+        return self.model_copy(update={"mean": float(mean),
+                                       "std": max(float(np.sqrt(shape) * scale), min_std)})
+
+
+class SegmentationConfig(BaseModel):
+    """Parameters of the orchard HSMM (paper 3.1), in physical units.
+
+    Attributes
+    ----------
+    model : Model
+        Four-state orchard model (paper) or the three-state height-only baseline.
+    tree_width_mean_m, tree_width_std_m : float
+        Gaussian tree-width duration (m).
+    max_tree_width_m : float
+        Longest tree segment (m); longer canopies are split by a boundary.
+    small_width_min_m, small_width_max_m : float
+        Uniform small-tree width (m).
+    gap_min_m, gap_max_m : float
+        Uniform gap width (m); the minimum stops gap/small-tree flicker.
+    p_gap_to_small : float
+        Probability that a gap is followed by a small tree rather than a tree.
+    p_tree_to_boundary : float
+        Probability that a tree is followed by a touching tree (through a boundary slice)
+        rather than by a gap.
+    gap_height_m, small_height_m : Likelihood
+        Slice height likelihoods of gap and small tree (m). Defaults: weeds and ground give
+        0-0.4 m; young replants are 1-2.5 m tall.
+    tree_volume_m3 : Likelihood
+        Slice volume likelihood of tree (m^3 per 0.2 m slice with 0.2 m voxels). Default:
+        a one-sided scan of a 3-6 m crown fills 20-30 voxel rows, 2-4 voxels deep.
+    boundary_dma_m3 : Likelihood
+        Likelihood of the difference of moving averages of volume at a boundary (m^3): the
+        local volume where two crowns meet is ~0.1-0.3 m^3 below its surroundings.
+    tree_height_m, boundary_height_m : Likelihood
+        Height likelihoods of tree and boundary, used by ``Model.WELLINGTON3`` only (m).
+    log_likelihood_floor : float
+        Lower bound of every per-slice observation log likelihood.
+    censor_ends : bool
+        Let the first and the last segment of the row be cut short.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    model: Model = Model.FOUR_STATE
+    slice_width_m: float = Field(0.2, gt=0)
+    tree_width_mean_m: float = Field(5.0, gt=0)
+    tree_width_std_m: float = Field(0.9, gt=0)
+    max_tree_width_m: float = Field(8.0, gt=0)
+    small_width_min_m: float = Field(0.6, gt=0)
+    small_width_max_m: float = Field(2.6, gt=0)
+    gap_min_m: float = Field(0.6, gt=0)
+    gap_max_m: float = Field(60.0, gt=0)
+    p_gap_to_small: float = Field(0.15, gt=0, lt=1)
+    p_tree_to_boundary: float = Field(0.7, gt=0, lt=1)
+    gap_height_m: Likelihood = Likelihood(mean=0.15, std=0.25)
+    small_height_m: Likelihood = Likelihood(mean=1.8, std=0.6)
+    tree_volume_m3: Likelihood = Likelihood(mean=0.4, std=0.2, family=Family.GAMMA)
+    boundary_dma_m3: Likelihood = Likelihood(mean=0.2, std=0.1)
+    tree_height_m: Likelihood = Likelihood(mean=5.0, std=1.5)
+    boundary_height_m: Likelihood = Likelihood(mean=3.0, std=1.2)
+    log_likelihood_floor: float = -25.0
+    censor_ends: bool = True
+
+    @model_validator(mode="after")
+    def _ranges(self) -> SegmentationConfig:
+        if self.small_width_min_m > self.small_width_max_m:
+            raise ValueError("small_width_min_m must not exceed small_width_max_m")
+        if self.gap_min_m > self.gap_max_m:
+            raise ValueError("gap_min_m must not exceed gap_max_m")
+        if self.max_tree_width_m < self.slice_width_m:
+            raise ValueError("max_tree_width_m must be at least one slice")
+        return self
+
+    def slices(self, length_m: float) -> int:
+        """A length in whole slices (at least 1)."""
+        return max(1, int(round(length_m / self.slice_width_m)))
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """Result of :func:`segment_row`.
+
+    Attributes
+    ----------
+    states : (T,) int64
+        ``State`` of each slice.
+    start, end : (K,) int64
+        Segments as slice ranges ``[start, end)``, runs of equal state merged.
+    state : (K,) int64
+        ``State`` of each segment.
+    log_score : float
+        Joint log score of the decoded path.
+    """
+
+    states: np.ndarray
+    start: np.ndarray
+    end: np.ndarray
+    state: np.ndarray
+    log_score: float
+
+    def trees(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The trees: tree and small-tree segments, in along-row order.
+
+        Returns
+        -------
+        start, end : (M,) int64
+            Slice range ``[start, end)`` of each tree.
+        is_small : (M,) bool
+            True for a small tree (young replant).
+        """
+        keep = (self.state == State.TREE) | (self.state == State.SMALL)
+        return self.start[keep], self.end[keep], self.state[keep] == State.SMALL
+
+
+def duration_log_probs(cfg: SegmentationConfig) -> np.ndarray:
+    """Duration distributions in slices.
+
+    Returns
+    -------
+    (4, Dmax) float64
+        ``out[state, d-1] = log P(duration = d slices)``, rows indexed by ``State``.
+    """
+    d_tree = cfg.slices(cfg.max_tree_width_m)
+    s_lo, s_hi = cfg.slices(cfg.small_width_min_m), cfg.slices(cfg.small_width_max_m)
+    g_lo, g_hi = cfg.slices(cfg.gap_min_m), cfg.slices(cfg.gap_max_m)
+    d_max = max(d_tree, s_hi, g_hi)
+    d = np.arange(1, d_max + 1, dtype=np.float64)
+    out = np.full((4, d_max), -np.inf)
+
+    mu = cfg.tree_width_mean_m / cfg.slice_width_m
+    sd = cfg.tree_width_std_m / cfg.slice_width_m
+    tree = -0.5 * ((d[:d_tree] - mu) / sd) ** 2
+    out[State.TREE, :d_tree] = tree - np.logaddexp.reduce(tree)
+    out[State.BOUNDARY, 0] = 0.0
+    if cfg.model is Model.FOUR_STATE:
+        out[State.SMALL, s_lo - 1:s_hi] = -np.log(s_hi - s_lo + 1)
+        out[State.GAP, g_lo - 1:g_hi] = -np.log(g_hi - g_lo + 1)
+    else:
+        gap = -0.5 * ((d[:g_hi] - mu) / (mu / 2.0)) ** 2
+        out[State.GAP, :g_hi] = gap - np.logaddexp.reduce(gap)
+    return out
+
+
+def transition_log_probs(cfg: SegmentationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Transition and start log probabilities, indexed by ``State``.
+
+    Returns
+    -------
+    log_trans : (4, 4) float64
+        ``log_trans[from, to]``; ``-inf`` where forbidden. The one allowed self-transition,
+        gap -> gap at ``log 1e-3``, only serves gaps longer than ``gap_max_m``.
+    log_start : (4,) float64
+        Uniform over the states a row may start in (gap, tree, and small for the four-state
+        model).
+    """
+    g, t, b, s = State.GAP, State.TREE, State.BOUNDARY, State.SMALL
+    a = np.full((4, 4), -np.inf)
+    a[g, g] = _GAP_SPLIT_LOG_PROB
+    a[t, b] = np.log(cfg.p_tree_to_boundary)
+    a[t, g] = np.log1p(-cfg.p_tree_to_boundary)
+    a[b, t] = 0.0
+    start = np.full(4, -np.inf)
+    if cfg.model is Model.FOUR_STATE:
+        a[g, t] = np.log1p(-cfg.p_gap_to_small)
+        a[g, s] = np.log(cfg.p_gap_to_small)
+        a[s, g] = 0.0
+        start[[g, t, s]] = -np.log(3.0)
+    else:
+        a[g, t] = 0.0
+        start[[g, t]] = -np.log(2.0)
+    return a, start
+
+
+def observation_log_likelihoods(features: SliceFeatures, cfg: SegmentationConfig) -> np.ndarray:
+    """Per-slice observation log likelihoods.
+
+    Parameters
+    ----------
+    features : SliceFeatures
+        ``T`` slices.
+    cfg : SegmentationConfig
+
+    Returns
+    -------
+    (T, 4) float64
+        Columns indexed by ``State``; floored at ``cfg.log_likelihood_floor``; the small-tree
+        column of ``Model.WELLINGTON3`` is ``-inf`` (the state does not exist there).
+    """
+    out = np.empty((features.n_slices, 4))
+    h = features.height
+    out[:, State.GAP] = cfg.gap_height_m.log_pdf(h)
+    if cfg.model is Model.FOUR_STATE:
+        out[:, State.TREE] = cfg.tree_volume_m3.log_pdf(features.volume)
+        out[:, State.BOUNDARY] = cfg.boundary_dma_m3.log_pdf(features.dma)
+        out[:, State.SMALL] = cfg.small_height_m.log_pdf(h)
+    else:
+        out[:, State.TREE] = cfg.tree_height_m.log_pdf(h)
+        out[:, State.BOUNDARY] = cfg.boundary_height_m.log_pdf(h)
+    np.maximum(out, cfg.log_likelihood_floor, out=out)
+    if cfg.model is Model.WELLINGTON3:
+        out[:, State.SMALL] = -np.inf
+    return out
+
+
+def segment_row(features: SliceFeatures, cfg: SegmentationConfig | None = None) -> Segmentation:
+    """Segment one row side into gaps, trees, boundaries and small trees (paper 3.1).
+
+    Parameters
+    ----------
+    features : SliceFeatures
+        Slice features of the row side (``T`` slices).
+    cfg : SegmentationConfig, optional
+        Defaults to ``SegmentationConfig()``; its ``slice_width_m`` must match the features'.
+
+    Returns
+    -------
+    Segmentation
+        The Viterbi segmentation; ``trees()`` gives the tree and small-tree segments.
+    """
+    cfg = cfg or SegmentationConfig()
+    if not np.isclose(features.slice_width_m, cfg.slice_width_m):
+        raise ValueError(f"features have {features.slice_width_m} m slices, the config "
+                         f"{cfg.slice_width_m} m")
+    log_obs = observation_log_likelihoods(features, cfg)
+    log_trans, log_start = transition_log_probs(cfg)
+    states, score = hsmm_viterbi(log_obs, log_trans, duration_log_probs(cfg), log_start,
+                                 censor_ends=cfg.censor_ends)
+    start, end, state = segments_from_states(states)
+    return Segmentation(states=states, start=start, end=end, state=state, log_score=score)
+
+
+def _fit(values: np.ndarray, prior: Likelihood, min_std: float) -> Likelihood:
+    if values.size < 2:
+        return prior
+    return prior.fitted(values, min_std)
+
+
+def fit_likelihoods(
+    features_list: Sequence[SliceFeatures],
+    states_list: Sequence[np.ndarray],
+    cfg: SegmentationConfig | None = None,
+    min_std: float = 0.02,
+) -> SegmentationConfig:
+    """Fit the observation likelihoods from labelled slices (ours; the paper hand-tuned them).
+
+    Each state's Gaussian gets the maximum-likelihood mean and standard deviation of its
+    driving feature over the slices labelled with that state (for the model in ``cfg``:
+    four-state: gap/small height, tree volume, boundary dma; Wellington: height for all).
+
+    Parameters
+    ----------
+    features_list : sequence of SliceFeatures
+        Slice features of labelled rows.
+    states_list : sequence of (T_i,) int
+        ``State`` per slice of each row (e.g. from :func:`truth_states`); negative entries are
+        ignored.
+    cfg : SegmentationConfig, optional
+        Durations, transitions and model kept; defaults to ``SegmentationConfig()``.
+    min_std : float
+        Floor on fitted standard deviations (feature units).
+
+    Returns
+    -------
+    SegmentationConfig
+        A new config; a state with fewer than two labelled slices keeps its prior Gaussian.
+    """
+    cfg = cfg or SegmentationConfig()
+    if len(features_list) != len(states_list):
+        raise ValueError("features_list and states_list differ in length")
+    feats = {"height": [], "volume": [], "dma": []}
+    labels = []
+    for f, st in zip(features_list, states_list, strict=True):
+        st = np.asarray(st)
+        if st.shape != (f.n_slices,):
+            raise ValueError(f"states of shape {st.shape} for {f.n_slices} slices")
+        feats["height"].append(f.height)
+        feats["volume"].append(f.volume)
+        feats["dma"].append(f.dma)
+        labels.append(st)
+    lab = np.concatenate(labels) if labels else np.zeros(0, dtype=np.int64)
+    cat = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in feats.items()}
+
+    def fit(state: State, feature: str, prior: Likelihood) -> Likelihood:
+        return _fit(cat[feature][lab == state], prior, min_std)
+
+    update = {"gap_height_m": fit(State.GAP, "height", cfg.gap_height_m)}
+    if cfg.model is Model.FOUR_STATE:
+        update["tree_volume_m3"] = fit(State.TREE, "volume", cfg.tree_volume_m3)
+        update["boundary_dma_m3"] = fit(State.BOUNDARY, "dma", cfg.boundary_dma_m3)
+        update["small_height_m"] = fit(State.SMALL, "height", cfg.small_height_m)
+    else:
+        update["tree_height_m"] = fit(State.TREE, "height", cfg.tree_height_m)
+        update["boundary_height_m"] = fit(State.BOUNDARY, "height", cfg.boundary_height_m)
+    return cfg.model_copy(update=update)
+
+
+def slice_majority_label(s: np.ndarray, point_label: np.ndarray,
+                         features: SliceFeatures) -> np.ndarray:
+    """Majority non-negative label of each slice's points (truth labelling).
+
+    Parameters
+    ----------
+    s : (N,) float64
+        Along-row coordinate of the points (m).
+    point_label : (N,) int
+        Label per point (e.g. a tree id); negative means unlabelled (ground, weeds).
+    features : SliceFeatures
+        The slicing (``T`` slices).
+
+    Returns
+    -------
+    (T,) int64
+        The most frequent non-negative label of the slice's points (ties: the smallest
+        label), ``-1`` for a slice without labelled points.
+    """
+    s = np.asarray(s, dtype=np.float64)
+    point_label = np.asarray(point_label).astype(np.int64)
+    if s.shape != point_label.shape:
+        raise ValueError("s and point_label differ in shape")
+    out = np.full(features.n_slices, -1, dtype=np.int64)
+    idx = np.asarray(slice_of(s, features)).reshape(-1)
+    ok = (idx >= 0) & (point_label >= 0)
+    if not ok.any():
+        return out
+    pairs = np.stack([idx[ok], point_label[ok]], axis=1)
+    uniq, counts = np.unique(pairs, axis=0, return_counts=True)
+    # Per slice: highest count first, then the smallest label.
+    order = np.lexsort((uniq[:, 1], -counts, uniq[:, 0]))
+    uniq = uniq[order]
+    first = np.r_[True, uniq[1:, 0] != uniq[:-1, 0]]
+    out[uniq[first, 0]] = uniq[first, 1]
+    return out
+
+
+def truth_states(slice_tree_id: np.ndarray, small_ids: set[int] | frozenset[int]) -> np.ndarray:
+    """True ``State`` per slice from the tree id of each slice.
+
+    Parameters
+    ----------
+    slice_tree_id : (T,) int
+        Tree id per slice, ``-1`` where no tree (e.g. from :func:`slice_majority_label`).
+    small_ids : set of int
+        Ids of the small trees (young replants).
+
+    Returns
+    -------
+    (T,) int64
+        ``GAP`` where the id is ``-1``; ``TREE`` or ``SMALL`` by kind; ``BOUNDARY`` at the
+        first slice of a tree that directly follows another tree (no gap slice between).
+    """
+    ids = np.asarray(slice_tree_id).astype(np.int64)
+    out = np.full(ids.shape, State.GAP, dtype=np.int64)
+    is_tree = ids >= 0
+    small = np.isin(ids, np.fromiter(small_ids, dtype=np.int64, count=len(small_ids)))
+    out[is_tree & ~small] = State.TREE
+    out[is_tree & small] = State.SMALL
+    if ids.size > 1:
+        touch = np.flatnonzero(is_tree[1:] & is_tree[:-1] & (ids[1:] != ids[:-1])) + 1
+        out[touch] = State.BOUNDARY
+    return out

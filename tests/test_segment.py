@@ -1,0 +1,261 @@
+"""The orchard HSMM on synthetic rows: trees recovered, truth labelling, fitting, speed."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from treeloc.hsmm import hsmm_viterbi, segments_from_states
+from treeloc.segment import (
+    Model,
+    SegmentationConfig,
+    State,
+    duration_log_probs,
+    fit_likelihoods,
+    observation_log_likelihoods,
+    segment_row,
+    slice_majority_label,
+    transition_log_probs,
+    truth_states,
+)
+from treeloc.slices import SliceConfig, SliceFeatures, compute_slices, moving_average
+
+W = 0.2
+
+
+@dataclass(frozen=True)
+class SyntheticRow:
+    features: SliceFeatures
+    tree_id: np.ndarray  # (T,) truth tree id per slice, -1 gap
+    small_ids: set[int]
+
+
+def synthetic_row(seed: int, length_m: float = 120.0, p_missing: float = 0.08,
+                  p_small: float = 0.08, cfg: SliceConfig | None = None) -> SyntheticRow:
+    """Slice features of a synthetic orchard row.
+
+    Trees are ellipsoidal crowns, 3.5-6.5 m wide, 3.5-7.5 m tall, planted so that crowns
+    usually touch or overlap slightly; the slice height is the crown top, the volume grows with
+    the crown's vertical span at that slice (so it dips where crowns meet), plus noise. Missing
+    trees leave gaps with weeds (0-0.4 m); small replants are 1-2 m wide, 1-2.5 m tall.
+    """
+    cfg = cfg or SliceConfig()
+    rng = np.random.default_rng(seed)
+    n_slices = int(round(length_m / W))
+    x = (np.arange(n_slices) + 0.5) * W
+    height = rng.uniform(0.0, 0.4, n_slices)
+    volume = rng.uniform(0.0, 0.02, n_slices)
+    best_span = np.zeros(n_slices)
+    tree_id = np.full(n_slices, -1)
+    small_ids: set[int] = set()
+    pos = rng.uniform(-2.0, 2.0)
+    k = 0
+    while pos < length_m + 4:
+        width = float(np.clip(rng.normal(5.0, 0.6), 3.5, 6.5))
+        u = rng.random()
+        if u < p_missing:
+            pos += width
+            continue
+        if u < p_missing + p_small:
+            w_small = rng.uniform(1.0, 2.0)
+            c = pos + width / 2
+            half, top, base = w_small / 2, rng.uniform(1.0, 2.5), 0.3
+            small_ids.add(k)
+        else:
+            c = pos + width / 2
+            half, top = width / 2 + rng.uniform(0.0, 0.3), rng.uniform(3.5, 7.5)
+            base = rng.uniform(0.6, 1.2)
+        r = np.clip(1 - ((x - c) / half) ** 2, 0, None)
+        prof = np.sqrt(r)
+        span = (top - base) * prof
+        crown_top = base + (top - base) * (0.5 + 0.5 * prof)
+        inside = r > 0
+        take = inside & (span > best_span)
+        tree_id[take] = k
+        best_span[take] = span[take]
+        height[inside] = np.maximum(height[inside], crown_top[inside])
+        vol = 0.11 * span * rng.uniform(0.8, 1.2)
+        volume[inside] = np.maximum(volume[inside], vol[inside])
+        k += 1
+        pos += width + rng.normal(0.0, 0.15)
+    has = tree_id >= 0
+    height[has] += rng.normal(0.0, 0.25, has.sum())
+    volume[has] = np.clip(volume[has] * rng.normal(1.0, 0.12, has.sum()), 0.0, None)
+    height = np.clip(height, 0.0, None)
+    dma = (moving_average(volume, cfg.dma_broad_m, W)
+           - moving_average(volume, cfg.dma_narrow_m, W))
+    feats = SliceFeatures(s0_m=0.0, slice_width_m=W, height=height, volume=volume, dma=dma,
+                          n_points=np.full(n_slices, 100, dtype=np.int64))
+    return SyntheticRow(feats, tree_id, small_ids)
+
+
+def _truth_trees(row: SyntheticRow):
+    st = truth_states(row.tree_id, row.small_ids)
+    start, end, state = segments_from_states(st)
+    keep = (state == State.TREE) | (state == State.SMALL)
+    return start[keep], end[keep], state[keep] == State.SMALL
+
+
+def _match(true_start, true_end, pred_start, pred_end, tol):
+    """Pairs trees whose start and end both lie within ``tol`` slices; returns #matched."""
+    used = np.zeros(len(pred_start), dtype=bool)
+    n = 0
+    for a, b in zip(true_start, true_end, strict=True):
+        ok = (np.abs(pred_start - a) <= tol) & (np.abs(pred_end - b) <= tol) & ~used
+        if ok.any():
+            used[np.flatnonzero(ok)[0]] = True
+            n += 1
+    return n
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_recovers_synthetic_trees(seed):
+    row = synthetic_row(seed)
+    seg = segment_row(row.features, SegmentationConfig())
+    ps, pe, psmall = seg.trees()
+    ts, te, tsmall = _truth_trees(row)
+    # Trees cut by the row ends are partial: compare interior trees only.
+    interior = (ts > 0) & (te < row.features.n_slices)
+    n_ok = _match(ts[interior], te[interior], ps, pe, tol=2)
+    print(f"seed={seed} true={len(ts)} pred={len(ps)} interior={interior.sum()} matched={n_ok}"
+          f" small true={tsmall.sum()} pred={psmall.sum()}")
+    # A sliver of a tree cut by a row end may be missed or found: count within one.
+    assert abs(len(ps) - len(ts)) <= 1
+    assert n_ok >= 0.85 * interior.sum()
+
+
+def test_small_trees_labelled_small():
+    n_true = n_ok = n_pred = 0
+    for seed in range(6):
+        row = synthetic_row(100 + seed, p_small=0.25, p_missing=0.05)
+        ps, pe, psmall = segment_row(row.features).trees()
+        ts, te, tsmall = _truth_trees(row)
+        ok = _match(ts[tsmall], te[tsmall], ps[psmall], pe[psmall], tol=2)
+        print(f"seed={100 + seed} small true={tsmall.sum()} matched={ok} pred={psmall.sum()}")
+        n_true, n_ok, n_pred = n_true + tsmall.sum(), n_ok + ok, n_pred + psmall.sum()
+    assert n_ok >= 0.75 * n_true
+    assert n_pred <= n_true
+
+
+def test_wellington_baseline_runs_and_finds_trees():
+    row = synthetic_row(3, p_small=0.0)
+    cfg = SegmentationConfig(model=Model.WELLINGTON3)
+    seg = segment_row(row.features, cfg)
+    assert not np.any(seg.states == State.SMALL)
+    ps, _, psmall = seg.trees()
+    ts, _, _ = _truth_trees(row)
+    print(f"wellington: true={len(ts)} pred={len(ps)}")
+    assert not psmall.any()
+    assert abs(len(ps) - len(ts)) <= 0.3 * len(ts)
+
+
+def test_fit_likelihoods_recovers_and_improves():
+    rows = [synthetic_row(200 + i) for i in range(6)]
+    states = [truth_states(r.tree_id, r.small_ids) for r in rows]
+    # A badly scaled prior (volumes as if from a sparser scanner): fitting must repair it.
+    bad = SegmentationConfig().model_copy(update={
+        "tree_volume_m3": SegmentationConfig().tree_volume_m3.model_copy(
+            update={"mean": 1.5, "std": 0.2})})
+    fitted = fit_likelihoods([r.features for r in rows], states, bad)
+    assert fitted.tree_volume_m3.mean == pytest.approx(
+        np.concatenate([r.features.volume[s == State.TREE] for r, s in zip(rows, states,
+                                                                           strict=True)]).mean())
+    assert fitted.tree_width_mean_m == bad.tree_width_mean_m
+    assert fitted.boundary_dma_m3.mean > 0
+    test = synthetic_row(300)
+    ts, te, _ = _truth_trees(test)
+    scores = {}
+    for name, c in (("bad", bad), ("fitted", fitted)):
+        ps, pe, _ = segment_row(test.features, c).trees()
+        scores[name] = _match(ts, te, ps, pe, tol=2)
+    print(f"matched trees of {len(ts)}: {scores}")
+    assert scores["fitted"] >= scores["bad"]
+    assert scores["fitted"] >= 0.85 * len(ts)
+    w3 = fit_likelihoods([r.features for r in rows], states,
+                         SegmentationConfig(model=Model.WELLINGTON3))
+    assert w3.tree_height_m.mean > 3.0
+    assert w3.tree_volume_m3 == SegmentationConfig().tree_volume_m3
+
+
+def test_truth_states():
+    ids = np.array([-1, -1, 3, 3, 3, 4, 4, -1, 7, 7, 8, -1])
+    st = truth_states(ids, {7})
+    g, t, b, s = State.GAP, State.TREE, State.BOUNDARY, State.SMALL
+    np.testing.assert_array_equal(st, [g, g, t, t, t, b, t, g, s, s, b, g])
+    np.testing.assert_array_equal(truth_states(np.array([2, 2]), set()), [t, t])
+    assert truth_states(np.zeros(0, dtype=int), set()).shape == (0,)
+
+
+def test_slice_majority_label():
+    f = compute_slices(np.array([0.0, 1.0]), np.zeros(2), np.ones(2), s_range=(0.0, 1.0))
+    s = np.array([0.05, 0.1, 0.15, 0.3, 0.35, 0.5, 0.55, 0.9, 1.5, -0.1])
+    lab = np.array([1, 1, 2, -1, -1, 5, 4, 2, 9, 9])
+    # slice 0: {1,1,2} -> 1; slice 1: only unlabelled -> -1; slice 2: tie 4/5 -> 4;
+    # slice 3: none -> -1; slice 4: 2; out-of-range points ignored.
+    np.testing.assert_array_equal(slice_majority_label(s, lab, f), [1, -1, 4, -1, 2])
+
+
+def test_model_structure():
+    cfg = SegmentationConfig()
+    a, start = transition_log_probs(cfg)
+    g, t, b, s = State.GAP, State.TREE, State.BOUNDARY, State.SMALL
+    allowed = {(g, g), (g, t), (g, s), (t, b), (t, g), (b, t), (s, g)}
+    for i in State:
+        for j in State:
+            assert np.isfinite(a[i, j]) == ((i, j) in allowed)
+    assert np.isneginf(start[b])
+    dur = duration_log_probs(cfg)
+    assert np.all(np.isneginf(dur[b, 1:])) and dur[b, 0] == 0.0
+    np.testing.assert_allclose(np.logaddexp.reduce(dur, axis=1), 0.0, atol=1e-12)
+    assert np.all(np.isneginf(dur[g, :cfg.slices(cfg.gap_min_m) - 1]))
+    assert np.argmax(dur[t]) + 1 == cfg.slices(cfg.tree_width_mean_m)
+    w3 = SegmentationConfig(model=Model.WELLINGTON3)
+    a3, start3 = transition_log_probs(w3)
+    assert np.all(np.isneginf(a3[:, s])) and np.isneginf(start3[s])
+    with pytest.raises(ValidationError):
+        SegmentationConfig(gap_min_m=3.0, gap_max_m=2.0)
+
+
+def test_long_gap_feasible_and_empty_ends():
+    # 80 m of nothing (longer than gap_max_m) between two trees.
+    row = synthetic_row(5, length_m=30.0)
+    n = row.features.n_slices
+    pad = 400
+    f = row.features
+
+    def cat(x, fill):
+        return np.concatenate([x, np.full(pad, fill), x])
+
+    feats = SliceFeatures(0.0, W, cat(f.height, 0.1), cat(f.volume, 0.0), cat(f.dma, 0.0),
+                          cat(f.n_points, 0))
+    seg = segment_row(feats)
+    assert np.all(seg.states[n + 10:n + pad - 10] == State.GAP)
+
+
+def test_path_matches_kernel_score():
+    row = synthetic_row(11)
+    cfg = SegmentationConfig()
+    seg = segment_row(row.features, cfg)
+    a, start = transition_log_probs(cfg)
+    _, score = hsmm_viterbi(observation_log_likelihoods(row.features, cfg), a,
+                            duration_log_probs(cfg), start, censor_ends=True)
+    assert seg.log_score == pytest.approx(score)
+
+
+def test_speed_350m_row():
+    row = synthetic_row(1, length_m=350.0)
+    assert row.features.n_slices == 1750
+    cfg = SegmentationConfig(gap_max_m=8.0)  # Dmax = 40 slices
+    assert duration_log_probs(cfg).shape[1] == 40
+    segment_row(row.features, cfg)
+    for c, label in ((cfg, "Dmax=40"), (SegmentationConfig(), "default")):
+        t0 = time.perf_counter()
+        for _ in range(10):
+            segment_row(row.features, c)
+        dt = (time.perf_counter() - t0) / 10
+        print(f"350 m row, {label} (Dmax={duration_log_probs(c).shape[1]}): {dt * 1e3:.1f} ms")
+        assert dt < 0.05
