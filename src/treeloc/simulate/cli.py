@@ -1,0 +1,101 @@
+"""``treeloc simulate``: the typer command (registered by the lead in ``treeloc.cli``).
+
+Imports stay light here (typer, enum, pathlib); numpy/numba load inside the command.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+class ScenarioChoice(StrEnum):
+    map = "map"
+    repeat = "repeat"
+    reverse = "reverse"
+    kidnap = "kidnap"
+    dense = "dense"
+
+
+_SCENARIO_HELP = (
+    "map: all row sides of the orchard (paper d1), geo-referenced; repeat: both sides of one "
+    "line on another day, odometry frame with drift (paper d2-d4); reverse: one side driven in "
+    "reverse gear; kidnap: starts mid-row and continues into another row; dense: a harder "
+    "orchard (wider crowns, more gaps and replants, steeper slope)."
+)
+
+
+def simulate_cmd(
+    outdir: Annotated[
+        Path, typer.Argument(help="Folder to write points.laz, trajectory.csv and truth/ into.")
+    ],
+    scenario: Annotated[
+        ScenarioChoice, typer.Option("--scenario", help=_SCENARIO_HELP)
+    ] = ScenarioChoice.map,
+    seed: Annotated[
+        int,
+        typer.Option(
+            "--seed", help="Survey seed: speed profile, wobble, noise, the day's tree changes."
+        ),
+    ] = 0,
+    orchard_seed: Annotated[
+        int,
+        typer.Option(
+            "--orchard-seed",
+            help="Orchard seed: trees, tree ids, terrain, geo-reference (shared by all scenarios).",
+        ),
+    ] = 0,
+    small: Annotated[
+        bool, typer.Option("--small", help="A tiny orchard (4 lines x 10 positions) for tests.")
+    ] = False,
+    rate_hz: Annotated[
+        float | None,
+        typer.Option("--rate-hz", help="Scan rate in Hz, at most 75 (default 20; 6 with --small)."),
+    ] = None,
+    angular_resolution_deg: Annotated[
+        float,
+        typer.Option(
+            "--angular-resolution-deg", help="Angle between the rays of a scan: 0.5 or 1 degree."
+        ),
+    ] = 1.0,
+    range_noise_m: Annotated[
+        float, typer.Option("--range-noise-m", help="Range noise standard deviation (m).")
+    ] = 0.02,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace the files of a non-empty OUTDIR.")
+    ] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing on success.")] = False,
+) -> None:
+    """Simulate an orchard LiDAR survey (vertical 2D LiDAR on the vehicle's right) with ground truth."""
+    from treeloc.errors import OutputExistsError, TreelocError
+
+    # one-line errors: treeloc's main turns a TreelocError into a single line and exit 1
+    if rate_hz is not None and not (0.0 < rate_hz <= 75.0):
+        raise TreelocError(f"--rate-hz: scan rate must be in (0, 75] Hz, not {rate_hz:g}")
+    if angular_resolution_deg not in (0.5, 1.0):
+        raise TreelocError(
+            f"--angular-resolution-deg: must be 0.5 or 1, not {angular_resolution_deg:g}"
+        )
+    if range_noise_m < 0:
+        raise TreelocError(f"--range-noise-m: must be >= 0, not {range_noise_m:g}")
+    if outdir.exists() and (not outdir.is_dir() or (any(outdir.iterdir()) and not overwrite)):
+        raise OutputExistsError(outdir)
+
+    from treeloc.simulate import Scenario, simulate, summary, write_survey
+
+    sim = simulate(
+        Scenario(scenario.value),
+        orchard_seed=orchard_seed,
+        seed=seed,
+        small=small,
+        rate_hz=rate_hz,
+        angular_resolution_deg=angular_resolution_deg,
+        range_noise_m=range_noise_m,
+    )
+    write_survey(outdir, sim, overwrite=overwrite)
+    if not quiet:
+        typer.echo(summary(sim))
+        typer.echo(f"wrote {outdir}")

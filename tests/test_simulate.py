@@ -1,0 +1,374 @@
+"""Physics and I/O tests of the orchard simulator (all on ``small=True`` orchards)."""
+
+from __future__ import annotations
+
+import hashlib
+from functools import cache
+
+import numpy as np
+import pytest
+
+from treeloc.simulate import Scenario, Surface, simulate, write_survey
+from treeloc.simulate.orchard import POROUS_ELLIPSOID, SOLID_CYLINDER
+
+
+@cache
+def sim_of(scenario: str, seed: int = 0, orchard_seed: int = 0, noise: float = 0.02):
+    return simulate(scenario, orchard_seed=orchard_seed, seed=seed, small=True, range_noise_m=noise)
+
+
+def site_points(sim):
+    """Survey points back to the site frame (inverse of the survey and geo transforms)."""
+    orch = sim.to_orchard_frame(sim.survey.xyz, sim.survey.gps_time)
+    return sim.truth.site.invert(orch)
+
+
+def inside_ellipsoids(p, center, axes, yaw):
+    """(n,) max over primitives of 'inside' (<= 1 means inside), brute force."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    d = p[:, None, :] - center[None, :, :]
+    lx = (c * d[..., 0] + s * d[..., 1]) / axes[:, 0]
+    ly = (-s * d[..., 0] + c * d[..., 1]) / axes[:, 1]
+    lz = d[..., 2] / axes[:, 2]
+    return np.min(lx**2 + ly**2 + lz**2, axis=1)
+
+
+@pytest.mark.parametrize("scenario", ["map", "repeat"])
+def test_every_hit_lies_on_its_surface(scenario):
+    sim = sim_of(scenario, noise=0.0)
+    p = site_points(sim)
+    surf = sim.truth.point_surface
+    tid = sim.truth.point_tree_id
+    orch = sim.truth.orchard
+    prim = orch.primitives
+    assert len(p) > 50_000
+    # ground: on the height field
+    g = surf == Surface.GROUND
+    assert g.sum() > 1000
+    np.testing.assert_allclose(p[g, 2], orch.terrain.height(p[g, 0], p[g, 1]), atol=2e-3)
+    # canopy: inside a clump of the labelled tree; trunk: on the labelled tree's trunk
+    for code, kind in ((Surface.CANOPY, POROUS_ELLIPSOID), (Surface.TRUNK, SOLID_CYLINDER)):
+        sel = np.flatnonzero(surf == code)
+        assert len(sel) > 100
+        for t in np.unique(tid[sel]):
+            pts = p[sel[tid[sel] == t]]
+            m = (prim.tree == t) & (prim.kind == kind)
+            if kind == POROUS_ELLIPSOID:
+                q = inside_ellipsoids(pts, prim.center[m], prim.axes[m], prim.yaw[m])
+                assert np.all(q <= 1 + 1e-6), (t, q.max())
+            else:
+                (k,) = np.flatnonzero(m)
+                r = np.hypot(pts[:, 0] - prim.center[k, 0], pts[:, 1] - prim.center[k, 1])
+                top = prim.center[k, 2] + prim.axes[k, 2]
+                on_side = np.abs(r - prim.axes[k, 0]) < 1e-6
+                on_cap = (np.abs(pts[:, 2] - top) < 1e-6) & (r <= prim.axes[k, 0] + 1e-6)
+                assert np.all(on_side | on_cap)
+    # weeds: inside some weed patch, and never labelled with a tree
+    w = surf == Surface.WEED
+    assert w.sum() > 50 and np.all(tid[w] == -1)
+    wm = prim.surface == Surface.WEED
+    q = inside_ellipsoids(p[w][:3000], prim.center[wm], prim.axes[wm], prim.yaw[wm])
+    assert np.all(q <= 1 + 1e-6)
+    # trees only from trees, and no point beyond the sensor's range
+    assert np.all(tid[(surf == Surface.GROUND) | (surf == Surface.CLUTTER)] == -1)
+    assert np.all(tid[(surf == Surface.CANOPY) | (surf == Surface.TRUNK)] >= 0)
+
+
+def test_range_noise_is_along_the_ray_with_the_set_sigma():
+    clean = sim_of("reverse", noise=0.0)
+    noisy = sim_of("reverse", noise=0.02)
+    # the same rays stop at the same places: noise only moves points along their rays
+    np.testing.assert_array_equal(clean.truth.point_tree_id, noisy.truth.point_tree_id)
+    d = noisy.survey.xyz - clean.survey.xyz
+    norm = np.linalg.norm(d, axis=1)
+    assert 0.018 < np.sqrt(np.mean(norm**2)) < 0.022
+    assert norm.max() < 0.02 * 6.5
+
+
+def _gap_and_tree_scans(sim):
+    """Scans of passes facing a missing tree / a normal tree; returns (line_v, vehicle_v, masks)."""
+    tr, orch = sim.truth.trees, sim.truth.orchard
+    passes = sim.truth.passes
+    out = []
+    for k in range(len(passes["pass_id"])):
+        line = passes["line"][k]
+        on = np.flatnonzero(
+            (tr["line"] == line) & (tr["index"] > 0) & (tr["index"] < tr["index"].max())
+        )
+        scans = sim.truth.scan_pass_id == k
+        su = sim.truth.scan_site_xyz[:, 0]
+        for i in on:
+            u = orch.trees.u[i]
+            near = scans & (np.abs(su - u) < 0.4)
+            out.append((tr["kind"][i], line, orch.line_v[line], near))
+    return out
+
+
+def test_rays_through_a_gap_reach_farther_lines_or_ground_beyond():
+    sim = sim_of("map")
+    orch = sim.truth.orchard
+    p = site_points(sim)
+    scan_of_point = np.searchsorted(sim.truth.scan_time, sim.survey.gps_time, side="right") - 1
+    line_of_tree = np.full(len(orch.trees) + 1, -1)
+    line_of_tree[:-1] = orch.trees.line
+    tl = line_of_tree[sim.truth.point_tree_id]
+    beyond_gap, beyond_tree, far_trees = [], [], []
+    for kind, line, lv, near in _gap_and_tree_scans(sim):
+        pts = np.isin(scan_of_point, np.flatnonzero(near))
+        if not pts.any():
+            continue
+        sv = sim.truth.scan_site_xyz[near, 1].mean()
+        su = sim.truth.scan_site_xyz[near, 0]
+        side = np.sign(lv - sv)
+        far = (p[pts, 1] - lv) * side > 1.5  # past the scanned line
+        other_tree = (tl[pts] >= 0) & (tl[pts] != line)
+        frac = np.mean(far & ((sim.truth.point_surface[pts] == Surface.GROUND) | other_tree))
+        (beyond_gap if kind == "missing" else beyond_tree).append(frac)
+        next_line = line + int(side)
+        if kind == "missing" and 0 <= next_line < len(orch.line_v):
+            # a normal tree stands right behind the gap on the next line: it must be seen
+            j = np.flatnonzero(orch.trees.line == next_line)
+            k = j[np.argmin(np.abs(orch.trees.u[j] - su.mean()))]
+            if orch.trees.kind[k] == 0 and abs(orch.trees.u[k] - su.mean()) < 1.5:
+                far_trees.append(np.sum(far & (tl[pts] == next_line)))
+    assert beyond_gap and far_trees, "the small orchard has no missing tree on a scanned line"
+    assert min(far_trees) > 20, far_trees  # the next line's trees are seen through every gap
+    assert np.mean(beyond_gap) > 0.15
+    assert np.mean(beyond_gap) > 2.5 * np.mean(beyond_tree)
+    assert np.mean(beyond_tree) > 0.0  # porous crowns: some rays get through trees too
+
+
+def test_point_density_along_a_row_follows_one_over_speed():
+    sim = sim_of("map")
+    tr = sim.truth
+    scan_of_point = np.searchsorted(tr.scan_time, sim.survey.gps_time, side="right") - 1
+    per_scan = np.bincount(scan_of_point, minlength=len(tr.scan_time))
+    ppm, speed = [], []
+    for k in range(len(tr.passes["pass_id"])):
+        s = np.flatnonzero(tr.scan_pass_id == k)
+        u = tr.scan_site_xyz[s, 0]
+        edges = np.arange(u.min(), u.max(), 8.0)
+        b = np.digitize(u, edges)
+        for j in np.unique(b):
+            m = b == j
+            if m.sum() < 5:
+                continue
+            length = np.ptp(u[m])
+            ppm.append(per_scan[s[m]].sum() / max(length, 1e-6))
+            speed.append(np.mean(tr.scan_speed[s[m]]))
+    ls, lp = np.log(speed), np.log(ppm)
+    assert np.std(ls) > 0.15, "speed profile too flat for this test"
+    slope = np.polyfit(ls, lp, 1)[0]
+    assert -1.3 < slope < -0.7, slope
+    assert sim.truth.scan_speed.min() >= 0.39 and sim.truth.scan_speed.max() <= 2.0
+
+
+def test_repeat_truth_maps_onto_the_map_frame():
+    m = sim_of("map")
+    r = sim_of("repeat", seed=3)
+    tm, tr = m.truth.trees, r.truth.trees
+    for col in ("tree_id", "line", "index", "kind"):
+        np.testing.assert_array_equal(tm[col], tr[col])
+    seen = tr["seen"]
+    assert seen.sum() >= 8
+    xy = np.column_stack([tr["x"], tr["y"]])[seen]
+    back = r.truth.frame.to_orchard(xy, tr["time"][seen])
+    mxy = np.column_stack([tm["x"], tm["y"]])[seen]
+    np.testing.assert_allclose(back, mxy, atol=1e-6)
+    assert np.min(np.linalg.norm(xy - mxy, axis=1)) > 5.0  # the odometry frame is unrelated
+    # trunk points of the repeat, mapped through the frame, hit the map's trunks
+    trunk = r.truth.point_surface == Surface.TRUNK
+    pts = r.to_orchard_frame(r.survey.xyz[trunk, :2], r.survey.gps_time[trunk])
+    ids = r.truth.point_tree_id[trunk]
+    d = np.hypot(pts[:, 0] - tm["x"][ids], pts[:, 1] - tm["y"][ids])
+    assert np.all(d < tm["trunk_radius"][ids] + 5 * 0.02 + 0.01)
+
+
+def test_repeat_changes_trees_a_little():
+    m = sim_of("map")
+    r = sim_of("repeat", seed=3)
+    ok = (m.truth.trees["kind"] == "normal") & r.truth.trees["seen"]
+    dh = r.truth.trees["height"][ok] - m.truth.trees["height"][ok]
+    assert 0.0 < np.mean(dh) < 0.3 and np.std(dh) > 0.01
+    assert np.corrcoef(r.truth.trees["height"][ok], m.truth.trees["height"][ok])[0, 1] > 0.95
+
+
+def test_las_roundtrip_keeps_precision_at_utm_offsets(tmp_path):
+    from treeloc.io.las import read_points
+    from treeloc.io.trajectory import read_trajectory
+
+    sim = sim_of("map")
+    s = sim.survey
+    assert 1e5 < s.origin[0] < 1e6 and 1e6 < s.origin[1] < 1e7
+    write_survey(tmp_path / "d", sim)
+    xyz, t, origin = read_points(tmp_path / "d" / "points.laz", origin=s.origin)
+    assert np.max(np.abs(xyz - s.xyz)) <= 0.0005 + 1e-9
+    np.testing.assert_array_equal(t, s.gps_time)
+    traj = read_trajectory(tmp_path / "d" / "trajectory.csv", s.origin)
+    np.testing.assert_allclose(traj.xyz, s.trajectory.xyz, atol=1e-8)
+    np.testing.assert_array_equal(traj.time, s.trajectory.time)
+    lab = np.load(tmp_path / "d" / "truth" / "labels.npz")
+    assert lab["tree_id"].dtype == np.int32 and lab["surface"].dtype == np.uint8
+    np.testing.assert_array_equal(lab["tree_id"], sim.truth.point_tree_id)
+    header = (tmp_path / "d" / "truth" / "trees.csv").read_text().splitlines()[0].split(",")
+    assert header[:9] == ["tree_id", "line", "index", "x", "y", "z", "height", "width", "depth"]
+    assert "kind" in header
+
+
+def _digest(folder):
+    return {
+        p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_same_seed_same_files_different_seed_different_survey(tmp_path):
+    a = simulate("kidnap", orchard_seed=2, seed=5, small=True)
+    b = simulate("kidnap", orchard_seed=2, seed=5, small=True)
+    c = simulate("kidnap", orchard_seed=2, seed=6, small=True)
+    write_survey(tmp_path / "a", a)
+    write_survey(tmp_path / "b", b)
+    da, db = _digest(tmp_path / "a"), _digest(tmp_path / "b")
+    assert len(da) == 7 and da == db
+    assert len(c.survey) != len(a.survey) or not np.array_equal(c.survey.xyz, a.survey.xyz)
+    assert not np.allclose(c.truth.scan_speed[:100], a.truth.scan_speed[:100])
+    # same orchard seed: same trees; another orchard seed: another orchard
+    np.testing.assert_array_equal(a.truth.trees["kind"], c.truth.trees["kind"])
+    d = simulate("kidnap", orchard_seed=3, seed=5, small=True)
+    assert not np.allclose(d.truth.trees["orchard_x"], a.truth.trees["orchard_x"])
+
+
+def test_write_refuses_non_empty_folder(tmp_path):
+    from treeloc.errors import OutputExistsError
+
+    sim = sim_of("reverse")
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "keep.txt").write_text("mine")
+    with pytest.raises(OutputExistsError):
+        write_survey(tmp_path / "x", sim)
+    write_survey(tmp_path / "x", sim, overwrite=True)
+    assert (tmp_path / "x" / "points.laz").is_file()
+    assert not list((tmp_path / "x").rglob("*.part*"))
+
+
+def test_reverse_pass_sees_the_same_side_in_mirrored_order():
+    m = sim_of("map")
+    r = sim_of("reverse")
+    (k,) = np.flatnonzero(r.truth.passes["pass_id"] == 0)
+    line, side = r.truth.passes["line"][k], r.truth.passes["side"][k]
+    assert r.truth.passes["gear"][k] == "reverse"
+    mk = np.flatnonzero((m.truth.passes["line"] == line) & (m.truth.passes["side"] == side))
+    assert len(mk) == 1
+    ob_m, ob_r = m.truth.observations, r.truth.observations
+    idx_m = ob_m["index"][ob_m["pass_id"] == mk[0]]
+    idx_r = ob_r["index"][ob_r["pass_id"] == 0]
+    assert np.all(np.diff(idx_m) > 0) and np.all(np.diff(idx_r) < 0)
+    np.testing.assert_array_equal(idx_r, idx_m[::-1])
+    # in the points: trees of that line appear in decreasing index order over time
+    tid = r.truth.point_tree_id
+    on = (tid >= 0) & (r.truth.trees["line"][np.maximum(tid, 0)] == line)
+    ids = np.unique(tid[on])
+    mean_t = np.array([r.survey.gps_time[tid == i].mean() for i in ids])
+    order = r.truth.trees["index"][ids][np.argsort(mean_t)]
+    assert np.corrcoef(np.arange(len(order)), order)[0, 1] < -0.9
+    # yaw is the vehicle's heading while the motion is backwards
+    tj = r.survey.trajectory
+    v = np.gradient(tj.xyz[:, :2], tj.time, axis=0)
+    fwd = v[:, 0] * np.cos(tj.yaw) + v[:, 1] * np.sin(tj.yaw)
+    assert np.mean(fwd < 0) > 0.95
+
+
+def test_kidnap_starts_mid_row_and_changes_row():
+    k = sim_of("kidnap")
+    p = k.truth.passes
+    assert len(p["pass_id"]) == 2 and p["line"][0] != p["line"][1]
+    ob = k.truth.observations
+    first = ob["index"][ob["pass_id"] == 0]
+    n_pos = k.truth.trees["index"].max() + 1
+    assert first[0] >= n_pos // 3 and len(first) < n_pos
+
+
+@pytest.mark.parametrize("scenario", list(Scenario))
+def test_scenarios_small_sizes_and_kinds(scenario):
+    sim = sim_of(scenario.value)
+    n = len(sim.survey)
+    lo = 1e5 if scenario in (Scenario.MAP, Scenario.DENSE) else 3e4
+    assert lo <= n <= 6e5, n
+    kinds = set(sim.truth.trees["kind"])
+    assert kinds == {"normal", "small", "missing"}
+    assert len(sim.truth.point_tree_id) == n == len(sim.truth.point_surface)
+    assert np.all(np.diff(sim.survey.trajectory.time) > 0)
+    assert np.all(np.diff(sim.survey.gps_time) >= 0)
+    assert set(np.unique(sim.truth.point_surface)) <= {0, 1, 2, 3, 4}
+    hz = 1 / np.median(np.diff(sim.survey.trajectory.time))
+    assert 49.99 <= hz <= 100.01
+
+
+def test_map_layout_sides():
+    sim = sim_of("map")
+    p = sim.truth.passes
+    sides = sorted(zip(p["line"].tolist(), p["side"].tolist(), strict=True))
+    assert sides == [
+        (0, "left"),
+        (1, "left"),
+        (1, "right"),
+        (2, "left"),
+        (2, "right"),
+        (3, "right"),
+    ]
+    assert np.all(p["t_end"] > p["t_start"]) and np.all(p["t_start"][1:] > p["t_end"][:-1])
+
+
+def test_widths_touch_and_heights_in_range():
+    from treeloc.simulate.config import OrchardConfig
+    from treeloc.simulate.orchard import build_orchard
+
+    orch = build_orchard(0, OrchardConfig())
+    t = orch.trees
+    normal = t.kind == 0
+    assert 3.5 - 1e-9 <= t.width[normal].min() and t.width[normal].max() <= 6.5 + 1e-9
+    assert 3.5 - 1e-9 <= t.height[normal].min() and t.height[normal].max() <= 7.5 + 1e-9
+    # neighbours on a line often touch: crown extents overlap
+    order = np.lexsort((t.index, t.line))
+    u, w, ln, k = t.u[order], t.width[order], t.line[order], t.kind[order]
+    both = (ln[1:] == ln[:-1]) & (k[1:] == 0) & (k[:-1] == 0)
+    overlap = (u[:-1] + w[:-1] / 2) > (u[1:] - w[1:] / 2)
+    assert np.mean(overlap[both]) > 0.3
+
+
+def test_cli_bad_arguments_one_line_nonzero(tmp_path):
+    import typer
+    from typer.testing import CliRunner
+
+    from treeloc.errors import TreelocError
+    from treeloc.simulate.cli import simulate_cmd
+
+    app = typer.Typer()
+    app.command("simulate")(simulate_cmd)
+    app.command("noop")(lambda: None)
+
+    def run(args):
+        # what treeloc's main does with a TreelocError: one line, exit 1
+        try:
+            return CliRunner().invoke(app, args, catch_exceptions=False)
+        except TreelocError as exc:
+            return exc
+
+    for args in (
+        ["simulate", str(tmp_path / "o"), "--rate-hz", "80"],
+        ["simulate", str(tmp_path / "o"), "--angular-resolution-deg", "0.25"],
+    ):
+        res = run(args)
+        assert isinstance(res, TreelocError)
+        assert "\n" not in str(res) and str(res).startswith("--")
+    res = CliRunner().invoke(app, ["simulate", str(tmp_path / "o"), "--scenario", "nope"])
+    assert res.exit_code != 0
+    assert not (tmp_path / "o").exists()
+    res = CliRunner().invoke(
+        app, ["simulate", str(tmp_path / "o"), "--small", "--scenario", "reverse"]
+    )
+    assert res.exit_code == 0, res.output
+    assert "missing" in res.output and (tmp_path / "o" / "truth" / "passes.csv").is_file()
+    res = run(["simulate", str(tmp_path / "o"), "--small"])
+    assert isinstance(res, TreelocError) and "already exists" in str(res)
