@@ -208,3 +208,13 @@ def test_bad_inputs():
         BandTransition.from_motion("directed", np.array([0, 5]), 5, MOTION)
     with pytest.raises(ValueError):
         MotionWeights(max_skip=0).band()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_predict_sparse_equals_dense(kind):
+    op, _, _ = random_problem(kind, 9)
+    rng = np.random.default_rng(9)
+    alpha = np.zeros(op.n_states)
+    support = np.sort(rng.choice(op.n_states, size=op.n_states // 3, replace=False))
+    alpha[support] = rng.uniform(size=support.size)
+    np.testing.assert_allclose(op.predict_sparse(alpha, support), op.predict(alpha), atol=1e-15)

@@ -234,8 +234,22 @@ class BandTransition:
     def predict(self, alpha: np.ndarray) -> np.ndarray:
         """``A^T alpha`` (S,) -> (S,): the predicted state distribution of the next step."""
         alpha = np.ascontiguousarray(alpha, dtype=np.float64)
-        out = _predict(alpha, self.weights, self.row_bounds, self.row_of, self.n_trees)
+        out = _predict(alpha, self.weights, self.row_bounds, self.n_trees)
         mass = float(np.dot(alpha, self.overhang))
+        _spread(out, self.entries, mass / self.entries.size)
+        return out
+
+    def predict_sparse(self, alpha: np.ndarray, support: np.ndarray) -> np.ndarray:
+        """``A^T alpha`` when ``alpha`` (S,) is zero outside ``support`` (M,) int64.
+
+        O(M (2K+1) + S) (the output is dense); equal to :meth:`predict` for such ``alpha``.
+        """
+        alpha = np.ascontiguousarray(alpha, dtype=np.float64)
+        support = np.ascontiguousarray(support, dtype=np.int64)
+        out = _predict_sparse(
+            alpha, support, self.weights, self.row_bounds, self.row_of, self.n_trees
+        )
+        mass = float(np.dot(alpha[support], self.overhang[support]))
         _spread(out, self.entries, mass / self.entries.size)
         return out
 
@@ -247,7 +261,6 @@ class BandTransition:
             beta,
             self.weights,
             self.row_bounds,
-            self.row_of,
             self.n_trees,
             self.overhang,
             mean_entry,
@@ -286,27 +299,51 @@ def _overhang(w, bounds, row_of, n):
 
 
 @numba.njit(cache=True, parallel=True)
-def _predict(alpha, w, bounds, row_of, n):
+def _predict(alpha, w, bounds, n):
+    # out[b, j] = sum_{b1, k} w[b1, b, k] alpha[b1, j - k], j and j - k in the same row;
+    # row by row so the innermost loop is a contiguous axpy
     nb = w.shape[0]
     kk = (w.shape[2] - 1) // 2
-    out = np.empty(nb * n)
-    for s in numba.prange(nb * n):
-        b = s // n
-        j = s - b * n
-        r = row_of[j]
+    out = np.zeros(nb * n)
+    for r in numba.prange(bounds.size - 1):
         lo = bounds[r]
         hi = bounds[r + 1]
-        acc = 0.0
-        for b1 in range(nb):
-            base = b1 * n
+        for b in range(nb):
+            ob = b * n
+            for b1 in range(nb):
+                for m in range(2 * kk + 1):
+                    wt = w[b1, b, m]
+                    if wt == 0.0:
+                        continue
+                    k = m - kk
+                    ab = b1 * n - k
+                    for j in range(max(lo, lo + k), min(hi, hi + k)):
+                        out[ob + j] += wt * alpha[ab + j]
+    return out
+
+
+@numba.njit(cache=True)
+def _predict_sparse(alpha, support, w, bounds, row_of, n):
+    # scatter form of _predict from the states in `support` only (alpha is 0 elsewhere)
+    nb = w.shape[0]
+    kk = (w.shape[2] - 1) // 2
+    out = np.zeros(nb * n)
+    for s in support:
+        b = s // n
+        i = s - b * n
+        r = row_of[i]
+        lo = bounds[r]
+        hi = bounds[r + 1]
+        a = alpha[s]
+        for b2 in range(nb):
+            base = b2 * n
             for m in range(2 * kk + 1):
-                wt = w[b1, b, m]
+                wt = w[b, b2, m]
                 if wt == 0.0:
                     continue
-                i = j - (m - kk)
-                if i >= lo and i < hi:
-                    acc += wt * alpha[base + i]
-        out[s] = acc
+                j = i + m - kk
+                if j >= lo and j < hi:
+                    out[base + j] += wt * a
     return out
 
 
@@ -317,27 +354,25 @@ def _spread(out, entries, share):
 
 
 @numba.njit(cache=True, parallel=True)
-def _backward(beta, w, bounds, row_of, n, overhang, mean_entry):
+def _backward(beta, w, bounds, n, overhang, mean_entry):
+    # out[b, i] = o[b, i] mean(beta[E]) + sum_{b2, k} w[b, b2, k] beta[b2, i + k] (same row)
     nb = w.shape[0]
     kk = (w.shape[2] - 1) // 2
-    out = np.empty(nb * n)
-    for s in numba.prange(nb * n):
-        b = s // n
-        i = s - b * n
-        r = row_of[i]
+    out = overhang * mean_entry
+    for r in numba.prange(bounds.size - 1):
         lo = bounds[r]
         hi = bounds[r + 1]
-        acc = overhang[s] * mean_entry
-        for b2 in range(nb):
-            base = b2 * n
-            for m in range(2 * kk + 1):
-                wt = w[b, b2, m]
-                if wt == 0.0:
-                    continue
-                j = i + m - kk
-                if j >= lo and j < hi:
-                    acc += wt * beta[base + j]
-        out[s] = acc
+        for b in range(nb):
+            ob = b * n
+            for b2 in range(nb):
+                for m in range(2 * kk + 1):
+                    wt = w[b, b2, m]
+                    if wt == 0.0:
+                        continue
+                    k = m - kk
+                    bb = b2 * n + k
+                    for i in range(max(lo, lo - k), min(hi, hi - k)):
+                        out[ob + i] += wt * beta[bb + i]
     return out
 
 

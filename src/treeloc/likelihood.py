@@ -25,7 +25,7 @@ Three ways to get a table:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numba
@@ -48,6 +48,7 @@ __all__ = [
     "calibrate",
     "confident_sequence_matches",
     "default_match_likelihood",
+    "lookup_index",
     "noisy_copy",
     "scale_differences",
     "self_calibrate",
@@ -126,6 +127,7 @@ class MatchLikelihood:
     value: np.ndarray
     floor: float
     scale: DifferenceScale = DifferenceScale.PER_SLICE
+    index: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         d = np.ascontiguousarray(self.d, dtype=np.float64)
@@ -141,11 +143,12 @@ class MatchLikelihood:
         object.__setattr__(self, "d", d)
         object.__setattr__(self, "value", np.maximum(v, self.floor))
         object.__setattr__(self, "scale", DifferenceScale(self.scale))
+        object.__setattr__(self, "index", lookup_index(d))
 
     def __call__(self, d: np.ndarray) -> np.ndarray:
         """L at (already scaled) differences ``d`` (any shape) -> same shape, in [floor, 1]."""
         arr = np.asarray(d, dtype=np.float64)
-        out = _interp_floor(arr.ravel(), self.d, self.value, self.floor)
+        out = _interp_floor(arr.ravel(), self.d, self.value, self.floor, *self.index)
         return out.reshape(arr.shape)
 
     def of_raw(
@@ -174,24 +177,44 @@ class MatchLikelihood:
         )
 
 
-@numba.njit(cache=True, parallel=True)
-def _interp_floor(x, xp, fp, floor):
-    out = np.empty(x.size)
+def lookup_index(xp: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Bucket index over the knots ``xp`` for O(1) exact interpolation.
+
+    Returns ``(bucket, x0, inv_h)``: for ``v`` in bucket ``g = int((v - x0) * inv_h)``, the
+    knot interval holding ``v`` is at or after ``bucket[g]`` (a few steps at most).
+    """
     m = xp.size
+    g = 4 * m
+    span = float(xp[-1] - xp[0])
+    inv_h = g / span if span > 0 else 0.0
+    edges = xp[0] + np.arange(g + 1) * (span / g)
+    bucket = np.clip(np.searchsorted(xp, edges, side="right") - 1, 0, m - 2).astype(np.int64)
+    return bucket, float(xp[0]), inv_h
+
+
+@numba.njit(cache=True, inline="always")
+def _lookup_one(v, xp, fp, floor, bucket, x0, inv_h):
+    m = xp.size
+    if v <= xp[0]:
+        return fp[0]
+    if v >= xp[m - 1]:
+        return floor
+    g = int((v - x0) * inv_h)
+    if g >= bucket.size:
+        g = bucket.size - 1
+    j = bucket[g]
+    while j < m - 2 and xp[j + 1] <= v:
+        j += 1
+    dx = xp[j + 1] - xp[j]
+    y = fp[j] + (fp[j + 1] - fp[j]) * (v - xp[j]) / dx if dx > 0 else fp[j + 1]
+    return y if y > floor else floor
+
+
+@numba.njit(cache=True, parallel=True)
+def _interp_floor(x, xp, fp, floor, bucket, x0, inv_h):
+    out = np.empty(x.size)
     for i in numba.prange(x.size):
-        v = x[i]
-        if v <= xp[0]:
-            out[i] = fp[0]
-        elif v >= xp[m - 1]:
-            out[i] = floor
-        else:
-            j = np.searchsorted(xp, v, side="right") - 1
-            dx = xp[j + 1] - xp[j]
-            if dx > 0:
-                y = fp[j] + (fp[j + 1] - fp[j]) * (v - xp[j]) / dx
-            else:
-                y = fp[j + 1]
-            out[i] = y if y > floor else floor
+        out[i] = _lookup_one(x[i], xp, fp, floor, bucket, x0, inv_h)
     return out
 
 

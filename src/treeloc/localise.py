@@ -27,16 +27,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import StrEnum
 
+import numba
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from treeloc.hmm import BandTransition, MotionWeights, TransitionKind, forward_backward_best
-from treeloc.likelihood import MatchLikelihood, _interp_floor, scale_differences
-from treeloc.signatures import (
-    Signatures,
-    signature_difference_one_vs_many,
-    signature_difference_subset,
-)
+from treeloc.likelihood import DifferenceScale, MatchLikelihood, _lookup_one
+from treeloc.signatures import Signatures, _aligned_l1
 
 __all__ = [
     "DirectionModel",
@@ -161,7 +158,6 @@ class MapModel:
         )
         self.n_blocks = self.transition.n_blocks
         self.n_states = self.transition.n_states
-        self.map_lengths = map_sigs.lengths.astype(np.float64)
         self.floor = max(float(likelihood.floor), float(self.cfg.likelihood_floor))
         self.start = self._start(start_row_prior)
 
@@ -178,9 +174,15 @@ class MapModel:
             p = np.repeat(rp / np.diff(bounds), np.diff(bounds))
         return np.tile(p / self.n_blocks, self.n_blocks)
 
-    def _lookup(self, raw: np.ndarray, obs_len: int, map_len: np.ndarray) -> np.ndarray:
-        d = scale_differences(raw, obs_len, map_len, self.likelihood.scale)
-        return _interp_floor(d, self.likelihood.d, self.likelihood.value, self.floor)
+    def _emit(self, obs: np.ndarray, trees: np.ndarray | None, out: np.ndarray) -> None:
+        lik = self.likelihood
+        per_slice = lik.scale is DifferenceScale.PER_SLICE
+        args = (lik.d, lik.value, self.floor, *lik.index)
+        v, o = self.map_sigs.values, self.map_sigs.offsets
+        if trees is None:
+            _emission_all(obs, v, o, per_slice, *args, out)
+        else:
+            _emission_subset(obs, v, o, trees, per_slice, *args, out)
 
     def _allowed_blocks(self, gear: int | None) -> tuple[bool, bool]:
         if self.n_blocks == 1 or gear is None:
@@ -196,12 +198,10 @@ class MapModel:
         n = self.n_trees
         out = np.zeros(self.n_states)
         if fwd:
-            raw = signature_difference_one_vs_many(obs, self.map_sigs)
-            out[:n] = self._lookup(raw, obs.size, self.map_lengths)
+            self._emit(obs, None, out[:n])
         if self.n_blocks == 2 and rev:
             # d(obs, mirror(sig)) == d(mirror(obs), sig): no mirrored copy of the map is held
-            raw = signature_difference_one_vs_many(obs[::-1].copy(), self.map_sigs)
-            out[n:] = self._lookup(raw, obs.size, self.map_lengths)
+            self._emit(obs[::-1].copy(), None, out[n:])
         return out
 
     def emission_subset(
@@ -217,9 +217,9 @@ class MapModel:
         for allowed, mask, o in ((fwd, ~is_rev, obs), (rev, is_rev, obs[::-1].copy())):
             if not allowed or not mask.any():
                 continue
-            trees = states[mask] % n
-            raw = signature_difference_subset(o, self.map_sigs, trees)
-            out[mask] = self._lookup(raw, obs.size, self.map_lengths[trees])
+            part = np.empty(int(mask.sum()))
+            self._emit(o, np.ascontiguousarray(states[mask] % n), part)
+            out[mask] = part
         return out
 
     def tree_posterior(self, posterior: np.ndarray) -> np.ndarray:
@@ -246,51 +246,96 @@ class OnlineLocaliser:
         self.alpha: np.ndarray | None = None
         self.log_likelihood = 0.0
         self.n_steps = 0
+        self.support: np.ndarray | None = None
         self.last_support = self.model.n_states
 
     def reset(self) -> None:
         """Forget the belief (back to the start prior)."""
         self.alpha = None
+        self.support = None
         self.log_likelihood = 0.0
         self.n_steps = 0
 
     def step(self, obs_signature: np.ndarray, gear: int | None = None) -> StepResult:
         """Assimilate one observed signature (L,); gear +1 / -1 / None (unknown)."""
         m = self.model
-        pred = m.start.copy() if self.alpha is None else m.transition.predict(self.alpha)
+        n_s = m.n_states
+        if self.alpha is None:
+            pred = m.start.copy()
+        elif self.support is not None:
+            pred = m.transition.predict_sparse(self.alpha, self.support)
+        else:
+            pred = m.transition.predict(self.alpha)
         fwd, rev = m._allowed_blocks(gear)
         if not fwd:
             pred[: m.n_trees] = 0.0
         if not rev:
             pred[m.n_trees :] = 0.0
-        prune = m.cfg.prune_mass
         support = None
-        if prune > 0 and self.alpha is not None:
-            support = np.flatnonzero(pred > prune / m.n_states)
-            if support.size > m.n_states // 4:
+        if m.cfg.prune_mass > 0 and self.alpha is not None:
+            # dropped predicted mass <= prune_mass (module docstring)
+            support = np.flatnonzero(pred > m.cfg.prune_mass / n_s)
+            if support.size > n_s // 4:
                 support = None
         if support is None:
             alpha = pred * m.emission(obs_signature, gear)
-            self.last_support = m.n_states
+            self.last_support = n_s
+            c = float(alpha.sum())
         else:
-            alpha = np.zeros(m.n_states)
-            alpha[support] = pred[support] * m.emission_subset(obs_signature, support, gear)
+            alpha = np.zeros(n_s)
+            vals = pred[support] * m.emission_subset(obs_signature, support, gear)
+            alpha[support] = vals
             self.last_support = int(support.size)
-        c = float(alpha.sum())
+            c = float(vals.sum())
         if not c > 0:
             raise FloatingPointError("every state has zero probability (check gear / prior)")
         alpha /= c
         self.log_likelihood += float(np.log(c))
         self.alpha = alpha
+        self.support = support
         self.n_steps += 1
-        trees = m.tree_posterior(alpha)
-        best_tree = int(np.argmax(trees))
-        best_state = int(np.argmax(alpha))
+        best_tree, p_tree, best_state = self._best(alpha, support)
         view = alpha.view()
         view.flags.writeable = False
-        return StepResult(
-            best_tree, float(trees[best_tree]), best_state, best_state >= m.n_trees, view
-        )
+        return StepResult(best_tree, p_tree, best_state, best_state >= m.n_trees, view)
+
+    def _best(self, alpha: np.ndarray, support: np.ndarray | None) -> tuple[int, float, int]:
+        m = self.model
+        n = m.n_trees
+        if support is None:
+            trees = m.tree_posterior(alpha)
+            best_tree = int(np.argmax(trees))
+            return best_tree, float(trees[best_tree]), int(np.argmax(alpha))
+        a = alpha[support]
+        best_state = int(support[np.argmax(a)])
+        if m.n_blocks == 1:
+            return best_state, float(alpha[best_state]), best_state
+        partner = np.where(support < n, support + n, support - n)
+        tree_p = a + alpha[partner]
+        k = int(np.argmax(tree_p))
+        return int(support[k] % n), float(tree_p[k]), best_state
+
+
+@numba.njit(cache=True, parallel=True)
+def _emission_all(obs, values, offsets, per_slice, xp, fp, floor, bucket, x0, inv_h, out):
+    # fused Eq. 2 difference -> scale -> match likelihood lookup, one pass over the map
+    for j in numba.prange(offsets.size - 1):
+        sig = values[offsets[j] : offsets[j + 1]]
+        d = _aligned_l1(obs, sig)
+        if per_slice:
+            d /= max(obs.size, sig.size, 1)
+        out[j] = _lookup_one(d, xp, fp, floor, bucket, x0, inv_h)
+
+
+@numba.njit(cache=True, parallel=True)
+def _emission_subset(obs, values, offsets, trees, per_slice, xp, fp, floor, bucket, x0, inv_h, out):
+    for m in numba.prange(trees.size):
+        j = trees[m]
+        sig = values[offsets[j] : offsets[j + 1]]
+        d = _aligned_l1(obs, sig)
+        if per_slice:
+            d /= max(obs.size, sig.size, 1)
+        out[m] = _lookup_one(d, xp, fp, floor, bucket, x0, inv_h)
 
 
 def _gears(gear: np.ndarray | None, n: int) -> list[int | None]:
