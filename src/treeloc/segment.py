@@ -22,9 +22,9 @@ Two models share one explicit-duration HSMM kernel (:func:`treeloc.hsmm.hsmm_vit
     with a standard deviation of half a tree width. [4]'s exact parameters are not in our
     copy of the paper.
 
-Every observation likelihood is a Gaussian on one feature, floored at
-``log_likelihood_floor`` per slice (a single outlying slice cannot veto a state). Gaussians
-are compared across features of different units (m, m^3), as in the paper, whose likelihoods
+Every observation likelihood is a density on one feature (Gaussian; gamma for tree volume),
+floored at ``log_likelihood_floor`` per slice (a single outlying slice cannot veto a state).
+Densities are compared across features of different units (m, m^3), as in the paper, whose likelihoods
 were hand-tuned; :func:`fit_likelihoods` (ours) fits them by maximum likelihood from labelled
 slices instead.
 
@@ -161,15 +161,21 @@ class SegmentationConfig(BaseModel):
         Slice height likelihoods of gap and small tree (m). Defaults: weeds and ground give
         0-0.4 m; young replants are 1-2.5 m tall.
     tree_volume_m3 : Likelihood
-        Slice volume likelihood of tree (m^3 per 0.2 m slice with 0.2 m voxels). Default:
-        a one-sided scan of a 3-6 m crown fills 20-30 voxel rows, 2-4 voxels deep.
+        Slice volume likelihood of tree (m^3 per 0.2 m slice with 0.2 m voxels), a gamma
+        (positive, vanishing at 0, so an empty slice is never tree-like). Default: a one-sided
+        scan of a 3-7 m crown fills 20-35 voxel rows, 2-5 voxels deep; on the simulator the
+        tree-slice volumes have mean 0.59, std 0.26 m^3.
     boundary_dma_m3 : Likelihood
-        Likelihood of the difference of moving averages of volume at a boundary (m^3): the
-        local volume where two crowns meet is ~0.1-0.3 m^3 below its surroundings.
+        Gaussian likelihood of the difference of moving averages of volume at a boundary
+        (m^3): where two crowns meet the volume is ~0.2-0.4 m^3 below its surroundings
+        (fitted on the simulator: mean 0.21, std 0.13; a higher mean places boundaries at the
+        deepest part of the dip and measured better, 0.94-0.96 vs 0.92 of trees within two
+        slices).
     tree_height_m, boundary_height_m : Likelihood
         Height likelihoods of tree and boundary, used by ``Model.WELLINGTON3`` only (m).
     log_likelihood_floor : float
-        Lower bound of every per-slice observation log likelihood.
+        Lower bound of every per-slice observation log likelihood: a single outlying slice
+        (a post or a tall weed in a gap, a ray through a crown) cannot veto a state.
     censor_ends : bool
         Let the first and the last segment of the row be cut short.
     """
@@ -181,7 +187,7 @@ class SegmentationConfig(BaseModel):
     tree_width_mean_m: float = Field(5.0, gt=0)
     tree_width_std_m: float = Field(0.9, gt=0)
     max_tree_width_m: float = Field(8.0, gt=0)
-    small_width_min_m: float = Field(0.6, gt=0)
+    small_width_min_m: float = Field(0.8, gt=0)
     small_width_max_m: float = Field(2.6, gt=0)
     gap_min_m: float = Field(0.6, gt=0)
     gap_max_m: float = Field(60.0, gt=0)
@@ -189,11 +195,11 @@ class SegmentationConfig(BaseModel):
     p_tree_to_boundary: float = Field(0.7, gt=0, lt=1)
     gap_height_m: Likelihood = Likelihood(mean=0.15, std=0.25)
     small_height_m: Likelihood = Likelihood(mean=1.8, std=0.6)
-    tree_volume_m3: Likelihood = Likelihood(mean=0.4, std=0.2, family=Family.GAMMA)
-    boundary_dma_m3: Likelihood = Likelihood(mean=0.2, std=0.1)
+    tree_volume_m3: Likelihood = Likelihood(mean=0.55, std=0.25, family=Family.GAMMA)
+    boundary_dma_m3: Likelihood = Likelihood(mean=0.3, std=0.15)
     tree_height_m: Likelihood = Likelihood(mean=5.0, std=1.5)
     boundary_height_m: Likelihood = Likelihood(mean=3.0, std=1.2)
-    log_likelihood_floor: float = -25.0
+    log_likelihood_floor: float = -12.0
     censor_ends: bool = True
 
     @model_validator(mode="after")
