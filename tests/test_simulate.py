@@ -372,3 +372,100 @@ def test_cli_bad_arguments_one_line_nonzero(tmp_path):
     assert "missing" in res.output and (tmp_path / "o" / "truth" / "passes.csv").is_file()
     res = run(["simulate", str(tmp_path / "o"), "--small"])
     assert isinstance(res, TreelocError) and "already exists" in str(res)
+
+
+def test_candidate_culling_misses_no_hit():
+    """Oracle: every primitive a candidate for every ray gives the same hits as the grid."""
+    from treeloc.simulate.raycast import build_grid, cast_scans
+    from treeloc.simulate.scenarios import ray_directions
+
+    sim = sim_of("kidnap")
+    orch, tr = sim.truth.orchard, sim.truth
+    prim = orch.primitives
+    rng = np.random.default_rng(7)
+    pick = np.sort(rng.choice(len(tr.scan_time), 300, replace=False))
+    from treeloc.simulate.route import rotation
+
+    # rebuild the scan rotations from the trajectory's attitude at those scans
+    tj = sim.survey.trajectory
+    t = tr.scan_time[pick]
+    roll = np.interp(t, tj.time, tj.rpy[:, 0])
+    pitch = np.interp(t, tj.time, tj.rpy[:, 1])
+    yaw_site = np.interp(t, tj.time, tj.rpy[:, 2]) - orch.bearing_rad - tr.frame.theta(t)
+    R = rotation(roll, pitch, yaw_site)
+    pos = tr.scan_site_xyz[pick]
+    dirs, _ = ray_directions(sim.sensor)
+    bc, br = prim.bounding_spheres()
+    args = (prim.center, prim.axes, prim.yaw, prim.kind, prim.extinction)
+    tail = (orch.terrain.params, orch.terrain.lipschitz, 30.0, 0.0, 11)
+    cell = max(4.0, float(br.max()) + 1.5)
+    g = build_grid(bc, cell)
+    r1, h1 = cast_scans(
+        pos,
+        R,
+        pick.astype(np.int64),
+        dirs,
+        *args,
+        bc,
+        br,
+        g[0],
+        g[1],
+        g[2],
+        cell,
+        g[3],
+        g[4],
+        *tail,
+    )
+    big = np.full_like(br, 1e9)
+    g2 = build_grid(bc, 1e4)
+    r2, h2 = cast_scans(
+        pos,
+        R,
+        pick.astype(np.int64),
+        dirs,
+        *args,
+        bc,
+        big,
+        g2[0],
+        g2[1],
+        g2[2],
+        1e4,
+        g2[3],
+        g2[4],
+        *tail,
+    )
+    assert np.mean(h1 >= 0) > 0.08
+    np.testing.assert_array_equal(h1, h2)
+    np.testing.assert_array_equal(r1, r2)
+
+
+def test_fast_fine_sensor_option_scales_points():
+    slow = sim_of("reverse")
+    fast = simulate("reverse", small=True, rate_hz=75.0, angular_resolution_deg=0.5)
+    assert fast.sensor.rate_hz == 75.0 and fast.sensor.angular_resolution_deg == 0.5
+    ratio = len(fast.survey) / len(slow.survey)
+    expect = (75.0 * 361) / (slow.sensor.rate_hz * 181)
+    assert 0.85 * expect < ratio < 1.15 * expect
+    with pytest.raises(ValueError):
+        simulate("reverse", small=True, rate_hz=80.0)
+    with pytest.raises(ValueError):
+        simulate("reverse", small=True, angular_resolution_deg=0.25)
+
+
+def test_written_frame_json_maps_trees_csv(tmp_path):
+    import csv
+
+    from treeloc.simulate import FrameTransform
+
+    r = sim_of("repeat", seed=3)
+    write_survey(tmp_path / "r", r)
+    fr = FrameTransform.from_json((tmp_path / "r" / "truth" / "frame.json").read_text())
+    assert fr == r.truth.frame and not fr.is_identity
+    with (tmp_path / "r" / "truth" / "trees.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    xy = np.array([[float(x["x"]), float(x["y"])] for x in rows])
+    t = np.array([float(x["time"]) for x in rows])
+    back = fr.to_orchard(xy, t)
+    ox = np.array([[float(x["orchard_x"]), float(x["orchard_y"])] for x in rows])
+    np.testing.assert_allclose(back, ox, atol=1e-6)
+    np.testing.assert_allclose(fr.from_orchard(ox, t), xy, atol=1e-6)
