@@ -127,3 +127,23 @@ def test_scalar_descriptors():
     )
     with pytest.raises(ValueError):
         scalar_descriptor(Descriptor.VOLUME_SIGNATURE, s)
+
+
+def test_subset_and_serial_switch():
+    import numba
+
+    from treeloc.signatures import serial_below, signature_difference_subset
+
+    rng = np.random.default_rng(3)
+    s = Signatures.from_list([rng.uniform(3, 7, rng.integers(18, 33)) for _ in range(50)])
+    obs = rng.uniform(3, 7, 25)
+    idx = np.array([4, 0, 49, 4])
+    np.testing.assert_allclose(
+        signature_difference_subset(obs, s, idx), signature_difference_one_vs_many(obs, s)[idx]
+    )
+    with pytest.raises(IndexError):
+        signature_difference_subset(obs, s, np.array([50]))
+    before = numba.get_num_threads()
+    with serial_below(10, threshold=100):
+        assert numba.get_num_threads() == 1
+    assert numba.get_num_threads() == before

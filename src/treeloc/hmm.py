@@ -41,6 +41,8 @@ from typing import Protocol
 import numba
 import numpy as np
 
+from treeloc.signatures import serial_below
+
 __all__ = [
     "BandTransition",
     "MotionWeights",
@@ -191,7 +193,8 @@ class BandTransition:
         if ent.size == 0 or ent.min() < 0 or ent.max() >= w.shape[0] * n_trees:
             raise ValueError("entries must be a non-empty set of valid states")
         row_of = np.repeat(np.arange(bounds.size - 1, dtype=np.int32), np.diff(bounds))
-        over = _overhang(w, bounds, row_of, n_trees)
+        with serial_below(w.shape[0] * n_trees):
+            over = _overhang(w, bounds, row_of, n_trees)
         return cls(int(n_trees), bounds, row_of, w, ent, over)
 
     @classmethod
@@ -234,7 +237,8 @@ class BandTransition:
     def predict(self, alpha: np.ndarray) -> np.ndarray:
         """``A^T alpha`` (S,) -> (S,): the predicted state distribution of the next step."""
         alpha = np.ascontiguousarray(alpha, dtype=np.float64)
-        out = _predict(alpha, self.weights, self.row_bounds, self.n_trees)
+        with serial_below(self.n_states):
+            out = _predict(alpha, self.weights, self.row_bounds, self.n_trees)
         mass = float(np.dot(alpha, self.overhang))
         _spread(out, self.entries, mass / self.entries.size)
         return out
@@ -257,14 +261,15 @@ class BandTransition:
         """``A beta`` (S,) -> (S,)."""
         beta = np.ascontiguousarray(beta, dtype=np.float64)
         mean_entry = float(beta[self.entries].sum()) / self.entries.size
-        return _backward(
-            beta,
-            self.weights,
-            self.row_bounds,
-            self.n_trees,
-            self.overhang,
-            mean_entry,
-        )
+        with serial_below(self.n_states):
+            return _backward(
+                beta,
+                self.weights,
+                self.row_bounds,
+                self.n_trees,
+                self.overhang,
+                mean_entry,
+            )
 
 
 def _row_bounds(row_starts: np.ndarray, n_trees: int) -> np.ndarray:

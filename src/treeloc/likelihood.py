@@ -35,6 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from treeloc.signatures import (
     Signatures,
     _aligned_l1,
+    serial_below,
     signature_difference_many_vs_many,
 )
 
@@ -148,7 +149,8 @@ class MatchLikelihood:
     def __call__(self, d: np.ndarray) -> np.ndarray:
         """L at (already scaled) differences ``d`` (any shape) -> same shape, in [floor, 1]."""
         arr = np.asarray(d, dtype=np.float64)
-        out = _interp_floor(arr.ravel(), self.d, self.value, self.floor, *self.index)
+        with serial_below(arr.size):
+            out = _interp_floor(arr.ravel(), self.d, self.value, self.floor, *self.index)
         return out.reshape(arr.shape)
 
     def of_raw(

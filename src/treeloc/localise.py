@@ -33,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from treeloc.hmm import BandTransition, MotionWeights, TransitionKind, forward_backward_best
 from treeloc.likelihood import DifferenceScale, MatchLikelihood, _lookup_one
-from treeloc.signatures import Signatures, _aligned_l1
+from treeloc.signatures import Signatures, _aligned_l1, serial_below
 
 __all__ = [
     "DirectionModel",
@@ -179,10 +179,11 @@ class MapModel:
         per_slice = lik.scale is DifferenceScale.PER_SLICE
         args = (lik.d, lik.value, self.floor, *lik.index)
         v, o = self.map_sigs.values, self.map_sigs.offsets
-        if trees is None:
-            _emission_all(obs, v, o, per_slice, *args, out)
-        else:
-            _emission_subset(obs, v, o, trees, per_slice, *args, out)
+        with serial_below(out.size):
+            if trees is None:
+                _emission_all(obs, v, o, per_slice, *args, out)
+            else:
+                _emission_subset(obs, v, o, trees, per_slice, *args, out)
 
     def _allowed_blocks(self, gear: int | None) -> tuple[bool, bool]:
         if self.n_blocks == 1 or gear is None:

@@ -15,7 +15,8 @@ reductions of a signature compared by absolute difference; see :class:`Descripto
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -31,7 +32,28 @@ __all__ = [
     "signature_difference_many_vs_many",
     "signature_difference_one_vs_many",
     "signature_difference_subset",
+    "serial_below",
 ]
+
+
+#: below this many items per call the parallel kernels run on one thread: thread start-up and,
+#: on a loaded machine, waiting for a busy core cost more than the work (measured: a 1e3-state
+#: band step 0.1 ms on 1 thread vs ~10 ms on 2 threads with the other core busy)
+PARALLEL_MIN_ITEMS = 200_000
+
+
+@contextmanager
+def serial_below(n_items: int, threshold: int = PARALLEL_MIN_ITEMS) -> Iterator[None]:
+    """Run the numba kernels inside on one thread when ``n_items < threshold``."""
+    if n_items >= threshold:
+        yield
+        return
+    previous = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(previous)
 
 
 @dataclass(frozen=True)
@@ -240,12 +262,14 @@ def signature_difference_one_vs_many(obs: np.ndarray, sigs: Signatures) -> np.nd
     (N,) float64
         ``out[j] = signature_difference(obs, sigs[j])``.
     """
-    return _one_vs_many(np.ascontiguousarray(obs, dtype=np.float64), sigs.values, sigs.offsets)
+    with serial_below(len(sigs)):
+        return _one_vs_many(np.ascontiguousarray(obs, dtype=np.float64), sigs.values, sigs.offsets)
 
 
 def signature_difference_many_vs_many(a: Signatures, b: Signatures) -> np.ndarray:
     """Eq. 2 between every pair: (Na, Nb) float64 with ``out[i, j] = d(a[i], b[j])``."""
-    return _many_vs_many(a.values, a.offsets, b.values, b.offsets)
+    with serial_below(len(a) * len(b)):
+        return _many_vs_many(a.values, a.offsets, b.values, b.offsets)
 
 
 class Descriptor(StrEnum):
@@ -349,6 +373,7 @@ def signature_difference_subset(
     idx = np.ascontiguousarray(indices, dtype=np.int64)
     if idx.size and (idx.min() < 0 or idx.max() >= len(sigs)):
         raise IndexError("signature_difference_subset: index out of range")
-    return _one_vs_subset(
-        np.ascontiguousarray(obs, dtype=np.float64), sigs.values, sigs.offsets, idx
-    )
+    with serial_below(idx.size):
+        return _one_vs_subset(
+            np.ascontiguousarray(obs, dtype=np.float64), sigs.values, sigs.offsets, idx
+        )
