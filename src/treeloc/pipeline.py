@@ -13,10 +13,16 @@ from numpy.typing import NDArray
 
 from treeloc.config import TreelocConfig
 from treeloc.ground import height_above_ground
-from treeloc.rows import RowPass, estimate_line_offset, find_row_passes, pass_points, row_coordinates
+from treeloc.rows import (
+    RowPass,
+    estimate_line_offset,
+    find_row_passes,
+    pass_points,
+    row_coordinates,
+)
 from treeloc.segment import Segmentation, segment_row
 from treeloc.signatures import Signatures
-from treeloc.slices import SliceFeatures, compute_slices
+from treeloc.slices import SliceConfig, SliceFeatures, compute_slices, moving_average
 from treeloc.survey import Survey
 
 #: trunk hits: this band of heights above ground, metres
@@ -96,6 +102,34 @@ class SurveyTrees:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+def fill_unobserved_slices(f: SliceFeatures, cfg: SliceConfig, max_fill_m: float = 1.0) -> SliceFeatures:
+    """Interpolate slices that no scan reached (uneven sampling), not slices that saw a gap.
+
+    A slice of the band with no return at all, not even from the ground, was not observed: the
+    vehicle moved more than a slice between two scans. Runs of such slices up to ``max_fill_m``
+    long take height and volume linearly interpolated from their observed neighbours; the
+    difference of moving averages is recomputed. Observed slices are untouched.
+    """
+    seen = f.n_points > 0
+    if seen.all() or not seen.any():
+        return f
+    t = np.arange(seen.size)
+    unseen_run = np.zeros(seen.size, dtype=np.int64)
+    edges = np.flatnonzero(np.diff(np.concatenate([[1], (~seen).astype(np.int8), [1]]).astype(np.int8)) != 0)
+    for a, b in zip(edges[0::2], edges[1::2], strict=False):
+        unseen_run[a:b] = b - a
+    fill = ~seen & (unseen_run * f.slice_width_m <= max_fill_m)
+    fill &= (t > np.flatnonzero(seen)[0]) & (t < np.flatnonzero(seen)[-1])
+    if not fill.any():
+        return f
+    height = f.height.copy()
+    volume = f.volume.copy()
+    height[fill] = np.interp(t[fill], t[seen], f.height[seen])
+    volume[fill] = np.interp(t[fill], t[seen], f.volume[seen])
+    dma = moving_average(volume, cfg.dma_broad_m, f.slice_width_m) - moving_average(volume, cfg.dma_narrow_m, f.slice_width_m)
+    return SliceFeatures(s0_m=f.s0_m, slice_width_m=f.slice_width_m, height=height, volume=volume, dma=dma, n_points=f.n_points)
+
+
 def process_pass(survey: Survey, row: RowPass, idx: NDArray[np.int64], cfg: TreelocConfig) -> PassResult:
     """Stages 1-3 for one pass: row coordinates, ground, band, slices, segmentation."""
     xyz = survey.xyz[idx]
@@ -109,6 +143,7 @@ def process_pass(survey: Survey, row: RowPass, idx: NDArray[np.int64], cfg: Tree
     band &= (s >= 0.0) & (s <= row.length_m)
     # 2. Slices of 0.2 m: max height, occupied-voxel volume, difference of moving averages.
     features = compute_slices(s[band], lateral[band], height[band], cfg.slices, s_range=(0.0, row.length_m))
+    features = fill_unobserved_slices(features, cfg.slices)
     # 3. Explicit-duration HSMM segmentation into tree / gap / boundary / small tree.
     segmentation = segment_row(features, cfg.segmentation)
     kept_s = s[band]

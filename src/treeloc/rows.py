@@ -32,7 +32,7 @@ class RowConfig(BaseModel):
     heading_smoothing_s: float = Field(2.0, gt=0, description="window of the yaw-rate smoother")
     max_yaw_rate_rad_s: float = Field(0.06, gt=0, description="above this the vehicle is turning")
     max_heading_deviation_rad: float = Field(
-        0.2, gt=0, description="a pass's heading stays this close to its median"
+        0.35, gt=0, description="a pass's heading stays this close to its median"
     )
     min_speed_m_s: float = Field(0.05, ge=0, description="slower than this counts as standing")
     min_row_length_m: float = Field(8.0, gt=0, description="shorter straight stretches are dropped")
@@ -119,8 +119,15 @@ def find_row_passes(traj: Trajectory, cfg: RowConfig) -> list[RowPass]:
     speed = np.hypot(vel[:, 0], vel[:, 1])
     straight = (np.abs(yaw_rate) < cfg.max_yaw_rate_rad_s) & (speed > cfg.min_speed_m_s)
 
-    passes: list[RowPass] = []
+    # Straight runs broken only by a wobble (the heading on both sides agrees) are one pass.
+    runs: list[tuple[int, int]] = []
     for a, b in _runs(straight):
+        if runs and abs(float(np.median(yaw[a:b]) - np.median(yaw[runs[-1][0] : runs[-1][1]]))) < cfg.max_heading_deviation_rad:
+            runs[-1] = (runs[-1][0], b)
+        else:
+            runs.append((a, b))
+    passes: list[RowPass] = []
+    for a, b in runs:
         for a2, b2 in _split_by_heading(yaw[a:b], cfg.max_heading_deviation_rad):
             i0, i1 = a + a2, a + b2
             seg_xy = xy[i0:i1]
@@ -158,11 +165,12 @@ def _split_by_heading(yaw: NDArray[np.float64], tol: float) -> list[tuple[int, i
     """Split a straight run where its heading drifts more than ``tol`` from where it started."""
     out: list[tuple[int, int]] = []
     start = 0
-    ref = yaw[0]
+    ref = float(np.median(yaw[: max(1, min(len(yaw), 100))]))
     for i in range(len(yaw)):
         if abs(yaw[i] - ref) > tol:
             out.append((start, i))
-            start, ref = i, yaw[i]
+            start = i
+            ref = float(np.median(yaw[i : i + 100]))
     out.append((start, len(yaw)))
     return out
 
@@ -244,19 +252,19 @@ def row_coordinates(
 def estimate_line_offset(lateral: NDArray[np.float64], height: NDArray[np.float64]) -> float:
     """Lateral offset of the scanned line of trees: the trunk line, from the data.
 
-    Trunks are solid and sit on the line, so hits 0.2-1.2 m above ground cluster there; where a
-    pass holds few trunk hits, canopy hits (1.5-4 m) stand in. The nearest strong peak of their
-    lateral histogram on the sensor side is taken.
+    Trunks are solid and sit on the line, so hits 0.5-1.3 m above ground (above the weeds,
+    mostly below the crowns) cluster there. Of the peaks of their lateral histogram on the
+    sensor side, the nearest one holding at least 40% of the strongest is taken (the next line's
+    trunks, seen through gaps, are farther and weaker). Where a pass holds few such hits, canopy
+    hits (1.5-4 m) stand in.
     """
     sel = (lateral > 0.5) & (lateral < 15.0)
-    for lo, hi in ((0.2, 1.2), (1.5, 4.0)):
+    for lo, hi in ((0.5, 1.3), (1.5, 4.0)):
         m = sel & (height > lo) & (height < hi)
         if np.count_nonzero(m) >= 50:
             hist, edges = np.histogram(lateral[m], bins=np.arange(0.5, 15.0 + 1e-9, 0.1))
             hist = uniform_filter1d(hist.astype(np.float64), 5)
-            peak = int(np.argmax(hist >= 0.5 * hist.max()))
-            # Climb to the local maximum from the first bin that reaches half the global one.
-            while peak + 1 < hist.size and hist[peak + 1] >= hist[peak]:
-                peak += 1
+            is_peak = (hist >= np.roll(hist, 1)) & (hist >= np.roll(hist, -1)) & (hist >= 0.4 * hist.max())
+            peak = int(np.flatnonzero(is_peak)[0])
             return float(0.5 * (edges[peak] + edges[peak + 1]))
     return float(np.median(lateral[sel])) if np.any(sel) else 3.5
