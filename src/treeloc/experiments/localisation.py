@@ -19,7 +19,7 @@ the paper's DIRECTED model. Undirected: the paper's UNDIRECTED model, no gear. B
 same queries: exhaustive sequence matching of a causal window (length 10 by default) and DTW on
 chunks of 10 trees (:mod:`treeloc.experiments.sequences`).
 
-Every query is drawn from ``SeedSequence([rng_seed, panel index, level index, repeat])``, so
+Every query is drawn from ``SeedSequence([rng_seed, panel index, round(level * 1e6), repeat])``, so
 each (panel, level, repeat) is reproducible and shared by all variants.
 """
 
@@ -336,9 +336,9 @@ def fig12_sweep(
     panel_idx = list(Panel).index(Panel(panel)) if panel_label in set(Panel) else 99
     out = []
     with numba_threads(threads):
-        for li, level in enumerate(levels):
+        for level in levels:
             for rep in range(repeats):
-                out += _sweep_point(states, map_rows, make_query, float(level), li, rep, variants,
+                out += _sweep_point(states, map_rows, make_query, float(level), rep, variants,
                                     int(rng_seed), panel_idx, panel_label, lik, cfg, window_length,
                                     dtw_repeats)
     return out
@@ -346,12 +346,13 @@ def fig12_sweep(
 
 def _sweep_point(
     states: MapStates, map_rows: Sequence[RowObservation],
-    make_query: Callable[[float, np.random.Generator], Query], level: float, li: int, rep: int,
+    make_query: Callable[[float, np.random.Generator], Query], level: float, rep: int,
     variants: Sequence[Variant], rng_seed: int, panel_idx: int, panel_label: str,
     lik: MatchLikelihood, cfg: LocaliserConfig | None, window_length: int,
     dtw_repeats: int | None,
 ) -> list[dict]:
-    seed_seq = np.random.SeedSequence([rng_seed, panel_idx, li, rep])
+    level_key = round(level * 1_000_000)  # the level's value, not its position in the list
+    seed_seq = np.random.SeedSequence([rng_seed, panel_idx, level_key, rep])
     query = make_query(level, np.random.default_rng(seed_seq))
     out = []
     for v in variants:
@@ -366,7 +367,7 @@ def _sweep_point(
             "ratio": query.correct_ratio(best),
             "n_observations": query.n_observations,
             "n_scorable": int(query.scorable.sum()),
-            "seed": f"{int(rng_seed)}/{panel_idx}/{li}/{rep}",
+            "seed": f"{int(rng_seed)}/{panel_idx}/{level_key}/{rep}",
         })
     return out
 

@@ -438,7 +438,8 @@ def subsequence_dtw(
         return float(np.sqrt(cost) / q.size), int(end), aligned
     from dtaidistance.subsequence.dtw import subsequence_alignment
 
-    sa = subsequence_alignment(q, s, penalty=penalty, use_c=True)
+    # dtaidistance's C code needs writeable buffers
+    sa = subsequence_alignment(q.copy(), s.copy(), penalty=penalty, use_c=True)
     match = sa.best_match(minlength=1)
     aligned = np.zeros(q.size, dtype=np.int64)
     for i, j in match.path:
