@@ -160,7 +160,7 @@ def test_point_density_along_a_row_follows_one_over_speed():
     assert np.std(ls) > 0.15, "speed profile too flat for this test"
     slope = np.polyfit(ls, lp, 1)[0]
     assert -1.3 < slope < -0.7, slope
-    assert sim.truth.scan_speed.min() >= 0.39 and sim.truth.scan_speed.max() <= 2.0
+    assert sim.truth.scan_speed.min() >= 0.5 - 1e-9 and sim.truth.scan_speed.max() <= 2.0
 
 
 def test_repeat_truth_maps_onto_the_map_frame():
@@ -469,3 +469,24 @@ def test_written_frame_json_maps_trees_csv(tmp_path):
     ox = np.array([[float(x["orchard_x"]), float(x["orchard_y"])] for x in rows])
     np.testing.assert_allclose(back, ox, atol=1e-6)
     np.testing.assert_allclose(fr.from_orchard(ox, t), xy, atol=1e-6)
+
+
+def test_identical_with_one_numba_thread():
+    """Counter-based random numbers: the thread count does not change a survey."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import hashlib, numpy as np; from treeloc.simulate import simulate; "
+        "s = simulate('reverse', orchard_seed=1, seed=2, small=True).survey; "
+        "print(hashlib.sha256(np.ascontiguousarray(s.xyz).tobytes()).hexdigest())"
+    )
+    env = dict(os.environ, NUMBA_NUM_THREADS="1")
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    here = simulate("reverse", orchard_seed=1, seed=2, small=True).survey
+    assert (
+        out.stdout.strip() == hashlib.sha256(np.ascontiguousarray(here.xyz).tobytes()).hexdigest()
+    )

@@ -136,7 +136,7 @@ def drive(path: Path, cfg: VehicleConfig, rng: np.random.Generator, t0: float) -
     turn = np.convolve((path.pass_id < 0).astype(float), kern, mode="same")
     speed = speed * (1 - turn) + np.minimum(speed, cfg.turn_speed_m_s) * turn
     rev = np.convolve(path.reverse.astype(float), kern, mode="same")
-    speed = speed * (1 - rev) + np.clip(0.5 * speed, 0.4, cfg.reverse_speed_m_s) * rev
+    speed = speed * (1 - rev) + np.clip(0.5 * speed, vmin, cfg.reverse_speed_m_s) * rev
     dt = np.diff(s) / (0.5 * (speed[1:] + speed[:-1]))
     t = t0 + np.concatenate([[0.0], np.cumsum(dt)])
     d = np.gradient(xy, s, axis=0)
