@@ -14,6 +14,7 @@ from treeloc.segment import (
     Model,
     SegmentationConfig,
     State,
+    contiguous_labels,
     duration_log_probs,
     fit_likelihoods,
     observation_log_likelihoods,
@@ -190,6 +191,18 @@ def test_truth_states():
     assert truth_states(np.zeros(0, dtype=int), set()).shape == (0,)
 
 
+def test_contiguous_labels():
+    ids = np.array([-1, 3, 3, 3, 4, 3, 4, 4, 4, -1, 4, 4, -1, 9, -1, 5, 5, 5, 5])
+    # 3 spans 1-5, 4 spans 4-11: overlap [4, 6) cut at 5; the hole at 9 is filled; the
+    # one-slice fragment 9 is dropped.
+    np.testing.assert_array_equal(
+        contiguous_labels(ids),
+        [-1, 3, 3, 3, 3, 4, 4, 4, 4, 4, 4, 4, -1, -1, -1, 5, 5, 5, 5])
+    np.testing.assert_array_equal(contiguous_labels(np.full(4, -1)), np.full(4, -1))
+    np.testing.assert_array_equal(contiguous_labels(np.array([1, 2, 1, 2]), min_slices=1),
+                                  [1, 1, 2, 2])
+
+
 def test_slice_majority_label():
     f = compute_slices(np.array([0.0, 1.0]), np.zeros(2), np.ones(2), s_range=(0.0, 1.0))
     s = np.array([0.05, 0.1, 0.15, 0.3, 0.35, 0.5, 0.55, 0.9, 1.5, -0.1])
@@ -232,8 +245,30 @@ def test_long_gap_feasible_and_empty_ends():
 
     feats = SliceFeatures(0.0, W, cat(f.height, 0.1), cat(f.volume, 0.0), cat(f.dma, 0.0),
                           cat(f.n_points, 0))
+    # A long run without points is emptiness (not "unscanned"): gap.
     seg = segment_row(feats)
     assert np.all(seg.states[n + 10:n + pad - 10] == State.GAP)
+
+
+def test_unscanned_slices_carry_no_evidence():
+    # Every third slice unscanned (sparse scan lines): the tree count must not change.
+    row = synthetic_row(2)
+    f = row.features
+    holes = np.zeros(f.n_slices, dtype=bool)
+    holes[::3] = True
+    n_pts = np.where(holes, 0, f.n_points)
+    vol = np.where(holes, 0.0, f.volume)
+    from treeloc.slices import difference_of_moving_averages
+    sparse = SliceFeatures(0.0, W, np.where(holes, 0.0, f.height), vol,
+                           difference_of_moving_averages(vol, n_pts > 0, SliceConfig()), n_pts)
+    ref = segment_row(f).trees()
+    got = segment_row(sparse).trees()
+    ts, te, _ = _truth_trees(row)
+    print(f"trees: truth {len(ts)}, full {len(ref[0])}, sparse {len(got[0])}")
+    assert abs(len(got[0]) - len(ts)) <= 1
+    assert _match(ts, te, got[0], got[1], tol=2) >= 0.8 * len(ts)
+    off = segment_row(sparse, SegmentationConfig(max_unscanned_m=0.0)).trees()
+    assert len(off[0]) > len(got[0])  # read as empty, holes cut trees apart
 
 
 def test_path_matches_kernel_score():
@@ -259,3 +294,56 @@ def test_speed_350m_row():
         dt = (time.perf_counter() - t0) / 10
         print(f"350 m row, {label} (Dmax={duration_log_probs(c).shape[1]}): {dt * 1e3:.1f} ms")
         assert dt < 0.05
+
+
+# --- on the simulator (treeloc.simulate), through the pipeline's stage 1-2 ---------------------
+
+def _simulated_passes(orchard_seed: int):
+    from treeloc.config import TreelocConfig
+    from treeloc.pipeline import process_pass
+    from treeloc.rows import find_row_passes, pass_points
+    from treeloc.simulate import simulate
+
+    # 20 Hz as the full simulation (the small default of 6 Hz leaves scan lines 0.25 m apart).
+    sim = simulate(small=True, orchard_seed=orchard_seed, seed=0, rate_hz=20.0)
+    cfg = TreelocConfig()
+    rows = find_row_passes(sim.survey.trajectory, cfg.rows)
+    in_pass = pass_points(sim.survey.gps_time, rows)
+    trees = sim.truth.trees
+    small_ids = set(np.asarray(trees["tree_id"])[np.asarray(trees["kind"]) == "small"].tolist())
+    out = []
+    for i, row in enumerate(rows):
+        idx = np.flatnonzero(in_pass == i)
+        if idx.size == 0:
+            continue
+        p = process_pass(sim.survey, row, idx, cfg)
+        tid = slice_majority_label(p.point_s, sim.truth.point_tree_id[p.point_index], p.features)
+        out.append((p.features, truth_states(contiguous_labels(tid), small_ids)))
+    return out
+
+
+def _score(passes, cfg):
+    n_ok = n_true = 0
+    for f, st in passes:
+        a, b, s = segments_from_states(st)
+        keep = (s == State.TREE) | (s == State.SMALL)
+        ts, te = a[keep], b[keep]
+        ps, pe, _ = segment_row(f, cfg).trees()
+        interior = (ts > 0) & (te < f.n_slices)
+        n_ok += _match(ts[interior], te[interior], ps, pe, tol=2)
+        n_true += interior.sum()
+        assert abs(len(ps) - len(ts)) <= 2
+    return n_ok / n_true, n_true
+
+
+def test_on_simulator():
+    train, test = _simulated_passes(0), _simulated_passes(1)
+    default = SegmentationConfig()
+    fitted = fit_likelihoods([f for f, _ in train], [st for _, st in train], default)
+    rate_default, n = _score(test, default)
+    rate_fitted, _ = _score(test, fitted)
+    rate_w3, _ = _score(test, SegmentationConfig(model=Model.WELLINGTON3))
+    print(f"simulator: {n} interior trees; within 2 slices: default {rate_default:.3f}, "
+          f"fitted {rate_fitted:.3f}, wellington3 {rate_w3:.3f}")
+    assert rate_default >= 0.85
+    assert rate_fitted >= 0.8

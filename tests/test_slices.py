@@ -59,9 +59,21 @@ def test_against_oracle(seed, dense, monkeypatch):
     np.testing.assert_allclose(f.height, ref_h)
     np.testing.assert_allclose(f.volume, ref_v, atol=1e-12)
     np.testing.assert_array_equal(f.n_points, ref_n)
-    broad = np.convolve(np.pad(f.volume, 50, mode="edge"), np.ones(21) / 21, mode="same")[50:-50]
-    narrow = np.convolve(np.pad(f.volume, 50, mode="edge"), np.ones(3) / 3, mode="same")[50:-50]
-    np.testing.assert_allclose(f.dma, broad - narrow, atol=1e-12)
+    # Oracle: per-slice means over the observed slices of each window, edges held constant.
+    obs = ref_n > 0
+    vol_p = np.pad(ref_v, 50, mode="edge")
+    obs_p = np.pad(obs, 50, mode="edge")
+
+    def ma(k):
+        r = np.full(n_slices, np.nan)
+        for i in range(n_slices):
+            win = slice(i + 50 - k // 2, i + 50 + k // 2 + 1)
+            if obs_p[win].any():
+                r[i] = vol_p[win][obs_p[win]].mean()
+        return r
+
+    ref_dma = ma(21) - ma(3)
+    np.testing.assert_allclose(f.dma, np.where(np.isfinite(ref_dma), ref_dma, 0.0), atol=1e-12)
 
 
 def test_solid_block_volume_and_dip():

@@ -56,6 +56,7 @@ __all__ = [
     "Segmentation",
     "State",
     "duration_log_probs",
+    "contiguous_labels",
     "fit_likelihoods",
     "observation_log_likelihoods",
     "segment_row",
@@ -176,6 +177,10 @@ class SegmentationConfig(BaseModel):
     log_likelihood_floor : float
         Lower bound of every per-slice observation log likelihood: a single outlying slice
         (a post or a tall weed in a gap, a ray through a crown) cannot veto a state.
+    max_unscanned_m : float
+        Runs of slices without any point up to this long (m) are taken as unscanned (the
+        scanner moved more than a slice between two scans) and carry no evidence; longer runs
+        without points are observations of emptiness (height 0, volume 0).
     censor_ends : bool
         Let the first and the last segment of the row be cut short.
     """
@@ -200,6 +205,7 @@ class SegmentationConfig(BaseModel):
     tree_height_m: Likelihood = Likelihood(mean=5.0, std=1.5)
     boundary_height_m: Likelihood = Likelihood(mean=3.0, std=1.2)
     log_likelihood_floor: float = -12.0
+    max_unscanned_m: float = Field(0.6, ge=0)
     censor_ends: bool = True
 
     @model_validator(mode="after")
@@ -312,6 +318,20 @@ def transition_log_probs(cfg: SegmentationConfig) -> tuple[np.ndarray, np.ndarra
     return a, start
 
 
+def _unscanned(n_points: np.ndarray, cfg: SegmentationConfig) -> np.ndarray:
+    """Slices in short runs without points (no scan line reached them), (T,) bool."""
+    empty = np.asarray(n_points) == 0
+    out = np.zeros(empty.shape, dtype=bool)
+    if not empty.any() or cfg.max_unscanned_m <= 0:
+        return out
+    start, end, state = segments_from_states(empty.astype(np.int64))
+    limit = cfg.max_unscanned_m / cfg.slice_width_m + 1e-9
+    for a, b, e in zip(start, end, state, strict=True):
+        if e and b - a <= limit:
+            out[a:b] = True
+    return out
+
+
 def observation_log_likelihoods(features: SliceFeatures, cfg: SegmentationConfig) -> np.ndarray:
     """Per-slice observation log likelihoods.
 
@@ -324,8 +344,9 @@ def observation_log_likelihoods(features: SliceFeatures, cfg: SegmentationConfig
     Returns
     -------
     (T, 4) float64
-        Columns indexed by ``State``; floored at ``cfg.log_likelihood_floor``; the small-tree
-        column of ``Model.WELLINGTON3`` is ``-inf`` (the state does not exist there).
+        Columns indexed by ``State``; floored at ``cfg.log_likelihood_floor``; 0 (no
+        evidence) on unscanned slices (``cfg.max_unscanned_m``); the small-tree column of
+        ``Model.WELLINGTON3`` is ``-inf`` (the state does not exist there).
     """
     out = np.empty((features.n_slices, 4))
     h = features.height
@@ -338,6 +359,7 @@ def observation_log_likelihoods(features: SliceFeatures, cfg: SegmentationConfig
         out[:, State.TREE] = cfg.tree_height_m.log_pdf(h)
         out[:, State.BOUNDARY] = cfg.boundary_height_m.log_pdf(h)
     np.maximum(out, cfg.log_likelihood_floor, out=out)
+    out[_unscanned(features.n_points, cfg)] = 0.0
     if cfg.model is Model.WELLINGTON3:
         out[:, State.SMALL] = -np.inf
     return out
@@ -470,6 +492,53 @@ def slice_majority_label(s: np.ndarray, point_label: np.ndarray,
     uniq = uniq[order]
     first = np.r_[True, uniq[1:, 0] != uniq[:-1, 0]]
     out[uniq[first, 0]] = uniq[first, 1]
+    return out
+
+
+def contiguous_labels(slice_tree_id: np.ndarray, min_slices: int = 3) -> np.ndarray:
+    """Make each tree's slices one contiguous run (truth labelling of interpenetrating crowns).
+
+    Where two crowns overlap, the per-slice majority label can flip back and forth; read
+    literally, every flip would be a tree. Here each tree id with at least ``min_slices``
+    slices spans from its first to its last slice; trees are ordered by the centre of that
+    span, and where consecutive spans overlap they are cut at the middle of the overlap.
+    Slices inside a span (e.g. a ray through a hole in the crown) take its id.
+
+    Parameters
+    ----------
+    slice_tree_id : (T,) int
+        Tree id per slice, ``-1`` where none (e.g. from :func:`slice_majority_label`).
+    min_slices : int
+        Ids with fewer slices are dropped (fragments: a branch of a neighbouring line, a tree
+        grazed at the end of the row).
+
+    Returns
+    -------
+    (T,) int64
+        Cleaned ids, ``-1`` where none.
+    """
+    ids = np.asarray(slice_tree_id).astype(np.int64)
+    out = np.full(ids.shape, -1, dtype=np.int64)
+    pos = np.flatnonzero(ids >= 0)
+    if pos.size == 0:
+        return out
+    labels, inverse, counts = np.unique(ids[pos], return_inverse=True, return_counts=True)
+    first = np.full(labels.size, ids.size, dtype=np.int64)
+    last = np.full(labels.size, -1, dtype=np.int64)
+    np.minimum.at(first, inverse, pos)
+    np.maximum.at(last, inverse, pos)
+    keep = counts >= min_slices
+    labels, first, end = labels[keep], first[keep], last[keep] + 1
+    order = np.argsort(0.5 * (first + end), kind="stable")
+    labels, first, end = labels[order], first[order], end[order]
+    for k in range(1, labels.size):
+        if end[k - 1] > first[k]:
+            cut = (first[k] + end[k - 1]) // 2
+            end[k - 1] = min(end[k - 1], cut)
+            first[k] = max(first[k], cut)
+    for lab, a, b in zip(labels, first, end, strict=True):
+        if b > a:
+            out[a:b] = lab
     return out
 
 

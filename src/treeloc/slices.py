@@ -17,7 +17,14 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.ndimage import uniform_filter1d
 
-__all__ = ["SliceConfig", "SliceFeatures", "compute_slices", "moving_average", "slice_of"]
+__all__ = [
+    "SliceConfig",
+    "SliceFeatures",
+    "compute_slices",
+    "difference_of_moving_averages",
+    "moving_average",
+    "slice_of",
+]
 
 
 class SliceConfig(BaseModel):
@@ -77,6 +84,8 @@ class SliceFeatures:
     dma : (T,) float64
         Broad minus narrow moving average of ``volume`` (m^3): positive where the local volume
         is lower than its surroundings (a dip, where two canopies meet), negative on a bulge.
+        Slices without points are left out of the averages
+        (:func:`difference_of_moving_averages`).
     n_points : (T,) int64
         Number of points in the slice.
     """
@@ -149,6 +158,41 @@ def moving_average(x: np.ndarray, width_m: float, slice_width_m: float) -> np.nd
     if x.size == 0:
         return x.copy()
     return uniform_filter1d(x, size=_window_slices(width_m, slice_width_m), mode="nearest")
+
+
+def difference_of_moving_averages(volume: np.ndarray, observed: np.ndarray,
+                                  cfg: SliceConfig) -> np.ndarray:
+    """Broad minus narrow moving average of volume over the observed slices (paper Fig. 4).
+
+    Slices that no scan line reached (no points at all: the scanner moved more than a slice
+    between two scans) are left out of both averages rather than counted as empty, so a
+    sparse scan does not invent dips. With every slice observed this is the plain difference
+    of centred moving averages.
+
+    Parameters
+    ----------
+    volume : (T,) float64
+        Slice volumes (m^3).
+    observed : (T,) bool
+        Slices with at least one point.
+    cfg : SliceConfig
+        Window widths.
+
+    Returns
+    -------
+    (T,) float64
+        ``MA_broad - MA_narrow`` (m^3); 0 where a window holds no observed slice.
+    """
+    volume = np.asarray(volume, dtype=np.float64)
+    weight = np.asarray(observed, dtype=np.float64)
+    out = []
+    for width in (cfg.dma_broad_m, cfg.dma_narrow_m):
+        num = moving_average(volume * weight, width, cfg.slice_width_m)
+        den = moving_average(weight, width, cfg.slice_width_m)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out.append(np.where(den > 1e-12, num / np.where(den > 1e-12, den, 1.0), np.nan))
+    dma = out[0] - out[1]
+    return np.where(np.isfinite(dma), dma, 0.0)
 
 
 def compute_slices(
@@ -242,8 +286,7 @@ def compute_slices(
             counts = np.bincount(np.unique(keys) // per_slice, minlength=n_slices)
         volume = counts.astype(np.float64) * edge**3
 
-    dma = (moving_average(volume, cfg.dma_broad_m, w)
-           - moving_average(volume, cfg.dma_narrow_m, w))
+    dma = difference_of_moving_averages(volume, n_pts > 0, cfg)
     return SliceFeatures(s0_m=s_lo, slice_width_m=w, height=h_max, volume=volume, dma=dma,
                          n_points=n_pts)
 
