@@ -34,6 +34,11 @@ class Direction(str, Enum):
     unknown = "unknown"
 
 
+class MotionModel(str, Enum):
+    mirrored = "mirrored"
+    paper = "paper"
+
+
 class SensorSide(str, Enum):
     right = "right"
     left = "left"
@@ -135,6 +140,7 @@ def localise_cmd(
     mode: Annotated[Mode, typer.Option("--mode", help="online: filtering (forward); offline: smoothing (forward-backward).")] = Mode.offline,
     direction: Annotated[Direction, typer.Option("--direction", help="known: the gear (forward/reverse) is read from the trajectory; unknown: either way along a row.")] = Direction.known,
     start_row: Annotated[int | None, typer.Option("--start-row", help="Map row the vehicle starts in (default: anywhere, kidnapped).")] = None,
+    model: Annotated[MotionModel, typer.Option("--model", help="mirrored: direction of travel is part of the state, reverse gear sees mirrored signatures (ours); paper: the paper's directed/undirected models.")] = MotionModel.mirrored,
     config: ConfigOpt = None,
     sensor_side: SideOpt = SensorSide.right,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output.")] = False,
@@ -146,7 +152,7 @@ def localise_cmd(
 
         summary = run_localise(
             survey, map_path, output, trajectory, mode.value, direction.value, start_row, config,
-            1 if sensor_side is SensorSide.right else -1, overwrite, _progress(quiet),
+            1 if sensor_side is SensorSide.right else -1, overwrite, _progress(quiet), model.value,
         )
     except TreelocError as exc:
         _fail(str(exc))

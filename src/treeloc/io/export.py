@@ -13,7 +13,7 @@ from treeloc.io.mapfile import MapData, atomic_path
 
 TREES_COLUMNS = ("tree_id", "row_id", "index", "x", "y", "width", "height", "volume", "n_points", "small")
 ROWS_COLUMNS = ("row_id", "x0", "y0", "x1", "y1", "n_trees", "t_start", "t_end", "gear", "length_m")
-MATCHES_COLUMNS = ("obs_id", "pass_id", "time", "x", "y", "width", "tree_id", "probability", "map_row_id", "map_index", "direction")
+MATCHES_COLUMNS = ("obs_id", "pass_id", "time", "x", "y", "width", "tree_id", "probability", "map_row_id", "map_index")
 
 
 def _fmt(v: object) -> str:

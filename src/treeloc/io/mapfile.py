@@ -62,7 +62,7 @@ class MapData:
     row_paths : R arrays of shape (P, 2), each pass's path in scanning order.
     height_signature, volume_signature : per tree, in ``trees`` order.
     row_slices : row_id -> {"s0_m", "slice_width_m", "height", "volume"}.
-    likelihood : name -> 1-D array (the match likelihood's table), possibly empty.
+    likelihood : the match likelihood's table (name -> list, number or string), possibly empty.
     metadata : key -> JSON-serialisable value.
     """
 
@@ -72,7 +72,7 @@ class MapData:
     height_signature: Signatures
     volume_signature: Signatures
     row_slices: dict[int, dict[str, NDArray[np.float64] | float]]
-    likelihood: dict[str, NDArray[np.float64]]
+    likelihood: dict[str, object]
     metadata: dict[str, object]
 
     @property
@@ -88,7 +88,7 @@ def atomic_path(target: Path, overwrite: bool) -> Iterator[Path]:
         raise OutputExistsError(target)
     if not target.parent.exists():
         raise InputError(target.parent, "output folder does not exist")
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".part", dir=target.parent)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.stem}.part-", suffix=target.suffix, dir=target.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     tmp.unlink()
@@ -130,10 +130,14 @@ def _register_attributes(conn: sqlite3.Connection, table: str, description: str)
 
 def write_map(path: str | Path, data: MapData, crs: str | None = None, overwrite: bool = False) -> None:
     """Write a map GeoPackage atomically (see module docstring)."""
+    import warnings
+
     import pyogrio.raw
 
     target = Path(path)
-    with atomic_path(target, overwrite) as tmp:
+    with atomic_path(target, overwrite) as tmp, warnings.catch_warnings():
+        # A survey frame may have no known CRS: the layers are then written without one.
+        warnings.filterwarnings("ignore", message=".*'crs' was not provided.*")
         t = data.trees
         tree_fields = list(TREE_FIELDS)
         pyogrio.raw.write(
@@ -179,12 +183,9 @@ def write_map(path: str | Path, data: MapData, crs: str | None = None, overwrite
                     ),
                 )
                 _register_attributes(conn, "row_slices", "per-pass slice height and volume profiles")
-                conn.execute("CREATE TABLE match_likelihood (name TEXT PRIMARY KEY, value BLOB)")
-                conn.executemany(
-                    "INSERT INTO match_likelihood VALUES (?, ?)",
-                    ((k, np.ascontiguousarray(v, dtype="<f8").tobytes()) for k, v in data.likelihood.items()),
-                )
-                _register_attributes(conn, "match_likelihood", "self-similarity match likelihood L(d) table (float64 arrays)")
+                conn.execute("CREATE TABLE match_likelihood (name TEXT PRIMARY KEY, value TEXT)")
+                conn.executemany("INSERT INTO match_likelihood VALUES (?, ?)", _json_items(data.likelihood))
+                _register_attributes(conn, "match_likelihood", "self-similarity match likelihood L(d) = P(D_same > d) table (JSON values)")
                 conn.execute("CREATE TABLE metadata (key TEXT PRIMARY KEY, value TEXT)")
                 conn.executemany("INSERT INTO metadata VALUES (?, ?)", ((k, json.dumps(v)) for k, v in data.metadata.items()))
                 _register_attributes(conn, "metadata", "treeloc version, configuration, inputs and checksums")
@@ -237,10 +238,9 @@ def read_map(path: str | Path) -> MapData:
             if "row_slices" in names:
                 for rid, s0, w, _n, hb, vb in conn.execute("SELECT * FROM row_slices ORDER BY row_id"):
                     row_slices[int(rid)] = {"s0_m": float(s0), "slice_width_m": float(w), "height": _unblob(hb), "volume": _unblob(vb)}
-            likelihood: dict[str, NDArray[np.float64]] = {}
+            likelihood: dict[str, object] = {}
             if "match_likelihood" in names:
-                for name, blob in conn.execute("SELECT name, value FROM match_likelihood"):
-                    likelihood[str(name)] = np.frombuffer(blob, dtype="<f8").copy()
+                likelihood = {str(k): json.loads(v) for k, v in conn.execute("SELECT name, value FROM match_likelihood")}
             metadata = {k: json.loads(v) for k, v in conn.execute("SELECT key, value FROM metadata")}
         finally:
             conn.close()
@@ -258,7 +258,11 @@ def read_map(path: str | Path) -> MapData:
     )
 
 
-def update_likelihood(path: str | Path, likelihood: Mapping[str, NDArray[np.float64]], extra_metadata: Mapping[str, object]) -> None:
+def _json_items(table: Mapping[str, object]) -> list[tuple[str, str]]:
+    return [(k, json.dumps(np.asarray(v).tolist() if isinstance(v, np.ndarray) else v)) for k, v in table.items()]
+
+
+def update_likelihood(path: str | Path, likelihood: Mapping[str, object], extra_metadata: Mapping[str, object]) -> None:
     """Replace a map's match likelihood (``treeloc calibrate``), atomically via a copy."""
     import shutil
 
@@ -269,16 +273,13 @@ def update_likelihood(path: str | Path, likelihood: Mapping[str, NDArray[np.floa
         try:
             with conn:
                 conn.execute("DELETE FROM match_likelihood")
-                conn.executemany(
-                    "INSERT INTO match_likelihood VALUES (?, ?)",
-                    ((k, np.ascontiguousarray(v, dtype="<f8").tobytes()) for k, v in likelihood.items()),
-                )
+                conn.executemany("INSERT INTO match_likelihood VALUES (?, ?)", _json_items(likelihood))
                 conn.executemany("INSERT OR REPLACE INTO metadata VALUES (?, ?)", ((k, json.dumps(v)) for k, v in extra_metadata.items()))
         finally:
             conn.close()
 
 
-def map_data_from_result(result: SurveyTrees, metadata: Mapping[str, object], likelihood: Mapping[str, NDArray[np.float64]] | None = None) -> MapData:
+def map_data_from_result(result: SurveyTrees, metadata: Mapping[str, object], likelihood: Mapping[str, object] | None = None) -> MapData:
     """The map of a mapped survey: absolute coordinates, one row feature per pass."""
     origin = result.survey.origin
     t = result.trees
