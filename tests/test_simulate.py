@@ -362,7 +362,9 @@ def test_cli_bad_arguments_one_line_nonzero(tmp_path):
         res = run(args)
         assert isinstance(res, TreelocError)
         assert "\n" not in str(res) and str(res).startswith("--")
-    res = CliRunner().invoke(app, ["simulate", str(tmp_path / "o"), "--scenario", "nope"])
+    res = run(["simulate", str(tmp_path / "o"), "--scenario", "nope"])
+    assert isinstance(res, TreelocError) and "\n" not in str(res) and "nope" in str(res)
+    res = CliRunner().invoke(app, ["simulate", str(tmp_path / "o"), "--seed", "x"])
     assert res.exit_code != 0
     assert not (tmp_path / "o").exists()
     res = CliRunner().invoke(
@@ -490,3 +492,19 @@ def test_identical_with_one_numba_thread():
     assert (
         out.stdout.strip() == hashlib.sha256(np.ascontiguousarray(here.xyz).tobytes()).hexdigest()
     )
+
+
+def test_dense_orchard_is_harder():
+    from treeloc.simulate.config import default_orchard_config
+    from treeloc.simulate.orchard import build_orchard
+
+    normal = build_orchard(4, default_orchard_config(Scenario.MAP, small=False))
+    dense = build_orchard(4, default_orchard_config(Scenario.DENSE, small=False))
+    for o in (normal, dense):
+        assert len(o.line_v) == 8 and len(o.trees) == 8 * 56
+    n, d = normal.trees, dense.trees
+    assert d.width[d.kind == 0].mean() > n.width[n.kind == 0].mean() + 0.3
+    assert np.sum(d.kind != 0) > np.sum(n.kind != 0)
+    assert np.hypot(*dense.terrain.params[1:3]) >= 0.04 > np.hypot(*normal.terrain.params[1:3])
+    # the map orchard holds ~3 % missing and ~4 % small trees
+    assert 0.01 < np.mean(n.kind == 2) < 0.06 and 0.015 < np.mean(n.kind == 1) < 0.07

@@ -33,8 +33,9 @@ def simulate_cmd(
         Path, typer.Argument(help="Folder to write points.laz, trajectory.csv and truth/ into.")
     ],
     scenario: Annotated[
-        ScenarioChoice, typer.Option("--scenario", help=_SCENARIO_HELP)
-    ] = ScenarioChoice.map,
+        str,
+        typer.Option("--scenario", metavar="map|repeat|reverse|kidnap|dense", help=_SCENARIO_HELP),
+    ] = ScenarioChoice.map.value,
     seed: Annotated[
         int,
         typer.Option(
@@ -73,6 +74,11 @@ def simulate_cmd(
     from treeloc.errors import OutputExistsError, TreelocError
 
     # one-line errors: treeloc's main turns a TreelocError into a single line and exit 1
+    choices = [c.value for c in ScenarioChoice]
+    if scenario not in choices:
+        raise TreelocError(
+            f"--scenario: unknown scenario {scenario!r} (choose one of {', '.join(choices)})"
+        )
     if rate_hz is not None and not (0.0 < rate_hz <= 75.0):
         raise TreelocError(f"--rate-hz: scan rate must be in (0, 75] Hz, not {rate_hz:g}")
     if angular_resolution_deg not in (0.5, 1.0):
@@ -87,7 +93,7 @@ def simulate_cmd(
     from treeloc.simulate import Scenario, simulate, summary, write_survey
 
     sim = simulate(
-        Scenario(scenario.value),
+        Scenario(scenario),
         orchard_seed=orchard_seed,
         seed=seed,
         small=small,
