@@ -66,8 +66,9 @@ def test_validation():
 
 
 def test_default_is_deterministic_and_plausible():
-    a = simulate_same_tree_differences(NoiseModel(n_pairs=500))
-    b = simulate_same_tree_differences(NoiseModel(n_pairs=500))
+    per = DifferenceScale.PER_SLICE
+    a = simulate_same_tree_differences(NoiseModel(n_pairs=500), per)
+    b = simulate_same_tree_differences(NoiseModel(n_pairs=500), per)
     np.testing.assert_array_equal(a, b)
     # two copies with 0.25 m noise each: per-slice |N(0, 0.35)| has mean 0.28, boundaries add some
     assert 0.2 < np.median(a) < 0.6
@@ -110,9 +111,7 @@ def _map_and_route(seed):
     mp = Signatures.from_list([noisy_copy(p, rng) for p in prof])
     route = np.concatenate([np.arange(row_starts[r], row_starts[r] + lens[r]) for r in (2, 5, 0)])
     obs = Signatures.from_list([noisy_copy(prof[i], rng) for i in route])
-    truth_same = np.array(
-        [signature_difference(obs[t], mp[route[t]]) for t in range(len(route))]
-    ) / np.maximum(obs.lengths, mp.lengths[route])
+    truth_same = np.array([signature_difference(obs[t], mp[route[t]]) for t in range(len(route))])
     return mp, row_starts, obs, route, truth_same
 
 
@@ -126,5 +125,5 @@ def test_self_calibrate_finds_true_correspondences(method):
     assert correct >= 0.98
     # the self-calibrated table is close to the truth-calibrated one (KS distance)
     truth = calibrate(truth_same)
-    x = np.linspace(0, 1.5, 300)
+    x = np.linspace(0, 40.0, 300)
     assert np.max(np.abs(sc.likelihood(x) - truth(x))) < 0.2

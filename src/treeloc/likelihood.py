@@ -8,8 +8,10 @@ them, and floor it so no tree is ever ruled out (a floor relative to ``L(0) = 1`
 
 Difference scale: the L1 difference of Eq. 2 grows with the signature length, so a single
 table mixes short and long trees. ``DifferenceScale.RAW`` is the paper's form (metres summed
-over slices); ``DifferenceScale.PER_SLICE`` divides d by the longer signature's length
-(mean absolute difference per slice, metres) before the lookup.
+over slices, the default); ``DifferenceScale.PER_SLICE`` divides d by the longer signature's
+length (mean absolute difference per slice, metres) before the lookup. Measured on synthetic
+maps, PER_SLICE is no better than RAW (worse at twice the paper's noise; see
+:class:`CalibrationConfig`): the length mismatch itself is informative.
 
 Three ways to get a table:
 
@@ -75,14 +77,16 @@ class CalibrationConfig(BaseModel):
     floor_relative : float
         Floor of L relative to L(0) = 1 (never rule a tree out).
     scale : DifferenceScale
-        RAW (paper) or PER_SLICE (ours).
+        RAW (paper, default) or PER_SLICE (ours). Measured on synthetic maps (4 seeds,
+        directed online / undirected offline correct ratio): equal at the paper's noise,
+        RAW better at 2x noise (0.967 / 0.979 vs 0.964 / 0.929), so RAW is the default.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     n_quantiles: int = Field(256, ge=2, le=100_000)
     floor_relative: float = Field(1e-3, gt=0.0, le=1.0)
-    scale: DifferenceScale = DifferenceScale.PER_SLICE
+    scale: DifferenceScale = DifferenceScale.RAW
 
 
 class NoiseModel(BaseModel):
@@ -127,7 +131,7 @@ class MatchLikelihood:
     d: np.ndarray
     value: np.ndarray
     floor: float
-    scale: DifferenceScale = DifferenceScale.PER_SLICE
+    scale: DifferenceScale = DifferenceScale.RAW
     index: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -345,7 +349,7 @@ def noisy_copy(
 
 
 def simulate_same_tree_differences(
-    noise: NoiseModel | None = None, scale: DifferenceScale = DifferenceScale.PER_SLICE
+    noise: NoiseModel | None = None, scale: DifferenceScale = DifferenceScale.RAW
 ) -> np.ndarray:
     """(n_pairs,) differences between two noisy copies of the same typical tree."""
     noise = noise or NoiseModel()
@@ -412,7 +416,7 @@ def confident_sequence_matches(
     row_starts: np.ndarray,
     length: int = 10,
     margin: float = 1.5,
-    scale: DifferenceScale = DifferenceScale.PER_SLICE,
+    scale: DifferenceScale = DifferenceScale.RAW,
     mirrored: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Exhaustive sequence matching (Sec. 4.3, Table 2) keeping only unambiguous windows.
