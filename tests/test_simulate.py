@@ -230,7 +230,7 @@ def test_same_seed_same_files_different_seed_different_survey(tmp_path):
     write_survey(tmp_path / "a", a)
     write_survey(tmp_path / "b", b)
     da, db = _digest(tmp_path / "a"), _digest(tmp_path / "b")
-    assert len(da) == 7 and da == db
+    assert len(da) == 8 and da == db
     assert len(c.survey) != len(a.survey) or not np.array_equal(c.survey.xyz, a.survey.xyz)
     assert not np.allclose(c.truth.scan_speed[:100], a.truth.scan_speed[:100])
     # same orchard seed: same trees; another orchard seed: another orchard

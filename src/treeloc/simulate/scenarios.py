@@ -85,6 +85,8 @@ class Simulation:
     truth: Truth
     sensor: SensorConfig
     small: bool
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    orchard_config: OrchardConfig = field(default_factory=OrchardConfig)
 
     def to_orchard_frame(
         self, xy: NDArray[np.float64], time: NDArray[np.float64]
@@ -268,7 +270,7 @@ def simulate(
         trees, passes, observations, tree_id, surface, frame, site, orch,
         scan_t, scans.speed, scans.xyz, scans.pass_id,
     )  # fmt: skip
-    return Simulation(scenario, orchard_seed, seed, survey, truth, sensor, small)
+    return Simulation(scenario, orchard_seed, seed, survey, truth, sensor, small, vehicle, ocfg)
 
 
 def _pass_tables(plans, motion, orch: Orchard, frame: FrameTransform, site: SiteToOrchard):

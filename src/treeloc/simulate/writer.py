@@ -55,8 +55,8 @@ def write_survey(outdir: str | Path, sim: Simulation, overwrite: bool = False) -
 
     Files: ``points.laz`` (LAS 1.4 format 6, 1 mm, with GPS time), ``trajectory.csv``,
     ``truth/trees.csv``, ``truth/passes.csv``, ``truth/observations.csv``,
-    ``truth/labels.npz`` (``tree_id`` int32, ``surface`` uint8 per point in file order) and
-    ``truth/frame.json``. Refuses a non-empty ``outdir`` unless ``overwrite``.
+    ``truth/labels.npz`` (``tree_id`` int32, ``surface`` uint8 per point in file order),
+    ``truth/frame.json`` and ``truth/meta.json`` (scenario, seeds, resolved settings). Refuses a non-empty ``outdir`` unless ``overwrite``.
     """
     out = Path(outdir)
     if out.exists() and not out.is_dir():
@@ -78,7 +78,31 @@ def write_survey(outdir: str | Path, sim: Simulation, overwrite: bool = False) -
     )
     _atomic_write(truth_dir / "labels.npz", buf.getvalue())
     _atomic_write(truth_dir / "frame.json", t.frame.to_json(t.site).encode())
+    _atomic_write(truth_dir / "meta.json", meta_json(sim).encode())
     return out
+
+
+def meta_json(sim: Simulation) -> str:
+    """Provenance: scenario, seeds, version and every resolved setting of the simulation."""
+    import json
+
+    from treeloc import __version__
+
+    return json.dumps(
+        {
+            "treeloc_version": __version__,
+            "scenario": sim.scenario.value,
+            "orchard_seed": sim.orchard_seed,
+            "seed": sim.seed,
+            "small": sim.small,
+            "sensor": sim.sensor.model_dump(),
+            "vehicle": sim.vehicle.model_dump(),
+            "orchard": sim.orchard_config.model_dump(),
+            "trajectory_is": "LiDAR pose (position of the sensor, vehicle attitude)",
+            "n_points": len(sim.survey),
+        },
+        indent=1,
+    )
 
 
 def summary(sim: Simulation) -> str:
