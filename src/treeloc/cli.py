@@ -195,6 +195,21 @@ def experiment_cmd(
         _fail(str(exc))
 
 
+@app.command("demo")
+def demo_cmd(
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for the simulated surveys, the map and the matches.")] = Path("treeloc-demo"),
+    orchard_seed: Annotated[int, typer.Option("--orchard-seed", help="Which simulated orchard.")] = 0,
+    full: Annotated[bool, typer.Option("--full", help="A full-size orchard (about a minute) instead of the tiny one.")] = False,
+) -> None:
+    """The main job on a built-in example: simulate an orchard and a repeat scan, map, localise, score."""
+    try:
+        from treeloc.experiments.demo import run_demo
+
+        typer.echo(run_demo(output, orchard_seed=orchard_seed, small=not full))
+    except TreelocError as exc:
+        _fail(str(exc))
+
+
 def _register_simulate() -> None:
     try:
         from treeloc.simulate.cli import simulate_cmd

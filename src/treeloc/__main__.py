@@ -1,0 +1,3 @@
+from treeloc.cli import main
+
+main()

@@ -1,0 +1,146 @@
+"""End to end on a small simulated orchard, through the files and the CLI a user would use."""
+
+from __future__ import annotations
+
+import csv
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from treeloc.cli import app
+from treeloc.errors import OutputExistsError
+from treeloc.experiments.demo import map_truth, score_matches
+from treeloc.io.export import MATCHES_COLUMNS, ROWS_COLUMNS, TREES_COLUMNS
+from treeloc.io.mapfile import read_map
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="session")
+def orchard(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    from treeloc.simulate import Scenario, simulate, write_survey
+
+    root = tmp_path_factory.mktemp("orchard")
+    out = {}
+    for scenario, seed in (("map", 0), ("repeat", 1), ("reverse", 2)):
+        out[scenario] = write_survey(root / scenario, simulate(Scenario(scenario), orchard_seed=3, seed=seed, small=True))
+    res = runner.invoke(app, ["map", str(out["map"]), "-o", str(root / "map.gpkg"), "--quiet"])
+    assert res.exit_code == 0, res.output
+    out["gpkg"] = root / "map.gpkg"
+    out["root"] = root
+    return out
+
+
+def _csv(path: Path) -> list[dict[str, str]]:
+    with path.open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_map_is_a_geopackage_a_gis_reader_opens(orchard: dict[str, Path]) -> None:
+    import pyogrio
+
+    layers = dict(pyogrio.list_layers(orchard["gpkg"]).tolist())
+    assert layers["trees"] == "Point" and layers["rows"] == "LineString"
+    meta, _, geom, fields = pyogrio.raw.read(orchard["gpkg"], layer="trees")
+    names = list(meta["fields"])
+    import shapely
+
+    pts = shapely.from_wkb(geom)
+    x = fields[names.index("x")]
+    assert np.allclose(shapely.get_x(pts), x)
+    assert np.all(x > 1e5)  # geo-referenced survey frame, full coordinates
+    truth = map_truth(orchard["gpkg"], orchard["map"])
+    assert (truth.tree_id >= 0).mean() > 0.9  # trunk estimates land on truth trunks
+    with sqlite3.connect(orchard["gpkg"]) as conn:
+        kinds = dict(conn.execute("SELECT table_name, data_type FROM gpkg_contents").fetchall())
+    assert kinds["signatures"] == "attributes" and kinds["metadata"] == "attributes"
+    m = read_map(orchard["gpkg"])
+    assert m.metadata["treeloc_version"] and len(m.metadata["inputs"]) == 2
+    assert len(m.height_signature) == m.n_trees
+
+
+def test_export_has_contract_columns(orchard: dict[str, Path], tmp_path: Path) -> None:
+    res = runner.invoke(app, ["export", str(orchard["gpkg"]), "--trees", str(tmp_path / "t.csv"), "--rows", str(tmp_path / "r.csv")])
+    assert res.exit_code == 0, res.output
+    trees, rows = _csv(tmp_path / "t.csv"), _csv(tmp_path / "r.csv")
+    assert tuple(trees[0].keys())[: len(TREES_COLUMNS)] == TREES_COLUMNS
+    assert tuple(rows[0].keys())[: len(ROWS_COLUMNS)] == ROWS_COLUMNS
+    assert sum(int(r["n_trees"]) for r in rows) == len(trees)
+    # full float64 precision: more than 6 significant digits after the UTM-sized integer part
+    assert len(trees[0]["x"].split(".")[1]) >= 6
+
+
+@pytest.mark.parametrize("mode", ["offline", "online"])
+def test_localise_repeat_survey(orchard: dict[str, Path], mode: str, tmp_path: Path) -> None:
+    out = tmp_path / "m.csv"
+    res = runner.invoke(app, ["localise", str(orchard["repeat"]), "-m", str(orchard["gpkg"]), "-o", str(out), "--mode", mode, "--quiet"])
+    assert res.exit_code == 0, res.output
+    rows = _csv(out)
+    assert tuple(rows[0].keys())[: len(MATCHES_COLUMNS)] == MATCHES_COLUMNS
+    times = [float(r["time"]) for r in rows]
+    assert all(0 <= float(r["probability"]) <= 1 for r in rows)
+    assert times == sorted(times)  # observation order
+    ratio, n = score_matches(out, orchard["repeat"], map_truth(orchard["gpkg"], orchard["map"]))
+    assert n >= 10
+    assert ratio >= (0.8 if mode == "offline" else 0.6), ratio  # chance is ~2%
+
+
+def test_reverse_pass_localised_with_mirrored_model(orchard: dict[str, Path], tmp_path: Path) -> None:
+    mkeys = map_truth(orchard["gpkg"], orchard["map"])
+    ratios = {}
+    for model, direction in (("mirrored", "known"), ("paper", "unknown")):
+        out = tmp_path / f"{model}.csv"
+        res = runner.invoke(app, ["localise", str(orchard["reverse"]), "-m", str(orchard["gpkg"]), "-o", str(out), "--model", model, "--direction", direction, "--quiet"])
+        assert res.exit_code == 0, res.output
+        ratios[model] = score_matches(out, orchard["reverse"], mkeys)[0]
+    assert ratios["mirrored"] >= 0.9
+    assert ratios["mirrored"] > ratios["paper"]
+
+
+def test_refuses_to_overwrite_and_errors_are_one_line(orchard: dict[str, Path], tmp_path: Path) -> None:
+    res = runner.invoke(app, ["map", str(orchard["map"]), "-o", str(orchard["gpkg"]), "--quiet"])
+    assert res.exit_code == 2
+    assert "already exists" in res.output and "--overwrite" in res.output
+    res = runner.invoke(app, ["map", str(tmp_path / "nothing"), "-o", str(tmp_path / "x.gpkg")])
+    assert res.exit_code == 2 and len(res.output.strip().splitlines()) == 1
+    assert not (tmp_path / "x.gpkg").exists()
+    bad = tmp_path / "bad.gpkg"
+    bad.write_text("not a map")
+    res = runner.invoke(app, ["export", str(bad), "--trees", str(tmp_path / "t.csv")])
+    assert res.exit_code == 2 and str(bad) in res.output
+    assert not (tmp_path / "t.csv").exists()
+
+
+def test_failure_mid_write_leaves_no_map(orchard: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from treeloc.io import mapfile
+
+    m = read_map(orchard["gpkg"])
+    target = tmp_path / "half.gpkg"
+
+    def boom(*_a: object, **_k: object) -> None:
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(mapfile, "_register_attributes", boom)
+    with pytest.raises(RuntimeError):
+        mapfile.write_map(target, m)
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.undo()
+    mapfile.write_map(target, m)
+    with pytest.raises(OutputExistsError):
+        mapfile.write_map(target, m)
+    back = read_map(target)
+    assert np.array_equal(back.trees["tree_id"], m.trees["tree_id"])
+    assert np.allclose(back.height_signature.values, m.height_signature.values)
+
+
+def test_help_is_fast_and_lists_commands() -> None:
+    out = subprocess.run([sys.executable, "-m", "treeloc", "--help"], capture_output=True, text=True, check=True)
+    for cmd in ("simulate", "map", "export", "localise", "calibrate", "experiment", "demo"):
+        assert cmd in out.stdout
+    mods = subprocess.run([sys.executable, "-c", "import treeloc.cli, sys; print(' '.join(sys.modules))"], capture_output=True, text=True, check=True).stdout.split()
+    assert "numba" not in mods and "laspy" not in mods
