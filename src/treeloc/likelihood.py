@@ -35,6 +35,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from treeloc.signatures import (
+    FASTMATH,
     Signatures,
     _aligned_l1,
     serial_below,
@@ -363,7 +364,7 @@ def simulate_same_tree_differences(
     return scale_differences(raw, sa.lengths, sb.lengths, scale)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=FASTMATH)
 def _paired_differences(va, oa, vb, ob):
     n = oa.size - 1
     out = np.empty(n)

@@ -33,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from treeloc.hmm import BandTransition, MotionWeights, TransitionKind, forward_backward_best
 from treeloc.likelihood import DifferenceScale, MatchLikelihood, _lookup_one
-from treeloc.signatures import Signatures, _aligned_l1, serial_below
+from treeloc.signatures import FASTMATH, Signatures, _aligned_l1, serial_below
 
 __all__ = [
     "DirectionModel",
@@ -317,7 +317,7 @@ class OnlineLocaliser:
         return int(support[k] % n), float(tree_p[k]), best_state
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, parallel=True, fastmath=FASTMATH)
 def _emission_all(obs, values, offsets, per_slice, xp, fp, floor, bucket, x0, inv_h, out):
     # fused Eq. 2 difference -> scale -> match likelihood lookup, one pass over the map
     for j in numba.prange(offsets.size - 1):
@@ -328,7 +328,7 @@ def _emission_all(obs, values, offsets, per_slice, xp, fp, floor, bucket, x0, in
         out[j] = _lookup_one(d, xp, fp, floor, bucket, x0, inv_h)
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, parallel=True, fastmath=FASTMATH)
 def _emission_subset(obs, values, offsets, trees, per_slice, xp, fp, floor, bucket, x0, inv_h, out):
     for m in numba.prange(trees.size):
         j = trees[m]

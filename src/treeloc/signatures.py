@@ -36,6 +36,10 @@ __all__ = [
 ]
 
 
+#: fastmath flags of the Eq. 2 kernels: reassociation lets LLVM vectorise the L1 sums (2-3x
+#: measured); no ``nnan`` / ``ninf`` (the kernels compare against inf)
+FASTMATH = {"reassoc", "nsz", "arcp", "contract"}
+
 #: below this many items per call the parallel kernels run on one thread: thread start-up and,
 #: on a loaded machine, waiting for a busy core cost more than the work (measured: a 1e3-state
 #: band step 0.1 ms on 1 thread vs ~10 ms on 2 threads with the other core busy)
@@ -174,7 +178,7 @@ def _gather(values, offsets, idx, new_offsets):
     return out
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath=FASTMATH)
 def _aligned_l1(a, b):
     """Eq. 2 on two 1-D arrays (any order of lengths)."""
     if a.size >= b.size:
@@ -200,12 +204,12 @@ def _aligned_l1(a, b):
     return total + best
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=FASTMATH)
 def _signature_difference(a, b):
     return _aligned_l1(a, b)
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, parallel=True, fastmath=FASTMATH)
 def _one_vs_many(obs, values, offsets):
     n = offsets.size - 1
     out = np.empty(n, dtype=np.float64)
@@ -214,7 +218,7 @@ def _one_vs_many(obs, values, offsets):
     return out
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, parallel=True, fastmath=FASTMATH)
 def _many_vs_many(va, oa, vb, ob):
     na = oa.size - 1
     nb = ob.size - 1
@@ -357,7 +361,7 @@ def descriptor_difference_one_vs_many(
     return np.abs(scalar_descriptor(descriptor, sigs) - scalar_descriptor(descriptor, one)[0])
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, parallel=True, fastmath=FASTMATH)
 def _one_vs_subset(obs, values, offsets, indices):
     out = np.empty(indices.size, dtype=np.float64)
     for m in numba.prange(indices.size):
