@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from treeloc.experiments.localisation import (
+    DEFAULT_VARIANTS,
     HMM_VARIANTS,
     Panel,
     Variant,
@@ -131,5 +132,5 @@ def test_fig12_all_panels_tiny(lik, tmp_path):
     table = fig12(rows, real, levels=levels, repeats=1, rng_seed=1, likelihood=lik)
     panels = {r["panel"] for r in table}
     assert panels == {p.value for p in Panel}
-    assert {r["variant"] for r in table} == {v.value for v in Variant}
+    assert {r["variant"] for r in table} == {v.value for v in DEFAULT_VARIANTS}
     plot_fig12(table, tmp_path / "all.png")

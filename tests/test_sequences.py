@@ -9,6 +9,7 @@ from treeloc.experiments.perturb import map_states, synthesise_query, synthetic_
 from treeloc.experiments.sequences import (
     PAPER_TABLE2,
     DtwBackend,
+    DtwProfile,
     _differences,
     _match_windows,
     dtw_per_observation,
@@ -127,14 +128,24 @@ def test_subsequence_dtw_exact_copy():
     np.testing.assert_array_equal(aligned, np.arange(200, 260))
 
 
+@pytest.mark.parametrize("profile", list(DtwProfile))
 @pytest.mark.parametrize("backend", list(DtwBackend))
-def test_dtw_finds_exact_copy(tiny, backend):
+def test_dtw_finds_exact_copy(tiny, backend, profile):
     q = synthesise_query(tiny, np.random.default_rng(0), 0.0, 0.0, 0.0)
-    res = dtw_sequence_matching(tiny, q, (1, 3), backend=backend, max_windows=8)
+    res = dtw_sequence_matching(tiny, q, (1, 3), backend=backend, max_windows=8, profile=profile)
     assert res == {1: 1.0, 3: 1.0}
-    assert q.is_correct(dtw_per_observation(tiny, q, 4, backend=backend)).all()
+    assert q.is_correct(dtw_per_observation(tiny, q, 4, backend=backend, profile=profile)).all()
     qr = synthesise_query(tiny, np.random.default_rng(0), 0.0, 0.0, 0.0, reverse_prob=1.0)
-    assert dtw_sequence_matching(tiny, qr, (3,), backend=backend, max_windows=5) == {3: 1.0}
+    assert dtw_sequence_matching(tiny, qr, (3,), backend=backend, max_windows=5,
+                                 profile=profile) == {3: 1.0}
+
+
+def test_dtw_raw_pass_blind_to_segmentation(tiny):
+    """The raw-pass DTW ignores the query's segmentation: heavy errors, no noise -> all
+    correct; the concatenated-signature DTW is hurt by dropped trees."""
+    q = synthesise_query(tiny, np.random.default_rng(6), 0.0, 0.0, 0.6)
+    raw = dtw_per_observation(tiny, q, 4, profile=DtwProfile.RAW_PASS)
+    assert q.correct_ratio(raw) > 0.95
 
 
 def test_scalar_descriptor_matrix_consistent(tiny):

@@ -17,7 +17,10 @@ Directed: the direction of travel is known; when a query holds reverse-gear rows
 MIRRORED model is used with the known gear (forward rows move +1, reverse rows -1), otherwise
 the paper's DIRECTED model. Undirected: the paper's UNDIRECTED model, no gear. Baselines on the
 same queries: exhaustive sequence matching of a causal window (length 10 by default) and DTW on
-chunks of 10 trees (:mod:`treeloc.experiments.sequences`).
+chunks of 10 trees (:mod:`treeloc.experiments.sequences`), on the chunk's concatenated
+signatures (DTW) or on its raw pass (DTW_RAW_PASS: blind to the query's segmentation, and on a
+query synthesised from the map's own slices it sees the map's profile plus white noise, so it
+is nearly immune to every perturbation but the height noise - an artefact of the synthesis).
 
 Every query is drawn from ``SeedSequence([rng_seed, panel index, round(level * 1e6), repeat])``, so
 each (panel, level, repeat) is reproducible and shared by all variants.
@@ -43,7 +46,11 @@ from treeloc.experiments.perturb import (
     query_from_rows,
     synthesise_query,
 )
-from treeloc.experiments.sequences import dtw_per_observation, sequence_per_observation
+from treeloc.experiments.sequences import (
+    DtwProfile,
+    dtw_per_observation,
+    sequence_per_observation,
+)
 from treeloc.likelihood import (
     DifferenceScale,
     MatchLikelihood,
@@ -60,6 +67,7 @@ from treeloc.signatures import signature_difference_many_vs_many
 
 __all__ = [
     "DEFAULT_LEVELS",
+    "DEFAULT_VARIANTS",
     "HMM_VARIANTS",
     "Panel",
     "Variant",
@@ -84,6 +92,7 @@ class Variant(StrEnum):
     ONLINE_UNDIRECTED = "online_undirected"
     SEQUENCE_MATCHING = "sequence_matching"
     DTW = "dtw"
+    DTW_RAW_PASS = "dtw_raw_pass"
 
     @property
     def is_hmm(self) -> bool:
@@ -97,6 +106,10 @@ HMM_VARIANTS = (
     Variant.ONLINE_DIRECTED,
     Variant.ONLINE_UNDIRECTED,
 )
+
+#: What :func:`fig12` runs by default: the HMM variants and two baselines (DTW on the
+#: concatenated signatures; ``Variant.DTW_RAW_PASS`` aligns the raw pass instead).
+DEFAULT_VARIANTS = (*HMM_VARIANTS, Variant.SEQUENCE_MATCHING, Variant.DTW)
 
 
 class Panel(StrEnum):
@@ -249,7 +262,9 @@ def localise_variant(
         rows = map_rows if map_rows is not None else states.rows
         if variant is Variant.SEQUENCE_MATCHING:
             return sequence_per_observation(rows, query, window_length)
-        return dtw_per_observation(rows, query, window_length)
+        profile = (DtwProfile.RAW_PASS if variant is Variant.DTW_RAW_PASS
+                   else DtwProfile.CONCATENATED_SIGNATURES)
+        return dtw_per_observation(rows, query, window_length, profile=profile)
     directed = variant in (Variant.OFFLINE_DIRECTED, Variant.ONLINE_DIRECTED)
     gear = None
     if directed and np.any(query.gear < 0):
@@ -356,7 +371,7 @@ def _sweep_point(
     query = make_query(level, np.random.default_rng(seed_seq))
     out = []
     for v in variants:
-        if Variant(v) is Variant.DTW and dtw_repeats is not None and rep >= dtw_repeats:
+        if Variant(v) in (Variant.DTW, Variant.DTW_RAW_PASS) and dtw_repeats is not None and rep >= dtw_repeats:
             continue
         best = localise_variant(Variant(v), states, query, lik, cfg, map_rows, window_length)
         out.append({
@@ -411,7 +426,7 @@ def fig12(
     real_query_rows: Sequence[RowObservation] | None = None,
     panels: Sequence[Panel] = tuple(Panel),
     levels: dict[Panel, Sequence[float]] | None = None,
-    variants: Sequence[Variant] = tuple(Variant),
+    variants: Sequence[Variant] = DEFAULT_VARIANTS,
     repeats: int = 3,
     rng_seed: int = 0,
     likelihood: MatchLikelihood | None = None,
@@ -442,6 +457,7 @@ _STYLE = {
     Variant.ONLINE_UNDIRECTED: ("tab:red", "--"),
     Variant.SEQUENCE_MATCHING: ("tab:green", ":"),
     Variant.DTW: ("tab:grey", ":"),
+    Variant.DTW_RAW_PASS: ("tab:brown", ":"),
 }
 
 

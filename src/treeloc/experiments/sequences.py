@@ -11,9 +11,11 @@ Vectorised: one (T x M) difference matrix per descriptor (the parallel Eq. 2 ker
 the cost of every (query window, map window) pair from cumulative sums along the diagonals:
 O(T M) per length, independent of N.
 
-DTW baseline: the query window's raw slice-height profile (from its first tree's first slice
-to its last tree's last slice, gaps included) is aligned by subsequence DTW against the
-concatenated map row profiles (rows separated by a sentinel slice no path can cross); each
+DTW baseline: the query window's slice-height profile - by default its trees' signatures
+concatenated (what segmentation delivers), optionally the raw pass from its first tree's
+first slice to its last tree's last slice, gaps included - is aligned by subsequence DTW
+against the map's rows in the same form (signatures concatenated per row, or raw passes),
+all rows in one series (rows separated by a sentinel slice no path can cross); each
 query tree is assigned the map tree covering most of the map slices its slices were aligned
 to. Two implementations of the same recurrence (``dtaidistance``'s: squared differences,
 penalty squared on non-diagonal steps, free start and end in the series): dtaidistance's C
@@ -47,6 +49,7 @@ from treeloc.signatures import (
 __all__ = [
     "PAPER_TABLE2",
     "DtwBackend",
+    "DtwProfile",
     "SequenceMatches",
     "difference_matrix",
     "dtw_per_observation",
@@ -447,6 +450,15 @@ def subsequence_dtw(
     return float(sa.matching_function()[match.idx]), int(match.segment[1]), aligned
 
 
+class DtwProfile(StrEnum):
+    """What slice profile of a query window is aligned by the DTW baseline."""
+
+    #: the window's trees' signatures concatenated (only what segmentation delivers)
+    CONCATENATED_SIGNATURES = "concatenated_signatures"
+    #: the raw pass from the window's first slice to its last, gaps included
+    RAW_PASS = "raw_pass"
+
+
 @dataclass(frozen=True)
 class _DtwSeries:
     values: np.ndarray  # all map rows' slice heights, separated by a sentinel slice
@@ -456,11 +468,14 @@ class _DtwSeries:
 _SENTINEL_M = 1.0e3
 
 
-def _dtw_series(states: MapStates, mirrored: bool) -> _DtwSeries:
+def _dtw_series(states: MapStates, mirrored: bool, profile: DtwProfile) -> _DtwSeries:
+    """Map rows' profiles (raw passes, or their trees' signatures concatenated) in one series."""
     vals, st = [], []
     for r in range(len(states.rows)):
         h = states.rows[r].heights
         s = states.slice_states(r)
+        if DtwProfile(profile) is DtwProfile.CONCATENATED_SIGNATURES:
+            h, s = h[s >= 0], s[s >= 0]
         if mirrored:
             h, s = h[::-1], s[::-1]
         vals += [h, np.array([_SENTINEL_M])]
@@ -470,19 +485,27 @@ def _dtw_series(states: MapStates, mirrored: bool) -> _DtwSeries:
 
 def _dtw_window(
     row: RowObservation, first: int, last: int, series: _DtwSeries, penalty: float,
-    backend: DtwBackend,
+    backend: DtwBackend, profile_kind: DtwProfile = DtwProfile.CONCATENATED_SIGNATURES,
 ) -> np.ndarray:
     """Map state of trees ``first..last`` (inclusive, row-local) of one query row."""
-    a0 = int(row.starts[first])
-    profile = row.heights[a0 : int(row.stops[last])]
+    starts = row.starts[first : last + 1]
+    stops = row.stops[first : last + 1]
+    if DtwProfile(profile_kind) is DtwProfile.RAW_PASS:
+        a0 = int(starts[0])
+        profile = row.heights[a0 : int(stops[-1])]
+        lo, hi = starts - a0, stops - a0
+    else:
+        profile = np.concatenate([row.heights[a:b] for a, b in zip(starts, stops, strict=True)])
+        hi = np.cumsum(stops - starts)
+        lo = hi - (stops - starts)
     _, _, aligned = subsequence_dtw(profile, series.values, penalty, backend)
     out = np.full(last - first + 1, -1, dtype=np.int64)
-    for k in range(first, last + 1):
-        hit = series.state[aligned[int(row.starts[k]) - a0 : int(row.stops[k]) - a0]]
+    for k in range(out.size):
+        hit = series.state[aligned[int(lo[k]) : int(hi[k])]]
         hit = hit[hit >= 0]
         if hit.size:
             vals, counts = np.unique(hit, return_counts=True)
-            out[k - first] = vals[np.argmax(counts)]
+            out[k] = vals[np.argmax(counts)]
     return out
 
 
@@ -494,18 +517,21 @@ def dtw_sequence_matching(
     backend: DtwBackend = DtwBackend.NUMBA,
     max_windows: int | None = None,
     seed: int = 0,
+    profile: DtwProfile = DtwProfile.CONCATENATED_SIGNATURES,
 ) -> dict[int, float]:
     """DTW baseline at the Table 2 lengths: correct ratio of windows of N query trees.
 
     Each window's slice-height profile is aligned by subsequence DTW with the map's rows
     (mirrored rows for a reverse-gear query row); the window is correct when all N trees get
     a correct state. ``max_windows`` evaluates a seeded random subset of windows per length.
+    ``profile``: the window's signatures concatenated (default) or the raw pass (gaps
+    included; blind to the query's segmentation, so immune to its errors).
     """
     states = map_states(map_rows)
     query = _as_query(map_rows, query_rows)
-    series = {False: _dtw_series(states, False)}
+    series = {False: _dtw_series(states, False, profile)}
     if np.any(query.gear < 0):
-        series[True] = _dtw_series(states, True)
+        series[True] = _dtw_series(states, True, profile)
     rng = np.random.default_rng(seed)
     out = {}
     for n in lengths:
@@ -518,7 +544,7 @@ def dtw_sequence_matching(
         for w, (r, k) in enumerate(windows):
             row = query.rows[r]
             obs[w] = query.row_starts[r] + k + np.arange(n)
-            st[w] = _dtw_window(row, k, k + n - 1, series[row.gear < 0], penalty, backend)
+            st[w] = _dtw_window(row, k, k + n - 1, series[row.gear < 0], penalty, backend, profile)
         out[int(n)] = _window_ratio(query, obs, st)
     return out
 
@@ -529,14 +555,15 @@ def dtw_per_observation(
     length: int = 10,
     penalty: float = 0.1,
     backend: DtwBackend = DtwBackend.NUMBA,
+    profile: DtwProfile = DtwProfile.CONCATENATED_SIGNATURES,
 ) -> np.ndarray:
     """DTW as a per-observation localiser (Fig. 12 baseline): each query row is cut into
     consecutive chunks of ``length`` trees (the last chunk ends at the row's end and may
     overlap the previous one), each chunk aligned once. Returns (T,) int64 states (-1 none)."""
     states = map_states(map_rows)
-    series = {False: _dtw_series(states, False)}
+    series = {False: _dtw_series(states, False, profile)}
     if np.any(query.gear < 0):
-        series[True] = _dtw_series(states, True)
+        series[True] = _dtw_series(states, True, profile)
     out = np.full(query.n_observations, -1, dtype=np.int64)
     for r, row in enumerate(query.rows):
         k = row.n_trees
@@ -546,6 +573,7 @@ def dtw_per_observation(
         base = int(query.row_starts[r])
         for first in range(0, k, n):
             first = min(first, k - n)
-            res = _dtw_window(row, first, first + n - 1, series[row.gear < 0], penalty, backend)
+            res = _dtw_window(row, first, first + n - 1, series[row.gear < 0], penalty, backend,
+                              profile)
             out[base + first : base + first + n] = res
     return out
