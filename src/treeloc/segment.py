@@ -28,6 +28,13 @@ Densities are compared across features of different units (m, m^3), as in the pa
 were hand-tuned; :func:`fit_likelihoods` (ours) fits them by maximum likelihood from labelled
 slices instead.
 
+Slices in short runs without any point (scan lines farther apart than a slice) carry no
+evidence (log likelihood 0 for every state, ``max_unscanned_m``).
+
+Truth labelling for fitting and evaluation (ours): :func:`slice_majority_label` gives each slice
+the majority tree id of its points, :func:`contiguous_labels` makes each tree one run where
+crowns interpenetrate, and :func:`truth_states` turns ids into states.
+
 Both the first and the last segment of a row are end-censored (may be cut short by the ends
 of the data; the kernel then uses the duration survival function). A gap may be followed by
 another gap at a fixed small cost (``log 1e-3``): gaps longer than ``gap_max_m`` then remain
