@@ -69,6 +69,8 @@ class FrameTransform:
     def from_orchard(self, xyz: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np.float64]:
         """(n,2|3) orchard-frame coordinates at times ``t`` (n,) -> survey frame."""
         xyz = np.asarray(xyz, dtype=np.float64)
+        if self.is_identity:
+            return xyz.copy()
         t = np.broadcast_to(np.asarray(t, dtype=np.float64), xyz.shape[:1])
         tau = t - self.t_ref
         c, s = _rot(self.theta(t))
@@ -84,6 +86,8 @@ class FrameTransform:
     def to_orchard(self, xyz: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np.float64]:
         """(n,2|3) survey-frame coordinates at times ``t`` (n,) -> orchard frame (inverse)."""
         xyz = np.asarray(xyz, dtype=np.float64)
+        if self.is_identity:
+            return xyz.copy()
         t = np.broadcast_to(np.asarray(t, dtype=np.float64), xyz.shape[:1])
         tau = t - self.t_ref
         c, s = _rot(self.theta(t))

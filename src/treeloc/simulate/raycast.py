@@ -328,3 +328,22 @@ def build_grid(
     start = np.zeros(nx * ny + 1, dtype=np.int64)
     np.cumsum(counts, out=start[1:])
     return start, order.astype(np.int64), lo.astype(np.float64), nx, ny
+
+
+@nb.njit(cache=True, parallel=True)
+def hit_points(scan_pos, scan_rot, ray_dirs, scan_of, ray_of, ranges):
+    """(n,3) hit positions ``scan_pos[s] + range * scan_rot[s] @ ray_dirs[j]`` (site frame)."""
+    n = scan_of.shape[0]
+    out = np.empty((n, 3), dtype=np.float64)
+    for i in nb.prange(n):
+        s = scan_of[i]
+        j = ray_of[i]
+        r = np.float64(ranges[i])
+        for a in range(3):
+            d = (
+                scan_rot[s, a, 0] * ray_dirs[j, 0]
+                + scan_rot[s, a, 1] * ray_dirs[j, 1]
+                + scan_rot[s, a, 2] * ray_dirs[j, 2]
+            )
+            out[i, a] = scan_pos[s, a] + r * d
+    return out

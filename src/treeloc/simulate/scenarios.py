@@ -36,7 +36,7 @@ from treeloc.simulate.config import (
 )
 from treeloc.simulate.frames import FrameTransform, SiteToOrchard
 from treeloc.simulate.orchard import KIND_NAMES, Orchard, build_orchard, day_changes
-from treeloc.simulate.raycast import GROUND_HIT, build_grid, cast_scans
+from treeloc.simulate.raycast import GROUND_HIT, build_grid, cast_scans, hit_points
 from treeloc.simulate.route import PassPlan, build_path, drive, poses_at
 from treeloc.survey import Survey, Trajectory
 
@@ -234,8 +234,7 @@ def simulate(
     hh = np.concatenate(hits) if hits else np.zeros((0, len(dirs)), np.int32)
     si, ji = np.nonzero(hh != -2)
     rng_m = rr[si, ji].astype(np.float64)
-    world_dirs = np.einsum("nij,nj->ni", scans.R[si], dirs[ji])
-    pts_site = scans.xyz[si] + rng_m[:, None] * world_dirs
+    pts_site = hit_points(scans.xyz, scans.R, dirs, si, ji, rng_m)
     ptime = scan_t[si] + ray_dt[ji]
     hit = hh[si, ji]
     is_prim = hit != GROUND_HIT
