@@ -7,6 +7,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pydantic import ValidationError
 
 import treeloc.slices as slices_mod
@@ -153,3 +155,22 @@ def test_speed_one_million_points():
     print(f"1e6 points, {f.n_slices} slices: {dt * 1e3:.0f} ms")
     assert f.n_slices == 1750
     assert dt < 1.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 400))
+def test_properties_permutation_and_bounds(seed, n):
+    rng = np.random.default_rng(seed)
+    s = rng.uniform(0, 20, n)
+    lat = rng.uniform(0, 3, n)
+    h = rng.uniform(-0.3, 7, n)
+    f = compute_slices(s, lat, h)
+    perm = rng.permutation(n)
+    g = compute_slices(s[perm], lat[perm], h[perm])
+    np.testing.assert_array_equal(f.height, g.height)
+    np.testing.assert_array_equal(f.volume, g.volume)
+    np.testing.assert_array_equal(f.n_points, g.n_points)
+    assert f.n_points.sum() == n
+    assert np.all(f.volume <= f.n_points * 0.2**3 + 1e-12)
+    assert np.all(f.height >= 0) and np.all(f.height <= h.max() + 1e-12)
+    assert np.all(np.isfinite(f.dma))
