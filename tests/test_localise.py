@@ -192,3 +192,23 @@ def test_noise_model_sensitivity_is_graceful():
     mp, row_starts, _, _, route, obs, _ = synthetic(10)
     best, _ = localise_offline(mp, row_starts, obs, lik, LocaliserConfig())
     assert np.mean(best == route) >= 0.95
+
+
+@pytest.mark.parametrize("scale", ["raw", "per_slice"])
+def test_emission_is_likelihood_of_eq2(scale):
+    from treeloc.likelihood import CalibrationConfig, scale_differences
+    from treeloc.signatures import signature_difference_one_vs_many
+
+    lik = default_match_likelihood(NoiseModel(n_pairs=300), CalibrationConfig(scale=scale))
+    mp, row_starts, _, _, route, obs, _ = synthetic(11, n_rows=4, route_rows=(1,))
+    model = MapModel(mp, row_starts, lik, LocaliserConfig(direction="mirrored"))
+    o = obs[3]
+    e = model.emission(o)
+    n = len(mp)
+    for half, ref in ((slice(0, n), mp), (slice(n, 2 * n), mp.mirrored())):
+        d = scale_differences(signature_difference_one_vs_many(o, ref), o.size, ref.lengths, scale)
+        np.testing.assert_allclose(e[half], np.maximum(lik(d), model.floor), rtol=1e-9)
+    states = np.array([0, 5, n + 7, 2 * n - 1, 5])
+    np.testing.assert_allclose(model.emission_subset(o, states), e[states], rtol=1e-12)
+    g = model.emission(o, gear=-1)
+    assert np.all(g[:n] == 0) and np.allclose(g[n:], e[n:])
