@@ -172,5 +172,5 @@ def test_properties_permutation_and_bounds(seed, n):
     np.testing.assert_array_equal(f.n_points, g.n_points)
     assert f.n_points.sum() == n
     assert np.all(f.volume <= f.n_points * 0.2**3 + 1e-12)
-    assert np.all(f.height >= 0) and np.all(f.height <= h.max() + 1e-12)
+    assert np.all(f.height >= 0) and np.all(f.height <= max(h.max(), 0.0) + 1e-12)
     assert np.all(np.isfinite(f.dma))
