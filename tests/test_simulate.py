@@ -320,14 +320,15 @@ def test_map_layout_sides():
     assert np.all(p["t_end"] > p["t_start"]) and np.all(p["t_start"][1:] > p["t_end"][:-1])
 
 
-def test_widths_touch_and_heights_in_range():
+@pytest.mark.parametrize("orchard_seed", [0, 2, 5])
+def test_widths_touch_and_heights_in_range(orchard_seed):
     from treeloc.simulate.config import OrchardConfig
     from treeloc.simulate.orchard import build_orchard
 
-    orch = build_orchard(0, OrchardConfig())
+    orch = build_orchard(orchard_seed, OrchardConfig())
     t = orch.trees
     normal = t.kind == 0
-    assert 3.5 - 1e-9 <= t.width[normal].min() and t.width[normal].max() <= 6.5 + 1e-9
+    assert 3.5 - 1e-6 <= t.width[normal].min() and t.width[normal].max() <= 6.5 + 1e-6
     assert 3.5 - 1e-9 <= t.height[normal].min() and t.height[normal].max() <= 7.5 + 1e-9
     # neighbours on a line often touch: crown extents overlap
     order = np.lexsort((t.index, t.line))

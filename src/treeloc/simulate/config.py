@@ -58,7 +58,7 @@ class OrchardConfig(BaseModel):
     height_mean_m: float = 5.5
     height_sd_m: float = 0.8
     width_m: tuple[float, float] = (3.5, 6.5)
-    width_mean_m: float = 5.4
+    width_over_spacing: float = 0.98  # mean crown width / tree spacing: neighbours often touch
     width_sd_m: float = 0.6
     depth_over_width: tuple[float, float] = (0.75, 0.95)
     clumps: tuple[int, int] = (5, 9)
@@ -119,7 +119,7 @@ def default_orchard_config(scenario: Scenario, small: bool) -> OrchardConfig:
         kw.update(n_lines=4, n_positions=10)
     if scenario is Scenario.DENSE:
         kw.update(
-            width_mean_m=5.9,
+            width_over_spacing=1.1,
             width_sd_m=0.5,
             width_m=(4.5, 7.0),
             tree_spacing_m=(5.0, 5.6),

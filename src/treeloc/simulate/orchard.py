@@ -152,7 +152,7 @@ def _terrain(rng: np.random.Generator, cfg: OrchardConfig) -> Terrain:
 
 
 def _tree_clumps(
-    rng: np.random.Generator, cfg: OrchardConfig, small: bool
+    rng: np.random.Generator, cfg: OrchardConfig, small: bool, width_mean_m: float
 ) -> tuple[NDArray, NDArray, NDArray, NDArray, float, float, float, float]:
     """Clumps of one tree relative to its trunk base: offsets (C,3), axes (C,3), yaw, extinction.
 
@@ -167,7 +167,7 @@ def _tree_clumps(
         trunk_r = rng.uniform(0.03, 0.05)
     else:
         height = float(np.clip(rng.normal(cfg.height_mean_m, cfg.height_sd_m), *cfg.height_m))
-        width = float(np.clip(rng.normal(cfg.width_mean_m, cfg.width_sd_m), *cfg.width_m))
+        width = float(np.clip(rng.normal(width_mean_m, cfg.width_sd_m), *cfg.width_m))
         base = rng.uniform(0.8, 1.3)
         n = int(rng.integers(cfg.clumps[0], cfg.clumps[1] + 1))
         trunk_r = rng.uniform(0.08, 0.15)
@@ -320,7 +320,9 @@ def build_orchard(orchard_seed: int, cfg: OrchardConfig, guarantee_kinds: bool =
         if kind[i] == 2:
             models.append(None)
             continue
-        cen, ax, yaw, ext, _w, _h, _d, tr = _tree_clumps(rng, cfg, small=bool(kind[i] == 1))
+        cen, ax, yaw, ext, _w, _h, _d, tr = _tree_clumps(
+            rng, cfg, small=bool(kind[i] == 1), width_mean_m=cfg.width_over_spacing * tree_spacing
+        )
         models.append(_TreeModel(cen, ax, yaw, ext, tr, float(np.min(cen[:, 2])) + 0.2))
     u_rng = (float(u.min()) - 6.0, float(u.max()) + 6.0)
     v_rng = (float(line_v[0]) - 4.0, float(line_v[-1]) + 4.0)
