@@ -27,7 +27,7 @@ from treeloc.experiments.perturb import (
     synthesise_query,
     synthetic_orchard_rows,
 )
-from treeloc.likelihood import default_match_likelihood
+from treeloc.likelihood import DifferenceScale, default_match_likelihood
 from treeloc.signatures import signature_difference
 
 SEED = 4242
@@ -53,7 +53,8 @@ def _repeat_survey(rows, rng):
 
 def test_self_similarity_oracle(rows, tmp_path):
     real = _repeat_survey(rows, np.random.default_rng(1))
-    same, diff = self_similarity(rows, real, max_different=None)
+    same, diff = self_similarity(rows, real, max_different=None,
+                                 scale=DifferenceScale.PER_SLICE)
     st = map_states(rows)
     n = st.n_states
     assert same.size == n and diff.size == n * (n - 1)
@@ -63,7 +64,10 @@ def test_self_similarity_oracle(rows, tmp_path):
         a, b = np.asarray(obs[k]), np.asarray(st.heights[k])
         assert same[k] == pytest.approx(signature_difference(a, b) / max(a.size, b.size))
     assert np.median(same) < 0.5 * np.median(diff)
-    plot_self_similarity(same, diff, tmp_path / "fig11.png")
+    plot_self_similarity(same, diff, tmp_path / "fig11.png", scale=DifferenceScale.PER_SLICE)
+    raw, _ = self_similarity(rows, real, max_different=10)
+    a, b = np.asarray(obs[1]), np.asarray(st.heights[1])
+    assert raw[1] == pytest.approx(signature_difference(a, b))
     assert (tmp_path / "fig11.png").stat().st_size > 10_000
 
 

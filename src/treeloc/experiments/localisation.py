@@ -143,7 +143,7 @@ _LEVEL_LABEL = {
 def self_similarity(
     map_rows: Sequence[RowObservation],
     query_rows: Sequence[RowObservation] | Query,
-    scale: DifferenceScale = DifferenceScale.PER_SLICE,
+    scale: DifferenceScale = DifferenceScale.RAW,
     max_different: int | None = 200_000,
     seed: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -156,8 +156,9 @@ def self_similarity(
     query_rows : sequence of RowObservation, or Query
         Another survey of (some of) the same trees, with truth ids.
     scale : DifferenceScale
-        PER_SLICE (default: the scale of :func:`treeloc.likelihood.calibrate`'s default) or
-        RAW (the paper's Eq. 2 in metres summed over slices).
+        RAW (default: the paper's Eq. 2, metres summed over slices; also the default scale of
+        :class:`treeloc.likelihood.CalibrationConfig`) or PER_SLICE (divided by the longer
+        signature's length). Pass the same scale to ``calibrate``.
     max_different : int, optional
         Seeded random subsample of the different-tree pairs.
     seed : int
@@ -205,7 +206,7 @@ def plot_self_similarity(
     different_diffs: np.ndarray,
     path: Path,
     likelihood: MatchLikelihood | None = None,
-    scale: DifferenceScale = DifferenceScale.PER_SLICE,
+    scale: DifferenceScale = DifferenceScale.RAW,
 ) -> None:
     """Fig. 11 (densities of same / different tree differences) and Fig. 8 (L(d)) to a PNG.
 
