@@ -22,7 +22,7 @@ from treeloc.rows import (
 )
 from treeloc.segment import Segmentation, segment_row
 from treeloc.signatures import Signatures
-from treeloc.slices import SliceConfig, SliceFeatures, compute_slices, moving_average
+from treeloc.slices import SliceConfig, SliceFeatures, compute_slices, difference_of_moving_averages
 from treeloc.survey import Survey
 
 #: trunk hits: this band of heights above ground, metres
@@ -126,7 +126,7 @@ def fill_unobserved_slices(f: SliceFeatures, cfg: SliceConfig, max_fill_m: float
     volume = f.volume.copy()
     height[fill] = np.interp(t[fill], t[seen], f.height[seen])
     volume[fill] = np.interp(t[fill], t[seen], f.volume[seen])
-    dma = moving_average(volume, cfg.dma_broad_m, f.slice_width_m) - moving_average(volume, cfg.dma_narrow_m, f.slice_width_m)
+    dma = difference_of_moving_averages(volume, seen | fill, cfg)
     return SliceFeatures(s0_m=f.s0_m, slice_width_m=f.slice_width_m, height=height, volume=volume, dma=dma, n_points=f.n_points)
 
 

@@ -181,6 +181,12 @@ class SegmentationConfig(BaseModel):
         slices).
     tree_height_m, boundary_height_m : Likelihood
         Height likelihoods of tree and boundary, used by ``Model.WELLINGTON3`` only (m).
+    gap_clutter_fraction, clutter_max_height_m : float
+        A gap slice may hold a thin object (an end post, a sprinkler riser, a tall weed): the
+        gap height likelihood is the weed Gaussian mixed with this fraction of a uniform
+        density over 0..``clutter_max_height_m``. A post one or two slices wide then costs a
+        gap less than opening a small-tree segment around it; a real replant, several slices
+        of canopy, still wins the small-tree state.
     log_likelihood_floor : float
         Lower bound of every per-slice observation log likelihood: a single outlying slice
         (a post or a tall weed in a gap, a ray through a crown) cannot veto a state.
@@ -212,6 +218,8 @@ class SegmentationConfig(BaseModel):
     tree_height_m: Likelihood = Likelihood(mean=5.0, std=1.5)
     boundary_height_m: Likelihood = Likelihood(mean=3.0, std=1.2)
     log_likelihood_floor: float = -12.0
+    gap_clutter_fraction: float = Field(0.03, ge=0, lt=1)
+    clutter_max_height_m: float = Field(8.0, gt=0)
     max_unscanned_m: float = Field(0.6, ge=0)
     censor_ends: bool = True
 
@@ -358,6 +366,9 @@ def observation_log_likelihoods(features: SliceFeatures, cfg: SegmentationConfig
     out = np.empty((features.n_slices, 4))
     h = features.height
     out[:, State.GAP] = cfg.gap_height_m.log_pdf(h)
+    if cfg.gap_clutter_fraction > 0:
+        clutter = np.where((h >= 0) & (h <= cfg.clutter_max_height_m), np.log(cfg.gap_clutter_fraction / cfg.clutter_max_height_m), -np.inf)
+        out[:, State.GAP] = np.logaddexp(np.log1p(-cfg.gap_clutter_fraction) + out[:, State.GAP], clutter)
     if cfg.model is Model.FOUR_STATE:
         out[:, State.TREE] = cfg.tree_volume_m3.log_pdf(features.volume)
         out[:, State.BOUNDARY] = cfg.boundary_dma_m3.log_pdf(features.dma)

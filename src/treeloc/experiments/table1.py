@@ -56,7 +56,9 @@ def simulated_passes(scenario: str, orchard_seed: int, seed: int, small: bool, c
     sim = simulate(Scenario(scenario), orchard_seed=orchard_seed, seed=seed, small=small)
     result = map_survey(sim.survey, cfg)
     labels = np.asarray(sim.truth.point_tree_id)
-    truth = [slice_truth(p.point_slice, labels[p.point_index], p.features.height.shape[0]) for p in result.passes]
+    # Truth per slice: the majority label of its points, each tree made one run (overlapping
+    # crowns are cut at the middle of their overlap).
+    truth = [contiguous_labels(slice_truth(p.point_slice, labels[p.point_index], p.features.height.shape[0])) for p in result.passes]
     kinds = np.asarray(sim.truth.trees["kind"])
     small_ids = set(np.asarray(sim.truth.trees["tree_id"])[kinds == "small"].tolist())
     passes_t = sim.truth.passes
