@@ -33,7 +33,13 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from treeloc.hmm import BandTransition, MotionWeights, TransitionKind, forward_backward_best
 from treeloc.likelihood import DifferenceScale, MatchLikelihood, _lookup_one
-from treeloc.signatures import FASTMATH, Signatures, _aligned_l1, serial_below
+from treeloc.signatures import (
+    FASTMATH,
+    Signatures,
+    _aligned_l1,
+    _segment_reduce,
+    serial_below,
+)
 
 __all__ = [
     "DirectionModel",
@@ -159,6 +165,8 @@ class MapModel:
         self.n_blocks = self.transition.n_blocks
         self.n_states = self.transition.n_states
         self.floor = max(float(likelihood.floor), float(self.cfg.likelihood_floor))
+        # per-tree signature sums: a lower bound of Eq. 2 that skips hopeless trees exactly
+        self.map_sums = _segment_reduce(map_sigs.values, map_sigs.offsets, False)
         self.start = self._start(start_row_prior)
 
     def _start(self, row_prior: np.ndarray | None) -> np.ndarray:
@@ -179,11 +187,12 @@ class MapModel:
         per_slice = lik.scale is DifferenceScale.PER_SLICE
         args = (lik.d, lik.value, self.floor, *lik.index)
         v, o = self.map_sigs.values, self.map_sigs.offsets
+        sums = self.map_sums
         with serial_below(out.size):
             if trees is None:
-                _emission_all(obs, v, o, per_slice, *args, out)
+                _emission_all(obs, v, o, sums, per_slice, *args, out)
             else:
-                _emission_subset(obs, v, o, trees, per_slice, *args, out)
+                _emission_subset(obs, v, o, sums, trees, per_slice, *args, out)
 
     def _allowed_blocks(self, gear: int | None) -> tuple[bool, bool]:
         if self.n_blocks == 1 or gear is None:
@@ -317,26 +326,34 @@ class OnlineLocaliser:
         return int(support[k] % n), float(tree_p[k]), best_state
 
 
+@numba.njit(cache=True, inline="always", fastmath=FASTMATH)
+def _emit_one(obs, obs_sum, sig, sig_sum, per_slice, xp, fp, floor, bucket, x0, inv_h):
+    # Eq. 2 difference -> scale -> match likelihood lookup. Exact shortcut: every alignment's
+    # L1 norm is >= |sum(obs) - sum(sig)|, so past the last knot (L = floor) skip Eq. 2.
+    scale = max(obs.size, sig.size, 1) if per_slice else 1
+    if abs(obs_sum - sig_sum) >= xp[xp.size - 1] * scale:
+        return floor
+    d = _aligned_l1(obs, sig) / scale
+    return _lookup_one(d, xp, fp, floor, bucket, x0, inv_h)
+
+
 @numba.njit(cache=True, parallel=True, fastmath=FASTMATH)
-def _emission_all(obs, values, offsets, per_slice, xp, fp, floor, bucket, x0, inv_h, out):
-    # fused Eq. 2 difference -> scale -> match likelihood lookup, one pass over the map
+def _emission_all(obs, values, offsets, sums, per_slice, xp, fp, floor, bucket, x0, inv_h, out):
+    obs_sum = obs.sum()
     for j in numba.prange(offsets.size - 1):
         sig = values[offsets[j] : offsets[j + 1]]
-        d = _aligned_l1(obs, sig)
-        if per_slice:
-            d /= max(obs.size, sig.size, 1)
-        out[j] = _lookup_one(d, xp, fp, floor, bucket, x0, inv_h)
+        out[j] = _emit_one(obs, obs_sum, sig, sums[j], per_slice, xp, fp, floor, bucket, x0, inv_h)
 
 
 @numba.njit(cache=True, parallel=True, fastmath=FASTMATH)
-def _emission_subset(obs, values, offsets, trees, per_slice, xp, fp, floor, bucket, x0, inv_h, out):
+def _emission_subset(
+    obs, values, offsets, sums, trees, per_slice, xp, fp, floor, bucket, x0, inv_h, out
+):
+    obs_sum = obs.sum()
     for m in numba.prange(trees.size):
         j = trees[m]
         sig = values[offsets[j] : offsets[j + 1]]
-        d = _aligned_l1(obs, sig)
-        if per_slice:
-            d /= max(obs.size, sig.size, 1)
-        out[m] = _lookup_one(d, xp, fp, floor, bucket, x0, inv_h)
+        out[m] = _emit_one(obs, obs_sum, sig, sums[j], per_slice, xp, fp, floor, bucket, x0, inv_h)
 
 
 def _gears(gear: np.ndarray | None, n: int) -> list[int | None]:
