@@ -28,7 +28,7 @@ def orchard(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("orchard")
     out = {}
     for scenario, seed in (("map", 0), ("repeat", 1), ("reverse", 2)):
-        out[scenario] = write_survey(root / scenario, simulate(Scenario(scenario), orchard_seed=3, seed=seed, small=True))
+        out[scenario] = write_survey(root / scenario, simulate(Scenario(scenario), orchard_seed=3, seed=seed, small=True, rate_hz=15.0))
     res = runner.invoke(app, ["map", str(out["map"]), "-o", str(root / "map.gpkg"), "--quiet"])
     assert res.exit_code == 0, res.output
     out["gpkg"] = root / "map.gpkg"
