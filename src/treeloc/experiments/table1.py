@@ -19,6 +19,7 @@ from treeloc.segment import (
     Model,
     SegmentationConfig,
     State,
+    contiguous_labels,
     fit_likelihoods,
     segment_row,
     truth_states,
