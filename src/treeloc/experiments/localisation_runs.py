@@ -1,0 +1,476 @@
+"""Localisation experiments on simulated surveys (paper 4.1, 4.3, 4.4): the CLI's
+``treeloc experiment table2|fig11|fig12|calibration|reverse|localisation``.
+
+Every survey is simulated (:func:`treeloc.simulate.simulate`) and mapped by the real pipeline
+(:func:`treeloc.pipeline.map_survey`); :func:`survey_rows` turns the pipeline's row passes into
+:class:`~treeloc.experiments.perturb.RowObservation` with truth from the simulator:
+
+* truth tree of a detected tree: the majority truth id of the pass's points whose slice lies in
+  the tree's slice range (points of no tree ignored; ``-1`` if fewer than ``MIN_TRUTH_POINTS``);
+* row side key of a pass: ``line * 2 + (side == "right")`` of the truth pass overlapping it most
+  in time (``-(1 + row_id)`` if none: such a row matches nothing).
+
+Surveys per orchard seed ``k`` (``seeds`` orchards, ``k = 0 .. seeds-1``): the map
+(``Scenario.MAP``, seed 0) and three repeat surveys (``Scenario.REPEAT``, seeds 1, 2, 3: the
+paper's d2-d4, another day each, the two sides of one line in a drifting odometry frame);
+``reverse`` and ``kidnap`` surveys use seed 1. Mapped rows are cached in-process and on disk
+under ``out/rows_cache`` (keyed by scenario, orchard, seed, size and the pipeline config).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import pickle
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from treeloc.experiments.perturb import RowObservation, map_states, query_from_rows
+from treeloc.experiments.sequences import (
+    PAPER_TABLE2,
+    TABLE2_LENGTHS,
+    dtw_sequence_matching,
+    format_table2,
+    table2,
+)
+
+__all__ = [
+    "EXPERIMENTS",
+    "MIN_TRUTH_POINTS",
+    "REPEAT_SEEDS",
+    "load_rows",
+    "run_calibration",
+    "run_fig11",
+    "run_fig12",
+    "run_localisation",
+    "run_reverse",
+    "run_table2",
+    "survey_rows",
+]
+
+Say = Callable[[str], None]
+
+#: fewest labelled points for a detected tree to get a truth id
+MIN_TRUTH_POINTS = 5
+#: simulator seeds of the repeat surveys (paper d2-d4)
+REPEAT_SEEDS = (1, 2, 3)
+
+_ROWS_CACHE: dict[tuple, list[RowObservation]] = {}
+
+
+def _side_keys(passes: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    t0 = np.asarray(passes["t_start"], dtype=np.float64)
+    t1 = np.asarray(passes["t_end"], dtype=np.float64)
+    keys = np.asarray(passes["line"]).astype(np.int64) * 2 + (np.asarray(passes["side"]) == "right")
+    return t0, t1, keys.astype(np.int64)
+
+
+def survey_rows(sim, result) -> list[RowObservation]:  # type: ignore[no-untyped-def]
+    """One :class:`RowObservation` per row pass of a mapped simulated survey.
+
+    Parameters
+    ----------
+    sim : treeloc.simulate.Simulation
+        The simulated survey (its truth is read here, never by the pipeline).
+    result : treeloc.pipeline.SurveyTrees
+        ``map_survey(sim.survey)``.
+
+    Returns
+    -------
+    list of RowObservation
+        In pass (time) order; passes without trees are left out. ``heights``/``volumes`` are
+        the pass's slice features (scanning order), ``starts``/``stops`` its trees' slice
+        ranges, ``truth_ids`` the point-majority truth trees, ``row_key`` the truth side key,
+        ``gear`` the pass's gear.
+    """
+    labels_all = np.asarray(sim.truth.point_tree_id).astype(np.int64)
+    t0, t1, keys = _side_keys(sim.truth.passes)
+    trees = result.trees
+    out: list[RowObservation] = []
+    for p in result.passes:
+        sel = np.flatnonzero(trees.row_id == p.row.row_id)
+        if sel.size == 0:
+            continue
+        starts = trees.slice_start[sel]
+        stops = trees.slice_stop[sel]
+        labels = labels_all[p.point_index]
+        ps = p.point_slice
+        ok = (ps >= 0) & (labels >= 0)
+        ps, labels = ps[ok], labels[ok]
+        k_of = np.searchsorted(starts, ps, side="right") - 1  # tree whose range may hold it
+        inside = (k_of >= 0) & (ps < stops[np.clip(k_of, 0, None)])
+        truth = np.full(sel.size, -1, dtype=np.int64)
+        k_in, l_in = k_of[inside], labels[inside]
+        for k in range(sel.size):
+            lab = l_in[k_in == k]
+            if lab.size >= MIN_TRUTH_POINTS:
+                vals, counts = np.unique(lab, return_counts=True)
+                truth[k] = vals[np.argmax(counts)]
+        over = np.minimum(t1, p.row.t_end) - np.maximum(t0, p.row.t_start)
+        key = int(keys[np.argmax(over)]) if over.size and over.max() > 0 else -(1 + int(p.row.row_id))
+        out.append(RowObservation(
+            heights=p.features.height, volumes=p.features.volume, starts=starts, stops=stops,
+            truth_ids=truth, row_key=key, gear=int(p.row.gear),
+        ))
+    return out
+
+
+def load_rows(scenario: str, orchard_seed: int, seed: int, small: bool,
+              cache_dir: Path | None = None, say: Say | None = None) -> list[RowObservation]:
+    """Simulate, map and convert one survey (cached in-process and, given ``cache_dir``, on disk)."""
+    from treeloc.config import TreelocConfig
+    from treeloc.pipeline import map_survey
+    from treeloc.simulate import Scenario, simulate
+
+    cfg = TreelocConfig()
+    cfg_hash = hashlib.sha1(cfg.model_dump_json().encode()).hexdigest()[:10]
+    key = (str(scenario), int(orchard_seed), int(seed), bool(small), cfg_hash)
+    if key in _ROWS_CACHE:
+        return _ROWS_CACHE[key]
+    path = None
+    if cache_dir is not None:
+        path = Path(cache_dir) / f"{key[0]}_o{key[1]}_s{key[2]}_{'small' if small else 'full'}_{cfg_hash}.pkl"
+        if path.exists():
+            rows = pickle.loads(path.read_bytes())
+            _ROWS_CACHE[key] = rows
+            return rows
+    sim = simulate(Scenario(scenario), orchard_seed=orchard_seed, seed=seed, small=small)
+    rows = survey_rows(sim, map_survey(sim.survey, cfg))
+    if say is not None:
+        n = sum(r.n_trees for r in rows)
+        lab = sum(int((r.truth_ids >= 0).sum()) for r in rows)
+        say(f"  {scenario} orchard {orchard_seed} seed {seed}: {len(rows)} row passes, {n} trees ({lab} with truth)")
+    _ROWS_CACHE[key] = rows
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".part")
+        tmp.write_bytes(pickle.dumps(rows))
+        tmp.replace(path)
+    return rows
+
+
+def _cache(out: Path) -> Path:
+    return out / "rows_cache"
+
+
+def _surveys(out: Path, seeds: int, small: bool, say: Say, scenario: str = "repeat",
+             query_seeds: Sequence[int] = REPEAT_SEEDS) -> list[tuple[int, list[RowObservation], list[list[RowObservation]]]]:
+    """Per orchard seed: (k, map rows, [query rows of each query survey])."""
+    out_list = []
+    for k in range(int(seeds)):
+        m = load_rows("map", k, 0, small, _cache(out), say)
+        qs = [load_rows(scenario, k, s, small, _cache(out), say) for s in query_seeds]
+        out_list.append((k, m, qs))
+    return out_list
+
+
+def _pct(x: float) -> str:
+    return "  nan" if not np.isfinite(x) else f"{100 * x:6.2f}"
+
+
+# --- Table 2 ----------------------------------------------------------------------------------
+
+
+def _scorable_windows(query, n: int) -> int:  # type: ignore[no-untyped-def]
+    total = 0
+    bounds = np.append(query.row_starts, query.n_observations)
+    sc = query.scorable.astype(np.int64)
+    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+        if hi - lo >= n:
+            c = np.convolve(sc[lo:hi], np.ones(n, dtype=np.int64), mode="valid")
+            total += int((c == n).sum())
+    return total
+
+
+def run_table2(out: Path, seeds: int, small: bool, say: Say, dtw_max_windows: int = 40) -> dict:
+    """Table 2: exhaustive sequence matching per descriptor and length, pooled over orchards
+    (weighted by scorable windows), plus the DTW baseline (a seeded subset of windows)."""
+    data = _surveys(out, seeds, small, say)
+    sums: dict = {}
+    weights: dict = {}
+    for _k, m, qs in data:
+        query = query_from_rows(m, [r for q in qs for r in q])
+        res = table2(m, query)
+        res["dtw"] = dtw_sequence_matching(m, query, TABLE2_LENGTHS, max_windows=dtw_max_windows, seed=_k)
+        for desc, per_len in res.items():
+            for n, v in per_len.items():
+                w = _scorable_windows(query, n) if desc != "dtw" else min(dtw_max_windows, max(_scorable_windows(query, n), 1))
+                if np.isfinite(v) and w > 0:
+                    sums.setdefault(desc, {}).setdefault(n, 0.0)
+                    weights.setdefault(desc, {}).setdefault(n, 0)
+                    sums[desc][n] += v * w
+                    weights[desc][n] += w
+    pooled = {d: {n: sums[d][n] / weights[d][n] for n in sums[d]} for d in sums}
+    for d in list(PAPER_TABLE2) + ["dtw"]:
+        pooled.setdefault(d, {})
+    text = format_table2(pooled)
+    text += f"\n(orchards {seeds}, repeat surveys {len(REPEAT_SEEDS)} each; dtw on <= {dtw_max_windows} windows per length per orchard)"
+    say(text)
+    (out / "table2.txt").write_text(text + "\n")
+    with (out / "table2.csv").open("w") as fh:
+        fh.write("descriptor,length,ours,paper\n")
+        for d, per in pooled.items():
+            name = d.value if hasattr(d, "value") else str(d)
+            for n, v in sorted(per.items()):
+                p = PAPER_TABLE2.get(d, {}).get(n, "") if d != "dtw" else ""
+                fh.write(f"{name},{n},{100 * v:.4f},{p}\n")
+    return pooled
+
+
+# --- Fig. 11 ----------------------------------------------------------------------------------
+
+
+def _self_similarity(data) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[no-untyped-def]
+    from treeloc.experiments.localisation import self_similarity
+
+    same, diff = [], []
+    for k, m, qs in data:
+        for j, q in enumerate(qs):
+            s, d = self_similarity(m, q, seed=1000 * k + j, max_different=50_000)
+            same.append(s)
+            diff.append(d)
+    return np.concatenate(same), np.concatenate(diff)
+
+
+def run_fig11(out: Path, seeds: int, small: bool, say: Say) -> tuple[np.ndarray, np.ndarray]:
+    """Fig. 11 (and Fig. 8): same-tree vs different-tree Eq. 2 differences, map vs repeats."""
+    from treeloc.experiments.localisation import plot_self_similarity
+    from treeloc.likelihood import calibrate, default_match_likelihood
+
+    data = _surveys(out, seeds, small, say)
+    same, diff = _self_similarity(data)
+    lik = calibrate(same, diff)
+    plot_self_similarity(same, diff, out / "fig11.png", lik)
+    q = [0.1, 0.5, 0.9]
+    text = (
+        f"Fig. 11 (Eq. 2, RAW scale: metres summed over slices), {seeds} orchard(s) x {len(REPEAT_SEEDS)} repeat surveys\n"
+        f"  same tree      n={same.size:7d}  quantiles 10/50/90%: " + " ".join(f"{v:7.2f}" for v in np.quantile(same, q)) + "\n"
+        f"  different tree n={diff.size:7d}  quantiles 10/50/90%: " + " ".join(f"{v:7.2f}" for v in np.quantile(diff, q)) + "\n"
+        f"  P(different < median same) = {float(np.mean(diff < np.median(same))):.4f}\n"
+        f"  default (paper noise model) L(d) at the same-tree median: {float(default_match_likelihood()(np.array([np.median(same)]))[0]):.3f}"
+        f"; truth-calibrated: {float(lik(np.array([np.median(same)]))[0]):.3f}"
+    )
+    say(text)
+    (out / "fig11.txt").write_text(text + "\n")
+    np.savez_compressed(out / "fig11_differences.npz", same=same, different=diff)
+    return same, diff
+
+
+# --- calibration ------------------------------------------------------------------------------
+
+
+def _ratio(query, best) -> tuple[float, int]:  # type: ignore[no-untyped-def]
+    n = int(query.scorable.sum())
+    return (query.correct_ratio(best), n)
+
+
+def _pool(vals: Sequence[tuple[float, int]]) -> float:
+    v = [(r, n) for r, n in vals if np.isfinite(r) and n > 0]
+    if not v:
+        return float("nan")
+    return float(sum(r * n for r, n in v) / sum(n for _r, n in v))
+
+
+def run_calibration(out: Path, seeds: int, small: bool, say: Say) -> dict:
+    """Default (paper noise model) vs truth-calibrated (same-tree differences of Fig. 11,
+    leave-one-orchard-out when there are >= 2 orchards, else the same orchard: an oracle) vs
+    self-calibrated (:func:`treeloc.likelihood.self_calibrate`, no truth, per repeat survey)
+    likelihood: offline and online directed correct ratio on the repeat surveys."""
+    from treeloc.experiments.localisation import Variant, localise_variant, numba_threads
+    from treeloc.likelihood import calibrate, default_match_likelihood, self_calibrate
+
+    data = _surveys(out, seeds, small, say)
+    per_orchard_same = {k: _self_similarity([(k, m, qs)])[0] for k, m, qs in data}
+    results: dict[str, dict[str, list[tuple[float, int]]]] = {}
+    lines = []
+    with numba_threads(1):
+        for k, m, qs in data:
+            states = map_states(m)
+            others = [per_orchard_same[j] for j in per_orchard_same if j != k]
+            truth_lik = calibrate(np.concatenate(others) if others else per_orchard_same[k])
+            for j, q in enumerate(qs):
+                query = query_from_rows(m, q)
+                liks = {"default": default_match_likelihood(), "truth-calibrated": truth_lik}
+                try:
+                    liks["self-calibrated"] = self_calibrate(query.heights, states.heights, states.row_starts).likelihood
+                except ValueError as e:
+                    lines.append(f"  orchard {k} repeat {REPEAT_SEEDS[j]}: self-calibration failed ({e})")
+                for name, lik in liks.items():
+                    for v in (Variant.OFFLINE_DIRECTED, Variant.ONLINE_DIRECTED):
+                        best = localise_variant(v, states, query, lik)
+                        results.setdefault(name, {}).setdefault(v.value, []).append(_ratio(query, best))
+    head = f"{'likelihood':18s} {'offline directed %':>19s} {'online directed %':>18s}"
+    text = [f"Calibration: correct ratio on {seeds} orchard(s) x {len(REPEAT_SEEDS)} repeat surveys (pooled)", head, "-" * len(head)]
+    for name, per in results.items():
+        text.append(f"{name:18s} {_pct(_pool(per['offline_directed'])):>19s} {_pct(_pool(per['online_directed'])):>18s}")
+    text += lines
+    text.append("truth-calibrated: " + ("leave-one-orchard-out" if len(data) > 1 else "same orchard (oracle)"))
+    s = "\n".join(text)
+    say(s)
+    (out / "calibration.txt").write_text(s + "\n")
+    return results
+
+
+# --- Fig. 12 ----------------------------------------------------------------------------------
+
+
+def run_fig12(out: Path, seeds: int, small: bool, say: Say, repeats: int = 2) -> list[dict]:
+    """Fig. 12 panels a-d: (a) per real repeat survey with injected segmentation errors,
+    (b-d) synthesised from the map rows; four HMM variants plus sequence matching and DTW."""
+    from treeloc.experiments.localisation import (
+        DEFAULT_VARIANTS,
+        Panel,
+        fig12,
+        plot_fig12,
+        write_table_csv,
+    )
+
+    data = _surveys(out, seeds, small, say)
+    table: list[dict] = []
+    for k, m, qs in data:
+        for j, q in enumerate(qs):
+            rows = fig12(m, q, panels=(Panel.REAL_SEGMENTATION,), repeats=1, rng_seed=1000 * k + j,
+                         variants=DEFAULT_VARIANTS)
+            for r in rows:
+                r["orchard"] = k
+                r["survey"] = f"repeat{REPEAT_SEEDS[j]}"
+            table += rows
+        rows = fig12(m, None, panels=tuple(p for p in Panel if p is not Panel.REAL_SEGMENTATION),
+                     repeats=repeats, rng_seed=1000 * k + 99)
+        for r in rows:
+            r["orchard"] = k
+            r["survey"] = "synthesised"
+        table += rows
+    plot_fig12(table, out / "fig12.png")
+    write_table_csv(table, out / "fig12.csv")
+    variants = list(dict.fromkeys(r["variant"] for r in table))
+    short = {v: "".join(w[0] for w in v.split("_")) for v in variants}
+    lines = ["Fig. 12: mean correct ratio (%) per panel and level; columns: "
+             + ", ".join(f"{short[v]}={v}" for v in variants)]
+    for p in dict.fromkeys(r["panel"] for r in table):
+        lines.append(f"  {p}")
+        lines.append("    level " + " ".join(f"{short[v]:>6s}" for v in variants))
+        for lv in sorted({r["level"] for r in table if r["panel"] == p}):
+            cells = []
+            for v in variants:
+                x = [r["ratio"] for r in table if r["panel"] == p and r["level"] == lv and r["variant"] == v]
+                cells.append(_pct(float(np.nanmean(x))) if x else "     -")
+            lines.append(f"    {lv:5.2f} " + " ".join(cells))
+    a0 = [r for r in table if r["panel"] == Panel.REAL_SEGMENTATION.value and r["level"] == 0.0]
+
+    def pooled(v: str) -> float:
+        return _pool([(r["ratio"], r["n_scorable"]) for r in a0 if r["variant"] == v])
+
+    off, on = pooled("offline_directed"), pooled("online_directed")
+    lines.append(f"targets on the real repeat surveys at 0 injected error: offline directed {_pct(off)}% (>= 98: "
+                 f"{'met' if off >= 0.98 else 'NOT met'}), online directed {_pct(on)}% (>= 90: {'met' if on >= 0.90 else 'NOT met'})")
+    s = "\n".join(lines)
+    say(s)
+    (out / "fig12.txt").write_text(s + "\n")
+    return table
+
+
+# --- reverse gear and end-to-end --------------------------------------------------------------
+
+
+def _localise(states, query, lik, direction, gear, online: bool):  # type: ignore[no-untyped-def]
+    from treeloc.localise import LocaliserConfig, localise_offline, localise_online_batch
+
+    fn = localise_online_batch if online else localise_offline
+    best, _ = fn(states.heights, states.row_starts, query.heights, lik,
+                 LocaliserConfig(direction=direction), gear=gear)
+    return best
+
+
+def _run_variants(data, variants: dict, say: Say, title: str, path: Path) -> dict:  # type: ignore[no-untyped-def]
+    from treeloc.experiments.localisation import numba_threads
+    from treeloc.likelihood import default_match_likelihood
+
+    lik = default_match_likelihood()
+    res: dict[str, list[tuple[float, int]]] = {}
+    per_rows = []
+    with numba_threads(1):
+        for k, m, qs, labels in data:
+            states = map_states(m)
+            for q, label in zip(qs, labels, strict=True):
+                if not q:
+                    per_rows.append(f"  orchard {k} {label}: no trees found")
+                    continue
+                query = query_from_rows(m, q)
+                cells = []
+                for name, (direction, use_gear, online) in variants.items():
+                    gear = query.gear.astype(np.int64) if use_gear else None
+                    r = _ratio(query, _localise(states, query, lik, direction, gear, online))
+                    res.setdefault(name, []).append(r)
+                    cells.append(_pct(r[0]))
+                per_rows.append(f"  orchard {k} {label:9s} (n={int(query.scorable.sum()):4d}) " + " ".join(f"{c:>10s}" for c in cells))
+    names = list(variants)
+    short = [n.replace("offline ", "off ").replace("online ", "on ") for n in names]
+    lines = [title, "  correct ratio (%), columns: " + ", ".join(names),
+             " " * 33 + " ".join(f"{s[:10]:>10s}" for s in short)]
+    lines += per_rows
+    lines.append("  pooled" + " " * 26 + " ".join(f"{_pct(_pool(res[n])):>10s}" for n in names))
+    s = "\n".join(lines)
+    say(s)
+    path.write_text(s + "\n")
+    return res
+
+
+def run_reverse(out: Path, seeds: int, small: bool, say: Say) -> dict:
+    """Reverse-gear surveys: MIRRORED with the known gear vs the paper's UNDIRECTED vs MIRRORED
+    without gear, offline and online."""
+    from treeloc.localise import DirectionModel as D
+
+    data = []
+    for k in range(int(seeds)):
+        m = load_rows("map", k, 0, small, _cache(out), say)
+        q = load_rows("reverse", k, 1, small, _cache(out), say)
+        data.append((k, m, [q], ["reverse"]))
+    variants = {}
+    for online in (False, True):
+        w = "online" if online else "offline"
+        variants[f"{w} mirrored+gear"] = (D.MIRRORED, True, online)
+        variants[f"{w} undirected"] = (D.UNDIRECTED, False, online)
+        variants[f"{w} mirrored"] = (D.MIRRORED, False, online)
+    return _run_variants(data, variants, say, f"Reverse gear: {seeds} orchard(s), one reverse-gear pass each",
+                         out / "reverse.txt")
+
+
+def run_localisation(out: Path, seeds: int, small: bool, say: Say) -> dict:
+    """End to end: repeat (seeds 1-3) and kidnap (seed 1) surveys localised offline / online,
+    directed (MIRRORED with the known gear) and undirected (paper's UNDIRECTED)."""
+    from treeloc.localise import DirectionModel as D
+
+    data = []
+    for k in range(int(seeds)):
+        m = load_rows("map", k, 0, small, _cache(out), say)
+        qs = [load_rows("repeat", k, s, small, _cache(out), say) for s in REPEAT_SEEDS]
+        qs.append(load_rows("kidnap", k, 1, small, _cache(out), say))
+        data.append((k, m, qs, [f"repeat{s}" for s in REPEAT_SEEDS] + ["kidnap1"]))
+    variants = {
+        "offline directed": (D.MIRRORED, True, False),
+        "offline undirected": (D.UNDIRECTED, False, False),
+        "online directed": (D.MIRRORED, True, True),
+        "online undirected": (D.UNDIRECTED, False, True),
+    }
+    return _run_variants(data, variants, say, f"Localisation end to end: {seeds} orchard(s)",
+                         out / "localisation.txt")
+
+
+def _cli(fn: Callable) -> Callable[[Path, int, bool, Say], None]:  # type: ignore[type-arg]
+    def run(out: Path, seeds: int, small: bool, say: Say) -> None:
+        fn(out, seeds, small, say)
+
+    run.__name__ = fn.__name__.removeprefix("run_")
+    return run
+
+
+EXPERIMENTS: dict[str, Callable[[Path, int, bool, Say], None]] = {
+    "table2": _cli(run_table2),
+    "fig11": _cli(run_fig11),
+    "fig12": _cli(run_fig12),
+    "reverse": _cli(run_reverse),
+    "calibration": _cli(run_calibration),
+    "localisation": _cli(run_localisation),
+}
