@@ -144,3 +144,20 @@ def test_help_is_fast_and_lists_commands() -> None:
         assert cmd in out.stdout
     mods = subprocess.run([sys.executable, "-c", "import treeloc.cli, sys; print(' '.join(sys.modules))"], capture_output=True, text=True, check=True).stdout.split()
     assert "numba" not in mods and "laspy" not in mods
+
+
+def test_calibrate_updates_the_map_likelihood(orchard: dict[str, Path], tmp_path: Path) -> None:
+    import shutil
+
+    target = tmp_path / "cal.gpkg"
+    shutil.copyfile(orchard["gpkg"], target)
+    before = read_map(target).likelihood
+    res = runner.invoke(app, ["calibrate", str(target), str(orchard["repeat"]), "--quiet"])
+    assert res.exit_code == 0, res.output
+    after = read_map(target)
+    assert after.metadata["likelihood_source"].startswith("self-calibrated")
+    assert after.likelihood["d"] != before["d"]
+    assert np.all(np.diff(after.likelihood["value"]) <= 0)  # L(d) = P(D_same > d) never rises
+    out = tmp_path / "m.csv"
+    assert runner.invoke(app, ["localise", str(orchard["repeat"]), "-m", str(target), "-o", str(out), "--quiet"]).exit_code == 0
+    assert score_matches(out, orchard["repeat"], map_truth(target, orchard["map"]))[0] >= 0.8

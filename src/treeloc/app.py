@@ -169,20 +169,27 @@ def run_calibrate(map_path: Path, surveys: list[Path], config: Path | None = Non
 
     from treeloc.io.mapfile import read_map, update_likelihood
     from treeloc.io.survey import file_checksum, load_survey
-    from treeloc.likelihood import calibrate, self_calibrate
+    from treeloc.likelihood import SelfCalibrationMethod, calibrate, self_calibrate
     from treeloc.pipeline import map_survey
 
     m = read_map(map_path)
     cfg = load_config(config)
     sigs, row_starts, _ = map_model_inputs(m)
     same = []
+    methods: set[str] = set()
     pairs = 0
     for sv in surveys:
         result = map_survey(load_survey(sv), cfg, progress)
         try:
             sc = self_calibrate(result.trees.height_signature, sigs, row_starts)
-        except ValueError as exc:
-            raise InputError(sv, f"cannot self-calibrate ({exc})") from None
+            methods.add("sequence matching, length 10")
+        except ValueError:
+            # Rows too short for unambiguous length-10 sequences: confident smoother matches.
+            try:
+                sc = self_calibrate(result.trees.height_signature, sigs, row_starts, method=SelfCalibrationMethod.HMM_SMOOTHER)
+                methods.add("HMM smoother, p >= 0.99")
+            except ValueError as exc:
+                raise InputError(sv, f"cannot self-calibrate ({exc})") from None
         same.append(sc.same_diffs)
         pairs += int(sc.same_diffs.size)
     lik = calibrate(np.concatenate(same))
@@ -190,7 +197,7 @@ def run_calibrate(map_path: Path, surveys: list[Path], config: Path | None = Non
         map_path,
         lik.to_table(),
         {
-            "likelihood_source": "self-calibrated (sequence matching, length 10)",
+            "likelihood_source": f"self-calibrated ({'; '.join(sorted(methods))})",
             "calibration_inputs": [{"path": str(p), "sha256": file_checksum(p) if p.is_file() else None} for p in surveys],
         },
     )
