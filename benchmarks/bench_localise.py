@@ -6,7 +6,9 @@ Measures, per map size (each in its own process, so peak memory is per size):
   * online step latency once converged (median over steps 20..K-1), with pruning (default
     ``prune_mass``) and exact (``prune_mass = 0``);
   * offline (forward-backward) time for a sequence of K observations;
-  * correct ratios, peak RSS (resource.getrusage).
+  * correct ratios; RSS high-water mark after building the synthetic map ("map MB", includes
+    the interpreter, numba and the generator) and at the end ("peak MB"; the offline run holds
+    the (K, S) float64 filtered table: 0.8 GB for K = 100, S = 1e6).
 
 Usage::
 
@@ -28,21 +30,31 @@ import time
 import numpy as np
 
 
-def synthetic_map(n_trees: int, seed: int = 0):
-    """Vectorised synthetic map: smooth crowns of 18-32 slices, 3-7 m; rows of 20-50 trees."""
+def synthetic_map(n_trees: int, seed: int = 0, chunk: int = 50_000):
+    """Vectorised synthetic map: smooth crowns of 18-32 slices, 3-7 m; rows of 20-50 trees.
+
+    Built in chunks of trees so that the generator's temporaries stay small next to the map.
+    """
     rng = np.random.default_rng(seed)
     lens = rng.integers(18, 33, size=n_trees)
     offsets = np.zeros(n_trees + 1, dtype=np.int64)
     np.cumsum(lens, out=offsets[1:])
-    tree = np.repeat(np.arange(n_trees), lens)
-    pos = (np.arange(offsets[-1]) - offsets[:-1][tree]) / (lens[tree] - 1.0)  # 0..1
-    top = rng.uniform(3.0, 7.0, n_trees)[tree]
-    c1 = rng.uniform(0.25, 0.75, n_trees)[tree]
-    w1 = rng.uniform(0.15, 0.4, n_trees)[tree]
-    c2 = rng.uniform(0.1, 0.9, n_trees)[tree]
-    a2 = rng.uniform(0.0, 0.5, n_trees)[tree]
-    shape = np.exp(-0.5 * ((pos - c1) / w1) ** 2) + a2 * np.exp(-0.5 * ((pos - c2) / 0.12) ** 2)
-    truth = top * np.maximum(shape / (1 + a2), 0.35)
+    truth = np.empty(offsets[-1])
+    for a in range(0, n_trees, chunk):
+        b = min(a + chunk, n_trees)
+        ln = lens[a:b]
+        tree = np.repeat(np.arange(b - a), ln)
+        pos = (np.arange(offsets[a], offsets[b]) - offsets[a:b][tree]) / (ln[tree] - 1.0)
+        top, c1, w1 = (
+            rng.uniform(3.0, 7.0, b - a),
+            rng.uniform(0.25, 0.75, b - a),
+            rng.uniform(0.15, 0.4, b - a),
+        )
+        c2, a2 = rng.uniform(0.1, 0.9, b - a), rng.uniform(0.0, 0.5, b - a)
+        shape = np.exp(-0.5 * ((pos - c1[tree]) / w1[tree]) ** 2) + a2[tree] * np.exp(
+            -0.5 * ((pos - c2[tree]) / 0.12) ** 2
+        )
+        truth[offsets[a] : offsets[b]] = top[tree] * np.maximum(shape / (1 + a2[tree]), 0.35)
     row_lens = []
     total = 0
     while total < n_trees:
@@ -53,6 +65,10 @@ def synthetic_map(n_trees: int, seed: int = 0):
     return truth, offsets, row_starts, rng
 
 
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def main_one(n_trees: int, steps: int, direction: str) -> dict:
     from treeloc.likelihood import default_match_likelihood
     from treeloc.localise import LocaliserConfig, MapModel, OnlineLocaliser, localise_offline
@@ -60,8 +76,12 @@ def main_one(n_trees: int, steps: int, direction: str) -> dict:
 
     t0 = time.perf_counter()
     truth, offsets, row_starts, rng = synthetic_map(n_trees)
-    map_sigs = Signatures(np.clip(truth + rng.normal(0, 0.25, truth.size), 0, None), offsets)
+    noisy = truth + rng.normal(0, 0.25, truth.size)
+    np.clip(noisy, 0, None, out=noisy)
+    map_sigs = Signatures(noisy, offsets)
+    del noisy
     t_gen = time.perf_counter() - t0
+    rss_map = _rss_mb()
 
     # route: K consecutive trees from the start of a random row, across rows
     r0 = int(rng.integers(0, max(1, row_starts.size - 10)))
@@ -121,7 +141,8 @@ def main_one(n_trees: int, steps: int, direction: str) -> dict:
         "online": res,
         "offline_s": t_off,
         "offline_correct": float(np.mean(best_off == route)),
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "rss_after_map_mb": rss_map,
+        "peak_rss_mb": _rss_mb(),
     }
 
 
@@ -158,7 +179,7 @@ def main() -> None:
     hdr = (
         f"{'trees':>9} {'build s':>8} {'kidnap s':>9} {'online ms':>10} {'p90 ms':>7} "
         f"{'exact ms':>9} {'support':>8} {'on ok':>6} {'offline s':>10} {'off ok':>7} "
-        f"{'peak MB':>8}"
+        f"{'map MB':>7} {'peak MB':>8}"
     )
     print(hdr)
     for n in args.sizes:
@@ -184,7 +205,7 @@ def main() -> None:
             f"{p['converged_median_ms']:>10.2f} {p['converged_p90_ms']:>7.2f} "
             f"{e['converged_median_ms']:>9.2f} {p['median_support']:>8} "
             f"{p['correct_after_20']:>6.3f} {r['offline_s']:>10.2f} {r['offline_correct']:>7.3f} "
-            f"{r['peak_rss_mb']:>8.0f}",
+            f"{r['rss_after_map_mb']:>7.0f} {r['peak_rss_mb']:>8.0f}",
             flush=True,
         )
 
