@@ -345,7 +345,9 @@ def run_fig12(out: Path, seeds: int, small: bool, say: Say, repeats: int = 2) ->
     plot_fig12(table, out / "fig12.png")
     write_table_csv(table, out / "fig12.csv")
     variants = list(dict.fromkeys(r["variant"] for r in table))
-    short = {v: "".join(w[0] for w in v.split("_")) for v in variants}
+    abbrev = {"offline_directed": "off_d", "offline_undirected": "off_u", "online_directed": "on_d",
+              "online_undirected": "on_u", "sequence_matching": "seq", "dtw": "dtw", "dtw_raw_pass": "dtw_rp"}
+    short = {v: abbrev.get(v, v[:6]) for v in variants}
     lines = ["Fig. 12: mean correct ratio (%) per panel and level; columns: "
              + ", ".join(f"{short[v]}={v}" for v in variants)]
     for p in dict.fromkeys(r["panel"] for r in table):
