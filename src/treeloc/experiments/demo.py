@@ -53,7 +53,8 @@ def run_demo(out: Path, orchard_seed: int = 0, small: bool = True) -> str:
     surveys = {}
     for scenario, seed in (("map", 0), ("repeat", 1)):
         folder = out / scenario
-        sim = simulate(Scenario(scenario), orchard_seed=orchard_seed, seed=seed, small=small)
+        # 15 Hz: the tiny orchard at a realistic scan density (the --small default, 6 Hz, is sparse)
+        sim = simulate(Scenario(scenario), orchard_seed=orchard_seed, seed=seed, small=small, rate_hz=15.0 if small else None)
         write_survey(folder, sim, overwrite=True)
         surveys[scenario] = folder
         lines.append(f"simulated {scenario}: " + summary(sim).replace("\n", "; "))
