@@ -7,14 +7,8 @@ from pathlib import Path
 
 from treeloc import __version__
 from treeloc.config import TreelocConfig, load_config
-from treeloc.errors import InputError, OutputExistsError
-
-
-def _check_output(path: Path, overwrite: bool) -> None:
-    if path.exists() and not overwrite:
-        raise OutputExistsError(path)
-    if not path.parent.exists():
-        raise InputError(path.parent, "output folder does not exist")
+from treeloc.errors import InputError
+from treeloc.io.mapfile import check_output
 
 
 def run_map(
@@ -33,7 +27,7 @@ def run_map(
     from treeloc.likelihood import default_match_likelihood
     from treeloc.pipeline import map_survey
 
-    _check_output(output, overwrite)  # fail before the long work, not after it
+    check_output(output, overwrite)  # fail before the long work, not after it
     cfg = load_config(config)
     t0 = time.perf_counter()
     s = load_survey(survey, trajectory, sensor_side=sensor_side)
@@ -130,7 +124,7 @@ def run_localise(
     from treeloc.io.survey import load_survey
     from treeloc.pipeline import map_survey
 
-    _check_output(output, overwrite)
+    check_output(output, overwrite)
     t0 = time.perf_counter()
     m = read_map(map_path)
     # The query is segmented as the map was, unless told otherwise.

@@ -210,15 +210,9 @@ def demo_cmd(
         _fail(str(exc))
 
 
-def _register_simulate() -> None:
-    try:
-        from treeloc.simulate.cli import simulate_cmd
-    except ImportError:  # the simulator is an optional part of an install
-        return
-    app.command("simulate")(simulate_cmd)
+from treeloc.simulate.cli import simulate_cmd  # noqa: E402  (light: typer and enums only)
 
-
-_register_simulate()
+app.command("simulate")(simulate_cmd)
 
 
 def main() -> None:

@@ -22,7 +22,13 @@ from treeloc.rows import (
 )
 from treeloc.segment import Segmentation, segment_row
 from treeloc.signatures import Signatures
-from treeloc.slices import SliceConfig, SliceFeatures, compute_slices, difference_of_moving_averages
+from treeloc.slices import (
+    SliceConfig,
+    SliceFeatures,
+    compute_slices,
+    difference_of_moving_averages,
+    slice_of,
+)
 from treeloc.survey import Survey
 
 #: trunk hits: this band of heights above ground, metres
@@ -147,8 +153,6 @@ def process_pass(survey: Survey, row: RowPass, idx: NDArray[np.int64], cfg: Tree
     # 3. Explicit-duration HSMM segmentation into tree / gap / boundary / small tree.
     segmentation = segment_row(features, cfg.segmentation)
     kept_s = s[band]
-    slice_of = np.floor((kept_s - features.s0_m) / features.slice_width_m).astype(np.int64)
-    slice_of = np.where((slice_of >= 0) & (slice_of < features.height.shape[0]), slice_of, -1)
     return PassResult(
         row=row,
         line_offset_m=float(offset),
@@ -158,7 +162,7 @@ def process_pass(survey: Survey, row: RowPass, idx: NDArray[np.int64], cfg: Tree
         point_s=kept_s,
         point_lateral=lateral[band],
         point_height=height[band],
-        point_slice=slice_of,
+        point_slice=np.asarray(slice_of(kept_s, features), dtype=np.int64),
     )
 
 

@@ -45,10 +45,8 @@ EXPERIMENTS: dict[str, Callable[[Path, int, bool, Callable[[str], None]], None]]
 
 
 def _register_localisation() -> None:
-    try:
-        from treeloc.experiments import localisation_runs
-    except ImportError:
-        return
+    from treeloc.experiments import localisation_runs
+
     EXPERIMENTS.update(localisation_runs.EXPERIMENTS)
 
 

@@ -18,7 +18,6 @@ from treeloc.pipeline import PassResult, map_survey
 from treeloc.segment import (
     Model,
     SegmentationConfig,
-    State,
     contiguous_labels,
     fit_likelihoods,
     segment_row,
@@ -122,4 +121,4 @@ def format_table1(res: Table1Result) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["PAPER_TABLE1", "State", "format_table1", "run_table1"]
+__all__ = ["PAPER_TABLE1", "format_table1", "run_table1"]

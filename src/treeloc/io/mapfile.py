@@ -80,14 +80,20 @@ class MapData:
         return int(self.trees["tree_id"].shape[0])
 
 
-@contextmanager
-def atomic_path(target: Path, overwrite: bool) -> Iterator[Path]:
-    """Yield a temporary path beside ``target``; rename it onto ``target`` on success only."""
+def check_output(target: Path, overwrite: bool) -> None:
+    """Refuse an existing output (without ``overwrite``) or a missing output folder."""
     target = Path(target)
     if target.exists() and not overwrite:
         raise OutputExistsError(target)
     if not target.parent.exists():
         raise InputError(target.parent, "output folder does not exist")
+
+
+@contextmanager
+def atomic_path(target: Path, overwrite: bool) -> Iterator[Path]:
+    """Yield a temporary path beside ``target``; rename it onto ``target`` on success only."""
+    target = Path(target)
+    check_output(target, overwrite)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.stem}.part-", suffix=target.suffix, dir=target.parent)
     os.close(fd)
     tmp = Path(tmp_name)
