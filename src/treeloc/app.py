@@ -8,7 +8,7 @@ from pathlib import Path
 from treeloc import __version__
 from treeloc.config import TreelocConfig, load_config
 from treeloc.errors import InputError
-from treeloc.io.mapfile import check_output
+from treeloc.io.atomic import check_output
 
 
 def run_map(

@@ -51,6 +51,7 @@ from treeloc.experiments.sequences import (
     dtw_per_observation,
     sequence_per_observation,
 )
+from treeloc.io.atomic import atomic_path
 from treeloc.likelihood import (
     DifferenceScale,
     MatchLikelihood,
@@ -496,9 +497,7 @@ def write_table_csv(table: Sequence[dict], path: Path) -> None:
     if not table:
         raise ValueError("empty table")
     path = Path(path)
-    tmp = path.with_name(path.name + ".part")
-    with tmp.open("w", newline="") as fh:
+    with atomic_path(path, overwrite=True) as tmp, tmp.open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(table[0]))
         w.writeheader()
         w.writerows(table)
-    tmp.replace(path)

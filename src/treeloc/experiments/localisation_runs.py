@@ -34,6 +34,7 @@ from treeloc.experiments.sequences import (
     format_table2,
     table2,
 )
+from treeloc.io.atomic import write_bytes
 
 __all__ = [
     "EXPERIMENTS",
@@ -144,9 +145,7 @@ def load_rows(scenario: str, orchard_seed: int, seed: int, small: bool,
     _ROWS_CACHE[key] = rows
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".part")
-        tmp.write_bytes(pickle.dumps(rows))
-        tmp.replace(path)
+        write_bytes(path, pickle.dumps(rows))
     return rows
 
 

@@ -6,13 +6,13 @@ LAS stores scaled integers, so ``X * scale + (offset - origin)`` is exact to the
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
 from treeloc.errors import InputError
+from treeloc.io.atomic import atomic_path
 
 GPS_TIME_FORMATS = (1, 3, 6, 7, 8)
 
@@ -95,9 +95,5 @@ def write_points(
     las.gps_time = np.asarray(gps_time, dtype=np.float64)
     for name, values in (extra or {}).items():
         las[name] = values
-    tmp = path.with_name(path.name + ".part" + path.suffix)
-    try:
+    with atomic_path(path, overwrite=True) as tmp:
         las.write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)

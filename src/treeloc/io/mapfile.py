@@ -17,18 +17,16 @@ place only when complete: a failure never leaves half a map.
 from __future__ import annotations
 
 import json
-import os
 import sqlite3
-import tempfile
-from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
-from treeloc.errors import InputError, OutputExistsError
+from treeloc.errors import InputError
+from treeloc.io.atomic import atomic_path
 from treeloc.pipeline import SurveyTrees
 from treeloc.signatures import Signatures
 
@@ -78,32 +76,6 @@ class MapData:
     @property
     def n_trees(self) -> int:
         return int(self.trees["tree_id"].shape[0])
-
-
-def check_output(target: Path, overwrite: bool) -> None:
-    """Refuse an existing output (without ``overwrite``) or a missing output folder."""
-    target = Path(target)
-    if target.exists() and not overwrite:
-        raise OutputExistsError(target)
-    if not target.parent.exists():
-        raise InputError(target.parent, "output folder does not exist")
-
-
-@contextmanager
-def atomic_path(target: Path, overwrite: bool) -> Iterator[Path]:
-    """Yield a temporary path beside ``target``; rename it onto ``target`` on success only."""
-    target = Path(target)
-    check_output(target, overwrite)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.stem}.part-", suffix=target.suffix, dir=target.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    tmp.unlink()
-    try:
-        yield tmp
-        os.replace(tmp, target)
-    finally:
-        for leftover in (tmp, tmp.with_name(tmp.name + "-journal"), tmp.with_name(tmp.name + "-wal")):
-            leftover.unlink(missing_ok=True)
 
 
 def _wkb_points(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.object_]:

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
 from treeloc.errors import InputError
+from treeloc.io.atomic import atomic_path
 from treeloc.survey import Trajectory
 
 COLUMNS = ("time", "x", "y", "z", "roll", "pitch", "yaw")
@@ -53,9 +53,5 @@ def write_trajectory(path: str | Path, traj: Trajectory, origin: NDArray[np.floa
     """Write a trajectory CSV (positions ``origin + xyz``, full float64 precision), atomically."""
     path = Path(path)
     out = np.column_stack([traj.time, traj.xyz + origin, traj.rpy])
-    tmp = path.with_name(path.name + ".part")
-    try:
+    with atomic_path(path, overwrite=True) as tmp:
         np.savetxt(tmp, out, delimiter=",", header=",".join(COLUMNS), comments="", fmt="%.17g")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)

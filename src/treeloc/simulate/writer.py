@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import csv
 import io
-import os
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
 from treeloc.errors import OutputExistsError
+from treeloc.io.atomic import write_bytes
 from treeloc.io.las import write_points
 from treeloc.io.trajectory import write_trajectory
 from treeloc.simulate.scenarios import Simulation
@@ -28,15 +28,6 @@ def _fmt(v: object) -> str:
     if isinstance(v, (float, np.floating)):
         return repr(float(v))
     return str(v)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".part")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def table_csv(table: dict[str, NDArray], columns: tuple[str, ...]) -> bytes:
@@ -69,16 +60,16 @@ def write_survey(outdir: str | Path, sim: Simulation, overwrite: bool = False) -
     write_points(out / "points.laz", s.xyz, s.gps_time, s.origin)
     write_trajectory(out / "trajectory.csv", s.trajectory, s.origin)
     t = sim.truth
-    _atomic_write(truth_dir / "trees.csv", table_csv(t.trees, TREE_COLUMNS))
-    _atomic_write(truth_dir / "passes.csv", table_csv(t.passes, PASS_COLUMNS))
-    _atomic_write(truth_dir / "observations.csv", table_csv(t.observations, OBSERVATION_COLUMNS))
+    write_bytes(truth_dir / "trees.csv", table_csv(t.trees, TREE_COLUMNS))
+    write_bytes(truth_dir / "passes.csv", table_csv(t.passes, PASS_COLUMNS))
+    write_bytes(truth_dir / "observations.csv", table_csv(t.observations, OBSERVATION_COLUMNS))
     buf = io.BytesIO()
     np.savez_compressed(
         buf, tree_id=t.point_tree_id.astype(np.int32), surface=t.point_surface.astype(np.uint8)
     )
-    _atomic_write(truth_dir / "labels.npz", buf.getvalue())
-    _atomic_write(truth_dir / "frame.json", t.frame.to_json(t.site).encode())
-    _atomic_write(truth_dir / "meta.json", meta_json(sim).encode())
+    write_bytes(truth_dir / "labels.npz", buf.getvalue())
+    write_bytes(truth_dir / "frame.json", t.frame.to_json(t.site).encode())
+    write_bytes(truth_dir / "meta.json", meta_json(sim).encode())
     return out
 
 
