@@ -129,7 +129,7 @@ def main_one(n_trees: int, steps: int, direction: str) -> dict:
         }
 
     t0 = time.perf_counter()
-    best_off, _ = localise_offline(map_sigs, row_starts, obs_sigs, lik, cfg)
+    best_off = localise_offline(map_sigs, row_starts, obs_sigs, lik, cfg).tree
     t_off = time.perf_counter() - t0
 
     return {

@@ -21,21 +21,6 @@ from treeloc.io.mapfile import read_map
 runner = CliRunner()
 
 
-@pytest.fixture(scope="session")
-def orchard(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    from treeloc.simulate import Scenario, simulate, write_survey
-
-    root = tmp_path_factory.mktemp("orchard")
-    out = {}
-    for scenario, seed in (("map", 0), ("repeat", 1), ("reverse", 2)):
-        out[scenario] = write_survey(root / scenario, simulate(Scenario(scenario), orchard_seed=3, seed=seed, small=True, rate_hz=15.0))
-    res = runner.invoke(app, ["map", str(out["map"]), "-o", str(root / "map.gpkg"), "--quiet"])
-    assert res.exit_code == 0, res.output
-    out["gpkg"] = root / "map.gpkg"
-    out["root"] = root
-    return out
-
-
 def _csv(path: Path) -> list[dict[str, str]]:
     with path.open() as fh:
         return list(csv.DictReader(fh))
@@ -60,7 +45,7 @@ def test_map_is_a_geopackage_a_gis_reader_opens(orchard: dict[str, Path]) -> Non
         kinds = dict(conn.execute("SELECT table_name, data_type FROM gpkg_contents").fetchall())
     assert kinds["signatures"] == "attributes" and kinds["metadata"] == "attributes"
     m = read_map(orchard["gpkg"])
-    assert m.metadata["treeloc_version"] and len(m.metadata["inputs"]) == 2
+    assert m.provenance["treeloc_version"] and len(m.provenance["inputs"]) == 2
     assert len(m.height_signature) == m.n_trees
 
 
@@ -134,7 +119,8 @@ def test_failure_mid_write_leaves_no_map(orchard: dict[str, Path], tmp_path: Pat
     with pytest.raises(OutputExistsError):
         mapfile.write_map(target, m)
     back = read_map(target)
-    assert np.array_equal(back.trees["tree_id"], m.trees["tree_id"])
+    assert np.array_equal(back.trees.tree_id, m.trees.tree_id)
+    assert np.array_equal(back.trees.x, m.trees.x) and back.config == m.config
     assert np.allclose(back.height_signature.values, m.height_signature.values)
 
 
@@ -155,9 +141,9 @@ def test_calibrate_updates_the_map_likelihood(orchard: dict[str, Path], tmp_path
     res = runner.invoke(app, ["calibrate", str(target), str(orchard["repeat"]), "--quiet"])
     assert res.exit_code == 0, res.output
     after = read_map(target)
-    assert after.metadata["likelihood_source"].startswith("self-calibrated")
-    assert after.likelihood["d"] != before["d"]
-    assert np.all(np.diff(after.likelihood["value"]) <= 0)  # L(d) = P(D_same > d) never rises
+    assert after.provenance["likelihood_source"].startswith("self-calibrated")
+    assert not np.array_equal(after.likelihood.d, before.d)
+    assert np.all(np.diff(after.likelihood.value) <= 0)  # L(d) = P(D_same > d) never rises
     out = tmp_path / "m.csv"
     assert runner.invoke(app, ["localise", str(orchard["repeat"]), "-m", str(target), "-o", str(out), "--quiet"]).exit_code == 0
     assert score_matches(out, orchard["repeat"], map_truth(target, orchard["map"]))[0] >= 0.8

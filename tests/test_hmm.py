@@ -136,10 +136,11 @@ def test_streaming_best_equals_full(kind):
     op, start, loglik = random_problem(kind, 3)
     lik = np.exp(loglik - loglik.max(axis=1, keepdims=True))
     post, ll = forward_backward(start, lik, op)
-    best, prob, ll2 = forward_backward_best(start, lambda t: lik[t], lik.shape[0], op)
-    np.testing.assert_array_equal(best, post.argmax(axis=1))
-    np.testing.assert_allclose(prob, post.max(axis=1), atol=1e-12)
-    assert ll2 == pytest.approx(ll, abs=1e-9)
+    res = forward_backward_best(start, lambda t: lik[t], lik.shape[0], op)
+    np.testing.assert_array_equal(res.best, post.argmax(axis=1))
+    np.testing.assert_array_equal(res.best_state, post.argmax(axis=1))
+    np.testing.assert_allclose(res.probability, post.max(axis=1), atol=1e-12)
+    assert res.log_likelihood == pytest.approx(ll, abs=1e-9)
 
 
 def test_brute_force_tiny():

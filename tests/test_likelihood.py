@@ -5,17 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from treeloc.calibration import SelfCalibrationMethod, self_calibrate
 from treeloc.likelihood import (
     CalibrationConfig,
     DifferenceScale,
     MatchLikelihood,
     NoiseModel,
-    SelfCalibrationMethod,
     calibrate,
     default_match_likelihood,
     noisy_copy,
     scale_differences,
-    self_calibrate,
     simulate_same_tree_differences,
     typical_profiles,
 )
@@ -127,3 +126,21 @@ def test_self_calibrate_finds_true_correspondences(method):
     truth = calibrate(truth_same)
     x = np.linspace(0, 40.0, 300)
     assert np.max(np.abs(sc.likelihood(x) - truth(x))) < 0.2
+
+
+@pytest.mark.parametrize("method", list(SelfCalibrationMethod))
+def test_self_calibration_on_a_reverse_pass_compares_mirrored_signatures(method):
+    # a row driven in reverse: trees come in reverse order, each seen mirrored
+    rng = np.random.default_rng(11)
+    lens = np.array([30, 28, 32, 30])
+    row_starts = np.concatenate([[0], np.cumsum(lens)[:-1]])
+    prof = typical_profiles(int(lens.sum()), rng)
+    mp = Signatures.from_list([noisy_copy(p, rng) for p in prof])
+    rev = np.arange(row_starts[2], row_starts[2] + lens[2])[::-1]
+    obs = Signatures.from_list([noisy_copy(prof[i], rng)[::-1] for i in rev])
+    truth = np.array([signature_difference(obs[t], mp[rev[t]][::-1]) for t in range(rev.size)])
+    sc = self_calibrate(obs, mp, row_starts, method=method)
+    assert np.mean(sc.map_index == rev[sc.obs_index]) >= 0.95
+    assert sc.reversed.mean() > 0.9
+    # the same-tree differences are those of the mirrored comparison, not about 2x wider
+    assert np.median(sc.same_diffs) == pytest.approx(np.median(truth[sc.obs_index]), rel=0.15)

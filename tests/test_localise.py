@@ -13,7 +13,7 @@ from treeloc.localise import (
     MapModel,
     OnlineLocaliser,
     localise_offline,
-    localise_online_batch,
+    localise_online,
 )
 from treeloc.signatures import Signatures
 
@@ -32,10 +32,15 @@ def synthetic(seed, n_rows=10, route_rows=(3, 7, 1, 8), height_noise_m=0.25, bou
     return mp, row_starts, lens, prof, route, obs, rng
 
 
+def _tp(m):
+    """(tree, probability) of a Matches."""
+    return m.tree, m.probability
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_offline_directed_high(seed):
     mp, row_starts, _, _, route, obs, _ = synthetic(seed)
-    best, prob = localise_offline(mp, row_starts, obs, LIK, LocaliserConfig())
+    best, prob = _tp(localise_offline(mp, row_starts, obs, LIK, LocaliserConfig()))
     ratio = np.mean(best == route)
     print(f"seed={seed} offline directed correct={ratio:.4f}")
     assert ratio >= 0.98
@@ -45,7 +50,7 @@ def test_offline_directed_high(seed):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_online_directed_after_convergence(seed):
     mp, row_starts, _, _, route, obs, _ = synthetic(seed)
-    best, prob = localise_online_batch(mp, row_starts, obs, LIK, LocaliserConfig())
+    best, prob = _tp(localise_online(mp, row_starts, obs, LIK, LocaliserConfig()))
     late = np.mean(best[10:] == route[10:])
     print(f"seed={seed} online directed all={np.mean(best == route):.4f} after 10={late:.4f}")
     assert late >= 0.95
@@ -57,9 +62,9 @@ def test_undirected_not_better_than_directed_on_average():
     for seed in range(4):
         mp, row_starts, _, _, route, obs, _ = synthetic(seed, height_noise_m=0.6, boundary=2.0)
         for model, acc in ((DirectionModel.DIRECTED, d_r), (DirectionModel.UNDIRECTED, u_r)):
-            best, _ = localise_online_batch(
+            best, _ = _tp(localise_online(
                 mp, row_starts, obs, LIK, LocaliserConfig(direction=model)
-            )
+            ))
             acc.append(np.mean(best == route))
     print(f"online directed={np.mean(d_r):.4f} undirected={np.mean(u_r):.4f}")
     assert np.mean(u_r) <= np.mean(d_r)
@@ -73,18 +78,18 @@ def test_reversed_pass_mirrored_beats_undirected():
     obs = Signatures.from_list([noisy_copy(prof[i], rng)[::-1] for i in rev])
     ratios = {}
     for model in (DirectionModel.UNDIRECTED, DirectionModel.MIRRORED):
-        best, _ = localise_offline(mp, row_starts, obs, LIK, LocaliserConfig(direction=model))
+        best, _ = _tp(localise_offline(mp, row_starts, obs, LIK, LocaliserConfig(direction=model)))
         ratios[model] = np.mean(best == rev)
-    known, _ = localise_offline(
+    known, _ = _tp(localise_offline(
         mp, row_starts, obs, LIK, LocaliserConfig(direction="mirrored"), gear=-np.ones(len(rev))
-    )
+    ))
     print(f"reversed pass: {ratios}, mirrored+gear={np.mean(known == rev):.3f}")
     assert ratios[DirectionModel.MIRRORED] >= 0.95
     assert ratios[DirectionModel.MIRRORED] > ratios[DirectionModel.UNDIRECTED]
     assert np.mean(known == rev) >= 0.95
-    best_states, _ = localise_offline(
-        mp, row_starts, obs, LIK, LocaliserConfig(direction="mirrored"), return_states=True
-    )
+    best_states = localise_offline(
+        mp, row_starts, obs, LIK, LocaliserConfig(direction="mirrored")
+    ).state
     assert np.mean(best_states >= len(mp)) > 0.9  # reverse states chosen
 
 
@@ -96,7 +101,7 @@ def test_mixed_forward_and_reverse_with_gear():
     sigs = [noisy_copy(prof[i], rng) for i in fwd] + [noisy_copy(prof[i], rng)[::-1] for i in rev]
     gear = np.concatenate([np.ones(fwd.size), -np.ones(rev.size)]).astype(int)
     cfg = LocaliserConfig(direction=DirectionModel.MIRRORED)
-    best, _ = localise_offline(mp, row_starts, Signatures.from_list(sigs), LIK, cfg, gear=gear)
+    best, _ = _tp(localise_offline(mp, row_starts, Signatures.from_list(sigs), LIK, cfg, gear=gear))
     assert np.mean(best == route) >= 0.95
     loc = OnlineLocaliser(mp, row_starts, LIK, cfg)
     for s, g in zip(sigs, gear, strict=True):
@@ -152,7 +157,7 @@ def test_start_row_prior_and_validation():
     with pytest.raises(ValueError):
         LocaliserConfig(p_self=-0.1)
     with pytest.raises(ValueError):
-        localise_online_batch(mp, row_starts, obs, LIK, gear=np.ones(2))
+        localise_online(mp, row_starts, obs, LIK, gear=np.ones(2))
 
 
 def test_segmentation_errors_offline_directed():
@@ -180,7 +185,7 @@ def test_segmentation_errors_offline_directed():
             sigs.append(noisy_copy(prof[tree], rng))
             ok_sets.append({tree})
         i += 1
-    best, _ = localise_offline(mp, row_starts, Signatures.from_list(sigs), LIK, LocaliserConfig())
+    best, _ = _tp(localise_offline(mp, row_starts, Signatures.from_list(sigs), LIK, LocaliserConfig()))
     ratio = np.mean([b in ok for b, ok in zip(best, ok_sets, strict=True)])
     print(f"offline directed with 15% segmentation errors: {ratio:.3f}")
     assert ratio >= 0.85
@@ -190,7 +195,7 @@ def test_noise_model_sensitivity_is_graceful():
     # a likelihood from a noisier model still localises paper-noise data
     lik = default_match_likelihood(NoiseModel(height_noise_m=0.5, n_pairs=1000))
     mp, row_starts, _, _, route, obs, _ = synthetic(10)
-    best, _ = localise_offline(mp, row_starts, obs, lik, LocaliserConfig())
+    best, _ = _tp(localise_offline(mp, row_starts, obs, lik, LocaliserConfig()))
     assert np.mean(best == route) >= 0.95
 
 

@@ -1,4 +1,4 @@
-"""The README's commands stay true: CI runs its test command verbatim, and its Python example runs."""
+"""The README's commands stay true: CI runs its test command verbatim; its Python example runs."""
 
 from __future__ import annotations
 
@@ -15,3 +15,21 @@ def test_ci_runs_the_readme_test_command() -> None:
     assert len(commands) == 2, commands
     test_cmd = next(c for c in commands if "pytest" in c)
     assert test_cmd in ci.splitlines()
+
+
+def test_readme_python_example_runs_verbatim(orchard: dict[str, Path], tmp_path: Path) -> None:
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    readme = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.S)
+    assert len(blocks) == 1
+    shutil.copyfile(orchard["gpkg"], tmp_path / "map.gpkg")
+    shutil.copytree(orchard["repeat"], tmp_path / "repeat")
+    out = subprocess.run([sys.executable, "-c", blocks[0]], cwd=tmp_path, capture_output=True,
+                         text=True, env=os.environ.copy(), timeout=300)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    best_tree, probability = out.stdout.split("\n")[-2].split()
+    assert 0 <= int(best_tree) and 0.0 < float(probability) <= 1.0

@@ -129,10 +129,11 @@ def test_scalar_descriptors():
         scalar_descriptor(Descriptor.VOLUME_SIGNATURE, s)
 
 
-def test_subset_and_serial_switch():
+def test_subset_and_serial_parallel_variants_agree():
     import numba
 
-    from treeloc.signatures import serial_below, signature_difference_subset
+    from treeloc._kernels import aligned_l1
+    from treeloc.signatures import _one_vs_many, signature_difference_subset
 
     rng = np.random.default_rng(3)
     s = Signatures.from_list([rng.uniform(3, 7, rng.integers(18, 33)) for _ in range(50)])
@@ -143,7 +144,11 @@ def test_subset_and_serial_switch():
     )
     with pytest.raises(IndexError):
         signature_difference_subset(obs, s, np.array([50]))
+    # both compiled variants give the same numbers; choosing one never changes the thread count
     before = numba.get_num_threads()
-    with serial_below(10, threshold=100):
-        assert numba.get_num_threads() == 1
+    serial = _one_vs_many.sized(10, threshold=100)(obs, s.values, s.offsets)
+    parallel = _one_vs_many.sized(1000, threshold=100)(obs, s.values, s.offsets)
+    assert _one_vs_many.sized(10, threshold=100) is _one_vs_many.serial
+    np.testing.assert_array_equal(serial, parallel)
+    np.testing.assert_allclose(serial[7], aligned_l1(obs, s[7]))
     assert numba.get_num_threads() == before

@@ -2,6 +2,90 @@
 
 Implements "LiDAR Based Tree and Platform Localisation in Almond Orchards":
 row passes -> 0.2 m slices -> HSMM segmentation -> height signatures -> HMM matching.
+
+The public API, loaded lazily (``import treeloc as tl`` costs no numba import)::
+
+    tl.load_survey(path)                 # a survey from files            (treeloc.io.survey)
+    tl.map_survey(survey, cfg)           # survey -> trees                (treeloc.pipeline)
+    tl.TreeMap.from_survey_trees(result) # trees -> a map                 (treeloc.treemap)
+    tl.read_map(path), tl.write_map(path, tree_map)                     # (treeloc.io.mapfile)
+    tl.localise_trees(tree_map, query)   # match a query's trees to a map (treeloc.localise)
+    tl.OnlineLocaliser(...)              # one observation at a time      (treeloc.localise)
+    tl.load_config(path)                 # settings                       (treeloc.config)
 """
 
-__version__ = "0.1.0"
+from __future__ import annotations
+
+from importlib import import_module
+from typing import TYPE_CHECKING, Any
+
+__version__ = "0.2.0.dev0"
+
+_EXPORTS = {
+    "load_survey": "treeloc.io.survey",
+    "map_survey": "treeloc.pipeline",
+    "SurveyTrees": "treeloc.pipeline",
+    "TreeMap": "treeloc.treemap",
+    "TreeTable": "treeloc.treemap",
+    "read_map": "treeloc.io.mapfile",
+    "write_map": "treeloc.io.mapfile",
+    "localise_trees": "treeloc.localise",
+    "localise": "treeloc.localise",
+    "Matches": "treeloc.localise",
+    "OnlineLocaliser": "treeloc.localise",
+    "load_config": "treeloc.config",
+    "TreelocConfig": "treeloc.config",
+    "Mode": "treeloc.config",
+    "Direction": "treeloc.config",
+    "MotionModel": "treeloc.config",
+    "Signatures": "treeloc.signatures",
+    "MatchLikelihood": "treeloc.likelihood",
+    "self_calibrate": "treeloc.calibration",
+}
+
+__all__ = [
+    "Direction",
+    "MatchLikelihood",
+    "Matches",
+    "Mode",
+    "MotionModel",
+    "OnlineLocaliser",
+    "Signatures",
+    "SurveyTrees",
+    "TreeMap",
+    "TreeTable",
+    "TreelocConfig",
+    "__version__",
+    "load_config",
+    "load_survey",
+    "localise",
+    "localise_trees",
+    "map_survey",
+    "read_map",
+    "self_calibrate",
+    "write_map",
+]
+
+if TYPE_CHECKING:
+    from treeloc.calibration import self_calibrate
+    from treeloc.config import Direction, Mode, MotionModel, TreelocConfig, load_config
+    from treeloc.io.mapfile import read_map, write_map
+    from treeloc.io.survey import load_survey
+    from treeloc.likelihood import MatchLikelihood
+    from treeloc.localise import Matches, OnlineLocaliser, localise, localise_trees
+    from treeloc.pipeline import SurveyTrees, map_survey
+    from treeloc.signatures import Signatures
+    from treeloc.treemap import TreeMap, TreeTable
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'treeloc' has no attribute {name!r}")
+    value = getattr(import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

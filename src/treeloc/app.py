@@ -1,14 +1,56 @@
-"""What the commands do, with files: load, call the core, write. The CLI only parses and prints."""
+"""What the commands do, with files: check outputs, load, call the core, write.
+
+The CLI only parses and prints; the core (:mod:`treeloc.pipeline`, :mod:`treeloc.localise`,
+:mod:`treeloc.calibration`) knows no files. Every function here returns a result object the
+CLI formats.
+"""
 
 from __future__ import annotations
 
+import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from treeloc import __version__
-from treeloc.config import TreelocConfig, load_config
+from treeloc.config import Direction, DirectionModel, Mode, MotionModel, TreelocConfig, load_config
 from treeloc.errors import InputError
-from treeloc.io.atomic import check_output
+from treeloc.io.atomic import atomic_paths, check_output, run_json_path
+
+#: a ``progress(iterable, label, total)`` wrapper (a progress bar), or None
+Progress = Any
+
+
+def check_crs(crs: str | None) -> str | None:
+    """The CRS as given, after checking that pyproj knows it (before any work)."""
+    if crs is None:
+        return None
+    import pyproj
+
+    try:
+        pyproj.CRS.from_user_input(crs)
+    except pyproj.exceptions.CRSError:
+        raise InputError("--crs", f"{crs!r} is not a known CRS (e.g. EPSG:32754)") from None
+    return crs
+
+
+@dataclass(frozen=True)
+class MapSummary:
+    """What ``treeloc map`` did."""
+
+    output: Path
+    n_trees: int
+    n_small: int
+    n_passes: int
+    n_points: int
+    seconds: float
+    read_seconds: float
+
+    def __str__(self) -> str:
+        return (
+            f"{self.output}: {self.n_trees} trees ({self.n_small} small) in {self.n_passes} row "
+            f"passes from {self.n_points:,} points; {self.seconds:.1f} s (read {self.read_seconds:.1f} s)"
+        )
 
 
 def run_map(
@@ -19,87 +61,68 @@ def run_map(
     crs: str | None = None,
     sensor_side: int = 1,
     overwrite: bool = False,
-    progress=None,  # type: ignore[no-untyped-def]
-) -> str:
-    """``treeloc map``: survey -> GeoPackage map. Returns a one-paragraph summary."""
-    from treeloc.io.mapfile import map_data_from_result, write_map
-    from treeloc.io.survey import file_checksum, load_survey
-    from treeloc.likelihood import default_match_likelihood
+    progress: Progress = None,
+    overrides: list[str] | None = None,
+) -> MapSummary:
+    """``treeloc map``: survey -> GeoPackage map."""
+    from treeloc.io.mapfile import write_map
+    from treeloc.io.provenance import run_record
+    from treeloc.io.survey import load_survey
     from treeloc.pipeline import map_survey
+    from treeloc.treemap import TreeMap
 
     check_output(output, overwrite)  # fail before the long work, not after it
-    cfg = load_config(config)
+    crs = check_crs(crs)
+    cfg = load_config(config, overrides)
     t0 = time.perf_counter()
     s = load_survey(survey, trajectory, sensor_side=sensor_side)
     t_read = time.perf_counter() - t0
     result = map_survey(s, cfg, progress)
-    metadata = {
-        "treeloc_version": __version__,
-        "created_unix": time.time(),
-        "config": cfg.model_dump(mode="json"),
-        "inputs": [{"path": p, "sha256": file_checksum(Path(p))} for p in s.sources],
-        "origin": s.origin.tolist(),
-        "crs": crs,
-        "sensor_side": sensor_side,
-        "likelihood_source": "default",
-    }
-    write_map(output, map_data_from_result(result, metadata, default_match_likelihood().to_table()), crs=crs, overwrite=overwrite)
-    total = time.perf_counter() - t0
-    n_small = int(result.trees.small.sum())
-    return (
-        f"{output}: {len(result.trees)} trees ({n_small} small) in {len(result.passes)} row passes "
-        f"from {len(s):,} points; {total:.1f} s (read {t_read:.1f} s)"
+    provenance = run_record(
+        "map",
+        inputs=s.sources,
+        origin=s.origin.tolist(),
+        sensor_side=sensor_side,
+        likelihood_source="default",
     )
+    provenance.pop("command")
+    tree_map = TreeMap.from_survey_trees(result, provenance, crs=crs)
+    write_map(output, tree_map, overwrite=overwrite)
+    return MapSummary(
+        output, len(result.trees), int(result.trees.small.sum()), len(result.passes), len(s),
+        time.perf_counter() - t0, t_read,
+    )  # fmt: skip
 
 
-def map_model_inputs(m):  # type: ignore[no-untyped-def]
-    """(signatures, row_starts, likelihood) of a map read from file."""
-    import numpy as np
+def query_config(tree_map: Any, config: Path | None, overrides: list[str] | None) -> TreelocConfig:
+    """The config a query is segmented and matched with: the map's, unless told otherwise.
 
-    from treeloc.likelihood import MatchLikelihood, default_match_likelihood
-
-    row_id = np.asarray(m.trees["row_id"])
-    if row_id.size == 0:
-        raise InputError(Path(str(m.metadata.get("path", "map"))), "the map holds no trees")
-    row_starts = np.flatnonzero(np.concatenate([[True], row_id[1:] != row_id[:-1]]))
-    lik = MatchLikelihood.from_table(m.likelihood) if m.likelihood else default_match_likelihood()
-    return m.height_signature, row_starts, lik
-
-
-def localise_trees(m, result, cfg: TreelocConfig, mode: str, direction: str, start_row: int | None = None, model: str = "mirrored"):  # type: ignore[no-untyped-def]
-    """Match a mapped query survey's trees to a map (paper 3.3). Returns (map index, probability).
-
-    ``model='mirrored'`` (ours): the direction of travel is part of the state; with
-    ``direction='known'`` the gear of each query pass (forward or reverse, read from its
-    trajectory) selects the half of the states, with ``'unknown'`` both halves are open.
-    ``model='paper'``: the paper's directed model when the direction is known, its undirected
-    model when not.
+    ``--config`` and ``--set`` apply on top of the map's stored config.
     """
-    import numpy as np
+    if config is None and not overrides:
+        return tree_map.config
+    return load_config(config, overrides, base=tree_map.config.model_dump(mode="json"))
 
-    from treeloc.localise import DirectionModel, localise_offline, localise_online_batch
 
-    sigs, row_starts, lik = map_model_inputs(m)
-    if model == "paper":
-        chosen = DirectionModel.DIRECTED if direction == "known" else DirectionModel.UNDIRECTED
-    else:
-        chosen = DirectionModel.MIRRORED
-    lcfg = cfg.localisation.model_copy(update={"direction": chosen})
-    obs = result.trees.height_signature
-    gear = None
-    if lcfg.direction is DirectionModel.MIRRORED and direction == "known":
-        gear_of_pass = {p.row.row_id: p.row.gear for p in result.passes}
-        gear = np.array([gear_of_pass[int(r)] for r in result.trees.row_id], dtype=np.int64)
-    prior = None
-    if start_row is not None:
-        map_rows = np.asarray(m.trees["row_id"])[row_starts]
-        if start_row not in set(map_rows.tolist()):
-            raise InputError(Path("--start-row"), f"map has no row {start_row} (rows: {map_rows.min()}..{map_rows.max()})")
-        prior = (map_rows == start_row).astype(np.float64)
-    if len(obs) == 0:
-        return np.empty(0, dtype=np.int64), np.empty(0)
-    run = localise_offline if mode == "offline" else localise_online_batch
-    return run(sigs, row_starts, obs, lik, lcfg, gear=gear, start_row_prior=prior)
+@dataclass(frozen=True)
+class LocaliseSummary:
+    """What ``treeloc localise`` did."""
+
+    output: Path
+    n_trees: int
+    n_passes: int
+    n_map_trees: int
+    mode: Mode
+    direction: Direction
+    n_confident: int
+    seconds: float
+
+    def __str__(self) -> str:
+        return (
+            f"{self.output}: {self.n_trees} trees in {self.n_passes} passes matched to "
+            f"{self.n_map_trees} map trees ({self.mode.value}, direction {self.direction.value}); "
+            f"{self.n_confident} with probability > 0.9; {self.seconds:.1f} s"
+        )
 
 
 def run_localise(
@@ -107,92 +130,146 @@ def run_localise(
     map_path: Path,
     output: Path,
     trajectory: Path | None = None,
-    mode: str = "offline",
-    direction: str = "known",
+    mode: Mode = Mode.OFFLINE,
+    direction: Direction = Direction.KNOWN,
     start_row: int | None = None,
     config: Path | None = None,
     sensor_side: int = 1,
     overwrite: bool = False,
-    progress=None,  # type: ignore[no-untyped-def]
-    model: str = "mirrored",
-) -> str:
+    progress: Progress = None,
+    model: MotionModel = MotionModel.MIRRORED,
+    overrides: list[str] | None = None,
+) -> LocaliseSummary:
     """``treeloc localise``: segment the query survey, match its trees to the map, write MATCHES.csv."""
     import numpy as np
 
     from treeloc.io.export import MATCHES_COLUMNS, write_csv
     from treeloc.io.mapfile import read_map
+    from treeloc.io.provenance import run_record
     from treeloc.io.survey import load_survey
+    from treeloc.localise import localise_trees
     from treeloc.pipeline import map_survey
 
-    check_output(output, overwrite)
+    mode, direction, model = Mode(mode), Direction(direction), MotionModel(model)
+    outputs = [output, run_json_path(output)]
+    for o in outputs:
+        check_output(o, overwrite)
     t0 = time.perf_counter()
-    m = read_map(map_path)
-    # The query is segmented as the map was, unless told otherwise.
-    cfg = load_config(config) if config is not None else TreelocConfig.model_validate(m.metadata.get("config", {}))
+    tree_map = read_map(map_path)
+    cfg = query_config(tree_map, config, overrides)
     s = load_survey(survey, trajectory, sensor_side=sensor_side)
     result = map_survey(s, cfg, progress)
-    best, prob = localise_trees(m, result, cfg, mode, direction, start_row, model)
+    matches = localise_trees(tree_map, result, mode, direction, model, start_row, cfg.localisation)
     t = result.trees
-    write_csv(
-        output,
-        MATCHES_COLUMNS,
-        {
-            "obs_id": np.arange(len(t)),
-            "pass_id": t.row_id,
-            "time": t.time,
-            "x": t.x + s.origin[0],
-            "y": t.y + s.origin[1],
-            "width": t.width,
-            "tree_id": np.asarray(m.trees["tree_id"])[best] if len(t) else np.empty(0, np.int64),
-            "probability": prob,
-            "map_row_id": np.asarray(m.trees["row_id"])[best] if len(t) else np.empty(0, np.int64),
-            "map_index": np.asarray(m.trees["index"])[best] if len(t) else np.empty(0, np.int64),
-        },
-        overwrite=overwrite,
+    mt = tree_map.trees
+    columns = {
+        "obs_id": np.arange(len(t)),
+        "pass_id": t.row_id,
+        "time": t.time,
+        "x": t.x + s.origin[0],
+        "y": t.y + s.origin[1],
+        "width": t.width,
+        "tree_id": mt.tree_id[matches.tree],
+        "probability": matches.probability,
+        "map_row_id": mt.row_id[matches.tree],
+        "map_index": mt.index[matches.tree],
+    }
+    record = run_record(
+        "localise",
+        config=cfg.model_dump(mode="json"),
+        inputs=[*s.sources, map_path],
+        mode=mode.value,
+        direction=direction.value,
+        model=model.value,
+        start_row=start_row,
     )
-    confident = int((prob > 0.9).sum())
-    return (
-        f"{output}: {len(t)} trees in {len(result.passes)} passes matched to {m.n_trees} map trees "
-        f"({mode}, direction {direction}); {confident} with probability > 0.9; {time.perf_counter() - t0:.1f} s"
-    )
+    with atomic_paths(outputs, overwrite) as (tmp_csv, tmp_run):
+        write_csv(tmp_csv, MATCHES_COLUMNS, columns, overwrite=True)
+        tmp_run.write_text(json.dumps(record, indent=1))
+    return LocaliseSummary(
+        output, len(t), len(result.passes), tree_map.n_trees, mode, direction,
+        int((matches.probability > 0.9).sum()), time.perf_counter() - t0,
+    )  # fmt: skip
 
 
-def run_calibrate(map_path: Path, surveys: list[Path], config: Path | None = None, progress=None) -> str:  # type: ignore[no-untyped-def]
-    """``treeloc calibrate``: self-calibrate the map's match likelihood from repeat surveys (no truth)."""
+def run_calibrate(
+    map_path: Path,
+    surveys: list[Path],
+    config: Path | None = None,
+    progress: Progress = None,
+    overrides: list[str] | None = None,
+) -> str:
+    """``treeloc calibrate``: self-calibrate the map's match likelihood from repeat surveys.
+
+    The repeat surveys are segmented with the map's stored config (``--config``/``--set`` on
+    top of it), as ``localise`` does.
+    """
     import numpy as np
 
+    from treeloc.calibration import SelfCalibrationMethod, self_calibrate
     from treeloc.io.mapfile import read_map, update_likelihood
-    from treeloc.io.survey import file_checksum, load_survey
-    from treeloc.likelihood import SelfCalibrationMethod, calibrate, self_calibrate
+    from treeloc.io.provenance import file_checksum
+    from treeloc.io.survey import load_survey
+    from treeloc.likelihood import calibrate
     from treeloc.pipeline import map_survey
 
-    m = read_map(map_path)
-    cfg = load_config(config)
-    sigs, row_starts, _ = map_model_inputs(m)
+    tree_map = read_map(map_path)
+    cfg = query_config(tree_map, config, overrides)
+    sigs, row_starts = tree_map.height_signature, tree_map.row_starts
     same = []
     methods: set[str] = set()
-    pairs = 0
     for sv in surveys:
         result = map_survey(load_survey(sv), cfg, progress)
+        obs = result.trees.height_signature
+        args = (obs, sigs, row_starts)
+        kw = {"cfg": cfg.calibration, "settings": cfg.self_calibration}
         try:
-            sc = self_calibrate(result.trees.height_signature, sigs, row_starts)
-            methods.add("sequence matching, length 10")
+            sc = self_calibrate(*args, **kw)  # type: ignore[arg-type]
+            methods.add(f"sequence matching, length {cfg.self_calibration.sequence_length}")
         except ValueError:
-            # Rows too short for unambiguous length-10 sequences: confident smoother matches.
+            # Rows too short for unambiguous sequences: confident smoother matches.
             try:
-                sc = self_calibrate(result.trees.height_signature, sigs, row_starts, method=SelfCalibrationMethod.HMM_SMOOTHER)
-                methods.add("HMM smoother, p >= 0.99")
+                sc = self_calibrate(
+                    *args, method=SelfCalibrationMethod.HMM_SMOOTHER,
+                    localiser_cfg=cfg.localisation.model_copy(update={"direction": DirectionModel.MIRRORED}),
+                    **kw,  # type: ignore[arg-type]
+                )  # fmt: skip
+                methods.add(f"HMM smoother, p >= {cfg.self_calibration.smoother_min_probability}")
             except ValueError as exc:
                 raise InputError(sv, f"cannot self-calibrate ({exc})") from None
         same.append(sc.same_diffs)
-        pairs += int(sc.same_diffs.size)
-    lik = calibrate(np.concatenate(same))
+    lik = calibrate(np.concatenate(same), cfg=cfg.calibration)
+    pairs = sum(int(x.size) for x in same)
     update_likelihood(
         map_path,
         lik.to_table(),
         {
             "likelihood_source": f"self-calibrated ({'; '.join(sorted(methods))})",
-            "calibration_inputs": [{"path": str(p), "sha256": file_checksum(p) if p.is_file() else None} for p in surveys],
+            "calibration_inputs": [
+                {"path": str(p), "sha256": file_checksum(p) if p.is_file() else None}
+                for p in surveys
+            ],
         },
     )
-    return f"{map_path}: match likelihood self-calibrated from {pairs} confident correspondences in {len(surveys)} survey(s)"
+    return (
+        f"{map_path}: match likelihood self-calibrated from {pairs} confident correspondences "
+        f"in {len(surveys)} survey(s)"
+    )
+
+
+def config_text(map_path: Path | None = None, fmt: str = "yaml", config: Path | None = None,
+                overrides: list[str] | None = None) -> str:  # fmt: skip
+    """``treeloc config show``: the defaults, or a map's stored config, as YAML or JSON."""
+    if map_path is not None:
+        from treeloc.io.mapfile import read_map
+
+        base = read_map(map_path).config.model_dump(mode="json")
+        cfg = load_config(config, overrides, base=base)
+    else:
+        cfg = load_config(config, overrides)
+    data = cfg.model_dump(mode="json")
+    if fmt == "json":
+        return json.dumps(data, indent=2)
+    import yaml
+
+    return str(yaml.safe_dump(data, sort_keys=False, default_flow_style=False))

@@ -13,6 +13,7 @@ from typing import Annotated
 import typer
 
 from treeloc import __version__
+from treeloc.config import Direction, Mode, MotionModel
 from treeloc.errors import TreelocError
 
 app = typer.Typer(
@@ -22,21 +23,6 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-
-
-class Mode(str, Enum):
-    online = "online"
-    offline = "offline"
-
-
-class Direction(str, Enum):
-    known = "known"
-    unknown = "unknown"
-
-
-class MotionModel(str, Enum):
-    mirrored = "mirrored"
-    paper = "paper"
 
 
 class SensorSide(str, Enum):
@@ -82,7 +68,8 @@ def _console():  # type: ignore[no-untyped-def]
 
 SurveyArg = Annotated[Path, typer.Argument(help="A survey folder (points.laz + trajectory.csv), or a LAS/LAZ file with -t.")]
 TrajOpt = Annotated[Path | None, typer.Option("-t", "--trajectory", help="Trajectory CSV, when SURVEY names a points file.")]
-ConfigOpt = Annotated[Path | None, typer.Option("--config", help="JSON/YAML file of pipeline settings (see the saved config in a map).")]
+ConfigOpt = Annotated[Path | None, typer.Option("--config", help="JSON or YAML file of pipeline settings (see `treeloc config show`).")]
+SetOpt = Annotated[list[str] | None, typer.Option("--set", metavar="SECTION.KEY=VALUE", help="Override one setting, e.g. --set segmentation.gap_min_m=0.8 (repeatable).")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or summaries.")]
 SideOpt = Annotated[SensorSide, typer.Option("--sensor-side", help="Side the LiDAR looks to.")]
 
@@ -93,6 +80,7 @@ def map_cmd(
     output: Annotated[Path, typer.Option("-o", "--output", help="The map GeoPackage to write.")],
     trajectory: TrajOpt = None,
     config: ConfigOpt = None,
+    overrides: SetOpt = None,
     crs: Annotated[str | None, typer.Option("--crs", help="CRS of the survey frame, e.g. EPSG:32754 (default: unset).")] = None,
     sensor_side: SideOpt = SensorSide.right,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing map.")] = False,
@@ -102,7 +90,10 @@ def map_cmd(
     try:
         from treeloc.app import run_map
 
-        summary = run_map(survey, output, trajectory, config, crs, 1 if sensor_side is SensorSide.right else -1, overwrite, _progress(quiet))
+        summary = run_map(
+            survey, output, trajectory, config, crs, 1 if sensor_side is SensorSide.right else -1,
+            overwrite, _progress(quiet), overrides,
+        )
     except TreelocError as exc:
         _fail(str(exc))
     if not quiet:
@@ -137,11 +128,12 @@ def localise_cmd(
     map_path: Annotated[Path, typer.Option("-m", "--map", help="The map GeoPackage to localise against.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="MATCHES.csv to write.")],
     trajectory: TrajOpt = None,
-    mode: Annotated[Mode, typer.Option("--mode", help="online: filtering (forward); offline: smoothing (forward-backward).")] = Mode.offline,
-    direction: Annotated[Direction, typer.Option("--direction", help="known: the gear (forward/reverse) is read from the trajectory; unknown: either way along a row.")] = Direction.known,
+    mode: Annotated[Mode, typer.Option("--mode", help="online: filtering (forward); offline: smoothing (forward-backward).")] = Mode.OFFLINE,
+    direction: Annotated[Direction, typer.Option("--direction", help="known: the gear (forward/reverse) is read from the trajectory; unknown: either way along a row.")] = Direction.KNOWN,
     start_row: Annotated[int | None, typer.Option("--start-row", help="Map row the vehicle starts in (default: anywhere, kidnapped).")] = None,
-    model: Annotated[MotionModel, typer.Option("--model", help="mirrored: direction of travel is part of the state, reverse gear sees mirrored signatures (ours); paper: the paper's directed/undirected models.")] = MotionModel.mirrored,
+    model: Annotated[MotionModel, typer.Option("--model", help="mirrored: direction of travel is part of the state, reverse gear sees mirrored signatures (ours); paper: the paper's directed/undirected models.")] = MotionModel.MIRRORED,
     config: ConfigOpt = None,
+    overrides: SetOpt = None,
     sensor_side: SideOpt = SensorSide.right,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output.")] = False,
     quiet: QuietOpt = False,
@@ -151,8 +143,9 @@ def localise_cmd(
         from treeloc.app import run_localise
 
         summary = run_localise(
-            survey, map_path, output, trajectory, mode.value, direction.value, start_row, config,
-            1 if sensor_side is SensorSide.right else -1, overwrite, _progress(quiet), model.value,
+            survey, map_path, output, trajectory, mode, direction, start_row, config,
+            1 if sensor_side is SensorSide.right else -1, overwrite, _progress(quiet), model,
+            overrides,
         )
     except TreelocError as exc:
         _fail(str(exc))
@@ -165,17 +158,46 @@ def calibrate_cmd(
     map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="The map whose match likelihood is calibrated (updated in place, atomically).")],
     surveys: Annotated[list[Path], typer.Argument(help="Repeat surveys of mapped rows.")],
     config: ConfigOpt = None,
+    overrides: SetOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
     """Calibrate the match likelihood L(d) from repeat surveys, without truth (long-sequence matches)."""
     try:
         from treeloc.app import run_calibrate
 
-        summary = run_calibrate(map_path, surveys, config, _progress(quiet))
+        summary = run_calibrate(map_path, surveys, config, _progress(quiet), overrides)
     except TreelocError as exc:
         _fail(str(exc))
     if not quiet:
         typer.echo(summary)
+
+
+config_app = typer.Typer(help="Pipeline settings: see the defaults or a map's stored config.", no_args_is_help=True)
+app.add_typer(config_app, name="config")
+
+
+class ConfigFormat(str, Enum):
+    yaml = "yaml"
+    json = "json"
+
+
+@config_app.command("show")
+def config_show_cmd(
+    map_path: Annotated[Path | None, typer.Option("--map", "-m", help="Show this map's stored config instead of the defaults.")] = None,
+    fmt: Annotated[ConfigFormat, typer.Option("--format", help="Output format.")] = ConfigFormat.yaml,
+    config: ConfigOpt = None,
+    overrides: SetOpt = None,
+) -> None:
+    """Print the resolved settings (defaults, or a map's; then --config and --set applied).
+
+    Example: treeloc config show --format json > cfg.json; edit; treeloc map SURVEY -o map.gpkg --config cfg.json
+    """
+    try:
+        from treeloc.app import config_text
+
+        typer.echo(config_text(map_path, fmt.value, config, overrides))
+    except TreelocError as exc:
+        _fail(str(exc))
 
 
 @app.command("experiment")

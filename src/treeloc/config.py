@@ -1,27 +1,480 @@
-"""One typed, frozen configuration per stage, nested in :class:`TreelocConfig`.
+"""Every tunable number of treeloc, one typed, frozen model per stage, nested in :class:`TreelocConfig`.
 
-Each stage's model lives beside its code; this module only composes them. Units are in the
-field names (``slice_width_m``, ``gap_min_m``). The resolved config is saved in every map.
+This module is a leaf: it imports nothing of the pipeline (loading or printing a config costs no
+numba import). Units are in the field names (``slice_width_m``, ``gap_min_m``); every field has
+a description (``treeloc config show`` prints them with the defaults). Validation happens once,
+at load: a bad value or a bad combination is a one-line :class:`~treeloc.errors.InputError`
+before any data is read. The resolved config is saved in every map and beside every output
+(``FILE.run.json``).
 """
 
 from __future__ import annotations
 
 import json
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from treeloc.errors import InputError
-from treeloc.ground import GroundConfig
-from treeloc.localise import LocaliserConfig
-from treeloc.rows import RowConfig
-from treeloc.segment import SegmentationConfig
-from treeloc.slices import SliceConfig
+
+__all__ = [
+    "CalibrationConfig",
+    "DifferenceScale",
+    "Direction",
+    "DirectionModel",
+    "Family",
+    "GroundConfig",
+    "Likelihood",
+    "LocaliserConfig",
+    "Mode",
+    "Model",
+    "MotionModel",
+    "NoiseModel",
+    "RowConfig",
+    "SegmentationConfig",
+    "SelfCalibrationConfig",
+    "SliceConfig",
+    "TreeConfig",
+    "TreelocConfig",
+    "load_config",
+    "parse_override",
+]
+
+
+# --- Vocabularies of the commands (typed, shared by the library and the CLI) -----------------
+
+
+class Mode(StrEnum):
+    """Localisation mode (paper 3.3)."""
+
+    ONLINE = "online"
+    """Filtering: each match from the observations up to it (forward algorithm)."""
+    OFFLINE = "offline"
+    """Smoothing: each match from the whole survey (forward-backward)."""
+
+
+class Direction(StrEnum):
+    """Whether the direction of travel (gear) of each query pass is known."""
+
+    KNOWN = "known"
+    UNKNOWN = "unknown"
+
+
+class MotionModel(StrEnum):
+    """Which family of map HMMs to use (``localise --model``)."""
+
+    MIRRORED = "mirrored"
+    """Ours: direction of travel in the state; reverse gear sees mirrored signatures."""
+    PAPER = "paper"
+    """The paper's directed model (direction known) or undirected model (unknown)."""
+
+
+# --- Stage configs ----------------------------------------------------------------------------
+
+
+class RowConfig(BaseModel):
+    """Row pass detection and the lateral band of the scanned line."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    heading_smoothing_s: float = Field(2.0, gt=0, description="window of the yaw-rate smoother")
+    max_yaw_rate_rad_s: float = Field(0.06, gt=0, description="above this the vehicle is turning")
+    max_heading_deviation_rad: float = Field(
+        0.35, gt=0, description="a pass's heading stays this close to its median"
+    )
+    min_speed_m_s: float = Field(0.05, ge=0, description="slower than this counts as standing")
+    min_row_length_m: float = Field(8.0, gt=0, description="shorter straight stretches are dropped")
+    path_smoothing_m: float = Field(4.0, gt=0, description="window of the path smoother")
+    path_step_m: float = Field(0.25, gt=0, description="spacing of the resampled path")
+    band_near_m: float = Field(0.6, ge=0, description="lateral start of the band (the vehicle)")
+    band_far_factor: float = Field(
+        1.9,
+        gt=1,
+        description="band ends at this times the line's lateral offset: past it, the next line",
+    )
+    line_offset_m: float | None = Field(
+        None, gt=0, description="lateral offset of the scanned line; None: estimate from the data"
+    )
+    trunk_band_m: tuple[float, float] = Field(
+        (0.5, 1.3),
+        description="heights whose hits locate the trunk line (above weeds, below crowns)",
+    )
+    canopy_band_m: tuple[float, float] = Field(
+        (1.5, 4.0), description="fallback heights for the line offset where few trunk hits exist"
+    )
+    line_search_max_m: float = Field(
+        15.0, gt=0, description="farthest lateral offset searched for the line"
+    )
+    line_peak_fraction: float = Field(
+        0.4,
+        gt=0,
+        le=1,
+        description="nearest lateral peak holding this fraction of the strongest is the line",
+    )
+    line_min_hits: int = Field(50, ge=1, description="hits a height band needs to locate the line")
+    default_line_offset_m: float = Field(3.5, gt=0, description="line offset when nothing is seen")
+
+
+class GroundConfig(BaseModel):
+    """Grid ground model."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    cell_m: float = Field(1.0, gt=0, description="grid cell edge (along-row and lateral)")
+    neighbourhood_cells: int = Field(7, ge=3, description="median window for outlier cells")
+    max_step_m: float = Field(
+        0.3, gt=0, description="cells this far above the median are not ground"
+    )
+    smoothing_cells: float = Field(1.0, ge=0, description="Gaussian sigma of the final smoothing")
+
+
+class SliceConfig(BaseModel):
+    """Slicing and voxel parameters (paper 3.1).
+
+    Attributes
+    ----------
+    slice_width_m : float
+        Along-row width of a slice (paper: 0.2 m).
+    voxel_edge_m : float
+        Edge of the cubic voxels that measure volume (the paper does not say; 0.2 m).
+    dma_broad_m : float
+        Width of the broad moving-average window of volume (about half a tree: the local
+        surroundings of a slice).
+    dma_narrow_m : float
+        Width of the narrow moving-average window of volume (a few slices: the immediate
+        neighbourhood, wide enough to smooth single-slice noise).
+    volume_min_height_m : float
+        Points at or below this height above ground are ground returns: they count for the
+        slice's point count and height, not for its volume (a ground stripe would otherwise add
+        a constant to every slice).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    slice_width_m: float = Field(0.2, gt=0)
+    voxel_edge_m: float = Field(0.2, gt=0)
+    dma_broad_m: float = Field(4.0, gt=0)
+    dma_narrow_m: float = Field(0.6, gt=0)
+    volume_min_height_m: float = Field(0.1, ge=0)
+    max_fill_m: float = Field(
+        1.0, ge=0, description="runs of unscanned slices up to this long are interpolated"
+    )
+
+    @model_validator(mode="after")
+    def _windows_ordered(self) -> SliceConfig:
+        if self.dma_narrow_m >= self.dma_broad_m:
+            raise ValueError("dma_narrow_m must be smaller than dma_broad_m")
+        return self
+
+
+class Model(StrEnum):
+    """Which segmentation model to run."""
+
+    FOUR_STATE = "four_state"
+    """The paper's orchard model: gap, tree, boundary, small tree; height, volume and dma."""
+    WELLINGTON3 = "wellington3"
+    """Baseline of Wellington et al. 2012: gap, tree, boundary; height only."""
+
+
+class Family(StrEnum):
+    """Distribution family of an observation likelihood."""
+
+    GAUSSIAN = "gaussian"
+    GAMMA = "gamma"
+    """For a positive feature (volume): vanishes at 0, so an empty slice is no tree."""
+
+
+class Likelihood(BaseModel):
+    """An observation likelihood on one slice feature, given by its mean and standard
+    deviation (units of that feature) and its family."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    mean: float
+    std: float = Field(gt=0)
+    family: Family = Family.GAUSSIAN
+
+    @model_validator(mode="after")
+    def _gamma_positive(self) -> Likelihood:
+        if self.family is Family.GAMMA and self.mean <= 0:
+            raise ValueError("a gamma likelihood needs a positive mean")
+        return self
+
+    def log_pdf(self, x: np.ndarray) -> np.ndarray:
+        """Log density at ``x`` (any shape); ``-inf`` outside the support."""
+        from scipy.special import gammaln
+
+        x = np.asarray(x, dtype=np.float64)
+        if self.family is Family.GAUSSIAN:
+            z = (x - self.mean) / self.std
+            return -0.5 * z * z - np.log(self.std * np.sqrt(2.0 * np.pi))
+        shape = (self.mean / self.std) ** 2
+        scale = self.std**2 / self.mean
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = (shape - 1.0) * np.log(x) - x / scale - gammaln(shape) - shape * np.log(scale)
+        return np.where(x > 0, out, -np.inf)
+
+    def fitted(self, values: np.ndarray, min_std: float) -> Likelihood:
+        """Maximum-likelihood refit of the same family to ``values`` (at least two)."""
+        values = np.asarray(values, dtype=np.float64)
+        if self.family is Family.GAUSSIAN:
+            return self.model_copy(
+                update={"mean": float(values.mean()), "std": max(float(values.std()), min_std)}
+            )
+        from scipy.stats import gamma as gamma_dist
+
+        pos = values[values > 0]
+        if pos.size < 2 or np.ptp(pos) == 0:
+            return self
+        shape, _, scale = gamma_dist.fit(pos, floc=0.0)
+        mean = shape * scale
+        return self.model_copy(
+            update={"mean": float(mean), "std": max(float(np.sqrt(shape) * scale), min_std)}
+        )
+
+
+class SegmentationConfig(BaseModel):
+    """Parameters of the orchard HSMM (paper 3.1), in physical units.
+
+    Attributes
+    ----------
+    model : Model
+        Four-state orchard model (paper) or the three-state height-only baseline.
+    tree_width_mean_m, tree_width_std_m : float
+        Gaussian tree-width duration (m).
+    max_tree_width_m : float
+        Longest tree segment (m); longer canopies are split by a boundary.
+    small_width_min_m, small_width_max_m : float
+        Uniform small-tree width (m).
+    gap_min_m, gap_max_m : float
+        Uniform gap width (m); the minimum stops gap/small-tree flicker.
+    p_gap_to_small : float
+        Probability that a gap is followed by a small tree rather than a tree.
+    p_tree_to_boundary : float
+        Probability that a tree is followed by a touching tree (through a boundary slice)
+        rather than by a gap.
+    gap_height_m, small_height_m : Likelihood
+        Slice height likelihoods of gap and small tree (m). Defaults: weeds and ground give
+        0-0.4 m; young replants are 1-2.5 m tall.
+    tree_volume_m3 : Likelihood
+        Slice volume likelihood of tree (m^3 per 0.2 m slice with 0.2 m voxels), a gamma
+        (positive, vanishing at 0, so an empty slice is never tree-like). Default: a one-sided
+        scan of a 3-7 m crown fills 20-35 voxel rows, 2-5 voxels deep; on the simulator the
+        tree-slice volumes have mean 0.59, std 0.26 m^3.
+    boundary_dma_m3 : Likelihood
+        Gaussian likelihood of the difference of moving averages of volume at a boundary
+        (m^3): where two crowns meet the volume is ~0.2-0.4 m^3 below its surroundings
+        (fitted on the simulator: mean 0.21, std 0.13; a higher mean places boundaries at the
+        deepest part of the dip and measured better, 0.94-0.96 vs 0.92 of trees within two
+        slices).
+    tree_height_m, boundary_height_m : Likelihood
+        Height likelihoods of tree and boundary, used by ``Model.WELLINGTON3`` only (m).
+    gap_clutter_fraction, clutter_max_height_m : float
+        A gap slice may hold a thin object (an end post, a sprinkler riser, a tall weed): the
+        gap height likelihood is the weed Gaussian mixed with this fraction of a uniform
+        density over 0..``clutter_max_height_m``. A post one or two slices wide then costs a
+        gap less than opening a small-tree segment around it; a real replant, several slices
+        of canopy, still wins the small-tree state.
+    log_likelihood_floor : float
+        Lower bound of every per-slice observation log likelihood: a single outlying slice
+        (a post or a tall weed in a gap, a ray through a crown) cannot veto a state.
+    max_unscanned_m : float
+        Runs of slices without any point up to this long (m) are taken as unscanned (the
+        scanner moved more than a slice between two scans) and carry no evidence; longer runs
+        without points are observations of emptiness (height 0, volume 0).
+    censor_ends : bool
+        Let the first and the last segment of the row be cut short.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    model: Model = Model.FOUR_STATE
+    slice_width_m: float = Field(0.2, gt=0)
+    tree_width_mean_m: float = Field(5.0, gt=0)
+    tree_width_std_m: float = Field(0.9, gt=0)
+    max_tree_width_m: float = Field(8.0, gt=0)
+    small_width_min_m: float = Field(0.8, gt=0)
+    small_width_max_m: float = Field(2.6, gt=0)
+    gap_min_m: float = Field(0.6, gt=0)
+    gap_max_m: float = Field(60.0, gt=0)
+    p_gap_to_small: float = Field(0.15, gt=0, lt=1)
+    p_tree_to_boundary: float = Field(0.7, gt=0, lt=1)
+    gap_height_m: Likelihood = Likelihood(mean=0.15, std=0.25)
+    small_height_m: Likelihood = Likelihood(mean=1.8, std=0.6)
+    tree_volume_m3: Likelihood = Likelihood(mean=0.55, std=0.25, family=Family.GAMMA)
+    boundary_dma_m3: Likelihood = Likelihood(mean=0.3, std=0.15)
+    tree_height_m: Likelihood = Likelihood(mean=5.0, std=1.5)
+    boundary_height_m: Likelihood = Likelihood(mean=3.0, std=1.2)
+    log_likelihood_floor: float = -12.0
+    gap_clutter_fraction: float = Field(0.03, ge=0, lt=1)
+    clutter_max_height_m: float = Field(8.0, gt=0)
+    max_unscanned_m: float = Field(0.6, ge=0)
+    censor_ends: bool = True
+
+    @model_validator(mode="after")
+    def _ranges(self) -> SegmentationConfig:
+        if self.small_width_min_m > self.small_width_max_m:
+            raise ValueError("small_width_min_m must not exceed small_width_max_m")
+        if self.gap_min_m > self.gap_max_m:
+            raise ValueError("gap_min_m must not exceed gap_max_m")
+        if self.max_tree_width_m < self.slice_width_m:
+            raise ValueError("max_tree_width_m must be at least one slice")
+        return self
+
+    def slices(self, length_m: float) -> int:
+        """A length in whole slices (at least 1)."""
+        return max(1, int(round(length_m / self.slice_width_m)))
+
+
+class TreeConfig(BaseModel):
+    """Per-tree characterisation (paper 3.2): the trunk estimate of each segment.
+
+    Attributes
+    ----------
+    trunk_band_m : (float, float)
+        Heights above ground (m) of the hits that locate a trunk (above the weeds, below most
+        crowns).
+    trunk_lateral_m : float
+        Hits farther than this from the scanned line (m) are not trunk hits.
+    trunk_min_hits : int
+        Fewer trunk hits: the trunk is put at the segment's centre.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    trunk_band_m: tuple[float, float] = Field((0.15, 0.9))
+    trunk_lateral_m: float = Field(1.0, gt=0)
+    trunk_min_hits: int = Field(3, ge=1)
+
+
+class DifferenceScale(StrEnum):
+    """How the Eq. 2 difference is scaled before the likelihood lookup."""
+
+    RAW = "raw"
+    PER_SLICE = "per_slice"
+
+
+class CalibrationConfig(BaseModel):
+    """How a match likelihood table is built.
+
+    Parameters
+    ----------
+    n_quantiles : int
+        Table size M + 1 (quantile levels 0, 1/M, ..., 1).
+    floor_relative : float
+        Floor of L relative to L(0) = 1 (never rule a tree out).
+    scale : DifferenceScale
+        RAW (paper, default) or PER_SLICE (ours). Measured on synthetic maps (4 seeds,
+        directed online / undirected offline correct ratio): equal at the paper's noise,
+        RAW better at 2x noise (0.967 / 0.979 vs 0.964 / 0.929), so RAW is the default.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    n_quantiles: int = Field(256, ge=2, le=100_000)
+    floor_relative: float = Field(1e-3, gt=0.0, le=1.0)
+    scale: DifferenceScale = DifferenceScale.RAW
+
+
+class NoiseModel(BaseModel):
+    """The measured noise of the paper (Sec. 4.4), used to simulate same-tree differences.
+
+    Parameters
+    ----------
+    height_noise_m : float
+        Std of the per-slice height noise (0.25 m).
+    boundary_noise_slices : float
+        Std of each segment boundary, in slices (1.0).
+    n_pairs : int
+        Simulated pairs for the default table.
+    seed : int
+        Seed of the simulation (the default table is deterministic).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    height_noise_m: float = Field(0.25, ge=0.0)
+    boundary_noise_slices: float = Field(1.0, ge=0.0)
+    n_pairs: int = Field(4000, ge=10)
+    seed: int = 20140601
+
+
+class DirectionModel(StrEnum):
+    """How the direction of travel enters the model (module docstring)."""
+
+    DIRECTED = "directed"
+    UNDIRECTED = "undirected"
+    MIRRORED = "mirrored"
+
+
+class LocaliserConfig(BaseModel):
+    """Map HMM parameters (paper 3.3).
+
+    Parameters
+    ----------
+    p_self, p_next, p_skip : float
+        Probabilities of staying on a tree (split), moving to the next one, skipping 2..K
+        ahead (missed / merged trees); normalised to sum to 1.
+    skip_decay : float
+        Geometric ratio between successive skip lengths.
+    max_skip : int
+        K, the longest move in trees.
+    p_turn : float
+        MIRRORED only: probability of reversing direction at a step.
+    likelihood_floor : float
+        Emission floor (on top of the match likelihood's own floor).
+    direction : DirectionModel
+    prune_mass : float
+        Online only: predicted mass that may be dropped per step (0 = exact filter).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    p_self: float = Field(0.05, ge=0.0, le=1.0)
+    p_next: float = Field(0.85, ge=0.0, le=1.0)
+    p_skip: float = Field(0.10, ge=0.0, le=1.0)
+    skip_decay: float = Field(0.3, ge=0.0)
+    max_skip: int = Field(4, ge=1, le=64)
+    p_turn: float = Field(0.01, ge=0.0, le=1.0)
+    likelihood_floor: float = Field(1e-3, gt=0.0, le=1.0)
+    direction: DirectionModel = DirectionModel.DIRECTED
+    prune_mass: float = Field(1e-10, ge=0.0, lt=1.0)
+
+
+class SelfCalibrationConfig(BaseModel):
+    """Self-calibration of the match likelihood from repeat surveys without truth (ours).
+
+    Attributes
+    ----------
+    sequence_length : int
+        Length of the exhaustive sequence matches taken as confident (Table 2: unambiguous at
+        length >= 10).
+    margin : float
+        A window match is confident when the second-best match elsewhere costs at least this
+        many times the best.
+    smoother_min_probability : float
+        Fallback (rows too short for sequences): smoothed matches at least this probable.
+    smoother_iterations : int
+        Localise-recalibrate rounds of the fallback.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    sequence_length: int = Field(10, ge=2)
+    margin: float = Field(1.5, ge=1.0)
+    smoother_min_probability: float = Field(0.99, gt=0.0, le=1.0)
+    smoother_iterations: int = Field(2, ge=1)
 
 
 class TreelocConfig(BaseModel):
-    """The whole pipeline's settings, paper defaults."""
+    """The whole pipeline's settings, paper defaults.
+
+    ``slices.slice_width_m`` is the one slice width: the segmentation takes it from there
+    (giving ``segmentation.slice_width_m`` different from it is an error).
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -29,33 +482,124 @@ class TreelocConfig(BaseModel):
     ground: GroundConfig = Field(default_factory=GroundConfig)
     slices: SliceConfig = Field(default_factory=SliceConfig)
     segmentation: SegmentationConfig = Field(default_factory=SegmentationConfig)
+    trees: TreeConfig = Field(default_factory=TreeConfig)
     localisation: LocaliserConfig = Field(default_factory=LocaliserConfig)
+    calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
+    self_calibration: SelfCalibrationConfig = Field(default_factory=SelfCalibrationConfig)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _one_slice_width(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        data = dict(data)
+        sl = dict(data.get("slices") or {})
+        seg = data.get("segmentation") or {}
+        seg = dict(seg) if isinstance(seg, dict) else seg.model_dump()
+        width = sl.get("slice_width_m", SliceConfig.model_fields["slice_width_m"].default)
+        given = seg.get("slice_width_m")
+        if given is not None and "slice_width_m" in sl and float(given) != float(width):
+            raise ValueError(
+                f"segmentation.slice_width_m ({given}) differs from slices.slice_width_m "
+                f"({width}): set slices.slice_width_m only"
+            )
+        seg["slice_width_m"] = width if given is None or "slice_width_m" in sl else given
+        if given is not None and "slice_width_m" not in sl:
+            sl["slice_width_m"] = given
+        data["slices"] = sl
+        data["segmentation"] = seg
+        return data
+
+    @model_validator(mode="after")
+    def _consistent(self) -> TreelocConfig:
+        w = self.slices.slice_width_m
+        seg = self.segmentation
+        if seg.small_width_min_m < w:
+            raise ValueError(f"segmentation.small_width_min_m must be at least one slice ({w} m)")
+        if seg.gap_min_m < w:
+            raise ValueError(f"segmentation.gap_min_m must be at least one slice ({w} m)")
+        if self.slices.dma_narrow_m < w:
+            raise ValueError(f"slices.dma_narrow_m must be at least one slice ({w} m)")
+        lo, hi = self.trees.trunk_band_m
+        if not 0 <= lo < hi:
+            raise ValueError("trees.trunk_band_m must be (low, high) with 0 <= low < high")
+        return self
 
     def to_json(self) -> str:
         return self.model_dump_json(indent=1)
 
 
-def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> TreelocConfig:
-    """Read a JSON (or YAML, if PyYAML is present) config file; validation errors become one line."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise InputError(p, "no such config file")
-        text = p.read_text()
-        try:
-            if p.suffix in (".yaml", ".yml"):
-                import yaml  # type: ignore[import-untyped]
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``section.key=value`` -> (["section", "key"], value); value parsed as JSON, else a string."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise InputError("--set", f"{text!r} is not section.key=value")
+    try:
+        value: Any = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return [k for k in key.strip().split(".") if k], value
 
-                data = yaml.safe_load(text) or {}
+
+def _read_file(p: Path) -> dict[str, Any]:
+    if not p.is_file():
+        raise InputError(p, "no such config file")
+    text = p.read_text(encoding="utf-8-sig")
+    try:
+        if p.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text)
+        else:
+            data = json.loads(text)
+    except Exception as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(p, f"unreadable config ({first})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise InputError(p, "a config file holds a mapping of sections")
+    return data
+
+
+def load_config(
+    path: str | Path | None = None,
+    overrides: list[str] | None = None,
+    base: dict[str, Any] | None = None,
+) -> TreelocConfig:
+    """Read a config (JSON or YAML), apply ``section.key=value`` overrides, validate once.
+
+    Parameters
+    ----------
+    path : a JSON (``.json``) or YAML (``.yaml``/``.yml``) file; None: the defaults.
+    overrides : ``--set`` strings, applied in order after the file.
+    base : a config dict to start from (e.g. a map's stored config) before the file.
+
+    Every problem is one :class:`~treeloc.errors.InputError` line naming the file (or
+    ``--set``) and the field.
+    """
+    data: dict[str, Any] = json.loads(json.dumps(base)) if base else {}
+    if path is not None:
+        for k, v in _read_file(Path(path)).items():
+            if isinstance(v, dict) and isinstance(data.get(k), dict):
+                data[k] = {**data[k], **v}
             else:
-                data = json.loads(text)
-        except Exception as exc:
-            raise InputError(p, f"unreadable config ({exc})") from None
-    data.update(overrides or {})
+                data[k] = v
+    for text in overrides or []:
+        keys, value = parse_override(text)
+        node = data
+        for k in keys[:-1]:
+            nxt = node.get(k)
+            if not isinstance(nxt, dict):
+                nxt = {}
+                node[k] = nxt
+            node = nxt
+        node[keys[-1]] = value
     try:
         return TreelocConfig.model_validate(data)
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(x) for x in first["loc"])
-        raise InputError(path or "<config>", f"{where}: {first['msg']}") from None
+        msg = first["msg"].removeprefix("Value error, ")
+        source: str | Path = path if path is not None else ("--set" if overrides else "<config>")
+        raise InputError(source, f"{where}: {msg}" if where else msg) from None

@@ -12,19 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
 from scipy import ndimage
 
-
-class GroundConfig(BaseModel):
-    """Grid ground model."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    cell_m: float = Field(1.0, gt=0, description="grid cell edge (along-row and lateral)")
-    neighbourhood_cells: int = Field(7, ge=3, description="median window for outlier cells")
-    max_step_m: float = Field(0.3, gt=0, description="cells this far above the median are not ground")
-    smoothing_cells: float = Field(1.0, ge=0, description="Gaussian sigma of the final smoothing")
+from treeloc.config import GroundConfig
 
 
 @dataclass(frozen=True)

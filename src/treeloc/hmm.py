@@ -41,7 +41,7 @@ from typing import Protocol
 import numba
 import numpy as np
 
-from treeloc.signatures import serial_below
+from treeloc._kernels import sized_kernel
 
 __all__ = [
     "BandTransition",
@@ -52,6 +52,9 @@ __all__ = [
     "forward",
     "forward_backward",
     "forward_backward_best",
+    "filter_step",
+    "FilterStep",
+    "SmoothedBest",
 ]
 
 
@@ -193,8 +196,7 @@ class BandTransition:
         if ent.size == 0 or ent.min() < 0 or ent.max() >= w.shape[0] * n_trees:
             raise ValueError("entries must be a non-empty set of valid states")
         row_of = np.repeat(np.arange(bounds.size - 1, dtype=np.int32), np.diff(bounds))
-        with serial_below(w.shape[0] * n_trees):
-            over = _overhang(w, bounds, row_of, n_trees)
+        over = _overhang.sized(w.shape[0] * n_trees)(w, bounds, row_of, n_trees)
         return cls(int(n_trees), bounds, row_of, w, ent, over)
 
     @classmethod
@@ -237,8 +239,7 @@ class BandTransition:
     def predict(self, alpha: np.ndarray) -> np.ndarray:
         """``A^T alpha`` (S,) -> (S,): the predicted state distribution of the next step."""
         alpha = np.ascontiguousarray(alpha, dtype=np.float64)
-        with serial_below(self.n_states):
-            out = _predict(alpha, self.weights, self.row_bounds, self.n_trees)
+        out = _predict.sized(self.n_states)(alpha, self.weights, self.row_bounds, self.n_trees)
         mass = float(np.dot(alpha, self.overhang))
         _spread(out, self.entries, mass / self.entries.size)
         return out
@@ -261,15 +262,14 @@ class BandTransition:
         """``A beta`` (S,) -> (S,)."""
         beta = np.ascontiguousarray(beta, dtype=np.float64)
         mean_entry = float(beta[self.entries].sum()) / self.entries.size
-        with serial_below(self.n_states):
-            return _backward(
-                beta,
-                self.weights,
-                self.row_bounds,
-                self.n_trees,
-                self.overhang,
-                mean_entry,
-            )
+        return _backward.sized(self.n_states)(
+            beta,
+            self.weights,
+            self.row_bounds,
+            self.n_trees,
+            self.overhang,
+            mean_entry,
+        )
 
 
 def _row_bounds(row_starts: np.ndarray, n_trees: int) -> np.ndarray:
@@ -282,7 +282,7 @@ def _row_bounds(row_starts: np.ndarray, n_trees: int) -> np.ndarray:
     return bounds
 
 
-@numba.njit(cache=True, parallel=True)
+@sized_kernel()
 def _overhang(w, bounds, row_of, n):
     nb = w.shape[0]
     kk = (w.shape[2] - 1) // 2
@@ -303,7 +303,7 @@ def _overhang(w, bounds, row_of, n):
     return out
 
 
-@numba.njit(cache=True, parallel=True)
+@sized_kernel()
 def _predict(alpha, w, bounds, n):
     # out[b, j] = sum_{b1, k} w[b1, b, k] alpha[b1, j - k], j and j - k in the same row;
     # row by row so the innermost loop is a contiguous axpy
@@ -358,7 +358,7 @@ def _spread(out, entries, share):
         out[e] += share
 
 
-@numba.njit(cache=True, parallel=True)
+@sized_kernel()
 def _backward(beta, w, bounds, n, overhang, mean_entry):
     # out[b, i] = o[b, i] mean(beta[E]) + sum_{b2, k} w[b, b2, k] beta[b2, i + k] (same row)
     nb = w.shape[0]
@@ -381,12 +381,88 @@ def _backward(beta, w, bounds, n, overhang, mean_entry):
     return out
 
 
-def _normalise(v: np.ndarray, t: int) -> float:
-    c = float(v.sum())
+@dataclass(frozen=True)
+class FilterStep:
+    """One step of the scaled forward algorithm (:func:`filter_step`).
+
+    Attributes
+    ----------
+    alpha : (S,) float64
+        Filtered posterior ``p(state_t | o_0..t)``, sums to 1.
+    log_scale : float
+        ``log c_t``, the log of the normaliser (the step's log-likelihood contribution).
+    support : (M,) int64 or None
+        States where ``alpha`` may be non-zero when the emission was evaluated on a subset
+        (pruning); None when it was evaluated everywhere.
+    """
+
+    alpha: np.ndarray
+    log_scale: float
+    support: np.ndarray | None
+
+
+#: an emission callback: ``emission(None)`` -> (S,) likelihoods of every state,
+#: ``emission(states)`` -> (M,) likelihoods of the states (M,) int64 only
+Emission = Callable[[np.ndarray | None], np.ndarray]
+
+
+def filter_step(
+    prev: FilterStep | None,
+    startprob: np.ndarray,
+    transition: TransitionOperator,
+    emission: Emission,
+    allowed: tuple[int, int] | None = None,
+    prune_below: float = 0.0,
+    t: int = 0,
+) -> FilterStep:
+    """One step of the scaled forward algorithm (filtering) [Rabiner 1989]: the only one.
+
+    predict (``startprob`` on the first step, else ``A^T alpha``), restrict to the ``allowed``
+    state range ``[lo, hi)``, multiply by the emission, normalise.
+
+    Pruning (exact up to a bound): with ``prune_below > 0``, after the first step, the emission
+    is evaluated only on states whose predicted probability exceeds ``prune_below`` (unless
+    they are more than a quarter of all states). The dropped predicted mass is at most
+    ``S * prune_below``.
+
+    Parameters
+    ----------
+    prev : the previous step, or None for the first one.
+    startprob : (S,) float, the prior before the first observation.
+    transition : TransitionOperator
+    emission : Emission (see :data:`Emission`)
+    allowed : (lo, hi), optional; states outside get probability 0 (e.g. a known gear).
+    prune_below : float, predicted probability below which a state is not evaluated.
+    t : step number, for error messages.
+    """
+    n_s = transition.n_states
+    if prev is None:
+        pred = np.array(startprob, dtype=np.float64)
+    elif prev.support is not None and hasattr(transition, "predict_sparse"):
+        pred = transition.predict_sparse(prev.alpha, prev.support)  # type: ignore[attr-defined]
+    else:
+        pred = transition.predict(prev.alpha)
+    if allowed is not None:
+        lo, hi = allowed
+        pred[:lo] = 0.0
+        pred[hi:] = 0.0
+    support = None
+    if prune_below > 0 and prev is not None:
+        support = np.flatnonzero(pred > prune_below)
+        if support.size > n_s // 4:
+            support = None
+    if support is None:
+        alpha = pred * emission(None)
+        c = float(alpha.sum())
+    else:
+        alpha = np.zeros(n_s)
+        vals = pred[support] * emission(support)
+        alpha[support] = vals
+        c = float(vals.sum())
     if not c > 0 or not np.isfinite(c):
         raise FloatingPointError(f"step {t}: every state has zero (or non-finite) probability")
-    v /= c
-    return c
+    alpha /= c
+    return FilterStep(alpha, float(np.log(c)), support)
 
 
 def forward(
@@ -415,13 +491,14 @@ def forward(
     n_t, n_s = lik.shape
     alpha = np.empty((n_t, n_s))
     log_scale = np.empty(n_t)
-    a = np.asarray(startprob, dtype=np.float64).copy()
+    step: FilterStep | None = None
     for t in range(n_t):
-        if t > 0:
-            a = transition.predict(alpha[t - 1])
-        a *= lik[t]
-        log_scale[t] = np.log(_normalise(a, t))
-        alpha[t] = a
+        row = lik[t]
+        step = filter_step(
+            step, startprob, transition, lambda s, r=row: r if s is None else r[s], t=t
+        )
+        alpha[t] = step.alpha
+        log_scale[t] = step.log_scale
     return alpha, log_scale
 
 
@@ -468,8 +545,8 @@ def forward_backward_best(
     n_steps: int,
     transition: TransitionOperator,
     n_groups: int | None = None,
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """Forward-backward keeping only the most probable state per step.
+) -> SmoothedBest:
+    """Forward-backward keeping only the most probable state (and group) per step.
 
     Holds the (T, S) filtered table but no emission table: ``emission(t)`` is called twice per
     step (forward and backward pass), so memory is T*S float64 plus O(S).
@@ -483,27 +560,26 @@ def forward_backward_best(
         T.
     transition : TransitionOperator
     n_groups : int, optional
-        If given (G, dividing S), the posterior is first summed over states ``s`` with the
-        same ``s mod G`` (e.g. the two directions of a tree) and the argmax is a group.
+        G, dividing S: states ``s`` with the same ``s mod G`` form a group (e.g. the two
+        directions of a tree); the group posterior is their sum.
 
     Returns
     -------
-    best : (T,) int64
-        Argmax of the smoothed posterior (or of the group posterior) at each step.
-    probability : (T,) float64
-        Its smoothed posterior.
-    log_likelihood : float
+    SmoothedBest
     """
     n_s = transition.n_states
+    groups = n_groups or n_s
     alpha = np.empty((n_steps, n_s))
     log_scale = np.empty(n_steps)
-    a = np.asarray(startprob, dtype=np.float64).copy()
+    step: FilterStep | None = None
     for t in range(n_steps):
-        if t > 0:
-            a = transition.predict(alpha[t - 1])
-        a *= emission(t)
-        log_scale[t] = np.log(_normalise(a, t))
-        alpha[t] = a
+        lik_t = emission(t)
+        step = filter_step(
+            step, startprob, transition, lambda s, e=lik_t: e if s is None else e[s], t=t
+        )
+        alpha[t] = step.alpha
+        log_scale[t] = step.log_scale
+    best_state = np.empty(n_steps, dtype=np.int64)
     best = np.empty(n_steps, dtype=np.int64)
     prob = np.empty(n_steps)
     beta = np.ones(n_s)
@@ -511,8 +587,29 @@ def forward_backward_best(
         if t < n_steps - 1:
             beta = transition.backward(emission(t + 1) * beta) / np.exp(log_scale[t + 1])
         post = alpha[t] * beta
-        if n_groups is not None:
-            post = post.reshape(-1, n_groups).sum(axis=0)
-        best[t] = int(np.argmax(post))
-        prob[t] = post[best[t]]
-    return best, prob, float(log_scale.sum())
+        best_state[t] = int(np.argmax(post))
+        grouped = post.reshape(-1, groups).sum(axis=0) if groups != n_s else post
+        best[t] = int(np.argmax(grouped))
+        prob[t] = grouped[best[t]]
+    return SmoothedBest(best, prob, best_state, float(log_scale.sum()))
+
+
+@dataclass(frozen=True)
+class SmoothedBest:
+    """Result of :func:`forward_backward_best`.
+
+    Attributes
+    ----------
+    best : (T,) int64
+        Argmax of the smoothed group posterior (the state itself without groups).
+    probability : (T,) float64
+        Its smoothed posterior.
+    best_state : (T,) int64
+        Argmax of the smoothed state posterior.
+    log_likelihood : float
+    """
+
+    best: np.ndarray
+    probability: np.ndarray
+    best_state: np.ndarray
+    log_likelihood: float

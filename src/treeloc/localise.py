@@ -25,84 +25,58 @@ and errors add up at most linearly over steps. ``prune_mass = 0`` gives the exac
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import StrEnum
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
-from treeloc.hmm import BandTransition, MotionWeights, TransitionKind, forward_backward_best
-from treeloc.likelihood import DifferenceScale, MatchLikelihood, _lookup_one
-from treeloc.signatures import (
-    FASTMATH,
-    Signatures,
-    _aligned_l1,
-    _segment_reduce,
-    serial_below,
+from treeloc._kernels import FASTMATH, aligned_l1, lookup_one, segment_reduce, sized_kernel
+from treeloc.config import Direction, DirectionModel, LocaliserConfig, Mode, MotionModel
+from treeloc.errors import InputError
+from treeloc.hmm import (
+    BandTransition,
+    FilterStep,
+    MotionWeights,
+    TransitionKind,
+    filter_step,
+    forward_backward_best,
 )
+from treeloc.likelihood import DifferenceScale, MatchLikelihood
+from treeloc.signatures import Signatures
+
+if TYPE_CHECKING:
+    from treeloc.pipeline import SurveyTrees
+    from treeloc.treemap import TreeMap
 
 __all__ = [
+    "Direction",
     "DirectionModel",
     "LocaliserConfig",
     "MapModel",
+    "Matches",
+    "Mode",
+    "MotionModel",
     "OnlineLocaliser",
     "StepResult",
+    "direction_model",
+    "localise",
     "localise_offline",
-    "localise_online_batch",
+    "localise_online",
+    "localise_trees",
+    "motion_weights",
 ]
 
 
-class DirectionModel(StrEnum):
-    """How the direction of travel enters the model (module docstring)."""
-
-    DIRECTED = "directed"
-    UNDIRECTED = "undirected"
-    MIRRORED = "mirrored"
-
-
-class LocaliserConfig(BaseModel):
-    """Map HMM parameters (paper 3.3).
-
-    Parameters
-    ----------
-    p_self, p_next, p_skip : float
-        Probabilities of staying on a tree (split), moving to the next one, skipping 2..K
-        ahead (missed / merged trees); normalised to sum to 1.
-    skip_decay : float
-        Geometric ratio between successive skip lengths.
-    max_skip : int
-        K, the longest move in trees.
-    p_turn : float
-        MIRRORED only: probability of reversing direction at a step.
-    likelihood_floor : float
-        Emission floor (on top of the match likelihood's own floor).
-    direction : DirectionModel
-    prune_mass : float
-        Online only: predicted mass that may be dropped per step (0 = exact filter).
-    """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    p_self: float = Field(0.05, ge=0.0, le=1.0)
-    p_next: float = Field(0.85, ge=0.0, le=1.0)
-    p_skip: float = Field(0.10, ge=0.0, le=1.0)
-    skip_decay: float = Field(0.3, ge=0.0)
-    max_skip: int = Field(4, ge=1, le=64)
-    p_turn: float = Field(0.01, ge=0.0, le=1.0)
-    likelihood_floor: float = Field(1e-3, gt=0.0, le=1.0)
-    direction: DirectionModel = DirectionModel.DIRECTED
-    prune_mass: float = Field(1e-10, ge=0.0, lt=1.0)
-
-    def motion(self) -> MotionWeights:
-        """The hmm-level motion weights."""
-        return MotionWeights(
-            p_self=self.p_self,
-            p_next=self.p_next,
-            p_skip=self.p_skip,
-            skip_decay=self.skip_decay,
-            max_skip=self.max_skip,
-            p_turn=self.p_turn,
-        )
+def motion_weights(cfg: LocaliserConfig) -> MotionWeights:
+    """The hmm-level motion weights of a localiser config."""
+    return MotionWeights(
+        p_self=cfg.p_self,
+        p_next=cfg.p_next,
+        p_skip=cfg.p_skip,
+        skip_decay=cfg.skip_decay,
+        max_skip=cfg.max_skip,
+        p_turn=cfg.p_turn,
+    )
 
 
 @dataclass(frozen=True)
@@ -160,13 +134,13 @@ class MapModel:
         self.n_trees = len(map_sigs)
         kind = TransitionKind(self.cfg.direction.value)
         self.transition = BandTransition.from_motion(
-            kind, np.asarray(row_starts), self.n_trees, self.cfg.motion()
+            kind, np.asarray(row_starts), self.n_trees, motion_weights(self.cfg)
         )
         self.n_blocks = self.transition.n_blocks
         self.n_states = self.transition.n_states
         self.floor = max(float(likelihood.floor), float(self.cfg.likelihood_floor))
         # per-tree signature sums: a lower bound of Eq. 2 that skips hopeless trees exactly
-        self.map_sums = _segment_reduce(map_sigs.values, map_sigs.offsets, False)
+        self.map_sums = segment_reduce(map_sigs.values, map_sigs.offsets, False)
         self.start = self._start(start_row_prior)
 
     def _start(self, row_prior: np.ndarray | None) -> np.ndarray:
@@ -188,11 +162,17 @@ class MapModel:
         args = (lik.d, lik.value, self.floor, *lik.index)
         v, o = self.map_sigs.values, self.map_sigs.offsets
         sums = self.map_sums
-        with serial_below(out.size):
-            if trees is None:
-                _emission_all(obs, v, o, sums, per_slice, *args, out)
-            else:
-                _emission_subset(obs, v, o, sums, trees, per_slice, *args, out)
+        if trees is None:
+            _emission_all.sized(out.size)(obs, v, o, sums, per_slice, *args, out)
+        else:
+            _emission_subset.sized(out.size)(obs, v, o, sums, trees, per_slice, *args, out)
+
+    def allowed_states(self, gear: int | None) -> tuple[int, int] | None:
+        """State range ``[lo, hi)`` open under a known gear (None: every state)."""
+        fwd, rev = self._allowed_blocks(gear)
+        if fwd and rev:
+            return None
+        return (0, self.n_trees) if fwd else (self.n_trees, self.n_states)
 
     def _allowed_blocks(self, gear: int | None) -> tuple[bool, bool]:
         if self.n_blocks == 1 or gear is None:
@@ -253,59 +233,58 @@ class OnlineLocaliser:
         start_row_prior: np.ndarray | None = None,
     ) -> None:
         self.model = MapModel(map_sigs, row_starts, likelihood, cfg, start_row_prior)
-        self.alpha: np.ndarray | None = None
+        self.last: FilterStep | None = None
         self.log_likelihood = 0.0
         self.n_steps = 0
-        self.support: np.ndarray | None = None
         self.last_support = self.model.n_states
+
+    @classmethod
+    def from_map(
+        cls,
+        tree_map: TreeMap,
+        direction_model: DirectionModel = DirectionModel.MIRRORED,
+        start_row: int | None = None,
+        cfg: LocaliserConfig | None = None,
+    ) -> OnlineLocaliser:
+        """A live localiser over a map's trees (``start_row``: its ``row_id``; None: kidnapped)."""
+        base = cfg or tree_map.config.localisation
+        lcfg = base.model_copy(update={"direction": DirectionModel(direction_model)})
+        prior = _start_row_prior(tree_map, start_row)
+        return cls(tree_map.height_signature, tree_map.row_starts, tree_map.likelihood, lcfg, prior)
+
+    @property
+    def alpha(self) -> np.ndarray | None:
+        """(S,) the current filtered distribution, None before the first step."""
+        return None if self.last is None else self.last.alpha
 
     def reset(self) -> None:
         """Forget the belief (back to the start prior)."""
-        self.alpha = None
-        self.support = None
+        self.last = None
         self.log_likelihood = 0.0
         self.n_steps = 0
 
     def step(self, obs_signature: np.ndarray, gear: int | None = None) -> StepResult:
         """Assimilate one observed signature (L,); gear +1 / -1 / None (unknown)."""
         m = self.model
-        n_s = m.n_states
-        if self.alpha is None:
-            pred = m.start.copy()
-        elif self.support is not None:
-            pred = m.transition.predict_sparse(self.alpha, self.support)
-        else:
-            pred = m.transition.predict(self.alpha)
-        fwd, rev = m._allowed_blocks(gear)
-        if not fwd:
-            pred[: m.n_trees] = 0.0
-        if not rev:
-            pred[m.n_trees :] = 0.0
-        support = None
-        if m.cfg.prune_mass > 0 and self.alpha is not None:
-            # dropped predicted mass <= prune_mass (module docstring)
-            support = np.flatnonzero(pred > m.cfg.prune_mass / n_s)
-            if support.size > n_s // 4:
-                support = None
-        if support is None:
-            alpha = pred * m.emission(obs_signature, gear)
-            self.last_support = n_s
-            c = float(alpha.sum())
-        else:
-            alpha = np.zeros(n_s)
-            vals = pred[support] * m.emission_subset(obs_signature, support, gear)
-            alpha[support] = vals
-            self.last_support = int(support.size)
-            c = float(vals.sum())
-        if not c > 0:
-            raise FloatingPointError("every state has zero probability (check gear / prior)")
-        alpha /= c
-        self.log_likelihood += float(np.log(c))
-        self.alpha = alpha
-        self.support = support
+        obs = np.ascontiguousarray(obs_signature, dtype=np.float64)
+        # dropped predicted mass <= prune_mass (module docstring)
+        step = filter_step(
+            self.last,
+            m.start,
+            m.transition,
+            lambda states: (
+                m.emission(obs, gear) if states is None else m.emission_subset(obs, states, gear)
+            ),
+            allowed=m.allowed_states(gear),
+            prune_below=m.cfg.prune_mass / m.n_states,
+            t=self.n_steps,
+        )
+        self.last = step
+        self.last_support = m.n_states if step.support is None else int(step.support.size)
+        self.log_likelihood += step.log_scale
         self.n_steps += 1
-        best_tree, p_tree, best_state = self._best(alpha, support)
-        view = alpha.view()
+        best_tree, p_tree, best_state = self._best(step.alpha, step.support)
+        view = step.alpha.view()
         view.flags.writeable = False
         return StepResult(best_tree, p_tree, best_state, best_state >= m.n_trees, view)
 
@@ -333,11 +312,11 @@ def _emit_one(obs, obs_sum, sig, sig_sum, per_slice, xp, fp, floor, bucket, x0, 
     scale = max(obs.size, sig.size, 1) if per_slice else 1
     if abs(obs_sum - sig_sum) >= xp[xp.size - 1] * scale:
         return floor
-    d = _aligned_l1(obs, sig) / scale
-    return _lookup_one(d, xp, fp, floor, bucket, x0, inv_h)
+    d = aligned_l1(obs, sig) / scale
+    return lookup_one(d, xp, fp, floor, bucket, x0, inv_h)
 
 
-@numba.njit(cache=True, parallel=True, fastmath=FASTMATH)
+@sized_kernel(fastmath=FASTMATH)
 def _emission_all(obs, values, offsets, sums, per_slice, xp, fp, floor, bucket, x0, inv_h, out):
     obs_sum = obs.sum()
     for j in numba.prange(offsets.size - 1):
@@ -345,7 +324,7 @@ def _emission_all(obs, values, offsets, sums, per_slice, xp, fp, floor, bucket, 
         out[j] = _emit_one(obs, obs_sum, sig, sums[j], per_slice, xp, fp, floor, bucket, x0, inv_h)
 
 
-@numba.njit(cache=True, parallel=True, fastmath=FASTMATH)
+@sized_kernel(fastmath=FASTMATH)
 def _emission_subset(
     obs, values, offsets, sums, trees, per_slice, xp, fp, floor, bucket, x0, inv_h, out
 ):
@@ -365,7 +344,54 @@ def _gears(gear: np.ndarray | None, n: int) -> list[int | None]:
     return [int(x) if x != 0 else None for x in g]
 
 
-def localise_online_batch(
+def _gears(gear: np.ndarray | None, n: int) -> list[int | None]:
+    if gear is None:
+        return [None] * n
+    g = np.asarray(gear).ravel()
+    if g.shape != (n,):
+        raise ValueError(f"gear must be ({n},)")
+    return [int(x) if x != 0 else None for x in g]
+
+
+@dataclass(frozen=True)
+class Matches:
+    """The map tree matched to each observation (paper 3.3).
+
+    Attributes
+    ----------
+    tree : (K,) int64
+        Most probable map tree (index into the map's trees) per observation, summed over the
+        directions of travel for the mirrored model.
+    probability : (K,) float64
+        Its posterior: filtered (online) or smoothed (offline).
+    state : (K,) int64
+        Most probable state: ``tree``, or ``N + tree`` for a reverse (mirrored) state.
+    n_trees : int
+        N, trees in the map.
+    mode : Mode
+    """
+
+    tree: np.ndarray
+    probability: np.ndarray
+    state: np.ndarray
+    n_trees: int
+    mode: Mode
+
+    def __len__(self) -> int:
+        return int(self.tree.shape[0])
+
+    @property
+    def reversed(self) -> np.ndarray:
+        """(K,) bool: the best state is a reverse (mirrored) state."""
+        return self.state >= self.n_trees
+
+    @classmethod
+    def empty(cls, n_trees: int, mode: Mode) -> Matches:
+        z = np.zeros(0, dtype=np.int64)
+        return cls(z, np.zeros(0), z.copy(), int(n_trees), Mode(mode))
+
+
+def localise_online(
     map_sigs: Signatures,
     row_starts: np.ndarray,
     observations: Signatures,
@@ -373,8 +399,8 @@ def localise_online_batch(
     cfg: LocaliserConfig | None = None,
     gear: np.ndarray | None = None,
     start_row_prior: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Filtered best tree per observation (the online localiser run over a sequence).
+) -> Matches:
+    """Online localisation by filtering: the :class:`OnlineLocaliser` run over a sequence.
 
     Parameters
     ----------
@@ -391,20 +417,20 @@ def localise_online_batch(
 
     Returns
     -------
-    best : (K,) int64
-        Most probable map tree at each step given the observations so far.
-    probability : (K,) float64
-        Its filtered probability.
+    Matches
+        Filtered: each match from the observations up to it.
     """
     loc = OnlineLocaliser(map_sigs, row_starts, likelihood, cfg, start_row_prior)
     k = len(observations)
     best = np.empty(k, dtype=np.int64)
+    state = np.empty(k, dtype=np.int64)
     prob = np.empty(k)
     for t, g in enumerate(_gears(gear, k)):
         r = loc.step(observations[t], g)
         best[t] = r.best_tree
+        state[t] = r.best_state
         prob[t] = r.probability
-    return best, prob
+    return Matches(best, prob, state, loc.model.n_trees, Mode.ONLINE)
 
 
 def localise_offline(
@@ -415,19 +441,10 @@ def localise_offline(
     cfg: LocaliserConfig | None = None,
     gear: np.ndarray | None = None,
     start_row_prior: np.ndarray | None = None,
-    return_states: bool = False,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> Matches:
     """Offline localisation by forward-backward (smoothing), paper 3.3.
 
-    Parameters are those of :func:`localise_online_batch`; ``return_states`` returns the best
-    *state* (``tree`` or ``N + tree`` for MIRRORED reverse states) instead of the best tree.
-
-    Returns
-    -------
-    best : (K,) int64
-        Most probable map tree (or state) per observation given the whole sequence.
-    probability : (K,) float64
-        Its smoothed probability (summed over directions for a tree).
+    Parameters are those of :func:`localise_online`. Returns smoothed :class:`Matches`.
 
     Notes
     -----
@@ -441,8 +458,114 @@ def localise_offline(
     def emission(t: int) -> np.ndarray:
         return model.emission(observations[t], gears[t])
 
-    groups = None if return_states else model.n_trees
-    best, prob, _ = forward_backward_best(
-        model.start, emission, k, model.transition, n_groups=groups
+    res = forward_backward_best(model.start, emission, k, model.transition, n_groups=model.n_trees)
+    return Matches(res.best, res.probability, res.best_state, model.n_trees, Mode.OFFLINE)
+
+
+def localise(
+    mode: Mode,
+    map_sigs: Signatures,
+    row_starts: np.ndarray,
+    observations: Signatures,
+    likelihood: MatchLikelihood,
+    cfg: LocaliserConfig | None = None,
+    gear: np.ndarray | None = None,
+    start_row_prior: np.ndarray | None = None,
+) -> Matches:
+    """Online (filtering) or offline (smoothing) localisation: the one switch between them."""
+    run = localise_online if Mode(mode) is Mode.ONLINE else localise_offline
+    if len(observations) == 0:
+        return Matches.empty(len(map_sigs), Mode(mode))
+    return run(map_sigs, row_starts, observations, likelihood, cfg, gear, start_row_prior)
+
+
+def direction_model(model: MotionModel, direction: Direction) -> DirectionModel:
+    """The map HMM for a motion model and a known/unknown direction of travel.
+
+    ``MIRRORED`` (ours) always; ``PAPER``: directed when the direction is known, undirected when
+    not.
+    """
+    if MotionModel(model) is MotionModel.MIRRORED:
+        return DirectionModel.MIRRORED
+    return (
+        DirectionModel.DIRECTED
+        if Direction(direction) is Direction.KNOWN
+        else DirectionModel.UNDIRECTED
     )
-    return best, prob
+
+
+def localise_trees(
+    tree_map: TreeMap,
+    query: SurveyTrees,
+    mode: Mode = Mode.OFFLINE,
+    direction: Direction = Direction.KNOWN,
+    model: MotionModel = MotionModel.MIRRORED,
+    start_row: int | None = None,
+    cfg: LocaliserConfig | None = None,
+) -> Matches:
+    """Match a mapped query survey's trees to a map (paper 3.3): the localisation policy.
+
+    Parameters
+    ----------
+    tree_map : TreeMap
+        The map (its trees are the states, its likelihood the emission).
+    query : SurveyTrees
+        The query survey's trees (:func:`treeloc.pipeline.map_survey`), in observation order.
+    mode : Mode
+        ONLINE (filtering) or OFFLINE (smoothing).
+    direction : Direction
+        KNOWN: with the mirrored model, the gear (forward / reverse) of each query pass, read
+        from its trajectory, selects the half of the states; UNKNOWN: both halves are open
+        (the paper's undirected model with ``model=PAPER``).
+    model : MotionModel
+        MIRRORED (ours) or PAPER (directed / undirected), see :func:`direction_model`.
+    start_row : int, optional
+        ``row_id`` of the map row the vehicle starts in; default: anywhere (kidnapped).
+    cfg : LocaliserConfig, optional
+        Motion parameters; default: the map's stored config.
+
+    Returns
+    -------
+    Matches
+    """
+    base = cfg or tree_map.config.localisation
+    chosen = direction_model(model, direction)
+    lcfg = base.model_copy(update={"direction": chosen})
+    obs = query.trees.height_signature
+    if tree_map.n_trees == 0:
+        raise InputError(str(tree_map.provenance.get("path", "map")), "the map holds no trees")
+    gear = None
+    if chosen is DirectionModel.MIRRORED and Direction(direction) is Direction.KNOWN:
+        gear_of_pass = {p.row.row_id: p.row.gear for p in query.passes}
+        gear = np.array([gear_of_pass[int(r)] for r in query.trees.row_id], dtype=np.int64)
+    prior = None
+    if start_row is not None:
+        map_rows = tree_map.trees.row_id[tree_map.row_starts]
+        if start_row not in set(map_rows.tolist()):
+            raise InputError(
+                "--start-row",
+                f"map has no row {start_row} (rows: {map_rows.min()}..{map_rows.max()})",
+            )
+        prior = (map_rows == start_row).astype(np.float64)
+    return localise(
+        mode,
+        tree_map.height_signature,
+        tree_map.row_starts,
+        obs,
+        tree_map.likelihood,
+        lcfg,
+        gear=gear,
+        start_row_prior=prior,
+    )
+
+
+def _start_row_prior(tree_map: TreeMap, start_row: int | None) -> np.ndarray | None:
+    """(R,) prior over the map's rows putting all mass on row ``start_row`` (a ``row_id``)."""
+    if start_row is None:
+        return None
+    map_rows = tree_map.trees.row_id[tree_map.row_starts]
+    if start_row not in set(map_rows.tolist()):
+        raise InputError(
+            "--start-row", f"map has no row {start_row} (rows: {map_rows.min()}..{map_rows.max()})"
+        )
+    return (map_rows == start_row).astype(np.float64)

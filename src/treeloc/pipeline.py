@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from treeloc.config import TreelocConfig
+from treeloc.config import TreeConfig, TreelocConfig
 from treeloc.ground import height_above_ground
 from treeloc.rows import (
     RowPass,
@@ -30,9 +30,7 @@ from treeloc.slices import (
     slice_of,
 )
 from treeloc.survey import Survey
-
-#: trunk hits: this band of heights above ground, metres
-TRUNK_BAND_M = (0.15, 0.9)
+from treeloc.treemap import TreeTable
 
 Progress = Callable[[Iterable[int], str, int], Iterable[int]]
 
@@ -68,36 +66,6 @@ class PassResult:
 
 
 @dataclass(frozen=True)
-class TreeTable:
-    """Trees found in a survey, columnar, in (row pass, index) order (paper 3.2).
-
-    All arrays have shape (K,). ``x, y`` are trunk estimates in the survey frame relative to the
-    survey origin (add ``origin`` for the survey-frame coordinates). ``slice_start/stop`` are the
-    half-open slice range of the tree within its pass.
-    """
-
-    tree_id: NDArray[np.int64]
-    row_id: NDArray[np.int64]
-    index: NDArray[np.int64]
-    x: NDArray[np.float64]
-    y: NDArray[np.float64]
-    s_m: NDArray[np.float64]
-    width: NDArray[np.float64]
-    height: NDArray[np.float64]
-    volume: NDArray[np.float64]
-    n_points: NDArray[np.int64]
-    small: NDArray[np.bool_]
-    time: NDArray[np.float64]
-    slice_start: NDArray[np.int64]
-    slice_stop: NDArray[np.int64]
-    height_signature: Signatures
-    volume_signature: Signatures
-
-    def __len__(self) -> int:
-        return int(self.tree_id.shape[0])
-
-
-@dataclass(frozen=True)
 class SurveyTrees:
     """The mapping pipeline's result for one survey."""
 
@@ -108,11 +76,11 @@ class SurveyTrees:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def fill_unobserved_slices(f: SliceFeatures, cfg: SliceConfig, max_fill_m: float = 1.0) -> SliceFeatures:
+def fill_unobserved_slices(f: SliceFeatures, cfg: SliceConfig) -> SliceFeatures:
     """Interpolate slices that no scan reached (uneven sampling), not slices that saw a gap.
 
     A slice of the band with no return at all, not even from the ground, was not observed: the
-    vehicle moved more than a slice between two scans. Runs of such slices up to ``max_fill_m``
+    vehicle moved more than a slice between two scans. Runs of such slices up to ``cfg.max_fill_m``
     long take height and volume linearly interpolated from their observed neighbours; the
     difference of moving averages is recomputed. Observed slices are untouched.
     """
@@ -124,7 +92,7 @@ def fill_unobserved_slices(f: SliceFeatures, cfg: SliceConfig, max_fill_m: float
     edges = np.flatnonzero(np.diff(np.concatenate([[1], (~seen).astype(np.int8), [1]]).astype(np.int8)) != 0)
     for a, b in zip(edges[0::2], edges[1::2], strict=False):
         unseen_run[a:b] = b - a
-    fill = ~seen & (unseen_run * f.slice_width_m <= max_fill_m)
+    fill = ~seen & (unseen_run * f.slice_width_m <= cfg.max_fill_m)
     fill &= (t > np.flatnonzero(seen)[0]) & (t < np.flatnonzero(seen)[-1])
     if not fill.any():
         return f
@@ -144,7 +112,7 @@ def process_pass(survey: Survey, row: RowPass, idx: NDArray[np.int64], cfg: Tree
     # Height above a ground model of the pass, not raw z (terrain slopes and undulates).
     height, _ground = height_above_ground(s, lateral, xyz[:, 2], cfg.ground)
     # Keep the scanned line: a lateral band on the sensor side, estimated from the data.
-    offset = cfg.rows.line_offset_m or estimate_line_offset(lateral, height)
+    offset = cfg.rows.line_offset_m or estimate_line_offset(lateral, height, cfg.rows)
     band = (lateral > cfg.rows.band_near_m) & (lateral < cfg.rows.band_far_factor * offset)
     band &= (s >= 0.0) & (s <= row.length_m)
     # 2. Slices of 0.2 m: max height, occupied-voxel volume, difference of moving averages.
@@ -166,8 +134,11 @@ def process_pass(survey: Survey, row: RowPass, idx: NDArray[np.int64], cfg: Tree
     )
 
 
-def pass_trees(p: PassResult, survey: Survey, sensor_side: int) -> dict[str, NDArray[np.generic] | list[NDArray[np.float64]]]:
+def pass_trees(
+    p: PassResult, survey: Survey, sensor_side: int, cfg: TreeConfig | None = None
+) -> dict[str, NDArray[np.generic] | list[NDArray[np.float64]]]:
     """Stage 4: each tree or small-tree segment becomes a tree with its signatures."""
+    cfg = cfg or TreeConfig()
     f = p.features
     starts, stops, small = p.segmentation.trees()
     k = starts.shape[0]
@@ -183,9 +154,9 @@ def pass_trees(p: PassResult, survey: Survey, sensor_side: int) -> dict[str, NDA
         sel = order[lo[i] : hi[i]]
         h = p.point_height[sel]
         centre = f.s0_m + 0.5 * (starts[i] + stops[i]) * f.slice_width_m
-        trunk = (h > TRUNK_BAND_M[0]) & (h < TRUNK_BAND_M[1])
-        trunk &= np.abs(p.point_lateral[sel] - p.line_offset_m) < 1.0
-        if np.count_nonzero(trunk) >= 3:
+        trunk = (h > cfg.trunk_band_m[0]) & (h < cfg.trunk_band_m[1])
+        trunk &= np.abs(p.point_lateral[sel] - p.line_offset_m) < cfg.trunk_lateral_m
+        if np.count_nonzero(trunk) >= cfg.trunk_min_hits:
             s_trunk[i] = float(np.median(p.point_s[sel][trunk]))
             l_trunk[i] = float(np.median(p.point_lateral[sel][trunk]))
         else:
@@ -264,7 +235,7 @@ def map_survey(survey: Survey, cfg: TreelocConfig | None = None, progress: Progr
     timings["passes"] = time.perf_counter() - t0 - timings["rows"]
     t1 = time.perf_counter()
     # 3.2 Characterisation: one tree per tree/small segment, with its height signature.
-    per_pass = [pass_trees(p, survey, survey.sensor_side) for p in passes]
+    per_pass = [pass_trees(p, survey, survey.sensor_side, cfg.trees) for p in passes]
     trees = build_tree_table(per_pass, [p.row.row_id for p in passes])
     timings["trees"] = time.perf_counter() - t1
     return SurveyTrees(survey=survey, passes=passes, trees=trees, config=cfg, timings=timings)

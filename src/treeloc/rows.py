@@ -18,35 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
 from scipy.ndimage import uniform_filter1d
 
+from treeloc.config import RowConfig
 from treeloc.survey import Trajectory
-
-
-class RowConfig(BaseModel):
-    """Row pass detection and the lateral band of the scanned line."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    heading_smoothing_s: float = Field(2.0, gt=0, description="window of the yaw-rate smoother")
-    max_yaw_rate_rad_s: float = Field(0.06, gt=0, description="above this the vehicle is turning")
-    max_heading_deviation_rad: float = Field(
-        0.35, gt=0, description="a pass's heading stays this close to its median"
-    )
-    min_speed_m_s: float = Field(0.05, ge=0, description="slower than this counts as standing")
-    min_row_length_m: float = Field(8.0, gt=0, description="shorter straight stretches are dropped")
-    path_smoothing_m: float = Field(4.0, gt=0, description="window of the path smoother")
-    path_step_m: float = Field(0.25, gt=0, description="spacing of the resampled path")
-    band_near_m: float = Field(0.6, ge=0, description="lateral start of the band (the vehicle)")
-    band_far_factor: float = Field(
-        1.9,
-        gt=1,
-        description="band ends at this times the line's lateral offset: past it, the next line",
-    )
-    line_offset_m: float | None = Field(
-        None, gt=0, description="lateral offset of the scanned line; None: estimate from the data"
-    )
 
 
 @dataclass(frozen=True)
@@ -249,7 +224,9 @@ def row_coordinates(
     return s, lateral
 
 
-def estimate_line_offset(lateral: NDArray[np.float64], height: NDArray[np.float64]) -> float:
+def estimate_line_offset(
+    lateral: NDArray[np.float64], height: NDArray[np.float64], cfg: RowConfig | None = None
+) -> float:
     """Lateral offset of the scanned line of trees: the trunk line, from the data.
 
     Trunks are solid and sit on the line, so hits 0.5-1.3 m above ground (above the weeds,
@@ -258,13 +235,16 @@ def estimate_line_offset(lateral: NDArray[np.float64], height: NDArray[np.float6
     trunks, seen through gaps, are farther and weaker). Where a pass holds few such hits, canopy
     hits (1.5-4 m) stand in.
     """
-    sel = (lateral > 0.5) & (lateral < 15.0)
-    for lo, hi in ((0.5, 1.3), (1.5, 4.0)):
+    cfg = cfg or RowConfig()
+    near, far = 0.5, cfg.line_search_max_m
+    sel = (lateral > near) & (lateral < far)
+    for lo, hi in (cfg.trunk_band_m, cfg.canopy_band_m):
         m = sel & (height > lo) & (height < hi)
-        if np.count_nonzero(m) >= 50:
-            hist, edges = np.histogram(lateral[m], bins=np.arange(0.5, 15.0 + 1e-9, 0.1))
+        if np.count_nonzero(m) >= cfg.line_min_hits:
+            hist, edges = np.histogram(lateral[m], bins=np.arange(near, far + 1e-9, 0.1))
             hist = uniform_filter1d(hist.astype(np.float64), 5)
-            is_peak = (hist >= np.roll(hist, 1)) & (hist >= np.roll(hist, -1)) & (hist >= 0.4 * hist.max())
+            is_peak = (hist >= np.roll(hist, 1)) & (hist >= np.roll(hist, -1))
+            is_peak &= hist >= cfg.line_peak_fraction * hist.max()
             peak = int(np.flatnonzero(is_peak)[0])
             return float(0.5 * (edges[peak] + edges[peak + 1]))
-    return float(np.median(lateral[sel])) if np.any(sel) else 3.5
+    return float(np.median(lateral[sel])) if np.any(sel) else cfg.default_line_offset_m

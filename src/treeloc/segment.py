@@ -45,13 +45,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import IntEnum, StrEnum
+from enum import IntEnum
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
-from scipy.special import gammaln
-from scipy.stats import gamma as gamma_dist
 
+from treeloc.config import Family, Likelihood, Model, SegmentationConfig
 from treeloc.hsmm import hsmm_viterbi, segments_from_states
 from treeloc.slices import SliceFeatures, slice_of
 
@@ -82,160 +80,6 @@ class State(IntEnum):
     TREE = 1
     BOUNDARY = 2
     SMALL = 3
-
-
-class Model(StrEnum):
-    """Which segmentation model to run."""
-
-    FOUR_STATE = "four_state"
-    """The paper's orchard model: gap, tree, boundary, small tree; height, volume and dma."""
-    WELLINGTON3 = "wellington3"
-    """Baseline of Wellington et al. 2012: gap, tree, boundary; height only."""
-
-
-class Family(StrEnum):
-    """Distribution family of an observation likelihood."""
-
-    GAUSSIAN = "gaussian"
-    GAMMA = "gamma"
-    """For a positive feature (volume): vanishes at 0, so an empty slice is no tree."""
-
-
-class Likelihood(BaseModel):
-    """An observation likelihood on one slice feature, given by its mean and standard
-    deviation (units of that feature) and its family."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    mean: float
-    std: float = Field(gt=0)
-    family: Family = Family.GAUSSIAN
-
-    @model_validator(mode="after")
-    def _gamma_positive(self) -> Likelihood:
-        if self.family is Family.GAMMA and self.mean <= 0:
-            raise ValueError("a gamma likelihood needs a positive mean")
-        return self
-
-    def log_pdf(self, x: np.ndarray) -> np.ndarray:
-        """Log density at ``x`` (any shape); ``-inf`` outside the support."""
-        x = np.asarray(x, dtype=np.float64)
-        if self.family is Family.GAUSSIAN:
-            z = (x - self.mean) / self.std
-            return -0.5 * z * z - np.log(self.std * np.sqrt(2.0 * np.pi))
-        shape = (self.mean / self.std) ** 2
-        scale = self.std**2 / self.mean
-        with np.errstate(divide="ignore", invalid="ignore"):
-            out = ((shape - 1.0) * np.log(x) - x / scale - gammaln(shape)
-                   - shape * np.log(scale))
-        return np.where(x > 0, out, -np.inf)
-
-    def fitted(self, values: np.ndarray, min_std: float) -> Likelihood:
-        """Maximum-likelihood refit of the same family to ``values`` (at least two)."""
-        values = np.asarray(values, dtype=np.float64)
-        if self.family is Family.GAUSSIAN:
-            return self.model_copy(update={"mean": float(values.mean()),
-                                           "std": max(float(values.std()), min_std)})
-        pos = values[values > 0]
-        if pos.size < 2 or np.ptp(pos) == 0:
-            return self
-        shape, _, scale = gamma_dist.fit(pos, floc=0.0)
-        mean = shape * scale
-        return self.model_copy(update={"mean": float(mean),
-                                       "std": max(float(np.sqrt(shape) * scale), min_std)})
-
-
-class SegmentationConfig(BaseModel):
-    """Parameters of the orchard HSMM (paper 3.1), in physical units.
-
-    Attributes
-    ----------
-    model : Model
-        Four-state orchard model (paper) or the three-state height-only baseline.
-    tree_width_mean_m, tree_width_std_m : float
-        Gaussian tree-width duration (m).
-    max_tree_width_m : float
-        Longest tree segment (m); longer canopies are split by a boundary.
-    small_width_min_m, small_width_max_m : float
-        Uniform small-tree width (m).
-    gap_min_m, gap_max_m : float
-        Uniform gap width (m); the minimum stops gap/small-tree flicker.
-    p_gap_to_small : float
-        Probability that a gap is followed by a small tree rather than a tree.
-    p_tree_to_boundary : float
-        Probability that a tree is followed by a touching tree (through a boundary slice)
-        rather than by a gap.
-    gap_height_m, small_height_m : Likelihood
-        Slice height likelihoods of gap and small tree (m). Defaults: weeds and ground give
-        0-0.4 m; young replants are 1-2.5 m tall.
-    tree_volume_m3 : Likelihood
-        Slice volume likelihood of tree (m^3 per 0.2 m slice with 0.2 m voxels), a gamma
-        (positive, vanishing at 0, so an empty slice is never tree-like). Default: a one-sided
-        scan of a 3-7 m crown fills 20-35 voxel rows, 2-5 voxels deep; on the simulator the
-        tree-slice volumes have mean 0.59, std 0.26 m^3.
-    boundary_dma_m3 : Likelihood
-        Gaussian likelihood of the difference of moving averages of volume at a boundary
-        (m^3): where two crowns meet the volume is ~0.2-0.4 m^3 below its surroundings
-        (fitted on the simulator: mean 0.21, std 0.13; a higher mean places boundaries at the
-        deepest part of the dip and measured better, 0.94-0.96 vs 0.92 of trees within two
-        slices).
-    tree_height_m, boundary_height_m : Likelihood
-        Height likelihoods of tree and boundary, used by ``Model.WELLINGTON3`` only (m).
-    gap_clutter_fraction, clutter_max_height_m : float
-        A gap slice may hold a thin object (an end post, a sprinkler riser, a tall weed): the
-        gap height likelihood is the weed Gaussian mixed with this fraction of a uniform
-        density over 0..``clutter_max_height_m``. A post one or two slices wide then costs a
-        gap less than opening a small-tree segment around it; a real replant, several slices
-        of canopy, still wins the small-tree state.
-    log_likelihood_floor : float
-        Lower bound of every per-slice observation log likelihood: a single outlying slice
-        (a post or a tall weed in a gap, a ray through a crown) cannot veto a state.
-    max_unscanned_m : float
-        Runs of slices without any point up to this long (m) are taken as unscanned (the
-        scanner moved more than a slice between two scans) and carry no evidence; longer runs
-        without points are observations of emptiness (height 0, volume 0).
-    censor_ends : bool
-        Let the first and the last segment of the row be cut short.
-    """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    model: Model = Model.FOUR_STATE
-    slice_width_m: float = Field(0.2, gt=0)
-    tree_width_mean_m: float = Field(5.0, gt=0)
-    tree_width_std_m: float = Field(0.9, gt=0)
-    max_tree_width_m: float = Field(8.0, gt=0)
-    small_width_min_m: float = Field(0.8, gt=0)
-    small_width_max_m: float = Field(2.6, gt=0)
-    gap_min_m: float = Field(0.6, gt=0)
-    gap_max_m: float = Field(60.0, gt=0)
-    p_gap_to_small: float = Field(0.15, gt=0, lt=1)
-    p_tree_to_boundary: float = Field(0.7, gt=0, lt=1)
-    gap_height_m: Likelihood = Likelihood(mean=0.15, std=0.25)
-    small_height_m: Likelihood = Likelihood(mean=1.8, std=0.6)
-    tree_volume_m3: Likelihood = Likelihood(mean=0.55, std=0.25, family=Family.GAMMA)
-    boundary_dma_m3: Likelihood = Likelihood(mean=0.3, std=0.15)
-    tree_height_m: Likelihood = Likelihood(mean=5.0, std=1.5)
-    boundary_height_m: Likelihood = Likelihood(mean=3.0, std=1.2)
-    log_likelihood_floor: float = -12.0
-    gap_clutter_fraction: float = Field(0.03, ge=0, lt=1)
-    clutter_max_height_m: float = Field(8.0, gt=0)
-    max_unscanned_m: float = Field(0.6, ge=0)
-    censor_ends: bool = True
-
-    @model_validator(mode="after")
-    def _ranges(self) -> SegmentationConfig:
-        if self.small_width_min_m > self.small_width_max_m:
-            raise ValueError("small_width_min_m must not exceed small_width_max_m")
-        if self.gap_min_m > self.gap_max_m:
-            raise ValueError("gap_min_m must not exceed gap_max_m")
-        if self.max_tree_width_m < self.slice_width_m:
-            raise ValueError("max_tree_width_m must be at least one slice")
-        return self
-
-    def slices(self, length_m: float) -> int:
-        """A length in whole slices (at least 1)."""
-        return max(1, int(round(length_m / self.slice_width_m)))
 
 
 @dataclass(frozen=True)

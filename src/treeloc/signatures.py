@@ -15,13 +15,14 @@ reductions of a signature compared by absolute difference; see :class:`Descripto
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 
 import numba
 import numpy as np
+
+from treeloc._kernels import FASTMATH, aligned_l1, segment_reduce, sized_kernel
 
 __all__ = [
     "Descriptor",
@@ -32,32 +33,7 @@ __all__ = [
     "signature_difference_many_vs_many",
     "signature_difference_one_vs_many",
     "signature_difference_subset",
-    "serial_below",
 ]
-
-
-#: fastmath flags of the Eq. 2 kernels: reassociation lets LLVM vectorise the L1 sums (2-3x
-#: measured); no ``nnan`` / ``ninf`` (the kernels compare against inf)
-FASTMATH = {"reassoc", "nsz", "arcp", "contract"}
-
-#: below this many items per call the parallel kernels run on one thread: thread start-up and,
-#: on a loaded machine, waiting for a busy core cost more than the work (measured: a 1e3-state
-#: band step 0.1 ms on 1 thread vs ~10 ms on 2 threads with the other core busy)
-PARALLEL_MIN_ITEMS = 200_000
-
-
-@contextmanager
-def serial_below(n_items: int, threshold: int = PARALLEL_MIN_ITEMS) -> Iterator[None]:
-    """Run the numba kernels inside on one thread when ``n_items < threshold``."""
-    if n_items >= threshold:
-        yield
-        return
-    previous = numba.get_num_threads()
-    numba.set_num_threads(1)
-    try:
-        yield
-    finally:
-        numba.set_num_threads(previous)
 
 
 @dataclass(frozen=True)
@@ -178,47 +154,21 @@ def _gather(values, offsets, idx, new_offsets):
     return out
 
 
-@numba.njit(cache=True, inline="always", fastmath=FASTMATH)
-def _aligned_l1(a, b):
-    """Eq. 2 on two 1-D arrays (any order of lengths)."""
-    if a.size >= b.size:
-        long_ = a
-        short = b
-    else:
-        long_ = b
-        short = a
-    nl = long_.size
-    ns = short.size
-    total = 0.0
-    for k in range(nl):
-        total += abs(long_[k])
-    best = np.inf
-    for i in range(nl - ns + 1):
-        # |long - pad(short)|_1 = sum|long| + sum over the overlap of (|long - short| - |long|)
-        acc = 0.0
-        for k in range(ns):
-            x = long_[i + k]
-            acc += abs(x - short[k]) - abs(x)
-        if acc < best:
-            best = acc
-    return total + best
-
-
 @numba.njit(cache=True, fastmath=FASTMATH)
 def _signature_difference(a, b):
-    return _aligned_l1(a, b)
+    return aligned_l1(a, b)
 
 
-@numba.njit(cache=True, parallel=True, fastmath=FASTMATH)
+@sized_kernel(fastmath=FASTMATH)
 def _one_vs_many(obs, values, offsets):
     n = offsets.size - 1
     out = np.empty(n, dtype=np.float64)
     for j in numba.prange(n):
-        out[j] = _aligned_l1(obs, values[offsets[j] : offsets[j + 1]])
+        out[j] = aligned_l1(obs, values[offsets[j] : offsets[j + 1]])
     return out
 
 
-@numba.njit(cache=True, parallel=True, fastmath=FASTMATH)
+@sized_kernel(fastmath=FASTMATH)
 def _many_vs_many(va, oa, vb, ob):
     na = oa.size - 1
     nb = ob.size - 1
@@ -226,7 +176,7 @@ def _many_vs_many(va, oa, vb, ob):
     for i in numba.prange(na):
         a = va[oa[i] : oa[i + 1]]
         for j in range(nb):
-            out[i, j] = _aligned_l1(a, vb[ob[j] : ob[j + 1]])
+            out[i, j] = aligned_l1(a, vb[ob[j] : ob[j + 1]])
     return out
 
 
@@ -266,14 +216,13 @@ def signature_difference_one_vs_many(obs: np.ndarray, sigs: Signatures) -> np.nd
     (N,) float64
         ``out[j] = signature_difference(obs, sigs[j])``.
     """
-    with serial_below(len(sigs)):
-        return _one_vs_many(np.ascontiguousarray(obs, dtype=np.float64), sigs.values, sigs.offsets)
+    obs = np.ascontiguousarray(obs, dtype=np.float64)
+    return _one_vs_many.sized(len(sigs))(obs, sigs.values, sigs.offsets)
 
 
 def signature_difference_many_vs_many(a: Signatures, b: Signatures) -> np.ndarray:
     """Eq. 2 between every pair: (Na, Nb) float64 with ``out[i, j] = d(a[i], b[j])``."""
-    with serial_below(len(a) * len(b)):
-        return _many_vs_many(a.values, a.offsets, b.values, b.offsets)
+    return _many_vs_many.sized(len(a) * len(b))(a.values, a.offsets, b.values, b.offsets)
 
 
 class Descriptor(StrEnum):
@@ -308,29 +257,10 @@ def scalar_descriptor(descriptor: Descriptor, sigs: Signatures) -> np.ndarray:
     """
     descriptor = Descriptor(descriptor)
     if descriptor is Descriptor.MAX_HEIGHT:
-        return _segment_reduce(sigs.values, sigs.offsets, True)
+        return segment_reduce(sigs.values, sigs.offsets, True)
     if descriptor is Descriptor.TOTAL_VOLUME:
-        return _segment_reduce(sigs.values, sigs.offsets, False)
+        return segment_reduce(sigs.values, sigs.offsets, False)
     raise ValueError(f"{descriptor.value} is not a scalar descriptor")
-
-
-@numba.njit(cache=True)
-def _segment_reduce(values, offsets, use_max):
-    n = offsets.size - 1
-    out = np.zeros(n, dtype=np.float64)
-    for j in range(n):
-        a = offsets[j]
-        b = offsets[j + 1]
-        if b > a:
-            acc = values[a]
-            for k in range(a + 1, b):
-                if use_max:
-                    if values[k] > acc:
-                        acc = values[k]
-                else:
-                    acc += values[k]
-            out[j] = acc
-    return out
 
 
 def descriptor_difference_one_vs_many(
@@ -361,12 +291,12 @@ def descriptor_difference_one_vs_many(
     return np.abs(scalar_descriptor(descriptor, sigs) - scalar_descriptor(descriptor, one)[0])
 
 
-@numba.njit(cache=True, parallel=True, fastmath=FASTMATH)
+@sized_kernel(fastmath=FASTMATH)
 def _one_vs_subset(obs, values, offsets, indices):
     out = np.empty(indices.size, dtype=np.float64)
     for m in numba.prange(indices.size):
         j = indices[m]
-        out[m] = _aligned_l1(obs, values[offsets[j] : offsets[j + 1]])
+        out[m] = aligned_l1(obs, values[offsets[j] : offsets[j + 1]])
     return out
 
 
@@ -377,7 +307,5 @@ def signature_difference_subset(
     idx = np.ascontiguousarray(indices, dtype=np.int64)
     if idx.size and (idx.min() < 0 or idx.max() >= len(sigs)):
         raise IndexError("signature_difference_subset: index out of range")
-    with serial_below(idx.size):
-        return _one_vs_subset(
-            np.ascontiguousarray(obs, dtype=np.float64), sigs.values, sigs.offsets, idx
-        )
+    obs = np.ascontiguousarray(obs, dtype=np.float64)
+    return _one_vs_subset.sized(idx.size)(obs, sigs.values, sigs.offsets, idx)

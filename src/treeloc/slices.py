@@ -14,8 +14,9 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.ndimage import uniform_filter1d
+
+from treeloc.config import SliceConfig
 
 __all__ = [
     "SliceConfig",
@@ -25,42 +26,6 @@ __all__ = [
     "moving_average",
     "slice_of",
 ]
-
-
-class SliceConfig(BaseModel):
-    """Slicing and voxel parameters (paper 3.1).
-
-    Attributes
-    ----------
-    slice_width_m : float
-        Along-row width of a slice (paper: 0.2 m).
-    voxel_edge_m : float
-        Edge of the cubic voxels that measure volume (the paper does not say; 0.2 m).
-    dma_broad_m : float
-        Width of the broad moving-average window of volume (about half a tree: the local
-        surroundings of a slice).
-    dma_narrow_m : float
-        Width of the narrow moving-average window of volume (a few slices: the immediate
-        neighbourhood, wide enough to smooth single-slice noise).
-    volume_min_height_m : float
-        Points at or below this height above ground are ground returns: they count for the
-        slice's point count and height, not for its volume (a ground stripe would otherwise add
-        a constant to every slice).
-    """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    slice_width_m: float = Field(0.2, gt=0)
-    voxel_edge_m: float = Field(0.2, gt=0)
-    dma_broad_m: float = Field(4.0, gt=0)
-    dma_narrow_m: float = Field(0.6, gt=0)
-    volume_min_height_m: float = Field(0.1, ge=0)
-
-    @model_validator(mode="after")
-    def _windows_ordered(self) -> SliceConfig:
-        if self.dma_narrow_m >= self.dma_broad_m:
-            raise ValueError("dma_narrow_m must be smaller than dma_broad_m")
-        return self
 
 
 @dataclass(frozen=True)

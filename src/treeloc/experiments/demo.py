@@ -26,9 +26,8 @@ def map_truth(map_path: Path, survey: Path) -> TruthKeys:
     """Truth keys of a map's trees, from the map's own survey's truth."""
     from treeloc.io.mapfile import read_map
 
-    m = read_map(map_path)
-    t = m.trees
-    return assign_truth(t["x"], t["y"], t["time"], read_truth_csv(survey / "truth" / "trees.csv"), read_truth_csv(survey / "truth" / "passes.csv"))
+    t = read_map(map_path).trees
+    return assign_truth(t.x, t.y, t.time, read_truth_csv(survey / "truth" / "trees.csv"), read_truth_csv(survey / "truth" / "passes.csv"))
 
 
 def score_matches(matches: Path, query: Path, mkeys: TruthKeys) -> tuple[float, int]:
@@ -46,6 +45,7 @@ def score_matches(matches: Path, query: Path, mkeys: TruthKeys) -> tuple[float, 
 
 def run_demo(out: Path, orchard_seed: int = 0, small: bool = True) -> str:
     from treeloc.app import run_localise, run_map
+    from treeloc.config import Direction, Mode
     from treeloc.simulate import Scenario, simulate, summary, write_survey
 
     out.mkdir(parents=True, exist_ok=True)
@@ -59,11 +59,11 @@ def run_demo(out: Path, orchard_seed: int = 0, small: bool = True) -> str:
         surveys[scenario] = folder
         lines.append(f"simulated {scenario}: " + summary(sim).replace("\n", "; "))
     map_path = out / "map.gpkg"
-    lines.append(run_map(surveys["map"], map_path, overwrite=True))
+    lines.append(str(run_map(surveys["map"], map_path, overwrite=True)))
     mkeys = map_truth(map_path, surveys["map"])
     for mode in ("offline", "online"):
         matches = out / f"matches_{mode}.csv"
-        lines.append(run_localise(surveys["repeat"], map_path, matches, mode=mode, direction="known", overwrite=True))
+        lines.append(str(run_localise(surveys["repeat"], map_path, matches, mode=Mode(mode), direction=Direction.KNOWN, overwrite=True)))
         ratio, n = score_matches(matches, surveys["repeat"], mkeys)
         lines.append(f"  {mode}: {100 * ratio:.1f}% of {n} observed trees matched to the right map tree (truth)")
     return "\n".join(lines)

@@ -29,12 +29,10 @@ each (panel, level, repeat) is reproducible and shared by all variants.
 from __future__ import annotations
 
 import csv
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from enum import StrEnum
 from pathlib import Path
 
-import numba
 import numpy as np
 
 from treeloc.experiments.perturb import (
@@ -61,8 +59,8 @@ from treeloc.likelihood import (
 from treeloc.localise import (
     DirectionModel,
     LocaliserConfig,
-    localise_offline,
-    localise_online_batch,
+    Mode,
+    localise,
 )
 from treeloc.signatures import signature_difference_many_vs_many
 
@@ -75,7 +73,6 @@ __all__ = [
     "fig12",
     "fig12_sweep",
     "localise_variant",
-    "numba_threads",
     "panel_query_maker",
     "plot_fig12",
     "plot_self_similarity",
@@ -275,28 +272,8 @@ def localise_variant(
     else:
         direction = DirectionModel.DIRECTED if directed else DirectionModel.UNDIRECTED
     lcfg = base.model_copy(update={"direction": direction})
-    fn = localise_offline if variant.value.startswith("offline") else localise_online_batch
-    best, _ = fn(states.heights, states.row_starts, query.heights, likelihood, lcfg, gear=gear)
-    return best
-
-
-@contextmanager
-def numba_threads(n: int | None) -> Iterator[None]:
-    """Run numba's parallel kernels on ``n`` threads inside the block (None: unchanged).
-
-    On small maps (hundreds of states) the per-step kernels are microseconds of work and
-    thread wake-ups dominate, worst on a loaded machine (measured: offline localisation of
-    600 observations on a 621-tree map, 3.9 s with 2 threads under load vs 0.33 s with 1).
-    """
-    if n is None:
-        yield
-        return
-    old = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
-    try:
-        yield
-    finally:
-        numba.set_num_threads(old)
+    mode = Mode.OFFLINE if variant.value.startswith("offline") else Mode.ONLINE
+    return localise(mode, states.heights, states.row_starts, query.heights, likelihood, lcfg, gear=gear).tree
 
 
 def fig12_sweep(
@@ -311,7 +288,6 @@ def fig12_sweep(
     cfg: LocaliserConfig | None = None,
     window_length: int = 10,
     dtw_repeats: int | None = 1,
-    threads: int | None = 1,
 ) -> list[dict]:
     """Correct-match ratio per level, repeat and variant for one Fig. 12 panel.
 
@@ -338,8 +314,6 @@ def fig12_sweep(
     dtw_repeats : int, optional
         Run the DTW baseline on the first ``dtw_repeats`` repeats of each level only (it is
         ~3 s per query on a 600-tree map, the HMM variants ~1 s together); None = all.
-    threads : int, optional
-        numba threads during the sweep (:func:`numba_threads`; None = unchanged).
 
     Returns
     -------
@@ -352,12 +326,11 @@ def fig12_sweep(
     panel_label = panel.value if isinstance(panel, Panel) else str(panel)
     panel_idx = list(Panel).index(Panel(panel)) if panel_label in set(Panel) else 99
     out = []
-    with numba_threads(threads):
-        for level in levels:
-            for rep in range(repeats):
-                out += _sweep_point(states, map_rows, make_query, float(level), rep, variants,
-                                    int(rng_seed), panel_idx, panel_label, lik, cfg, window_length,
-                                    dtw_repeats)
+    for level in levels:
+        for rep in range(repeats):
+            out += _sweep_point(states, map_rows, make_query, float(level), rep, variants,
+                                int(rng_seed), panel_idx, panel_label, lik, cfg, window_length,
+                                dtw_repeats)
     return out
 
 
@@ -434,7 +407,6 @@ def fig12(
     likelihood: MatchLikelihood | None = None,
     cfg: LocaliserConfig | None = None,
     dtw_repeats: int | None = 1,
-    threads: int | None = 1,
 ) -> list[dict]:
     """All panels of Fig. 12 (panel (a) skipped when no real query rows are given); the
     parameters are those of :func:`fig12_sweep`, ``levels`` per panel (default
@@ -448,7 +420,7 @@ def fig12(
         lv = (levels or {}).get(p, DEFAULT_LEVELS[p])
         maker = panel_query_maker(p, map_rows, real_query_rows)
         table += fig12_sweep(map_rows, maker, lv, variants, repeats, rng_seed, p, lik, cfg,
-                             dtw_repeats=dtw_repeats, threads=threads)
+                             dtw_repeats=dtw_repeats)
     return table
 
 

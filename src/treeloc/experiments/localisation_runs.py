@@ -274,31 +274,31 @@ def _pool(vals: Sequence[tuple[float, int]]) -> float:
 def run_calibration(out: Path, seeds: int, small: bool, say: Say) -> dict:
     """Default (paper noise model) vs truth-calibrated (same-tree differences of Fig. 11,
     leave-one-orchard-out when there are >= 2 orchards, else the same orchard: an oracle) vs
-    self-calibrated (:func:`treeloc.likelihood.self_calibrate`, no truth, per repeat survey)
+    self-calibrated (:func:`treeloc.calibration.self_calibrate`, no truth, per repeat survey)
     likelihood: offline and online directed correct ratio on the repeat surveys."""
-    from treeloc.experiments.localisation import Variant, localise_variant, numba_threads
-    from treeloc.likelihood import calibrate, default_match_likelihood, self_calibrate
+    from treeloc.calibration import self_calibrate
+    from treeloc.experiments.localisation import Variant, localise_variant
+    from treeloc.likelihood import calibrate, default_match_likelihood
 
     data = _surveys(out, seeds, small, say)
     per_orchard_same = {k: _self_similarity([(k, m, qs)])[0] for k, m, qs in data}
     results: dict[str, dict[str, list[tuple[float, int]]]] = {}
     lines = []
-    with numba_threads(1):
-        for k, m, qs in data:
-            states = map_states(m)
-            others = [per_orchard_same[j] for j in per_orchard_same if j != k]
-            truth_lik = calibrate(np.concatenate(others) if others else per_orchard_same[k])
-            for j, q in enumerate(qs):
-                query = query_from_rows(m, q)
-                liks = {"default": default_match_likelihood(), "truth-calibrated": truth_lik}
-                try:
-                    liks["self-calibrated"] = self_calibrate(query.heights, states.heights, states.row_starts).likelihood
-                except ValueError as e:
-                    lines.append(f"  orchard {k} repeat {REPEAT_SEEDS[j]}: self-calibration failed ({e})")
-                for name, lik in liks.items():
-                    for v in (Variant.OFFLINE_DIRECTED, Variant.ONLINE_DIRECTED):
-                        best = localise_variant(v, states, query, lik)
-                        results.setdefault(name, {}).setdefault(v.value, []).append(_ratio(query, best))
+    for k, m, qs in data:
+        states = map_states(m)
+        others = [per_orchard_same[j] for j in per_orchard_same if j != k]
+        truth_lik = calibrate(np.concatenate(others) if others else per_orchard_same[k])
+        for j, q in enumerate(qs):
+            query = query_from_rows(m, q)
+            liks = {"default": default_match_likelihood(), "truth-calibrated": truth_lik}
+            try:
+                liks["self-calibrated"] = self_calibrate(query.heights, states.heights, states.row_starts).likelihood
+            except ValueError as e:
+                lines.append(f"  orchard {k} repeat {REPEAT_SEEDS[j]}: self-calibration failed ({e})")
+            for name, lik in liks.items():
+                for v in (Variant.OFFLINE_DIRECTED, Variant.ONLINE_DIRECTED):
+                    best = localise_variant(v, states, query, lik)
+                    results.setdefault(name, {}).setdefault(v.value, []).append(_ratio(query, best))
     head = f"{'likelihood':18s} {'offline directed %':>19s} {'online directed %':>18s}"
     text = [f"Calibration: correct ratio on {seeds} orchard(s) x {len(REPEAT_SEEDS)} repeat surveys (pooled)", head, "-" * len(head)]
     for name, per in results.items():
@@ -376,36 +376,34 @@ def run_fig12(out: Path, seeds: int, small: bool, say: Say, repeats: int = 2) ->
 
 
 def _localise(states, query, lik, direction, gear, online: bool):  # type: ignore[no-untyped-def]
-    from treeloc.localise import LocaliserConfig, localise_offline, localise_online_batch
+    from treeloc.config import LocaliserConfig, Mode
+    from treeloc.localise import localise
 
-    fn = localise_online_batch if online else localise_offline
-    best, _ = fn(states.heights, states.row_starts, query.heights, lik,
-                 LocaliserConfig(direction=direction), gear=gear)
-    return best
+    mode = Mode.ONLINE if online else Mode.OFFLINE
+    cfg = LocaliserConfig(direction=direction)
+    return localise(mode, states.heights, states.row_starts, query.heights, lik, cfg, gear=gear).tree
 
 
 def _run_variants(data, variants: dict, say: Say, title: str, path: Path) -> dict:  # type: ignore[no-untyped-def]
-    from treeloc.experiments.localisation import numba_threads
     from treeloc.likelihood import default_match_likelihood
 
     lik = default_match_likelihood()
     res: dict[str, list[tuple[float, int]]] = {}
     per_rows = []
-    with numba_threads(1):
-        for k, m, qs, labels in data:
-            states = map_states(m)
-            for q, label in zip(qs, labels, strict=True):
-                if not q:
-                    per_rows.append(f"  orchard {k} {label}: no trees found")
-                    continue
-                query = query_from_rows(m, q)
-                cells = []
-                for name, (direction, use_gear, online) in variants.items():
-                    gear = query.gear.astype(np.int64) if use_gear else None
-                    r = _ratio(query, _localise(states, query, lik, direction, gear, online))
-                    res.setdefault(name, []).append(r)
-                    cells.append(_pct(r[0]))
-                per_rows.append(f"  orchard {k} {label:9s} (n={int(query.scorable.sum()):4d}) " + " ".join(f"{c:>10s}" for c in cells))
+    for k, m, qs, labels in data:
+        states = map_states(m)
+        for q, label in zip(qs, labels, strict=True):
+            if not q:
+                per_rows.append(f"  orchard {k} {label}: no trees found")
+                continue
+            query = query_from_rows(m, q)
+            cells = []
+            for name, (direction, use_gear, online) in variants.items():
+                gear = query.gear.astype(np.int64) if use_gear else None
+                r = _ratio(query, _localise(states, query, lik, direction, gear, online))
+                res.setdefault(name, []).append(r)
+                cells.append(_pct(r[0]))
+            per_rows.append(f"  orchard {k} {label:9s} (n={int(query.scorable.sum()):4d}) " + " ".join(f"{c:>10s}" for c in cells))
     names = list(variants)
     short = [n.replace("offline ", "off ").replace("online ", "on ") for n in names]
     lines = [title, "  correct ratio (%), columns: " + ", ".join(names),

@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import tempfile
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 from treeloc.errors import InputError, OutputExistsError
@@ -65,3 +65,27 @@ def write_bytes(target: str | Path, data: bytes, overwrite: bool = True) -> None
 def write_text(target: str | Path, text: str, overwrite: bool = True) -> None:
     """Write UTF-8 ``text`` to ``target`` atomically."""
     write_bytes(target, text.encode("utf-8"), overwrite)
+
+
+@contextmanager
+def atomic_paths(targets: list[Path], overwrite: bool = False) -> Iterator[list[Path]]:
+    """:func:`atomic_path` for several outputs written together: all appear, or none.
+
+    Every target is checked before anything is written; the renames happen only after every
+    temporary file is complete (a failure before them leaves no output at all).
+    """
+    for t in targets:
+        check_output(t, overwrite)
+    with ExitStack() as stack:
+        tmps = [stack.enter_context(atomic_path(t, overwrite)) for t in targets]
+        yield tmps
+        # the contexts rename in reverse order on exit; every temp file exists by now
+        missing = [t for t in tmps if not t.exists()]
+        if missing:
+            raise FileNotFoundError(f"output not written: {missing[0]}")
+
+
+def run_json_path(target: str | Path) -> Path:
+    """Where the provenance of output ``FILE`` goes: ``FILE.run.json``."""
+    target = Path(target)
+    return target.with_name(target.name + ".run.json")

@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from treeloc.io.atomic import atomic_path
-from treeloc.io.mapfile import MapData
+from treeloc.treemap import TreeMap
 
 TREES_COLUMNS = ("tree_id", "row_id", "index", "x", "y", "width", "height", "volume", "n_points", "small")
 ROWS_COLUMNS = ("row_id", "x0", "y0", "x1", "y1", "n_trees", "t_start", "t_end", "gear", "length_m")
@@ -36,9 +36,11 @@ def write_csv(path: str | Path, columns: Sequence[str], data: Mapping[str, NDArr
             w.writerow([_fmt(c[i]) for c in cols])
 
 
-def export_trees(path: str | Path, m: MapData, overwrite: bool = True) -> None:
-    write_csv(path, TREES_COLUMNS, {c: m.trees[c] for c in TREES_COLUMNS}, overwrite)
+def export_trees(path: str | Path, m: TreeMap, overwrite: bool = True) -> None:
+    """TREES.csv: one row per tree per row side (columns :data:`TREES_COLUMNS`)."""
+    write_csv(path, TREES_COLUMNS, {c: m.trees.column(c) for c in TREES_COLUMNS}, overwrite)
 
 
-def export_rows(path: str | Path, m: MapData, overwrite: bool = True) -> None:
-    write_csv(path, ROWS_COLUMNS, {c: m.rows[c] for c in ROWS_COLUMNS}, overwrite)
+def export_rows(path: str | Path, m: TreeMap, overwrite: bool = True) -> None:
+    """ROWS.csv: one row per row pass (columns :data:`ROWS_COLUMNS`)."""
+    write_csv(path, ROWS_COLUMNS, {c: m.rows.column(c) for c in ROWS_COLUMNS}, overwrite)

@@ -6,7 +6,6 @@ file and the problem in one line.
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -42,15 +41,6 @@ def resolve_survey(survey: str | Path, trajectory: str | Path | None = None) -> 
             raise InputError(survey, "no trajectory given (use -t TRAJECTORY)")
         return survey, traj
     return survey, Path(trajectory)
-
-
-def file_checksum(path: Path) -> str:
-    """SHA-256 of a file, hex."""
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def load_survey(
