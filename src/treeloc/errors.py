@@ -30,3 +30,11 @@ class OutputExistsError(TreelocError):
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         super().__init__(f"{self.path}: already exists (use --overwrite to replace it)")
+
+
+class MissingExtraError(TreelocError):
+    """An optional part is not installed: names the extra that brings it."""
+
+    def __init__(self, what: str, extra: str) -> None:
+        self.extra = extra
+        super().__init__(f"{what} needs the '{extra}' extra: pip install 'treeloc[{extra}]'")

@@ -439,7 +439,12 @@ def subsequence_dtw(
     if DtwBackend(backend) is DtwBackend.NUMBA:
         cost, end, aligned = _subsequence_dtw(q, s, float(penalty) ** 2)
         return float(np.sqrt(cost) / q.size), int(end), aligned
-    from dtaidistance.subsequence.dtw import subsequence_alignment
+    try:
+        from dtaidistance.subsequence.dtw import subsequence_alignment
+    except ImportError:
+        from treeloc.errors import MissingExtraError
+
+        raise MissingExtraError("the dtaidistance DTW backend", "experiments") from None
 
     # dtaidistance's C code needs writeable buffers
     sa = subsequence_alignment(q.copy(), s.copy(), penalty=penalty, use_c=True)

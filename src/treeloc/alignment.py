@@ -1,0 +1,146 @@
+"""The query-to-map transform: a 2D similarity from matched trunk positions (ours).
+
+A query survey lives in its own odometry frame, unrelated to the map's (CONTRACT: localisation
+never relies on the query's absolute coordinates). Once trees are matched, the pairs (trunk in
+the query frame, trunk of its map tree) fix the transform between the frames:
+``map = s R(theta) query + t``. It is estimated by weighted least squares (Umeyama 1991) with
+iteratively reweighted Huber weights, so a few wrong matches do not pull it, and the match
+posteriors weight the pairs. A drifting odometry frame is handled by fitting locally (a window
+of matches around a time), see :func:`fit_similarity`'s ``weights``.
+
+Used by the inventory (new trees placed in the map's frame) and by the platform pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Similarity2D", "fit_similarity"]
+
+
+@dataclass(frozen=True)
+class Similarity2D:
+    """``x_map = scale * R(theta) @ x_query + translation``.
+
+    Attributes
+    ----------
+    scale : float
+    theta : float
+        Rotation, radians, counter-clockwise.
+    translation : (2,) float64
+    residual_m : float
+        Weighted RMS of the inlier residuals of the fit (m).
+    n_inliers : int
+        Pairs with a full Huber weight at the end of the fit.
+    """
+
+    scale: float
+    theta: float
+    translation: np.ndarray
+    residual_m: float = 0.0
+    n_inliers: int = 0
+
+    @property
+    def rotation(self) -> np.ndarray:
+        c, s = np.cos(self.theta), np.sin(self.theta)
+        return np.array([[c, -s], [s, c]])
+
+    def apply(self, xy: np.ndarray) -> np.ndarray:
+        """(N, 2) query-frame points -> (N, 2) map-frame points."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        return self.scale * xy @ self.rotation.T + self.translation
+
+    def apply_yaw(self, yaw: np.ndarray) -> np.ndarray:
+        """Headings (rad) in the query frame -> in the map frame, wrapped to (-pi, pi]."""
+        return np.angle(np.exp(1j * (np.asarray(yaw, dtype=np.float64) + self.theta)))
+
+    def inverse(self) -> Similarity2D:
+        inv_scale = 1.0 / self.scale
+        r_inv = self.rotation.T
+        t = -inv_scale * (r_inv @ self.translation)
+        return Similarity2D(inv_scale, -self.theta, t, self.residual_m, self.n_inliers)
+
+    @classmethod
+    def identity(cls) -> Similarity2D:
+        return cls(1.0, 0.0, np.zeros(2))
+
+
+def _umeyama(src: np.ndarray, dst: np.ndarray, w: np.ndarray, with_scale: bool) -> Similarity2D:
+    w = w / w.sum()
+    mu_s = w @ src
+    mu_d = w @ dst
+    a = src - mu_s
+    b = dst - mu_d
+    cov = (b * w[:, None]).T @ a
+    u, sv, vt = np.linalg.svd(cov)
+    d = np.sign(np.linalg.det(u) * np.linalg.det(vt)) or 1.0
+    diag = np.array([1.0, d])
+    r = u @ np.diag(diag) @ vt
+    var_s = float(w @ (a * a).sum(axis=1))
+    scale = float((sv * diag).sum() / var_s) if with_scale and var_s > 0 else 1.0
+    t = mu_d - scale * r @ mu_s
+    return Similarity2D(scale, float(np.arctan2(r[1, 0], r[0, 0])), t)
+
+
+def fit_similarity(
+    query_xy: np.ndarray,
+    map_xy: np.ndarray,
+    weights: np.ndarray | None = None,
+    with_scale: bool = True,
+    huber_m: float = 0.3,
+    iterations: int = 10,
+) -> Similarity2D:
+    """Robust weighted 2D similarity (or rigid, ``with_scale=False``) mapping query to map.
+
+    Parameters
+    ----------
+    query_xy, map_xy : (N, 2) float
+        Matched positions (N >= 2, not all at one point).
+    weights : (N,) float, optional
+        Prior weight of each pair (e.g. the match posterior); default 1.
+    with_scale : bool
+        Estimate the scale (odometry scale error) or keep it 1.
+    huber_m : float
+        Scale of the robust loss (m): Huber (``huber_m / r`` beyond it) for the first two
+        rounds, then Cauchy (``1 / (1 + (r / huber_m)^2)``).
+    iterations : int
+        Reweighting rounds.
+
+    Raises
+    ------
+    ValueError
+        Fewer than 2 pairs with positive weight, or degenerate positions.
+    """
+    src = np.asarray(query_xy, dtype=np.float64).reshape(-1, 2)
+    dst = np.asarray(map_xy, dtype=np.float64).reshape(-1, 2)
+    if src.shape != dst.shape:
+        raise ValueError("query_xy and map_xy must have the same shape")
+    prior = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)
+    ok = np.isfinite(src).all(axis=1) & np.isfinite(dst).all(axis=1) & (prior > 0)
+    src, dst, prior = src[ok], dst[ok], prior[ok]
+    if len(src) < 2 or np.ptp(src, axis=0).max() <= 0:
+        raise ValueError("need at least 2 distinct matched positions")
+    w = prior.copy()
+    fit = _umeyama(src, dst, w, with_scale)
+    r = np.zeros(len(src))
+    for it in range(max(1, iterations)):
+        r = np.linalg.norm(fit.apply(src) - dst, axis=1)
+        # Huber at first (convex: a safe start), then Cauchy (redescending: wrong matches metres
+        # away lose nearly all weight)
+        robust = (
+            np.where(r <= huber_m, 1.0, huber_m / np.maximum(r, 1e-12))
+            if it < 2
+            else 1.0 / (1.0 + (r / huber_m) ** 2)
+        )
+        w = prior * robust
+        fit = _umeyama(src, dst, w, with_scale)
+    r = np.linalg.norm(fit.apply(src) - dst, axis=1)
+    inl = r <= huber_m
+    rms = (
+        float(np.sqrt(np.sum(prior[inl] * r[inl] ** 2) / max(prior[inl].sum(), 1e-12)))
+        if inl.any()
+        else float(np.sqrt(np.mean(r**2)))
+    )
+    return Similarity2D(fit.scale, fit.theta, fit.translation, rms, int(inl.sum()))
