@@ -406,6 +406,15 @@ class FilterStep:
 Emission = Callable[[np.ndarray | None], np.ndarray]
 
 
+def _table_emission(values: np.ndarray) -> Emission:
+    """An :data:`Emission` over a precomputed (S,) likelihood vector."""
+
+    def emit(states: np.ndarray | None) -> np.ndarray:
+        return values if states is None else values[states]
+
+    return emit
+
+
 def filter_step(
     prev: FilterStep | None,
     startprob: np.ndarray,
@@ -493,10 +502,7 @@ def forward(
     log_scale = np.empty(n_t)
     step: FilterStep | None = None
     for t in range(n_t):
-        row = lik[t]
-        step = filter_step(
-            step, startprob, transition, lambda s, r=row: r if s is None else r[s], t=t
-        )
+        step = filter_step(step, startprob, transition, _table_emission(lik[t]), t=t)
         alpha[t] = step.alpha
         log_scale[t] = step.log_scale
     return alpha, log_scale
@@ -573,10 +579,7 @@ def forward_backward_best(
     log_scale = np.empty(n_steps)
     step: FilterStep | None = None
     for t in range(n_steps):
-        lik_t = emission(t)
-        step = filter_step(
-            step, startprob, transition, lambda s, e=lik_t: e if s is None else e[s], t=t
-        )
+        step = filter_step(step, startprob, transition, _table_emission(emission(t)), t=t)
         alpha[t] = step.alpha
         log_scale[t] = step.log_scale
     best_state = np.empty(n_steps, dtype=np.int64)

@@ -344,15 +344,6 @@ def _gears(gear: np.ndarray | None, n: int) -> list[int | None]:
     return [int(x) if x != 0 else None for x in g]
 
 
-def _gears(gear: np.ndarray | None, n: int) -> list[int | None]:
-    if gear is None:
-        return [None] * n
-    g = np.asarray(gear).ravel()
-    if g.shape != (n,):
-        raise ValueError(f"gear must be ({n},)")
-    return [int(x) if x != 0 else None for x in g]
-
-
 @dataclass(frozen=True)
 class Matches:
     """The map tree matched to each observation (paper 3.3).

@@ -83,7 +83,7 @@ class TreeTable:
         cls, columns: Mapping[str, NDArray[np.generic]], height: Signatures, volume: Signatures
     ) -> TreeTable:
         """Build from scalar columns (every name of :data:`TREE_COLUMNS`) and the signatures."""
-        cols = {c: np.asarray(columns[c]).astype(_dtype(c)) for c in TREE_COLUMNS}
+        cols: dict[str, Any] = {c: np.asarray(columns[c]).astype(_dtype(c)) for c in TREE_COLUMNS}
         return cls(**cols, height_signature=height, volume_signature=volume)
 
     def shifted(self, dx: float, dy: float) -> TreeTable:
@@ -148,7 +148,7 @@ class RowTable:
         paths: tuple[NDArray[np.float64], ...] = (),
         slices: Mapping[int, RowSlices] | None = None,
     ) -> RowTable:
-        cols = {c: np.asarray(columns[c]).astype(_dtype(c)) for c in ROW_COLUMNS}
+        cols: dict[str, Any] = {c: np.asarray(columns[c]).astype(_dtype(c)) for c in ROW_COLUMNS}
         return cls(**cols, paths=tuple(paths), slices=dict(slices or {}))
 
 

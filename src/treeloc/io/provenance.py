@@ -28,7 +28,7 @@ def file_checksum(path: str | Path) -> str:
 
 
 def _inputs(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
-    out = []
+    out: list[dict[str, Any]] = []
     for p in paths:
         p = Path(p)
         if p.is_dir():
