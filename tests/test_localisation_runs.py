@@ -7,7 +7,8 @@ from difflib import SequenceMatcher
 import numpy as np
 import pytest
 
-from treeloc.experiments.localisation_runs import EXPERIMENTS, survey_rows
+from treeloc.experiments import EXPERIMENTS, ExperimentName
+from treeloc.experiments.localisation_runs import survey_rows
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +51,7 @@ def test_survey_rows_slices_match_pipeline(repeat_rows):
 
 def test_fig11_experiment_writes_its_files(tmp_path):
     lines: list[str] = []
-    EXPERIMENTS["fig11"](tmp_path, 1, True, lines.append)
+    EXPERIMENTS[ExperimentName.FIG11](tmp_path, 1, True, lines.append)
     for name in ("fig11.png", "fig11.txt", "fig11_differences.npz"):
         assert (tmp_path / name).stat().st_size > 0
     text = "\n".join(lines)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
+from enum import StrEnum
 from pathlib import Path
 
 from treeloc.errors import InputError
@@ -37,32 +38,70 @@ def _figs45(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> N
     say(f"wrote {out / 'fig4.png'} and {out / 'fig5.png'} (row pass {sp.passes[k].row.row_id} of {sp.label})")
 
 
-EXPERIMENTS: dict[str, Callable[[Path, int, bool, Callable[[str], None]], None]] = {
-    "table1": _table1,
-    "fig4": _figs45,
-    "fig5": _figs45,
+class ExperimentName(StrEnum):
+    """The experiments of ``treeloc experiment NAME``."""
+
+    TABLE1 = "table1"
+    FIG4 = "fig4"
+    FIG5 = "fig5"
+    TABLE2 = "table2"
+    FIG11 = "fig11"
+    FIG12 = "fig12"
+    REVERSE = "reverse"
+    CALIBRATION = "calibration"
+    LOCALISATION = "localisation"
+    ALL = "all"
+
+
+Runner = Callable[[Path, int, bool, Callable[[str], None]], None]
+
+
+def _lazy(module: str, name: str) -> Runner:
+    def run(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> None:
+        from importlib import import_module
+
+        getattr(import_module(module), name)(out, seeds, small, say)
+
+    run.__name__ = name.removeprefix("run_")
+    return run
+
+
+_RUNS = "treeloc.experiments.localisation_runs"
+
+#: name -> runner, static (experiments that make the same outputs share a runner)
+EXPERIMENTS: dict[ExperimentName, Runner] = {
+    ExperimentName.TABLE1: _table1,
+    ExperimentName.FIG4: _figs45,
+    ExperimentName.FIG5: _figs45,
+    ExperimentName.TABLE2: _lazy(_RUNS, "run_table2"),
+    ExperimentName.FIG11: _lazy(_RUNS, "run_fig11"),
+    ExperimentName.FIG12: _lazy(_RUNS, "run_fig12"),
+    ExperimentName.REVERSE: _lazy(_RUNS, "run_reverse"),
+    ExperimentName.CALIBRATION: _lazy(_RUNS, "run_calibration"),
+    ExperimentName.LOCALISATION: _lazy(_RUNS, "run_localisation"),
 }
 
 
-def _register_localisation() -> None:
-    from treeloc.experiments import localisation_runs
-
-    EXPERIMENTS.update(localisation_runs.EXPERIMENTS)
-
-
-def run_experiment(name: str, out: Path, seeds: int = 3, small: bool = False, quiet: bool = False) -> None:
+def run_experiment(
+    name: ExperimentName | str, out: Path, seeds: int = 3, small: bool = False, quiet: bool = False
+) -> None:
     """Run one experiment (or ``all``), writing its outputs under ``out``."""
-    _register_localisation()
-    names = list(dict.fromkeys(EXPERIMENTS.values())) if name == "all" else None
-    if names is None and name not in EXPERIMENTS:
-        raise InputError(Path(name), f"unknown experiment (choose from {', '.join(sorted(EXPERIMENTS))}, all)")
+    try:
+        name = ExperimentName(name)
+    except ValueError:
+        choices = ", ".join(n.value for n in ExperimentName)
+        raise InputError(Path(str(name)), f"unknown experiment (choose from {choices})") from None
+    if name is ExperimentName.ALL:
+        runners = list(dict.fromkeys(EXPERIMENTS.values()))
+    else:
+        runners = [EXPERIMENTS[name]]
     out.mkdir(parents=True, exist_ok=True)
 
     def say(text: str) -> None:
         if not quiet:
             print(text, flush=True)
 
-    for fn in names or [EXPERIMENTS[name]]:
+    for fn in runners:
         t0 = time.perf_counter()
         fn(out, seeds, small, say)
         say(f"[{fn.__name__.strip('_')}: {time.perf_counter() - t0:.0f} s]")

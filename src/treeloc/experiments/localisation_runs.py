@@ -14,7 +14,8 @@ Surveys per orchard seed ``k`` (``seeds`` orchards, ``k = 0 .. seeds-1``): the m
 (``Scenario.MAP``, seed 0) and three repeat surveys (``Scenario.REPEAT``, seeds 1, 2, 3: the
 paper's d2-d4, another day each, the two sides of one line in a drifting odometry frame);
 ``reverse`` and ``kidnap`` surveys use seed 1. Mapped rows are cached in-process and on disk
-under ``out/rows_cache`` (keyed by scenario, orchard, seed, size and the pipeline config).
+under ``out/rows_cache`` (keyed by scenario, orchard, seed, size, the pipeline config, treeloc's version and a hash of
+its sources).
 """
 
 from __future__ import annotations
@@ -37,7 +38,6 @@ from treeloc.experiments.sequences import (
 from treeloc.io.atomic import write_bytes
 
 __all__ = [
-    "EXPERIMENTS",
     "MIN_TRUTH_POINTS",
     "REPEAT_SEEDS",
     "load_rows",
@@ -117,6 +117,16 @@ def survey_rows(sim, result) -> list[RowObservation]:  # type: ignore[no-untyped
     return out
 
 
+def _code_version() -> str:
+    """treeloc's version and a hash of its sources: a cache made by other code is never reused."""
+    import treeloc
+
+    h = hashlib.sha1(treeloc.__version__.encode())
+    for f in sorted(Path(treeloc.__file__).parent.rglob("*.py")):
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
 def load_rows(scenario: str, orchard_seed: int, seed: int, small: bool,
               cache_dir: Path | None = None, say: Say | None = None) -> list[RowObservation]:
     """Simulate, map and convert one survey (cached in-process and, given ``cache_dir``, on disk)."""
@@ -125,7 +135,7 @@ def load_rows(scenario: str, orchard_seed: int, seed: int, small: bool,
     from treeloc.simulate import Scenario, simulate
 
     cfg = TreelocConfig()
-    cfg_hash = hashlib.sha1(cfg.model_dump_json().encode()).hexdigest()[:10]
+    cfg_hash = hashlib.sha1((cfg.model_dump_json() + _code_version()).encode()).hexdigest()[:10]
     key = (str(scenario), int(orchard_seed), int(seed), bool(small), cfg_hash)
     if key in _ROWS_CACHE:
         return _ROWS_CACHE[key]
@@ -455,21 +465,3 @@ def run_localisation(out: Path, seeds: int, small: bool, say: Say) -> dict:
     }
     return _run_variants(data, variants, say, f"Localisation end to end: {seeds} orchard(s)",
                          out / "localisation.txt")
-
-
-def _cli(fn: Callable) -> Callable[[Path, int, bool, Say], None]:  # type: ignore[type-arg]
-    def run(out: Path, seeds: int, small: bool, say: Say) -> None:
-        fn(out, seeds, small, say)
-
-    run.__name__ = fn.__name__.removeprefix("run_")
-    return run
-
-
-EXPERIMENTS: dict[str, Callable[[Path, int, bool, Say], None]] = {
-    "table2": _cli(run_table2),
-    "fig11": _cli(run_fig11),
-    "fig12": _cli(run_fig12),
-    "reverse": _cli(run_reverse),
-    "calibration": _cli(run_calibration),
-    "localisation": _cli(run_localisation),
-}
