@@ -9,19 +9,17 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from treeloc.experiments.truth import contiguous_labels, slice_majority_label, truth_states
 from treeloc.hsmm import hsmm_viterbi, segments_from_states
 from treeloc.segment import (
     Model,
     SegmentationConfig,
     State,
-    contiguous_labels,
     duration_log_probs,
     fit_likelihoods,
     observation_log_likelihoods,
     segment_row,
-    slice_majority_label,
     transition_log_probs,
-    truth_states,
 )
 from treeloc.slices import SliceConfig, SliceFeatures, compute_slices, moving_average
 

@@ -37,3 +37,31 @@ def test_slice_truth_majority() -> None:
     pl = np.array([4, 4, 4, 5, -1, -1, 7, 7])
     assert slice_truth(ps, pl, 3).tolist() == [4, -1, -1]
     assert slice_truth(ps, pl, 3, min_points=1).tolist() == [4, 7, 7]
+
+
+def test_majority_label_equals_brute_force() -> None:
+    from collections import Counter
+
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from treeloc.experiments.truth import majority_label
+
+    @settings(max_examples=60, deadline=None)
+    @given(st.lists(st.tuples(st.integers(-1, 5), st.integers(-1, 4)), max_size=60),
+           st.integers(1, 3), st.booleans())  # fmt: skip
+    def check(points, min_points, of_total):
+        g = np.array([p[0] for p in points], dtype=np.int64)
+        lab = np.array([p[1] for p in points], dtype=np.int64)
+        got = majority_label(g, lab, 6, min_points, of_total)
+        for k in range(6):
+            c = Counter(int(b) for a, b in points if a == k and b >= 0)
+            if not c:
+                assert got[k] == -1
+                continue
+            top = max(c.values())
+            want = min(x for x, n in c.items() if n == top)
+            enough = (sum(c.values()) if of_total else top) >= min_points
+            assert got[k] == (want if enough else -1)
+
+    check()

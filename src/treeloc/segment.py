@@ -31,9 +31,8 @@ slices instead.
 Slices in short runs without any point (scan lines farther apart than a slice) carry no
 evidence (log likelihood 0 for every state, ``max_unscanned_m``).
 
-Truth labelling for fitting and evaluation (ours): :func:`slice_majority_label` gives each slice
-the majority tree id of its points, :func:`contiguous_labels` makes each tree one run where
-crowns interpenetrate, and :func:`truth_states` turns ids into states.
+Truth labels for fitting (slice states from a simulator's point labels) are made in
+:mod:`treeloc.experiments.truth`.
 
 Both the first and the last segment of a row are end-censored (may be cut short by the ends
 of the data; the kernel then uses the duration survival function). A gap may be followed by
@@ -51,7 +50,7 @@ import numpy as np
 
 from treeloc.config import Family, Likelihood, Model, SegmentationConfig
 from treeloc.hsmm import hsmm_viterbi, segments_from_states
-from treeloc.slices import SliceFeatures, slice_of
+from treeloc.slices import SliceFeatures
 
 __all__ = [
     "Family",
@@ -61,13 +60,10 @@ __all__ = [
     "Segmentation",
     "State",
     "duration_log_probs",
-    "contiguous_labels",
     "fit_likelihoods",
     "observation_log_likelihoods",
     "segment_row",
-    "slice_majority_label",
     "transition_log_probs",
-    "truth_states",
 ]
 
 _GAP_SPLIT_LOG_PROB = float(np.log(1e-3))
@@ -317,116 +313,3 @@ def fit_likelihoods(
         update["tree_height_m"] = fit(State.TREE, "height", cfg.tree_height_m)
         update["boundary_height_m"] = fit(State.BOUNDARY, "height", cfg.boundary_height_m)
     return cfg.model_copy(update=update)
-
-
-def slice_majority_label(s: np.ndarray, point_label: np.ndarray,
-                         features: SliceFeatures) -> np.ndarray:
-    """Majority non-negative label of each slice's points (truth labelling).
-
-    Parameters
-    ----------
-    s : (N,) float64
-        Along-row coordinate of the points (m).
-    point_label : (N,) int
-        Label per point (e.g. a tree id); negative means unlabelled (ground, weeds).
-    features : SliceFeatures
-        The slicing (``T`` slices).
-
-    Returns
-    -------
-    (T,) int64
-        The most frequent non-negative label of the slice's points (ties: the smallest
-        label), ``-1`` for a slice without labelled points.
-    """
-    s = np.asarray(s, dtype=np.float64)
-    point_label = np.asarray(point_label).astype(np.int64)
-    if s.shape != point_label.shape:
-        raise ValueError("s and point_label differ in shape")
-    out = np.full(features.n_slices, -1, dtype=np.int64)
-    idx = np.asarray(slice_of(s, features)).reshape(-1)
-    ok = (idx >= 0) & (point_label >= 0)
-    if not ok.any():
-        return out
-    pairs = np.stack([idx[ok], point_label[ok]], axis=1)
-    uniq, counts = np.unique(pairs, axis=0, return_counts=True)
-    # Per slice: highest count first, then the smallest label.
-    order = np.lexsort((uniq[:, 1], -counts, uniq[:, 0]))
-    uniq = uniq[order]
-    first = np.r_[True, uniq[1:, 0] != uniq[:-1, 0]]
-    out[uniq[first, 0]] = uniq[first, 1]
-    return out
-
-
-def contiguous_labels(slice_tree_id: np.ndarray, min_slices: int = 3) -> np.ndarray:
-    """Make each tree's slices one contiguous run (truth labelling of interpenetrating crowns).
-
-    Where two crowns overlap, the per-slice majority label can flip back and forth; read
-    literally, every flip would be a tree. Here each tree id with at least ``min_slices``
-    slices spans from its first to its last slice; trees are ordered by the centre of that
-    span, and where consecutive spans overlap they are cut at the middle of the overlap.
-    Slices inside a span (e.g. a ray through a hole in the crown) take its id.
-
-    Parameters
-    ----------
-    slice_tree_id : (T,) int
-        Tree id per slice, ``-1`` where none (e.g. from :func:`slice_majority_label`).
-    min_slices : int
-        Ids with fewer slices are dropped (fragments: a branch of a neighbouring line, a tree
-        grazed at the end of the row).
-
-    Returns
-    -------
-    (T,) int64
-        Cleaned ids, ``-1`` where none.
-    """
-    ids = np.asarray(slice_tree_id).astype(np.int64)
-    out = np.full(ids.shape, -1, dtype=np.int64)
-    pos = np.flatnonzero(ids >= 0)
-    if pos.size == 0:
-        return out
-    labels, inverse, counts = np.unique(ids[pos], return_inverse=True, return_counts=True)
-    first = np.full(labels.size, ids.size, dtype=np.int64)
-    last = np.full(labels.size, -1, dtype=np.int64)
-    np.minimum.at(first, inverse, pos)
-    np.maximum.at(last, inverse, pos)
-    keep = counts >= min_slices
-    labels, first, end = labels[keep], first[keep], last[keep] + 1
-    order = np.argsort(0.5 * (first + end), kind="stable")
-    labels, first, end = labels[order], first[order], end[order]
-    for k in range(1, labels.size):
-        if end[k - 1] > first[k]:
-            cut = (first[k] + end[k - 1]) // 2
-            end[k - 1] = min(end[k - 1], cut)
-            first[k] = max(first[k], cut)
-    for lab, a, b in zip(labels, first, end, strict=True):
-        if b > a:
-            out[a:b] = lab
-    return out
-
-
-def truth_states(slice_tree_id: np.ndarray, small_ids: set[int] | frozenset[int]) -> np.ndarray:
-    """True ``State`` per slice from the tree id of each slice.
-
-    Parameters
-    ----------
-    slice_tree_id : (T,) int
-        Tree id per slice, ``-1`` where no tree (e.g. from :func:`slice_majority_label`).
-    small_ids : set of int
-        Ids of the small trees (young replants).
-
-    Returns
-    -------
-    (T,) int64
-        ``GAP`` where the id is ``-1``; ``TREE`` or ``SMALL`` by kind; ``BOUNDARY`` at the
-        first slice of a tree that directly follows another tree (no gap slice between).
-    """
-    ids = np.asarray(slice_tree_id).astype(np.int64)
-    out = np.full(ids.shape, State.GAP, dtype=np.int64)
-    is_tree = ids >= 0
-    small = np.isin(ids, np.fromiter(small_ids, dtype=np.int64, count=len(small_ids)))
-    out[is_tree & ~small] = State.TREE
-    out[is_tree & small] = State.SMALL
-    if ids.size > 1:
-        touch = np.flatnonzero(is_tree[1:] & is_tree[:-1] & (ids[1:] != ids[:-1])) + 1
-        out[touch] = State.BOUNDARY
-    return out

@@ -57,10 +57,18 @@ Runner = Callable[[Path, int, bool, Callable[[str], None]], None]
 
 
 def _lazy(module: str, name: str) -> Runner:
+    """A runner of ``module.name(seeds, small, cache, say) -> result``: compute, print, write.
+
+    The result object formats itself (``result.format()``) and writes its files
+    (``result.write(out)``); computing never prints or writes.
+    """
+
     def run(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> None:
         from importlib import import_module
 
-        getattr(import_module(module), name)(out, seeds, small, say)
+        result = getattr(import_module(module), name)(seeds, small, out / "rows_cache", say)
+        say(result.format())
+        result.write(out)
 
     run.__name__ = name.removeprefix("run_")
     return run

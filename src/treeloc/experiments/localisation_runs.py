@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import pickle
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -35,12 +36,18 @@ from treeloc.experiments.sequences import (
     format_table2,
     table2,
 )
-from treeloc.io.atomic import write_bytes
+from treeloc.experiments.truth import majority_label
+from treeloc.io.atomic import write_bytes, write_text
 
 __all__ = [
     "MIN_TRUTH_POINTS",
     "REPEAT_SEEDS",
     "load_rows",
+    "CalibrationResult",
+    "Fig11Result",
+    "Fig12Result",
+    "Table2Result",
+    "VariantsResult",
     "run_calibration",
     "run_fig11",
     "run_fig12",
@@ -101,13 +108,7 @@ def survey_rows(sim, result) -> list[RowObservation]:  # type: ignore[no-untyped
         ps, labels = ps[ok], labels[ok]
         k_of = np.searchsorted(starts, ps, side="right") - 1  # tree whose range may hold it
         inside = (k_of >= 0) & (ps < stops[np.clip(k_of, 0, None)])
-        truth = np.full(sel.size, -1, dtype=np.int64)
-        k_in, l_in = k_of[inside], labels[inside]
-        for k in range(sel.size):
-            lab = l_in[k_in == k]
-            if lab.size >= MIN_TRUTH_POINTS:
-                vals, counts = np.unique(lab, return_counts=True)
-                truth[k] = vals[np.argmax(counts)]
+        truth = majority_label(k_of[inside], labels[inside], sel.size, MIN_TRUTH_POINTS, of_total=True)
         over = np.minimum(t1, p.row.t_end) - np.maximum(t0, p.row.t_start)
         key = int(keys[np.argmax(over)]) if over.size and over.max() > 0 else -(1 + int(p.row.row_id))
         out.append(RowObservation(
@@ -159,17 +160,13 @@ def load_rows(scenario: str, orchard_seed: int, seed: int, small: bool,
     return rows
 
 
-def _cache(out: Path) -> Path:
-    return out / "rows_cache"
-
-
-def _surveys(out: Path, seeds: int, small: bool, say: Say, scenario: str = "repeat",
+def _surveys(seeds: int, small: bool, cache: Path | None, say: Say | None, scenario: str = "repeat",
              query_seeds: Sequence[int] = REPEAT_SEEDS) -> list[tuple[int, list[RowObservation], list[list[RowObservation]]]]:
     """Per orchard seed: (k, map rows, [query rows of each query survey])."""
     out_list = []
     for k in range(int(seeds)):
-        m = load_rows("map", k, 0, small, _cache(out), say)
-        qs = [load_rows(scenario, k, s, small, _cache(out), say) for s in query_seeds]
+        m = load_rows("map", k, 0, small, cache, say)
+        qs = [load_rows(scenario, k, s, small, cache, say) for s in query_seeds]
         out_list.append((k, m, qs))
     return out_list
 
@@ -192,10 +189,35 @@ def _scorable_windows(query, n: int) -> int:  # type: ignore[no-untyped-def]
     return total
 
 
-def run_table2(out: Path, seeds: int, small: bool, say: Say, dtw_max_windows: int = 40) -> dict:
+@dataclass(frozen=True)
+class Table2Result:
+    """Table 2: correct match ratio (0-1) per descriptor and sequence length, pooled."""
+
+    pooled: dict
+    seeds: int
+    dtw_max_windows: int
+
+    def format(self) -> str:
+        text = format_table2(self.pooled)
+        return text + (f"\n(orchards {self.seeds}, repeat surveys {len(REPEAT_SEEDS)} each; dtw on "
+                       f"<= {self.dtw_max_windows} windows per length per orchard)")  # fmt: skip
+
+    def write(self, out: Path) -> None:
+        write_text(out / "table2.txt", self.format() + "\n")
+        lines = ["descriptor,length,ours,paper"]
+        for d, per in self.pooled.items():
+            name = d.value if hasattr(d, "value") else str(d)
+            for n, v in sorted(per.items()):
+                p = PAPER_TABLE2.get(d, {}).get(n, "") if d != "dtw" else ""
+                lines.append(f"{name},{n},{100 * v:.4f},{p}")
+        write_text(out / "table2.csv", "\n".join(lines) + "\n")
+
+
+def run_table2(seeds: int, small: bool, cache: Path | None = None, say: Say | None = None,
+               dtw_max_windows: int = 40) -> Table2Result:  # fmt: skip
     """Table 2: exhaustive sequence matching per descriptor and length, pooled over orchards
     (weighted by scorable windows), plus the DTW baseline (a seeded subset of windows)."""
-    data = _surveys(out, seeds, small, say)
+    data = _surveys(seeds, small, cache, say)
     sums: dict = {}
     weights: dict = {}
     for _k, m, qs in data:
@@ -213,18 +235,7 @@ def run_table2(out: Path, seeds: int, small: bool, say: Say, dtw_max_windows: in
     pooled = {d: {n: sums[d][n] / weights[d][n] for n in sums[d]} for d in sums}
     for d in list(PAPER_TABLE2) + ["dtw"]:
         pooled.setdefault(d, {})
-    text = format_table2(pooled)
-    text += f"\n(orchards {seeds}, repeat surveys {len(REPEAT_SEEDS)} each; dtw on <= {dtw_max_windows} windows per length per orchard)"
-    say(text)
-    (out / "table2.txt").write_text(text + "\n")
-    with (out / "table2.csv").open("w") as fh:
-        fh.write("descriptor,length,ours,paper\n")
-        for d, per in pooled.items():
-            name = d.value if hasattr(d, "value") else str(d)
-            for n, v in sorted(per.items()):
-                p = PAPER_TABLE2.get(d, {}).get(n, "") if d != "dtw" else ""
-                fh.write(f"{name},{n},{100 * v:.4f},{p}\n")
-    return pooled
+    return Table2Result(pooled, int(seeds), int(dtw_max_windows))
 
 
 # --- Fig. 11 ----------------------------------------------------------------------------------
@@ -242,28 +253,47 @@ def _self_similarity(data) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[no-
     return np.concatenate(same), np.concatenate(diff)
 
 
-def run_fig11(out: Path, seeds: int, small: bool, say: Say) -> tuple[np.ndarray, np.ndarray]:
-    """Fig. 11 (and Fig. 8): same-tree vs different-tree Eq. 2 differences, map vs repeats."""
-    from treeloc.experiments.localisation import plot_self_similarity
-    from treeloc.likelihood import calibrate, default_match_likelihood
+@dataclass(frozen=True)
+class Fig11Result:
+    """Fig. 11 (and Fig. 8): same-tree and different-tree Eq. 2 differences."""
 
-    data = _surveys(out, seeds, small, say)
-    same, diff = _self_similarity(data)
-    lik = calibrate(same, diff)
-    plot_self_similarity(same, diff, out / "fig11.png", lik)
-    q = [0.1, 0.5, 0.9]
-    text = (
-        f"Fig. 11 (Eq. 2, RAW scale: metres summed over slices), {seeds} orchard(s) x {len(REPEAT_SEEDS)} repeat surveys\n"
-        f"  same tree      n={same.size:7d}  quantiles 10/50/90%: " + " ".join(f"{v:7.2f}" for v in np.quantile(same, q)) + "\n"
-        f"  different tree n={diff.size:7d}  quantiles 10/50/90%: " + " ".join(f"{v:7.2f}" for v in np.quantile(diff, q)) + "\n"
-        f"  P(different < median same) = {float(np.mean(diff < np.median(same))):.4f}\n"
-        f"  default (paper noise model) L(d) at the same-tree median: {float(default_match_likelihood()(np.array([np.median(same)]))[0]):.3f}"
-        f"; truth-calibrated: {float(lik(np.array([np.median(same)]))[0]):.3f}"
-    )
-    say(text)
-    (out / "fig11.txt").write_text(text + "\n")
-    np.savez_compressed(out / "fig11_differences.npz", same=same, different=diff)
-    return same, diff
+    same: np.ndarray
+    different: np.ndarray
+    seeds: int
+
+    def format(self) -> str:
+        from treeloc.likelihood import calibrate, default_match_likelihood
+
+        same, diff = self.same, self.different
+        lik = calibrate(same, diff)
+        q = [0.1, 0.5, 0.9]
+        med = np.array([np.median(same)])
+        return (
+            f"Fig. 11 (Eq. 2, RAW scale: metres summed over slices), {self.seeds} orchard(s) x {len(REPEAT_SEEDS)} repeat surveys\n"
+            f"  same tree      n={same.size:7d}  quantiles 10/50/90%: " + " ".join(f"{v:7.2f}" for v in np.quantile(same, q)) + "\n"
+            f"  different tree n={diff.size:7d}  quantiles 10/50/90%: " + " ".join(f"{v:7.2f}" for v in np.quantile(diff, q)) + "\n"
+            f"  P(different < median same) = {float(np.mean(diff < np.median(same))):.4f}\n"
+            f"  default (paper noise model) L(d) at the same-tree median: {float(default_match_likelihood()(med)[0]):.3f}"
+            f"; truth-calibrated: {float(lik(med)[0]):.3f}"
+        )
+
+    def write(self, out: Path) -> None:
+        import io
+
+        from treeloc.experiments.localisation import plot_self_similarity
+        from treeloc.likelihood import calibrate
+
+        plot_self_similarity(self.same, self.different, out / "fig11.png", calibrate(self.same, self.different))
+        write_text(out / "fig11.txt", self.format() + "\n")
+        buf = io.BytesIO()
+        np.savez_compressed(buf, same=self.same, different=self.different)
+        write_bytes(out / "fig11_differences.npz", buf.getvalue())
+
+
+def run_fig11(seeds: int, small: bool, cache: Path | None = None, say: Say | None = None) -> Fig11Result:
+    """Fig. 11 (and Fig. 8): same-tree vs different-tree Eq. 2 differences, map vs repeats."""
+    same, diff = _self_similarity(_surveys(seeds, small, cache, say))
+    return Fig11Result(same, diff, int(seeds))
 
 
 # --- calibration ------------------------------------------------------------------------------
@@ -281,7 +311,28 @@ def _pool(vals: Sequence[tuple[float, int]]) -> float:
     return float(sum(r * n for r, n in v) / sum(n for _r, n in v))
 
 
-def run_calibration(out: Path, seeds: int, small: bool, say: Say) -> dict:
+@dataclass(frozen=True)
+class CalibrationResult:
+    """Correct ratios (ratio, n) per likelihood and variant; notes on failed self-calibrations."""
+
+    results: dict[str, dict[str, list[tuple[float, int]]]]
+    notes: list[str]
+    seeds: int
+
+    def format(self) -> str:
+        head = f"{'likelihood':18s} {'offline directed %':>19s} {'online directed %':>18s}"
+        text = [f"Calibration: correct ratio on {self.seeds} orchard(s) x {len(REPEAT_SEEDS)} repeat surveys (pooled)", head, "-" * len(head)]
+        for name, per in self.results.items():
+            text.append(f"{name:18s} {_pct(_pool(per['offline_directed'])):>19s} {_pct(_pool(per['online_directed'])):>18s}")
+        text += self.notes
+        text.append("truth-calibrated: " + ("leave-one-orchard-out" if self.seeds > 1 else "same orchard (oracle)"))
+        return "\n".join(text)
+
+    def write(self, out: Path) -> None:
+        write_text(out / "calibration.txt", self.format() + "\n")
+
+
+def run_calibration(seeds: int, small: bool, cache: Path | None = None, say: Say | None = None) -> CalibrationResult:
     """Default (paper noise model) vs truth-calibrated (same-tree differences of Fig. 11,
     leave-one-orchard-out when there are >= 2 orchards, else the same orchard: an oracle) vs
     self-calibrated (:func:`treeloc.calibration.self_calibrate`, no truth, per repeat survey)
@@ -290,7 +341,7 @@ def run_calibration(out: Path, seeds: int, small: bool, say: Say) -> dict:
     from treeloc.experiments.localisation import Variant, localise_variant
     from treeloc.likelihood import calibrate, default_match_likelihood
 
-    data = _surveys(out, seeds, small, say)
+    data = _surveys(seeds, small, cache, say)
     per_orchard_same = {k: _self_similarity([(k, m, qs)])[0] for k, m, qs in data}
     results: dict[str, dict[str, list[tuple[float, int]]]] = {}
     lines = []
@@ -309,33 +360,36 @@ def run_calibration(out: Path, seeds: int, small: bool, say: Say) -> dict:
                 for v in (Variant.OFFLINE_DIRECTED, Variant.ONLINE_DIRECTED):
                     best = localise_variant(v, states, query, lik)
                     results.setdefault(name, {}).setdefault(v.value, []).append(_ratio(query, best))
-    head = f"{'likelihood':18s} {'offline directed %':>19s} {'online directed %':>18s}"
-    text = [f"Calibration: correct ratio on {seeds} orchard(s) x {len(REPEAT_SEEDS)} repeat surveys (pooled)", head, "-" * len(head)]
-    for name, per in results.items():
-        text.append(f"{name:18s} {_pct(_pool(per['offline_directed'])):>19s} {_pct(_pool(per['online_directed'])):>18s}")
-    text += lines
-    text.append("truth-calibrated: " + ("leave-one-orchard-out" if len(data) > 1 else "same orchard (oracle)"))
-    s = "\n".join(text)
-    say(s)
-    (out / "calibration.txt").write_text(s + "\n")
-    return results
+    return CalibrationResult(results, lines, len(data))
 
 
 # --- Fig. 12 ----------------------------------------------------------------------------------
 
 
-def run_fig12(out: Path, seeds: int, small: bool, say: Say, repeats: int = 2) -> list[dict]:
+@dataclass(frozen=True)
+class Fig12Result:
+    """Fig. 12: one row per (orchard, survey, panel, level, repeat, variant)."""
+
+    table: list[dict]
+
+    def format(self) -> str:
+        return _format_fig12(self.table)
+
+    def write(self, out: Path) -> None:
+        from treeloc.experiments.localisation import plot_fig12, write_table_csv
+
+        plot_fig12(self.table, out / "fig12.png")
+        write_table_csv(self.table, out / "fig12.csv")
+        write_text(out / "fig12.txt", self.format() + "\n")
+
+
+def run_fig12(seeds: int, small: bool, cache: Path | None = None, say: Say | None = None,
+              repeats: int = 2) -> Fig12Result:  # fmt: skip
     """Fig. 12 panels a-d: (a) per real repeat survey with injected segmentation errors,
     (b-d) synthesised from the map rows; four HMM variants plus sequence matching and DTW."""
-    from treeloc.experiments.localisation import (
-        DEFAULT_VARIANTS,
-        Panel,
-        fig12,
-        plot_fig12,
-        write_table_csv,
-    )
+    from treeloc.experiments.localisation import DEFAULT_VARIANTS, Panel, fig12
 
-    data = _surveys(out, seeds, small, say)
+    data = _surveys(seeds, small, cache, say)
     table: list[dict] = []
     for k, m, qs in data:
         for j, q in enumerate(qs):
@@ -351,8 +405,12 @@ def run_fig12(out: Path, seeds: int, small: bool, say: Say, repeats: int = 2) ->
             r["orchard"] = k
             r["survey"] = "synthesised"
         table += rows
-    plot_fig12(table, out / "fig12.png")
-    write_table_csv(table, out / "fig12.csv")
+    return Fig12Result(table)
+
+
+def _format_fig12(table: list[dict]) -> str:
+    from treeloc.experiments.localisation import Panel
+
     variants = list(dict.fromkeys(r["variant"] for r in table))
     abbrev = {"offline_directed": "off_d", "offline_undirected": "off_u", "online_directed": "on_d",
               "online_undirected": "on_u", "sequence_matching": "seq", "dtw": "dtw", "dtw_raw_pass": "dtw_rp"}
@@ -376,10 +434,7 @@ def run_fig12(out: Path, seeds: int, small: bool, say: Say, repeats: int = 2) ->
     off, on = pooled("offline_directed"), pooled("online_directed")
     lines.append(f"targets on the real repeat surveys at 0 injected error: offline directed {_pct(off)}% (>= 98: "
                  f"{'met' if off >= 0.98 else 'NOT met'}), online directed {_pct(on)}% (>= 90: {'met' if on >= 0.90 else 'NOT met'})")
-    s = "\n".join(lines)
-    say(s)
-    (out / "fig12.txt").write_text(s + "\n")
-    return table
+    return "\n".join(lines)
 
 
 # --- reverse gear and end-to-end --------------------------------------------------------------
@@ -394,7 +449,30 @@ def _localise(states, query, lik, direction, gear, online: bool):  # type: ignor
     return localise(mode, states.heights, states.row_starts, query.heights, lik, cfg, gear=gear).tree
 
 
-def _run_variants(data, variants: dict, say: Say, title: str, path: Path) -> dict:  # type: ignore[no-untyped-def]
+@dataclass(frozen=True)
+class VariantsResult:
+    """Correct ratio (ratio, n) per variant, and a per-survey row of cells."""
+
+    name: str
+    title: str
+    variants: list[str]
+    results: dict[str, list[tuple[float, int]]]
+    per_rows: list[str]
+
+    def format(self) -> str:
+        names = self.variants
+        short = [n.replace("offline ", "off ").replace("online ", "on ") for n in names]
+        lines = [self.title, "  correct ratio (%), columns: " + ", ".join(names),
+                 " " * 33 + " ".join(f"{s[:10]:>10s}" for s in short)]  # fmt: skip
+        lines += self.per_rows
+        lines.append("  pooled" + " " * 26 + " ".join(f"{_pct(_pool(self.results.get(n, []))):>10s}" for n in names))
+        return "\n".join(lines)
+
+    def write(self, out: Path) -> None:
+        write_text(out / f"{self.name}.txt", self.format() + "\n")
+
+
+def _run_variants(data, variants: dict, title: str, name: str) -> VariantsResult:  # type: ignore[no-untyped-def]
     from treeloc.likelihood import default_match_likelihood
 
     lik = default_match_likelihood()
@@ -414,27 +492,18 @@ def _run_variants(data, variants: dict, say: Say, title: str, path: Path) -> dic
                 res.setdefault(name, []).append(r)
                 cells.append(_pct(r[0]))
             per_rows.append(f"  orchard {k} {label:9s} (n={int(query.scorable.sum()):4d}) " + " ".join(f"{c:>10s}" for c in cells))
-    names = list(variants)
-    short = [n.replace("offline ", "off ").replace("online ", "on ") for n in names]
-    lines = [title, "  correct ratio (%), columns: " + ", ".join(names),
-             " " * 33 + " ".join(f"{s[:10]:>10s}" for s in short)]
-    lines += per_rows
-    lines.append("  pooled" + " " * 26 + " ".join(f"{_pct(_pool(res[n])):>10s}" for n in names))
-    s = "\n".join(lines)
-    say(s)
-    path.write_text(s + "\n")
-    return res
+    return VariantsResult(name, title, list(variants), res, per_rows)
 
 
-def run_reverse(out: Path, seeds: int, small: bool, say: Say) -> dict:
+def run_reverse(seeds: int, small: bool, cache: Path | None = None, say: Say | None = None) -> VariantsResult:
     """Reverse-gear surveys: MIRRORED with the known gear vs the paper's UNDIRECTED vs MIRRORED
     without gear, offline and online."""
     from treeloc.localise import DirectionModel as D
 
     data = []
     for k in range(int(seeds)):
-        m = load_rows("map", k, 0, small, _cache(out), say)
-        q = load_rows("reverse", k, 1, small, _cache(out), say)
+        m = load_rows("map", k, 0, small, cache, say)
+        q = load_rows("reverse", k, 1, small, cache, say)
         data.append((k, m, [q], ["reverse"]))
     variants = {}
     for online in (False, True):
@@ -442,20 +511,20 @@ def run_reverse(out: Path, seeds: int, small: bool, say: Say) -> dict:
         variants[f"{w} mirrored+gear"] = (D.MIRRORED, True, online)
         variants[f"{w} undirected"] = (D.UNDIRECTED, False, online)
         variants[f"{w} mirrored"] = (D.MIRRORED, False, online)
-    return _run_variants(data, variants, say, f"Reverse gear: {seeds} orchard(s), one reverse-gear pass each",
-                         out / "reverse.txt")
+    return _run_variants(data, variants, f"Reverse gear: {seeds} orchard(s), one reverse-gear pass each",
+                         "reverse")
 
 
-def run_localisation(out: Path, seeds: int, small: bool, say: Say) -> dict:
+def run_localisation(seeds: int, small: bool, cache: Path | None = None, say: Say | None = None) -> VariantsResult:
     """End to end: repeat (seeds 1-3) and kidnap (seed 1) surveys localised offline / online,
     directed (MIRRORED with the known gear) and undirected (paper's UNDIRECTED)."""
     from treeloc.localise import DirectionModel as D
 
     data = []
     for k in range(int(seeds)):
-        m = load_rows("map", k, 0, small, _cache(out), say)
-        qs = [load_rows("repeat", k, s, small, _cache(out), say) for s in REPEAT_SEEDS]
-        qs.append(load_rows("kidnap", k, 1, small, _cache(out), say))
+        m = load_rows("map", k, 0, small, cache, say)
+        qs = [load_rows("repeat", k, s, small, cache, say) for s in REPEAT_SEEDS]
+        qs.append(load_rows("kidnap", k, 1, small, cache, say))
         data.append((k, m, qs, [f"repeat{s}" for s in REPEAT_SEEDS] + ["kidnap1"]))
     variants = {
         "offline directed": (D.MIRRORED, True, False),
@@ -463,5 +532,5 @@ def run_localisation(out: Path, seeds: int, small: bool, say: Say) -> dict:
         "online directed": (D.MIRRORED, True, True),
         "online undirected": (D.UNDIRECTED, False, True),
     }
-    return _run_variants(data, variants, say, f"Localisation end to end: {seeds} orchard(s)",
-                         out / "localisation.txt")
+    return _run_variants(data, variants, f"Localisation end to end: {seeds} orchard(s)",
+                         "localisation")

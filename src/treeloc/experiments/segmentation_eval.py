@@ -63,18 +63,9 @@ class SegmentationCounts:
 
 def slice_truth(point_slice: NDArray[np.int64], point_label: NDArray[np.int64], n_slices: int, min_points: int = 3) -> NDArray[np.int64]:
     """Majority non-negative truth label of each slice, -1 where none (shape (T,))."""
-    ok = (point_slice >= 0) & (point_label >= 0)
-    ps, pl = point_slice[ok], point_label[ok]
-    out = np.full(n_slices, -1, dtype=np.int64)
-    if ps.size == 0:
-        return out
-    labels, inverse = np.unique(pl, return_inverse=True)
-    counts = np.zeros((n_slices, labels.size), dtype=np.int64)
-    np.add.at(counts, (ps, inverse), 1)
-    best = counts.argmax(axis=1)
-    has = counts.max(axis=1) >= min_points
-    out[has] = labels[best[has]]
-    return out
+    from treeloc.experiments.truth import majority_label
+
+    return majority_label(point_slice, point_label, n_slices, min_points)
 
 
 def evaluate_pass(

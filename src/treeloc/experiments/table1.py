@@ -14,15 +14,9 @@ import numpy as np
 
 from treeloc.config import TreelocConfig
 from treeloc.experiments.segmentation_eval import SegmentationCounts, evaluate_pass, slice_truth
+from treeloc.experiments.truth import contiguous_labels, truth_states
 from treeloc.pipeline import PassResult, map_survey
-from treeloc.segment import (
-    Model,
-    SegmentationConfig,
-    contiguous_labels,
-    fit_likelihoods,
-    segment_row,
-    truth_states,
-)
+from treeloc.segment import Model, SegmentationConfig, fit_likelihoods, segment_row
 
 PAPER_TABLE1 = {"true_positives": 579, "false_positives": 0, "false_negatives": 0, "boundary_errors": 2}
 

@@ -1,5 +1,11 @@
-"""Truth for evaluation (experiments only; the pipeline never reads ``truth/``).
+"""Truth for evaluation and fitting (experiments only; the pipeline never reads ``truth/``).
 
+Labels: :func:`majority_label` is the one majority vote (a slice's or a detected tree's truth
+tree from its points' labels); :func:`slice_majority_label` labels slices,
+:func:`contiguous_labels` makes each tree one run where crowns interpenetrate, and
+:func:`truth_states` turns ids into segmentation states.
+
+Matches:
 A detected tree is given the truth tree whose trunk is nearest to its trunk estimate (within
 ``max_distance_m``), in the survey's own frame, and the side of the line its pass saw (from
 ``truth/passes.csv`` by time). A match is correct when truth tree *and* side agree: a line seen
@@ -15,6 +21,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
+
+from treeloc.segment import State
+from treeloc.slices import SliceFeatures, slice_of
 
 
 @dataclass(frozen=True)
@@ -72,3 +81,147 @@ def assign_truth(
     ok = (p >= 0) & (time <= t1[np.clip(p, 0, None)] + 1.0)
     side = np.where(ok, keys[np.clip(p, 0, None)], -1)
     return TruthKeys(tree_id=tree_id.astype(np.int64), side=side.astype(np.int64))
+
+
+def majority_label(
+    group: NDArray[np.integer], label: NDArray[np.integer], n_groups: int, min_points: int = 1,
+    of_total: bool = False,
+) -> NDArray[np.int64]:  # fmt: skip
+    """The most frequent non-negative label in each group (ties: the smallest label).
+
+    Parameters
+    ----------
+    group : (N,) int
+        Group of each point (a slice, a detected tree); negative = no group.
+    label : (N,) int
+        Label of each point (a truth tree id); negative = unlabelled.
+    n_groups : int
+    min_points : int
+        A group needs at least this many points of its majority label (``of_total``: this
+        many labelled points in all) to get a label.
+
+    Returns
+    -------
+    (n_groups,) int64, ``-1`` for groups without a label.
+    """
+    group = np.asarray(group).astype(np.int64).ravel()
+    label = np.asarray(label).astype(np.int64).ravel()
+    out = np.full(int(n_groups), -1, dtype=np.int64)
+    ok = (group >= 0) & (group < n_groups) & (label >= 0)
+    if not ok.any():
+        return out
+    pairs = np.stack([group[ok], label[ok]], axis=1)
+    uniq, counts = np.unique(pairs, axis=0, return_counts=True)
+    # per group: highest count first, then the smallest label
+    order = np.lexsort((uniq[:, 1], -counts, uniq[:, 0]))
+    uniq, counts = uniq[order], counts[order]
+    first = np.r_[True, uniq[1:, 0] != uniq[:-1, 0]]
+    if of_total:
+        total = np.bincount(uniq[:, 0], weights=counts, minlength=int(n_groups))
+        enough = total[uniq[first, 0]] >= min_points
+    else:
+        enough = counts[first] >= min_points
+    out[uniq[first, 0][enough]] = uniq[first, 1][enough]
+    return out
+
+
+def slice_majority_label(s: np.ndarray, point_label: np.ndarray,
+                         features: SliceFeatures) -> np.ndarray:
+    """Majority non-negative label of each slice's points (truth labelling).
+
+    Parameters
+    ----------
+    s : (N,) float64
+        Along-row coordinate of the points (m).
+    point_label : (N,) int
+        Label per point (e.g. a tree id); negative means unlabelled (ground, weeds).
+    features : SliceFeatures
+        The slicing (``T`` slices).
+
+    Returns
+    -------
+    (T,) int64
+        The most frequent non-negative label of the slice's points (ties: the smallest
+        label), ``-1`` for a slice without labelled points.
+    """
+    s = np.asarray(s, dtype=np.float64)
+    point_label = np.asarray(point_label).astype(np.int64)
+    if s.shape != point_label.shape:
+        raise ValueError("s and point_label differ in shape")
+    idx = np.asarray(slice_of(s, features)).reshape(-1)
+    return majority_label(idx, point_label, features.n_slices)
+
+
+def contiguous_labels(slice_tree_id: np.ndarray, min_slices: int = 3) -> np.ndarray:
+    """Make each tree's slices one contiguous run (truth labelling of interpenetrating crowns).
+
+    Where two crowns overlap, the per-slice majority label can flip back and forth; read
+    literally, every flip would be a tree. Here each tree id with at least ``min_slices``
+    slices spans from its first to its last slice; trees are ordered by the centre of that
+    span, and where consecutive spans overlap they are cut at the middle of the overlap.
+    Slices inside a span (e.g. a ray through a hole in the crown) take its id.
+
+    Parameters
+    ----------
+    slice_tree_id : (T,) int
+        Tree id per slice, ``-1`` where none (e.g. from :func:`slice_majority_label`).
+    min_slices : int
+        Ids with fewer slices are dropped (fragments: a branch of a neighbouring line, a tree
+        grazed at the end of the row).
+
+    Returns
+    -------
+    (T,) int64
+        Cleaned ids, ``-1`` where none.
+    """
+    ids = np.asarray(slice_tree_id).astype(np.int64)
+    out = np.full(ids.shape, -1, dtype=np.int64)
+    pos = np.flatnonzero(ids >= 0)
+    if pos.size == 0:
+        return out
+    labels, inverse, counts = np.unique(ids[pos], return_inverse=True, return_counts=True)
+    first = np.full(labels.size, ids.size, dtype=np.int64)
+    last = np.full(labels.size, -1, dtype=np.int64)
+    np.minimum.at(first, inverse, pos)
+    np.maximum.at(last, inverse, pos)
+    keep = counts >= min_slices
+    labels, first, end = labels[keep], first[keep], last[keep] + 1
+    order = np.argsort(0.5 * (first + end), kind="stable")
+    labels, first, end = labels[order], first[order], end[order]
+    for k in range(1, labels.size):
+        if end[k - 1] > first[k]:
+            cut = (first[k] + end[k - 1]) // 2
+            end[k - 1] = min(end[k - 1], cut)
+            first[k] = max(first[k], cut)
+    for lab, a, b in zip(labels, first, end, strict=True):
+        if b > a:
+            out[a:b] = lab
+    return out
+
+
+def truth_states(slice_tree_id: np.ndarray, small_ids: set[int] | frozenset[int]) -> np.ndarray:
+    """True ``State`` per slice from the tree id of each slice.
+
+    Parameters
+    ----------
+    slice_tree_id : (T,) int
+        Tree id per slice, ``-1`` where no tree (e.g. from :func:`slice_majority_label`).
+    small_ids : set of int
+        Ids of the small trees (young replants).
+
+    Returns
+    -------
+    (T,) int64
+        ``GAP`` where the id is ``-1``; ``TREE`` or ``SMALL`` by kind; ``BOUNDARY`` at the
+        first slice of a tree that directly follows another tree (no gap slice between).
+    """
+    ids = np.asarray(slice_tree_id).astype(np.int64)
+    out = np.full(ids.shape, State.GAP, dtype=np.int64)
+    is_tree = ids >= 0
+    small = np.isin(ids, np.fromiter(small_ids, dtype=np.int64, count=len(small_ids)))
+    out[is_tree & ~small] = State.TREE
+    out[is_tree & small] = State.SMALL
+    if ids.size > 1:
+        touch = np.flatnonzero(is_tree[1:] & is_tree[:-1] & (ids[1:] != ids[:-1])) + 1
+        out[touch] = State.BOUNDARY
+    return out
