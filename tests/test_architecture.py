@@ -38,8 +38,10 @@ def _layer(module: str) -> str:
     top = parts[1]
     if top in ("io", "simulate", "experiments"):
         return top
-    if top in ("app", "cli", "__main__"):
-        return "cli" if top != "app" else "app"
+    if top in ("app", "batch"):
+        return "app"
+    if top in ("cli", "__main__"):
+        return "cli"
     return "core"
 
 

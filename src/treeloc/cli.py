@@ -200,6 +200,61 @@ def config_show_cmd(
         _fail(str(exc))
 
 
+class BatchCmd(str, Enum):
+    map = "map"
+    localise = "localise"
+    update = "update"
+
+
+@app.command("batch")
+def batch_cmd(
+    command: Annotated[BatchCmd, typer.Argument(help="What to run on every survey: map, localise or update.")],
+    surveys: Annotated[list[Path], typer.Argument(help="Survey folders (or files), one task each.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for one output per survey and summary.csv (created if its parent exists).")],
+    map_path: Annotated[Path | None, typer.Option("-m", "--map", help="The map (localise, update).")] = None,
+    scheduler: Annotated[str | None, typer.Option("--scheduler", help="An existing Dask scheduler, e.g. tcp://host:8786 (default: a local cluster).")] = None,
+    workers: Annotated[int, typer.Option("--workers", min=1, help="Worker processes of the local cluster.")] = 2,
+    mode: Annotated[Mode, typer.Option("--mode", help="localise: online or offline.")] = Mode.OFFLINE,
+    direction: Annotated[Direction, typer.Option("--direction", help="localise: known or unknown.")] = Direction.KNOWN,
+    config: ConfigOpt = None,
+    overrides: SetOpt = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing outputs.")] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Run map, localise or update on many surveys on a Dask cluster; one bad survey fails alone.
+
+    Example: treeloc batch localise day2/* -m map.gpkg -o matches/ --workers 2
+    Exit status 0 if every survey is ok, 1 if any failed, 2 if nothing ran.
+    """
+    try:
+        from treeloc.batch import run_batch
+
+        result = run_batch(
+            command.value, surveys, output, map_path, scheduler, workers, overwrite,
+            {"mode": mode, "direction": direction, "config": config, "overrides": overrides},
+            _progress(quiet), _update_hook(),
+        )
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(str(result), err=any(o.status != "ok" for o in result.outcomes))
+    raise typer.Exit(result.exit_code)
+
+
+def _update_hook():  # type: ignore[no-untyped-def]
+    """``batch update``'s per-survey step, where the inventory provides one."""
+    import treeloc.app as app_mod
+
+    run_update = getattr(app_mod, "run_update", None)
+    if run_update is None:
+        return None
+
+    def apply(map_path: Path, survey: Path, changes: Path) -> int:
+        return int(run_update(map_path, survey, changes=changes).n_trees)
+
+    return apply
+
+
 @app.command("experiment")
 def experiment_cmd(
     name: Annotated[str, typer.Argument(help="table1, fig4, fig5, table2, fig11, fig12, reverse, calibration, localisation, or all.")],
