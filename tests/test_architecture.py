@@ -38,7 +38,7 @@ def _layer(module: str) -> str:
     top = parts[1]
     if top in ("io", "simulate", "experiments"):
         return top
-    if top in ("app", "batch"):
+    if top in ("app", "batch", "report", "viz"):
         return "app"
     if top in ("cli", "__main__"):
         return "cli"

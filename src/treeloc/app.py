@@ -273,3 +273,71 @@ def config_text(map_path: Path | None = None, fmt: str = "yaml", config: Path | 
     import yaml
 
     return str(yaml.safe_dump(data, sort_keys=False, default_flow_style=False))
+
+
+def run_report(
+    map_path: Path,
+    output: Path,
+    matches: Path | None = None,
+    survey: Path | None = None,
+    overwrite: bool = False,
+    progress: Progress = None,
+) -> str:
+    """``treeloc report``: one self-contained HTML page of a map (and matches, survey)."""
+    from treeloc.io.atomic import write_text
+    from treeloc.io.mapfile import read_map
+    from treeloc.report import build_report
+    from treeloc.viz import read_matches
+
+    check_output(output, overwrite)
+    tree_map = read_map(map_path)
+    m = read_matches(matches) if matches is not None else None
+    result = None
+    if survey is not None:
+        from treeloc.io.survey import load_survey
+        from treeloc.pipeline import map_survey
+
+        s = load_survey(survey)
+        result = map_survey(s, tree_map.config, progress)
+    history = None
+    read_history = getattr(__import__("treeloc.io.mapfile", fromlist=["read_history"]), "read_history", None)
+    if read_history is not None:
+        history = read_history(map_path)
+    page = build_report(tree_map, m, result, history, title=f"treeloc report: {map_path.name}")
+    write_text(output, page, overwrite=overwrite)
+    return f"{output}: report of {map_path} ({len(page) / 1e6:.1f} MB)"
+
+
+def run_plot(what: str, source: Path, output: Path, row: int | None = None,
+             map_path: Path | None = None, overwrite: bool = True,
+             trajectory: Path | None = None) -> str:  # fmt: skip
+    """``treeloc plot row|points|matches``: one figure of a user's own data (PNG or SVG)."""
+    from treeloc import viz
+    from treeloc.io.mapfile import read_map
+
+    check_output(output, overwrite)
+    if what == "row":
+        tree_map = read_map(source)
+        if row is None:
+            raise InputError("--row", "give the row pass to plot (see `treeloc export --rows`)")
+        fig = viz.row_figure(tree_map, row)
+    elif what == "points":
+        from treeloc.io.survey import load_survey
+        from treeloc.pipeline import map_survey
+
+        if row is None:
+            raise InputError("--row", "give the row pass to plot")
+        cfg = read_map(map_path).config if map_path is not None else None
+        result = map_survey(load_survey(source, trajectory), cfg)
+        passes = {p.row.row_id: p for p in result.passes}
+        if row not in passes:
+            raise InputError("--row", f"the survey has no row pass {row} (passes: {', '.join(map(str, passes))})")
+        fig = viz.points_figure(passes[row])
+    elif what == "matches":
+        if map_path is None:
+            raise InputError("-m", "plot matches needs the map: -m MAP.gpkg")
+        fig = viz.matches_figure(read_map(map_path), viz.read_matches(source))
+    else:
+        raise InputError(what, "unknown plot (row, points, matches)")
+    viz.save(fig, output)
+    return f"{output}: {what} plot"

@@ -255,6 +255,82 @@ def _update_hook():  # type: ignore[no-untyped-def]
     return apply
 
 
+@app.command("report")
+def report_cmd(
+    map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="The map to report on.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="REPORT.html to write (one self-contained file).")],
+    matches: Annotated[Path | None, typer.Option("--matches", help="MATCHES.csv of a localised survey, to show.")] = None,
+    survey: Annotated[Path | None, typer.Option("--survey", help="The map's survey: adds each pass's side view.")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing report.")] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Write one self-contained HTML page: plan view, each pass's profile and segmentation, matches.
+
+    Example: treeloc report map.gpkg --matches matches.csv -o report.html
+    """
+    try:
+        from treeloc.app import run_report
+
+        summary = run_report(map_path, output, matches, survey, overwrite, _progress(quiet))
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(summary)
+
+
+plot_app = typer.Typer(help="Figures of your own data: a row's segmentation, its points, matches.", no_args_is_help=True)
+app.add_typer(plot_app, name="plot")
+RowOpt = Annotated[int | None, typer.Option("--row", help="The row pass (row_id, see `treeloc export --rows`).")]
+PlotOut = Annotated[Path, typer.Option("-o", "--output", help="Figure to write (.png or .svg).")]
+
+
+def _plot(what: str, source: Path, output: Path, row: int | None, map_path: Path | None,
+          trajectory: Path | None = None) -> None:  # fmt: skip
+    try:
+        from treeloc.app import run_plot
+
+        typer.echo(run_plot(what, source, output, row, map_path, trajectory=trajectory))
+    except TreelocError as exc:
+        _fail(str(exc))
+
+
+@plot_app.command("row")
+def plot_row_cmd(map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg")], output: PlotOut, row: RowOpt = None) -> None:
+    """A row pass's height and volume profile with its segmentation (as Fig. 4).
+
+    Example: treeloc plot row map.gpkg --row 3 -o row3.png
+    """
+    _plot("row", map_path, output, row, None)
+
+
+@plot_app.command("points")
+def plot_points_cmd(
+    survey: SurveyArg,
+    output: PlotOut,
+    row: RowOpt = None,
+    trajectory: TrajOpt = None,
+    map_path: Annotated[Path | None, typer.Option("-m", "--map", help="Segment as this map was (its config).")] = None,
+) -> None:
+    """A row pass's points coloured by segment (as Fig. 5).
+
+    Example: treeloc plot points survey/ --row 3 -o side3.png
+    """
+    _plot("points", survey, output, row, map_path, trajectory)
+
+
+@plot_app.command("matches")
+def plot_matches_cmd(
+    matches: Annotated[Path, typer.Argument(metavar="MATCHES.csv")],
+    output: PlotOut,
+    map_path: Annotated[Path | None, typer.Option("-m", "--map", help="The map the matches refer to.")] = None,
+) -> None:
+    """Matched map tree and probability along the query.
+
+    Example: treeloc plot matches matches.csv -m map.gpkg -o matches.png
+    """
+    _plot("matches", matches, output, None, map_path)
+
+
 @app.command("experiment")
 def experiment_cmd(
     name: Annotated[str, typer.Argument(help="table1, fig4, fig5, table2, fig11, fig12, reverse, calibration, localisation, or all.")],
