@@ -458,8 +458,10 @@ def plot_fig12(table: Sequence[dict], path: Path) -> None:
         ax.set_ylabel("ratio of correctly matched trees")
         ax.set_title(f"Fig. 12({p.value[0]})")
         ax.set_ylim(0, 1.02)
-    axes[0][0].legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
+    # one legend below the panels, clear of every curve
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, loc="lower center", ncol=min(len(labels), 6), frameon=False)
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

@@ -50,30 +50,9 @@ def fig4(p: PassResult, truth: NDArray[np.int64], path: Path) -> None:
 
 
 def fig5(p: PassResult, path: Path, max_points: int = 200_000) -> None:
-    """A row's points (along-row vs height) coloured by segment; boundaries in red (Fig. 5)."""
-    plt = _plt()
-    f = p.features
-    seg = p.segmentation
-    ok = p.point_slice >= 0
-    s, h, sl = p.point_s[ok], p.point_height[ok], p.point_slice[ok]
-    if s.size > max_points:
-        pick = np.random.default_rng(0).choice(s.size, max_points, replace=False)
-        s, h, sl = s[pick], h[pick], sl[pick]
-    seg_of_slice = np.repeat(np.arange(seg.start.shape[0]), seg.end - seg.start)
-    state_of_point = seg.states[sl]
-    seg_of_point = seg_of_slice[sl]
-    fig, ax = plt.subplots(figsize=(14, 3.8))
-    gap = (state_of_point == State.GAP)
-    ax.scatter(s[gap], h[gap], s=0.3, c="lightgrey", rasterized=True)
-    colours = plt.get_cmap("tab20")(np.arange(20))
-    tree = (state_of_point == State.TREE) | (state_of_point == State.SMALL)
-    ax.scatter(s[tree], h[tree], s=0.3, c=colours[seg_of_point[tree] % 20], rasterized=True)
-    bnd = state_of_point == State.BOUNDARY
-    ax.scatter(s[bnd], h[bnd], s=0.6, c="red", rasterized=True)
-    ax.set_xlabel("Distance along row [m]")
-    ax.set_ylabel("Height above ground [m]")
-    ax.set_title(f"Fig. 5: segmentation of row pass {p.row.row_id}: a colour per tree, boundaries red, gaps grey")
-    ax.set_xlim(f.s0_m, f.s0_m + f.height.shape[0] * f.slice_width_m)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    """A row's points (along-row vs height) coloured by segment (paper Fig. 5): the same figure
+    as ``treeloc plot points`` (:func:`treeloc.viz.points_figure`), whose palette keeps grey for
+    gaps, red for boundaries and orange for small trees."""
+    from treeloc.viz import points_figure, save
+
+    save(points_figure(p, max_points), path)
