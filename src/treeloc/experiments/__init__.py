@@ -112,4 +112,21 @@ def run_experiment(
     for fn in runners:
         t0 = time.perf_counter()
         fn(out, seeds, small, say)
-        say(f"[{fn.__name__.strip('_')}: {time.perf_counter() - t0:.0f} s]")
+        label = fn.__name__.strip("_")
+        _write_run_json(out / f"{label}.run.json", label, seeds, small, time.perf_counter() - t0)
+        say(f"[{label}: {time.perf_counter() - t0:.0f} s]")
+
+
+def _write_run_json(path: Path, name: str, seeds: int, small: bool, seconds: float) -> None:
+    """Provenance of an experiment's outputs: version, config, seeds, sizes."""
+    from treeloc.config import TreelocConfig
+    from treeloc.io.atomic import write_text
+    from treeloc.io.provenance import run_record
+
+    record = run_record(
+        f"experiment {name}",
+        config=TreelocConfig().model_dump(mode="json"),
+        seeds={"orchard_seeds": list(range(int(seeds))), "small": bool(small)},
+        seconds=round(seconds, 3),
+    )
+    write_text(path, json.dumps(record, indent=1) + "\n")
