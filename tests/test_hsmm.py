@@ -13,9 +13,17 @@ from scipy.special import logsumexp
 from treeloc.hsmm import hsmm_viterbi, log_survival, path_log_score, segments_from_states
 
 
-def _random_model(rng, n_t, n_s, d_max, *, normalised=True, sparse=False, diagonal=False):
-    """Random HSMM parameters in log space (seeded)."""
+def _random_model(
+    rng, n_t, n_s, d_max, *, normalised=True, sparse=False, diagonal=False, holes=0.0
+):
+    """Random HSMM parameters in log space (seeded).
+
+    ``holes`` is the fraction of ``log_obs`` entries set to ``-inf`` (a state impossible at a
+    step), placed at random.
+    """
     log_obs = rng.normal(0.0, 2.0, size=(n_t, n_s))
+    if holes > 0:
+        log_obs[rng.random((n_t, n_s)) < holes] = -np.inf
     trans = rng.dirichlet(np.ones(n_s - 1), size=n_s)
     full = np.zeros((n_s, n_s))
     for s in range(n_s):
@@ -57,7 +65,7 @@ def _brute_force(log_obs, log_trans, log_dur, log_start, censor_ends):
                         score += log_trans[sts[k - 1], s]
                     cens = censor_ends and (k == 0 or k == n_seg - 1)
                     score += surv[s, d - 1] if cens else log_dur[s, d - 1]
-                    score += log_obs[t:t + d, s].sum()
+                    score += log_obs[t : t + d, s].sum()
                     t += d
                 if score > best_score:
                     best_score = score
@@ -66,24 +74,55 @@ def _brute_force(log_obs, log_trans, log_dur, log_start, censor_ends):
 
 
 @pytest.mark.parametrize("censor_ends", [False, True])
-@pytest.mark.parametrize("seed", range(16))
+@pytest.mark.parametrize("seed", range(32))
 def test_brute_force_tiny(seed, censor_ends):
     rng = np.random.default_rng(seed)
     n_t = int(rng.integers(3, 8))
-    n_s = int(rng.integers(3, 5))
+    n_s = int(rng.integers(2, 5))
     d_max = int(rng.integers(2, 5))
     variant = seed % 4
-    params = _random_model(rng, n_t, n_s, d_max, sparse=variant == 1, diagonal=variant == 2,
-                           normalised=variant != 3)
+    # Seeds 16-31: -inf observation entries (impossible states at some steps).
+    holes = 0.0 if seed < 16 else float(rng.choice([0.1, 0.25, 0.4]))
+    params = _random_model(
+        rng,
+        n_t,
+        n_s,
+        d_max,
+        sparse=variant == 1,
+        diagonal=variant == 2,
+        normalised=variant != 3,
+        holes=holes,
+    )
     ref_score, ref_path = _brute_force(*params, censor_ends)
     if not np.isfinite(ref_score):
         with pytest.raises(ValueError):
             hsmm_viterbi(*params, censor_ends=censor_ends)
         return
     path, score = hsmm_viterbi(*params, censor_ends=censor_ends)
-    print(f"seed={seed} T={n_t} S={n_s} Dmax={d_max} score={score}")
+    print(f"seed={seed} T={n_t} S={n_s} Dmax={d_max} holes={holes} score={score}")
     assert score == pytest.approx(ref_score, abs=1e-9)
     np.testing.assert_array_equal(path, ref_path)
+
+
+@pytest.mark.parametrize("censor_ends", [False, True])
+def test_isolated_minus_inf_observations(censor_ends):
+    # State 0 is impossible at step 0, state 1 at step 4: the only feasible paths start in
+    # state 1 and switch to state 0 in [1, 4]. A running sum of log_obs through the -inf
+    # entries gives -inf - -inf = NaN for every later segment of those states.
+    rng = np.random.default_rng(7)
+    log_obs = rng.normal(0.0, 2.0, size=(8, 2))
+    log_obs[0, 0] = -np.inf
+    log_obs[4, 1] = -np.inf
+    log_trans = np.array([[-np.inf, 0.0], [0.0, -np.inf]])
+    log_dur = np.log(np.full((2, 4), 0.25))
+    log_start = np.log([0.5, 0.5])
+    ref_score, ref_path = _brute_force(log_obs, log_trans, log_dur, log_start, censor_ends)
+    assert np.isfinite(ref_score)
+    path, score = hsmm_viterbi(log_obs, log_trans, log_dur, log_start, censor_ends=censor_ends)
+    print(f"censor_ends={censor_ends} score={score} brute force={ref_score}")
+    assert score == pytest.approx(ref_score, abs=1e-9)
+    np.testing.assert_array_equal(path, ref_path)
+    assert path[0] == 1 and path[4] == 0
 
 
 def test_infeasible_raises():
@@ -110,6 +149,7 @@ def test_log_survival():
 
 
 # --- hmmlearn oracle: the HSMM expanded into an ordinary HMM --------------------------------
+
 
 def _expanded_hmm(log_obs, log_trans, log_dur, log_start, censor_ends):
     """An HMM equivalent to the HSMM, for hmmlearn.
@@ -138,8 +178,9 @@ def _expanded_hmm(log_obs, log_trans, log_dur, log_start, censor_ends):
     a = np.zeros((n, n))
     for s in range(n_s):
         for r in range(1, d + 1):
-            start[f(s, r)] = np.exp(log_start[s]) * (surv[s, r - 1] if censor_ends
-                                                     else dur[s, r - 1])
+            start[f(s, r)] = np.exp(log_start[s]) * (
+                surv[s, r - 1] if censor_ends else dur[s, r - 1]
+            )
             if r >= 2:
                 a[f(s, r), f(s, r - 1)] = 1.0
         for s2 in range(n_s):
@@ -159,8 +200,8 @@ def _expanded_hmm(log_obs, log_trans, log_dur, log_start, censor_ends):
     n_steps = n_t if censor_ends else n_t + 1
     frame = np.full((n_steps, n), -np.inf)
     for s in range(n_s):
-        frame[:n_t, s * d:(s + 1) * d] = log_obs[:, s:s + 1]
-        frame[:n_t, n_s * d + s * d:n_s * d + (s + 1) * d] = log_obs[:, s:s + 1]
+        frame[:n_t, s * d : (s + 1) * d] = log_obs[:, s : s + 1]
+        frame[:n_t, n_s * d + s * d : n_s * d + (s + 1) * d] = log_obs[:, s : s + 1]
     if not censor_ends:
         frame[n_t, end] = 0.0
     proj = np.concatenate([np.repeat(np.arange(n_s), d), np.repeat(np.arange(n_s), d), [-1]])
@@ -195,8 +236,7 @@ def test_against_hmmlearn_long(seed, censor_ends):
     rng = np.random.default_rng(100 + seed)
     n_t = int(rng.integers(200, 401))
     n_s, d_max = 4, 40
-    log_obs, log_trans, log_dur, log_start = _random_model(rng, n_t, n_s, d_max,
-                                                           sparse=seed == 1)
+    log_obs, log_trans, log_dur, log_start = _random_model(rng, n_t, n_s, d_max, sparse=seed == 1)
     # Realistic, peaked durations rather than flat Dirichlet ones.
     centres = rng.uniform(5, 35, size=n_s)
     g = -0.5 * ((np.arange(1, d_max + 1)[None, :] - centres[:, None]) / 4.0) ** 2
@@ -213,12 +253,52 @@ def test_against_hmmlearn_long(seed, censor_ends):
 
 # --- properties --------------------------------------------------------------------------
 
-@settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), n_t=st.integers(1, 60), n_s=st.integers(2, 5),
-       d_max=st.integers(1, 12), censor_ends=st.booleans(), diagonal=st.booleans())
-def test_path_rescored_equals_returned_score(seed, n_t, n_s, d_max, censor_ends, diagonal):
+
+def _random_segmentation(rng, n_t, n_s, d_max, diagonal):
+    """A random segmentation of ``T`` steps with durations in ``1..Dmax`` and, without
+    self-transitions, consecutive states that differ: a path of finite duration and
+    transition terms."""
+    segs = []
+    left = n_t
+    while left > 0:
+        d = int(rng.integers(1, min(d_max, left) + 1))
+        choices = [s for s in range(n_s) if diagonal or not segs or s != segs[-1][0]]
+        segs.append((int(rng.choice(choices)), d))
+        left -= d
+    return segs
+
+
+def _local_perturbations(segs, n_s):
+    """Segmentations one step from ``segs``: a boundary moved by one, or one segment's state
+    changed."""
+    out = []
+    for k in range(len(segs) - 1):
+        for shift in (-1, 1):
+            alt = list(segs)
+            alt[k] = (segs[k][0], segs[k][1] + shift)
+            alt[k + 1] = (segs[k + 1][0], segs[k + 1][1] - shift)
+            if alt[k][1] >= 1 and alt[k + 1][1] >= 1:
+                out.append(alt)
+    for k, (s, d) in enumerate(segs):
+        for r in range(n_s):
+            if r != s:
+                out.append(segs[:k] + [(r, d)] + segs[k + 1 :])
+    return out
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n_t=st.integers(1, 60),
+    n_s=st.integers(2, 5),
+    d_max=st.integers(1, 12),
+    censor_ends=st.booleans(),
+    diagonal=st.booleans(),
+    holes=st.sampled_from([0.0, 0.05, 0.2]),
+)
+def test_path_rescored_equals_returned_score(seed, n_t, n_s, d_max, censor_ends, diagonal, holes):
     rng = np.random.default_rng(seed)
-    params = _random_model(rng, n_t, n_s, d_max, diagonal=diagonal)
+    params = _random_model(rng, n_t, n_s, d_max, diagonal=diagonal, holes=holes)
     try:
         path, score = hsmm_viterbi(*params, censor_ends=censor_ends)
     except ValueError:
@@ -229,16 +309,28 @@ def test_path_rescored_equals_returned_score(seed, n_t, n_s, d_max, censor_ends,
         # Without self-transitions the run-length segments are the decoded segments.
         rescored = path_log_score(segs, *params, censor_ends=censor_ends)
         assert rescored == pytest.approx(score, abs=1e-9)
-    # The decoded path beats random perturbations of itself (Viterbi optimality).
-    for _ in range(5):
-        durs = rng.multinomial(n_t - 1, np.ones(3) / 3) if n_t >= 3 else [n_t]
-        durs = [int(x) for x in durs if x > 0]
-        if sum(durs) != n_t:
-            durs = [n_t]
-        sts = rng.integers(0, n_s, size=len(durs))
-        alt = path_log_score(list(zip(sts.tolist(), durs, strict=True)), *params,
-                             censor_ends=censor_ends)
-        assert alt <= score + 1e-9
+        # The decoded path beats its neighbours (Viterbi optimality, locally) ...
+        for alt in _local_perturbations(segs, n_s):
+            assert path_log_score(alt, *params, censor_ends=censor_ends) <= score + 1e-9
+    # ... and random segmentations, most of them of several segments.
+    for _ in range(10):
+        alt = _random_segmentation(rng, n_t, n_s, d_max, diagonal)
+        alt_score = path_log_score(alt, *params, censor_ends=censor_ends)
+        if holes == 0.0:
+            # Every term of such a path is finite: the comparison is a real one.
+            assert np.isfinite(alt_score)
+        assert alt_score <= score + 1e-9
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_random_segmentations_have_several_segments(seed):
+    rng = np.random.default_rng(seed)
+    n_t, d_max = int(rng.integers(10, 60)), int(rng.integers(2, 12))
+    segs = _random_segmentation(rng, n_t, 3, d_max, diagonal=False)
+    assert sum(d for _, d in segs) == n_t
+    assert len(segs) >= -(-n_t // d_max) >= 2
+    assert all(1 <= d <= d_max for _, d in segs)
+    assert all(a[0] != b[0] for a, b in zip(segs[:-1], segs[1:], strict=True))
 
 
 @given(st.lists(st.integers(0, 3), min_size=0, max_size=50))
@@ -254,8 +346,9 @@ def test_segments_from_states_roundtrip(states):
 
 
 def test_empty_sequence():
-    path, score = hsmm_viterbi(np.zeros((0, 3)), np.zeros((3, 3)), np.zeros((3, 2)),
-                               np.zeros(3), censor_ends=True)
+    path, score = hsmm_viterbi(
+        np.zeros((0, 3)), np.zeros((3, 3)), np.zeros((3, 2)), np.zeros(3), censor_ends=True
+    )
     assert path.shape == (0,) and score == 0.0
 
 
@@ -263,5 +356,4 @@ def test_bad_shapes():
     with pytest.raises(ValueError):
         hsmm_viterbi(np.zeros((4, 3)), np.zeros((2, 2)), np.zeros((3, 2)), np.zeros(3), True)
     with pytest.raises(ValueError):
-        hsmm_viterbi(np.full((4, 3), np.nan), np.zeros((3, 3)), np.zeros((3, 2)), np.zeros(3),
-                     True)
+        hsmm_viterbi(np.full((4, 3), np.nan), np.zeros((3, 3)), np.zeros((3, 2)), np.zeros(3), True)

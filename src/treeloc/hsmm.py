@@ -31,7 +31,9 @@ a short support costs only its support. Self-transitions are not part of the usu
 segment be followed by another of the same state.
 
 Cost: ``O(T * S * Dmax + T * S^2)`` time, ``O(T * S)`` memory, thanks to cumulative sums of
-``log_obs`` that make each (end time, state, duration) candidate O(1).
+``log_obs`` that make each (end time, state, duration) candidate O(1). Entries of ``-inf`` in
+``log_obs`` (a state impossible at a step) are exact: the sums run over the finite entries
+only, and a separate running count of ``-inf`` entries excludes every segment that holds one.
 """
 
 from __future__ import annotations
@@ -89,11 +91,20 @@ def _viterbi_kernel(log_obs, log_trans, log_dur, log_start, censor_ends):
             if log_dur[s, e] > -np.inf:
                 d_top[s] = e + 1
 
-    # cum[t, s] = sum_{u < t} log_obs[u, s]
+    # cum[t, s] = sum of the finite log_obs[u, s], u < t; n_inf[t, s] = how many were -inf.
+    # A segment [u, t) scores -inf exactly when it holds a -inf entry (n_inf differs), and
+    # cum[t] - cum[u] otherwise: a running sum through -inf would give -inf - -inf = NaN.
     cum = np.zeros((n_t + 1, n_s))
+    n_inf = np.zeros((n_t + 1, n_s), dtype=np.int64)
     for t in range(n_t):
         for s in range(n_s):
-            cum[t + 1, s] = cum[t, s] + log_obs[t, s]
+            v = log_obs[t, s]
+            if v == -np.inf:
+                cum[t + 1, s] = cum[t, s]
+                n_inf[t + 1, s] = n_inf[t, s] + 1
+            else:
+                cum[t + 1, s] = cum[t, s] + v
+                n_inf[t + 1, s] = n_inf[t, s]
 
     # delta[t, s]: best score of [0, t) whose last segment (state s) ends at t and is followed
     # by another segment (so it is not censored at the end).
@@ -110,6 +121,8 @@ def _viterbi_kernel(log_obs, log_trans, log_dur, log_start, censor_ends):
             top = min(t, d_top[s])
             for d in range(1, top + 1):
                 u = t - d
+                if n_inf[t, s] != n_inf[u, s]:
+                    break  # [u, t) holds a -inf entry, and so does every longer segment
                 if u == 0:
                     dur = log_surv[s, d - 1] if censor_ends else log_dur[s, d - 1]
                     prev = log_start[s]
@@ -147,6 +160,8 @@ def _viterbi_kernel(log_obs, log_trans, log_dur, log_start, censor_ends):
         top = min(n_t, d_top[s])
         for d in range(1, top + 1):
             u = n_t - d
+            if n_inf[n_t, s] != n_inf[u, s]:
+                break
             prev = log_start[s] if u == 0 else enter[u, s]
             v = prev + log_surv[s, d - 1] + (cum[n_t, s] - cum[u, s])
             if v > best:
@@ -193,8 +208,12 @@ def _as_inputs(log_obs, log_trans, log_dur, log_start):
         raise ValueError(f"log_dur must be ({n_s}, Dmax >= 1), got {log_dur.shape}")
     if log_start.shape != (n_s,):
         raise ValueError(f"log_start must be ({n_s},), got {log_start.shape}")
-    for name, a in (("log_obs", log_obs), ("log_trans", log_trans), ("log_dur", log_dur),
-                    ("log_start", log_start)):
+    for name, a in (
+        ("log_obs", log_obs),
+        ("log_trans", log_trans),
+        ("log_dur", log_dur),
+        ("log_start", log_start),
+    ):
         if np.isnan(a).any() or np.isposinf(a).any():
             raise ValueError(f"{name} contains NaN or +inf")
     return log_obs, log_trans, log_dur, log_start
@@ -243,8 +262,10 @@ def hsmm_viterbi(
         return np.zeros(0, dtype=np.int64), 0.0
     states, score = _viterbi_kernel(log_obs, log_trans, log_dur, log_start, bool(censor_ends))
     if not np.isfinite(score):
-        raise ValueError("no segmentation of the sequence has a finite score "
-                         "(durations, transitions or observations exclude every path)")
+        raise ValueError(
+            "no segmentation of the sequence has a finite score "
+            "(durations, transitions or observations exclude every path)"
+        )
     return states, float(score)
 
 
@@ -321,6 +342,6 @@ def path_log_score(
             score += log_trans[segments[k - 1][0], s]
         censored = censor_ends and (k == 0 or k == n_seg - 1)
         score += log_surv[s, d - 1] if censored else log_dur[s, d - 1]
-        score += log_obs[t:t + d, s].sum()
+        score += log_obs[t : t + d, s].sum()
         t += d
     return float(score)
