@@ -1,16 +1,20 @@
-"""The orchard HSMM on synthetic rows: trees recovered, truth labelling, fitting, speed."""
+"""The orchard HSMM: brute force and hand-scored paths on the model's own tables, trees
+recovered from synthetic rows and from the simulator, truth labelling, fitting.
+
+Timings are in ``benchmarks/bench_segment.py``.
+"""
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
 from pydantic import ValidationError
+from scipy.special import logsumexp
 
 from treeloc.experiments.truth import contiguous_labels, slice_majority_label, truth_states
-from treeloc.hsmm import hsmm_viterbi, segments_from_states
+from treeloc.hsmm import segments_from_states
 from treeloc.segment import (
     Model,
     SegmentationConfig,
@@ -33,8 +37,13 @@ class SyntheticRow:
     small_ids: set[int]
 
 
-def synthetic_row(seed: int, length_m: float = 120.0, p_missing: float = 0.08,
-                  p_small: float = 0.08, cfg: SliceConfig | None = None) -> SyntheticRow:
+def synthetic_row(
+    seed: int,
+    length_m: float = 120.0,
+    p_missing: float = 0.08,
+    p_small: float = 0.08,
+    cfg: SliceConfig | None = None,
+) -> SyntheticRow:
     """Slice features of a synthetic orchard row.
 
     Trees are ellipsoidal crowns, 3.5-6.5 m wide, 3.5-7.5 m tall, planted so that crowns
@@ -85,10 +94,15 @@ def synthetic_row(seed: int, length_m: float = 120.0, p_missing: float = 0.08,
     height[has] += rng.normal(0.0, 0.25, has.sum())
     volume[has] = np.clip(volume[has] * rng.normal(1.0, 0.12, has.sum()), 0.0, None)
     height = np.clip(height, 0.0, None)
-    dma = (moving_average(volume, cfg.dma_broad_m, W)
-           - moving_average(volume, cfg.dma_narrow_m, W))
-    feats = SliceFeatures(s0_m=0.0, slice_width_m=W, height=height, volume=volume, dma=dma,
-                          n_points=np.full(n_slices, 100, dtype=np.int64))
+    dma = moving_average(volume, cfg.dma_broad_m, W) - moving_average(volume, cfg.dma_narrow_m, W)
+    feats = SliceFeatures(
+        s0_m=0.0,
+        slice_width_m=W,
+        height=height,
+        volume=volume,
+        dma=dma,
+        n_points=np.full(n_slices, 100, dtype=np.int64),
+    )
     return SyntheticRow(feats, tree_id, small_ids)
 
 
@@ -120,8 +134,10 @@ def test_recovers_synthetic_trees(seed):
     # Trees cut by the row ends are partial: compare interior trees only.
     interior = (ts > 0) & (te < row.features.n_slices)
     n_ok = _match(ts[interior], te[interior], ps, pe, tol=2)
-    print(f"seed={seed} true={len(ts)} pred={len(ps)} interior={interior.sum()} matched={n_ok}"
-          f" small true={tsmall.sum()} pred={psmall.sum()}")
+    print(
+        f"seed={seed} true={len(ts)} pred={len(ps)} interior={interior.sum()} matched={n_ok}"
+        f" small true={tsmall.sum()} pred={psmall.sum()}"
+    )
     # A sliver of a tree cut by a row end may be missed or found: count within one.
     assert abs(len(ps) - len(ts)) <= 1
     assert n_ok >= 0.85 * interior.sum()
@@ -156,13 +172,19 @@ def test_fit_likelihoods_recovers_and_improves():
     rows = [synthetic_row(200 + i) for i in range(6)]
     states = [truth_states(r.tree_id, r.small_ids) for r in rows]
     # A badly scaled prior (volumes as if from a sparser scanner): fitting must repair it.
-    bad = SegmentationConfig().model_copy(update={
-        "tree_volume_m3": SegmentationConfig().tree_volume_m3.model_copy(
-            update={"mean": 1.5, "std": 0.2})})
+    bad = SegmentationConfig().model_copy(
+        update={
+            "tree_volume_m3": SegmentationConfig().tree_volume_m3.model_copy(
+                update={"mean": 1.5, "std": 0.2}
+            )
+        }
+    )
     fitted = fit_likelihoods([r.features for r in rows], states, bad)
     assert fitted.tree_volume_m3.mean == pytest.approx(
-        np.concatenate([r.features.volume[s == State.TREE] for r, s in zip(rows, states,
-                                                                           strict=True)]).mean())
+        np.concatenate(
+            [r.features.volume[s == State.TREE] for r, s in zip(rows, states, strict=True)]
+        ).mean()
+    )
     assert fitted.tree_width_mean_m == bad.tree_width_mean_m
     assert fitted.boundary_dma_m3.mean > 0
     test = synthetic_row(300)
@@ -174,8 +196,9 @@ def test_fit_likelihoods_recovers_and_improves():
     print(f"matched trees of {len(ts)}: {scores}")
     assert scores["fitted"] >= scores["bad"]
     assert scores["fitted"] >= 0.85 * len(ts)
-    w3 = fit_likelihoods([r.features for r in rows], states,
-                         SegmentationConfig(model=Model.WELLINGTON3))
+    w3 = fit_likelihoods(
+        [r.features for r in rows], states, SegmentationConfig(model=Model.WELLINGTON3)
+    )
     assert w3.tree_height_m.mean > 3.0
     assert w3.tree_volume_m3 == SegmentationConfig().tree_volume_m3
 
@@ -194,11 +217,12 @@ def test_contiguous_labels():
     # 3 spans 1-5, 4 spans 4-11: overlap [4, 6) cut at 5; the hole at 9 is filled; the
     # one-slice fragment 9 is dropped.
     np.testing.assert_array_equal(
-        contiguous_labels(ids),
-        [-1, 3, 3, 3, 3, 4, 4, 4, 4, 4, 4, 4, -1, -1, -1, 5, 5, 5, 5])
+        contiguous_labels(ids), [-1, 3, 3, 3, 3, 4, 4, 4, 4, 4, 4, 4, -1, -1, -1, 5, 5, 5, 5]
+    )
     np.testing.assert_array_equal(contiguous_labels(np.full(4, -1)), np.full(4, -1))
-    np.testing.assert_array_equal(contiguous_labels(np.array([1, 2, 1, 2]), min_slices=1),
-                                  [1, 1, 2, 2])
+    np.testing.assert_array_equal(
+        contiguous_labels(np.array([1, 2, 1, 2]), min_slices=1), [1, 1, 2, 2]
+    )
 
 
 def test_slice_majority_label():
@@ -222,7 +246,7 @@ def test_model_structure():
     dur = duration_log_probs(cfg)
     assert np.all(np.isneginf(dur[b, 1:])) and dur[b, 0] == 0.0
     np.testing.assert_allclose(np.logaddexp.reduce(dur, axis=1), 0.0, atol=1e-12)
-    assert np.all(np.isneginf(dur[g, :cfg.slices(cfg.gap_min_m) - 1]))
+    assert np.all(np.isneginf(dur[g, : cfg.slices(cfg.gap_min_m) - 1]))
     assert np.argmax(dur[t]) + 1 == cfg.slices(cfg.tree_width_mean_m)
     w3 = SegmentationConfig(model=Model.WELLINGTON3)
     a3, start3 = transition_log_probs(w3)
@@ -241,11 +265,12 @@ def test_long_gap_feasible_and_empty_ends():
     def cat(x, fill):
         return np.concatenate([x, np.full(pad, fill), x])
 
-    feats = SliceFeatures(0.0, W, cat(f.height, 0.1), cat(f.volume, 0.0), cat(f.dma, 0.0),
-                          cat(f.n_points, 0))
+    feats = SliceFeatures(
+        0.0, W, cat(f.height, 0.1), cat(f.volume, 0.0), cat(f.dma, 0.0), cat(f.n_points, 0)
+    )
     # A long run without points is emptiness (not "unscanned"): gap.
     seg = segment_row(feats)
-    assert np.all(seg.states[n + 10:n + pad - 10] == State.GAP)
+    assert np.all(seg.states[n + 10 : n + pad - 10] == State.GAP)
 
 
 def test_unscanned_slices_carry_no_evidence():
@@ -257,8 +282,15 @@ def test_unscanned_slices_carry_no_evidence():
     n_pts = np.where(holes, 0, f.n_points)
     vol = np.where(holes, 0.0, f.volume)
     from treeloc.slices import difference_of_moving_averages
-    sparse = SliceFeatures(0.0, W, np.where(holes, 0.0, f.height), vol,
-                           difference_of_moving_averages(vol, n_pts > 0, SliceConfig()), n_pts)
+
+    sparse = SliceFeatures(
+        0.0,
+        W,
+        np.where(holes, 0.0, f.height),
+        vol,
+        difference_of_moving_averages(vol, n_pts > 0, SliceConfig()),
+        n_pts,
+    )
     ref = segment_row(f).trees()
     got = segment_row(sparse).trees()
     ts, te, _ = _truth_trees(row)
@@ -269,32 +301,159 @@ def test_unscanned_slices_carry_no_evidence():
     assert len(off[0]) > len(got[0])  # read as empty, holes cut trees apart
 
 
-def test_path_matches_kernel_score():
+def _tables(cfg, features):
+    """The model's tables: start, transition, duration and observation log probabilities."""
+    log_trans, log_start = transition_log_probs(cfg)
+    return log_start, log_trans, duration_log_probs(cfg), observation_log_likelihoods(features, cfg)
+
+
+def _hand_score(segs, tables, censor_ends=True):
+    """Joint log score of a segmentation ``[(state, duration), ...]`` computed directly from
+    the model's tables (paper 3.1): start, transitions, durations (log survival for the
+    end-censored first and last segment) and per-slice observations. Independent of the
+    kernel and of :func:`treeloc.hsmm.path_log_score`."""
+    log_start, log_trans, log_dur, log_obs = tables
+    d_max = log_dur.shape[1]
+    score, t = 0.0, 0
+    for k, (s, d) in enumerate(segs):
+        if d > d_max:
+            return -np.inf
+        score += log_start[s] if k == 0 else log_trans[segs[k - 1][0], s]
+        if censor_ends and k in (0, len(segs) - 1):
+            score += logsumexp(log_dur[s, d - 1 :])
+        else:
+            score += log_dur[s, d - 1]
+        for u in range(t, t + d):
+            score += log_obs[u, s]
+        t += d
+    assert t == log_obs.shape[0]
+    return float(score)
+
+
+def _decoded_segments(seg):
+    return [(int(s), int(b - a)) for a, b, s in zip(seg.start, seg.end, seg.state, strict=True)]
+
+
+def test_path_score_by_hand_and_locally_optimal():
     row = synthetic_row(11)
     cfg = SegmentationConfig()
     seg = segment_row(row.features, cfg)
-    a, start = transition_log_probs(cfg)
-    _, score = hsmm_viterbi(observation_log_likelihoods(row.features, cfg), a,
-                            duration_log_probs(cfg), start, censor_ends=True)
-    assert seg.log_score == pytest.approx(score)
+    segs = _decoded_segments(seg)
+    # No gap run is longer than gap_max_m here, so no gap -> gap split was used and the
+    # run-length segments are the decoded segments.
+    assert max(d for s, d in segs if s == State.GAP) <= cfg.slices(cfg.gap_max_m)
+    assert len(segs) > 20
+    tables = _tables(cfg, row.features)
+    score = _hand_score(segs, tables)
+    assert seg.log_score == pytest.approx(score, abs=1e-6)
+    # Moving any boundary between two segments by one slice does not raise the score.
+    for k in range(len(segs) - 1):
+        for shift in (-1, 1):
+            alt = list(segs)
+            alt[k] = (segs[k][0], segs[k][1] + shift)
+            alt[k + 1] = (segs[k + 1][0], segs[k + 1][1] - shift)
+            if min(alt[k][1], alt[k + 1][1]) >= 1:
+                assert _hand_score(alt, tables) <= score + 1e-9
 
 
-def test_speed_350m_row():
-    row = synthetic_row(1, length_m=350.0)
-    assert row.features.n_slices == 1750
-    cfg = SegmentationConfig(gap_max_m=8.0)  # Dmax = 40 slices
-    assert duration_log_probs(cfg).shape[1] == 40
-    segment_row(row.features, cfg)
-    for c, label in ((cfg, "Dmax=40"), (SegmentationConfig(), "default")):
-        t0 = time.perf_counter()
-        for _ in range(10):
-            segment_row(row.features, c)
-        dt = (time.perf_counter() - t0) / 10
-        print(f"350 m row, {label} (Dmax={duration_log_probs(c).shape[1]}): {dt * 1e3:.1f} ms")
-        assert dt < 0.05
+# A model of short trees for brute force: durations of a few slices, so that every
+# segmentation of a short sequence can be enumerated.
+_TINY = {
+    "tree_width_mean_m": 0.8,
+    "tree_width_std_m": 0.3,
+    "max_tree_width_m": 1.0,
+    "small_width_min_m": 0.4,
+    "small_width_max_m": 0.8,
+    "gap_min_m": 0.4,
+    "gap_max_m": 1.0,
+}
+
+
+def _tiny_features(rng, n_slices):
+    """Random slice features of a short row: pieces of gap, tree and small tree, each with
+    the feature values of its kind plus noise; a few unscanned slices."""
+    height = np.empty(n_slices)
+    volume = np.empty(n_slices)
+    t = 0
+    while t < n_slices:
+        kind = rng.choice(["gap", "tree", "small"], p=[0.4, 0.45, 0.15])
+        d = int(rng.integers(2, 5))
+        sl = slice(t, min(t + d, n_slices))
+        n = sl.stop - sl.start
+        if kind == "gap":
+            height[sl] = rng.uniform(0.0, 0.4, n)
+            volume[sl] = rng.uniform(0.0, 0.02, n)
+        elif kind == "tree":
+            height[sl] = rng.uniform(3.0, 7.0, n)
+            volume[sl] = rng.uniform(0.2, 0.9, n)
+        else:
+            height[sl] = rng.uniform(1.0, 2.5, n)
+            volume[sl] = rng.uniform(0.02, 0.1, n)
+        t += d
+    n_points = np.where(rng.random(n_slices) < 0.1, 0, 50)
+    dma = (moving_average(volume, 1.2, W) - moving_average(volume, 0.6, W)) + rng.normal(
+        0.0, 0.05, n_slices
+    )
+    return SliceFeatures(0.0, W, height, volume, dma, n_points.astype(np.int64))
+
+
+def _brute_force_segmentation(features, cfg):
+    """Best segmentation by enumerating every (state, duration) sequence that the model's
+    transitions and durations allow, scored term by term as in :func:`_hand_score` (in plain
+    Python floats, accumulated along the enumeration)."""
+    tables = _tables(cfg, features)
+    log_start, log_trans, log_dur, log_obs = (np.asarray(x).tolist() for x in tables)
+    log_surv = [[float(logsumexp(row[d:])) for d in range(len(row))] for row in log_dur]
+    n_t, d_max, n_states = len(log_obs), len(log_dur[0]), len(log_dur)
+    neg_inf = float("-inf")
+    best = [neg_inf, None]
+
+    def extend(segs, t, score):
+        if t == n_t:
+            if score > best[0]:
+                best[0], best[1] = score, list(segs)
+            return
+        prev = segs[-1][0] if segs else None
+        for s in range(n_states):
+            enter = log_start[s] if prev is None else log_trans[prev][s]
+            if enter == neg_inf:
+                continue
+            obs = 0.0
+            for d in range(1, min(d_max, n_t - t) + 1):
+                obs += log_obs[t + d - 1][s]
+                censored = cfg.censor_ends and (t == 0 or t + d == n_t)
+                dur = log_surv[s][d - 1] if censored else log_dur[s][d - 1]
+                if dur == neg_inf or obs == neg_inf:
+                    continue
+                segs.append((s, d))
+                extend(segs, t + d, score + enter + dur + obs)
+                segs.pop()
+
+    extend([], 0, 0.0)
+    if best[1] is not None:
+        assert _hand_score(best[1], tables, cfg.censor_ends) == pytest.approx(best[0], abs=1e-9)
+    return best[0], best[1]
+
+
+@pytest.mark.parametrize("model", [Model.FOUR_STATE, Model.WELLINGTON3])
+@pytest.mark.parametrize("seed", range(6))
+def test_segment_row_against_brute_force(seed, model):
+    rng = np.random.default_rng(seed)
+    features = _tiny_features(rng, int(rng.integers(9, 12)))
+    cfg = SegmentationConfig(model=model, **_TINY)
+    ref_score, ref_segs = _brute_force_segmentation(features, cfg)
+    assert np.isfinite(ref_score)
+    seg = segment_row(features, cfg)
+    print(
+        f"seed={seed} {model.value} T={features.n_slices} score={seg.log_score} "
+        f"brute force={ref_score} segments={ref_segs}"
+    )
+    assert seg.log_score == pytest.approx(ref_score, abs=1e-9)
+    np.testing.assert_array_equal(seg.states, np.repeat(*np.array(ref_segs).T))
 
 
 # --- on the simulator (treeloc.simulate), through the pipeline's stage 1-2 ---------------------
+
 
 def _simulated_passes(orchard_seed: int):
     from treeloc.config import TreelocConfig
@@ -341,7 +500,12 @@ def test_on_simulator():
     rate_default, n = _score(test, default)
     rate_fitted, _ = _score(test, fitted)
     rate_w3, _ = _score(test, SegmentationConfig(model=Model.WELLINGTON3))
-    print(f"simulator: {n} interior trees; within 2 slices: default {rate_default:.3f}, "
-          f"fitted {rate_fitted:.3f}, wellington3 {rate_w3:.3f}")
+    print(
+        f"simulator: {n} interior trees; within 2 slices: default {rate_default:.3f}, "
+        f"fitted {rate_fitted:.3f}, wellington3 {rate_w3:.3f}"
+    )
     assert rate_default >= 0.85
     assert rate_fitted >= 0.8
+    # The height-only three-state baseline finds most trees, but no more than the paper's
+    # four-state model.
+    assert 0.7 <= rate_w3 <= rate_default

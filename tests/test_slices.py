@@ -1,9 +1,11 @@
-"""Slice features against a plain-Python oracle, properties and speed."""
+"""Slice features against a plain-Python oracle, and properties.
+
+Timings are in ``benchmarks/bench_segment.py``.
+"""
 
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -31,8 +33,13 @@ def _oracle(s, lat, h, cfg, s_lo, n_slices):
         height[k] = max(height[k], hi)
         if hi > cfg.volume_min_height_m:
             local = (si - s_lo) / w - k
-            voxels[k].add((min(int(local * w / e), math.ceil(w / e - 1e-9) - 1),
-                           math.floor(li / e), math.floor(hi / e)))
+            voxels[k].add(
+                (
+                    min(int(local * w / e), math.ceil(w / e - 1e-9) - 1),
+                    math.floor(li / e),
+                    math.floor(hi / e),
+                )
+            )
     volume = [len(v) * e**3 for v in voxels]
     return np.array(height), np.array(volume), np.array(count)
 
@@ -140,21 +147,6 @@ def test_moving_average_window():
     ma = moving_average(x, 0.6, 0.2)
     np.testing.assert_allclose(ma[9:12], 1 / 3)
     assert ma.sum() == pytest.approx(1.0)
-
-
-def test_speed_one_million_points():
-    rng = np.random.default_rng(0)
-    n = 1_000_000
-    s = rng.uniform(0, 350, n)
-    lat = rng.uniform(1.0, 3.5, n)
-    h = rng.uniform(0, 6.0, n)
-    compute_slices(s[:100], lat[:100], h[:100])  # JIT
-    t0 = time.perf_counter()
-    f = compute_slices(s, lat, h)
-    dt = time.perf_counter() - t0
-    print(f"1e6 points, {f.n_slices} slices: {dt * 1e3:.0f} ms")
-    assert f.n_slices == 1750
-    assert dt < 1.0
 
 
 @settings(max_examples=40, deadline=None)
