@@ -262,14 +262,14 @@ class SegmentationConfig(BaseModel):
     tree_volume_m3 : Likelihood
         Slice volume likelihood of tree (m^3 per 0.2 m slice with 0.2 m voxels), a gamma
         (positive, vanishing at 0, so an empty slice is never tree-like). Default: a one-sided
-        scan of a 3-7 m crown fills 20-35 voxel rows, 2-5 voxels deep; on the simulator the
-        tree-slice volumes have mean 0.59, std 0.26 m^3.
+        scan of a 3-7 m crown fills 20-35 voxel rows, 2-5 voxels deep (measured values: see
+        CHANGELOG.md, Measurements).
     boundary_dma_m3 : Likelihood
         Gaussian likelihood of the difference of moving averages of volume at a boundary
-        (m^3): where two crowns meet the volume is ~0.2-0.4 m^3 below its surroundings
-        (fitted on the simulator: mean 0.21, std 0.13; a higher mean places boundaries at the
-        deepest part of the dip and measured better, 0.94-0.96 vs 0.92 of trees within two
-        slices).
+        (m^3): where two crowns meet the volume is ~0.2-0.4 m^3 below its surroundings. The
+        default mean lies above the maximum-likelihood fit to true boundary slices: a higher
+        mean places each boundary at the deepest part of the dip, which places more trees
+        within two slices of the truth (CHANGELOG.md, Measurements).
     tree_height_m, boundary_height_m : Likelihood
         Height likelihoods of tree and boundary, used by ``Model.WELLINGTON3`` only (m).
     gap_clutter_fraction, clutter_max_height_m : float

@@ -1,6 +1,8 @@
-"""Ground model of a row pass and height above ground (NOTES 1: real terrain slopes).
+"""Ground model of a row pass and height above ground.
 
-The ground is a grid over (along-row ``s``, ``lateral``) holding the lowest return per cell.
+Real orchard terrain slopes along and across a row, so heights are taken above a ground
+surface fitted to each pass, not above one level for the whole survey. The ground is
+a grid over (along-row ``s``, ``lateral``) holding the lowest return per cell.
 Cells whose lowest return sits well above their neighbourhood (only canopy or trunk was hit
 there) are dropped and filled from the nearest ground cells, then the surface is smoothed.
 Heights are the point's z minus the bilinear ground at its (s, lateral).
@@ -33,7 +35,9 @@ class GroundModel:
     cell_m: float
     z: NDArray[np.float64]
 
-    def height_at(self, s: NDArray[np.float64], lateral: NDArray[np.float64]) -> NDArray[np.float64]:
+    def height_at(
+        self, s: NDArray[np.float64], lateral: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
         """Bilinear ground height at (s, lateral); clamped at the grid's edges. Shape (N,)."""
         fi = np.clip((s - self.s0) / self.cell_m - 0.5, 0, self.z.shape[0] - 1)
         fj = np.clip((lateral - self.l0) / self.cell_m - 0.5, 0, self.z.shape[1] - 1)

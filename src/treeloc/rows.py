@@ -1,4 +1,4 @@
-"""Row passes from the vehicle heading; along-row and lateral coordinates (paper 3.1, NOTES 1).
+"""Row passes from the vehicle heading; along-row and lateral coordinates (paper 3.1).
 
 A *row pass* is a stretch of near-constant heading between headland turns: one side of one line
 of trees, scanned once. Points of turns belong to no pass. Each pass gets
@@ -55,12 +55,17 @@ class RowPass:
         right = np.array([np.sin(self.heading), -np.cos(self.heading)])
         return right * sensor_side
 
-    def to_xy(self, s: NDArray[np.float64], lateral: NDArray[np.float64], sensor_side: int) -> NDArray[np.float64]:
+    def to_xy(
+        self, s: NDArray[np.float64], lateral: NDArray[np.float64], sensor_side: int
+    ) -> NDArray[np.float64]:
         """Map along-row / lateral coordinates back to the survey frame, (K, 2)."""
         s = np.asarray(s, dtype=np.float64)
         lateral = np.asarray(lateral, dtype=np.float64)
         c = np.column_stack(
-            [np.interp(s, self.path_s, self.path_xy[:, 0]), np.interp(s, self.path_s, self.path_xy[:, 1])]
+            [
+                np.interp(s, self.path_s, self.path_xy[:, 0]),
+                np.interp(s, self.path_s, self.path_xy[:, 1]),
+            ]
         )
         return c + lateral[:, None] * self.sensor_normal(sensor_side)[None, :]
 
@@ -97,7 +102,11 @@ def find_row_passes(traj: Trajectory, cfg: RowConfig) -> list[RowPass]:
     # Straight runs broken only by a wobble (the heading on both sides agrees) are one pass.
     runs: list[tuple[int, int]] = []
     for a, b in _runs(straight):
-        if runs and abs(float(np.median(yaw[a:b]) - np.median(yaw[runs[-1][0] : runs[-1][1]]))) < cfg.max_heading_deviation_rad:
+        if (
+            runs
+            and abs(float(np.median(yaw[a:b]) - np.median(yaw[runs[-1][0] : runs[-1][1]])))
+            < cfg.max_heading_deviation_rad
+        ):
             runs[-1] = (runs[-1][0], b)
         else:
             runs.append((a, b))
@@ -150,7 +159,9 @@ def _split_by_heading(yaw: NDArray[np.float64], tol: float) -> list[tuple[int, i
     return out
 
 
-def _smoothed_path(xy: NDArray[np.float64], cfg: RowConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def _smoothed_path(
+    xy: NDArray[np.float64], cfg: RowConfig
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Resample a path at even arc length and smooth it; returns (s (P,), xy (P, 2))."""
     step = np.hypot(*np.diff(xy, axis=0).T)
     keep = np.concatenate([[True], step > 1e-6])
@@ -163,7 +174,9 @@ def _smoothed_path(xy: NDArray[np.float64], cfg: RowConfig) -> tuple[NDArray[np.
     if win < n:
         # Smooth the deviation from the chord so the ends are not pulled inwards.
         chord = res[0] + (s_even / s_even[-1])[:, None] * (res[-1] - res[0])
-        res = chord + np.column_stack([_smooth(res[:, 0] - chord[:, 0], win), _smooth(res[:, 1] - chord[:, 1], win)])
+        res = chord + np.column_stack(
+            [_smooth(res[:, 0] - chord[:, 0], win), _smooth(res[:, 1] - chord[:, 1], win)]
+        )
     s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(res, axis=0).T))])
     return s, res
 

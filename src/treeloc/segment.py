@@ -1,4 +1,4 @@
-"""Tree segmentation of a row side: the orchard HSMM over slices (paper 3.1, NOTES stage 3).
+"""Tree segmentation of a row side: the orchard HSMM over slices (paper 3.1).
 
 Two models share one explicit-duration HSMM kernel (:func:`treeloc.hsmm.hsmm_viterbi`):
 

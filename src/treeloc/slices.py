@@ -1,6 +1,6 @@
 """Slice features of one row side: height, voxel volume, difference of moving averages.
 
-Paper section 3.1 (NOTES stage 2): the row is quantised along the direction of travel into
+Paper section 3.1: the row is quantised along the direction of travel into
 vertical slices 0.2 m wide. Per slice: the height is the maximum height above ground of its
 points; the volume is the number of occupied cubic voxels in the slice times the voxel volume;
 and, for the boundary state of the segmentation, the difference between a broad and a narrow
@@ -125,8 +125,9 @@ def moving_average(x: np.ndarray, width_m: float, slice_width_m: float) -> np.nd
     return uniform_filter1d(x, size=_window_slices(width_m, slice_width_m), mode="nearest")
 
 
-def difference_of_moving_averages(volume: np.ndarray, observed: np.ndarray,
-                                  cfg: SliceConfig) -> np.ndarray:
+def difference_of_moving_averages(
+    volume: np.ndarray, observed: np.ndarray, cfg: SliceConfig
+) -> np.ndarray:
     """Broad minus narrow moving average of volume over the observed slices (paper Fig. 4).
 
     Slices that no scan line reached (no points at all: the scanner moved more than a slice
@@ -202,16 +203,18 @@ def compute_slices(
     lateral = np.asarray(lateral, dtype=np.float64).ravel()
     height = np.asarray(height, dtype=np.float64).ravel()
     if not (s.shape == lateral.shape == height.shape):
-        raise ValueError(f"s, lateral, height differ in length: {s.shape}, {lateral.shape}, "
-                         f"{height.shape}")
+        raise ValueError(
+            f"s, lateral, height differ in length: {s.shape}, {lateral.shape}, {height.shape}"
+        )
     if not (np.isfinite(s).all() and np.isfinite(lateral).all() and np.isfinite(height).all()):
         raise ValueError("s, lateral and height must be finite")
     w = cfg.slice_width_m
     if s_range is None:
         if s.size == 0:
             empty = np.zeros(0)
-            return SliceFeatures(0.0, w, empty, empty.copy(), empty.copy(),
-                                 np.zeros(0, dtype=np.int64))
+            return SliceFeatures(
+                0.0, w, empty, empty.copy(), empty.copy(), np.zeros(0, dtype=np.int64)
+            )
         s_lo, s_hi = float(s.min()), float(s.max())
     else:
         s_lo, s_hi = float(s_range[0]), float(s_range[1])
@@ -252,8 +255,9 @@ def compute_slices(
         volume = counts.astype(np.float64) * edge**3
 
     dma = difference_of_moving_averages(volume, n_pts > 0, cfg)
-    return SliceFeatures(s0_m=s_lo, slice_width_m=w, height=h_max, volume=volume, dma=dma,
-                         n_points=n_pts)
+    return SliceFeatures(
+        s0_m=s_lo, slice_width_m=w, height=h_max, volume=volume, dma=dma, n_points=n_pts
+    )
 
 
 def slice_of(s: float | np.ndarray, features: SliceFeatures) -> int | np.ndarray:
