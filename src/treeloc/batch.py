@@ -37,7 +37,11 @@ class BatchCommand(StrEnum):
 
 
 #: output suffix per command
-SUFFIX = {BatchCommand.MAP: ".gpkg", BatchCommand.LOCALISE: ".csv", BatchCommand.UPDATE: ".changes.csv"}
+SUFFIX = {
+    BatchCommand.MAP: ".gpkg",
+    BatchCommand.LOCALISE: ".csv",
+    BatchCommand.UPDATE: ".changes.csv",
+}
 
 
 @dataclass(frozen=True)
@@ -189,20 +193,27 @@ def run_batch(
     if command is BatchCommand.UPDATE:
         if apply_update is None:
             raise InputError("batch update", "not available")
+        assert map_path is not None  # checked above
         for s, t in zip(surveys, targets, strict=True):
             t1 = time.perf_counter()
             try:
-                n = apply_update(Path(map_path), Path(s), t)  # type: ignore[arg-type]
-                outcomes.append(SurveyOutcome(str(s), "ok", time.perf_counter() - t1, n, "", str(t)))
+                n = apply_update(Path(map_path), Path(s), t)
+                outcomes.append(
+                    SurveyOutcome(str(s), "ok", time.perf_counter() - t1, n, "", str(t))
+                )
             except TreelocError as exc:
-                outcomes.append(SurveyOutcome(str(s), "error", time.perf_counter() - t1, 0, str(exc)))
+                outcomes.append(
+                    SurveyOutcome(str(s), "error", time.perf_counter() - t1, 0, str(exc))
+                )
     else:
         client, cluster = _client(scheduler, workers)
         try:
             from dask.distributed import as_completed
 
             futures = [
-                client.submit(_task, command.value, str(s), str(t), opts, key=f"treeloc-{i}-{n}", pure=False)
+                client.submit(
+                    _task, command.value, str(s), str(t), opts, key=f"treeloc-{i}-{n}", pure=False
+                )
                 for i, (s, t, n) in enumerate(zip(surveys, targets, names, strict=True))
             ]
             done = as_completed(futures)

@@ -227,10 +227,10 @@ def batch_cmd(
     Exit status 0 if every survey is ok, 1 if any failed, 2 if nothing ran.
     """
     try:
-        from treeloc.batch import run_batch
+        from treeloc.batch import BatchCommand, run_batch
 
         result = run_batch(
-            command.value, surveys, output, map_path, scheduler, workers, overwrite,
+            BatchCommand(command.value), surveys, output, map_path, scheduler, workers, overwrite,
             {"mode": mode, "direction": direction, "config": config, "overrides": overrides},
             _progress(quiet), _update_hook(),
         )

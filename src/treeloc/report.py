@@ -73,7 +73,9 @@ def _features(tree_map: TreeMap) -> dict[str, np.ndarray]:
     """The features of the ``trees`` layer: plants where the map has them, else per-side trees."""
     plants = getattr(tree_map, "plants", None)
     if plants is not None and len(plants):
-        cols = {c: np.asarray(getattr(plants, c)) for c in ("plant_id", "x", "y", "height", "width")}
+        cols = {
+            c: np.asarray(getattr(plants, c)) for c in ("plant_id", "x", "y", "height", "width")
+        }
         cols["n_sides"] = np.asarray(getattr(plants, "n_sides", np.ones(len(plants), int)))
         cols["status"] = np.asarray(getattr(plants, "status", np.full(len(plants), "present")))
         return cols
@@ -101,7 +103,9 @@ def _plan_svg(tree_map: TreeMap, feats: dict[str, np.ndarray]) -> tuple[str, str
     def py(b: np.ndarray) -> np.ndarray:
         return size - pad - (b - y0) / span * (size - 2 * pad)
 
-    parts = [f'<svg id="plan" xmlns="http://www.w3.org/2000/svg" width="{size:.0f}" height="{size:.0f}">']
+    parts = [
+        f'<svg id="plan" xmlns="http://www.w3.org/2000/svg" width="{size:.0f}" height="{size:.0f}">'
+    ]
     for rid, p in zip(tree_map.rows.row_id, paths, strict=False):
         pts = " ".join(f"{a:.1f},{b:.1f}" for a, b in zip(px(p[:, 0]), py(p[:, 1]), strict=True))
         parts.append(f'<polyline points="{pts}" fill="none" stroke="#aaa" stroke-width="1">'
@@ -124,11 +128,13 @@ def _plan_svg(tree_map: TreeMap, feats: dict[str, np.ndarray]) -> tuple[str, str
             "width": f"{float(feats['width'][i]):.2f} m", "n_sides": int(feats["n_sides"][i]),
             "status": status, "x": f"{float(x[i]):.2f}", "y": f"{float(y[i]):.2f}",
         }  # fmt: skip
-        data = " ".join(f'data-{k.replace("_", "-")}="{html.escape(str(v))}"' for k, v in attrs.items())
+        data = " ".join(
+            f'data-{k.replace("_", "-")}="{html.escape(str(v))}"' for k, v in attrs.items()
+        )
         tip = ", ".join(f"{k} {v}" for k, v in attrs.items())
         cls = "plant missing" if status == "missing" else "plant"
         parts.append(
-            f'<circle class="{cls}" cx="{px(x[i:i + 1])[0]:.1f}" cy="{py(y[i:i + 1])[0]:.1f}" r="{r:.1f}" '
+            f'<circle class="{cls}" cx="{px(x[i : i + 1])[0]:.1f}" cy="{py(y[i : i + 1])[0]:.1f}" r="{r:.1f}" '
             f'fill="rgb(40,{g},60)" {data}><title>{html.escape(tip)}</title></circle>'
         )
     parts.append("</svg>")
@@ -159,7 +165,11 @@ def build_report(
     plan, plan_note = _plan_svg(tree_map, feats)
     esc = html.escape
     prov = tree_map.provenance
-    inputs = ", ".join(esc(Path(str(i.get("path", ""))).name) for i in prov.get("inputs", []) if isinstance(i, dict))
+    inputs = ", ".join(
+        esc(Path(str(i.get("path", ""))).name)
+        for i in prov.get("inputs", [])
+        if isinstance(i, dict)
+    )
     body = [
         f"<h1>{esc(title)}</h1>",
         '<p class="facts">',
@@ -175,7 +185,10 @@ def build_report(
     if plan_note:
         body.append(f'<p class="note">{esc(plan_note)}</p>')
     if matches is not None:
-        body += ["<h2>Localisation</h2>", f"<figure>{_svg_of(matches_figure(tree_map, matches))}</figure>"]
+        body += [
+            "<h2>Localisation</h2>",
+            f"<figure>{_svg_of(matches_figure(tree_map, matches))}</figure>",
+        ]
     if history is not None and len(history.get("plant_id", [])):
         body += ["<h2>Plant history</h2>", f"<figure>{_svg_of(_history_figure(history))}</figure>"]
     body.append("<h2>Row passes: profile and segmentation</h2>")
@@ -186,11 +199,13 @@ def build_report(
     for rid in rows[:MAX_ROW_FIGURES]:
         if int(rid) not in tree_map.rows.slices:
             continue
-        body.append(f'<h3 id="row-{rid}">Row pass {rid}</h3><figure>{_svg_of(row_figure(tree_map, rid))}</figure>')
+        body.append(
+            f'<h3 id="row-{rid}">Row pass {rid}</h3><figure>{_svg_of(row_figure(tree_map, rid))}</figure>'
+        )
         if rid in passes:
             body.append(f"<figure>{_png_of(points_figure(passes[rid]))}</figure>")
     return (
-        "<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
+        '<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">'
         f"<title>{esc(title)}</title><style>{_CSS}</style></head><body>"
         + "\n".join(body)
         + f"<script>{_JS}</script></body></html>"

@@ -50,11 +50,15 @@ def _row_index(tree_map: TreeMap, row_id: int) -> int:
     rows = tree_map.rows.row_id
     hit = np.flatnonzero(rows == row_id)
     if hit.size == 0:
-        raise InputError("--row", f"the map has no row pass {row_id} (rows: {', '.join(map(str, rows))})")
+        raise InputError(
+            "--row", f"the map has no row pass {row_id} (rows: {', '.join(map(str, rows))})"
+        )
     return int(hit[0])
 
 
-def row_segments(tree_map: TreeMap, row_id: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
+def row_segments(
+    tree_map: TreeMap, row_id: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
     """(starts, stops, small) slice ranges of the trees of one row pass, in scanning order."""
     t = tree_map.trees
     sel = np.flatnonzero(t.row_id == row_id)
@@ -122,7 +126,9 @@ def points_figure(pass_result: Any, max_points: int = 200_000) -> Any:
     ax.scatter(s[bnd], h[bnd], s=0.6, c=BOUNDARY_COLOUR, rasterized=True)
     ax.set_xlabel("distance along the pass [m]")
     ax.set_ylabel("height above ground [m]")
-    ax.set_title(f"Row pass {p.row.row_id}: a colour per tree, small trees orange, boundaries red, gaps grey")
+    ax.set_title(
+        f"Row pass {p.row.row_id}: a colour per tree, small trees orange, boundaries red, gaps grey"
+    )
     ax.set_xlim(f.s0_m, f.s0_m + f.height.shape[0] * f.slice_width_m)
     fig.tight_layout()
     return fig
@@ -160,7 +166,9 @@ def plan_figure(tree_map: TreeMap) -> Any:
     fig, ax = plt.subplots(figsize=(8, 8))
     for path in tree_map.rows.paths:
         ax.plot(path[:, 0], path[:, 1], color=GAP_COLOUR, lw=0.8)
-    sc = ax.scatter(t.x, t.y, c=t.height, s=4 + 4 * t.width, cmap="YlGn", edgecolors="k", linewidths=0.2)
+    sc = ax.scatter(
+        t.x, t.y, c=t.height, s=4 + 4 * t.width, cmap="YlGn", edgecolors="k", linewidths=0.2
+    )
     fig.colorbar(sc, ax=ax, label="height [m]")
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
@@ -184,7 +192,9 @@ def read_matches(path: str | Path) -> dict[str, NDArray[Any]]:
         return {
             "tree_id": np.array([int(r["tree_id"]) for r in rows], dtype=np.int64),
             "probability": np.array([float(r["probability"]) for r in rows]),
-            "obs_id": np.array([int(r.get("obs_id") or k) for k, r in enumerate(rows)], dtype=np.int64),
+            "obs_id": np.array(
+                [int(r.get("obs_id") or k) for k, r in enumerate(rows)], dtype=np.int64
+            ),
         }
     except ValueError as exc:
         raise InputError(path, f"unreadable value ({exc})") from None

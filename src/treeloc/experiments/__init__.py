@@ -22,8 +22,32 @@ def _table1(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> N
     text = format_table1(res)
     say(text)
     (out / "table1.txt").write_text(text + "\n")
-    rows = {k: {f: getattr(c, f) for f in ("truth_trees", "true_positives", "false_positives", "false_negatives", "merges", "splits", "boundary_errors", "touching_pairs")} for k, c in res.counts.items()}
-    (out / "table1.json").write_text(json.dumps({"counts": rows, "passes_found": res.passes_found, "fitted_config": res.fitted.model_dump(mode="json") if res.fitted else None}, indent=1))
+    rows = {
+        k: {
+            f: getattr(c, f)
+            for f in (
+                "truth_trees",
+                "true_positives",
+                "false_positives",
+                "false_negatives",
+                "merges",
+                "splits",
+                "boundary_errors",
+                "touching_pairs",
+            )
+        }
+        for k, c in res.counts.items()
+    }
+    (out / "table1.json").write_text(
+        json.dumps(
+            {
+                "counts": rows,
+                "passes_found": res.passes_found,
+                "fitted_config": res.fitted.model_dump(mode="json") if res.fitted else None,
+            },
+            indent=1,
+        )
+    )
 
 
 def _figs45(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> None:
@@ -35,7 +59,9 @@ def _figs45(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> N
     k = max(range(len(sp.passes)), key=lambda i: sp.passes[i].features.height.shape[0])
     fig4(sp.passes[k], sp.truth[k], out / "fig4.png")
     fig5(sp.passes[k], out / "fig5.png")
-    say(f"wrote {out / 'fig4.png'} and {out / 'fig5.png'} (row pass {sp.passes[k].row.row_id} of {sp.label})")
+    say(
+        f"wrote {out / 'fig4.png'} and {out / 'fig5.png'} (row pass {sp.passes[k].row.row_id} of {sp.label})"
+    )
 
 
 class ExperimentName(StrEnum):

@@ -27,7 +27,13 @@ def map_truth(map_path: Path, survey: Path) -> TruthKeys:
     from treeloc.io.mapfile import read_map
 
     t = read_map(map_path).trees
-    return assign_truth(t.x, t.y, t.time, read_truth_csv(survey / "truth" / "trees.csv"), read_truth_csv(survey / "truth" / "passes.csv"))
+    return assign_truth(
+        t.x,
+        t.y,
+        t.time,
+        read_truth_csv(survey / "truth" / "trees.csv"),
+        read_truth_csv(survey / "truth" / "passes.csv"),
+    )
 
 
 def score_matches(matches: Path, query: Path, mkeys: TruthKeys) -> tuple[float, int]:
@@ -36,7 +42,13 @@ def score_matches(matches: Path, query: Path, mkeys: TruthKeys) -> tuple[float, 
     m = _matches(matches)
     if not m:
         return float("nan"), 0
-    q = assign_truth(m["x"], m["y"], m["time"], read_truth_csv(query / "truth" / "trees.csv"), read_truth_csv(query / "truth" / "passes.csv"))
+    q = assign_truth(
+        m["x"],
+        m["y"],
+        m["time"],
+        read_truth_csv(query / "truth" / "trees.csv"),
+        read_truth_csv(query / "truth" / "passes.csv"),
+    )
     tid = m["tree_id"].astype(np.int64)
     valid = q.tree_id >= 0
     ok = (q.tree_id == mkeys.tree_id[tid]) & (q.side == mkeys.side[tid])
@@ -54,7 +66,13 @@ def run_demo(out: Path, orchard_seed: int = 0, small: bool = True) -> str:
     for scenario, seed in (("map", 0), ("repeat", 1)):
         folder = out / scenario
         # 15 Hz: the tiny orchard at a realistic scan density (the --small default, 6 Hz, is sparse)
-        sim = simulate(Scenario(scenario), orchard_seed=orchard_seed, seed=seed, small=small, rate_hz=15.0 if small else None)
+        sim = simulate(
+            Scenario(scenario),
+            orchard_seed=orchard_seed,
+            seed=seed,
+            small=small,
+            rate_hz=15.0 if small else None,
+        )
         write_survey(folder, sim, overwrite=True)
         surveys[scenario] = folder
         lines.append(f"simulated {scenario}: " + summary(sim).replace("\n", "; "))
@@ -63,7 +81,20 @@ def run_demo(out: Path, orchard_seed: int = 0, small: bool = True) -> str:
     mkeys = map_truth(map_path, surveys["map"])
     for mode in ("offline", "online"):
         matches = out / f"matches_{mode}.csv"
-        lines.append(str(run_localise(surveys["repeat"], map_path, matches, mode=Mode(mode), direction=Direction.KNOWN, overwrite=True)))
+        lines.append(
+            str(
+                run_localise(
+                    surveys["repeat"],
+                    map_path,
+                    matches,
+                    mode=Mode(mode),
+                    direction=Direction.KNOWN,
+                    overwrite=True,
+                )
+            )
+        )
         ratio, n = score_matches(matches, surveys["repeat"], mkeys)
-        lines.append(f"  {mode}: {100 * ratio:.1f}% of {n} observed trees matched to the right map tree (truth)")
+        lines.append(
+            f"  {mode}: {100 * ratio:.1f}% of {n} observed trees matched to the right map tree (truth)"
+        )
     return "\n".join(lines)

@@ -32,6 +32,7 @@ import csv
 from collections.abc import Callable, Sequence
 from enum import StrEnum
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -173,7 +174,9 @@ def self_similarity(
     states = map_states(map_rows)
     query = query_rows if isinstance(query_rows, Query) else query_from_rows(map_rows, query_rows)
     raw = signature_difference_many_vs_many(query.heights, states.heights)
-    d = scale_differences(raw, query.heights.lengths[:, None], states.heights.lengths[None, :], scale)
+    d = scale_differences(
+        raw, query.heights.lengths[:, None], states.heights.lengths[None, :], scale
+    )
     t_idx = np.repeat(np.arange(query.n_observations), np.diff(query.correct_offsets))
     same_mask = np.zeros(d.shape, dtype=bool)
     same_mask[t_idx, query.correct_values] = True
@@ -190,7 +193,7 @@ def self_similarity(
     return same, different
 
 
-def _plt():  # type: ignore[no-untyped-def]
+def _plt() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -217,10 +220,22 @@ def plot_self_similarity(
     hi = float(np.quantile(np.concatenate([same_diffs, different_diffs]), 0.995))
     bins = np.linspace(0.0, hi, 80)
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
-    a.hist(same_diffs, bins=bins, density=True, alpha=0.6, color="tab:blue",
-           label=f"same tree (n={same_diffs.size})")
-    a.hist(different_diffs, bins=bins, density=True, alpha=0.6, color="tab:red",
-           label=f"different trees (n={different_diffs.size})")
+    a.hist(
+        same_diffs,
+        bins=bins,
+        density=True,
+        alpha=0.6,
+        color="tab:blue",
+        label=f"same tree (n={same_diffs.size})",
+    )
+    a.hist(
+        different_diffs,
+        bins=bins,
+        density=True,
+        alpha=0.6,
+        color="tab:red",
+        label=f"different trees (n={different_diffs.size})",
+    )
     unit = "m per slice" if DifferenceScale(scale) is DifferenceScale.PER_SLICE else "m x slices"
     a.set_xlabel(f"height signature difference [{unit}]")
     a.set_ylabel("density")
@@ -261,8 +276,11 @@ def localise_variant(
         rows = map_rows if map_rows is not None else states.rows
         if variant is Variant.SEQUENCE_MATCHING:
             return sequence_per_observation(rows, query, window_length)
-        profile = (DtwProfile.RAW_PASS if variant is Variant.DTW_RAW_PASS
-                   else DtwProfile.CONCATENATED_SIGNATURES)
+        profile = (
+            DtwProfile.RAW_PASS
+            if variant is Variant.DTW_RAW_PASS
+            else DtwProfile.CONCATENATED_SIGNATURES
+        )
         return dtw_per_observation(rows, query, window_length, profile=profile)
     directed = variant in (Variant.OFFLINE_DIRECTED, Variant.ONLINE_DIRECTED)
     gear = None
@@ -273,7 +291,9 @@ def localise_variant(
         direction = DirectionModel.DIRECTED if directed else DirectionModel.UNDIRECTED
     lcfg = base.model_copy(update={"direction": direction})
     mode = Mode.OFFLINE if variant.value.startswith("offline") else Mode.ONLINE
-    return localise(mode, states.heights, states.row_starts, query.heights, likelihood, lcfg, gear=gear).tree
+    return localise(
+        mode, states.heights, states.row_starts, query.heights, likelihood, lcfg, gear=gear
+    ).tree
 
 
 def fig12_sweep(
@@ -328,17 +348,37 @@ def fig12_sweep(
     out = []
     for level in levels:
         for rep in range(repeats):
-            out += _sweep_point(states, map_rows, make_query, float(level), rep, variants,
-                                int(rng_seed), panel_idx, panel_label, lik, cfg, window_length,
-                                dtw_repeats)
+            out += _sweep_point(
+                states,
+                map_rows,
+                make_query,
+                float(level),
+                rep,
+                variants,
+                int(rng_seed),
+                panel_idx,
+                panel_label,
+                lik,
+                cfg,
+                window_length,
+                dtw_repeats,
+            )
     return out
 
 
 def _sweep_point(
-    states: MapStates, map_rows: Sequence[RowObservation],
-    make_query: Callable[[float, np.random.Generator], Query], level: float, rep: int,
-    variants: Sequence[Variant], rng_seed: int, panel_idx: int, panel_label: str,
-    lik: MatchLikelihood, cfg: LocaliserConfig | None, window_length: int,
+    states: MapStates,
+    map_rows: Sequence[RowObservation],
+    make_query: Callable[[float, np.random.Generator], Query],
+    level: float,
+    rep: int,
+    variants: Sequence[Variant],
+    rng_seed: int,
+    panel_idx: int,
+    panel_label: str,
+    lik: MatchLikelihood,
+    cfg: LocaliserConfig | None,
+    window_length: int,
     dtw_repeats: int | None,
 ) -> list[dict]:
     level_key = round(level * 1_000_000)  # the level's value, not its position in the list
@@ -346,19 +386,25 @@ def _sweep_point(
     query = make_query(level, np.random.default_rng(seed_seq))
     out = []
     for v in variants:
-        if Variant(v) in (Variant.DTW, Variant.DTW_RAW_PASS) and dtw_repeats is not None and rep >= dtw_repeats:
+        if (
+            Variant(v) in (Variant.DTW, Variant.DTW_RAW_PASS)
+            and dtw_repeats is not None
+            and rep >= dtw_repeats
+        ):
             continue
         best = localise_variant(Variant(v), states, query, lik, cfg, map_rows, window_length)
-        out.append({
-            "panel": panel_label,
-            "level": float(level),
-            "variant": Variant(v).value,
-            "repeat": rep,
-            "ratio": query.correct_ratio(best),
-            "n_observations": query.n_observations,
-            "n_scorable": int(query.scorable.sum()),
-            "seed": f"{int(rng_seed)}/{panel_idx}/{level_key}/{rep}",
-        })
+        out.append(
+            {
+                "panel": panel_label,
+                "level": float(level),
+                "variant": Variant(v).value,
+                "repeat": rep,
+                "ratio": query.correct_ratio(best),
+                "n_observations": query.n_observations,
+                "n_scorable": int(query.scorable.sum()),
+                "seed": f"{int(rng_seed)}/{panel_idx}/{level_key}/{rep}",
+            }
+        )
     return out
 
 
@@ -391,7 +437,9 @@ def panel_query_maker(
             h = level
         else:
             b = level
-        return synthesise_query(map_rows, rng, height_std_m=h, boundary_std_slices=b, seg_error_prob=s)
+        return synthesise_query(
+            map_rows, rng, height_std_m=h, boundary_std_slices=b, seg_error_prob=s
+        )
 
     return synth
 
@@ -419,8 +467,9 @@ def fig12(
             continue
         lv = (levels or {}).get(p, DEFAULT_LEVELS[p])
         maker = panel_query_maker(p, map_rows, real_query_rows)
-        table += fig12_sweep(map_rows, maker, lv, variants, repeats, rng_seed, p, lik, cfg,
-                             dtw_repeats=dtw_repeats)
+        table += fig12_sweep(
+            map_rows, maker, lv, variants, repeats, rng_seed, p, lik, cfg, dtw_repeats=dtw_repeats
+        )
     return table
 
 
@@ -439,8 +488,9 @@ def plot_fig12(table: Sequence[dict], path: Path) -> None:
     """Fig. 12: one panel per swept parameter; mean over repeats with a min-max band."""
     plt = _plt()
     panels = [p for p in Panel if any(r["panel"] == p.value for r in table)]
-    fig, axes = plt.subplots(1, max(len(panels), 1), figsize=(4.2 * max(len(panels), 1), 3.8),
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        1, max(len(panels), 1), figsize=(4.2 * max(len(panels), 1), 3.8), squeeze=False
+    )
     for ax, p in zip(axes[0], panels, strict=False):
         rows = [r for r in table if r["panel"] == p.value]
         for v in Variant:
@@ -452,15 +502,23 @@ def plot_fig12(table: Sequence[dict], path: Path) -> None:
             mean = np.array([np.nanmean(x) for x in vals])
             color, ls = _STYLE[v]
             ax.plot(levels, mean, color=color, ls=ls, label=v.value.replace("_", " "))
-            ax.fill_between(levels, [np.nanmin(x) for x in vals], [np.nanmax(x) for x in vals],
-                            color=color, alpha=0.12, lw=0)
+            ax.fill_between(
+                levels,
+                [np.nanmin(x) for x in vals],
+                [np.nanmax(x) for x in vals],
+                color=color,
+                alpha=0.12,
+                lw=0,
+            )
         ax.set_xlabel(_LEVEL_LABEL[p])
         ax.set_ylabel("ratio of correctly matched trees")
         ax.set_title(f"Fig. 12({p.value[0]})")
         ax.set_ylim(0, 1.02)
     # one legend below the panels, clear of every curve
     handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, fontsize=8, loc="lower center", ncol=min(len(labels), 6), frameon=False)
+    fig.legend(
+        handles, labels, fontsize=8, loc="lower center", ncol=min(len(labels), 6), frameon=False
+    )
     fig.tight_layout(rect=(0, 0.1, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)

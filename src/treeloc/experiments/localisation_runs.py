@@ -25,10 +25,23 @@ import pickle
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from treeloc.experiments.perturb import RowObservation, map_states, query_from_rows
+if TYPE_CHECKING:
+    from treeloc.config import DirectionModel
+    from treeloc.likelihood import MatchLikelihood
+    from treeloc.pipeline import SurveyTrees
+    from treeloc.simulate import Simulation
+
+from treeloc.experiments.perturb import (
+    MapStates,
+    Query,
+    RowObservation,
+    map_states,
+    query_from_rows,
+)
 from treeloc.experiments.sequences import (
     PAPER_TABLE2,
     TABLE2_LENGTHS,
@@ -64,6 +77,9 @@ MIN_TRUTH_POINTS = 5
 #: simulator seeds of the repeat surveys (paper d2-d4)
 REPEAT_SEEDS = (1, 2, 3)
 
+#: per orchard: (orchard seed, map rows, query rows of each query survey)
+SurveySet = tuple[int, list[RowObservation], list[list[RowObservation]]]
+
 _ROWS_CACHE: dict[tuple, list[RowObservation]] = {}
 
 
@@ -74,7 +90,7 @@ def _side_keys(passes: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return t0, t1, keys.astype(np.int64)
 
 
-def survey_rows(sim, result) -> list[RowObservation]:  # type: ignore[no-untyped-def]
+def survey_rows(sim: Simulation, result: SurveyTrees) -> list[RowObservation]:
     """One :class:`RowObservation` per row pass of a mapped simulated survey.
 
     Parameters
@@ -108,13 +124,24 @@ def survey_rows(sim, result) -> list[RowObservation]:  # type: ignore[no-untyped
         ps, labels = ps[ok], labels[ok]
         k_of = np.searchsorted(starts, ps, side="right") - 1  # tree whose range may hold it
         inside = (k_of >= 0) & (ps < stops[np.clip(k_of, 0, None)])
-        truth = majority_label(k_of[inside], labels[inside], sel.size, MIN_TRUTH_POINTS, of_total=True)
+        truth = majority_label(
+            k_of[inside], labels[inside], sel.size, MIN_TRUTH_POINTS, of_total=True
+        )
         over = np.minimum(t1, p.row.t_end) - np.maximum(t0, p.row.t_start)
-        key = int(keys[np.argmax(over)]) if over.size and over.max() > 0 else -(1 + int(p.row.row_id))
-        out.append(RowObservation(
-            heights=p.features.height, volumes=p.features.volume, starts=starts, stops=stops,
-            truth_ids=truth, row_key=key, gear=int(p.row.gear),
-        ))
+        key = (
+            int(keys[np.argmax(over)]) if over.size and over.max() > 0 else -(1 + int(p.row.row_id))
+        )
+        out.append(
+            RowObservation(
+                heights=p.features.height,
+                volumes=p.features.volume,
+                starts=starts,
+                stops=stops,
+                truth_ids=truth,
+                row_key=key,
+                gear=int(p.row.gear),
+            )
+        )
     return out
 
 
@@ -128,8 +155,14 @@ def _code_version() -> str:
     return h.hexdigest()
 
 
-def load_rows(scenario: str, orchard_seed: int, seed: int, small: bool,
-              cache_dir: Path | None = None, say: Say | None = None) -> list[RowObservation]:
+def load_rows(
+    scenario: str,
+    orchard_seed: int,
+    seed: int,
+    small: bool,
+    cache_dir: Path | None = None,
+    say: Say | None = None,
+) -> list[RowObservation]:
     """Simulate, map and convert one survey (cached in-process and, given ``cache_dir``, on disk)."""
     from treeloc.config import TreelocConfig
     from treeloc.pipeline import map_survey
@@ -142,7 +175,10 @@ def load_rows(scenario: str, orchard_seed: int, seed: int, small: bool,
         return _ROWS_CACHE[key]
     path = None
     if cache_dir is not None:
-        path = Path(cache_dir) / f"{key[0]}_o{key[1]}_s{key[2]}_{'small' if small else 'full'}_{cfg_hash}.pkl"
+        path = (
+            Path(cache_dir)
+            / f"{key[0]}_o{key[1]}_s{key[2]}_{'small' if small else 'full'}_{cfg_hash}.pkl"
+        )
         if path.exists():
             rows = pickle.loads(path.read_bytes())
             _ROWS_CACHE[key] = rows
@@ -152,7 +188,9 @@ def load_rows(scenario: str, orchard_seed: int, seed: int, small: bool,
     if say is not None:
         n = sum(r.n_trees for r in rows)
         lab = sum(int((r.truth_ids >= 0).sum()) for r in rows)
-        say(f"  {scenario} orchard {orchard_seed} seed {seed}: {len(rows)} row passes, {n} trees ({lab} with truth)")
+        say(
+            f"  {scenario} orchard {orchard_seed} seed {seed}: {len(rows)} row passes, {n} trees ({lab} with truth)"
+        )
     _ROWS_CACHE[key] = rows
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -160,8 +198,14 @@ def load_rows(scenario: str, orchard_seed: int, seed: int, small: bool,
     return rows
 
 
-def _surveys(seeds: int, small: bool, cache: Path | None, say: Say | None, scenario: str = "repeat",
-             query_seeds: Sequence[int] = REPEAT_SEEDS) -> list[tuple[int, list[RowObservation], list[list[RowObservation]]]]:
+def _surveys(
+    seeds: int,
+    small: bool,
+    cache: Path | None,
+    say: Say | None,
+    scenario: str = "repeat",
+    query_seeds: Sequence[int] = REPEAT_SEEDS,
+) -> list[tuple[int, list[RowObservation], list[list[RowObservation]]]]:
     """Per orchard seed: (k, map rows, [query rows of each query survey])."""
     out_list = []
     for k in range(int(seeds)):
@@ -178,7 +222,7 @@ def _pct(x: float) -> str:
 # --- Table 2 ----------------------------------------------------------------------------------
 
 
-def _scorable_windows(query, n: int) -> int:  # type: ignore[no-untyped-def]
+def _scorable_windows(query: Query, n: int) -> int:
     total = 0
     bounds = np.append(query.row_starts, query.n_observations)
     sc = query.scorable.astype(np.int64)
@@ -222,11 +266,17 @@ def run_table2(seeds: int, small: bool, cache: Path | None = None, say: Say | No
     weights: dict = {}
     for _k, m, qs in data:
         query = query_from_rows(m, [r for q in qs for r in q])
-        res = table2(m, query)
-        res["dtw"] = dtw_sequence_matching(m, query, TABLE2_LENGTHS, max_windows=dtw_max_windows, seed=_k)
+        res: dict[Any, dict[int, float]] = dict(table2(m, query))
+        res["dtw"] = dtw_sequence_matching(
+            m, query, TABLE2_LENGTHS, max_windows=dtw_max_windows, seed=_k
+        )
         for desc, per_len in res.items():
             for n, v in per_len.items():
-                w = _scorable_windows(query, n) if desc != "dtw" else min(dtw_max_windows, max(_scorable_windows(query, n), 1))
+                w = (
+                    _scorable_windows(query, n)
+                    if desc != "dtw"
+                    else min(dtw_max_windows, max(_scorable_windows(query, n), 1))
+                )
                 if np.isfinite(v) and w > 0:
                     sums.setdefault(desc, {}).setdefault(n, 0.0)
                     weights.setdefault(desc, {}).setdefault(n, 0)
@@ -241,7 +291,7 @@ def run_table2(seeds: int, small: bool, cache: Path | None = None, say: Say | No
 # --- Fig. 11 ----------------------------------------------------------------------------------
 
 
-def _self_similarity(data) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[no-untyped-def]
+def _self_similarity(data: list[SurveySet]) -> tuple[np.ndarray, np.ndarray]:
     from treeloc.experiments.localisation import self_similarity
 
     same, diff = [], []
@@ -270,8 +320,12 @@ class Fig11Result:
         med = np.array([np.median(same)])
         return (
             f"Fig. 11 (Eq. 2, RAW scale: metres summed over slices), {self.seeds} orchard(s) x {len(REPEAT_SEEDS)} repeat surveys\n"
-            f"  same tree      n={same.size:7d}  quantiles 10/50/90%: " + " ".join(f"{v:7.2f}" for v in np.quantile(same, q)) + "\n"
-            f"  different tree n={diff.size:7d}  quantiles 10/50/90%: " + " ".join(f"{v:7.2f}" for v in np.quantile(diff, q)) + "\n"
+            f"  same tree      n={same.size:7d}  quantiles 10/50/90%: "
+            + " ".join(f"{v:7.2f}" for v in np.quantile(same, q))
+            + "\n"
+            f"  different tree n={diff.size:7d}  quantiles 10/50/90%: "
+            + " ".join(f"{v:7.2f}" for v in np.quantile(diff, q))
+            + "\n"
             f"  P(different < median same) = {float(np.mean(diff < np.median(same))):.4f}\n"
             f"  default (paper noise model) L(d) at the same-tree median: {float(default_match_likelihood()(med)[0]):.3f}"
             f"; truth-calibrated: {float(lik(med)[0]):.3f}"
@@ -283,14 +337,18 @@ class Fig11Result:
         from treeloc.experiments.localisation import plot_self_similarity
         from treeloc.likelihood import calibrate
 
-        plot_self_similarity(self.same, self.different, out / "fig11.png", calibrate(self.same, self.different))
+        plot_self_similarity(
+            self.same, self.different, out / "fig11.png", calibrate(self.same, self.different)
+        )
         write_text(out / "fig11.txt", self.format() + "\n")
         buf = io.BytesIO()
         np.savez_compressed(buf, same=self.same, different=self.different)
         write_bytes(out / "fig11_differences.npz", buf.getvalue())
 
 
-def run_fig11(seeds: int, small: bool, cache: Path | None = None, say: Say | None = None) -> Fig11Result:
+def run_fig11(
+    seeds: int, small: bool, cache: Path | None = None, say: Say | None = None
+) -> Fig11Result:
     """Fig. 11 (and Fig. 8): same-tree vs different-tree Eq. 2 differences, map vs repeats."""
     same, diff = _self_similarity(_surveys(seeds, small, cache, say))
     return Fig11Result(same, diff, int(seeds))
@@ -299,7 +357,7 @@ def run_fig11(seeds: int, small: bool, cache: Path | None = None, say: Say | Non
 # --- calibration ------------------------------------------------------------------------------
 
 
-def _ratio(query, best) -> tuple[float, int]:  # type: ignore[no-untyped-def]
+def _ratio(query: Query, best: np.ndarray) -> tuple[float, int]:
     n = int(query.scorable.sum())
     return (query.correct_ratio(best), n)
 
@@ -321,18 +379,29 @@ class CalibrationResult:
 
     def format(self) -> str:
         head = f"{'likelihood':18s} {'offline directed %':>19s} {'online directed %':>18s}"
-        text = [f"Calibration: correct ratio on {self.seeds} orchard(s) x {len(REPEAT_SEEDS)} repeat surveys (pooled)", head, "-" * len(head)]
+        text = [
+            f"Calibration: correct ratio on {self.seeds} orchard(s) x {len(REPEAT_SEEDS)} repeat surveys (pooled)",
+            head,
+            "-" * len(head),
+        ]
         for name, per in self.results.items():
-            text.append(f"{name:18s} {_pct(_pool(per['offline_directed'])):>19s} {_pct(_pool(per['online_directed'])):>18s}")
+            text.append(
+                f"{name:18s} {_pct(_pool(per['offline_directed'])):>19s} {_pct(_pool(per['online_directed'])):>18s}"
+            )
         text += self.notes
-        text.append("truth-calibrated: " + ("leave-one-orchard-out" if self.seeds > 1 else "same orchard (oracle)"))
+        text.append(
+            "truth-calibrated: "
+            + ("leave-one-orchard-out" if self.seeds > 1 else "same orchard (oracle)")
+        )
         return "\n".join(text)
 
     def write(self, out: Path) -> None:
         write_text(out / "calibration.txt", self.format() + "\n")
 
 
-def run_calibration(seeds: int, small: bool, cache: Path | None = None, say: Say | None = None) -> CalibrationResult:
+def run_calibration(
+    seeds: int, small: bool, cache: Path | None = None, say: Say | None = None
+) -> CalibrationResult:
     """Default (paper noise model) vs truth-calibrated (same-tree differences of Fig. 11,
     leave-one-orchard-out when there are >= 2 orchards, else the same orchard: an oracle) vs
     self-calibrated (:func:`treeloc.calibration.self_calibrate`, no truth, per repeat survey)
@@ -353,9 +422,13 @@ def run_calibration(seeds: int, small: bool, cache: Path | None = None, say: Say
             query = query_from_rows(m, q)
             liks = {"default": default_match_likelihood(), "truth-calibrated": truth_lik}
             try:
-                liks["self-calibrated"] = self_calibrate(query.heights, states.heights, states.row_starts).likelihood
+                liks["self-calibrated"] = self_calibrate(
+                    query.heights, states.heights, states.row_starts
+                ).likelihood
             except ValueError as e:
-                lines.append(f"  orchard {k} repeat {REPEAT_SEEDS[j]}: self-calibration failed ({e})")
+                lines.append(
+                    f"  orchard {k} repeat {REPEAT_SEEDS[j]}: self-calibration failed ({e})"
+                )
             for name, lik in liks.items():
                 for v in (Variant.OFFLINE_DIRECTED, Variant.ONLINE_DIRECTED):
                     best = localise_variant(v, states, query, lik)
@@ -393,14 +466,25 @@ def run_fig12(seeds: int, small: bool, cache: Path | None = None, say: Say | Non
     table: list[dict] = []
     for k, m, qs in data:
         for j, q in enumerate(qs):
-            rows = fig12(m, q, panels=(Panel.REAL_SEGMENTATION,), repeats=1, rng_seed=1000 * k + j,
-                         variants=DEFAULT_VARIANTS)
+            rows = fig12(
+                m,
+                q,
+                panels=(Panel.REAL_SEGMENTATION,),
+                repeats=1,
+                rng_seed=1000 * k + j,
+                variants=DEFAULT_VARIANTS,
+            )
             for r in rows:
                 r["orchard"] = k
                 r["survey"] = f"repeat{REPEAT_SEEDS[j]}"
             table += rows
-        rows = fig12(m, None, panels=tuple(p for p in Panel if p is not Panel.REAL_SEGMENTATION),
-                     repeats=repeats, rng_seed=1000 * k + 99)
+        rows = fig12(
+            m,
+            None,
+            panels=tuple(p for p in Panel if p is not Panel.REAL_SEGMENTATION),
+            repeats=repeats,
+            rng_seed=1000 * k + 99,
+        )
         for r in rows:
             r["orchard"] = k
             r["survey"] = "synthesised"
@@ -412,18 +496,31 @@ def _format_fig12(table: list[dict]) -> str:
     from treeloc.experiments.localisation import Panel
 
     variants = list(dict.fromkeys(r["variant"] for r in table))
-    abbrev = {"offline_directed": "off_d", "offline_undirected": "off_u", "online_directed": "on_d",
-              "online_undirected": "on_u", "sequence_matching": "seq", "dtw": "dtw", "dtw_raw_pass": "dtw_rp"}
+    abbrev = {
+        "offline_directed": "off_d",
+        "offline_undirected": "off_u",
+        "online_directed": "on_d",
+        "online_undirected": "on_u",
+        "sequence_matching": "seq",
+        "dtw": "dtw",
+        "dtw_raw_pass": "dtw_rp",
+    }
     short = {v: abbrev.get(v, v[:6]) for v in variants}
-    lines = ["Fig. 12: mean correct ratio (%) per panel and level; columns: "
-             + ", ".join(f"{short[v]}={v}" for v in variants)]
+    lines = [
+        "Fig. 12: mean correct ratio (%) per panel and level; columns: "
+        + ", ".join(f"{short[v]}={v}" for v in variants)
+    ]
     for p in dict.fromkeys(r["panel"] for r in table):
         lines.append(f"  {p}")
         lines.append("    level " + " ".join(f"{short[v]:>6s}" for v in variants))
         for lv in sorted({r["level"] for r in table if r["panel"] == p}):
             cells = []
             for v in variants:
-                x = [r["ratio"] for r in table if r["panel"] == p and r["level"] == lv and r["variant"] == v]
+                x = [
+                    r["ratio"]
+                    for r in table
+                    if r["panel"] == p and r["level"] == lv and r["variant"] == v
+                ]
                 cells.append(_pct(float(np.nanmean(x))) if x else "     -")
             lines.append(f"    {lv:5.2f} " + " ".join(cells))
     a0 = [r for r in table if r["panel"] == Panel.REAL_SEGMENTATION.value and r["level"] == 0.0]
@@ -432,21 +529,32 @@ def _format_fig12(table: list[dict]) -> str:
         return _pool([(r["ratio"], r["n_scorable"]) for r in a0 if r["variant"] == v])
 
     off, on = pooled("offline_directed"), pooled("online_directed")
-    lines.append(f"targets on the real repeat surveys at 0 injected error: offline directed {_pct(off)}% (>= 98: "
-                 f"{'met' if off >= 0.98 else 'NOT met'}), online directed {_pct(on)}% (>= 90: {'met' if on >= 0.90 else 'NOT met'})")
+    lines.append(
+        f"targets on the real repeat surveys at 0 injected error: offline directed {_pct(off)}% (>= 98: "
+        f"{'met' if off >= 0.98 else 'NOT met'}), online directed {_pct(on)}% (>= 90: {'met' if on >= 0.90 else 'NOT met'})"
+    )
     return "\n".join(lines)
 
 
 # --- reverse gear and end-to-end --------------------------------------------------------------
 
 
-def _localise(states, query, lik, direction, gear, online: bool):  # type: ignore[no-untyped-def]
+def _localise(
+    states: MapStates,
+    query: Query,
+    lik: MatchLikelihood,
+    direction: DirectionModel,
+    gear: np.ndarray | None,
+    online: bool,
+) -> np.ndarray:
     from treeloc.config import LocaliserConfig, Mode
     from treeloc.localise import localise
 
     mode = Mode.ONLINE if online else Mode.OFFLINE
     cfg = LocaliserConfig(direction=direction)
-    return localise(mode, states.heights, states.row_starts, query.heights, lik, cfg, gear=gear).tree
+    return localise(
+        mode, states.heights, states.row_starts, query.heights, lik, cfg, gear=gear
+    ).tree
 
 
 @dataclass(frozen=True)
@@ -465,14 +573,23 @@ class VariantsResult:
         lines = [self.title, "  correct ratio (%), columns: " + ", ".join(names),
                  " " * 33 + " ".join(f"{s[:10]:>10s}" for s in short)]  # fmt: skip
         lines += self.per_rows
-        lines.append("  pooled" + " " * 26 + " ".join(f"{_pct(_pool(self.results.get(n, []))):>10s}" for n in names))
+        lines.append(
+            "  pooled"
+            + " " * 26
+            + " ".join(f"{_pct(_pool(self.results.get(n, []))):>10s}" for n in names)
+        )
         return "\n".join(lines)
 
     def write(self, out: Path) -> None:
         write_text(out / f"{self.name}.txt", self.format() + "\n")
 
 
-def _run_variants(data, variants: dict, title: str, name: str) -> VariantsResult:  # type: ignore[no-untyped-def]
+def _run_variants(
+    data: list[tuple[int, list[RowObservation], list[list[RowObservation]], list[str]]],
+    variants: dict[str, tuple[DirectionModel, bool, bool]],
+    title: str,
+    name: str,
+) -> VariantsResult:
     from treeloc.likelihood import default_match_likelihood
 
     lik = default_match_likelihood()
@@ -491,11 +608,16 @@ def _run_variants(data, variants: dict, title: str, name: str) -> VariantsResult
                 r = _ratio(query, _localise(states, query, lik, direction, gear, online))
                 res.setdefault(name, []).append(r)
                 cells.append(_pct(r[0]))
-            per_rows.append(f"  orchard {k} {label:9s} (n={int(query.scorable.sum()):4d}) " + " ".join(f"{c:>10s}" for c in cells))
+            per_rows.append(
+                f"  orchard {k} {label:9s} (n={int(query.scorable.sum()):4d}) "
+                + " ".join(f"{c:>10s}" for c in cells)
+            )
     return VariantsResult(name, title, list(variants), res, per_rows)
 
 
-def run_reverse(seeds: int, small: bool, cache: Path | None = None, say: Say | None = None) -> VariantsResult:
+def run_reverse(
+    seeds: int, small: bool, cache: Path | None = None, say: Say | None = None
+) -> VariantsResult:
     """Reverse-gear surveys: MIRRORED with the known gear vs the paper's UNDIRECTED vs MIRRORED
     without gear, offline and online."""
     from treeloc.localise import DirectionModel as D
@@ -511,11 +633,14 @@ def run_reverse(seeds: int, small: bool, cache: Path | None = None, say: Say | N
         variants[f"{w} mirrored+gear"] = (D.MIRRORED, True, online)
         variants[f"{w} undirected"] = (D.UNDIRECTED, False, online)
         variants[f"{w} mirrored"] = (D.MIRRORED, False, online)
-    return _run_variants(data, variants, f"Reverse gear: {seeds} orchard(s), one reverse-gear pass each",
-                         "reverse")
+    return _run_variants(
+        data, variants, f"Reverse gear: {seeds} orchard(s), one reverse-gear pass each", "reverse"
+    )
 
 
-def run_localisation(seeds: int, small: bool, cache: Path | None = None, say: Say | None = None) -> VariantsResult:
+def run_localisation(
+    seeds: int, small: bool, cache: Path | None = None, say: Say | None = None
+) -> VariantsResult:
     """End to end: repeat (seeds 1-3) and kidnap (seed 1) surveys localised offline / online,
     directed (MIRRORED with the known gear) and undirected (paper's UNDIRECTED)."""
     from treeloc.localise import DirectionModel as D
@@ -532,5 +657,6 @@ def run_localisation(seeds: int, small: bool, cache: Path | None = None, say: Sa
         "online directed": (D.MIRRORED, True, True),
         "online undirected": (D.UNDIRECTED, False, True),
     }
-    return _run_variants(data, variants, f"Localisation end to end: {seeds} orchard(s)",
-                         "localisation")
+    return _run_variants(
+        data, variants, f"Localisation end to end: {seeds} orchard(s)", "localisation"
+    )

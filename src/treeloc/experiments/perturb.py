@@ -109,8 +109,14 @@ class RowObservation:
             raise ValueError("tree slice ranges must be non-empty, inside the pass and ordered")
         if self.gear not in (1, -1):
             raise ValueError("gear must be +1 or -1")
-        for name, arr in (("heights", h), ("volumes", v), ("starts", a), ("stops", b),
-                          ("truth_ids", ids), ("alt_truth_ids", alt)):
+        for name, arr in (
+            ("heights", h),
+            ("volumes", v),
+            ("starts", a),
+            ("stops", b),
+            ("truth_ids", ids),
+            ("alt_truth_ids", alt),
+        ):
             arr.flags.writeable = False
             object.__setattr__(self, name, arr)
 
@@ -121,15 +127,22 @@ class RowObservation:
 
     def height_signatures(self) -> Signatures:
         """The K height signatures ``heights[start:stop]``."""
-        return Signatures.from_list([self.heights[a:b] for a, b in zip(self.starts, self.stops, strict=True)])
+        return Signatures.from_list(
+            [self.heights[a:b] for a, b in zip(self.starts, self.stops, strict=True)]
+        )
 
     def volume_signatures(self) -> Signatures:
         """The K volume signatures ``volumes[start:stop]``."""
-        return Signatures.from_list([self.volumes[a:b] for a, b in zip(self.starts, self.stops, strict=True)])
+        return Signatures.from_list(
+            [self.volumes[a:b] for a, b in zip(self.starts, self.stops, strict=True)]
+        )
 
     def acceptable_ids(self) -> np.ndarray:
         """(K, 2) int64: truth id and alternative truth id of each tree (-1 = none)."""
-        return np.stack([self.truth_ids, self.alt_truth_ids], axis=1)
+        alt = self.alt_truth_ids
+        return np.stack(
+            [self.truth_ids, np.full_like(self.truth_ids, -1) if alt is None else alt], axis=1
+        )
 
 
 @dataclass(frozen=True)
@@ -256,7 +269,9 @@ def _assemble(rows: Sequence[RowObservation], correct_sets: list[np.ndarray]) ->
     offsets = np.zeros(len(correct_sets) + 1, dtype=np.int64)
     np.cumsum([c.size for c in correct_sets], out=offsets[1:])
     values = (
-        np.concatenate(correct_sets).astype(np.int64) if offsets[-1] else np.zeros(0, dtype=np.int64)
+        np.concatenate(correct_sets).astype(np.int64)
+        if offsets[-1]
+        else np.zeros(0, dtype=np.int64)
     )
     return Query(
         rows=rows,
@@ -269,7 +284,9 @@ def _assemble(rows: Sequence[RowObservation], correct_sets: list[np.ndarray]) ->
     )
 
 
-def truth_state_lookup(map_rows: Sequence[RowObservation]) -> dict[tuple[Hashable, int], np.ndarray]:
+def truth_state_lookup(
+    map_rows: Sequence[RowObservation],
+) -> dict[tuple[Hashable, int], np.ndarray]:
     """Map ``(row_key, truth_id)`` to the map states holding that tree seen from that side.
 
     A state is correct for an observation iff its truth id is acceptable for the observation
@@ -286,7 +303,9 @@ def truth_state_lookup(map_rows: Sequence[RowObservation]) -> dict[tuple[Hashabl
     return {k: np.array(v, dtype=np.int64) for k, v in out.items()}
 
 
-def query_from_rows(map_rows: Sequence[RowObservation], query_rows: Sequence[RowObservation]) -> Query:
+def query_from_rows(
+    map_rows: Sequence[RowObservation], query_rows: Sequence[RowObservation]
+) -> Query:
     """Query from real (simulated-survey) query rows: correct states via truth ids and row side."""
     lookup = truth_state_lookup(map_rows)
     empty = np.zeros(0, dtype=np.int64)
@@ -390,14 +409,22 @@ def inject_segmentation_errors(
 
 
 def _jitter_boundaries(
-    starts: np.ndarray, stops: np.ndarray, n_slices: int, std: float, rng: np.random.Generator,
+    starts: np.ndarray,
+    stops: np.ndarray,
+    n_slices: int,
+    std: float,
+    rng: np.random.Generator,
     min_length: int,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Move every boundary by round(N(0, std)) slices; a boundary shared by touching trees
     moves both; keep ranges ordered, non-overlapping, >= min_length and inside the pass."""
     k = starts.size
-    e_start = np.rint(rng.normal(0.0, std, size=k)).astype(np.int64) if std > 0 else np.zeros(k, np.int64)
-    e_stop = np.rint(rng.normal(0.0, std, size=k)).astype(np.int64) if std > 0 else np.zeros(k, np.int64)
+    e_start = (
+        np.rint(rng.normal(0.0, std, size=k)).astype(np.int64) if std > 0 else np.zeros(k, np.int64)
+    )
+    e_stop = (
+        np.rint(rng.normal(0.0, std, size=k)).astype(np.int64) if std > 0 else np.zeros(k, np.int64)
+    )
     touching = np.flatnonzero(stops[:-1] == starts[1:])
     e_start[touching + 1] = e_stop[touching]
     a = starts + e_start
@@ -466,7 +493,9 @@ def synthesise_query(
         v = r.volumes + (rng.normal(0.0, volume_std_m3, size=t) if volume_std_m3 > 0 else 0.0)
         h = np.clip(h, 0.0, None)
         v = np.clip(v, 0.0, None)
-        ids = np.stack([base + np.arange(r.n_trees), np.full(r.n_trees, -1)], axis=1).astype(np.int64)
+        ids = np.stack([base + np.arange(r.n_trees), np.full(r.n_trees, -1)], axis=1).astype(
+            np.int64
+        )
         a, b, ids = _segmentation_errors(a, b, ids, rng, seg_error_prob)
         gear = -1 if rng.random() < reverse_prob else 1
         if gear < 0:
@@ -529,8 +558,15 @@ def synthetic_orchard_rows(
         depth = 2.25 + 0.75 * np.sin(np.cumsum(rng.normal(0.0, 0.15, size=heights.size)))
         volumes = 0.2 * heights * depth
         rows.append(
-            RowObservation(heights, volumes, np.array(starts), np.array(stops),
-                           np.arange(next_id, next_id + k), row_key=r, gear=1)
+            RowObservation(
+                heights,
+                volumes,
+                np.array(starts),
+                np.array(stops),
+                np.arange(next_id, next_id + k),
+                row_key=r,
+                gear=1,
+            )
         )
         next_id += k
     return rows

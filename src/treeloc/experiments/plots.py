@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -12,7 +13,7 @@ from treeloc.pipeline import PassResult
 from treeloc.segment import State
 
 
-def _plt():  # type: ignore[no-untyped-def]
+def _plt() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -24,7 +25,7 @@ def _plt():  # type: ignore[no-untyped-def]
 def truth_boundaries_m(p: PassResult, truth: NDArray[np.int64]) -> NDArray[np.float64]:
     """Along-row positions (m) where one truth tree's slices directly follow another's."""
     pos = np.flatnonzero((truth[1:] != truth[:-1]) & (truth[1:] >= 0) & (truth[:-1] >= 0)) + 1
-    return p.features.s0_m + pos * p.features.slice_width_m
+    return np.asarray(p.features.s0_m + pos * p.features.slice_width_m, dtype=np.float64)
 
 
 def fig4(p: PassResult, truth: NDArray[np.int64], path: Path) -> None:
@@ -36,8 +37,17 @@ def fig4(p: PassResult, truth: NDArray[np.int64], path: Path) -> None:
     ax.plot(s, f.volume, color="tab:blue", lw=1, label="volume per slice")
     ax.plot(s, f.dma, color="tab:green", lw=1, label="difference of moving averages")
     for k, b in enumerate(truth_boundaries_m(p, truth)):
-        ax.axvline(b, color="tab:red", lw=0.8, ls="--", label="truth boundary (touching crowns)" if k == 0 else None)
-    for k, b in enumerate(p.features.s0_m + p.segmentation.start[p.segmentation.state == State.BOUNDARY] * f.slice_width_m):
+        ax.axvline(
+            b,
+            color="tab:red",
+            lw=0.8,
+            ls="--",
+            label="truth boundary (touching crowns)" if k == 0 else None,
+        )
+    for k, b in enumerate(
+        p.features.s0_m
+        + p.segmentation.start[p.segmentation.state == State.BOUNDARY] * f.slice_width_m
+    ):
         ax.axvline(b, color="black", lw=0.6, ls=":", label="detected boundary" if k == 0 else None)
     ax.axhline(0, color="grey", lw=0.5)
     ax.set_xlabel("Distance along row [m]")

@@ -43,7 +43,18 @@ class SegmentationCounts:
     details: list[dict[str, object]] = field(default_factory=list)
 
     def __iadd__(self, other: SegmentationCounts) -> SegmentationCounts:
-        for name in ("truth_trees", "detections", "true_positives", "false_positives", "false_negatives", "merges", "splits", "boundary_errors", "touching_pairs", "passes"):
+        for name in (
+            "truth_trees",
+            "detections",
+            "true_positives",
+            "false_positives",
+            "false_negatives",
+            "merges",
+            "splits",
+            "boundary_errors",
+            "touching_pairs",
+            "passes",
+        ):
             setattr(self, name, getattr(self, name) + getattr(other, name))
         self.details.extend(other.details)
         return self
@@ -61,7 +72,12 @@ class SegmentationCounts:
         return (self.merges + self.splits) / self.truth_trees if self.truth_trees else float("nan")
 
 
-def slice_truth(point_slice: NDArray[np.int64], point_label: NDArray[np.int64], n_slices: int, min_points: int = 3) -> NDArray[np.int64]:
+def slice_truth(
+    point_slice: NDArray[np.int64],
+    point_label: NDArray[np.int64],
+    n_slices: int,
+    min_points: int = 3,
+) -> NDArray[np.int64]:
     """Majority non-negative truth label of each slice, -1 where none (shape (T,))."""
     from treeloc.experiments.truth import majority_label
 
@@ -112,8 +128,17 @@ def evaluate_pass(
     fp = (main_overlap < width / 3.0) & ~split_dets & ~is_merge
     c.false_positives = int(fp.sum())
     # Boundaries between touching trees, in slice units.
-    det_of = {k: int(np.flatnonzero((main == k) & half[:, k])[0]) for k in range(nt) if status[k] == 1}
-    change = np.flatnonzero((truth_slices[1:] != truth_slices[:-1]) & (truth_slices[1:] >= 0) & (truth_slices[:-1] >= 0)) + 1
+    det_of = {
+        k: int(np.flatnonzero((main == k) & half[:, k])[0]) for k in range(nt) if status[k] == 1
+    }
+    change = (
+        np.flatnonzero(
+            (truth_slices[1:] != truth_slices[:-1])
+            & (truth_slices[1:] >= 0)
+            & (truth_slices[:-1] >= 0)
+        )
+        + 1
+    )
     for pos in change:
         ka, kb = col.get(int(truth_slices[pos - 1])), col.get(int(truth_slices[pos]))
         if ka is None or kb is None:
@@ -125,13 +150,20 @@ def evaluate_pass(
             err = abs(found - pos)
             if not np.isfinite(err) or err > max_boundary_error_slices:
                 c.boundary_errors += 1
-                c.details.append({"kind": "boundary", "slice": int(pos), "error_slices": float(err)})
-    for k in np.flatnonzero(status == 0):
-        c.details.append({"kind": "false_negative", "tree": int(ids[k]), "slices": int(n_slices_t[k])})
-    for d in np.flatnonzero(fp):
-        c.details.append({"kind": "false_positive", "start": int(det_start[d]), "stop": int(det_stop[d])})
-    for d in np.flatnonzero(is_merge):
-        c.details.append({"kind": "merge", "trees": [int(ids[k]) for k in np.flatnonzero(half[d])]})
-    for k in np.flatnonzero(status == 3):
-        c.details.append({"kind": "split", "tree": int(ids[k])})
+                c.details.append(
+                    {"kind": "boundary", "slice": int(pos), "error_slices": float(err)}
+                )
+    for kk in np.flatnonzero(status == 0).tolist():
+        c.details.append(
+            {"kind": "false_negative", "tree": int(ids[kk]), "slices": int(n_slices_t[kk])}
+        )
+    for dd in np.flatnonzero(fp).tolist():
+        c.details.append(
+            {"kind": "false_positive", "start": int(det_start[dd]), "stop": int(det_stop[dd])}
+        )
+    for dd in np.flatnonzero(is_merge).tolist():
+        trees = [int(ids[j]) for j in np.flatnonzero(half[dd])]
+        c.details.append({"kind": "merge", "trees": trees})
+    for kk in np.flatnonzero(status == 3).tolist():
+        c.details.append({"kind": "split", "tree": int(ids[kk])})
     return c

@@ -95,7 +95,8 @@ def difference_matrix(
     ref = map_volumes if descriptor.uses_volume else map_heights
     if descriptor.is_scalar:
         return np.abs(
-            scalar_descriptor(descriptor, obs)[:, None] - scalar_descriptor(descriptor, ref)[None, :]
+            scalar_descriptor(descriptor, obs)[:, None]
+            - scalar_descriptor(descriptor, ref)[None, :]
         )
     raw = signature_difference_many_vs_many(obs, ref)
     return scale_differences(raw, obs.lengths[:, None], ref.lengths[None, :], scale)
@@ -209,7 +210,10 @@ def _pair_correct(query: Query, obs: np.ndarray, states: np.ndarray) -> np.ndarr
     """Elementwise: is ``states`` a correct state of observation ``obs`` (same shape)."""
     counts = np.diff(query.correct_offsets)
     big = np.int64(max(int(query.correct_values.max(initial=0)), int(states.max(initial=0))) + 2)
-    keys = np.repeat(np.arange(query.n_observations, dtype=np.int64), counts) * big + query.correct_values
+    keys = (
+        np.repeat(np.arange(query.n_observations, dtype=np.int64), counts) * big
+        + query.correct_values
+    )
     return np.isin(obs * big + states, keys) & (states >= 0)
 
 
@@ -221,19 +225,25 @@ def _window_ratio(query: Query, obs: np.ndarray, states: np.ndarray) -> float:
     scorable = query.scorable[obs].all(axis=1)
     if not scorable.any():
         return float("nan")
-    ok = _pair_correct(query, obs, states).all(axis=1)
+    ok = np.asarray(_pair_correct(query, obs, states).all(axis=1))
     return float(ok[scorable].mean())
 
 
 def _differences(
     descriptor: Descriptor, query: Query, states: MapStates, scale: DifferenceScale
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    d = difference_matrix(descriptor, query.heights, query.volumes, states.heights, states.volumes, scale)
+    d = difference_matrix(
+        descriptor, query.heights, query.volumes, states.heights, states.volumes, scale
+    )
     d_m = None
     if np.any(query.gear < 0):
         d_m = difference_matrix(
-            descriptor, query.heights, query.volumes,
-            states.heights.mirrored(), states.volumes.mirrored(), scale,
+            descriptor,
+            query.heights,
+            query.volumes,
+            states.heights.mirrored(),
+            states.volumes.mirrored(),
+            scale,
         )
     return d, d_m
 
@@ -419,7 +429,9 @@ def _subsequence_dtw(q, s, penalty2):
 
 
 def subsequence_dtw(
-    query: np.ndarray, series: np.ndarray, penalty: float = 0.1,
+    query: np.ndarray,
+    series: np.ndarray,
+    penalty: float = 0.1,
     backend: DtwBackend = DtwBackend.NUMBA,
 ) -> tuple[float, int, np.ndarray]:
     """Best subsequence DTW alignment of ``query`` (n,) inside ``series`` (m,).
@@ -489,8 +501,13 @@ def _dtw_series(states: MapStates, mirrored: bool, profile: DtwProfile) -> _DtwS
 
 
 def _dtw_window(
-    row: RowObservation, first: int, last: int, series: _DtwSeries, penalty: float,
-    backend: DtwBackend, profile_kind: DtwProfile = DtwProfile.CONCATENATED_SIGNATURES,
+    row: RowObservation,
+    first: int,
+    last: int,
+    series: _DtwSeries,
+    penalty: float,
+    backend: DtwBackend,
+    profile_kind: DtwProfile = DtwProfile.CONCATENATED_SIGNATURES,
 ) -> np.ndarray:
     """Map state of trees ``first..last`` (inclusive, row-local) of one query row."""
     starts = row.starts[first : last + 1]
@@ -578,7 +595,8 @@ def dtw_per_observation(
         base = int(query.row_starts[r])
         for first in range(0, k, n):
             first = min(first, k - n)
-            res = _dtw_window(row, first, first + n - 1, series[row.gear < 0], penalty, backend,
-                              profile)
+            res = _dtw_window(
+                row, first, first + n - 1, series[row.gear < 0], penalty, backend, profile
+            )
             out[base + first : base + first + n] = res
     return out

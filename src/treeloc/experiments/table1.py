@@ -18,7 +18,12 @@ from treeloc.experiments.truth import contiguous_labels, truth_states
 from treeloc.pipeline import PassResult, map_survey
 from treeloc.segment import Model, SegmentationConfig, fit_likelihoods, segment_row
 
-PAPER_TABLE1 = {"true_positives": 579, "false_positives": 0, "false_negatives": 0, "boundary_errors": 2}
+PAPER_TABLE1 = {
+    "true_positives": 579,
+    "false_positives": 0,
+    "false_negatives": 0,
+    "boundary_errors": 2,
+}
 
 #: orchard seeds used only to fit the likelihoods; evaluation seeds start at 0
 FIT_SEED_BASE = 1000
@@ -39,11 +44,15 @@ class SurveyPasses:
 @dataclass
 class Table1Result:
     counts: dict[str, SegmentationCounts] = field(default_factory=dict)  # key: "scenario/model"
-    passes_found: dict[str, tuple[int, int]] = field(default_factory=dict)  # scenario -> (found, truth)
+    passes_found: dict[str, tuple[int, int]] = field(
+        default_factory=dict
+    )  # scenario -> (found, truth)
     fitted: SegmentationConfig | None = None
 
 
-def simulated_passes(scenario: str, orchard_seed: int, seed: int, small: bool, cfg: TreelocConfig) -> SurveyPasses:
+def simulated_passes(
+    scenario: str, orchard_seed: int, seed: int, small: bool, cfg: TreelocConfig
+) -> SurveyPasses:
     """Simulate a survey, run the mapping stages, and attach truth per slice."""
     from treeloc.simulate import Scenario, simulate
 
@@ -52,7 +61,12 @@ def simulated_passes(scenario: str, orchard_seed: int, seed: int, small: bool, c
     labels = np.asarray(sim.truth.point_tree_id)
     # Truth per slice: the majority label of its points, each tree made one run (overlapping
     # crowns are cut at the middle of their overlap).
-    truth = [contiguous_labels(slice_truth(p.point_slice, labels[p.point_index], p.features.height.shape[0])) for p in result.passes]
+    truth = [
+        contiguous_labels(
+            slice_truth(p.point_slice, labels[p.point_index], p.features.height.shape[0])
+        )
+        for p in result.passes
+    ]
     kinds = np.asarray(sim.truth.trees["kind"])
     small_ids = set(np.asarray(sim.truth.trees["tree_id"])[kinds == "small"].tolist())
     passes_t = sim.truth.passes
@@ -61,7 +75,9 @@ def simulated_passes(scenario: str, orchard_seed: int, seed: int, small: bool, c
     for a, b in zip(t0, t1, strict=True):
         over = [min(b, p.row.t_end) - max(a, p.row.t_start) for p in result.passes]
         found += int(bool(over) and max(over) > 0.5 * (b - a))
-    return SurveyPasses(f"{scenario} orchard {orchard_seed}", result.passes, truth, small_ids, len(t0), found)
+    return SurveyPasses(
+        f"{scenario} orchard {orchard_seed}", result.passes, truth, small_ids, len(t0), found
+    )
 
 
 def fit_on(surveys: list[SurveyPasses], base: SegmentationConfig) -> SegmentationConfig:
@@ -81,7 +97,9 @@ def evaluate(surveys: list[SurveyPasses], seg_cfg: SegmentationConfig) -> Segmen
     return total
 
 
-def run_table1(seeds: int = 3, small: bool = False, cfg: TreelocConfig | None = None) -> Table1Result:
+def run_table1(
+    seeds: int = 3, small: bool = False, cfg: TreelocConfig | None = None
+) -> Table1Result:
     """Table 1 over ``seeds`` orchards of ``map`` and ``dense``; fitting on other orchards."""
     cfg = cfg or TreelocConfig()
     hand = cfg.segmentation
@@ -95,7 +113,10 @@ def run_table1(seeds: int = 3, small: bool = False, cfg: TreelocConfig | None = 
     out = Table1Result(fitted=fitted)
     for scenario in ("map", "dense"):
         surveys = [simulated_passes(scenario, k, 0, small, cfg) for k in range(seeds)]
-        out.passes_found[scenario] = (sum(s.n_found_passes for s in surveys), sum(s.n_truth_passes for s in surveys))
+        out.passes_found[scenario] = (
+            sum(s.n_found_passes for s in surveys),
+            sum(s.n_truth_passes for s in surveys),
+        )
         for name, seg_cfg in models.items():
             out.counts[f"{scenario}/{name}"] = evaluate(surveys, seg_cfg)
     return out
@@ -104,7 +125,9 @@ def run_table1(seeds: int = 3, small: bool = False, cfg: TreelocConfig | None = 
 def format_table1(res: Table1Result) -> str:
     head = f"{'survey / model':34s} {'trees':>6s} {'TP':>6s} {'FP':>4s} {'FN':>4s} {'merge':>5s} {'split':>5s} {'bnd.err':>7s} {'recall%':>8s} {'FP%':>5s} {'m+s%':>5s}"
     lines = [head, "-" * len(head)]
-    lines.append(f"{'paper d1 (579 trees, by eye)':34s} {579:6d} {579:6d} {0:4d} {0:4d} {'-':>5s} {'-':>5s} {2:7d} {100.0:8.2f} {0.0:5.2f} {'-':>5s}")
+    lines.append(
+        f"{'paper d1 (579 trees, by eye)':34s} {579:6d} {579:6d} {0:4d} {0:4d} {'-':>5s} {'-':>5s} {2:7d} {100.0:8.2f} {0.0:5.2f} {'-':>5s}"
+    )
     for key, c in res.counts.items():
         lines.append(
             f"{key:34s} {c.truth_trees:6d} {c.true_positives:6d} {c.false_positives:4d} {c.false_negatives:4d} {c.merges:5d} {c.splits:5d} {c.boundary_errors:7d} "

@@ -33,9 +33,15 @@ class TruthKeys:
     tree_id: NDArray[np.int64]
     side: NDArray[np.int64]
 
-    def same(self, other: TruthKeys, i: NDArray[np.int64], j: NDArray[np.int64]) -> NDArray[np.bool_]:
+    def same(
+        self, other: TruthKeys, i: NDArray[np.int64], j: NDArray[np.int64]
+    ) -> NDArray[np.bool_]:
         """Whether detections ``i`` of self and ``j`` of other are the same tree seen from the same side."""
-        return (self.tree_id[i] >= 0) & (self.tree_id[i] == other.tree_id[j]) & (self.side[i] == other.side[j])
+        return (
+            (self.tree_id[i] >= 0)
+            & (self.tree_id[i] == other.tree_id[j])
+            & (self.side[i] == other.side[j])
+        )
 
 
 def read_truth_csv(path: Path) -> dict[str, NDArray[np.generic]]:
@@ -125,8 +131,9 @@ def majority_label(
     return out
 
 
-def slice_majority_label(s: np.ndarray, point_label: np.ndarray,
-                         features: SliceFeatures) -> np.ndarray:
+def slice_majority_label(
+    s: np.ndarray, point_label: np.ndarray, features: SliceFeatures
+) -> np.ndarray:
     """Majority non-negative label of each slice's points (truth labelling).
 
     Parameters
