@@ -14,7 +14,16 @@ from numpy.typing import NDArray
 from treeloc.errors import InputError
 from treeloc.io.atomic import atomic_path
 
-GPS_TIME_FORMATS = (1, 3, 6, 7, 8)
+#: LAS point formats that carry GPS time (4, 5, 9, 10 add wave packets, ignored here)
+GPS_TIME_FORMATS = (1, 3, 4, 5, 6, 7, 8, 9, 10)
+#: extra dimensions accepted as per-point time (seconds) in the other formats
+EXTRA_TIME_NAMES = ("gps_time", "time", "timestamp", "t")
+
+
+def _time_extra_dim(las) -> str | None:  # type: ignore[no-untyped-def]
+    """The name of an extra dimension holding per-point time, if any."""
+    names = {n.lower(): n for n in las.point_format.extra_dimension_names}
+    return next((names[n] for n in EXTRA_TIME_NAMES if n in names), None)
 
 
 def read_points(
@@ -41,10 +50,17 @@ def read_points(
     try:
         las = laspy.read(path)
     except Exception as exc:  # laspy raises many types for a corrupt file
-        raise InputError(path, f"not a readable LAS/LAZ file ({type(exc).__name__}: {exc})") from None
+        raise InputError(
+            path, f"not a readable LAS/LAZ file ({type(exc).__name__}: {exc})"
+        ) from None
     fmt = las.header.point_format.id
-    if fmt not in GPS_TIME_FORMATS:
-        raise InputError(path, f"LAS point format {fmt} has no GPS time (need one of {GPS_TIME_FORMATS})")
+    time_name = "gps_time" if fmt in GPS_TIME_FORMATS else _time_extra_dim(las)
+    if time_name is None:
+        raise InputError(
+            path,
+            f"LAS point format {fmt} has no GPS time (need one of {GPS_TIME_FORMATS}, "
+            f"or an extra dimension {' / '.join(EXTRA_TIME_NAMES)})",
+        )
     n = len(las.points)
     if n == 0:
         raise InputError(path, "holds no points")
@@ -57,7 +73,7 @@ def read_points(
     for k, name in enumerate(("X", "Y", "Z")):
         raw = np.asarray(las.points[name], dtype=np.float64)
         xyz[:, k] = raw * scales[k] + (offsets[k] - origin[k])
-    gps_time = np.asarray(las.points["gps_time"], dtype=np.float64)
+    gps_time = np.asarray(las.points[time_name], dtype=np.float64)
     if not np.all(np.isfinite(gps_time)):
         raise InputError(path, "GPS time holds NaN or inf")
     return xyz, gps_time, origin
@@ -81,7 +97,7 @@ def write_points(
 
     path = Path(path)
     origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
-    version = "1.4" if point_format >= 6 else "1.2"
+    version = "1.4" if point_format >= 6 else "1.3" if point_format in (4, 5) else "1.2"
     header = laspy.LasHeader(point_format=point_format, version=version)
     header.offsets = np.round(origin)
     header.scales = np.array([scale, scale, scale])

@@ -1,7 +1,22 @@
-"""Trajectory CSV: header ``time,x,y,z,roll,pitch,yaw`` (yaw radians, CCW from +x)."""
+"""Trajectories: CSV with Euler angles or quaternions, and TUM files (CONTRACT: a survey).
+
+Accepted forms, recognised by content, not by file name:
+
+* CSV with a header holding at least ``time,x,y`` and either ``yaw`` (``z``, ``roll``, ``pitch``
+  optional, 0 when absent) or ``qx,qy,qz,qw`` (``z`` optional), in any column order. Names are
+  case-insensitive; a UTF-8 byte-order mark, CRLF line ends, quoted names and ``;`` or tab
+  delimiters (spreadsheet exports) are tolerated.
+* TUM (``timestamp tx ty tz qx qy qz qw``, whitespace-separated, ``#`` comments): a file whose
+  first line that is not a comment holds 8 numbers and no header.
+
+Angles: yaw is counter-clockwise from +x, in radians; a quaternion's roll, pitch and yaw are the
+angles of ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (:func:`rpy_from_quaternions`).
+"""
 
 from __future__ import annotations
 
+import io
+import re
 from pathlib import Path
 
 import numpy as np
@@ -11,47 +26,220 @@ from treeloc.errors import InputError
 from treeloc.io.atomic import atomic_path
 from treeloc.survey import Trajectory
 
+#: the columns :func:`write_trajectory` writes (the contract's Euler CSV)
 COLUMNS = ("time", "x", "y", "z", "roll", "pitch", "yaw")
+QUATERNION = ("qx", "qy", "qz", "qw")
+TUM_FIELDS = 8
+
+_NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^[+-]?(nan|inf)$", re.IGNORECASE)
 
 
-def read_trajectory(path: str | Path, origin: NDArray[np.float64]) -> Trajectory:
-    """Read and validate a trajectory; positions are returned relative to ``origin``."""
+def rpy_from_quaternions(quat: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Roll, pitch, yaw of unit quaternions.
+
+    Parameters
+    ----------
+    quat : (M, 4) float64, ``qx, qy, qz, qw`` (scalar last; normalised here).
+
+    Returns
+    -------
+    rpy : (M, 3) float64 radians, with ``R = Rz(yaw) Ry(pitch) Rx(roll)``; yaw unwrapped so it
+        is continuous along the trajectory.
+    """
+    from scipy.spatial.transform import Rotation
+
+    ypr = Rotation.from_quat(quat).as_euler("ZYX")
+    return np.column_stack([ypr[:, 2], ypr[:, 1], np.unwrap(ypr[:, 0])])
+
+
+def quaternions_from_rpy(rpy: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(M, 4) quaternions ``qx, qy, qz, qw`` of (M, 3) roll, pitch, yaw (radians, ZYX)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler("ZYX", np.asarray(rpy)[:, ::-1]).as_quat()
+
+
+def _is_number(token: str) -> bool:
+    return bool(_NUMBER.match(token))
+
+
+def _text(path: Path) -> str:
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise InputError(path, f"cannot read ({exc.strerror})") from None
+    try:
+        text = raw.decode("utf-8-sig")  # drops a spreadsheet's byte-order mark
+    except UnicodeDecodeError:
+        raise InputError(path, "is not a text (UTF-8) trajectory file") from None
+    return text.replace("\r\n", "\n").replace("\r", "\n")
+
+
+def _first_data_line(lines: list[str]) -> int | None:
+    for i, line in enumerate(lines):
+        s = line.strip()
+        if s and not s.startswith("#"):
+            return i
+    return None
+
+
+def _delimiter(header: str) -> str:
+    for d in (",", ";", "\t"):
+        if d in header:
+            return d
+    return ","
+
+
+def _loadtxt(
+    path: Path, body: str, delimiter: str | None, comments: str | None
+) -> NDArray[np.float64]:
+    if not body.strip():
+        return np.empty((0, 0))
+    try:
+        return np.loadtxt(
+            io.StringIO(body), delimiter=delimiter, comments=comments, ndmin=2, dtype=np.float64
+        )
+    except ValueError as exc:
+        msg = str(exc).splitlines()[0]
+        changed = re.search(r"columns changed from (\d+) to (\d+) at row (\d+)", msg)
+        if changed:
+            a, b, row = changed.groups()
+            raise InputError(path, f"rows have {a} fields, data row {row} has {b}") from None
+        raise InputError(path, f"unreadable number ({msg})") from None
+
+
+def read_trajectory(path: str | Path, origin: NDArray[np.float64] | None = None) -> Trajectory:
+    """Read and validate a trajectory in any accepted form (see the module docstring).
+
+    Parameters
+    ----------
+    path : the CSV or TUM file.
+    origin : (3,) float64 offset subtracted from every position (default: none).
+
+    Returns
+    -------
+    Trajectory : times (M,) s, strictly increasing; positions (M, 3) m relative to ``origin``;
+        roll, pitch, yaw (M, 3) rad.
+
+    Raises
+    ------
+    InputError : one line naming ``path`` and the problem.
+    """
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "no such file")
-    with path.open("r", encoding="utf-8", errors="replace") as fh:
-        header_line = fh.readline()
-    if not header_line.strip():
+    origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
+    lines = _text(path).split("\n")
+    first = _first_data_line(lines)
+    if first is None:
         raise InputError(path, "is empty")
-    header = [h.strip().lower() for h in header_line.strip().split(",")]
-    missing = [c for c in COLUMNS if c not in header]
+    tokens = lines[first].replace(",", " ").split()
+    if all(_is_number(t) for t in tokens):
+        if len(tokens) != TUM_FIELDS:
+            raise InputError(
+                path,
+                f"has no header and {len(tokens)} numbers per line: not a CSV with a header "
+                f"(time,x,y,...) nor a TUM file (timestamp tx ty tz qx qy qz qw)",
+            )
+        delim = "," if "," in lines[first] else None
+        data = _loadtxt(path, "\n".join(lines[first:]), delim, "#")
+        if data.shape[1] != TUM_FIELDS:
+            raise InputError(path, f"TUM rows need {TUM_FIELDS} numbers, some have {data.shape[1]}")
+        t, xyz, quat = data[:, 0], data[:, 1:4], data[:, 4:8]
+        return _build(path, t, xyz - origin, quat=quat)
+    return _read_csv(path, lines, first, origin)
+
+
+def _read_csv(path: Path, lines: list[str], first: int, origin: NDArray[np.float64]) -> Trajectory:
+    delim = _delimiter(lines[first])
+    header = [h.strip().strip('"').strip("'").strip().lower() for h in lines[first].split(delim)]
+    dup = sorted({h for h in header if h and header.count(h) > 1})
+    if dup:
+        raise InputError(path, f"column(s) {', '.join(dup)} appear twice in the header")
+    need = ["time", "x", "y"]
+    has_quat = all(q in header for q in QUATERNION)
+    if not has_quat:
+        need.append("yaw")
+    missing = [c for c in need if c not in header]
     if missing:
-        raise InputError(path, f"missing column(s) {', '.join(missing)} (need {','.join(COLUMNS)})")
-    try:
-        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, dtype=np.float64)
-    except ValueError as exc:
-        raise InputError(path, f"unreadable number ({exc})") from None
-    if data.shape[0] < 2:
+        raise InputError(
+            path,
+            f"missing column(s) {', '.join(missing)} (need time,x,y and yaw, or time,x,y and "
+            f"qx,qy,qz,qw; header: {','.join(header)})",
+        )
+    data = _loadtxt(path, "\n".join(lines[first + 1 :]), delim, None)
+    if data.size == 0:
         raise InputError(path, "needs at least two poses")
     if data.shape[1] != len(header):
         raise InputError(path, f"rows have {data.shape[1]} fields, header has {len(header)}")
-    cols = {name: data[:, header.index(name)] for name in COLUMNS}
-    if not all(np.all(np.isfinite(v)) for v in cols.values()):
+
+    def col(name: str) -> NDArray[np.float64]:
+        return data[:, header.index(name)] if name in header else np.zeros(data.shape[0])
+
+    t = col("time")
+    xyz = np.column_stack([col("x") - origin[0], col("y") - origin[1], col("z") - origin[2]])
+    if has_quat:
+        # a file with both: the quaternion is the full attitude, the Euler columns may be rounded
+        quat = np.column_stack([col(q) for q in QUATERNION])
+        return _build(path, t, xyz, quat=quat)
+    rpy = np.column_stack([col("roll"), col("pitch"), col("yaw")])
+    return _build(path, t, xyz, rpy=rpy)
+
+
+def _build(
+    path: Path,
+    t: NDArray[np.float64],
+    xyz: NDArray[np.float64],
+    rpy: NDArray[np.float64] | None = None,
+    quat: NDArray[np.float64] | None = None,
+) -> Trajectory:
+    if t.shape[0] < 2:
+        raise InputError(path, "needs at least two poses")
+    values = [t, xyz, rpy if rpy is not None else quat]
+    if not all(np.all(np.isfinite(v)) for v in values):
         raise InputError(path, "holds NaN or inf")
-    t = cols["time"]
     dt = np.diff(t)
     if np.any(dt == 0):
         raise InputError(path, f"duplicated time {t[1:][dt == 0][0]!r}")
     if np.any(dt < 0):
-        raise InputError(path, f"time is not increasing (at row {int(np.argmax(dt < 0)) + 2})")
-    xyz = np.column_stack([cols["x"] - origin[0], cols["y"] - origin[1], cols["z"] - origin[2]])
-    rpy = np.column_stack([cols["roll"], cols["pitch"], cols["yaw"]])
-    return Trajectory(time=t.copy(), xyz=xyz, rpy=rpy)
+        raise InputError(path, f"time is not increasing (at pose {int(np.argmax(dt < 0)) + 2})")
+    if quat is not None:
+        norm = np.linalg.norm(quat, axis=1)
+        if np.any(norm < 1e-9):
+            k = int(np.argmax(norm < 1e-9))
+            raise InputError(path, f"quaternion of pose {k + 1} (time {t[k]!r}) is zero")
+        rpy = rpy_from_quaternions(quat / norm[:, None])
+    assert rpy is not None
+    return Trajectory(
+        time=np.ascontiguousarray(t, dtype=np.float64),
+        xyz=np.ascontiguousarray(xyz),
+        rpy=np.ascontiguousarray(rpy),
+    )
 
 
-def write_trajectory(path: str | Path, traj: Trajectory, origin: NDArray[np.float64]) -> None:
-    """Write a trajectory CSV (positions ``origin + xyz``, full float64 precision), atomically."""
+def write_trajectory(
+    path: str | Path, traj: Trajectory, origin: NDArray[np.float64], overwrite: bool = True
+) -> None:
+    """Write a trajectory as the contract's Euler CSV (positions ``origin + xyz``, full float64
+    precision), atomically."""
     path = Path(path)
     out = np.column_stack([traj.time, traj.xyz + origin, traj.rpy])
-    with atomic_path(path, overwrite=True) as tmp:
+    with atomic_path(path, overwrite=overwrite) as tmp:
         np.savetxt(tmp, out, delimiter=",", header=",".join(COLUMNS), comments="", fmt="%.17g")
+
+
+def write_tum(
+    path: str | Path, traj: Trajectory, origin: NDArray[np.float64], overwrite: bool = True
+) -> None:
+    """Write a trajectory as a TUM file (``timestamp tx ty tz qx qy qz qw``), atomically."""
+    path = Path(path)
+    out = np.column_stack([traj.time, traj.xyz + origin, quaternions_from_rpy(traj.rpy)])
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        np.savetxt(
+            tmp,
+            out,
+            delimiter=" ",
+            header="timestamp tx ty tz qx qy qz qw",
+            comments="# ",
+            fmt="%.17g",
+        )
