@@ -208,19 +208,62 @@ class PoseTrack:
         return int(self.time.shape[0])
 
     def interpolator(self):  # type: ignore[no-untyped-def]
-        """A function ``t (n,) -> (xyz (n,3), Rotation)`` for ``t`` within the track's span."""
-        from scipy.spatial.transform import Rotation, Slerp
+        """A function ``t (n,) -> (xyz (n, 3), quat (n, 4))`` for ``t`` within the track's span.
 
-        slerp = Slerp(self.time, Rotation.from_quat(self.quat))
+        Position is linear between the two poses around ``t``; orientation is their slerp,
+        ``R_k exp(a log(R_k^-1 R_k+1))`` with ``a`` the fraction of the interval, exactly what
+        ``scipy.spatial.transform.Slerp`` computes: scipy gives each interval's rotation vector,
+        the per-point quaternion algebra is plain numpy (10^6 points in tens of ms).
+        """
+        from scipy.spatial.transform import Rotation
+
+        rot = Rotation.from_quat(self.quat)
+        step = (rot[:-1].inv() * rot[1:]).as_rotvec()  # (M-1, 3) rad
+        # per interval: start position, displacement, start orientation, rotation vector
+        table = np.column_stack(
+            [self.xyz[:-1], np.diff(self.xyz, axis=0), rot.as_quat()[:-1], step]
+        )
         t_ref = self.time
+        dt = np.diff(t_ref)
 
-        def at(t: NDArray[np.float64]):  # type: ignore[no-untyped-def]
+        def at(t: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
             k = np.clip(np.searchsorted(t_ref, t, side="right") - 1, 0, len(t_ref) - 2)
-            a = ((t - t_ref[k]) / (t_ref[k + 1] - t_ref[k]))[:, None]
-            xyz = self.xyz[k] * (1.0 - a) + self.xyz[k + 1] * a
-            return xyz, slerp(t)
+            row = table[k]
+            a = ((t - t_ref[k]) / dt[k])[:, None]
+            xyz = row[:, 0:3] + a * row[:, 3:6]
+            half = (0.5 * a) * row[:, 10:13]
+            angle = np.sqrt(np.einsum("ij,ij->i", half, half))[:, None]
+            dq = np.concatenate([half * np.sinc(angle / np.pi), np.cos(angle)], axis=1)
+            return xyz, quat_multiply(row[:, 6:10], dq)
 
         return at
+
+
+def quat_multiply(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Hamilton products ``a b`` of (n, 4) quaternions ``x, y, z, w``."""
+    ax, ay, az, aw = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
+    bx, by, bz, bw = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
+    return np.column_stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ]
+    )
+
+
+def _cross(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
+    bx, by, bz = b[:, 0], b[:, 1], b[:, 2]
+    return np.column_stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
+
+
+def quat_rotate(q: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotate (n, 3) vectors by (n, 4) unit quaternions ``x, y, z, w``."""
+    u, w = q[:, :3], q[:, 3:4]
+    t = 2.0 * _cross(u, v)
+    return v + w * t + _cross(u, t)
 
 
 def _compose_tracks(parts: list[PoseTrack | Rigid]) -> PoseTrack:
@@ -239,14 +282,12 @@ def _compose_tracks(parts: list[PoseTrack | Rigid]) -> PoseTrack:
     for p in parts:
         if isinstance(p, PoseTrack):
             if len(p) == 1:
-                x, r = (
-                    np.repeat(p.xyz, len(t), axis=0),
-                    Rotation.from_quat(np.repeat(p.quat, len(t), axis=0)),
-                )
+                x, q = np.repeat(p.xyz, len(t), axis=0), np.repeat(p.quat, len(t), axis=0)
             else:
-                x, r = p.interpolator()(t)
+                x, q = p.interpolator()(t)
+            r = Rotation.from_quat(q)
         else:
-            x, r = np.broadcast_to(p.trans, (len(t), 3)), p.rot
+            x, r = np.tile(p.trans, (len(t), 1)), p.rot
         trans = rot.apply(x) + trans
         rot = rot * r
     return PoseTrack(t, trans, rot.as_quat())
@@ -394,15 +435,14 @@ def _pick_topic(
 
 def _read_tf(reader, conns) -> dict[tuple[str, str], list[tuple[float, tuple[float, ...]]]]:  # type: ignore[no-untyped-def]
     """Every transform of ``conns``: (parent, child) -> [(time, (tx,ty,tz,qx,qy,qz,qw))]."""
+    from treeloc.io.rosmsg import tf_message
+
+    ros1 = not reader.is2
     out: dict[tuple[str, str], list[tuple[float, tuple[float, ...]]]] = {}
-    for con, t_ns, raw in reader.messages(connections=conns):
-        msg = reader.deserialize(raw, con.msgtype)
-        for tf in msg.transforms:
-            tr, q = tf.transform.translation, tf.transform.rotation
-            key = (_frame(tf.header.frame_id), _frame(tf.child_frame_id))
-            out.setdefault(key, []).append(
-                (_stamp(tf.header, t_ns), (tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w))
-            )
+    for _con, t_ns, raw in reader.messages(connections=conns):
+        for sec, nsec, parent, child, pose in tf_message(raw, ros1):
+            t = sec + nsec * 1e-9 if sec or nsec else t_ns * 1e-9
+            out.setdefault((_frame(parent), _frame(child)), []).append((t, pose))
     return out
 
 
@@ -494,20 +534,22 @@ def _tf_pose_track(
 
 
 def _read_odometry(reader, conns):  # type: ignore[no-untyped-def]
+    from treeloc.io.rosmsg import frame_name, odometry
+
+    ros1 = not reader.is2
     t, v = [], []
-    frames: set[str] = set()
-    children: set[str] = set()
-    for con, t_ns, raw in reader.messages(connections=conns):
-        msg = reader.deserialize(raw, con.msgtype)
-        p, q = msg.pose.pose.position, msg.pose.pose.orientation
-        t.append(_stamp(msg.header, t_ns))
-        v.append((p.x, p.y, p.z, q.x, q.y, q.z, q.w))
-        frames.add(_frame(msg.header.frame_id))
-        children.add(_frame(msg.child_frame_id))
+    frames: set[bytes] = set()
+    children: set[bytes] = set()
+    for _con, t_ns, raw in reader.messages(connections=conns):
+        sec, nsec, frame, child, pose = odometry(raw, ros1)
+        t.append(sec + nsec * 1e-9 if sec or nsec else t_ns * 1e-9)
+        v.append(pose)
+        frames.add(frame)
+        children.add(child)
     arr = np.array(v, dtype=np.float64).reshape(-1, 7)
     track = PoseTrack.build(np.array(t), arr[:, :3], arr[:, 3:])
-    frame = sorted(frames)[0] if frames else ODOM_FRAME
-    child = sorted(children)[0] if children else BODY_FRAME
+    frame = sorted(_frame(frame_name(f)) for f in frames)[0] if frames else ""
+    child = sorted(_frame(frame_name(c)) for c in children)[0] if children else ""
     return track, frame or ODOM_FRAME, child or BODY_FRAME
 
 
@@ -554,11 +596,11 @@ class _Placer:
         if t.size == 0:
             return
         m = self.mounting[frame]
-        body = m.rot.apply(local) + m.trans
+        body = local @ m.rot.as_matrix().T + m.trans
         if len(self.side_votes) < 64:
             self.side_votes.append(float(np.median(body[:, 1])))
-        pos, rot = self.at(t)
-        xyz = rot.apply(body)
+        pos, quat = self.at(t)
+        xyz = quat_rotate(quat, body)
         xyz += pos
         xyz -= self.origin
         self.out.add(xyz, t)
@@ -805,33 +847,37 @@ def _read(path: Path, reader, scan_topic, odom_topic, extrinsic) -> BagSurvey:  
         pending.clear()
         pending_n = 0
 
+    from treeloc.io.rosmsg import laser_scan
+
+    ros1 = not reader.is2
+    frame_names: dict[str, str] = {}
     for con, t_ns, raw in reader.messages(connections=conns([scan])):
         try:
-            msg = reader.deserialize(raw, con.msgtype)
+            if laser:
+                sec, nsec, frame_id, params, ranges = laser_scan(raw, ros1)
+                msg = None
+            else:
+                msg = reader.deserialize(raw, con.msgtype)
+                sec, nsec = int(msg.header.stamp.sec), int(msg.header.stamp.nanosec)
+                frame_id = msg.header.frame_id
         except Exception as exc:  # a truncated or foreign message
             raise InputError(
                 path, f"cannot decode a {con.msgtype} message on {scan} ({exc})"
             ) from None
-        frame = _frame(msg.header.frame_id)
-        m = mount(frame)
-        stamp = _stamp(msg.header, t_ns)
+        frame = frame_names.get(frame_id)
+        if frame is None:
+            frame = frame_names[frame_id] = _frame(frame_id)
+        m = mounting.get(frame) or mount(frame)
+        stamp = sec + nsec * 1e-9 if sec or nsec else t_ns * 1e-9
         report.n_scans += 1
         if laser:
-            ranges = np.array(msg.ranges, dtype=np.float32)  # a copy: the message is dropped
-            item: Any = (
-                stamp,
-                msg.angle_min,
-                msg.angle_increment,
-                msg.time_increment,
-                msg.range_min,
-                msg.range_max,
-                ranges,
-            )
+            angle_min, angle_max, angle_inc, time_inc, _, range_min, range_max = params
+            item: Any = (stamp, angle_min, angle_inc, time_inc, range_min, range_max, ranges)
             n = ranges.size
-            t_end = stamp + max(n - 1, 0) * float(msg.time_increment)
+            t_end = stamp + max(n - 1, 0) * time_inc
             t_first, t_last = min(t_first, stamp, t_end), max(t_last, stamp, t_end)
-            if len(side_laser) < 1:
-                mid = 0.5 * (float(msg.angle_min) + float(msg.angle_max))
+            if not side_laser:
+                mid = 0.5 * (angle_min + angle_max)
                 side_laser.append(float(m.rot.apply([np.cos(mid), np.sin(mid), 0.0])[1]))
         else:
             try:

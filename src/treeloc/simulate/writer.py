@@ -11,8 +11,10 @@ from numpy.typing import NDArray
 
 from treeloc.errors import OutputExistsError
 from treeloc.io.atomic import write_bytes
+from treeloc.io.clouds import write_pcd, write_ply
 from treeloc.io.las import write_points
 from treeloc.io.trajectory import write_trajectory
+from treeloc.simulate.rosbag import MOUNT_XYZ, write_rosbag1, write_rosbag2
 from treeloc.simulate.scenarios import Simulation
 
 TREE_COLUMNS = ("tree_id", "line", "index", "x", "y", "z", "height", "width", "depth", "kind",
@@ -41,14 +43,31 @@ def table_csv(table: dict[str, NDArray], columns: tuple[str, ...]) -> bytes:
     return buf.getvalue().encode()
 
 
-def write_survey(outdir: str | Path, sim: Simulation, overwrite: bool = False) -> Path:
+#: the survey forms :func:`write_survey` writes
+FORMATS = ("laz", "rosbag2", "rosbag1", "ply", "pcd")
+
+
+def write_survey(
+    outdir: str | Path,
+    sim: Simulation,
+    overwrite: bool = False,
+    format: str = "laz",
+    bag_storage: str = "mcap",
+) -> Path:
     """Write ``sim`` into ``outdir`` (created if needed).
 
-    Files: ``points.laz`` (LAS 1.4 format 6, 1 mm, with GPS time), ``trajectory.csv``,
-    ``truth/trees.csv``, ``truth/passes.csv``, ``truth/observations.csv``,
-    ``truth/labels.npz`` (``tree_id`` int32, ``surface`` uint8 per point in file order),
-    ``truth/frame.json`` and ``truth/meta.json`` (scenario, seeds, resolved settings). Refuses a non-empty ``outdir`` unless ``overwrite``.
+    Survey files by ``format``: ``laz``: ``points.laz`` (LAS 1.4 format 6, 1 mm, with GPS time)
+    and ``trajectory.csv``; ``ply`` / ``pcd``: ``points.ply`` / ``points.pcd`` (float64 x, y, z,
+    gps_time) and ``trajectory.csv``; ``rosbag2``: ``outdir`` is a ROS 2 bag
+    (``metadata.yaml`` + one ``.mcap``, or ``.db3`` with ``bag_storage='sqlite3'``);
+    ``rosbag1``: ``survey.bag`` (see :mod:`treeloc.simulate.rosbag` for the bags' topics).
+    Always: ``truth/trees.csv``, ``truth/passes.csv``, ``truth/observations.csv``,
+    ``truth/labels.npz`` (``tree_id`` int32, ``surface`` uint8 per simulated point, in time
+    order), ``truth/frame.json`` and ``truth/meta.json`` (scenario, seeds, resolved settings).
+    Refuses a non-empty ``outdir`` unless ``overwrite``.
     """
+    if format not in FORMATS:
+        raise ValueError(f"unknown survey format {format!r} (one of {', '.join(FORMATS)})")
     out = Path(outdir)
     if out.exists() and not out.is_dir():
         raise OutputExistsError(out)
@@ -56,9 +75,7 @@ def write_survey(outdir: str | Path, sim: Simulation, overwrite: bool = False) -
         raise OutputExistsError(out)
     truth_dir = out / "truth"
     truth_dir.mkdir(parents=True, exist_ok=True)
-    s = sim.survey
-    write_points(out / "points.laz", s.xyz, s.gps_time, s.origin)
-    write_trajectory(out / "trajectory.csv", s.trajectory, s.origin)
+    _write_survey_files(out, sim, format, bag_storage)
     t = sim.truth
     write_bytes(truth_dir / "trees.csv", table_csv(t.trees, TREE_COLUMNS))
     write_bytes(truth_dir / "passes.csv", table_csv(t.passes, PASS_COLUMNS))
@@ -69,11 +86,41 @@ def write_survey(outdir: str | Path, sim: Simulation, overwrite: bool = False) -
     )
     write_bytes(truth_dir / "labels.npz", buf.getvalue())
     write_bytes(truth_dir / "frame.json", t.frame.to_json(t.site).encode())
-    write_bytes(truth_dir / "meta.json", meta_json(sim).encode())
+    write_bytes(truth_dir / "meta.json", meta_json(sim, format).encode())
     return out
 
 
-def meta_json(sim: Simulation) -> str:
+def _write_survey_files(out: Path, sim: Simulation, format: str, bag_storage: str) -> None:
+    s = sim.survey
+    stale = {
+        "laz": ["points.laz"],
+        "ply": ["points.ply"],
+        "pcd": ["points.pcd"],
+        "rosbag1": ["survey.bag"],
+    }
+    for fmt, names in stale.items():  # a rewrite in another format must not leave two surveys
+        if fmt != format:
+            for name in names:
+                (out / name).unlink(missing_ok=True)
+    for old in [*out.glob("*.mcap"), *out.glob("*.db3"), out / "metadata.yaml"]:
+        old.unlink(missing_ok=True)  # a ROS 2 bag's files (rewritten below for rosbag2)
+    if format in ("rosbag1", "rosbag2"):
+        (out / "trajectory.csv").unlink(missing_ok=True)
+    if format == "laz":
+        write_points(out / "points.laz", s.xyz, s.gps_time, s.origin)
+    elif format == "ply":
+        write_ply(out / "points.ply", s.xyz, s.gps_time, s.origin)
+    elif format == "pcd":
+        write_pcd(out / "points.pcd", s.xyz, s.gps_time, s.origin)
+    elif format == "rosbag1":
+        write_rosbag1(out / "survey.bag", sim)
+    else:
+        write_rosbag2(out, sim, storage=bag_storage)
+    if format in ("laz", "ply", "pcd"):
+        write_trajectory(out / "trajectory.csv", s.trajectory, s.origin)
+
+
+def meta_json(sim: Simulation, format: str = "laz") -> str:
     """Provenance: scenario, seeds, version and every resolved setting of the simulation."""
     import json
 
@@ -89,7 +136,13 @@ def meta_json(sim: Simulation) -> str:
             "sensor": sim.sensor.model_dump(),
             "vehicle": sim.vehicle.model_dump(),
             "orchard": sim.orchard_config.model_dump(),
-            "trajectory_is": "LiDAR pose (position of the sensor, vehicle attitude)",
+            "format": format,
+            "trajectory_is": (
+                "LiDAR pose (position of the sensor, vehicle attitude)"
+                if format in ("laz", "ply", "pcd")
+                else "base_link pose (odometry child frame); the scanner is mounted at "
+                f"{list(MOUNT_XYZ)} m in base_link (/tf_static)"
+            ),
             "n_points": len(sim.survey),
         },
         indent=1,
