@@ -52,11 +52,7 @@ def atomic_path(target: str | Path, overwrite: bool = False) -> Iterator[Path]:
         yield tmp
         os.replace(tmp, target)
     finally:
-        for leftover in (
-            tmp,
-            tmp.with_name(tmp.name + "-journal"),
-            tmp.with_name(tmp.name + "-wal"),
-        ):
+        for leftover in (tmp, tmp.with_name(tmp.name + "-journal"), tmp.with_name(tmp.name + "-wal")):
             leftover.unlink(missing_ok=True)
 
 

@@ -12,31 +12,9 @@ from numpy.typing import NDArray
 from treeloc.io.atomic import atomic_path
 from treeloc.io.mapfile import MapData
 
-TREES_COLUMNS = (
-    "tree_id",
-    "row_id",
-    "index",
-    "x",
-    "y",
-    "width",
-    "height",
-    "volume",
-    "n_points",
-    "small",
-)
+TREES_COLUMNS = ("tree_id", "row_id", "index", "x", "y", "width", "height", "volume", "n_points", "small")
 ROWS_COLUMNS = ("row_id", "x0", "y0", "x1", "y1", "n_trees", "t_start", "t_end", "gear", "length_m")
-MATCHES_COLUMNS = (
-    "obs_id",
-    "pass_id",
-    "time",
-    "x",
-    "y",
-    "width",
-    "tree_id",
-    "probability",
-    "map_row_id",
-    "map_index",
-)
+MATCHES_COLUMNS = ("obs_id", "pass_id", "time", "x", "y", "width", "tree_id", "probability", "map_row_id", "map_index")
 
 
 def _fmt(v: object) -> str:
@@ -47,12 +25,7 @@ def _fmt(v: object) -> str:
     return str(v)
 
 
-def write_csv(
-    path: str | Path,
-    columns: Sequence[str],
-    data: Mapping[str, NDArray[np.generic]],
-    overwrite: bool = True,
-) -> None:
+def write_csv(path: str | Path, columns: Sequence[str], data: Mapping[str, NDArray[np.generic]], overwrite: bool = True) -> None:
     """Write columns of equal length as CSV (floats at full precision), atomically."""
     n = len(next(iter(data.values()))) if data else 0
     with atomic_path(Path(path), overwrite) as tmp, tmp.open("w", newline="") as fh:

@@ -46,20 +46,7 @@ TREE_FIELDS = (
     "slice_start",
     "slice_stop",
 )
-ROW_FIELDS = (
-    "row_id",
-    "t_start",
-    "t_end",
-    "heading",
-    "gear",
-    "line_offset_m",
-    "n_trees",
-    "x0",
-    "y0",
-    "x1",
-    "y1",
-    "length_m",
-)
+ROW_FIELDS = ("row_id", "t_start", "t_end", "heading", "gear", "line_offset_m", "n_trees", "x0", "y0", "x1", "y1", "length_m")
 
 
 @dataclass(frozen=True)
@@ -119,9 +106,7 @@ def _register_attributes(conn: sqlite3.Connection, table: str, description: str)
     )
 
 
-def write_map(
-    path: str | Path, data: MapData, crs: str | None = None, overwrite: bool = False
-) -> None:
+def write_map(path: str | Path, data: MapData, crs: str | None = None, overwrite: bool = False) -> None:
     """Write a map GeoPackage atomically (see module docstring)."""
     import warnings
 
@@ -136,10 +121,7 @@ def write_map(
         pyogrio.raw.write(
             str(tmp),
             _wkb_points(np.asarray(t["x"], float), np.asarray(t["y"], float)),
-            [
-                np.asarray(t[f]).astype(np.int32) if f == "small" else np.asarray(t[f])
-                for f in tree_fields
-            ],
+            [np.asarray(t[f]).astype(np.int32) if f == "small" else np.asarray(t[f]) for f in tree_fields],
             tree_fields,
             layer="trees",
             driver="GPKG",
@@ -161,60 +143,30 @@ def write_map(
         conn = sqlite3.connect(tmp)
         try:
             with conn:
-                conn.execute(
-                    "CREATE TABLE signatures (tree_id INTEGER PRIMARY KEY, n_slices INTEGER, height BLOB, volume BLOB)"
-                )
+                conn.execute("CREATE TABLE signatures (tree_id INTEGER PRIMARY KEY, n_slices INTEGER, height BLOB, volume BLOB)")
                 conn.executemany(
                     "INSERT INTO signatures VALUES (?, ?, ?, ?)",
                     (
                         (int(tid), int(h.shape[0]), _blob(h), _blob(v))
-                        for tid, h, v in zip(
-                            t["tree_id"], data.height_signature, data.volume_signature, strict=True
-                        )
+                        for tid, h, v in zip(t["tree_id"], data.height_signature, data.volume_signature, strict=True)
                     ),
                 )
-                _register_attributes(
-                    conn,
-                    "signatures",
-                    "per-tree height and volume signatures (float32 little-endian, one value per 0.2 m slice)",
-                )
-                conn.execute(
-                    "CREATE TABLE row_slices (row_id INTEGER PRIMARY KEY, s0_m REAL, slice_width_m REAL, n_slices INTEGER, height BLOB, volume BLOB)"
-                )
+                _register_attributes(conn, "signatures", "per-tree height and volume signatures (float32 little-endian, one value per 0.2 m slice)")
+                conn.execute("CREATE TABLE row_slices (row_id INTEGER PRIMARY KEY, s0_m REAL, slice_width_m REAL, n_slices INTEGER, height BLOB, volume BLOB)")
                 conn.executemany(
                     "INSERT INTO row_slices VALUES (?, ?, ?, ?, ?, ?)",
                     (
-                        (
-                            int(rid),
-                            float(d["s0_m"]),
-                            float(d["slice_width_m"]),
-                            int(np.asarray(d["height"]).shape[0]),
-                            _blob(np.asarray(d["height"])),
-                            _blob(np.asarray(d["volume"])),
-                        )
+                        (int(rid), float(d["s0_m"]), float(d["slice_width_m"]), int(np.asarray(d["height"]).shape[0]), _blob(np.asarray(d["height"])), _blob(np.asarray(d["volume"])))
                         for rid, d in data.row_slices.items()
                     ),
                 )
-                _register_attributes(
-                    conn, "row_slices", "per-pass slice height and volume profiles"
-                )
+                _register_attributes(conn, "row_slices", "per-pass slice height and volume profiles")
                 conn.execute("CREATE TABLE match_likelihood (name TEXT PRIMARY KEY, value TEXT)")
-                conn.executemany(
-                    "INSERT INTO match_likelihood VALUES (?, ?)", _json_items(data.likelihood)
-                )
-                _register_attributes(
-                    conn,
-                    "match_likelihood",
-                    "self-similarity match likelihood L(d) = P(D_same > d) table (JSON values)",
-                )
+                conn.executemany("INSERT INTO match_likelihood VALUES (?, ?)", _json_items(data.likelihood))
+                _register_attributes(conn, "match_likelihood", "self-similarity match likelihood L(d) = P(D_same > d) table (JSON values)")
                 conn.execute("CREATE TABLE metadata (key TEXT PRIMARY KEY, value TEXT)")
-                conn.executemany(
-                    "INSERT INTO metadata VALUES (?, ?)",
-                    ((k, json.dumps(v)) for k, v in data.metadata.items()),
-                )
-                _register_attributes(
-                    conn, "metadata", "treeloc version, configuration, inputs and checksums"
-                )
+                conn.executemany("INSERT INTO metadata VALUES (?, ?)", ((k, json.dumps(v)) for k, v in data.metadata.items()))
+                _register_attributes(conn, "metadata", "treeloc version, configuration, inputs and checksums")
         finally:
             conn.close()
 
@@ -233,9 +185,7 @@ def read_map(path: str | Path) -> MapData:
             missing = {"trees", "rows", "signatures", "metadata"} - names
             if missing:
                 raise InputError(p, f"not a treeloc map (missing {', '.join(sorted(missing))})")
-            cur = conn.execute(
-                f"SELECT {', '.join(chr(34) + f + chr(34) for f in TREE_FIELDS)} FROM trees ORDER BY tree_id"
-            )
+            cur = conn.execute(f"SELECT {', '.join(chr(34) + f + chr(34) for f in TREE_FIELDS)} FROM trees ORDER BY tree_id")
             rows_t = cur.fetchall()
             trees: dict[str, NDArray[np.generic]] = {}
             for k, f in enumerate(TREE_FIELDS):
@@ -246,16 +196,11 @@ def read_map(path: str | Path) -> MapData:
                     trees[f] = np.array(col, dtype=bool)
                 else:
                     trees[f] = np.array(col, dtype=np.float64)
-            geom_col = conn.execute(
-                "SELECT column_name FROM gpkg_geometry_columns WHERE table_name='rows'"
-            ).fetchone()[0]
+            geom_col = conn.execute("SELECT column_name FROM gpkg_geometry_columns WHERE table_name='rows'").fetchone()[0]
             cur = conn.execute(f"SELECT {', '.join(ROW_FIELDS)} FROM rows ORDER BY row_id")
             rows_r = cur.fetchall()
             rows: dict[str, NDArray[np.generic]] = {
-                f: np.array(
-                    [r[k] for r in rows_r],
-                    dtype=np.int64 if f in ("row_id", "gear", "n_trees") else np.float64,
-                )
+                f: np.array([r[k] for r in rows_r], dtype=np.int64 if f in ("row_id", "gear", "n_trees") else np.float64)
                 for k, f in enumerate(ROW_FIELDS)
             }
             # GeoPackage geometry blobs: a header then WKB; the header length depends on the envelope.
@@ -263,34 +208,18 @@ def read_map(path: str | Path) -> MapData:
             for (blob,) in conn.execute(f'SELECT "{geom_col}" FROM rows ORDER BY row_id'):
                 flags = blob[3]
                 env = {0: 0, 1: 32, 2: 48, 3: 48, 4: 64}[(flags >> 1) & 0x7]
-                paths.append(
-                    np.asarray(shapely.get_coordinates(shapely.from_wkb(bytes(blob[8 + env :]))))
-                )
-            sig_rows = conn.execute(
-                "SELECT tree_id, height, volume FROM signatures ORDER BY tree_id"
-            ).fetchall()
+                paths.append(np.asarray(shapely.get_coordinates(shapely.from_wkb(bytes(blob[8 + env :])))))
+            sig_rows = conn.execute("SELECT tree_id, height, volume FROM signatures ORDER BY tree_id").fetchall()
             heights = Signatures.from_list([_unblob(r[1]) for r in sig_rows])
             volumes = Signatures.from_list([_unblob(r[2]) for r in sig_rows])
             row_slices: dict[int, dict[str, NDArray[np.float64] | float]] = {}
             if "row_slices" in names:
-                for rid, s0, w, _n, hb, vb in conn.execute(
-                    "SELECT * FROM row_slices ORDER BY row_id"
-                ):
-                    row_slices[int(rid)] = {
-                        "s0_m": float(s0),
-                        "slice_width_m": float(w),
-                        "height": _unblob(hb),
-                        "volume": _unblob(vb),
-                    }
+                for rid, s0, w, _n, hb, vb in conn.execute("SELECT * FROM row_slices ORDER BY row_id"):
+                    row_slices[int(rid)] = {"s0_m": float(s0), "slice_width_m": float(w), "height": _unblob(hb), "volume": _unblob(vb)}
             likelihood: dict[str, object] = {}
             if "match_likelihood" in names:
-                likelihood = {
-                    str(k): json.loads(v)
-                    for k, v in conn.execute("SELECT name, value FROM match_likelihood")
-                }
-            metadata = {
-                k: json.loads(v) for k, v in conn.execute("SELECT key, value FROM metadata")
-            }
+                likelihood = {str(k): json.loads(v) for k, v in conn.execute("SELECT name, value FROM match_likelihood")}
+            metadata = {k: json.loads(v) for k, v in conn.execute("SELECT key, value FROM metadata")}
         finally:
             conn.close()
     except sqlite3.DatabaseError as exc:
@@ -308,15 +237,10 @@ def read_map(path: str | Path) -> MapData:
 
 
 def _json_items(table: Mapping[str, object]) -> list[tuple[str, str]]:
-    return [
-        (k, json.dumps(np.asarray(v).tolist() if isinstance(v, np.ndarray) else v))
-        for k, v in table.items()
-    ]
+    return [(k, json.dumps(np.asarray(v).tolist() if isinstance(v, np.ndarray) else v)) for k, v in table.items()]
 
 
-def update_likelihood(
-    path: str | Path, likelihood: Mapping[str, object], extra_metadata: Mapping[str, object]
-) -> None:
+def update_likelihood(path: str | Path, likelihood: Mapping[str, object], extra_metadata: Mapping[str, object]) -> None:
     """Replace a map's match likelihood (``treeloc calibrate``), atomically via a copy."""
     import shutil
 
@@ -327,22 +251,13 @@ def update_likelihood(
         try:
             with conn:
                 conn.execute("DELETE FROM match_likelihood")
-                conn.executemany(
-                    "INSERT INTO match_likelihood VALUES (?, ?)", _json_items(likelihood)
-                )
-                conn.executemany(
-                    "INSERT OR REPLACE INTO metadata VALUES (?, ?)",
-                    ((k, json.dumps(v)) for k, v in extra_metadata.items()),
-                )
+                conn.executemany("INSERT INTO match_likelihood VALUES (?, ?)", _json_items(likelihood))
+                conn.executemany("INSERT OR REPLACE INTO metadata VALUES (?, ?)", ((k, json.dumps(v)) for k, v in extra_metadata.items()))
         finally:
             conn.close()
 
 
-def map_data_from_result(
-    result: SurveyTrees,
-    metadata: Mapping[str, object],
-    likelihood: Mapping[str, object] | None = None,
-) -> MapData:
+def map_data_from_result(result: SurveyTrees, metadata: Mapping[str, object], likelihood: Mapping[str, object] | None = None) -> MapData:
     """The map of a mapped survey: absolute coordinates, one row feature per pass."""
     origin = result.survey.origin
     t = result.trees
@@ -363,9 +278,7 @@ def map_data_from_result(
         "slice_stop": t.slice_stop,
     }
     paths = [p.row.path_xy + origin[:2] for p in result.passes]
-    counts = np.bincount(
-        t.row_id, minlength=max([p.row.row_id for p in result.passes], default=-1) + 1
-    )
+    counts = np.bincount(t.row_id, minlength=max([p.row.row_id for p in result.passes], default=-1) + 1)
     rows: dict[str, NDArray[np.generic]] = {
         "row_id": np.array([p.row.row_id for p in result.passes], dtype=np.int64),
         "t_start": np.array([p.row.t_start for p in result.passes]),
