@@ -503,3 +503,53 @@ def test_interpolation_is_scipy_slerp() -> None:
     assert np.allclose(
         p, np.column_stack([np.interp(tq, t, xyz[:, k]) for k in range(3)]), atol=1e-12
     )
+
+
+@pytest.mark.parametrize("what", ["no odometry", "no mounting", "no overlap"])
+@pytest.mark.parametrize("command", ["map", "info", "convert"])
+def test_cli_bad_bag_exits_2_with_one_line(tmp_path: Path, what: str, command: str) -> None:
+    from typer.testing import CliRunner
+
+    from treeloc.cli import app
+
+    path = _bad(tmp_path, what)
+    args = {
+        "map": ["-o", str(tmp_path / "m.gpkg")],
+        "convert": ["-o", str(tmp_path / "out")],
+        "info": [],
+    }[command]
+    res = CliRunner().invoke(app, [command, str(path), *args])
+    assert res.exit_code == 2
+    errors = [line for line in res.output.splitlines() if line.startswith("treeloc: error:")]
+    assert len(errors) == 1 and str(path) in errors[0]
+    if command != "info":
+        assert len(res.output.strip().splitlines()) == 1
+    else:
+        assert "/scan" in res.output  # what was found is still shown
+    assert not (tmp_path / "m.gpkg").exists() and not (tmp_path / "out").exists()
+
+
+def test_cli_extrinsic_option(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from treeloc.cli import app
+
+    path = _bad(tmp_path, "no mounting")
+    m_rot, m_trans = _mount()
+    ypr = m_rot.as_euler("ZYX")
+    ext = ",".join(repr(float(v)) for v in (*m_trans, ypr[2], ypr[1], ypr[0]))
+    res = CliRunner().invoke(app, ["info", str(path), f"--extrinsic={ext}"])
+    assert res.exit_code == 0, res.output
+    assert "mounting (--extrinsic)" in res.output and "sensor side: right" in res.output
+    res = CliRunner().invoke(app, ["info", str(path), "--extrinsic", "1,2,x,4,5,6"])
+    assert res.exit_code == 2 and "not six numbers" in res.output
+
+
+def test_simulate_refuses_an_unknown_format(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "treeloc", "simulate", str(tmp_path / "x"), "--format", "las"]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    assert res.returncode == 2 and "--format: unknown format 'las'" in res.stderr
+    assert not (tmp_path / "x").exists()

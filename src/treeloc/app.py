@@ -4,24 +4,31 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from treeloc import __version__
 from treeloc.config import TreelocConfig, load_config
 from treeloc.errors import InputError
 from treeloc.io.atomic import check_output
 
+if TYPE_CHECKING:
+    from treeloc.io.survey import SurveySource
+
 
 def run_map(
-    survey: Path,
+    survey: Path | SurveySource,
     output: Path,
     trajectory: Path | None = None,
     config: Path | None = None,
     crs: str | None = None,
-    sensor_side: int = 1,
+    sensor_side: int | None = None,
     overwrite: bool = False,
     progress=None,  # type: ignore[no-untyped-def]
 ) -> str:
-    """``treeloc map``: survey -> GeoPackage map. Returns a one-paragraph summary."""
+    """``treeloc map``: survey -> GeoPackage map. Returns a one-paragraph summary.
+
+    ``survey`` is a path or a :class:`~treeloc.io.survey.SurveySource` (any survey form and
+    its reading options); ``sensor_side`` None: from a bag's mounting, else right."""
     from treeloc.io.mapfile import map_data_from_result, write_map
     from treeloc.io.survey import file_checksum, load_survey
     from treeloc.likelihood import default_match_likelihood
@@ -40,7 +47,7 @@ def run_map(
         "inputs": [{"path": p, "sha256": file_checksum(Path(p))} for p in s.sources],
         "origin": s.origin.tolist(),
         "crs": crs,
-        "sensor_side": sensor_side,
+        "sensor_side": s.sensor_side,
         "likelihood_source": "default",
     }
     write_map(output, map_data_from_result(result, metadata, default_match_likelihood().to_table()), crs=crs, overwrite=overwrite)
@@ -103,7 +110,7 @@ def localise_trees(m, result, cfg: TreelocConfig, mode: str, direction: str, sta
 
 
 def run_localise(
-    survey: Path,
+    survey: Path | SurveySource,
     map_path: Path,
     output: Path,
     trajectory: Path | None = None,
@@ -111,7 +118,7 @@ def run_localise(
     direction: str = "known",
     start_row: int | None = None,
     config: Path | None = None,
-    sensor_side: int = 1,
+    sensor_side: int | None = None,
     overwrite: bool = False,
     progress=None,  # type: ignore[no-untyped-def]
     model: str = "mirrored",
@@ -157,7 +164,7 @@ def run_localise(
     )
 
 
-def run_calibrate(map_path: Path, surveys: list[Path], config: Path | None = None, progress=None) -> str:  # type: ignore[no-untyped-def]
+def run_calibrate(map_path: Path, surveys: list[Path] | list[SurveySource], config: Path | None = None, progress=None) -> str:  # type: ignore[no-untyped-def]
     """``treeloc calibrate``: self-calibrate the map's match likelihood from repeat surveys (no truth)."""
     import numpy as np
 
@@ -183,7 +190,7 @@ def run_calibrate(map_path: Path, surveys: list[Path], config: Path | None = Non
                 sc = self_calibrate(result.trees.height_signature, sigs, row_starts, method=SelfCalibrationMethod.HMM_SMOOTHER)
                 methods.add("HMM smoother, p >= 0.99")
             except ValueError as exc:
-                raise InputError(sv, f"cannot self-calibrate ({exc})") from None
+                raise InputError(getattr(sv, "path", sv), f"cannot self-calibrate ({exc})") from None
         same.append(sc.same_diffs)
         pairs += int(sc.same_diffs.size)
     lik = calibrate(np.concatenate(same))
@@ -192,7 +199,7 @@ def run_calibrate(map_path: Path, surveys: list[Path], config: Path | None = Non
         lik.to_table(),
         {
             "likelihood_source": f"self-calibrated ({'; '.join(sorted(methods))})",
-            "calibration_inputs": [{"path": str(p), "sha256": file_checksum(p) if p.is_file() else None} for p in surveys],
+            "calibration_inputs": [{"path": str(p), "sha256": file_checksum(p) if p.is_file() else None} for p in (Path(getattr(sv, "path", sv)) for sv in surveys)],
         },
     )
     return f"{map_path}: match likelihood self-calibrated from {pairs} confident correspondences in {len(surveys)} survey(s)"

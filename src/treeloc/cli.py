@@ -80,11 +80,24 @@ def _console():  # type: ignore[no-untyped-def]
     return Console(stderr=True)
 
 
-SurveyArg = Annotated[Path, typer.Argument(help="A survey folder (points.laz + trajectory.csv), or a LAS/LAZ file with -t.")]
-TrajOpt = Annotated[Path | None, typer.Option("-t", "--trajectory", help="Trajectory CSV, when SURVEY names a points file.")]
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="JSON/YAML file of pipeline settings (see the saved config in a map).")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or summaries.")]
-SideOpt = Annotated[SensorSide, typer.Option("--sensor-side", help="Side the LiDAR looks to.")]
+
+# --- the survey and the options that say how to read it (every command taking a SURVEY) ---
+SurveyArg = Annotated[Path, typer.Argument(help="A survey: a folder (points.laz/.las/.ply/.pcd + trajectory.csv), a points file with -t, a ROS 2 bag folder or a ROS 1 .bag.")]
+TrajOpt = Annotated[Path | None, typer.Option("-t", "--trajectory", help="Trajectory (CSV with yaw or qx,qy,qz,qw, or TUM), when SURVEY names a points file.")]
+SideOpt = Annotated[SensorSide | None, typer.Option("--sensor-side", help="Side the LiDAR looks to (default: from a bag's mounting, else right).")]
+ScanTopicOpt = Annotated[str | None, typer.Option("--scan-topic", help="Bag: the LaserScan/PointCloud2 topic (default: the only one).")]
+OdomTopicOpt = Annotated[str | None, typer.Option("--odom-topic", help="Bag: the Odometry (or TFMessage) topic (default: the only Odometry, else /tf).")]
+ExtrinsicOpt = Annotated[str | None, typer.Option("--extrinsic", metavar="x,y,z,roll,pitch,yaw", help="Bag: the scanner's pose in the body frame (m, rad, R = Rz Ry Rx), replacing /tf_static.")]
+
+
+def survey_source(survey: Path, trajectory: Path | None = None, sensor_side: SensorSide | None = None, scan_topic: str | None = None, odom_topic: str | None = None, extrinsic: str | None = None):  # type: ignore[no-untyped-def]
+    """The :class:`treeloc.io.survey.SurveySource` of a command's survey argument and options."""
+    from treeloc.io.survey import SurveySource, parse_extrinsic
+
+    side = None if sensor_side is None else (1 if sensor_side is SensorSide.right else -1)
+    return SurveySource(survey, trajectory, scan_topic, odom_topic, None if extrinsic is None else parse_extrinsic(extrinsic), side)
 
 
 @app.command("map")
@@ -94,7 +107,10 @@ def map_cmd(
     trajectory: TrajOpt = None,
     config: ConfigOpt = None,
     crs: Annotated[str | None, typer.Option("--crs", help="CRS of the survey frame, e.g. EPSG:32754 (default: unset).")] = None,
-    sensor_side: SideOpt = SensorSide.right,
+    sensor_side: SideOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    extrinsic: ExtrinsicOpt = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing map.")] = False,
     quiet: QuietOpt = False,
 ) -> None:
@@ -102,7 +118,8 @@ def map_cmd(
     try:
         from treeloc.app import run_map
 
-        summary = run_map(survey, output, trajectory, config, crs, 1 if sensor_side is SensorSide.right else -1, overwrite, _progress(quiet))
+        src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
+        summary = run_map(src, output, None, config, crs, None, overwrite, _progress(quiet))
     except TreelocError as exc:
         _fail(str(exc))
     if not quiet:
@@ -142,7 +159,10 @@ def localise_cmd(
     start_row: Annotated[int | None, typer.Option("--start-row", help="Map row the vehicle starts in (default: anywhere, kidnapped).")] = None,
     model: Annotated[MotionModel, typer.Option("--model", help="mirrored: direction of travel is part of the state, reverse gear sees mirrored signatures (ours); paper: the paper's directed/undirected models.")] = MotionModel.mirrored,
     config: ConfigOpt = None,
-    sensor_side: SideOpt = SensorSide.right,
+    sensor_side: SideOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    extrinsic: ExtrinsicOpt = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output.")] = False,
     quiet: QuietOpt = False,
 ) -> None:
@@ -150,9 +170,10 @@ def localise_cmd(
     try:
         from treeloc.app import run_localise
 
+        src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
         summary = run_localise(
-            survey, map_path, output, trajectory, mode.value, direction.value, start_row, config,
-            1 if sensor_side is SensorSide.right else -1, overwrite, _progress(quiet), model.value,
+            src, map_path, output, None, mode.value, direction.value, start_row, config,
+            None, overwrite, _progress(quiet), model.value,
         )
     except TreelocError as exc:
         _fail(str(exc))
@@ -160,18 +181,67 @@ def localise_cmd(
         typer.echo(summary)
 
 
+@app.command("convert")
+def convert_cmd(
+    survey: SurveyArg,
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for points.laz and trajectory.csv (created if its parent exists).")],
+    trajectory: TrajOpt = None,
+    sensor_side: SideOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    extrinsic: ExtrinsicOpt = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing points.laz / trajectory.csv.")] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Write any accepted survey (bag, PLY, PCD, LAS/LAZ with any trajectory) as OUTDIR/points.laz + OUTDIR/trajectory.csv."""
+    try:
+        from treeloc.io.convert import convert_survey
+
+        summary = convert_survey(survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic), output, overwrite)
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(summary)
+
+
+@app.command("info")
+def info_cmd(
+    survey: SurveyArg,
+    trajectory: TrajOpt = None,
+    sensor_side: SideOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    extrinsic: ExtrinsicOpt = None,
+) -> None:
+    """Print what a survey holds: form, topics and message counts, time spans, frames, mounting, points."""
+    try:
+        from treeloc.io.convert import describe_survey
+
+        lines, problem = describe_survey(survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic))
+    except TreelocError as exc:
+        _fail(str(exc))
+    typer.echo("\n".join(lines))
+    if problem is not None:
+        _fail(str(problem))
+
+
 @app.command("calibrate")
 def calibrate_cmd(
     map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="The map whose match likelihood is calibrated (updated in place, atomically).")],
-    surveys: Annotated[list[Path], typer.Argument(help="Repeat surveys of mapped rows.")],
+    surveys: Annotated[list[Path], typer.Argument(help="Repeat surveys of mapped rows (any survey form; the options below apply to each).")],
     config: ConfigOpt = None,
+    sensor_side: SideOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    extrinsic: ExtrinsicOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
     """Calibrate the match likelihood L(d) from repeat surveys, without truth (long-sequence matches)."""
     try:
         from treeloc.app import run_calibrate
 
-        summary = run_calibrate(map_path, surveys, config, _progress(quiet))
+        sources = [survey_source(sv, None, sensor_side, scan_topic, odom_topic, extrinsic) for sv in surveys]
+        summary = run_calibrate(map_path, sources, config, _progress(quiet))
     except TreelocError as exc:
         _fail(str(exc))
     if not quiet:

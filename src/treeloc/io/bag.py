@@ -386,7 +386,7 @@ class BagSurvey:
 # --------------------------------------------------------------------------- reading
 
 
-def _open(path: Path):  # type: ignore[no-untyped-def]
+def open_bag(path: Path):  # type: ignore[no-untyped-def]
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
@@ -714,7 +714,7 @@ def read_bag(
     InputError : one line naming the bag: no scans, no poses, no mounting, no overlap in time.
     """
     path = Path(path)
-    reader = _open(path)
+    reader = open_bag(path)
     try:
         return _read(path, reader, scan_topic, odom_topic, extrinsic)
     finally:

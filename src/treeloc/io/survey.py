@@ -235,6 +235,11 @@ def load_source(src: SurveySource) -> Survey:
 
 
 def _load_bag(src: SurveySource) -> Survey:
+    return load_bag_survey(src)[0]
+
+
+def load_bag_survey(src: SurveySource):  # type: ignore[no-untyped-def]
+    """A bag as a :class:`Survey`, with the reader's :class:`treeloc.io.bag.BagReport`."""
     from treeloc.io.bag import bag_files, read_bag
 
     if src.trajectory is not None:
@@ -242,7 +247,7 @@ def _load_bag(src: SurveySource) -> Survey:
     path = bag_path(src.path)
     b = read_bag(path, src.scan_topic, src.odom_topic, src.extrinsic)
     xyz, t, _ = in_time_order(b.xyz, b.time)
-    return Survey(
+    survey = Survey(
         xyz=xyz,
         gps_time=t,
         trajectory=b.trajectory,
@@ -250,6 +255,7 @@ def _load_bag(src: SurveySource) -> Survey:
         sensor_side=b.sensor_side if src.sensor_side is None else src.sensor_side,
         sources=tuple(str(p) for p in bag_files(path)),
     )
+    return survey, b.report
 
 
 def _load_points(src: SurveySource) -> Survey:

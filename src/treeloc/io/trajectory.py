@@ -108,6 +108,20 @@ def _loadtxt(
         raise InputError(path, f"unreadable number ({msg})") from None
 
 
+def trajectory_form(path: str | Path) -> str:
+    """Which accepted form a trajectory file is in (``TUM``, ``CSV (yaw)``, ``CSV (qx,qy,qz,qw)``)."""
+    path = Path(path)
+    lines = _text(path).split("\n")
+    first = _first_data_line(lines)
+    if first is None:
+        return "empty"
+    tokens = lines[first].replace(",", " ").split()
+    if all(_is_number(t) for t in tokens):
+        return "TUM"
+    header = [h.strip().strip("\"'").lower() for h in lines[first].split(_delimiter(lines[first]))]
+    return "CSV (qx,qy,qz,qw)" if all(q in header for q in QUATERNION) else "CSV (yaw)"
+
+
 def read_trajectory(path: str | Path, origin: NDArray[np.float64] | None = None) -> Trajectory:
     """Read and validate a trajectory in any accepted form (see the module docstring).
 

@@ -20,6 +20,21 @@ class ScenarioChoice(StrEnum):
     dense = "dense"
 
 
+class FormatChoice(StrEnum):
+    laz = "laz"
+    rosbag2 = "rosbag2"
+    rosbag1 = "rosbag1"
+    ply = "ply"
+    pcd = "pcd"
+
+
+_FORMAT_HELP = (
+    "laz: points.laz + trajectory.csv; ply / pcd: points.ply / points.pcd + trajectory.csv; "
+    "rosbag2: OUTDIR is a ROS 2 bag (metadata.yaml + .mcap); rosbag1: OUTDIR/survey.bag. Bags "
+    "hold /scan (LaserScan, per-beam timing), /odom (Odometry, base_link) and /tf at the "
+    "trajectory rate, and the scanner's mounting off base_link in /tf_static."
+)
+
 _SCENARIO_HELP = (
     "map: all row sides of the orchard (paper d1), geo-referenced; repeat: both sides of one "
     "line on another day, odometry frame with drift (paper d2-d4); reverse: one side driven in "
@@ -30,7 +45,8 @@ _SCENARIO_HELP = (
 
 def simulate_cmd(
     outdir: Annotated[
-        Path, typer.Argument(help="Folder to write points.laz, trajectory.csv and truth/ into.")
+        Path,
+        typer.Argument(help="Folder to write the survey (see --format) and truth/ into."),
     ],
     scenario: Annotated[
         str,
@@ -65,6 +81,13 @@ def simulate_cmd(
     range_noise_m: Annotated[
         float, typer.Option("--range-noise-m", help="Range noise standard deviation (m).")
     ] = 0.02,
+    format: Annotated[
+        str, typer.Option("--format", metavar="laz|rosbag2|rosbag1|ply|pcd", help=_FORMAT_HELP)
+    ] = FormatChoice.laz.value,
+    bag_storage: Annotated[
+        str,
+        typer.Option("--bag-storage", metavar="mcap|sqlite3", help="Storage of a rosbag2 survey."),
+    ] = "mcap",
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Replace the files of a non-empty OUTDIR.")
     ] = False,
@@ -79,6 +102,13 @@ def simulate_cmd(
         raise TreelocError(
             f"--scenario: unknown scenario {scenario!r} (choose one of {', '.join(choices)})"
         )
+    formats = [c.value for c in FormatChoice]
+    if format not in formats:
+        raise TreelocError(
+            f"--format: unknown format {format!r} (choose one of {', '.join(formats)})"
+        )
+    if bag_storage not in ("mcap", "sqlite3"):
+        raise TreelocError(f"--bag-storage: must be mcap or sqlite3, not {bag_storage!r}")
     if rate_hz is not None and not (0.0 < rate_hz <= 75.0):
         raise TreelocError(f"--rate-hz: scan rate must be in (0, 75] Hz, not {rate_hz:g}")
     if angular_resolution_deg not in (0.5, 1.0):
@@ -101,7 +131,7 @@ def simulate_cmd(
         angular_resolution_deg=angular_resolution_deg,
         range_noise_m=range_noise_m,
     )
-    write_survey(outdir, sim, overwrite=overwrite)
+    write_survey(outdir, sim, overwrite=overwrite, format=format, bag_storage=bag_storage)
     if not quiet:
         typer.echo(summary(sim))
         typer.echo(f"wrote {outdir}")
