@@ -553,3 +553,33 @@ def test_simulate_refuses_an_unknown_format(tmp_path: Path) -> None:
     res = subprocess.run(cmd, capture_output=True, text=True)
     assert res.returncode == 2 and "--format: unknown format 'las'" in res.stderr
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_fast_message_stream_equals_anyreader(tmp_path: Path, kind: str) -> None:
+    from treeloc.io.bag import open_bag
+    from treeloc.io.bagstream import messages
+
+    path = _bag_path(tmp_path, kind)
+    _write_laser_bag(path, kind, "tf")
+    reader = open_bag(path)
+    try:
+        for topic in ("/scan", "/tf", "/tf_static"):
+            conns = [c for c in reader.connections if c.topic == topic]
+            fast = [(c.topic, t, bytes(raw)) for c, t, raw in messages(reader, conns)]
+            ref = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages(connections=conns)]
+            assert fast == ref and len(ref) > 0
+    finally:
+        reader.close()
+
+
+@pytest.mark.parametrize("kind", ["mcap", "sqlite3"])
+def test_a_lone_ros2_storage_file_reads(tmp_path: Path, kind: str) -> None:
+    path = tmp_path / "b"
+    _write_laser_bag(path, kind)
+    ref = load_survey(path)
+    (storage,) = [p for p in path.iterdir() if p.suffix in (".mcap", ".db3")]
+    alone = tmp_path / f"alone{storage.suffix}"
+    storage.rename(alone)
+    s = load_survey(alone)
+    assert np.array_equal(s.xyz + s.origin, ref.xyz + ref.origin) and s.sources == (str(alone),)

@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from treeloc.errors import InputError
+from treeloc.io.bagstream import messages
 from treeloc.survey import Trajectory
 
 LASER_SCAN = "sensor_msgs/msg/LaserScan"
@@ -439,7 +440,7 @@ def _read_tf(reader, conns) -> dict[tuple[str, str], list[tuple[float, tuple[flo
 
     ros1 = not reader.is2
     out: dict[tuple[str, str], list[tuple[float, tuple[float, ...]]]] = {}
-    for _con, t_ns, raw in reader.messages(connections=conns):
+    for _con, t_ns, raw in messages(reader, conns):
         for sec, nsec, parent, child, pose in tf_message(raw, ros1):
             t = sec + nsec * 1e-9 if sec or nsec else t_ns * 1e-9
             out.setdefault((_frame(parent), _frame(child)), []).append((t, pose))
@@ -533,21 +534,37 @@ def _tf_pose_track(
     return track
 
 
+#: messages decoded together (bounds the raw bytes held at once)
+BATCH_MESSAGES = 4096
+
+
 def _read_odometry(reader, conns):  # type: ignore[no-untyped-def]
-    from treeloc.io.rosmsg import frame_name, odometry
+    from treeloc.io.rosmsg import frame_name, odometry_batch
 
     ros1 = not reader.is2
-    t, v = [], []
+    times, poses = [], []
     frames: set[bytes] = set()
     children: set[bytes] = set()
-    for _con, t_ns, raw in reader.messages(connections=conns):
-        sec, nsec, frame, child, pose = odometry(raw, ros1)
-        t.append(sec + nsec * 1e-9 if sec or nsec else t_ns * 1e-9)
-        v.append(pose)
-        frames.add(frame)
-        children.add(child)
-    arr = np.array(v, dtype=np.float64).reshape(-1, 7)
-    track = PoseTrack.build(np.array(t), arr[:, :3], arr[:, 3:])
+    raws: list[Any] = []
+    stamps_ns: list[int] = []
+
+    def decode() -> None:
+        t, f, c, p = odometry_batch(raws, stamps_ns, ros1)
+        times.append(t)
+        poses.append(p)
+        frames.update(f)
+        children.update(c)
+        raws.clear()
+        stamps_ns.clear()
+
+    for _con, t_ns, raw in messages(reader, conns):
+        raws.append(raw)
+        stamps_ns.append(t_ns)
+        if len(raws) >= BATCH_MESSAGES:
+            decode()
+    decode()
+    arr = np.concatenate(poses) if poses else np.zeros((0, 7))
+    track = PoseTrack.build(np.concatenate(times), arr[:, :3], arr[:, 3:])
     frame = sorted(_frame(frame_name(f)) for f in frames)[0] if frames else ""
     child = sorted(_frame(frame_name(c)) for c in children)[0] if children else ""
     return track, frame or ODOM_FRAME, child or BODY_FRAME
@@ -577,58 +594,69 @@ class _Gather:
 
 @dataclass
 class _Placer:
-    """Places sensor-frame returns at their times in the odometry frame (one chunk at a time)."""
+    """Places sensor-frame returns at their times in the odometry frame, one chunk at a time
+    (numba kernels of :mod:`treeloc.io.placement`)."""
 
-    at: Any  # PoseTrack.interpolator()
-    t_lo: float
-    t_hi: float
+    track: PoseTrack
     mounting: dict[str, Rigid]
     origin: NDArray[np.float64]
     out: _Gather
     report: BagReport
     side_votes: list[float] = field(default_factory=list)
 
-    def place(self, frame: str, local: NDArray[np.float64], t: NDArray[np.float64]) -> None:
-        inside = (t >= self.t_lo) & (t <= self.t_hi)
-        self.report.n_outside_poses += int(local.shape[0] - inside.sum())
-        if not inside.all():
-            local, t = local[inside], t[inside]
-        if t.size == 0:
-            return
-        m = self.mounting[frame]
-        body = local @ m.rot.as_matrix().T + m.trans
-        if len(self.side_votes) < 64:
-            self.side_votes.append(float(np.median(body[:, 1])))
-        pos, quat = self.at(t)
-        xyz = quat_rotate(quat, body)
-        xyz += pos
-        xyz -= self.origin
-        self.out.add(xyz, t)
+    def __post_init__(self) -> None:
+        from treeloc.io.placement import pose_table
 
+        self.table = pose_table(self.track.time, self.track.xyz, self.track.quat)
+        self.matrices: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
 
-def _laser_chunk(
-    placer: _Placer,
-    frame: str,
-    scans: list[tuple[float, float, float, float, float, float, NDArray[np.float32]]],
-) -> None:
-    """Place a chunk of LaserScans of one frame: (stamp, angle_min, angle_inc, time_inc,
-    range_min, range_max, ranges)."""
-    counts = np.array([len(s[6]) for s in scans], dtype=np.int64)
-    r = np.concatenate([s[6] for s in scans]).astype(np.float64)
-    params = np.array([s[:6] for s in scans], dtype=np.float64)
-    sidx = np.repeat(np.arange(len(scans)), counts)
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    i = np.arange(r.size, dtype=np.float64) - start[sidx]
-    p = params[sidx]
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(r) & (r >= p[:, 4]) & (r <= p[:, 5]) & (r > 0)
-    placer.report.n_beams += int(r.size)
-    placer.report.n_no_return += int(r.size - ok.sum())
-    r, i, p = r[ok], i[ok], p[ok]
-    theta = p[:, 1] + i * p[:, 2]
-    t = p[:, 0] + i * p[:, 3]
-    local = np.column_stack([r * np.cos(theta), r * np.sin(theta), np.zeros_like(r)])
-    placer.place(frame, local, t)
+    def _mount(self, frame: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        if frame not in self.matrices:
+            m = self.mounting[frame]
+            self.matrices[frame] = (
+                np.ascontiguousarray(m.rot.as_matrix()),
+                np.asarray(m.trans, dtype=np.float64),
+            )
+        return self.matrices[frame]
+
+    def points(self, frame: str, local: NDArray[np.float64], t: NDArray[np.float64]) -> None:
+        """Place (n, 3) sensor-frame points at times (n,)."""
+        from treeloc.io.placement import place_points
+
+        rot, trans = self._mount(frame)
+        if len(self.side_votes) < 64 and len(t):
+            self.side_votes.append(float(np.median(local @ rot[1] + trans[1])))
+        xyz, tt, outside = place_points(
+            np.ascontiguousarray(local),
+            np.ascontiguousarray(t),
+            self.track.time,
+            self.table,
+            rot,
+            trans,
+            self.origin,
+        )
+        self.report.n_outside_poses += int(outside)
+        self.out.add(xyz, tt)
+
+    def laser(self, frame: str, groups: list[tuple[Any, ...]]) -> None:
+        """Place LaserScans: groups of (stamps (s,), params (s, 7), beams per scan (s,), ranges
+        (sum of beams,) float32) as :func:`treeloc.io.rosmsg.laser_scan_batch` gives them."""
+        from treeloc.io.placement import place_laser_scans
+
+        rot, trans = self._mount(frame)
+        stamps = np.concatenate([g[0] for g in groups])
+        params = np.concatenate([g[1] for g in groups])
+        start = np.zeros(len(stamps) + 1, dtype=np.int64)
+        np.cumsum(np.concatenate([g[2] for g in groups]), out=start[1:])
+        ranges = np.concatenate([g[3] for g in groups]).astype(np.float32, copy=False)
+        xyz, tt, no_return, outside = place_laser_scans(
+            stamps, *(np.ascontiguousarray(params[:, c]) for c in (0, 2, 3, 5, 6)), start, ranges,
+            self.track.time, self.table, rot, trans, self.origin,
+        )  # fmt: skip
+        self.report.n_beams += int(ranges.size)
+        self.report.n_no_return += int(no_return)
+        self.report.n_outside_poses += int(outside)
+        self.out.add(xyz, tt)
 
 
 def _cloud_dtype(fields, point_step: int, bigendian: bool) -> tuple[np.dtype, str | None, bool]:  # type: ignore[no-untyped-def]
@@ -819,15 +847,7 @@ def _read(path: Path, reader, scan_topic, odom_topic, extrinsic) -> BagSurvey:  
     # --- stream the scans
     origin = np.round(track.xyz[0])
     out = _Gather()
-    placer = _Placer(
-        track.interpolator(),
-        report.pose_span[0],
-        report.pose_span[1],
-        mounting,
-        origin,
-        out,
-        report,
-    )
+    placer = _Placer(track, mounting, origin, out, report)
     laser = report.scan_type == LASER_SCAN
     pending: dict[str, list[Any]] = {}
     pending_n = 0
@@ -839,63 +859,94 @@ def _read(path: Path, reader, scan_topic, odom_topic, extrinsic) -> BagSurvey:  
         nonlocal pending_n
         for frame, items in pending.items():
             if laser:
-                _laser_chunk(placer, frame, items)
+                placer.laser(frame, items)
             else:
                 local = np.concatenate([x for x, _ in items])
                 t = np.concatenate([tt for _, tt in items])
-                placer.place(frame, local, t)
+                placer.points(frame, local, t)
         pending.clear()
         pending_n = 0
 
-    from treeloc.io.rosmsg import laser_scan
+    from treeloc.io.rosmsg import laser_scan_batch
 
     ros1 = not reader.is2
     frame_names: dict[str, str] = {}
-    for con, t_ns, raw in reader.messages(connections=conns([scan])):
+    raws: list[Any] = []
+    stamps_ns: list[int] = []
+    raw_bytes = 0
+
+    def frame_of(frame_id: str) -> str:
+        frame = frame_names.get(frame_id)
+        if frame is None:
+            frame = frame_names[frame_id] = _frame(frame_id)
+        mount(frame)
+        return frame
+
+    def decode_scans() -> None:
+        nonlocal pending_n, raw_bytes, t_first, t_last
         try:
-            if laser:
-                sec, nsec, frame_id, params, ranges = laser_scan(raw, ros1)
-                msg = None
-            else:
-                msg = reader.deserialize(raw, con.msgtype)
-                sec, nsec = int(msg.header.stamp.sec), int(msg.header.stamp.nanosec)
-                frame_id = msg.header.frame_id
+            groups = laser_scan_batch(raws, stamps_ns, ros1)
+        except Exception as exc:  # a truncated or foreign message
+            raise InputError(path, f"cannot decode a LaserScan message on {scan} ({exc})") from None
+        for frame_id, stamps, params, ranges in groups:
+            frame = frame_of(frame_id)
+            report.n_scans += len(stamps)
+            n_beams = (
+                np.array([len(r) for r in ranges])
+                if isinstance(ranges, list)
+                else np.full(len(stamps), ranges.shape[1])
+            )
+            ends = stamps + np.maximum(n_beams - 1, 0) * params[:, 3]
+            t_first = min(t_first, float(stamps.min()), float(ends.min()))
+            t_last = max(t_last, float(stamps.max()), float(ends.max()))
+            if not side_laser:
+                mid = 0.5 * (params[0, 0] + params[0, 1])
+                side_laser.append(
+                    float(mounting[frame].rot.apply([np.cos(mid), np.sin(mid), 0.0])[1])
+                )
+            flat = np.concatenate(ranges) if isinstance(ranges, list) else ranges.reshape(-1)
+            pending.setdefault(frame, []).append((stamps, params, n_beams, flat))
+            pending_n += int(n_beams.sum())
+        raws.clear()
+        stamps_ns.clear()
+        raw_bytes = 0
+        if pending_n >= CHUNK_RETURNS:
+            flush()
+
+    for con, t_ns, raw in messages(reader, conns([scan])):
+        if laser:
+            raws.append(raw)
+            stamps_ns.append(t_ns)
+            raw_bytes += len(raw)
+            if len(raws) >= BATCH_MESSAGES or raw_bytes >= 4 * CHUNK_RETURNS:
+                decode_scans()
+            continue
+        try:
+            msg = reader.deserialize(raw, con.msgtype)
         except Exception as exc:  # a truncated or foreign message
             raise InputError(
                 path, f"cannot decode a {con.msgtype} message on {scan} ({exc})"
             ) from None
-        frame = frame_names.get(frame_id)
-        if frame is None:
-            frame = frame_names[frame_id] = _frame(frame_id)
-        m = mounting.get(frame) or mount(frame)
-        stamp = sec + nsec * 1e-9 if sec or nsec else t_ns * 1e-9
+        frame = frame_of(msg.header.frame_id)
+        stamp = _stamp(msg.header, t_ns)
         report.n_scans += 1
-        if laser:
-            angle_min, angle_max, angle_inc, time_inc, _, range_min, range_max = params
-            item: Any = (stamp, angle_min, angle_inc, time_inc, range_min, range_max, ranges)
-            n = ranges.size
-            t_end = stamp + max(n - 1, 0) * time_inc
-            t_first, t_last = min(t_first, stamp, t_end), max(t_last, stamp, t_end)
-            if not side_laser:
-                mid = 0.5 * (angle_min + angle_max)
-                side_laser.append(float(m.rot.apply([np.cos(mid), np.sin(mid), 0.0])[1]))
-        else:
-            try:
-                local, t = _cloud_points(msg, cloud_cache, stamp)
-            except ValueError as exc:
-                raise InputError(path, f"{scan}: {exc}") from None
-            n_all = local.shape[0]
-            keep = np.isfinite(local).all(axis=1) & np.isfinite(t) & (np.abs(local).sum(axis=1) > 0)
-            report.n_beams += n_all
-            report.n_no_return += int(n_all - keep.sum())
-            local, t = local[keep], t[keep]
-            if t.size:
-                t_first, t_last = min(t_first, float(t.min())), max(t_last, float(t.max()))
-            item, n = (local, t), local.shape[0]
-        pending.setdefault(frame, []).append(item)
-        pending_n += n
+        try:
+            local, t = _cloud_points(msg, cloud_cache, stamp)
+        except ValueError as exc:
+            raise InputError(path, f"{scan}: {exc}") from None
+        n_all = local.shape[0]
+        keep = np.isfinite(local).all(axis=1) & np.isfinite(t) & (np.abs(local).sum(axis=1) > 0)
+        report.n_beams += n_all
+        report.n_no_return += int(n_all - keep.sum())
+        local, t = local[keep], t[keep]
+        if t.size:
+            t_first, t_last = min(t_first, float(t.min())), max(t_last, float(t.max()))
+        pending.setdefault(frame, []).append((local, t))
+        pending_n += local.shape[0]
         if pending_n >= CHUNK_RETURNS:
             flush()
+    if raws:
+        decode_scans()
     flush()
     report.scan_frames = sorted(mounting)
     report.scan_span = (float(t_first), float(t_last))

@@ -4,9 +4,9 @@
   ``trajectory.csv`` (or ``trajectory.txt`` / ``trajectory.tum``, any trajectory form);
 * ``POINTS -t TRAJECTORY``: a LAS/LAZ, PLY or PCD file with a per-point time, and a trajectory
   CSV (Euler or quaternion) or TUM file;
-* a ROS 2 bag (a folder with ``metadata.yaml`` and ``.db3`` or ``.mcap`` files) or a ROS 1
-  ``.bag`` file (see :mod:`treeloc.io.bag`); a folder holding one ``.bag`` and no points file
-  is that bag.
+* a ROS 2 bag (a folder with ``metadata.yaml`` and ``.db3`` or ``.mcap`` files, or one such
+  file alone) or a ROS 1 ``.bag`` file (see :mod:`treeloc.io.bag`); a folder holding one
+  ``.bag`` and no points file is that bag.
 
 Validation happens here, once, at the edge: every problem is an :class:`InputError` naming the
 file and the problem in one line. Points that are not in time order are sorted (stably), so the
@@ -94,8 +94,8 @@ def survey_form(path: Path, trajectory: Path | None = None) -> SurveyForm:
         return SurveyForm.ROS2_BAG
     if is_ros1_bag(path):
         return SurveyForm.ROS1_BAG
-    if path.is_file() and path.suffix.lower() in (".db3", ".mcap") and is_ros2_bag(path.parent):
-        return SurveyForm.ROS2_BAG
+    if path.is_file() and path.suffix.lower() in (".db3", ".mcap"):
+        return SurveyForm.ROS2_BAG  # one storage file, with or without its metadata.yaml
     if path.is_dir():
         if _lone_bag(path) is not None:
             return SurveyForm.ROS1_BAG
@@ -114,7 +114,11 @@ def _lone_bag(folder: Path) -> Path | None:
 def bag_path(path: Path) -> Path:
     """The path to hand the bag reader: the bag folder, or the ``.bag`` file."""
     path = Path(path)
-    if path.is_file() and path.suffix.lower() in (".db3", ".mcap"):
+    if (
+        path.is_file()
+        and path.suffix.lower() in (".db3", ".mcap")
+        and (path.parent / "metadata.yaml").is_file()
+    ):
         return path.parent
     if path.is_dir() and not (path / "metadata.yaml").is_file():
         lone = _lone_bag(path)
