@@ -583,3 +583,44 @@ def test_a_lone_ros2_storage_file_reads(tmp_path: Path, kind: str) -> None:
     storage.rename(alone)
     s = load_survey(alone)
     assert np.array_equal(s.xyz + s.origin, ref.xyz + ref.origin) and s.sources == (str(alone),)
+
+
+@pytest.mark.parametrize("ros1", [False, True])
+def test_batch_decoders_with_mixed_layouts(ros1: bool) -> None:
+    """Frames and beam counts that change within a batch decode as message by message."""
+    from treeloc.io.rosmsg import laser_scan_batch, odometry_batch
+
+    store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    rng = np.random.default_rng(SEED + 5)
+
+    class Shim(_Bag):
+        def __init__(self) -> None:
+            self.ros1, self.store, self.T, self.seq = ros1, store, store.types, 0
+            self.sent: list[bytes] = []
+
+        def write(self, topic: str, t: float, msg) -> None:  # type: ignore[no-untyped-def]
+            typ = msg.__msgtype__
+            self.sent.append(bytes(store.serialize_ros1(msg, typ) if ros1 else store.serialize_cdr(msg, typ)))
+
+    odo, scans = Shim(), Shim()
+    for k in range(40):
+        child = ["base_link", "base_link", "base_lnk2", "body"][k % 4]  # equal and unequal lengths
+        odo.odometry(0.1 * k, rng.normal(size=3), Rotation.random(random_state=k).as_quat(), child=child)
+        frame = ["laser", "laser", "lidar", "laser_2"][k % 4]
+        scans.scan(0.1 * k, rng.uniform(1, 5, 61 if k % 3 else 45), frame=frame)
+    t_ns = [int(i) for i in range(40)]
+    t, frames, children, poses = odometry_batch(odo.sent, t_ns, ros1)
+    for i, raw in enumerate(odo.sent):
+        sec, nsec, _, child, pose = odometry(raw, ros1)
+        assert t[i] == sec + nsec * 1e-9 and np.array_equal(poses[i], pose)
+    assert {c.rstrip(b"\0") for c in children} == {b"base_link", b"base_lnk2", b"body"}
+    got: dict[float, tuple[str, np.ndarray]] = {}
+    for frame, stamps, params, ranges in laser_scan_batch(scans.sent, t_ns, ros1):
+        for j, stamp in enumerate(stamps):
+            got[float(stamp)] = (frame, np.asarray(ranges[j]))
+            assert params[j, 2] == pytest.approx(ANGLE_INC)
+    assert len(got) == 40
+    for raw in scans.sent:
+        sec, nsec, frame, _, ranges = laser_scan(raw, ros1)
+        g_frame, g_ranges = got[sec + nsec * 1e-9]
+        assert g_frame == frame and np.array_equal(g_ranges, ranges)

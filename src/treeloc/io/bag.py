@@ -388,16 +388,30 @@ class BagSurvey:
 
 
 def open_bag(path: Path):  # type: ignore[no-untyped-def]
+    """An open ``rosbags.highlevel.AnyReader`` of the bag (InputError if it cannot be read).
+
+    Bags embed their message definitions; only one that does not (an old sqlite3 bag) gets the
+    ROS 2 Humble definitions, whose store takes a while to build.
+    """
     from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
+
+    def attempt(default):  # type: ignore[no-untyped-def]
+        reader = AnyReader([path], default_typestore=default)
+        reader.open()
+        return reader
 
     try:
-        reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
-        reader.open()
+        try:
+            return attempt(None)
+        except Exception as exc:  # rosbags raises AnyReaderError without definitions
+            if "no type definitions" not in str(exc):
+                raise
+            from rosbags.typesys import Stores, get_typestore
+
+            return attempt(get_typestore(Stores.ROS2_HUMBLE))
     except Exception as exc:  # rosbags raises its own types, yaml and sqlite errors
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise InputError(path, f"not a readable ROS bag ({msg})") from None
-    return reader
 
 
 def _storage(path: Path, reader) -> str:  # type: ignore[no-untyped-def]
