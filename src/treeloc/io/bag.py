@@ -17,9 +17,11 @@ frame at its own time:
   time lies outside the span of the poses are dropped (they cannot be placed); a bag none of
   whose returns can be placed is bad input.
 
-Scans are streamed: each message is decoded, its returns are copied into the current chunk and
-the message is dropped; chunks are placed with vectorised numpy as they fill, so memory is
-bounded by the output points, never by the bag's size.
+Scans are streamed: raw messages (:mod:`treeloc.io.bagstream`) are gathered in batches of a
+few thousand, decoded together (:mod:`treeloc.io.rosmsg`: LaserScan and Odometry straight from
+their serialised layout, PointCloud2 with ``rosbags``' deserialiser), and their returns placed
+chunk by chunk by the numba kernels of :mod:`treeloc.io.placement`; no message object is kept,
+so memory is bounded by the output points, never by the bag's size.
 """
 
 from __future__ import annotations
