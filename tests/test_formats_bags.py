@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from rosbags.rosbag1 import Writer as Writer1
-from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from scipy.spatial.transform import Rotation, Slerp
@@ -62,7 +62,7 @@ def _mount() -> tuple[Rotation, np.ndarray]:
 class _Bag:
     """Writes the same messages to any of the three storages."""
 
-    def __init__(self, path: Path, kind: str) -> None:
+    def __init__(self, path: Path, kind: str, compression: str | None = None) -> None:
         self.kind = kind
         self.ros1 = kind == "ros1"
         self.store = get_typestore(Stores.ROS1_NOETIC if self.ros1 else Stores.ROS2_HUMBLE)
@@ -78,6 +78,9 @@ class _Bag:
         else:
             plugin = StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3
             self.writer = Writer2(path, version=9, storage_plugin=plugin)
+            if compression is not None:
+                mode = {"message": CompressionMode.MESSAGE, "file": CompressionMode.FILE}
+                self.writer.set_compression(mode[compression], CompressionFormat.ZSTD)
         self.conns: dict[str, object] = {}
         self.seq = 0
 
@@ -224,7 +227,12 @@ def _statics(b: _Bag, t: float) -> None:
 
 
 def _write_laser_bag(
-    path: Path, kind: str, odom: str = "odometry", statics: bool = True, scan_shift: float = 0.0
+    path: Path,
+    kind: str,
+    odom: str = "odometry",
+    statics: bool = True,
+    scan_shift: float = 0.0,
+    compression: str | None = None,
 ):
     """A LaserScan bag; poses on /odom ('odometry'), /tf chain ('tf'), or none."""
     rng = np.random.default_rng(SEED)
@@ -232,7 +240,7 @@ def _write_laser_bag(
     stamps = list(0.35 + scan_shift + np.arange(int(9.5 * SCAN_HZ)) / SCAN_HZ)
     ranges = [_ranges(rng) for _ in stamps]
     pos, rot = _body(odom_t)
-    with _Bag(path, kind) as b:
+    with _Bag(path, kind, compression) as b:
         if statics:
             _statics(b, 0.0)
             if odom == "tf":  # base_footprint -> base_link is static, odom -> base_footprint moves
@@ -600,12 +608,16 @@ def test_batch_decoders_with_mixed_layouts(ros1: bool) -> None:
 
         def write(self, topic: str, t: float, msg) -> None:  # type: ignore[no-untyped-def]
             typ = msg.__msgtype__
-            self.sent.append(bytes(store.serialize_ros1(msg, typ) if ros1 else store.serialize_cdr(msg, typ)))
+            self.sent.append(
+                bytes(store.serialize_ros1(msg, typ) if ros1 else store.serialize_cdr(msg, typ))
+            )
 
     odo, scans = Shim(), Shim()
     for k in range(40):
         child = ["base_link", "base_link", "base_lnk2", "body"][k % 4]  # equal and unequal lengths
-        odo.odometry(0.1 * k, rng.normal(size=3), Rotation.random(random_state=k).as_quat(), child=child)
+        odo.odometry(
+            0.1 * k, rng.normal(size=3), Rotation.random(random_state=k).as_quat(), child=child
+        )
         frame = ["laser", "laser", "lidar", "laser_2"][k % 4]
         scans.scan(0.1 * k, rng.uniform(1, 5, 61 if k % 3 else 45), frame=frame)
     t_ns = [int(i) for i in range(40)]
@@ -624,3 +636,14 @@ def test_batch_decoders_with_mixed_layouts(ros1: bool) -> None:
         sec, nsec, frame, _, ranges = laser_scan(raw, ros1)
         g_frame, g_ranges = got[sec + nsec * 1e-9]
         assert g_frame == frame and np.array_equal(g_ranges, ranges)
+
+
+@pytest.mark.parametrize("kind", ["mcap", "sqlite3"])
+@pytest.mark.parametrize("compression", ["message", "file"])
+def test_compressed_ros2_bags_read(tmp_path: Path, kind: str, compression: str) -> None:
+    plain, packed = tmp_path / "plain", tmp_path / "packed"
+    _write_laser_bag(plain, kind)
+    _write_laser_bag(packed, kind, compression=compression)
+    a, b = load_survey(plain), load_survey(packed)
+    assert np.array_equal(a.xyz + a.origin, b.xyz + b.origin)
+    assert np.array_equal(a.gps_time, b.gps_time)

@@ -40,11 +40,13 @@ def messages(reader: Any, connections: list[Any]) -> Iterator[tuple[Any, int, by
         inner = reader.readers[0]
         if not reader.is2 and hasattr(inner, "indexes") and hasattr(inner, "chunks"):
             return _ros1(inner, connections)
-        storage = getattr(
-            inner, "storage", None
-        )  # a folder's DirectoryReader, or one file's reader
+        # a folder's DirectoryReader (its storages), or the reader of one storage file
+        storage = getattr(inner, "storage", None)
         storages = getattr(storage, "storages", [storage])
-        if len(storages) == 1 and type(storages[0]).__name__ == "McapReader" and storages[0].chunks:
+        meta = getattr(storage, "metadata", None)
+        per_message = getattr(meta, "compression_mode", None) == "message"  # rosbags unpacks those
+        mcap = len(storages) == 1 and type(storages[0]).__name__ == "McapReader"
+        if mcap and not per_message and storages[0].chunks:
             return _mcap(storages[0], connections)
     return reader.messages(connections=connections)
 
