@@ -75,6 +75,8 @@ class _Bag:
         self.T = self.store.types
         if self.ros1:
             self.writer = Writer1(path)
+            if compression is not None:
+                self.writer.set_compression(Writer1.CompressionFormat[compression.upper()])
         else:
             plugin = StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3
             self.writer = Writer2(path, version=9, storage_plugin=plugin)
@@ -638,10 +640,18 @@ def test_batch_decoders_with_mixed_layouts(ros1: bool) -> None:
         assert g_frame == frame and np.array_equal(g_ranges, ranges)
 
 
-@pytest.mark.parametrize("kind", ["mcap", "sqlite3"])
-@pytest.mark.parametrize("compression", ["message", "file"])
-def test_compressed_ros2_bags_read(tmp_path: Path, kind: str, compression: str) -> None:
-    plain, packed = tmp_path / "plain", tmp_path / "packed"
+@pytest.mark.parametrize(
+    ("kind", "compression"),
+    [
+        ("mcap", "message"),
+        ("mcap", "file"),
+        ("sqlite3", "message"),
+        ("sqlite3", "file"),
+        ("ros1", "bz2"),
+    ],
+)
+def test_compressed_bags_read(tmp_path: Path, kind: str, compression: str) -> None:
+    plain, packed = _bag_path(tmp_path, kind, "plain"), _bag_path(tmp_path, kind, "packed")
     _write_laser_bag(plain, kind)
     _write_laser_bag(packed, kind, compression=compression)
     a, b = load_survey(plain), load_survey(packed)
