@@ -657,3 +657,24 @@ def test_compressed_bags_read(tmp_path: Path, kind: str, compression: str) -> No
     a, b = load_survey(plain), load_survey(packed)
     assert np.array_equal(a.xyz + a.origin, b.xyz + b.origin)
     assert np.array_equal(a.gps_time, b.gps_time)
+
+
+def test_tf_poses_of_other_frame_names(tmp_path: Path) -> None:
+    """/tf world -> robot (no odom, no base_link): the one moving transform is the odometry."""
+    path = tmp_path / "b"
+    odom_t = np.arange(0.0, 5.0 + 1e-9, 1 / ODOM_HZ)
+    pos, rot = _body(odom_t)
+    rng = np.random.default_rng(SEED)
+    with _Bag(path, "mcap") as b:
+        b.tf(
+            "/tf_static",
+            0.0,
+            [("robot", "laser", (0.1, -0.3, 0.5), _rot((np.pi / 2, 0.0, -np.pi / 2)).as_quat())],
+        )
+        for k, t in enumerate(odom_t):
+            b.tf("/tf", t, [("world", "robot", pos[k], rot[k].as_quat())])
+            if k % 2 and t < 4.5:
+                b.scan(t, _ranges(rng))
+    r = read_bag(path)
+    assert (r.report.odom_frame, r.report.body_frame) == ("world", "robot")
+    assert np.allclose(r.trajectory.xyz + r.origin, pos, atol=1e-9) and r.sensor_side == 1

@@ -491,6 +491,21 @@ def _static_edges(
     return out
 
 
+def _tf_frames(dynamic: dict, static: dict) -> tuple[str, str]:  # type: ignore[type-arg]
+    """The odometry and body frames of ``/tf`` poses: ``odom`` and ``base_link`` (REP 105) when
+    the transforms name them; otherwise the one moving transform's parent or child."""
+    frames = {f for key in [*dynamic, *static] for f in key}
+    odom = ODOM_FRAME
+    if odom not in frames and len(dynamic) == 1:
+        odom = next(iter(dynamic))[0]
+    body = BODY_FRAME
+    if body not in frames:
+        children = [c for (p, c) in dynamic if p == odom]
+        if len(children) == 1:
+            body = children[0]
+    return odom, body
+
+
 def _tf_pose_track(
     path: Path,
     dynamic: dict,
@@ -811,7 +826,7 @@ def _read(path: Path, reader, scan_topic, odom_topic, extrinsic) -> BagSurvey:  
         if not tf_names:
             raise InputError(path, "no odometry: the bag has no nav_msgs/Odometry topic and no /tf")
         dynamic = _read_tf(reader, conns(tf_names))
-        odom_frame, body_frame = ODOM_FRAME, BODY_FRAME
+        odom_frame, body_frame = _tf_frames(dynamic, static)
         track = _tf_pose_track(path, dynamic, static, odom_frame, body_frame)
         report.pose_source, report.pose_topic = PoseSource.TF.value, tf_names[0]
     report.odom_frame, report.body_frame = odom_frame, body_frame
