@@ -11,7 +11,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from treeloc.config import Direction, DirectionModel, Mode, MotionModel, TreelocConfig, load_config
 from treeloc.errors import InputError
@@ -52,14 +52,17 @@ class MapSummary:
             f"passes from {self.n_points:,} points; {self.seconds:.1f} s (read {self.read_seconds:.1f} s)"
         )
 
+if TYPE_CHECKING:
+    from treeloc.io.survey import SurveySource
+
 
 def run_map(
-    survey: Path,
+    survey: Path | SurveySource,
     output: Path,
     trajectory: Path | None = None,
     config: Path | None = None,
     crs: str | None = None,
-    sensor_side: int = 1,
+    sensor_side: int | None = None,
     overwrite: bool = False,
     progress: Progress = None,
     overrides: list[str] | None = None,
@@ -82,7 +85,7 @@ def run_map(
         "map",
         inputs=s.sources,
         origin=s.origin.tolist(),
-        sensor_side=sensor_side,
+        sensor_side=s.sensor_side,
         likelihood_source="default",
     )
     provenance.pop("command")
@@ -126,7 +129,7 @@ class LocaliseSummary:
 
 
 def run_localise(
-    survey: Path,
+    survey: Path | SurveySource,
     map_path: Path,
     output: Path,
     trajectory: Path | None = None,
@@ -134,7 +137,7 @@ def run_localise(
     direction: Direction = Direction.KNOWN,
     start_row: int | None = None,
     config: Path | None = None,
-    sensor_side: int = 1,
+    sensor_side: int | None = None,
     overwrite: bool = False,
     progress: Progress = None,
     model: MotionModel = MotionModel.MIRRORED,
@@ -194,7 +197,7 @@ def run_localise(
 
 def run_calibrate(
     map_path: Path,
-    surveys: list[Path],
+    surveys: list[Path] | list[SurveySource],
     config: Path | None = None,
     progress: Progress = None,
     overrides: list[str] | None = None,
@@ -236,7 +239,7 @@ def run_calibrate(
                 )  # fmt: skip
                 methods.add(f"HMM smoother, p >= {cfg.self_calibration.smoother_min_probability}")
             except ValueError as exc:
-                raise InputError(sv, f"cannot self-calibrate ({exc})") from None
+                raise InputError(getattr(sv, "path", sv), f"cannot self-calibrate ({exc})") from None
         same.append(sc.same_diffs)
     lik = calibrate(np.concatenate(same), cfg=cfg.calibration)
     pairs = sum(int(x.size) for x in same)
@@ -247,7 +250,7 @@ def run_calibrate(
             "likelihood_source": f"self-calibrated ({'; '.join(sorted(methods))})",
             "calibration_inputs": [
                 {"path": str(p), "sha256": file_checksum(p) if p.is_file() else None}
-                for p in surveys
+                for p in (Path(getattr(sv, "path", sv)) for sv in surveys)
             ],
         },
     )
