@@ -6,7 +6,7 @@ Every stage is a function of arrays; files are read and written by :mod:`treeloc
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,7 +17,7 @@ from treeloc.rows import (
     RowPass,
     estimate_line_offset,
     find_row_passes,
-    pass_points,
+    pass_point_indices,
     row_coordinates,
 )
 from treeloc.segment import Segmentation, segment_row
@@ -138,9 +138,12 @@ def fill_unobserved_slices(f: SliceFeatures, cfg: SliceConfig, max_fill_m: float
 
 def process_pass(survey: Survey, row: RowPass, idx: NDArray[np.int64], cfg: TreelocConfig) -> PassResult:
     """Stages 1-3 for one pass: row coordinates, ground, band, slices, segmentation."""
-    xyz = survey.xyz[idx]
-    # 1. Along-row and lateral coordinates from the vehicle's own smoothed path.
-    s, lateral = row_coordinates(xyz[:, :2], row, survey.sensor_side)
+    contiguous = idx.size > 0 and int(idx[-1]) - int(idx[0]) + 1 == idx.size
+    xyz = survey.xyz[idx[0] : idx[-1] + 1] if contiguous else survey.xyz[idx]  # a view if it can
+    t = survey.gps_time[idx[0] : idx[-1] + 1] if contiguous else survey.gps_time[idx]
+    # 1. Along-row and lateral coordinates from the vehicle's own smoothed path (each point's
+    #    search starts from its scan's pose, found by its time).
+    s, lateral = row_coordinates(xyz[:, :2], row, survey.sensor_side, t)
     # Height above a ground model of the pass, not raw z (terrain slopes and undulates).
     height, _ground = height_above_ground(s, lateral, xyz[:, 2], cfg.ground)
     # Keep the scanned line: a lateral band on the sensor side, estimated from the data.
@@ -249,15 +252,17 @@ def map_survey(survey: Survey, cfg: TreelocConfig | None = None, progress: Progr
     progress = progress or _no_progress
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    # 3.1 Rows: passes of near-constant heading; points of turns are dropped.
+    if not survey.gps_time.flags.c_contiguous:
+        # A strided view (e.g. into LAS point records) costs a copy on every search: copy once.
+        survey = replace(survey, gps_time=np.ascontiguousarray(survey.gps_time))
+    # 3.1 Rows: passes of near-constant heading, one gear each; points of turns and stops are
+    #     dropped.
     rows = find_row_passes(survey.trajectory, cfg.rows)
-    which = pass_points(survey.gps_time, rows)
-    order = np.argsort(which, kind="stable")
-    bounds = np.searchsorted(which[order], np.arange(len(rows) + 1))
+    indices = pass_point_indices(survey.gps_time, rows)
     timings["rows"] = time.perf_counter() - t0
     passes: list[PassResult] = []
     for k in progress(range(len(rows)), "row passes", len(rows)):
-        idx = order[bounds[k] : bounds[k + 1]]
+        idx = indices[k]
         if idx.size == 0:
             continue
         passes.append(process_pass(survey, rows[k], idx, cfg))

@@ -1,7 +1,22 @@
 """Row passes from the vehicle heading; along-row and lateral coordinates (paper 3.1, NOTES 1).
 
 A *row pass* is a stretch of near-constant heading between headland turns: one side of one line
-of trees, scanned once. Points of turns belong to no pass. Each pass gets
+of trees, scanned once, in one gear. Points of turns belong to no pass. Passes are split
+
+- at headland turns (the yaw rate) and where the heading drifts from where the pass started;
+- where the direction of motion relative to the heading flips (a gear change: the vehicle keeps
+  its heading, its motion reverses), with or without a stop in between;
+- at the ends of partial rows: where the path leaves its alley sideways (entering or leaving a
+  row mid-way), even when the heading before and after agrees.
+
+A *stop* is a stretch of at least ``stop_min_s`` where the vehicle moves slower than
+``min_speed_m_s``. The stretches on either side of a stop are one pass if the motion goes on the
+same way along the same side, two if it reverses. Points scanned during a stop are dropped: the
+scanner sweeps one plane over and over while the row coordinate stands still, which would pile
+the returns of one slice and pull a trunk estimate towards it; the scans of the approach and the
+departure still cover that slice.
+
+Each pass gets
 
 - ``s``: metres along the pass's smoothed vehicle path, increasing in the direction of travel
   (so a pass driven in reverse gear is seen in mirrored order, as the vehicle sees it);
@@ -9,12 +24,14 @@ of trees, scanned once. Points of turns belong to no pass. Each pass gets
 
 Points are projected onto the smoothed path by their own position, not by the sensor pose at
 their time stamp: yaw wobble tilts the scan plane, and projecting by position keeps a trunk at
-one ``s`` however the plane was tilted when it was hit.
+one ``s`` however the plane was tilted when it was hit. The time stamp only tells where to start
+looking: the search begins at the path vertex the vehicle was at and stops where no farther
+vertex can be nearer (:mod:`treeloc._rows_kernels`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,6 +39,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.ndimage import uniform_filter1d
 
 from treeloc.survey import Trajectory
+
+#: tangent refinement steps after the nearest path vertex
+NEWTON_STEPS = 2
+#: below this cosine between a path segment and the pass's chord the bounded search is not
+#: worth it (and its bound needs a positive cosine): project with a KD-tree over the vertices
+MIN_PATH_COSINE = 0.2
 
 
 class RowConfig(BaseModel):
@@ -35,6 +58,18 @@ class RowConfig(BaseModel):
         0.35, gt=0, description="a pass's heading stays this close to its median"
     )
     min_speed_m_s: float = Field(0.05, ge=0, description="slower than this counts as standing")
+    stop_min_s: float = Field(
+        1.0,
+        gt=0,
+        description="standing this long is a stop: its points are dropped and the pass is split "
+        "there unless the motion goes on the same way",
+    )
+    join_max_lateral_m: float = Field(
+        1.0,
+        gt=0,
+        description="straight stretches either side of a stop or a wobble are one pass only if "
+        "the path goes on within this distance sideways (else it changed alley mid-row)",
+    )
     min_row_length_m: float = Field(8.0, gt=0, description="shorter straight stretches are dropped")
     path_smoothing_m: float = Field(4.0, gt=0, description="window of the path smoother")
     path_step_m: float = Field(0.25, gt=0, description="spacing of the resampled path")
@@ -49,6 +84,14 @@ class RowConfig(BaseModel):
     )
 
 
+def _no_intervals() -> NDArray[np.float64]:
+    return np.zeros((0, 2))
+
+
+def _no_knots() -> NDArray[np.float64]:
+    return np.zeros(0)
+
+
 @dataclass(frozen=True)
 class RowPass:
     """One row pass.
@@ -59,8 +102,12 @@ class RowPass:
     t_start, t_end : time span, seconds.
     path_s : (P,) float64, arc length of the resampled smoothed path, metres from 0.
     path_xy : (P, 2) float64, the smoothed path (survey frame relative to the survey origin).
-    heading : mean yaw of the vehicle over the pass, radians.
+    heading : median yaw of the vehicle over the pass (where it faces), radians.
     gear : +1 if it moved forward (along its yaw), -1 in reverse gear.
+    stops : (K, 2) float64, [start, end] times of the stops inside the pass, seconds; their
+        points belong to no pass.
+    knot_time, knot_index : (M,) float64, times of the trajectory poses the path was built
+        from and the (fractional) path vertex each lies at; empty when unknown.
     """
 
     row_id: int
@@ -70,6 +117,9 @@ class RowPass:
     path_xy: NDArray[np.float64]
     heading: float
     gear: int
+    stops: NDArray[np.float64] = field(default_factory=_no_intervals)
+    knot_time: NDArray[np.float64] = field(default_factory=_no_knots)
+    knot_index: NDArray[np.float64] = field(default_factory=_no_knots)
 
     @property
     def length_m(self) -> float:
@@ -80,12 +130,17 @@ class RowPass:
         right = np.array([np.sin(self.heading), -np.cos(self.heading)])
         return right * sensor_side
 
-    def to_xy(self, s: NDArray[np.float64], lateral: NDArray[np.float64], sensor_side: int) -> NDArray[np.float64]:
+    def to_xy(
+        self, s: NDArray[np.float64], lateral: NDArray[np.float64], sensor_side: int
+    ) -> NDArray[np.float64]:
         """Map along-row / lateral coordinates back to the survey frame, (K, 2)."""
         s = np.asarray(s, dtype=np.float64)
         lateral = np.asarray(lateral, dtype=np.float64)
         c = np.column_stack(
-            [np.interp(s, self.path_s, self.path_xy[:, 0]), np.interp(s, self.path_s, self.path_xy[:, 1])]
+            [
+                np.interp(s, self.path_s, self.path_xy[:, 0]),
+                np.interp(s, self.path_s, self.path_xy[:, 1]),
+            ]
         )
         return c + lateral[:, None] * self.sensor_normal(sensor_side)[None, :]
 
@@ -96,8 +151,40 @@ def _smooth(values: NDArray[np.float64], window: int) -> NDArray[np.float64]:
     return uniform_filter1d(values, size=window, mode="nearest")
 
 
+@dataclass(frozen=True)
+class _Motion:
+    """Per trajectory sample (M,): what the pass finder looks at."""
+
+    yaw: NDArray[np.float64]  # unwrapped
+    straight: NDArray[np.bool_]  # not turning
+    gear: NDArray[np.int8]  # +1 / -1 moving along / against the yaw, 0 too slow to tell
+    stopped: NDArray[np.bool_]  # inside a stop (>= stop_min_s below min_speed_m_s)
+
+
+def _motion(traj: Trajectory, cfg: RowConfig) -> _Motion:
+    t = traj.time
+    xy = traj.xyz[:, :2]
+    dt = float(np.median(np.diff(t)))
+    win = max(1, int(round(cfg.heading_smoothing_s / dt)))
+    yaw = np.unwrap(traj.yaw)
+    yaw_rate = np.gradient(_smooth(yaw, win), t)
+    vel = np.gradient(xy, t, axis=0)
+    smooth_vel = np.column_stack([_smooth(vel[:, 0], win), _smooth(vel[:, 1], win)])
+    along = smooth_vel[:, 0] * np.cos(yaw) + smooth_vel[:, 1] * np.sin(yaw)
+    gear = np.where(along > cfg.min_speed_m_s, 1, np.where(along < -cfg.min_speed_m_s, -1, 0))
+    # Stops on a shorter window than the heading's: a 2 s stop must not be smoothed away.
+    win_stop = max(1, int(round(0.5 * cfg.stop_min_s / dt)))
+    speed = np.hypot(_smooth(vel[:, 0], win_stop), _smooth(vel[:, 1], win_stop))
+    stopped = np.zeros(t.shape[0], dtype=bool)
+    for a, b in _runs(speed < cfg.min_speed_m_s):
+        if t[b - 1] - t[a] >= cfg.stop_min_s:
+            stopped[a:b] = True
+    straight = np.abs(yaw_rate) < cfg.max_yaw_rate_rad_s
+    return _Motion(yaw=yaw, straight=straight, gear=gear.astype(np.int8), stopped=stopped)
+
+
 def find_row_passes(traj: Trajectory, cfg: RowConfig) -> list[RowPass]:
-    """Split a trajectory into row passes by its heading (paper 3.1).
+    """Split a trajectory into row passes by its heading and its motion (paper 3.1).
 
     Parameters
     ----------
@@ -110,19 +197,19 @@ def find_row_passes(traj: Trajectory, cfg: RowConfig) -> list[RowPass]:
     """
     t = traj.time
     xy = traj.xyz[:, :2]
-    dt = float(np.median(np.diff(t)))
-    win = max(1, int(round(cfg.heading_smoothing_s / dt)))
-    yaw = np.unwrap(traj.yaw)
-    yaw_rate = np.gradient(_smooth(yaw, win), t)
-    vel = np.gradient(xy, t, axis=0)
-    vel = np.column_stack([_smooth(vel[:, 0], win), _smooth(vel[:, 1], win)])
-    speed = np.hypot(vel[:, 0], vel[:, 1])
-    straight = (np.abs(yaw_rate) < cfg.max_yaw_rate_rad_s) & (speed > cfg.min_speed_m_s)
-
-    # Straight runs broken only by a wobble (the heading on both sides agrees) are one pass.
+    mo = _motion(traj, cfg)
+    yaw = mo.yaw
+    # Straight runs in one gear; stops and slow stretches (gear 0) break them.
+    label = np.where(mo.straight & ~mo.stopped, mo.gear, 0).astype(np.int8)
+    pieces: list[tuple[int, int]] = []
+    for g in (-1, 1):
+        pieces.extend(_runs(label == g))
+    pieces.sort()
+    # Runs broken only by a wobble or a stop are one pass: same gear, the heading on both sides
+    # agrees, and the path goes on where it left off (not in the next alley, not backwards).
     runs: list[tuple[int, int]] = []
-    for a, b in _runs(straight):
-        if runs and abs(float(np.median(yaw[a:b]) - np.median(yaw[runs[-1][0] : runs[-1][1]]))) < cfg.max_heading_deviation_rad:
+    for a, b in pieces:
+        if runs and _continues(runs[-1], (a, b), label, yaw, xy, cfg):
             runs[-1] = (runs[-1][0], b)
         else:
             runs.append((a, b))
@@ -130,16 +217,16 @@ def find_row_passes(traj: Trajectory, cfg: RowConfig) -> list[RowPass]:
     for a, b in runs:
         for a2, b2 in _split_by_heading(yaw[a:b], cfg.max_heading_deviation_rad):
             i0, i1 = a + a2, a + b2
-            seg_xy = xy[i0:i1]
-            if i1 - i0 < 3:
+            moving = ~mo.stopped[i0:i1]
+            seg_xy = xy[i0:i1][moving]
+            if seg_xy.shape[0] < 3:
                 continue
             step = np.hypot(*np.diff(seg_xy, axis=0).T)
             if step.sum() < cfg.min_row_length_m:
                 continue
             heading = float(np.median(yaw[i0:i1]))
-            h = np.array([np.cos(heading), np.sin(heading)])
-            gear = 1 if float(np.sum(vel[i0:i1] @ h)) >= 0 else -1
-            path_s, path_xy = _smoothed_path(seg_xy, cfg)
+            gear = int(label[i0:i1][label[i0:i1] != 0][0])
+            path_s, path_xy, knot_index = _smoothed_path(seg_xy, cfg)
             passes.append(
                 RowPass(
                     row_id=len(passes),
@@ -149,9 +236,36 @@ def find_row_passes(traj: Trajectory, cfg: RowConfig) -> list[RowPass]:
                     path_xy=path_xy,
                     heading=float(np.arctan2(np.sin(heading), np.cos(heading))),
                     gear=gear,
+                    stops=np.array([(t[i0 + c], t[i0 + d - 1]) for c, d in _runs(~moving)]).reshape(
+                        -1, 2
+                    ),
+                    knot_time=t[i0:i1][moving].copy(),
+                    knot_index=knot_index,
                 )
             )
     return passes
+
+
+def _continues(
+    prev: tuple[int, int],
+    nxt: tuple[int, int],
+    label: NDArray[np.int8],
+    yaw: NDArray[np.float64],
+    xy: NDArray[np.float64],
+    cfg: RowConfig,
+) -> bool:
+    """Whether run ``nxt`` goes on from run ``prev``: one pass, only a wobble or a stop between."""
+    (a0, b0), (a1, b1) = prev, nxt
+    if label[b0 - 1] != label[a1]:
+        return False  # the motion reversed: a gear change
+    heading = float(np.median(yaw[a0:b0]))
+    if abs(float(np.median(yaw[a1:b1])) - heading) >= cfg.max_heading_deviation_rad:
+        return False
+    travel = label[a1] * np.array([np.cos(heading), np.sin(heading)])
+    gap = xy[a1] - xy[b0 - 1]
+    sideways = abs(float(gap[0] * travel[1] - gap[1] * travel[0]))
+    onwards = float(gap @ travel)
+    return sideways <= cfg.join_max_lateral_m and onwards >= -cfg.join_max_lateral_m
 
 
 def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
@@ -175,10 +289,20 @@ def _split_by_heading(yaw: NDArray[np.float64], tol: float) -> list[tuple[int, i
     return out
 
 
-def _smoothed_path(xy: NDArray[np.float64], cfg: RowConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Resample a path at even arc length and smooth it; returns (s (P,), xy (P, 2))."""
+def _smoothed_path(
+    xy: NDArray[np.float64], cfg: RowConfig
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Resample a path at even arc length and smooth it.
+
+    Returns
+    -------
+    s : (P,) arc length of the smoothed path, metres.
+    path : (P, 2) the smoothed path.
+    index : (M,) fractional path vertex of each input sample (resampling keeps vertex order).
+    """
     step = np.hypot(*np.diff(xy, axis=0).T)
     keep = np.concatenate([[True], step > 1e-6])
+    s_all = np.concatenate([[0.0], np.cumsum(np.where(step > 1e-6, step, 0.0))])
     xy = xy[keep]
     s_raw = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
     n = max(2, int(np.ceil(s_raw[-1] / cfg.path_step_m)) + 1)
@@ -188,48 +312,84 @@ def _smoothed_path(xy: NDArray[np.float64], cfg: RowConfig) -> tuple[NDArray[np.
     if win < n:
         # Smooth the deviation from the chord so the ends are not pulled inwards.
         chord = res[0] + (s_even / s_even[-1])[:, None] * (res[-1] - res[0])
-        res = chord + np.column_stack([_smooth(res[:, 0] - chord[:, 0], win), _smooth(res[:, 1] - chord[:, 1], win)])
+        res = chord + np.column_stack(
+            [_smooth(res[:, 0] - chord[:, 0], win), _smooth(res[:, 1] - chord[:, 1], win)]
+        )
     s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(res, axis=0).T))])
-    return s, res
+    index = s_all / s_all[-1] * (n - 1) if s_all[-1] > 0 else np.zeros_like(s_all)
+    return s, res, index
 
 
 def pass_points(gps_time: NDArray[np.float64], rows: list[RowPass]) -> NDArray[np.int64]:
-    """Row pass of every point by its time stamp; -1 for points of turns. Shape (N,)."""
+    """Row pass of every point by its time stamp; -1 for points of turns and stops. Shape (N,)."""
+    out = np.full(gps_time.shape[0], -1, dtype=np.int64)
+    if not rows:
+        return out
     starts = np.array([r.t_start for r in rows])
     ends = np.array([r.t_end for r in rows])
     k = np.searchsorted(starts, gps_time, side="right") - 1
-    out = np.full(gps_time.shape[0], -1, dtype=np.int64)
     ok = k >= 0
     ok[ok] &= gps_time[ok] <= ends[k[ok]]
     out[ok] = k[ok]
+    stops = [r.stops for r in rows if r.stops.size]
+    if stops:
+        iv = np.concatenate(stops)
+        j = np.searchsorted(iv[:, 0], gps_time, side="right") - 1
+        inside = j >= 0
+        inside[inside] &= gps_time[inside] <= iv[j[inside], 1]
+        out[inside] = -1
     return out
 
 
-def row_coordinates(
+def pass_point_indices(
+    gps_time: NDArray[np.float64], rows: list[RowPass]
+) -> list[NDArray[np.int64]]:
+    """Indices of each pass's points (as :func:`pass_points`), in file order; one array per pass.
+
+    Points in time order (the contract's survey) are cut by binary search on their times, with
+    no pass over all points; others fall back to :func:`pass_points`.
+    """
+    gps_time = np.ascontiguousarray(gps_time)
+    n = gps_time.shape[0]
+    if n == 0 or not bool(np.all(gps_time[1:] >= gps_time[:-1])):
+        which = pass_points(gps_time, rows)
+        order = np.argsort(which, kind="stable")
+        bounds = np.searchsorted(which[order], np.arange(len(rows) + 1))
+        return [order[bounds[k] : bounds[k + 1]] for k in range(len(rows))]
+    out = []
+    for r in rows:
+        lo = int(np.searchsorted(gps_time, r.t_start, side="left"))
+        hi = int(np.searchsorted(gps_time, r.t_end, side="right"))
+        idx = np.arange(lo, hi, dtype=np.int64)
+        for t0, t1 in r.stops:
+            a = int(np.searchsorted(gps_time, t0, side="left"))
+            b = int(np.searchsorted(gps_time, t1, side="right"))
+            idx = idx[(idx < a) | (idx >= b)]
+        out.append(idx)
+    return out
+
+
+def _path_tangents(row: RowPass) -> NDArray[np.float64]:
+    tang = np.gradient(row.path_xy, row.path_s, axis=0)
+    tang /= np.linalg.norm(tang, axis=1, keepdims=True)
+    return tang
+
+
+def _row_coordinates_kdtree(
     xy: NDArray[np.float64], row: RowPass, sensor_side: int
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Along-row ``s`` and ``lateral`` of points, by projection onto the smoothed path.
+    """The reference projection: nearest path vertex by a KD-tree over the path, then refined.
 
-    Parameters
-    ----------
-    xy : (N, 2) float64 point positions (relative to the survey origin).
-    row : the pass.
-    sensor_side : +1 right, -1 left.
-
-    Returns
-    -------
-    s : (N,) metres along the path (may lie slightly outside [0, length] at the ends).
-    lateral : (N,) metres, positive towards the sensor side.
+    Same returns as :func:`row_coordinates`; used where the pass has no time knots or its path
+    bends too far for the bounded search, and as the oracle of the fast one in the tests.
     """
-    path_s, path_xy = row.path_s, row.path_xy
-    tang = np.gradient(path_xy, path_s, axis=0)
-    tang /= np.linalg.norm(tang, axis=1, keepdims=True)
-    # Start from the nearest path vertex (a KD-tree over the path), then refine along the tangent.
     from scipy.spatial import cKDTree
 
+    path_s, path_xy = row.path_s, row.path_xy
+    tang = _path_tangents(row)
     _, k = cKDTree(path_xy).query(xy, workers=-1)
     s = path_s[k]
-    for _ in range(2):
+    for _ in range(NEWTON_STEPS):
         cx = np.interp(s, path_s, path_xy[:, 0])
         cy = np.interp(s, path_s, path_xy[:, 1])
         tx = np.interp(s, path_s, tang[:, 0])
@@ -249,6 +409,70 @@ def row_coordinates(
     return s, lateral
 
 
+def _path_cone(row: RowPass) -> tuple[NDArray[np.float64], float, float] | None:
+    """The pass's travel direction (its chord) and the cosine / sine bounds of its segments'
+    angles from it; None when the path bends too far (or is degenerate) for the bounded search."""
+    chord = row.path_xy[-1] - row.path_xy[0]
+    length = float(np.hypot(*chord))
+    if length <= 0.0:
+        return None
+    d = chord / length
+    seg = np.diff(row.path_xy, axis=0)
+    seg_len = np.hypot(seg[:, 0], seg[:, 1])
+    seg = seg[seg_len > 0] / seg_len[seg_len > 0, None]
+    if seg.shape[0] == 0:
+        return None
+    cos = seg @ d
+    sin = np.abs(seg[:, 0] * d[1] - seg[:, 1] * d[0])
+    # A little slack for rounding: the bound must hold for the stored numbers.
+    cos_min = float(cos.min()) - 1e-9
+    sin_max = min(1.0, float(sin.max()) + 1e-9)
+    if cos_min < MIN_PATH_COSINE:
+        return None
+    return d, cos_min, sin_max
+
+
+def row_coordinates(
+    xy: NDArray[np.float64],
+    row: RowPass,
+    sensor_side: int,
+    gps_time: NDArray[np.float64] | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Along-row ``s`` and ``lateral`` of points, by projection onto the smoothed path.
+
+    Parameters
+    ----------
+    xy : (N, 2) float64 point positions (relative to the survey origin).
+    row : the pass.
+    sensor_side : +1 right, -1 left.
+    gps_time : (N,) float64 point times, seconds; where given (and the pass has time knots),
+        each point's search for its nearest path vertex starts at its scan's pose (a numba
+        kernel, a few vertices per point), else a KD-tree over the path is used. Both give the
+        same nearest vertex (up to ties) and the same refinement.
+
+    Returns
+    -------
+    s : (N,) metres along the path (may lie slightly outside [0, length] at the ends).
+    lateral : (N,) metres, positive towards the sensor side.
+    """
+    cone = _path_cone(row) if gps_time is not None and row.knot_time.size >= 2 else None
+    if cone is None or xy.shape[0] == 0:
+        return _row_coordinates_kdtree(xy, row, sensor_side)
+    from treeloc._rows_kernels import project_onto_path
+
+    d, cos_min, sin_max = cone
+    tang = _path_tangents(row)
+    n = row.sensor_normal(sensor_side)
+    xy = np.asarray(xy, dtype=np.float64)
+    return project_onto_path(  # type: ignore[no-any-return]
+        xy[:, 0], xy[:, 1], np.asarray(gps_time, dtype=np.float64),
+        row.knot_time, row.knot_index,
+        row.path_s, np.ascontiguousarray(row.path_xy[:, 0]), np.ascontiguousarray(row.path_xy[:, 1]),
+        np.ascontiguousarray(tang[:, 0]), np.ascontiguousarray(tang[:, 1]),
+        float(d[0]), float(d[1]), cos_min, sin_max, float(n[0]), float(n[1]), NEWTON_STEPS,
+    )  # fmt: skip
+
+
 def estimate_line_offset(lateral: NDArray[np.float64], height: NDArray[np.float64]) -> float:
     """Lateral offset of the scanned line of trees: the trunk line, from the data.
 
@@ -264,7 +488,11 @@ def estimate_line_offset(lateral: NDArray[np.float64], height: NDArray[np.float6
         if np.count_nonzero(m) >= 50:
             hist, edges = np.histogram(lateral[m], bins=np.arange(0.5, 15.0 + 1e-9, 0.1))
             hist = uniform_filter1d(hist.astype(np.float64), 5)
-            is_peak = (hist >= np.roll(hist, 1)) & (hist >= np.roll(hist, -1)) & (hist >= 0.4 * hist.max())
+            is_peak = (
+                (hist >= np.roll(hist, 1))
+                & (hist >= np.roll(hist, -1))
+                & (hist >= 0.4 * hist.max())
+            )
             peak = int(np.flatnonzero(is_peak)[0])
             return float(0.5 * (edges[peak] + edges[peak + 1]))
     return float(np.median(lateral[sel])) if np.any(sel) else 3.5

@@ -1,0 +1,186 @@
+"""Numba kernels of the row stage: per-point projection onto a pass's smoothed path.
+
+Imported lazily by :func:`treeloc.rows.row_coordinates`, so that loading a config (which imports
+:mod:`treeloc.rows` for its :class:`~treeloc.rows.RowConfig`) does not import numba.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+from numpy.typing import NDArray
+
+
+@nb.njit(cache=True, inline="always")
+def _lower_bound(a: float, b: float, c: float, s: float) -> float:
+    """Least squared distance any later path vertex can have from the point (see below).
+
+    A vertex at along-track offset ``a`` and lateral offset ``b`` (``b >= 0``) from the point, on
+    a path whose every segment makes an angle with the travel direction of cosine >= ``c`` and
+    sine <= ``s``: a vertex ``D`` metres further along has ``a' >= a + D c`` and
+    ``|b'| >= b - D s``. The least value of ``max(0, a + D c)^2 + max(0, b - D s)^2`` over
+    ``D >= 0`` (a convex function) lies at one of four candidates, all evaluated here.
+    """
+    best = np.inf
+    for k in range(4):
+        if k == 0:
+            d = 0.0
+        elif k == 1:
+            d = s * b - c * a  # stationary point with both terms active (c^2 + s^2 = 1)
+        elif k == 2:
+            if s <= 0.0:
+                continue
+            d = b / s
+        else:
+            d = -a / c
+        if d < 0.0:
+            d = 0.0
+        u = a + d * c
+        v = b - d * s
+        val = (u * u if u > 0.0 else 0.0) + (v * v if v > 0.0 else 0.0)
+        if val < best:
+            best = val
+    return best
+
+
+@nb.njit(cache=True, inline="always")
+def _segment(x: float, xp: NDArray[np.float64], j: int) -> int:
+    """Index ``j`` with ``xp[j] <= x < xp[j+1]`` (clamped to ``[0, P-2]``), walking from a hint."""
+    last = xp.shape[0] - 2
+    if j > last:
+        j = last
+    if j < 0:
+        j = 0
+    while j > 0 and x < xp[j]:
+        j -= 1
+    while j < last and x >= xp[j + 1]:
+        j += 1
+    return j
+
+
+@nb.njit(cache=True, inline="always")
+def _interp(x: float, xp: NDArray[np.float64], fp: NDArray[np.float64], j: int) -> float:
+    """``np.interp(x, xp, fp)`` on segment ``j`` (from :func:`_segment`), clamped at the ends."""
+    if x <= xp[0]:
+        return fp[0]
+    if x >= xp[xp.shape[0] - 1]:
+        return fp[fp.shape[0] - 1]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    return slope * (x - xp[j]) + fp[j]
+
+
+@nb.njit(cache=True, parallel=True)
+def project_onto_path(
+    x: NDArray[np.float64],
+    y: NDArray[np.float64],
+    t: NDArray[np.float64],
+    knot_time: NDArray[np.float64],
+    knot_index: NDArray[np.float64],
+    path_s: NDArray[np.float64],
+    path_x: NDArray[np.float64],
+    path_y: NDArray[np.float64],
+    tang_x: NDArray[np.float64],
+    tang_y: NDArray[np.float64],
+    dir_x: float,
+    dir_y: float,
+    cos_min: float,
+    sin_max: float,
+    normal_x: float,
+    normal_y: float,
+    n_newton: int,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Along-path ``s`` and ``lateral`` of points, started from their scan pose.
+
+    Parameters
+    ----------
+    x, y : (N,) point positions, metres.
+    t : (N,) point times, seconds.
+    knot_time, knot_index : (M,) the path vertex (fractional index) the vehicle was at, by time.
+    path_s, path_x, path_y : (P,) the path's vertices and their arc length, metres.
+    tang_x, tang_y : (P,) unit tangents at the vertices.
+    dir_x, dir_y : unit travel direction of the pass (its chord).
+    cos_min, sin_max : bounds on the angle between any path segment and (dir_x, dir_y).
+    normal_x, normal_y : unit vector towards the sensor side.
+    n_newton : tangent refinement steps after the nearest vertex.
+
+    Returns
+    -------
+    s, lateral : (N,) metres.
+
+    Notes
+    -----
+    Each point starts at the vertex its scan was taken from (the time knots), then the nearest
+    vertex is found by walking along the path in both directions until :func:`_lower_bound`
+    proves no farther vertex can be nearer: the same vertex as a KD-tree over all vertices gives
+    (up to ties), at a few vertices per point. The refinement is the reference one
+    (:func:`treeloc.rows._row_coordinates_kdtree`), step for step.
+    """
+    n = x.shape[0]
+    p = path_s.shape[0]
+    m = knot_time.shape[0]
+    s_out = np.empty(n)
+    lat_out = np.empty(n)
+    for i in nb.prange(n):
+        qx = x[i]
+        qy = y[i]
+        # 1. The vertex the scan was taken from.
+        ti = t[i]
+        if ti <= knot_time[0]:
+            g = knot_index[0]
+        elif ti >= knot_time[m - 1]:
+            g = knot_index[m - 1]
+        else:
+            r = np.searchsorted(knot_time, ti, side="right") - 1
+            g = knot_index[r] + (knot_index[r + 1] - knot_index[r]) * (ti - knot_time[r]) / (
+                knot_time[r + 1] - knot_time[r]
+            )
+        k0 = int(np.rint(g))
+        k0 = min(max(k0, 0), p - 1)
+        # 2. The nearest vertex, searched outwards with a proof of where to stop.
+        dx = path_x[k0] - qx
+        dy = path_y[k0] - qy
+        best = dx * dx + dy * dy
+        kb = k0
+        for j in range(k0, p):
+            dx = path_x[j] - qx
+            dy = path_y[j] - qy
+            d2 = dx * dx + dy * dy
+            if d2 < best:
+                best = d2
+                kb = j
+            a = dx * dir_x + dy * dir_y
+            b = abs(dy * dir_x - dx * dir_y)
+            if _lower_bound(a, b, cos_min, sin_max) >= best:
+                break
+        for j in range(k0, -1, -1):
+            dx = path_x[j] - qx
+            dy = path_y[j] - qy
+            d2 = dx * dx + dy * dy
+            if d2 < best:
+                best = d2
+                kb = j
+            a = -(dx * dir_x + dy * dir_y)
+            b = abs(dy * dir_x - dx * dir_y)
+            if _lower_bound(a, b, cos_min, sin_max) >= best:
+                break
+        # 3. Refine along the tangent, then extrapolate linearly beyond the path's ends.
+        s = path_s[kb]
+        seg = kb
+        for _ in range(n_newton):
+            seg = _segment(s, path_s, seg)
+            cx = _interp(s, path_s, path_x, seg)
+            cy = _interp(s, path_s, path_y, seg)
+            tx = _interp(s, path_s, tang_x, seg)
+            ty = _interp(s, path_s, tang_y, seg)
+            s = s + (qx - cx) * tx + (qy - cy) * ty
+        seg = _segment(s, path_s, seg)
+        cx = _interp(s, path_s, path_x, seg)
+        cy = _interp(s, path_s, path_y, seg)
+        tx = _interp(s, path_s, tang_x, seg)
+        ty = _interp(s, path_s, tang_y, seg)
+        over = s - min(max(s, path_s[0]), path_s[p - 1])
+        cx += over * tx
+        cy += over * ty
+        s_out[i] = s
+        lat_out[i] = (qx - cx) * normal_x + (qy - cy) * normal_y
+    return s_out, lat_out
