@@ -18,13 +18,15 @@ class ScenarioChoice(StrEnum):
     reverse = "reverse"
     kidnap = "kidnap"
     dense = "dense"
+    stopreverse = "stopreverse"
 
 
 _SCENARIO_HELP = (
     "map: all row sides of the orchard (paper d1), geo-referenced; repeat: both sides of one "
     "line on another day, odometry frame with drift (paper d2-d4); reverse: one side driven in "
     "reverse gear; kidnap: starts mid-row and continues into another row; dense: a harder "
-    "orchard (wider crowns, more gaps and replants, steeper slope)."
+    "orchard (wider crowns, more gaps and replants, steeper slope); stopreverse: both sides of "
+    "one line, then a 2 s stop and back along the last side in reverse gear."
 )
 
 
@@ -34,7 +36,9 @@ def simulate_cmd(
     ],
     scenario: Annotated[
         str,
-        typer.Option("--scenario", metavar="map|repeat|reverse|kidnap|dense", help=_SCENARIO_HELP),
+        typer.Option(
+            "--scenario", metavar="map|repeat|reverse|kidnap|dense|stopreverse", help=_SCENARIO_HELP
+        ),
     ] = ScenarioChoice.map.value,
     seed: Annotated[
         int,
@@ -65,12 +69,18 @@ def simulate_cmd(
     range_noise_m: Annotated[
         float, typer.Option("--range-noise-m", help="Range noise standard deviation (m).")
     ] = 0.02,
+    sensor_side: Annotated[
+        str,
+        typer.Option(
+            "--sensor-side", metavar="right|left", help="Side of the vehicle the LiDAR looks to."
+        ),
+    ] = "right",
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Replace the files of a non-empty OUTDIR.")
     ] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing on success.")] = False,
 ) -> None:
-    """Simulate an orchard LiDAR survey (vertical 2D LiDAR on the vehicle's right) with ground truth."""
+    """Simulate an orchard LiDAR survey (vertical 2D LiDAR on the vehicle's side) with ground truth."""
     from treeloc.errors import OutputExistsError, TreelocError
 
     # one-line errors: treeloc's main turns a TreelocError into a single line and exit 1
@@ -85,6 +95,8 @@ def simulate_cmd(
         raise TreelocError(
             f"--angular-resolution-deg: must be 0.5 or 1, not {angular_resolution_deg:g}"
         )
+    if sensor_side not in ("right", "left"):
+        raise TreelocError(f"--sensor-side: must be right or left, not {sensor_side!r}")
     if range_noise_m < 0:
         raise TreelocError(f"--range-noise-m: must be >= 0, not {range_noise_m:g}")
     if outdir.exists() and (not outdir.is_dir() or (any(outdir.iterdir()) and not overwrite)):
@@ -100,6 +112,7 @@ def simulate_cmd(
         rate_hz=rate_hz,
         angular_resolution_deg=angular_resolution_deg,
         range_noise_m=range_noise_m,
+        sensor_side=1 if sensor_side == "right" else -1,
     )
     write_survey(outdir, sim, overwrite=overwrite)
     if not quiet:

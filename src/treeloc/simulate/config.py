@@ -18,11 +18,19 @@ class Scenario(StrEnum):
     REVERSE = "reverse"
     KIDNAP = "kidnap"
     DENSE = "dense"
+    STOPREVERSE = "stopreverse"
 
 
 class Gear(StrEnum):
     FORWARD = "forward"
     REVERSE = "reverse"
+
+
+class SensorSide(StrEnum):
+    """Side of the vehicle the LiDAR looks to."""
+
+    RIGHT = "right"
+    LEFT = "left"
 
 
 class Surface(int, Enum):
@@ -85,7 +93,7 @@ class VehicleConfig(BaseModel):
 
 
 class SensorConfig(BaseModel):
-    """A vertical 2D LiDAR looking to the vehicle's right (LMS-291-like)."""
+    """A vertical 2D LiDAR looking to the vehicle's right or left (LMS-291-like)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -96,6 +104,7 @@ class SensorConfig(BaseModel):
     max_range_m: float = Field(30.0, gt=0.0)
     mount_height_m: float = 1.0
     mirror_rev_hz: float = 75.0
+    side: SensorSide = SensorSide.RIGHT
 
     @field_validator("rate_hz")
     @classmethod

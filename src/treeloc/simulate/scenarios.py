@@ -16,11 +16,18 @@ alleys for ``--small``.
   repeat's first pass, trees passed in decreasing index order). Odometry frame.
 * ``kidnap``: starts halfway along alley ``A1`` facing +u, U-turns into alley ``A2`` facing -u.
   Odometry frame.
+* ``stopreverse``: field driving on line ``A0 + 1``: alley ``A0`` facing -u, U-turn, alley ``A1``
+  facing +u to its end, a 2 s stop, then back along the same alley in reverse gear, still facing
+  +u (three passes: the last two see the same side, in opposite orders). Odometry frame.
+
+With the LiDAR on the vehicle's left (``sensor_side=-1``) every pass is driven the other way
+along its alley (headings negated, the route mirrored along the rows), so each scenario sees the
+same sides of the same lines as with the LiDAR on the right.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,6 +37,7 @@ from treeloc.simulate.config import (
     OrchardConfig,
     Scenario,
     SensorConfig,
+    SensorSide,
     VehicleConfig,
     default_orchard_config,
     default_rate_hz,
@@ -101,8 +109,25 @@ def scanned_alleys(n_lines: int) -> list[int]:
     return list(range(1, n_lines - 2)) if n_lines >= 6 else list(range(n_lines - 1))
 
 
-def plan_passes(scenario: Scenario, orch: Orchard, headland_m: float) -> list[PassPlan]:
+#: the stop of ``stopreverse`` before it drives back, seconds
+STOPREVERSE_STOP_S = 2.0
+
+
+def plan_passes(
+    scenario: Scenario, orch: Orchard, headland_m: float, sensor_side: int = 1
+) -> list[PassPlan]:
     """Row passes of a scenario (see the module docstring)."""
+    plans = _plan_right(scenario, orch, headland_m)
+    if sensor_side > 0:
+        return plans
+    mid = orch.u_range[0] + orch.u_range[1]
+    return [
+        replace(p, heading=-p.heading, u_from=mid - p.u_from, u_to=mid - p.u_to, sensor_side=-1)
+        for p in plans
+    ]
+
+
+def _plan_right(scenario: Scenario, orch: Orchard, headland_m: float) -> list[PassPlan]:
     alleys = scanned_alleys(len(orch.line_v))
     u0 = orch.u_range[0] - headland_m + 6.0
     u1 = orch.u_range[1] + headland_m - 6.0
@@ -125,6 +150,9 @@ def plan_passes(scenario: Scenario, orch: Orchard, headland_m: float) -> list[Pa
         a2 = alleys[2] if len(alleys) > 2 else a0
         mid = 0.5 * (u0 + u1)
         return [PassPlan(a1, 1, Gear.FORWARD, mid, u1), fwd(a2, -1)]
+    if scenario is Scenario.STOPREVERSE:
+        back = PassPlan(a1, 1, Gear.REVERSE, u1, u0, stop_s=STOPREVERSE_STOP_S)
+        return [fwd(a0, -1), fwd(a1, 1), back]
     raise ValueError(f"unknown scenario {scenario!r}")
 
 
@@ -165,6 +193,8 @@ def simulate(
     range_noise_m: float = 0.02,
     orchard_config: OrchardConfig | None = None,
     vehicle: VehicleConfig | None = None,
+    sensor_side: int = 1,
+    plans: list[PassPlan] | None = None,
 ) -> Simulation:
     """Simulate one survey of the orchard drawn from ``orchard_seed``.
 
@@ -178,6 +208,9 @@ def simulate(
     rate_hz : scans per second (<= 75); default 20 (6 with ``small``).
     angular_resolution_deg : 0.5 or 1.
     range_noise_m : standard deviation of the range noise.
+    sensor_side : +1 the LiDAR looks to the vehicle's right, -1 to its left.
+    plans : a route of one's own instead of the scenario's (the scenario still chooses the
+        frame and the day's changes); their ``sensor_side`` is set to ``sensor_side``.
 
     Returns
     -------
@@ -188,17 +221,24 @@ def simulate(
         rate_hz=default_rate_hz(small) if rate_hz is None else rate_hz,
         angular_resolution_deg=angular_resolution_deg,
         range_noise_m=range_noise_m,
+        side=SensorSide.RIGHT if sensor_side > 0 else SensorSide.LEFT,
     )
     vehicle = vehicle or VehicleConfig()
     ocfg = orchard_config or default_orchard_config(scenario, small)
     base = build_orchard(orchard_seed, ocfg, guarantee_kinds=small)
     rng = np.random.default_rng([seed, _SCENARIO_CODE[scenario], orchard_seed, 0x51A])
-    odometry = scenario in (Scenario.REPEAT, Scenario.REVERSE, Scenario.KIDNAP)
+    odometry = scenario in (
+        Scenario.REPEAT, Scenario.REVERSE, Scenario.KIDNAP, Scenario.STOPREVERSE
+    )  # fmt: skip
     orch = day_changes(base, rng) if odometry else base
     site = SiteToOrchard(orch.bearing_rad, tuple(float(x) for x in orch.geo_offset))
 
     # --- route, motion, scan poses (site frame)
-    plans = plan_passes(scenario, orch, vehicle.headland_m)
+    side = 1 if sensor_side > 0 else -1
+    if plans is None:
+        plans = plan_passes(scenario, orch, vehicle.headland_m, side)
+    else:
+        plans = [replace(p, sensor_side=side) for p in plans]
     path = build_path(orch, plans)
     t0 = float(np.round(rng.uniform(1.0e5, 5.0e5), 3))
     motion = drive(path, vehicle, rng, t0)
@@ -211,6 +251,10 @@ def simulate(
     sweep_mid = 0.5 * float(ray_dt[-1])
     scan_t = t0 + np.arange(int((t_end - t0 - 2 * sweep_mid) * sensor.rate_hz)) / sensor.rate_hz
     scans = poses_at(motion, orch, scan_t + sweep_mid, sensor.mount_height_m)
+    # A LiDAR on the left is the right one mirrored in the vehicle's x-z plane: cast the same
+    # rays through the rotation with its y column negated (R diag(1, -1, 1) maps the right-hand
+    # rays onto the left-hand ones, and the caster's footprint, -R[:, 1], onto the left).
+    scan_rot = scans.R if side > 0 else scans.R * np.array([1.0, -1.0, 1.0])
 
     # --- ray casting
     prim = orch.primitives
@@ -222,7 +266,7 @@ def simulate(
     for a in range(0, len(scan_t), SCAN_CHUNK):
         b = min(a + SCAN_CHUNK, len(scan_t))
         r, h = cast_scans(
-            scans.xyz[a:b], scans.R[a:b], np.arange(a, b, dtype=np.int64), dirs,
+            scans.xyz[a:b], scan_rot[a:b], np.arange(a, b, dtype=np.int64), dirs,
             prim.center, prim.axes, prim.yaw, prim.kind, prim.extinction, bc, br,
             start, items, gorigin, cell, nx, ny,
             orch.terrain.params, orch.terrain.lipschitz, sensor.max_range_m, sensor.range_noise_m,
@@ -234,7 +278,7 @@ def simulate(
     hh = np.concatenate(hits) if hits else np.zeros((0, len(dirs)), np.int32)
     si, ji = np.nonzero(hh != -2)
     rng_m = rr[si, ji].astype(np.float64)
-    pts_site = hit_points(scans.xyz, scans.R, dirs, si, ji, rng_m)
+    pts_site = hit_points(scans.xyz, scan_rot, dirs, si, ji, rng_m)
     ptime = scan_t[si] + ray_dt[ji]
     hit = hh[si, ji]
     is_prim = hit != GROUND_HIT
@@ -260,7 +304,7 @@ def simulate(
         gps_time=ptime,
         trajectory=Trajectory(time=traj_t, xyz=traj_xyz - origin, rpy=rpy),
         origin=origin.astype(np.float64),
-        sensor_side=1,
+        sensor_side=side,
         sources=(f"simulate:{scenario.value}:orchard_seed={orchard_seed}:seed={seed}",),
     )
     passes, observations, t_seen = _pass_tables(plans, motion, orch, frame, site)
