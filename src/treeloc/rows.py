@@ -7,7 +7,8 @@ of trees, scanned once, in one gear. Points of turns belong to no pass. Passes a
 - where the direction of motion relative to the heading flips (a gear change: the vehicle keeps
   its heading, its motion reverses), with or without a stop in between;
 - at the ends of partial rows: where the path leaves its alley sideways (entering or leaving a
-  row mid-way), even when the heading before and after agrees.
+  row mid-way), even when the heading before and after agrees, and at gaps in the poses
+  longer than a stop, unless the path goes on where it left off.
 
 A *stop* is a stretch of at least ``stop_min_s`` where the vehicle moves slower than
 ``min_speed_m_s``. The stretches on either side of a stop are one pass if the motion goes on the
@@ -204,6 +205,9 @@ def find_row_passes(traj: Trajectory, cfg: RowConfig) -> list[RowPass]:
     pieces: list[tuple[int, int]] = []
     for g in (-1, 1):
         pieces.extend(_runs(label == g))
+    # A gap in the poses longer than a stop hides what the vehicle did: break there too.
+    gaps = np.flatnonzero(np.diff(t) > cfg.stop_min_s) + 1
+    pieces = [piece for a, b in pieces for piece in _cut(a, b, gaps)]
     pieces.sort()
     # Runs broken only by a wobble or a stop are one pass: same gear, the heading on both sides
     # agrees, and the path goes on where it left off (not in the next alley, not backwards).
@@ -266,6 +270,13 @@ def _continues(
     sideways = abs(float(gap[0] * travel[1] - gap[1] * travel[0]))
     onwards = float(gap @ travel)
     return sideways <= cfg.join_max_lateral_m and onwards >= -cfg.join_max_lateral_m
+
+
+def _cut(a: int, b: int, at: NDArray[np.int64]) -> list[tuple[int, int]]:
+    """Split the index range [a, b) before each index of ``at`` inside it."""
+    inner = at[(at > a) & (at < b)].tolist()
+    edges = [a, *inner, b]
+    return list(zip(edges[:-1], edges[1:], strict=True))
 
 
 def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
