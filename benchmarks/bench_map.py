@@ -1,46 +1,168 @@
-"""Benchmark: ``treeloc map`` on the full simulated ``map`` survey (target: < 30 s on 2 cores).
+"""Benchmark: ``treeloc map`` against ``laspy.read`` of the same LAZ (target: ratio <= 2).
 
-Prints points per second end to end (read + pipeline + GeoPackage write) and the share of each
-stage, and the machine. Run: ``NUMBA_CACHE_DIR=/tmp/numba_cache python benchmarks/bench_map.py``.
+Both are timed in one run, each in a fresh process (wall clock from the parent, so interpreter
+start and imports count, as a user sees them), alternately, ``--repeats`` times, after one
+``treeloc map`` that warms the numba cache; medians are printed with their ratio. A separate
+profiled run (cProfile, in a fresh process) gives the stage table, and another fresh process
+the import times (loading the config; whether numba got imported).
+
+Run: ``NUMBA_CACHE_DIR=/tmp/numba_cache python benchmarks/bench_map.py [--survey DIR]``; without
+``--survey`` the full simulated ``map`` survey (orchard 0, seed 0) is simulated first.
 """
 
 from __future__ import annotations
 
+import argparse
+import cProfile  # noqa: F401  (run as a module in the child)
 import os
 import platform
+import pstats
+import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
+#: stages of the profile: (label, module file suffix, function name); cumulative seconds
+STAGES = (
+    ("read LAZ (laspy + lazrs)", "io/las.py", "read_points"),
+    ("read trajectory CSV", "io/trajectory.py", "read_trajectory"),
+    ("rows: find passes", "treeloc/rows.py", "find_row_passes"),
+    ("rows: points of each pass", "treeloc/rows.py", "pass_point_indices|pass_points"),
+    ("rows: row coordinates", "treeloc/rows.py", "row_coordinates"),
+    ("ground", "treeloc/ground.py", "height_above_ground"),
+    ("slices", "treeloc/slices.py", "compute_slices"),
+    ("segmentation (HSMM)", "treeloc/segment.py", "segment_row"),
+    ("trees and signatures", "treeloc/pipeline.py", "pass_trees"),
+    ("default match likelihood", "treeloc/likelihood.py", "default_match_likelihood"),
+    ("GeoPackage write", "io/mapfile.py", "write_map"),
+    ("input checksums", "io/survey.py", "file_checksum"),
+)
+
+IMPORTS = """
+import sys, time
+t0 = time.perf_counter()
+import treeloc.config
+t1 = time.perf_counter()
+numba_after_config = "numba" in sys.modules
+import treeloc.app, treeloc.pipeline, treeloc.io.survey, treeloc.io.mapfile, treeloc.likelihood
+import importlib.util, laspy
+if importlib.util.find_spec("treeloc._rows_kernels"):
+    import treeloc._rows_kernels
+t2 = time.perf_counter()
+print(t1 - t0, int(numba_after_config), t2 - t0)
+"""
+
+LASPY_READ = """
+import sys, time
+t0 = time.perf_counter()
+import laspy
+las = laspy.read(sys.argv[1])
+print(time.perf_counter() - t0, len(las.points))
+"""
+
+
+def _wall(cmd: list[str]) -> tuple[float, str]:
+    t0 = time.perf_counter()
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    return time.perf_counter() - t0, out
+
+
+def _machine() -> str:
+    cpu = next(
+        (
+            line.split(":", 1)[1].strip()
+            for line in Path("/proc/cpuinfo").read_text().splitlines()
+            if line.startswith("model name")
+        ),
+        platform.processor(),
+    )
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def _load() -> str:
+    try:
+        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:
+        return "n/a"
+
+
+def stage_table(survey: Path, out: Path, prof: Path) -> list[tuple[str, float]]:
+    """Profile one ``treeloc map`` in a fresh process; cumulative seconds per stage + total."""
+    cmd = [sys.executable, "-m", "cProfile", "-o", str(prof), "-m", "treeloc", "map"]
+    wall, _ = _wall([*cmd, str(survey), "-o", str(out), "--quiet", "--overwrite"])
+    stats = pstats.Stats(str(prof)).stats  # type: ignore[attr-defined]
+    rows = []
+    for label, suffix, name in STAGES:
+        cum = sum(
+            v[3]
+            for (f, _line, fn), v in stats.items()
+            if fn in name.split("|") and f.endswith(suffix)
+        )
+        rows.append((label, cum))
+    rows.append(("whole command (profiled, wall)", wall))
+    return rows
+
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--survey", type=Path, help="survey folder (default: simulate the map survey)")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
     from treeloc import __version__
-    from treeloc.app import run_map
-    from treeloc.io.survey import load_survey
-    from treeloc.pipeline import map_survey
-    from treeloc.simulate import Scenario, simulate, write_survey
 
-    with tempfile.TemporaryDirectory() as tmp:
-        folder = write_survey(Path(tmp) / "map", simulate(Scenario.MAP, orchard_seed=0, seed=0))
-        run_map(folder, Path(tmp) / "warm.gpkg")  # JIT warm-up (cached kernels on later runs)
-        t0 = time.perf_counter()
-        survey = load_survey(folder)
-        t_read = time.perf_counter() - t0
-        result = map_survey(survey)
-        t_pipe = time.perf_counter() - t0 - t_read
-        t1 = time.perf_counter()
-        run_map(folder, Path(tmp) / "map.gpkg")
-        t_cmd = time.perf_counter() - t1
-    n = len(survey)
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("model name")), platform.processor())
-    print(f"treeloc {__version__} on {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}")
-    print(f"survey: {n:,} points, {len(result.passes)} row passes, {len(result.trees)} trees")
-    print(f"treeloc map end to end: {t_cmd:.2f} s = {n / t_cmd:,.0f} points/s (target < 30 s)")
-    stages = {"read LAZ + trajectory": t_read, **{f"pipeline: {k}": v for k, v in result.timings.items()}}
-    total = t_read + t_pipe
-    for k, v in stages.items():
-        print(f"  {k:28s} {v:6.2f} s  {100 * v / total:5.1f}%")
-    print(f"  {'GeoPackage write + checksums':28s} {max(t_cmd - total, 0):6.2f} s")
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        survey = args.survey
+        if survey is None:
+            from treeloc.simulate import Scenario, simulate, write_survey
+
+            survey = write_survey(tmp / "map", simulate(Scenario.MAP, orchard_seed=0, seed=0))
+        laz = next(p for p in (survey / "points.laz", survey / "points.las") if p.is_file())
+        size_mb = laz.stat().st_size / 1e6
+        treeloc_map = [
+            sys.executable,
+            "-m",
+            "treeloc",
+            "map",
+            str(survey),
+            "-o",
+            str(tmp / "m.gpkg"),
+        ]
+        treeloc_map += ["--quiet", "--overwrite"]
+        print(f"treeloc {__version__} on {_machine()}; load average before: {_load()}")
+        _wall(treeloc_map)  # warm the numba cache
+        read_wall, read_inner, map_wall = [], [], []
+        n_points = 0
+        for _ in range(args.repeats):
+            w, out = _wall([sys.executable, "-c", LASPY_READ, str(laz)])
+            read_wall.append(w)
+            inner, n = out.split()
+            read_inner.append(float(inner))
+            n_points = int(n)
+            map_wall.append(_wall(treeloc_map)[0])
+        imp_cfg, numba_loaded, imp_all = (
+            float(x) for x in _wall([sys.executable, "-c", IMPORTS])[1].split()
+        )
+        stages = stage_table(survey, tmp / "p.gpkg", tmp / "map.prof")
+        load_after = _load()
+    r, ri, m = (statistics.median(v) for v in (read_wall, read_inner, map_wall))
+    print(f"survey: {laz} ({size_mb:.1f} MB, {n_points:,} points)")
+    print(f"fresh processes, wall clock, median of {args.repeats}:")
+    print(f"  laspy.read            {r:6.2f} s  (process; the read itself {ri:.2f} s)")
+    print(f"  treeloc map           {m:6.2f} s  = {n_points / m:,.0f} points/s")
+    print(
+        f"  ratio map / read      {m / r:6.2f}    (vs the read itself: {m / ri:.2f}; target <= 2)"
+    )
+    print(
+        f"imports: treeloc.config {imp_cfg:.2f} s (numba imported: {'yes' if numba_loaded else 'no'}); "
+        f"everything treeloc map imports {imp_all:.2f} s"
+    )
+    print("stages of one profiled treeloc map (cProfile, cumulative s):")
+    for label, sec in stages:
+        print(f"  {label:32s} {sec:6.2f}")
+    print(f"load average after: {load_after} (a shared machine: compare runs at similar load)")
 
 
 if __name__ == "__main__":

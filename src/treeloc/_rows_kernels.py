@@ -10,6 +10,9 @@ import numba as nb
 import numpy as np
 from numpy.typing import NDArray
 
+#: points per task of the parallel loop (they share a walk along the time knots)
+CHUNK = 4096
+
 
 @nb.njit(cache=True, inline="always")
 def _lower_bound(a: float, b: float, c: float, s: float) -> float:
@@ -69,6 +72,77 @@ def _interp(x: float, xp: NDArray[np.float64], fp: NDArray[np.float64], j: int) 
     return slope * (x - xp[j]) + fp[j]
 
 
+@nb.njit(cache=True, inline="always")
+def _project_one(
+    qx: float,
+    qy: float,
+    g: float,
+    path_s: NDArray[np.float64],
+    path_x: NDArray[np.float64],
+    path_y: NDArray[np.float64],
+    tang_x: NDArray[np.float64],
+    tang_y: NDArray[np.float64],
+    dir_x: float,
+    dir_y: float,
+    cos_min: float,
+    sin_max: float,
+    normal_x: float,
+    normal_y: float,
+    n_newton: int,
+) -> tuple[float, float]:
+    """One point of :func:`project_onto_path`, starting from fractional path vertex ``g``."""
+    p = path_s.shape[0]
+    # 1. The vertex the scan was taken from.
+    k0 = int(np.rint(g))
+    k0 = min(max(k0, 0), p - 1)
+    # 2. The nearest vertex, searched outwards with a proof of where to stop.
+    dx = path_x[k0] - qx
+    dy = path_y[k0] - qy
+    best = dx * dx + dy * dy
+    kb = k0
+    for j in range(k0, p):
+        dx = path_x[j] - qx
+        dy = path_y[j] - qy
+        d2 = dx * dx + dy * dy
+        if d2 < best:
+            best = d2
+            kb = j
+        a = dx * dir_x + dy * dir_y
+        b = abs(dy * dir_x - dx * dir_y)
+        if _lower_bound(a, b, cos_min, sin_max) >= best:
+            break
+    for j in range(k0, -1, -1):
+        dx = path_x[j] - qx
+        dy = path_y[j] - qy
+        d2 = dx * dx + dy * dy
+        if d2 < best:
+            best = d2
+            kb = j
+        a = -(dx * dir_x + dy * dir_y)
+        b = abs(dy * dir_x - dx * dir_y)
+        if _lower_bound(a, b, cos_min, sin_max) >= best:
+            break
+    # 3. Refine along the tangent, then extrapolate linearly beyond the path's ends.
+    s = path_s[kb]
+    seg = kb
+    for _ in range(n_newton):
+        seg = _segment(s, path_s, seg)
+        cx = _interp(s, path_s, path_x, seg)
+        cy = _interp(s, path_s, path_y, seg)
+        tx = _interp(s, path_s, tang_x, seg)
+        ty = _interp(s, path_s, tang_y, seg)
+        s = s + (qx - cx) * tx + (qy - cy) * ty
+    seg = _segment(s, path_s, seg)
+    cx = _interp(s, path_s, path_x, seg)
+    cy = _interp(s, path_s, path_y, seg)
+    tx = _interp(s, path_s, tang_x, seg)
+    ty = _interp(s, path_s, tang_y, seg)
+    over = s - min(max(s, path_s[0]), path_s[p - 1])
+    cx += over * tx
+    cy += over * ty
+    return s, (qx - cx) * normal_x + (qy - cy) * normal_y
+
+
 @nb.njit(cache=True, parallel=True)
 def project_onto_path(
     x: NDArray[np.float64],
@@ -116,71 +190,27 @@ def project_onto_path(
     (:func:`treeloc.rows._row_coordinates_kdtree`), step for step.
     """
     n = x.shape[0]
-    p = path_s.shape[0]
     m = knot_time.shape[0]
     s_out = np.empty(n)
     lat_out = np.empty(n)
-    for i in nb.prange(n):
-        qx = x[i]
-        qy = y[i]
-        # 1. The vertex the scan was taken from.
-        ti = t[i]
-        if ti <= knot_time[0]:
-            g = knot_index[0]
-        elif ti >= knot_time[m - 1]:
-            g = knot_index[m - 1]
-        else:
-            r = np.searchsorted(knot_time, ti, side="right") - 1
-            g = knot_index[r] + (knot_index[r + 1] - knot_index[r]) * (ti - knot_time[r]) / (
-                knot_time[r + 1] - knot_time[r]
-            )
-        k0 = int(np.rint(g))
-        k0 = min(max(k0, 0), p - 1)
-        # 2. The nearest vertex, searched outwards with a proof of where to stop.
-        dx = path_x[k0] - qx
-        dy = path_y[k0] - qy
-        best = dx * dx + dy * dy
-        kb = k0
-        for j in range(k0, p):
-            dx = path_x[j] - qx
-            dy = path_y[j] - qy
-            d2 = dx * dx + dy * dy
-            if d2 < best:
-                best = d2
-                kb = j
-            a = dx * dir_x + dy * dir_y
-            b = abs(dy * dir_x - dx * dir_y)
-            if _lower_bound(a, b, cos_min, sin_max) >= best:
-                break
-        for j in range(k0, -1, -1):
-            dx = path_x[j] - qx
-            dy = path_y[j] - qy
-            d2 = dx * dx + dy * dy
-            if d2 < best:
-                best = d2
-                kb = j
-            a = -(dx * dir_x + dy * dir_y)
-            b = abs(dy * dir_x - dx * dir_y)
-            if _lower_bound(a, b, cos_min, sin_max) >= best:
-                break
-        # 3. Refine along the tangent, then extrapolate linearly beyond the path's ends.
-        s = path_s[kb]
-        seg = kb
-        for _ in range(n_newton):
-            seg = _segment(s, path_s, seg)
-            cx = _interp(s, path_s, path_x, seg)
-            cy = _interp(s, path_s, path_y, seg)
-            tx = _interp(s, path_s, tang_x, seg)
-            ty = _interp(s, path_s, tang_y, seg)
-            s = s + (qx - cx) * tx + (qy - cy) * ty
-        seg = _segment(s, path_s, seg)
-        cx = _interp(s, path_s, path_x, seg)
-        cy = _interp(s, path_s, path_y, seg)
-        tx = _interp(s, path_s, tang_x, seg)
-        ty = _interp(s, path_s, tang_y, seg)
-        over = s - min(max(s, path_s[0]), path_s[p - 1])
-        cx += over * tx
-        cy += over * ty
-        s_out[i] = s
-        lat_out[i] = (qx - cx) * normal_x + (qy - cy) * normal_y
+    n_chunks = (n + CHUNK - 1) // CHUNK
+    for c in nb.prange(n_chunks):
+        # Points come in time order: walk the knots along with them, chunk by chunk.
+        r = 0
+        for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            ti = t[i]
+            if ti < knot_time[r] or (r + 1 < m and ti >= knot_time[r + 1] + 1.0):
+                r = max(0, np.searchsorted(knot_time, ti, side="right") - 1)
+            while r + 1 < m and ti >= knot_time[r + 1]:
+                r += 1
+            if r + 1 >= m or ti < knot_time[0]:
+                g = knot_index[r]
+            else:
+                g = knot_index[r] + (knot_index[r + 1] - knot_index[r]) * (ti - knot_time[r]) / (
+                    knot_time[r + 1] - knot_time[r]
+                )
+            s_out[i], lat_out[i] = _project_one(
+                x[i], y[i], g, path_s, path_x, path_y, tang_x, tang_y,
+                dir_x, dir_y, cos_min, sin_max, normal_x, normal_y, n_newton,
+            )  # fmt: skip
     return s_out, lat_out
