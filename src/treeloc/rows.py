@@ -221,6 +221,9 @@ def find_row_passes(traj: Trajectory, cfg: RowConfig) -> list[RowPass]:
     for a, b in runs:
         for a2, b2 in _split_by_heading(yaw[a:b], cfg.max_heading_deviation_rad):
             i0, i1 = a + a2, a + b2
+            geared = label[i0:i1][label[i0:i1] != 0]
+            if geared.size == 0:
+                continue  # only the slow or turning stretch between two joined runs
             moving = ~mo.stopped[i0:i1]
             seg_xy = xy[i0:i1][moving]
             if seg_xy.shape[0] < 3:
@@ -229,7 +232,7 @@ def find_row_passes(traj: Trajectory, cfg: RowConfig) -> list[RowPass]:
             if step.sum() < cfg.min_row_length_m:
                 continue
             heading = float(np.median(yaw[i0:i1]))
-            gear = int(label[i0:i1][label[i0:i1] != 0][0])
+            gear = int(geared[0])
             path_s, path_xy, knot_index = _smoothed_path(seg_xy, cfg)
             passes.append(
                 RowPass(
