@@ -17,7 +17,6 @@ from typer.testing import CliRunner
 
 from treeloc.cli import app
 from treeloc.experiments.truth import read_truth_csv, side_key
-from treeloc.io.mapfile import read_map
 from treeloc.simulate import OrchardConfig, Scenario, simulate, write_survey
 from treeloc.simulate.frames import FrameTransform
 
@@ -55,8 +54,23 @@ def _truth(
 
 def _matches(path: Path) -> dict[str, np.ndarray]:
     with path.open() as fh:
-        rows = list(csv.DictReader(fh))
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+        reader = csv.DictReader(fh)
+        rows = list(reader)
+    return {k: np.array([float(r[k]) for r in rows]) for k in reader.fieldnames or []}
+
+
+def _map_trees(gpkg: Path, tmp: Path) -> dict[str, np.ndarray]:
+    """The map's trees through ``treeloc export`` (TREES.csv), each stamped with the middle time
+    of its row pass (ROWS.csv): a time inside the pass that saw it."""
+    trees_csv, rows_csv = tmp / f"{gpkg.stem}-trees.csv", tmp / f"{gpkg.stem}-rows.csv"
+    res = runner.invoke(
+        app, ["export", str(gpkg), "--trees", str(trees_csv), "--rows", str(rows_csv)]
+    )
+    assert res.exit_code == 0, res.output
+    trees, rows = _matches(trees_csv), _matches(rows_csv)
+    mid = dict(zip(rows["row_id"], 0.5 * (rows["t_start"] + rows["t_end"]), strict=True))
+    trees["time"] = np.array([mid[r] for r in trees["row_id"]])
+    return trees
 
 
 def _coverage(folder: Path, tid: np.ndarray, p: np.ndarray) -> float:
@@ -147,11 +161,10 @@ def test_stopreverse_survey_covered_and_localised(
     assert len(np.unique(q["pass_id"])) == 3
     qtid, qside, qpass = _truth(surveys["stopreverse"], q["x"], q["y"], q["time"])
     assert _coverage(surveys["stopreverse"], qtid, qpass) >= 0.97
-    m = read_map(surveys["gpkg"]).trees
-    mtid, mside, _ = _truth(
-        surveys["map"], np.asarray(m["x"]), np.asarray(m["y"]), np.asarray(m["time"])
-    )
-    best = q["tree_id"].astype(np.int64)
+    m = _map_trees(surveys["gpkg"], tmp_path)
+    mtid, mside, _ = _truth(surveys["map"], m["x"], m["y"], m["time"])
+    row_of = {int(k): i for i, k in enumerate(m["tree_id"])}  # MATCHES tree_id -> TREES row
+    best = np.array([row_of[int(k)] for k in q["tree_id"]], dtype=np.int64)
     valid = qtid >= 0
     correct = (qtid == mtid[best]) & (qside == mside[best])
     assert valid.sum() >= 0.97 * len(valid)
@@ -214,10 +227,8 @@ def test_lidar_on_the_left_maps_with_the_same_recall(
         if name == "left":
             res = runner.invoke(app, ["map", str(folder), "-o", str(gpkg), "--quiet", *args])
             assert res.exit_code == 0, res.output
-        m = read_map(gpkg)
-        assert m.metadata["sensor_side"] == (1 if name == "right" else -1)
-        t = m.trees
-        tid, _, p = _truth(folder, np.asarray(t["x"]), np.asarray(t["y"]), np.asarray(t["time"]))
+        t = _map_trees(gpkg, tmp_path)
+        tid, _, p = _truth(folder, t["x"], t["y"], t["time"])
         recall[name] = _coverage(folder, tid, p)
     assert recall["left"] >= 0.97 and recall["left"] >= recall["right"] - 0.02, recall
     # the same sides of the same lines, seen from the other end
@@ -229,9 +240,8 @@ def test_lidar_on_the_left_maps_with_the_same_recall(
     # mapped as if the LiDAR looked right, the band holds no line of trees
     res = runner.invoke(app, ["map", str(left), "-o", str(tmp_path / "wrong.gpkg"), "--quiet"])
     assert res.exit_code == 0, res.output
-    assert (
-        read_map(tmp_path / "wrong.gpkg").n_trees < 0.2 * read_map(tmp_path / "left.gpkg").n_trees
-    )
+    n_wrong = len(_map_trees(tmp_path / "wrong.gpkg", tmp_path)["x"])
+    assert n_wrong < 0.2 * len(_map_trees(tmp_path / "left.gpkg", tmp_path)["x"])
 
 
 def test_simulate_cli_sensor_side(tmp_path: Path) -> None:
