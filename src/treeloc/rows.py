@@ -48,6 +48,14 @@ NEWTON_STEPS = 2
 MIN_PATH_COSINE = 0.2
 
 
+def _no_intervals() -> NDArray[np.float64]:
+    return np.zeros((0, 2))
+
+
+def _no_knots() -> NDArray[np.float64]:
+    return np.zeros(0)
+
+
 @dataclass(frozen=True)
 class RowPass:
     """One row pass.
