@@ -149,6 +149,6 @@ def test_subset_and_serial_parallel_variants_agree():
     serial = _one_vs_many.sized(10, threshold=100)(obs, s.values, s.offsets)
     parallel = _one_vs_many.sized(1000, threshold=100)(obs, s.values, s.offsets)
     assert _one_vs_many.sized(10, threshold=100) is _one_vs_many.serial
-    np.testing.assert_array_equal(serial, parallel)
+    np.testing.assert_allclose(serial, parallel, rtol=1e-12)  # fastmath may reassociate sums
     np.testing.assert_allclose(serial[7], aligned_l1(obs, s[7]))
     assert numba.get_num_threads() == before
