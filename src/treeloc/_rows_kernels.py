@@ -14,17 +14,46 @@ from numpy.typing import NDArray
 CHUNK = 4096
 
 
-@nb.njit(cache=True, inline="always")
-def _lower_bound(a: float, b: float, c: float, s: float) -> float:
-    """Least squared distance any later path vertex can have from the point (see below).
+#: columns of the path table (one row per vertex): arc length, position, unit tangent, and the
+#: slopes of position and tangent over the segment that starts at the vertex (0 on the last)
+S, X, Y, TX, TY = 0, 1, 2, 3, 4
+SLOPE = 4  # column of the slope of column k is k + SLOPE
+N_COLUMNS = 9
+
+
+def path_table(
+    path_s: NDArray[np.float64], path_xy: NDArray[np.float64], tangent: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """(P, 9) table of a path for :func:`project_onto_path`.
+
+    Slopes are computed as ``np.interp`` computes them, ``(f[j+1] - f[j]) / (s[j+1] - s[j])``,
+    so interpolating with them gives ``np.interp``'s numbers.
+    """
+    p = path_s.shape[0]
+    table = np.zeros((p, N_COLUMNS))
+    table[:, S] = path_s
+    table[:, X : Y + 1] = path_xy
+    table[:, TX : TY + 1] = tangent
+    ds = np.diff(path_s)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in (X, Y, TX, TY):
+            table[:-1, k + SLOPE] = np.diff(table[:, k]) / ds
+    return table
+
+
+@nb.njit(cache=True)
+def _can_stop(
+    a: float, b: float, c: float, s: float, inv_c: float, inv_s: float, best: float
+) -> bool:
+    """Whether no later path vertex can be nearer the point than ``best`` (squared distance).
 
     A vertex at along-track offset ``a`` and lateral offset ``b`` (``b >= 0``) from the point, on
     a path whose every segment makes an angle with the travel direction of cosine >= ``c`` and
     sine <= ``s``: a vertex ``D`` metres further along has ``a' >= a + D c`` and
     ``|b'| >= b - D s``. The least value of ``max(0, a + D c)^2 + max(0, b - D s)^2`` over
-    ``D >= 0`` (a convex function) lies at one of four candidates, all evaluated here.
+    ``D >= 0`` (a convex function) lies at one of four candidates; stop if none is below
+    ``best``.
     """
-    best = np.inf
     for k in range(4):
         if k == 0:
             d = 0.0
@@ -33,55 +62,49 @@ def _lower_bound(a: float, b: float, c: float, s: float) -> float:
         elif k == 2:
             if s <= 0.0:
                 continue
-            d = b / s
+            d = b * inv_s
         else:
-            d = -a / c
+            d = -a * inv_c
         if d < 0.0:
             d = 0.0
         u = a + d * c
         v = b - d * s
-        val = (u * u if u > 0.0 else 0.0) + (v * v if v > 0.0 else 0.0)
-        if val < best:
-            best = val
-    return best
+        if (u * u if u > 0.0 else 0.0) + (v * v if v > 0.0 else 0.0) < best:
+            return False
+    return True
 
 
-@nb.njit(cache=True, inline="always")
-def _segment(x: float, xp: NDArray[np.float64], j: int) -> int:
-    """Index ``j`` with ``xp[j] <= x < xp[j+1]`` (clamped to ``[0, P-2]``), walking from a hint."""
-    last = xp.shape[0] - 2
+@nb.njit(cache=True)
+def _segment(x: float, path: NDArray[np.float64], j: int) -> int:
+    """Index ``j`` with ``s[j] <= x < s[j+1]`` (clamped to ``[0, P-2]``), walking from a hint."""
+    last = path.shape[0] - 2
     if j > last:
         j = last
     if j < 0:
         j = 0
-    while j > 0 and x < xp[j]:
+    while j > 0 and x < path[j, S]:
         j -= 1
-    while j < last and x >= xp[j + 1]:
+    while j < last and x >= path[j + 1, S]:
         j += 1
     return j
 
 
-@nb.njit(cache=True, inline="always")
-def _interp(x: float, xp: NDArray[np.float64], fp: NDArray[np.float64], j: int) -> float:
-    """``np.interp(x, xp, fp)`` on segment ``j`` (from :func:`_segment`), clamped at the ends."""
-    if x <= xp[0]:
-        return fp[0]
-    if x >= xp[xp.shape[0] - 1]:
-        return fp[fp.shape[0] - 1]
-    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
-    return slope * (x - xp[j]) + fp[j]
+@nb.njit(cache=True)
+def _interp(x: float, path: NDArray[np.float64], k: int, j: int) -> float:
+    """``np.interp(x, s, column k)`` on segment ``j`` (from :func:`_segment`), clamped."""
+    if x <= path[0, S]:
+        return path[0, k]
+    if x >= path[path.shape[0] - 1, S]:
+        return path[path.shape[0] - 1, k]
+    return path[j, k + SLOPE] * (x - path[j, S]) + path[j, k]
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _project_one(
     qx: float,
     qy: float,
     g: float,
-    path_s: NDArray[np.float64],
-    path_x: NDArray[np.float64],
-    path_y: NDArray[np.float64],
-    tang_x: NDArray[np.float64],
-    tang_y: NDArray[np.float64],
+    path: NDArray[np.float64],
     dir_x: float,
     dir_y: float,
     cos_min: float,
@@ -91,53 +114,54 @@ def _project_one(
     n_newton: int,
 ) -> tuple[float, float]:
     """One point of :func:`project_onto_path`, starting from fractional path vertex ``g``."""
-    p = path_s.shape[0]
+    p = path.shape[0]
+    inv_c = 1.0 / cos_min
+    inv_s = 1.0 / sin_max if sin_max > 0.0 else 0.0
     # 1. The vertex the scan was taken from.
-    k0 = int(np.rint(g))
-    k0 = min(max(k0, 0), p - 1)
+    k0 = min(max(int(np.rint(g)), 0), p - 1)
     # 2. The nearest vertex, searched outwards with a proof of where to stop.
-    dx = path_x[k0] - qx
-    dy = path_y[k0] - qy
+    dx = path[k0, X] - qx
+    dy = path[k0, Y] - qy
     best = dx * dx + dy * dy
     kb = k0
     for j in range(k0, p):
-        dx = path_x[j] - qx
-        dy = path_y[j] - qy
+        dx = path[j, X] - qx
+        dy = path[j, Y] - qy
         d2 = dx * dx + dy * dy
         if d2 < best:
             best = d2
             kb = j
         a = dx * dir_x + dy * dir_y
         b = abs(dy * dir_x - dx * dir_y)
-        if _lower_bound(a, b, cos_min, sin_max) >= best:
+        if _can_stop(a, b, cos_min, sin_max, inv_c, inv_s, best):
             break
     for j in range(k0, -1, -1):
-        dx = path_x[j] - qx
-        dy = path_y[j] - qy
+        dx = path[j, X] - qx
+        dy = path[j, Y] - qy
         d2 = dx * dx + dy * dy
         if d2 < best:
             best = d2
             kb = j
         a = -(dx * dir_x + dy * dir_y)
         b = abs(dy * dir_x - dx * dir_y)
-        if _lower_bound(a, b, cos_min, sin_max) >= best:
+        if _can_stop(a, b, cos_min, sin_max, inv_c, inv_s, best):
             break
     # 3. Refine along the tangent, then extrapolate linearly beyond the path's ends.
-    s = path_s[kb]
+    s = path[kb, S]
     seg = kb
     for _ in range(n_newton):
-        seg = _segment(s, path_s, seg)
-        cx = _interp(s, path_s, path_x, seg)
-        cy = _interp(s, path_s, path_y, seg)
-        tx = _interp(s, path_s, tang_x, seg)
-        ty = _interp(s, path_s, tang_y, seg)
+        seg = _segment(s, path, seg)
+        cx = _interp(s, path, X, seg)
+        cy = _interp(s, path, Y, seg)
+        tx = _interp(s, path, TX, seg)
+        ty = _interp(s, path, TY, seg)
         s = s + (qx - cx) * tx + (qy - cy) * ty
-    seg = _segment(s, path_s, seg)
-    cx = _interp(s, path_s, path_x, seg)
-    cy = _interp(s, path_s, path_y, seg)
-    tx = _interp(s, path_s, tang_x, seg)
-    ty = _interp(s, path_s, tang_y, seg)
-    over = s - min(max(s, path_s[0]), path_s[p - 1])
+    seg = _segment(s, path, seg)
+    cx = _interp(s, path, X, seg)
+    cy = _interp(s, path, Y, seg)
+    tx = _interp(s, path, TX, seg)
+    ty = _interp(s, path, TY, seg)
+    over = s - min(max(s, path[0, S]), path[p - 1, S])
     cx += over * tx
     cy += over * ty
     return s, (qx - cx) * normal_x + (qy - cy) * normal_y
@@ -150,11 +174,7 @@ def project_onto_path(
     t: NDArray[np.float64],
     knot_time: NDArray[np.float64],
     knot_index: NDArray[np.float64],
-    path_s: NDArray[np.float64],
-    path_x: NDArray[np.float64],
-    path_y: NDArray[np.float64],
-    tang_x: NDArray[np.float64],
-    tang_y: NDArray[np.float64],
+    path: NDArray[np.float64],
     dir_x: float,
     dir_y: float,
     cos_min: float,
@@ -170,8 +190,7 @@ def project_onto_path(
     x, y : (N,) point positions, metres.
     t : (N,) point times, seconds.
     knot_time, knot_index : (M,) the path vertex (fractional index) the vehicle was at, by time.
-    path_s, path_x, path_y : (P,) the path's vertices and their arc length, metres.
-    tang_x, tang_y : (P,) unit tangents at the vertices.
+    path : (P, 9) the path's table (:func:`path_table`).
     dir_x, dir_y : unit travel direction of the pass (its chord).
     cos_min, sin_max : bounds on the angle between any path segment and (dir_x, dir_y).
     normal_x, normal_y : unit vector towards the sensor side.
@@ -184,7 +203,7 @@ def project_onto_path(
     Notes
     -----
     Each point starts at the vertex its scan was taken from (the time knots), then the nearest
-    vertex is found by walking along the path in both directions until :func:`_lower_bound`
+    vertex is found by walking along the path in both directions until :func:`_can_stop`
     proves no farther vertex can be nearer: the same vertex as a KD-tree over all vertices gives
     (up to ties), at a few vertices per point. The refinement is the reference one
     (:func:`treeloc.rows._row_coordinates_kdtree`), step for step.
@@ -210,7 +229,6 @@ def project_onto_path(
                     knot_time[r + 1] - knot_time[r]
                 )
             s_out[i], lat_out[i] = _project_one(
-                x[i], y[i], g, path_s, path_x, path_y, tang_x, tang_y,
-                dir_x, dir_y, cos_min, sin_max, normal_x, normal_y, n_newton,
-            )  # fmt: skip
+                x[i], y[i], g, path, dir_x, dir_y, cos_min, sin_max, normal_x, normal_y, n_newton
+            )
     return s_out, lat_out

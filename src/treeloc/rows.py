@@ -472,18 +472,15 @@ def row_coordinates(
     cone = _path_cone(row) if gps_time is not None and row.knot_time.size >= 2 else None
     if cone is None or xy.shape[0] == 0:
         return _row_coordinates_kdtree(xy, row, sensor_side)
-    from treeloc._rows_kernels import project_onto_path
+    from treeloc._rows_kernels import path_table, project_onto_path
 
     d, cos_min, sin_max = cone
-    tang = _path_tangents(row)
     n = row.sensor_normal(sensor_side)
     xy = np.asarray(xy, dtype=np.float64)
+    path = path_table(row.path_s, row.path_xy, _path_tangents(row))
     return project_onto_path(  # type: ignore[no-any-return]
-        xy[:, 0], xy[:, 1], np.asarray(gps_time, dtype=np.float64),
-        row.knot_time, row.knot_index,
-        row.path_s, np.ascontiguousarray(row.path_xy[:, 0]), np.ascontiguousarray(row.path_xy[:, 1]),
-        np.ascontiguousarray(tang[:, 0]), np.ascontiguousarray(tang[:, 1]),
-        float(d[0]), float(d[1]), cos_min, sin_max, float(n[0]), float(n[1]), NEWTON_STEPS,
+        xy[:, 0], xy[:, 1], np.asarray(gps_time, dtype=np.float64), row.knot_time, row.knot_index,
+        path, float(d[0]), float(d[1]), cos_min, sin_max, float(n[0]), float(n[1]), NEWTON_STEPS,
     )  # fmt: skip
 
 
