@@ -21,14 +21,16 @@ from treeloc.simulate import OrchardConfig, Scenario, simulate, write_survey
 from treeloc.simulate.frames import FrameTransform
 
 runner = CliRunner()
-# A small orchard whose rows are long enough (20 positions) for the two sides of a line to be
-# told apart without the gear: on 10-position rows a side read forwards and the other side read
-# backwards are near twins, and "direction unknown" is a coin toss there.
+# A small orchard whose rows are long enough for the two sides of a line to be told apart
+# without the gear: on very short rows one side read forwards and the other side read backwards
+# are near twins, and with the direction unknown the localiser cannot choose between them.
+# Scan rate: at the --small default (6 Hz) the segmentation itself degrades.
 ORCHARD = OrchardConfig(n_lines=4, n_positions=20)
 ORCHARD_SEED = 4
 RATE_HZ = 10.0
-#: a detection is of the truth tree whose trunk is nearest, within this (trunk estimates of
-#: this orchard are off by up to 2.1 m where the lowest canopy hides the trunk)
+#: a detection is of the truth tree whose trunk is nearest, within this: less than half a tree
+#: spacing, and tolerant of the trunk estimate where the lowest canopy hides the trunk (the
+#: trunk estimate is not what these tests are about)
 TRUTH_RADIUS_M = 2.5
 
 
