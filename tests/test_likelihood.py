@@ -144,3 +144,13 @@ def test_self_calibration_on_a_reverse_pass_compares_mirrored_signatures(method)
     assert sc.reversed.mean() > 0.9
     # the same-tree differences are those of the mirrored comparison, not about 2x wider
     assert np.median(sc.same_diffs) == pytest.approx(np.median(truth[sc.obs_index]), rel=0.15)
+
+
+def test_shipped_default_table_equals_the_computed_one():
+    from treeloc.likelihood import _default_match_likelihood
+
+    shipped = default_match_likelihood()
+    computed = _default_match_likelihood(NoiseModel(), CalibrationConfig())
+    np.testing.assert_allclose(shipped.d, computed.d, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(shipped.value, computed.value, rtol=0, atol=1e-15)
+    assert shipped.floor == computed.floor and shipped.scale == computed.scale

@@ -27,6 +27,7 @@ Three ways to get a table:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numba
@@ -296,6 +297,28 @@ def paired_differences(va, oa, vb, ob):
 def default_match_likelihood(
     noise: NoiseModel | None = None, cfg: CalibrationConfig | None = None
 ) -> MatchLikelihood:
-    """Match likelihood without calibration data, from the paper's noise model (Sec. 4.4)."""
-    cfg = cfg or CalibrationConfig()
+    """Match likelihood without calibration data, from the paper's noise model (Sec. 4.4).
+
+    Deterministic (the noise model is seeded): computed once per process and configuration;
+    the table of the default noise model and configuration ships with the package
+    (``treeloc/data/default_match_likelihood.json``, tested equal to the computed one), so
+    mapping does not simulate it every time.
+    """
+    noise, cfg = noise or NoiseModel(), cfg or CalibrationConfig()
+    if noise == NoiseModel() and cfg == CalibrationConfig():
+        return _shipped_default()
+    return _default_match_likelihood(noise, cfg)
+
+
+@functools.lru_cache(maxsize=1)
+def _shipped_default() -> MatchLikelihood:
+    import json
+    from importlib.resources import files
+
+    table = json.loads(files("treeloc").joinpath("data/default_match_likelihood.json").read_text())
+    return MatchLikelihood.from_table(table)
+
+
+@functools.lru_cache(maxsize=8)
+def _default_match_likelihood(noise: NoiseModel, cfg: CalibrationConfig) -> MatchLikelihood:
     return calibrate(simulate_same_tree_differences(noise, cfg.scale), cfg=cfg)
