@@ -49,7 +49,7 @@ def test_good_survey_loads_with_offset_removed(tmp_path: Path) -> None:
         ("outside", "outside the trajectory's span"),
         ("no_gps_time", "has no GPS time"),
         ("no_points", "holds no points"),
-        ("not_las", "not a readable LAS/LAZ"),
+        ("not_las", "not a LAS/LAZ file"),
         ("no_folder", "no such file or folder"),
         ("no_trajectory", "no trajectory.csv"),
     ],
@@ -75,7 +75,7 @@ def test_bad_input_is_one_line_naming_the_file(tmp_path: Path, mutate: str, need
         bad_file.write_text("")
     elif mutate == "outside":
         bad_file = folder / "points.laz"
-        write_points(bad_file, np.zeros((5, 3)), np.array([100.5, 101, 102, 103, 200.0]), origin=ORIGIN)
+        write_points(bad_file, np.arange(15.0).reshape(5, 3), np.array([100.5, 101, 102, 103, 200.0]), origin=ORIGIN)
     elif mutate == "no_gps_time":
         bad_file = folder / "points.laz"
         las = laspy.LasData(laspy.LasHeader(point_format=0, version="1.2"))

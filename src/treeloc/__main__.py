@@ -1,3 +1,3 @@
 from treeloc.cli import main
 
-main()
+raise SystemExit(main())

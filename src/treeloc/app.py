@@ -15,7 +15,7 @@ from typing import Any
 
 from treeloc.config import Direction, DirectionModel, Mode, MotionModel, TreelocConfig, load_config
 from treeloc.errors import InputError
-from treeloc.io.atomic import atomic_paths, check_output, run_json_path
+from treeloc.io.atomic import check_output, with_run_json, write_all
 
 #: a ``progress(iterable, label, total)`` wrapper (a progress bar), or None
 Progress = Any
@@ -68,6 +68,7 @@ def run_map(
     from treeloc.io.mapfile import write_map
     from treeloc.io.provenance import run_record
     from treeloc.io.survey import load_survey
+    from treeloc.io.validate import no_trees_error
     from treeloc.pipeline import map_survey
     from treeloc.treemap import TreeMap
 
@@ -78,6 +79,8 @@ def run_map(
     s = load_survey(survey, trajectory, sensor_side=sensor_side)
     t_read = time.perf_counter() - t0
     result = map_survey(s, cfg, progress)
+    if len(result.trees) == 0:
+        raise no_trees_error(s, result, cfg, "map")  # an empty map is never a success
     provenance = run_record(
         "map",
         inputs=s.sources,
@@ -143,22 +146,27 @@ def run_localise(
     """``treeloc localise``: segment the query survey, match its trees to the map, write MATCHES.csv."""
     import numpy as np
 
-    from treeloc.io.export import MATCHES_COLUMNS, write_csv
+    from treeloc.io.export import MATCHES_COLUMNS, csv_text
     from treeloc.io.mapfile import read_map
     from treeloc.io.provenance import run_record
     from treeloc.io.survey import load_survey
+    from treeloc.io.validate import no_trees_error
     from treeloc.localise import localise_trees
     from treeloc.pipeline import map_survey
 
     mode, direction, model = Mode(mode), Direction(direction), MotionModel(model)
-    outputs = [output, run_json_path(output)]
-    for o in outputs:
-        check_output(o, overwrite)
+    outputs = with_run_json(output, overwrite)  # checked; `-o -` (stdout): no run.json
     t0 = time.perf_counter()
     tree_map = read_map(map_path)
     cfg = query_config(tree_map, config, overrides)
+    if start_row is not None:
+        from treeloc.localise import _start_row_prior
+
+        _start_row_prior(tree_map, start_row)  # an unknown row fails before the survey is read
     s = load_survey(survey, trajectory, sensor_side=sensor_side)
     result = map_survey(s, cfg, progress)
+    if len(result.trees) == 0:
+        raise no_trees_error(s, result, cfg, "localisation")
     matches = localise_trees(tree_map, result, mode, direction, model, start_row, cfg.localisation)
     t = result.trees
     mt = tree_map.trees
@@ -183,9 +191,8 @@ def run_localise(
         model=model.value,
         start_row=start_row,
     )
-    with atomic_paths(outputs, overwrite) as (tmp_csv, tmp_run):
-        write_csv(tmp_csv, MATCHES_COLUMNS, columns, overwrite=True)
-        tmp_run.write_text(json.dumps(record, indent=1))
+    contents = [csv_text(MATCHES_COLUMNS, columns), json.dumps(record, indent=1)]
+    write_all(list(zip(outputs, contents, strict=False)), overwrite)
     return LocaliseSummary(
         output, len(t), len(result.passes), tree_map.n_trees, mode, direction,
         int((matches.probability > 0.9).sum()), time.perf_counter() - t0,
@@ -213,6 +220,7 @@ def run_calibrate(
     from treeloc.likelihood import calibrate
     from treeloc.pipeline import map_survey
 
+    check_output(map_path, overwrite=True)  # replaced in place: a writable regular file
     tree_map = read_map(map_path)
     cfg = query_config(tree_map, config, overrides)
     sigs, row_starts = tree_map.height_signature, tree_map.row_starts

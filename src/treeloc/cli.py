@@ -44,6 +44,7 @@ def _version(value: bool) -> None:
 @app.callback()
 def _root(
     version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")] = False,
+    debug: Annotated[bool, typer.Option("--debug", help="Show the full traceback of an internal error (also: TREELOC_DEBUG=1).")] = False,
 ) -> None:
     """Tree recognition and GPS-free localisation in orchards from 2D LiDAR."""
 
@@ -103,21 +104,23 @@ def map_cmd(
 @app.command("export")
 def export_cmd(
     map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="A map written by `treeloc map`.")],
-    trees: Annotated[Path | None, typer.Option("--trees", help="Write the trees as CSV here.")] = None,
-    rows: Annotated[Path | None, typer.Option("--rows", help="Write the row passes as CSV here.")] = None,
+    trees: Annotated[Path | None, typer.Option("--trees", help="Write the trees as CSV here (- for stdout).")] = None,
+    rows: Annotated[Path | None, typer.Option("--rows", help="Write the row passes as CSV here (- for stdout).")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing CSVs.")] = False,
 ) -> None:
-    """Export a map's trees and row passes as CSV (contract columns)."""
+    """Export a map's trees and row passes as CSV (contract columns); all outputs or none."""
     if trees is None and rows is None:
         _fail("nothing to export: give --trees and/or --rows")
     try:
-        from treeloc.io.export import export_rows, export_trees
+        from treeloc.io.atomic import check_output, write_all
+        from treeloc.io.export import rows_csv, trees_csv
         from treeloc.io.mapfile import read_map
 
+        wanted = [(p, f) for p, f in ((trees, trees_csv), (rows, rows_csv)) if p is not None]
+        for p, _ in wanted:
+            check_output(p, overwrite, stream=True)  # every output, before reading the map
         m = read_map(map_path)
-        if trees is not None:
-            export_trees(trees, m)
-        if rows is not None:
-            export_rows(rows, m)
+        write_all([(p, f(m)) for p, f in wanted], overwrite)
     except TreelocError as exc:
         _fail(str(exc))
 
@@ -150,7 +153,7 @@ def localise_cmd(
     except TreelocError as exc:
         _fail(str(exc))
     if not quiet:
-        typer.echo(summary)
+        typer.echo(summary, err=str(output) == "-")  # with -o -, stdout holds the CSV only
 
 
 @app.command("calibrate")
@@ -237,10 +240,16 @@ from treeloc.simulate.cli import simulate_cmd  # noqa: E402  (light: typer and e
 app.command("simulate")(simulate_cmd)
 
 
-def main() -> None:
-    """Console entry point."""
-    try:
-        app()
-    except TreelocError as exc:  # a stage raised outside a command's own handler
-        typer.echo(f"treeloc: error: {exc}", err=True)
-        sys.exit(2)
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point: run a command; return its exit status.
+
+    Every failure is one line on stderr: bad input and usage errors exit 2, Ctrl-C 130
+    (SIGTERM 143), anything unexpected 1 (``--debug`` or ``TREELOC_DEBUG=1`` re-raises it with
+    its traceback).
+    """
+    from treeloc import _cli_errors as ce
+
+    args = sys.argv[1:] if argv is None else list(argv)
+    with ce.guard(args) as status:
+        status.code = app(args=args, prog_name="treeloc", standalone_mode=False) or 0
+    return status.code

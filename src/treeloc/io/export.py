@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import csv
+import io
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
-from treeloc.io.atomic import atomic_path
+from treeloc.io.atomic import open_output
 from treeloc.treemap import TreeMap
 
 TREES_COLUMNS = ("tree_id", "row_id", "index", "x", "y", "width", "height", "volume", "n_points", "small")
@@ -25,22 +26,42 @@ def _fmt(v: object) -> str:
     return str(v)
 
 
-def write_csv(path: str | Path, columns: Sequence[str], data: Mapping[str, NDArray[np.generic]], overwrite: bool = True) -> None:
-    """Write columns of equal length as CSV (floats at full precision), atomically."""
+def csv_text(columns: Sequence[str], data: Mapping[str, NDArray[np.generic]]) -> str:
+    """Columns of equal length as CSV text (floats at full precision, NaN as an empty field)."""
     n = len(next(iter(data.values()))) if data else 0
-    with atomic_path(Path(path), overwrite) as tmp, tmp.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(columns)
-        cols = [list(np.asarray(data[c]).tolist()) for c in columns]
-        for i in range(n):
-            w.writerow([_fmt(c[i]) for c in cols])
+    fh = io.StringIO(newline="")
+    w = csv.writer(fh)
+    w.writerow(columns)
+    cols = [list(np.asarray(data[c]).tolist()) for c in columns]
+    for i in range(n):
+        w.writerow([_fmt(c[i]) for c in cols])
+    return fh.getvalue()
+
+
+def write_csv(path: str | Path, columns: Sequence[str], data: Mapping[str, NDArray[np.generic]], overwrite: bool = True) -> None:
+    """Write columns of equal length as CSV, atomically (``-``: stdout)."""
+    text = csv_text(columns, data)
+    with open_output(path, overwrite) as fh:
+        fh.write(text)
+
+
+def trees_csv(m: TreeMap) -> str:
+    """TREES.csv text: one row per tree per row side (columns :data:`TREES_COLUMNS`)."""
+    return csv_text(TREES_COLUMNS, {c: m.trees.column(c) for c in TREES_COLUMNS})
+
+
+def rows_csv(m: TreeMap) -> str:
+    """ROWS.csv text: one row per row pass (columns :data:`ROWS_COLUMNS`)."""
+    return csv_text(ROWS_COLUMNS, {c: m.rows.column(c) for c in ROWS_COLUMNS})
 
 
 def export_trees(path: str | Path, m: TreeMap, overwrite: bool = True) -> None:
     """TREES.csv: one row per tree per row side (columns :data:`TREES_COLUMNS`)."""
-    write_csv(path, TREES_COLUMNS, {c: m.trees.column(c) for c in TREES_COLUMNS}, overwrite)
+    with open_output(path, overwrite) as fh:
+        fh.write(trees_csv(m))
 
 
 def export_rows(path: str | Path, m: TreeMap, overwrite: bool = True) -> None:
     """ROWS.csv: one row per row pass (columns :data:`ROWS_COLUMNS`)."""
-    write_csv(path, ROWS_COLUMNS, {c: m.rows.column(c) for c in ROWS_COLUMNS}, overwrite)
+    with open_output(path, overwrite) as fh:
+        fh.write(rows_csv(m))

@@ -13,8 +13,7 @@ from numpy.typing import NDArray
 
 from treeloc.errors import InputError
 from treeloc.io.atomic import atomic_path
-
-GPS_TIME_FORMATS = (1, 3, 6, 7, 8)
+from treeloc.io.validate import check_points, read_las
 
 
 def read_points(
@@ -33,21 +32,11 @@ def read_points(
     gps_time : (N,) float64.
     origin : (3,) float64.
     """
-    import laspy
-
     path = Path(path)
     if not path.is_file():
-        raise InputError(path, "no such file")
-    try:
-        las = laspy.read(path)
-    except Exception as exc:  # laspy raises many types for a corrupt file
-        raise InputError(path, f"not a readable LAS/LAZ file ({type(exc).__name__}: {exc})") from None
-    fmt = las.header.point_format.id
-    if fmt not in GPS_TIME_FORMATS:
-        raise InputError(path, f"LAS point format {fmt} has no GPS time (need one of {GPS_TIME_FORMATS})")
+        raise InputError(path, "is a folder, not a file" if path.is_dir() else "no such file")
+    las = read_las(path)  # every way a LAS/LAZ file can be bad: one line, naming it
     n = len(las.points)
-    if n == 0:
-        raise InputError(path, "holds no points")
     scales = np.asarray(las.header.scales, dtype=np.float64)
     offsets = np.asarray(las.header.offsets, dtype=np.float64)
     if origin is None:
@@ -57,6 +46,7 @@ def read_points(
     for k, name in enumerate(("X", "Y", "Z")):
         raw = np.asarray(las.points[name], dtype=np.float64)
         xyz[:, k] = raw * scales[k] + (offsets[k] - origin[k])
+    check_points(path, xyz, origin)
     gps_time = np.asarray(las.points["gps_time"], dtype=np.float64)
     if not np.all(np.isfinite(gps_time)):
         raise InputError(path, "GPS time holds NaN or inf")

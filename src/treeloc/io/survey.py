@@ -13,6 +13,7 @@ import numpy as np
 from treeloc.errors import InputError
 from treeloc.io.las import read_points
 from treeloc.io.trajectory import read_trajectory
+from treeloc.io.validate import check_points_near_trajectory, check_trajectory
 from treeloc.survey import Survey
 
 #: points may stamp up to this far outside the trajectory's span (one scan at 10 Hz)
@@ -55,7 +56,9 @@ def load_survey(
     traj0 = read_trajectory(traj_path, origin=np.zeros(3))
     origin = np.round(traj0.xyz[0])
     traj = read_trajectory(traj_path, origin=origin)
+    check_trajectory(traj_path, traj)
     xyz, gps_time, _ = read_points(points_path, origin=origin)
+    check_points_near_trajectory(points_path, xyz, traj, traj_path)
     t0, t1 = traj.time[0] - TIME_TOLERANCE_S, traj.time[-1] + TIME_TOLERANCE_S
     outside = (gps_time < t0) | (gps_time > t1)
     if outside.any():

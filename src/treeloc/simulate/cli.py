@@ -20,6 +20,9 @@ class ScenarioChoice(StrEnum):
     dense = "dense"
 
 
+#: largest range noise the command accepts (m); beyond it the points no longer show trees
+MAX_RANGE_NOISE_M = 1.0
+
 _SCENARIO_HELP = (
     "map: all row sides of the orchard (paper d1), geo-referenced; repeat: both sides of one "
     "line on another day, odometry frame with drift (paper d2-d4); reverse: one side driven in "
@@ -66,29 +69,33 @@ def simulate_cmd(
         float, typer.Option("--range-noise-m", help="Range noise standard deviation (m).")
     ] = 0.02,
     overwrite: Annotated[
-        bool, typer.Option("--overwrite", help="Replace the files of a non-empty OUTDIR.")
+        bool,
+        typer.Option(
+            "--overwrite", help="Replace the survey files of a non-empty OUTDIR (others are kept)."
+        ),
     ] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing on success.")] = False,
 ) -> None:
     """Simulate an orchard LiDAR survey (vertical 2D LiDAR on the vehicle's right) with ground truth."""
-    from treeloc.errors import OutputExistsError, TreelocError
+    import math
 
-    # one-line errors: treeloc's main turns a TreelocError into a single line and exit 1
+    from treeloc.errors import InputError
+    from treeloc.io.atomic import check_output_dir
+
+    # one-line errors: treeloc's main turns an InputError into a single line and exit 2
     choices = [c.value for c in ScenarioChoice]
     if scenario not in choices:
-        raise TreelocError(
-            f"--scenario: unknown scenario {scenario!r} (choose one of {', '.join(choices)})"
-        )
-    if rate_hz is not None and not (0.0 < rate_hz <= 75.0):
-        raise TreelocError(f"--rate-hz: scan rate must be in (0, 75] Hz, not {rate_hz:g}")
+        raise InputError("--scenario", f"unknown scenario {scenario!r} (choose one of {', '.join(choices)})")  # fmt: skip
+    for name, value in (("--seed", seed), ("--orchard-seed", orchard_seed)):
+        if not 0 <= value < 2**64:
+            raise InputError(name, f"must be an integer from 0 to 2^64 - 1, not {value}")
+    if rate_hz is not None and not (0.0 < rate_hz <= 75.0):  # False for nan too
+        raise InputError("--rate-hz", f"scan rate must be in (0, 75] Hz, not {rate_hz:g}")
     if angular_resolution_deg not in (0.5, 1.0):
-        raise TreelocError(
-            f"--angular-resolution-deg: must be 0.5 or 1, not {angular_resolution_deg:g}"
-        )
-    if range_noise_m < 0:
-        raise TreelocError(f"--range-noise-m: must be >= 0, not {range_noise_m:g}")
-    if outdir.exists() and (not outdir.is_dir() or (any(outdir.iterdir()) and not overwrite)):
-        raise OutputExistsError(outdir)
+        raise InputError("--angular-resolution-deg", f"must be 0.5 or 1, not {angular_resolution_deg:g}")  # fmt: skip
+    if not (math.isfinite(range_noise_m) and 0.0 <= range_noise_m <= MAX_RANGE_NOISE_M):
+        raise InputError("--range-noise-m", f"must be from 0 to {MAX_RANGE_NOISE_M:g} m, not {range_noise_m:g}")  # fmt: skip
+    check_output_dir(outdir, overwrite)  # before the simulation, not after it
 
     from treeloc.simulate import Scenario, simulate, summary, write_survey
 

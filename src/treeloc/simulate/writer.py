@@ -1,4 +1,4 @@
-"""Write a simulated survey: ``points.laz``, ``trajectory.csv`` and ``truth/`` (atomic per file)."""
+"""Write a simulated survey: ``points.laz``, ``trajectory.csv`` and ``truth/`` (the folder atomically)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from treeloc.errors import OutputExistsError
-from treeloc.io.atomic import write_bytes
+from treeloc.io.atomic import atomic_dir, kill_point, write_bytes
 from treeloc.io.las import write_points
 from treeloc.io.trajectory import write_trajectory
 from treeloc.simulate.scenarios import Simulation
@@ -42,22 +41,30 @@ def table_csv(table: dict[str, NDArray], columns: tuple[str, ...]) -> bytes:
 
 
 def write_survey(outdir: str | Path, sim: Simulation, overwrite: bool = False) -> Path:
-    """Write ``sim`` into ``outdir`` (created if needed).
+    """Write ``sim`` into ``outdir``, whole or not at all.
 
     Files: ``points.laz`` (LAS 1.4 format 6, 1 mm, with GPS time), ``trajectory.csv``,
     ``truth/trees.csv``, ``truth/passes.csv``, ``truth/observations.csv``,
     ``truth/labels.npz`` (``tree_id`` int32, ``surface`` uint8 per point in file order),
-    ``truth/frame.json`` and ``truth/meta.json`` (scenario, seeds, resolved settings). Refuses a non-empty ``outdir`` unless ``overwrite``.
+    ``truth/frame.json`` and ``truth/meta.json`` (scenario, seeds, resolved settings).
+
+    The folder is built beside ``outdir`` under a hidden name and renamed into place when
+    complete (:func:`treeloc.io.atomic.atomic_dir`): a kill leaves the previous folder or none.
+    A non-empty ``outdir`` is refused unless ``overwrite``; then its survey files are replaced
+    and anything else in it is kept.
     """
-    out = Path(outdir)
-    if out.exists() and not out.is_dir():
-        raise OutputExistsError(out)
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise OutputExistsError(out)
+    with atomic_dir(outdir, overwrite) as tmp:
+        _write_survey_files(tmp, sim)
+    return Path(outdir)
+
+
+def _write_survey_files(out: Path, sim: Simulation) -> None:
+    """The files of a survey, into the (temporary) folder ``out``."""
     truth_dir = out / "truth"
     truth_dir.mkdir(parents=True, exist_ok=True)
     s = sim.survey
     write_points(out / "points.laz", s.xyz, s.gps_time, s.origin)
+    kill_point("simulate_after_points")
     write_trajectory(out / "trajectory.csv", s.trajectory, s.origin)
     t = sim.truth
     write_bytes(truth_dir / "trees.csv", table_csv(t.trees, TREE_COLUMNS))
@@ -70,7 +77,6 @@ def write_survey(outdir: str | Path, sim: Simulation, overwrite: bool = False) -
     write_bytes(truth_dir / "labels.npz", buf.getvalue())
     write_bytes(truth_dir / "frame.json", t.frame.to_json(t.site).encode())
     write_bytes(truth_dir / "meta.json", meta_json(sim).encode())
-    return out
 
 
 def meta_json(sim: Simulation) -> str:
