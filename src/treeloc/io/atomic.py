@@ -138,8 +138,10 @@ def _check_parent(given: Path, parent: Path) -> None:
         fd, probe = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=parent)
     except OSError as exc:
         raise InputError(parent, f"cannot create files in this folder ({exc.strerror})") from None
-    os.close(fd)
-    os.unlink(probe)
+    try:
+        os.close(fd)
+    finally:
+        os.unlink(probe)
 
 
 def resolve_output(target: str | Path, overwrite: bool = False, stream: bool = False) -> Output:
@@ -348,8 +350,10 @@ def _reserve(out: Output) -> Path:
         raise InputError(
             out.path.parent, f"cannot create files in this folder ({exc.strerror})"
         ) from None
-    os.close(fd)
-    os.unlink(name)
+    try:
+        os.close(fd)
+    finally:
+        os.unlink(name)
     kill_point("before_temp_write")
     return Path(name)
 
@@ -514,6 +518,7 @@ def check_output_dir(target: str | Path, overwrite: bool = False) -> Path:
     if given.is_symlink() and not given.exists():
         raise InputError(given, f"is a symbolic link to {os.readlink(given)}, which does not exist")
     real = Path(os.path.realpath(given))
+    remove_stale_parts(real)  # first: a folder a killed swap moved aside is put back
     if real.exists():
         if not real.is_dir():
             raise InputError(given, "exists and is not a folder")
@@ -574,8 +579,7 @@ def atomic_dir(target: str | Path, overwrite: bool = False) -> Iterator[Path]:
     the old folder is kept (hard-linked into the new one before the swap). The swap itself is
     one atomic exchange on Linux, two renames elsewhere.
     """
-    real = check_output_dir(target, overwrite)
-    remove_stale_parts(real)
+    real = check_output_dir(target, overwrite)  # also clears what killed runs left
     prefix, suffix = _temp_affixes(real.name)
     tmp = Path(tempfile.mkdtemp(prefix=prefix, suffix=suffix, dir=real.parent))
     mode = stat.S_IMODE(real.stat().st_mode) if real.is_dir() else 0o777 & ~_umask()
