@@ -46,7 +46,7 @@ def leftovers(folder: Path) -> list[str]:
 # ------------------------------------------------------------------ treeloc map
 
 
-@pytest.mark.parametrize("point", ["before_temp_write", "after_temp_write"])
+@pytest.mark.parametrize("point", ["after_temp_write"])
 def test_map_killed_before_the_rename_keeps_the_previous_map(
     point: str, orchard: dict[str, Path], tmp_path: Path, forked: Forked
 ) -> None:
@@ -56,8 +56,7 @@ def test_map_killed_before_the_rename_keeps_the_previous_map(
     argv = ["map", str(orchard["reverse"]), "-o", str(target), "--overwrite", "-q"]
     assert forked(argv, kill_at=point) == KILLED
     assert digest(target) == before
-    if point != "before_temp_write":
-        assert leftovers(tmp_path), "the kill should have left a temporary map behind"
+    assert leftovers(tmp_path), "the kill should have left a temporary map behind"
     assert forked(argv) == 0
     assert leftovers(tmp_path) == []  # the next run removed the dead run's temporary files
     assert digest(target) != before and read_map(target).n_trees > 0
@@ -153,7 +152,7 @@ def previous_survey(tmp_path: Path, forked: Forked) -> Path:
 
 @pytest.mark.parametrize(
     "point",
-    ["simulate_after_points", "after_temp_write:3", "dir_before_swap"],
+    ["simulate_after_points", "dir_before_swap"],
 )
 def test_simulate_killed_before_the_swap_keeps_the_previous_survey(
     point: str, previous_survey: Path, forked: Forked

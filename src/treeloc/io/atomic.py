@@ -134,13 +134,14 @@ def _check_parent(given: Path, parent: Path) -> None:
         raise InputError(parent, "output folder does not exist")
     # Try it: permissions, read-only file systems and ACLs all show up here, before the work.
     prefix, suffix = _temp_affixes(given.name)
-    try:
-        fd, probe = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=parent)
-    except OSError as exc:
-        raise InputError(parent, f"cannot create files in this folder ({exc.strerror})") from None
-    try:
+    with _deferred_interrupts():  # a Ctrl-C here must not leave the probe behind
+        try:
+            fd, probe = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=parent)
+        except OSError as exc:
+            raise InputError(
+                parent, f"cannot create files in this folder ({exc.strerror})"
+            ) from None
         os.close(fd)
-    finally:
         os.unlink(probe)
 
 
@@ -330,8 +331,8 @@ def _deferred_interrupts() -> Iterator[None]:
     finally:
         for s, handler in saved.items():
             signal.signal(s, handler)
-        for s in pending:
-            signal.raise_signal(s)
+        for signum in pending:
+            signal.raise_signal(signum)
 
 
 def _leftovers(tmp: Path) -> tuple[Path, ...]:
@@ -350,11 +351,8 @@ def _reserve(out: Output) -> Path:
         raise InputError(
             out.path.parent, f"cannot create files in this folder ({exc.strerror})"
         ) from None
-    try:
-        os.close(fd)
-    finally:
-        os.unlink(name)
-    kill_point("before_temp_write")
+    os.close(fd)
+    os.unlink(name)
     return Path(name)
 
 
@@ -373,8 +371,10 @@ def atomic_paths(targets: list[Path], overwrite: bool = False) -> Iterator[list[
         raise InputError(targets[0], "the same file is named for two outputs")
     tmps: list[Path] = []
     try:
-        for o in outs:
-            tmps.append(_reserve(o))
+        with _deferred_interrupts():  # every reserved name is in ``tmps`` before a Ctrl-C lands
+            for o in outs:
+                tmps.append(_reserve(o))
+        kill_point("before_temp_write")
         try:
             yield tmps
             missing = [t for t in tmps if not t.exists()]
@@ -400,9 +400,10 @@ def atomic_paths(targets: list[Path], overwrite: bool = False) -> Iterator[list[
                 _fsync(parent)
         kill_point("after_rename")
     finally:
-        for t in tmps:
-            for leftover in _leftovers(t):
-                leftover.unlink(missing_ok=True)
+        with _deferred_interrupts():
+            for t in tmps:
+                for leftover in _leftovers(t):
+                    leftover.unlink(missing_ok=True)
 
 
 @contextmanager
@@ -581,8 +582,9 @@ def atomic_dir(target: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """
     real = check_output_dir(target, overwrite)  # also clears what killed runs left
     prefix, suffix = _temp_affixes(real.name)
-    tmp = Path(tempfile.mkdtemp(prefix=prefix, suffix=suffix, dir=real.parent))
     mode = stat.S_IMODE(real.stat().st_mode) if real.is_dir() else 0o777 & ~_umask()
+    with _deferred_interrupts():  # the folder is made and named before a Ctrl-C can land
+        tmp = Path(tempfile.mkdtemp(prefix=prefix, suffix=suffix, dir=real.parent))
     try:
         yield tmp
         kill_point("dir_before_swap")
@@ -607,8 +609,9 @@ def atomic_dir(target: str | Path, overwrite: bool = False) -> Iterator[Path]:
             committed.append(Path(target))
         kill_point("dir_after_swap")
     finally:
-        if tmp.exists():  # a failed build, or the replaced folder
-            _remove(tmp)
+        with _deferred_interrupts():
+            if tmp.exists():  # a failed build, or the replaced folder
+                _remove(tmp)
 
 
 def _umask() -> int:
