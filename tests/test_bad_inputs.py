@@ -924,19 +924,19 @@ for _name, _text, _says in (
     (
         "duplicated_time",
         _HEADER + "442443.494,612345.0,6123456.0,80,0,0,0\n" * 2,
-        r"duplicated time 442443\.494 at line 3$",
+        r"duplicated time 442443\.494 \(at pose 2\)$",
     ),
     (
         "time_backwards",
         _HEADER + _ROW + "99.0,612346.0,6123456.0,80.0,0,0,0\n",
-        r"time is not increasing at line 3$",
+        r"time is not increasing \(at pose 2\)$",
     ),
-    ("semicolons", "time;x;y;z;roll;pitch;yaw\n1;2;3;4;5;6;7\n", r"missing column"),
-    ("binary", b"\x00\x01\x02\xff\xfe" * 50, r"missing column"),
+    ("semicolons_one_pose", "time;x;y;z;roll;pitch;yaw\n1;2;3;4;5;6;7\n", r"at least two poses"),
+    ("binary", b"\x00\x01\x02\xff\xfe" * 50, r"not a text \(UTF-8\)"),
     (
         "not_utf8",
         (_HEADER + _ROW).encode() + b"100.1,6\xff12345.1,6123456.0,80.0,0,0,0\n",
-        r"line 3 is not text",
+        r"not a text \(UTF-8\)",
     ),
     ("trailing_comma", _HEADER + _ROW.replace("\n", ",\n"), r"line 2 has 8 fields"),
 ):

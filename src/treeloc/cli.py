@@ -67,12 +67,25 @@ def _console():  # type: ignore[no-untyped-def]
     return Console(stderr=True)
 
 
-SurveyArg = Annotated[Path, typer.Argument(help="A survey folder (points.laz + trajectory.csv), or a LAS/LAZ file with -t.")]
-TrajOpt = Annotated[Path | None, typer.Option("-t", "--trajectory", help="Trajectory CSV, when SURVEY names a points file.")]
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="JSON or YAML file of pipeline settings (see `treeloc config show`).")]
 SetOpt = Annotated[list[str] | None, typer.Option("--set", metavar="SECTION.KEY=VALUE", help="Override one setting, e.g. --set segmentation.gap_min_m=0.8 (repeatable).")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or summaries.")]
-SideOpt = Annotated[SensorSide, typer.Option("--sensor-side", help="Side the LiDAR looks to.")]
+
+# --- the survey and the options that say how to read it (every command taking a SURVEY) ---
+SurveyArg = Annotated[Path, typer.Argument(help="A survey: a folder (points.laz/.las/.ply/.pcd + trajectory.csv), a points file with -t, a ROS 2 bag folder or a ROS 1 .bag.")]
+TrajOpt = Annotated[Path | None, typer.Option("-t", "--trajectory", help="Trajectory (CSV with yaw or qx,qy,qz,qw, or TUM), when SURVEY names a points file.")]
+SideOpt = Annotated[SensorSide | None, typer.Option("--sensor-side", help="Side the LiDAR looks to (default: from a bag's mounting, else right).")]
+ScanTopicOpt = Annotated[str | None, typer.Option("--scan-topic", help="Bag: the LaserScan/PointCloud2 topic (default: the only one).")]
+OdomTopicOpt = Annotated[str | None, typer.Option("--odom-topic", help="Bag: the Odometry (or TFMessage) topic (default: the only Odometry, else /tf).")]
+ExtrinsicOpt = Annotated[str | None, typer.Option("--extrinsic", metavar="x,y,z,roll,pitch,yaw", help="Bag: the scanner's pose in the body frame (m, rad, R = Rz Ry Rx), replacing /tf_static.")]
+
+
+def survey_source(survey: Path, trajectory: Path | None = None, sensor_side: SensorSide | None = None, scan_topic: str | None = None, odom_topic: str | None = None, extrinsic: str | None = None):  # type: ignore[no-untyped-def]
+    """The :class:`treeloc.io.survey.SurveySource` of a command's survey argument and options."""
+    from treeloc.io.survey import SurveySource, parse_extrinsic
+
+    side = None if sensor_side is None else (1 if sensor_side is SensorSide.right else -1)
+    return SurveySource(survey, trajectory, scan_topic, odom_topic, None if extrinsic is None else parse_extrinsic(extrinsic), side)
 
 
 @app.command("map")
@@ -83,7 +96,10 @@ def map_cmd(
     config: ConfigOpt = None,
     overrides: SetOpt = None,
     crs: Annotated[str | None, typer.Option("--crs", help="CRS of the survey frame, e.g. EPSG:32754 (default: unset).")] = None,
-    sensor_side: SideOpt = SensorSide.right,
+    sensor_side: SideOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    extrinsic: ExtrinsicOpt = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing map.")] = False,
     quiet: QuietOpt = False,
 ) -> None:
@@ -91,10 +107,8 @@ def map_cmd(
     try:
         from treeloc.app import run_map
 
-        summary = run_map(
-            survey, output, trajectory, config, crs, 1 if sensor_side is SensorSide.right else -1,
-            overwrite, _progress(quiet), overrides,
-        )
+        src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
+        summary = run_map(src, output, None, config, crs, None, overwrite, _progress(quiet), overrides)
     except TreelocError as exc:
         _fail(str(exc))
     if not quiet:
@@ -137,7 +151,10 @@ def localise_cmd(
     model: Annotated[MotionModel, typer.Option("--model", help="mirrored: direction of travel is part of the state, reverse gear sees mirrored signatures (ours); paper: the paper's directed/undirected models.")] = MotionModel.MIRRORED,
     config: ConfigOpt = None,
     overrides: SetOpt = None,
-    sensor_side: SideOpt = SensorSide.right,
+    sensor_side: SideOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    extrinsic: ExtrinsicOpt = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output.")] = False,
     quiet: QuietOpt = False,
 ) -> None:
@@ -145,10 +162,10 @@ def localise_cmd(
     try:
         from treeloc.app import run_localise
 
+        src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
         summary = run_localise(
-            survey, map_path, output, trajectory, mode, direction, start_row, config,
-            1 if sensor_side is SensorSide.right else -1, overwrite, _progress(quiet), model,
-            overrides,
+            src, map_path, output, None, mode, direction, start_row, config,
+            None, overwrite, _progress(quiet), model, overrides,
         )
     except TreelocError as exc:
         _fail(str(exc))
@@ -156,19 +173,68 @@ def localise_cmd(
         typer.echo(summary, err=str(output) == "-")  # with -o -, stdout holds the CSV only
 
 
+@app.command("convert")
+def convert_cmd(
+    survey: SurveyArg,
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for points.laz and trajectory.csv (created if its parent exists).")],
+    trajectory: TrajOpt = None,
+    sensor_side: SideOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    extrinsic: ExtrinsicOpt = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing points.laz / trajectory.csv.")] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Write any accepted survey (bag, PLY, PCD, LAS/LAZ with any trajectory) as OUTDIR/points.laz + OUTDIR/trajectory.csv."""
+    try:
+        from treeloc.io.convert import convert_survey
+
+        summary = convert_survey(survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic), output, overwrite)
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(summary)
+
+
+@app.command("info")
+def info_cmd(
+    survey: SurveyArg,
+    trajectory: TrajOpt = None,
+    sensor_side: SideOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    extrinsic: ExtrinsicOpt = None,
+) -> None:
+    """Print what a survey holds: form, topics and message counts, time spans, frames, mounting, points."""
+    try:
+        from treeloc.io.convert import describe_survey
+
+        lines, problem = describe_survey(survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic))
+    except TreelocError as exc:
+        _fail(str(exc))
+    typer.echo("\n".join(lines))
+    if problem is not None:
+        _fail(str(problem))
+
+
 @app.command("calibrate")
 def calibrate_cmd(
     map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="The map whose match likelihood is calibrated (updated in place, atomically).")],
-    surveys: Annotated[list[Path], typer.Argument(help="Repeat surveys of mapped rows.")],
+    surveys: Annotated[list[Path], typer.Argument(help="Repeat surveys of mapped rows (any survey form; the options below apply to each).")],
     config: ConfigOpt = None,
     overrides: SetOpt = None,
+    sensor_side: SideOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    extrinsic: ExtrinsicOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
     """Calibrate the match likelihood L(d) from repeat surveys, without truth (long-sequence matches)."""
     try:
         from treeloc.app import run_calibrate
 
-        summary = run_calibrate(map_path, surveys, config, _progress(quiet), overrides)
+        sources = [survey_source(sv, None, sensor_side, scan_topic, odom_topic, extrinsic) for sv in surveys]
+        summary = run_calibrate(map_path, sources, config, _progress(quiet), overrides)
     except TreelocError as exc:
         _fail(str(exc))
     if not quiet:
@@ -203,9 +269,140 @@ def config_show_cmd(
         _fail(str(exc))
 
 
+class BatchCmd(str, Enum):
+    map = "map"
+    localise = "localise"
+    update = "update"
+
+
+@app.command("batch")
+def batch_cmd(
+    command: Annotated[BatchCmd, typer.Argument(help="What to run on every survey: map, localise or update.")],
+    surveys: Annotated[list[Path], typer.Argument(help="Survey folders (or files), one task each.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for one output per survey and summary.csv (created if its parent exists).")],
+    map_path: Annotated[Path | None, typer.Option("-m", "--map", help="The map (localise, update).")] = None,
+    scheduler: Annotated[str | None, typer.Option("--scheduler", help="An existing Dask scheduler, e.g. tcp://host:8786 (default: a local cluster).")] = None,
+    workers: Annotated[int, typer.Option("--workers", min=1, help="Worker processes of the local cluster.")] = 2,
+    mode: Annotated[Mode, typer.Option("--mode", help="localise: online or offline.")] = Mode.OFFLINE,
+    direction: Annotated[Direction, typer.Option("--direction", help="localise: known or unknown.")] = Direction.KNOWN,
+    config: ConfigOpt = None,
+    overrides: SetOpt = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing outputs.")] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Run map, localise or update on many surveys on a Dask cluster; one bad survey fails alone.
+
+    Example: treeloc batch localise day2/* -m map.gpkg -o matches/ --workers 2
+    Exit status 0 if every survey is ok, 1 if any failed, 2 if nothing ran.
+    """
+    try:
+        from treeloc.batch import BatchCommand, run_batch
+
+        result = run_batch(
+            BatchCommand(command.value), surveys, output, map_path, scheduler, workers, overwrite,
+            {"mode": mode, "direction": direction, "config": config, "overrides": overrides},
+            _progress(quiet), _update_hook(),
+        )
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(str(result), err=any(o.status != "ok" for o in result.outcomes))
+    raise typer.Exit(result.exit_code)
+
+
+def _update_hook():  # type: ignore[no-untyped-def]
+    """``batch update``'s per-survey step, where the inventory provides one."""
+    import treeloc.app as app_mod
+
+    run_update = getattr(app_mod, "run_update", None)
+    if run_update is None:
+        return None
+
+    def apply(map_path: Path, survey: Path, changes: Path) -> int:
+        return int(run_update(map_path, survey, changes=changes).n_trees)
+
+    return apply
+
+
+@app.command("report")
+def report_cmd(
+    map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="The map to report on.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="REPORT.html to write (one self-contained file).")],
+    matches: Annotated[Path | None, typer.Option("--matches", help="MATCHES.csv of a localised survey, to show.")] = None,
+    survey: Annotated[Path | None, typer.Option("--survey", help="The map's survey: adds each pass's side view.")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing report.")] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Write one self-contained HTML page: plan view, each pass's profile and segmentation, matches.
+
+    Example: treeloc report map.gpkg --matches matches.csv -o report.html
+    """
+    try:
+        from treeloc.app import run_report
+
+        summary = run_report(map_path, output, matches, survey, overwrite, _progress(quiet))
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(summary)
+
+
+plot_app = typer.Typer(help="Figures of your own data: a row's segmentation, its points, matches.", no_args_is_help=True)
+app.add_typer(plot_app, name="plot")
+RowOpt = Annotated[int | None, typer.Option("--row", help="The row pass (row_id, see `treeloc export --rows`).")]
+PlotOut = Annotated[Path, typer.Option("-o", "--output", help="Figure to write (.png or .svg).")]
+
+
+def _plot(what: str, source: Path, output: Path, row: int | None, map_path: Path | None,
+          trajectory: Path | None = None) -> None:  # fmt: skip
+    try:
+        from treeloc.app import run_plot
+
+        typer.echo(run_plot(what, source, output, row, map_path, trajectory=trajectory))
+    except TreelocError as exc:
+        _fail(str(exc))
+
+
+@plot_app.command("row")
+def plot_row_cmd(map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg")], output: PlotOut, row: RowOpt = None) -> None:
+    """A row pass's height and volume profile with its segmentation (as Fig. 4).
+
+    Example: treeloc plot row map.gpkg --row 3 -o row3.png
+    """
+    _plot("row", map_path, output, row, None)
+
+
+@plot_app.command("points")
+def plot_points_cmd(
+    survey: SurveyArg,
+    output: PlotOut,
+    row: RowOpt = None,
+    trajectory: TrajOpt = None,
+    map_path: Annotated[Path | None, typer.Option("-m", "--map", help="Segment as this map was (its config).")] = None,
+) -> None:
+    """A row pass's points coloured by segment (as Fig. 5).
+
+    Example: treeloc plot points survey/ --row 3 -o side3.png
+    """
+    _plot("points", survey, output, row, map_path, trajectory)
+
+
+@plot_app.command("matches")
+def plot_matches_cmd(
+    matches: Annotated[Path, typer.Argument(metavar="MATCHES.csv")],
+    output: PlotOut,
+    map_path: Annotated[Path | None, typer.Option("-m", "--map", help="The map the matches refer to.")] = None,
+) -> None:
+    """Matched map tree and probability along the query.
+
+    Example: treeloc plot matches matches.csv -m map.gpkg -o matches.png
+    """
+    _plot("matches", matches, output, None, map_path)
+
+
 @app.command("experiment")
 def experiment_cmd(
-    name: Annotated[str, typer.Argument(help="table1, table2, fig4, fig5, fig11, fig12, segmentation, reverse, calibration, or all.")],
+    name: Annotated[str, typer.Argument(help="table1, fig4, fig5, table2, fig11, fig12, reverse, calibration, localisation, or all.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder for plots and CSVs.")] = Path("experiments-out"),
     seeds: Annotated[int, typer.Option("--seeds", min=1, help="Orchard seeds to run over.")] = 3,
     small: Annotated[bool, typer.Option("--small", help="Tiny orchards (a quick check, not the paper's numbers).")] = False,

@@ -86,6 +86,18 @@ class RowConfig(BaseModel):
         0.35, gt=0, description="a pass's heading stays this close to its median"
     )
     min_speed_m_s: float = Field(0.05, ge=0, description="slower than this counts as standing")
+    stop_min_s: float = Field(
+        1.0,
+        gt=0,
+        description="standing this long is a stop: its points are dropped and the pass is split "
+        "there unless the motion goes on the same way",
+    )
+    join_max_lateral_m: float = Field(
+        1.0,
+        gt=0,
+        description="straight stretches either side of a stop or a wobble are one pass only if "
+        "the path goes on within this distance sideways (else it changed alley mid-row)",
+    )
     min_row_length_m: float = Field(8.0, gt=0, description="shorter straight stretches are dropped")
     path_smoothing_m: float = Field(4.0, gt=0, description="window of the path smoother")
     path_step_m: float = Field(0.25, gt=0, description="spacing of the resampled path")
@@ -262,14 +274,14 @@ class SegmentationConfig(BaseModel):
     tree_volume_m3 : Likelihood
         Slice volume likelihood of tree (m^3 per 0.2 m slice with 0.2 m voxels), a gamma
         (positive, vanishing at 0, so an empty slice is never tree-like). Default: a one-sided
-        scan of a 3-7 m crown fills 20-35 voxel rows, 2-5 voxels deep; on the simulator the
-        tree-slice volumes have mean 0.59, std 0.26 m^3.
+        scan of a 3-7 m crown fills 20-35 voxel rows, 2-5 voxels deep (measured values: see
+        CHANGELOG.md, Measurements).
     boundary_dma_m3 : Likelihood
         Gaussian likelihood of the difference of moving averages of volume at a boundary
-        (m^3): where two crowns meet the volume is ~0.2-0.4 m^3 below its surroundings
-        (fitted on the simulator: mean 0.21, std 0.13; a higher mean places boundaries at the
-        deepest part of the dip and measured better, 0.94-0.96 vs 0.92 of trees within two
-        slices).
+        (m^3): where two crowns meet the volume is ~0.2-0.4 m^3 below its surroundings. The
+        default mean lies above the maximum-likelihood fit to true boundary slices: a higher
+        mean places each boundary at the deepest part of the dip, which places more trees
+        within two slices of the truth (CHANGELOG.md, Measurements).
     tree_height_m, boundary_height_m : Likelihood
         Height likelihoods of tree and boundary, used by ``Model.WELLINGTON3`` only (m).
     gap_clutter_fraction, clutter_max_height_m : float

@@ -545,13 +545,18 @@ def _rename_exchange(a: Path, b: Path) -> bool:
     return rc == 0
 
 
-def _link_missing(old: Path, new: Path) -> None:
-    """Give ``new`` every entry of ``old`` it lacks (recursively), as hard links.
+def _link_missing(old: Path, new: Path, replaces: Sequence[str] = ()) -> None:
+    """Give ``new`` every entry of ``old`` it lacks (recursively), as hard links, except the
+    top-level entries matching a glob pattern of ``replaces``.
 
     Linking (not moving) means a kill at any moment leaves every file of ``old`` where it was;
     where links are impossible (another file system) the file is copied.
     """
+    from fnmatch import fnmatch
+
     for e in old.iterdir():
+        if any(fnmatch(e.name, pattern) for pattern in replaces):
+            continue
         dst = new / e.name
         if e.is_dir() and not e.is_symlink():
             if not dst.exists():
@@ -570,14 +575,17 @@ def _link_missing(old: Path, new: Path) -> None:
 
 
 @contextmanager
-def atomic_dir(target: str | Path, overwrite: bool = False) -> Iterator[Path]:
+def atomic_dir(
+    target: str | Path, overwrite: bool = False, replaces: Sequence[str] = ()
+) -> Iterator[Path]:
     """Build an output folder in a hidden sibling and rename it into place when complete.
 
     A kill leaves either the previous folder (untouched) or the new one, plus at most a hidden
     ``.NAME.part-PID-XXXX`` (or ``.NAME.old-PID-XXXX``) sibling that the next run writing
     ``target`` removes (or puts back, if the target is missing). An existing non-empty folder
     needs ``overwrite``: the files the new folder holds replace theirs, and every other entry of
-    the old folder is kept (hard-linked into the new one before the swap). The swap itself is
+    the old folder is kept (hard-linked into the new one before the swap), except top-level
+    entries matching a glob pattern in ``replaces`` (what the writer owns in any variant). The swap itself is
     one atomic exchange on Linux, two renames elsewhere.
     """
     real = check_output_dir(target, overwrite)  # also clears what killed runs left
@@ -591,7 +599,7 @@ def atomic_dir(target: str | Path, overwrite: bool = False) -> Iterator[Path]:
         os.chmod(tmp, mode)
         replacing = real.is_dir() and any(real.iterdir())
         if replacing:
-            _link_missing(real, tmp)
+            _link_missing(real, tmp, replaces)
         with _deferred_interrupts():
             if not replacing:
                 if real.is_dir():

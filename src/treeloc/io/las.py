@@ -15,6 +15,17 @@ from treeloc.errors import InputError
 from treeloc.io.atomic import atomic_path
 from treeloc.io.validate import check_points, read_las
 
+#: LAS point formats that carry GPS time (4, 5, 9, 10 add wave packets, ignored here)
+GPS_TIME_FORMATS = (1, 3, 4, 5, 6, 7, 8, 9, 10)
+#: extra dimensions accepted as per-point time (seconds) in the other formats
+EXTRA_TIME_NAMES = ("gps_time", "time", "timestamp", "t")
+
+
+def _time_extra_dim(las) -> str | None:  # type: ignore[no-untyped-def]
+    """The name of an extra dimension holding per-point time, if any."""
+    names = {n.lower(): n for n in las.point_format.extra_dimension_names}
+    return next((names[n] for n in EXTRA_TIME_NAMES if n in names), None)
+
 
 def read_points(
     path: str | Path, origin: NDArray[np.float64] | None = None
@@ -36,6 +47,14 @@ def read_points(
     if not path.is_file():
         raise InputError(path, "is a folder, not a file" if path.is_dir() else "no such file")
     las = read_las(path)  # every way a LAS/LAZ file can be bad: one line, naming it
+    fmt = las.header.point_format.id
+    time_name = "gps_time" if fmt in GPS_TIME_FORMATS else _time_extra_dim(las)
+    if time_name is None:
+        raise InputError(
+            path,
+            f"LAS point format {fmt} has no GPS time (need one of {GPS_TIME_FORMATS}, "
+            f"or an extra dimension {' / '.join(EXTRA_TIME_NAMES)})",
+        )
     n = len(las.points)
     scales = np.asarray(las.header.scales, dtype=np.float64)
     offsets = np.asarray(las.header.offsets, dtype=np.float64)
@@ -47,7 +66,7 @@ def read_points(
         raw = np.asarray(las.points[name], dtype=np.float64)
         xyz[:, k] = raw * scales[k] + (offsets[k] - origin[k])
     check_points(path, xyz, origin)
-    gps_time = np.asarray(las.points["gps_time"], dtype=np.float64)
+    gps_time = np.asarray(las.points[time_name], dtype=np.float64)
     if not np.all(np.isfinite(gps_time)):
         raise InputError(path, "GPS time holds NaN or inf")
     return xyz, gps_time, origin
@@ -71,7 +90,7 @@ def write_points(
 
     path = Path(path)
     origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
-    version = "1.4" if point_format >= 6 else "1.2"
+    version = "1.4" if point_format >= 6 else "1.3" if point_format in (4, 5) else "1.2"
     header = laspy.LasHeader(point_format=point_format, version=version)
     header.offsets = np.round(origin)
     header.scales = np.array([scale, scale, scale])

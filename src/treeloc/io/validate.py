@@ -62,8 +62,8 @@ def read_las(path: Path) -> Any:
 
     Checks, in order: the ``LASF`` signature; a header that is complete and parses; a file that
     is not shorter than its header says (truncated or incomplete); point data that decodes;
-    a point format with GPS time; at least one point; scales and offsets that are finite,
-    positive and usable.
+    at least one point; scales and offsets that are finite, positive and usable. (Which field
+    holds the time is the reader's business.)
 
     Returns
     -------
@@ -102,8 +102,6 @@ def read_las(path: Path) -> Any:
         if compressed:
             raise InputError(path, f"truncated or incomplete file (its header promises {n_promised} points; the compressed point data ends early or is damaged)") from None  # fmt: skip
         raise InputError(path, f"not a readable LAS/LAZ file ({_short(exc)})") from None
-    if "gps_time" not in fmt.dimension_names:
-        raise InputError(path, f"LAS point format {fmt.id} has no GPS time (use a format with GPS time, e.g. 1, 3, 6, 7 or 8)")  # fmt: skip
     if len(las.points) == 0:
         raise InputError(path, "holds no points")
     check_las_header(
@@ -144,7 +142,7 @@ def check_points(path: Path, xyz: NDArray[np.float64], origin: NDArray[np.float6
     if max(np.abs(lo).max(), np.abs(hi).max()) > MAX_COORDINATE_M:
         raise InputError(path, f"coordinates reach ({_numbers(np.where(np.abs(lo) > np.abs(hi), lo, hi))}) m: the LAS header's scale or offset is wrong")  # fmt: skip
     if float((hi - lo).max()) < MIN_POINT_SPREAD_M:
-        raise InputError(path, f"all {xyz.shape[0]} points are at one spot ({_numbers(lo)}): the LAS header's scale may be 0 or the coordinates unset")  # fmt: skip
+        raise InputError(path, f"all {xyz.shape[0]} points are at one spot ({_numbers(lo)}): the coordinates are unset (or a LAS header's scale is 0)")  # fmt: skip
 
 
 def check_points_near_trajectory(
@@ -167,9 +165,13 @@ def check_points_near_trajectory(
 
 
 def number_table_error(
-    path: Path, n_fields: int, skip_lines: int = 1, delimiter: str = ","
+    path: Path,
+    n_fields: int,
+    skip_lines: int = 1,
+    delimiter: str | None = ",",
+    fields_of: str = "the header",
 ) -> InputError:
-    """The first line of a CSV of numbers that cannot be read, as a message a user can act on.
+    """The first line of a table of numbers that cannot be read, as a message a user can act on.
 
     Called when numpy's reader failed: finds the first data line with the wrong number of
     fields or a field that is not a number.
@@ -177,17 +179,19 @@ def number_table_error(
     Parameters
     ----------
     n_fields : fields every line must have (the header's).
-    skip_lines : header lines before the data.
+    skip_lines : lines before the data (a header, comments).
+    delimiter : the field separator; None: runs of white space.
+    fields_of : what says how many fields a line has (for the message).
     """
-    with path.open("r", encoding="utf-8", errors="replace") as fh:
+    with path.open("r", encoding="utf-8-sig", errors="replace") as fh:
         for lineno, line in enumerate(fh, start=1):
-            if lineno <= skip_lines or not line.strip():
+            if lineno <= skip_lines or not line.strip() or line.lstrip().startswith("#"):
                 continue
-            fields = line.rstrip("\r\n").split(delimiter)
             if "\ufffd" in line:
                 return InputError(path, f"line {lineno} is not text (bytes that are not UTF-8)")
+            fields = line.rstrip("\r\n").split(delimiter)
             if len(fields) != n_fields:
-                return InputError(path, f"line {lineno} has {len(fields)} fields; the header has {n_fields}")  # fmt: skip
+                return InputError(path, f"line {lineno} has {len(fields)} fields; {fields_of} has {n_fields}")  # fmt: skip
             for k, f in enumerate(fields, start=1):
                 try:
                     float(f)
