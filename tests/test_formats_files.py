@@ -121,7 +121,7 @@ def test_optional_columns_default_to_zero(tmp_path: Path) -> None:
         ("time,x,y,qx,qy,qz,qw\n1,0,0,0,0,0,0\n2,0,0,0,0,0,1\n", "quaternion of pose 1"),
         ("1 2 3 4 5 6 7\n2 2 3 4 5 6 7\n", "7 numbers per line"),
         ("1 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 1\n", "duplicated time"),
-        ("1 0 0 0 0 0 0 1\n2 0 0 0 0 0 0\n", "data row 2 has 7"),
+        ("1 0 0 0 0 0 0 1\n2 0 0 0 0 0 0\n", "line 2 has 7 fields; a TUM line has 8"),
         ("time,x,y,yaw\n1,0,0,0\n", "at least two poses"),
         ("time,x,y,yaw\n1,0,0,0\n2,0,abc,0\n", "unreadable number"),
         ("time,x,x,y,yaw\n1,0,0,0,0\n2,0,0,0,0\n", "appear twice"),

@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from treeloc.errors import InputError
+from treeloc.io.validate import check_points, check_points_near_trajectory, check_trajectory
 from treeloc.survey import Survey
 
 #: points may stamp up to this far outside the trajectory's span (one scan at 10 Hz)
@@ -240,6 +241,8 @@ def load_bag_survey(src: SurveySource):  # type: ignore[no-untyped-def]
         raise InputError(src.path, "a ROS bag holds its own poses; drop -t")
     path = bag_path(src.path)
     b = read_bag(path, src.scan_topic, src.odom_topic, src.extrinsic)
+    check_trajectory(path, b.trajectory)
+    check_points_near_trajectory(path, b.xyz, b.trajectory, path)
     xyz, t, _ = in_time_order(b.xyz, b.time)
     survey = Survey(
         xyz=xyz,
@@ -260,7 +263,10 @@ def _load_points(src: SurveySource) -> Survey:
     traj0 = read_trajectory(traj_path, origin=np.zeros(3))
     origin = np.round(traj0.xyz[0])
     traj = replace(traj0, xyz=traj0.xyz - origin)
+    check_trajectory(traj_path, traj)
     xyz, gps_time, _ = read_point_file(points_path, origin=origin)
+    check_points(points_path, xyz, origin)
+    check_points_near_trajectory(points_path, xyz, traj, traj_path)
     t0, t1 = traj.time[0] - TIME_TOLERANCE_S, traj.time[-1] + TIME_TOLERANCE_S
     outside = (gps_time < t0) | (gps_time > t1)
     if outside.any():

@@ -1,4 +1,4 @@
-"""Write a simulated survey: ``points.laz``, ``trajectory.csv`` and ``truth/`` (atomic per file)."""
+"""Write a simulated survey: points, trajectory and ``truth/`` (the folder atomically)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from treeloc.errors import OutputExistsError
-from treeloc.io.atomic import write_bytes
+from treeloc.io.atomic import atomic_dir, kill_point, write_bytes
 from treeloc.io.clouds import write_pcd, write_ply
 from treeloc.io.las import write_points
 from treeloc.io.trajectory import write_trajectory
@@ -47,6 +46,13 @@ def table_csv(table: dict[str, NDArray], columns: tuple[str, ...]) -> bytes:
 FORMATS = ("laz", "rosbag2", "rosbag1", "ply", "pcd")
 
 
+#: top-level entries of a survey folder that a new survey replaces, in whatever format it is
+#: written (so a rewrite in another format does not leave two surveys); anything else in the
+#: folder is the user's and is kept
+SURVEY_ENTRIES = ("points.laz", "points.ply", "points.pcd", "survey.bag", "trajectory.csv",
+                  "metadata.yaml", "*.mcap", "*.db3", "truth")  # fmt: skip
+
+
 def write_survey(
     outdir: str | Path,
     sim: Simulation,
@@ -54,7 +60,7 @@ def write_survey(
     format: str = "laz",
     bag_storage: str = "mcap",
 ) -> Path:
-    """Write ``sim`` into ``outdir`` (created if needed).
+    """Write ``sim`` into ``outdir``, whole or not at all.
 
     Survey files by ``format``: ``laz``: ``points.laz`` (LAS 1.4 format 6, 1 mm, with GPS time)
     and ``trajectory.csv``; ``ply`` / ``pcd``: ``points.ply`` / ``points.pcd`` (float64 x, y, z,
@@ -64,18 +70,24 @@ def write_survey(
     Always: ``truth/trees.csv``, ``truth/passes.csv``, ``truth/observations.csv``,
     ``truth/labels.npz`` (``tree_id`` int32, ``surface`` uint8 per simulated point, in time
     order), ``truth/frame.json`` and ``truth/meta.json`` (scenario, seeds, resolved settings).
-    Refuses a non-empty ``outdir`` unless ``overwrite``.
+
+    The folder is built beside ``outdir`` under a hidden name and renamed into place when
+    complete (:func:`treeloc.io.atomic.atomic_dir`): a kill leaves the previous folder or none.
+    A non-empty ``outdir`` is refused unless ``overwrite``; then its survey files
+    (:data:`SURVEY_ENTRIES`) are replaced and anything else in it is kept.
     """
     if format not in FORMATS:
         raise ValueError(f"unknown survey format {format!r} (one of {', '.join(FORMATS)})")
-    out = Path(outdir)
-    if out.exists() and not out.is_dir():
-        raise OutputExistsError(out)
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise OutputExistsError(out)
-    truth_dir = out / "truth"
+    final = Path(outdir)
+    with atomic_dir(final, overwrite, replaces=SURVEY_ENTRIES) as out:
+        _write_survey_files(out, sim, format, bag_storage, name=final.resolve().name)
+        kill_point("simulate_after_points")
+        _write_truth(out / "truth", sim, format)
+    return final
+
+
+def _write_truth(truth_dir: Path, sim: Simulation, format: str) -> None:
     truth_dir.mkdir(parents=True, exist_ok=True)
-    _write_survey_files(out, sim, format, bag_storage)
     t = sim.truth
     write_bytes(truth_dir / "trees.csv", table_csv(t.trees, TREE_COLUMNS))
     write_bytes(truth_dir / "passes.csv", table_csv(t.passes, PASS_COLUMNS))
@@ -87,25 +99,14 @@ def write_survey(
     write_bytes(truth_dir / "labels.npz", buf.getvalue())
     write_bytes(truth_dir / "frame.json", t.frame.to_json(t.site).encode())
     write_bytes(truth_dir / "meta.json", meta_json(sim, format).encode())
-    return out
 
 
-def _write_survey_files(out: Path, sim: Simulation, format: str, bag_storage: str) -> None:
+def _write_survey_files(
+    out: Path, sim: Simulation, format: str, bag_storage: str, name: str
+) -> None:
+    """The survey's points and poses into the (fresh, temporary) folder ``out``; a ROS 2 bag's
+    file is named after the folder it will become, ``name``."""
     s = sim.survey
-    stale = {
-        "laz": ["points.laz"],
-        "ply": ["points.ply"],
-        "pcd": ["points.pcd"],
-        "rosbag1": ["survey.bag"],
-    }
-    for fmt, names in stale.items():  # a rewrite in another format must not leave two surveys
-        if fmt != format:
-            for name in names:
-                (out / name).unlink(missing_ok=True)
-    for old in [*out.glob("*.mcap"), *out.glob("*.db3"), out / "metadata.yaml"]:
-        old.unlink(missing_ok=True)  # a ROS 2 bag's files (rewritten below for rosbag2)
-    if format in ("rosbag1", "rosbag2"):
-        (out / "trajectory.csv").unlink(missing_ok=True)
     if format == "laz":
         write_points(out / "points.laz", s.xyz, s.gps_time, s.origin)
     elif format == "ply":
@@ -115,7 +116,7 @@ def _write_survey_files(out: Path, sim: Simulation, format: str, bag_storage: st
     elif format == "rosbag1":
         write_rosbag1(out / "survey.bag", sim)
     else:
-        write_rosbag2(out, sim, storage=bag_storage)
+        write_rosbag2(out, sim, storage=bag_storage, name=name)
     if format in ("laz", "ply", "pcd"):
         write_trajectory(out / "trajectory.csv", s.trajectory, s.origin)
 
