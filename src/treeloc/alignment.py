@@ -6,7 +6,9 @@ the query frame, trunk of its map tree) fix the transform between the frames:
 ``map = s R(theta) query + t``. It is estimated by weighted least squares (Umeyama 1991) with
 iteratively reweighted Huber weights, so a few wrong matches do not pull it, and the match
 posteriors weight the pairs. A drifting odometry frame is handled by fitting locally (a window
-of matches around a time), see :func:`fit_similarity`'s ``weights``.
+of matches around a time), see :func:`fit_similarity`'s ``weights``, or by a
+:class:`DriftingSimilarity`: one local similarity per keyframe along the survey, as estimated by
+the platform pose (:mod:`treeloc.pose`), applied at each point's own time.
 
 Used by the inventory (new trees placed in the map's frame) and by the platform pose.
 """
@@ -14,10 +16,11 @@ Used by the inventory (new trees placed in the map's frame) and by the platform 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
-__all__ = ["Similarity2D", "fit_similarity"]
+__all__ = ["DriftingSimilarity", "Interpolation", "Similarity2D", "fit_similarity"]
 
 
 @dataclass(frozen=True)
@@ -144,3 +147,109 @@ def fit_similarity(
         else float(np.sqrt(np.mean(r**2)))
     )
     return Similarity2D(fit.scale, fit.theta, fit.translation, rms, int(inl.sum()))
+
+
+class Interpolation(StrEnum):
+    """How a :class:`DriftingSimilarity` is evaluated between its keyframes."""
+
+    HOLD = "hold"
+    """The latest keyframe at or before the time (causal: a filtered estimate)."""
+    LINEAR = "linear"
+    """Linear between the two keyframes around the time (a smoothed estimate)."""
+
+
+@dataclass(frozen=True)
+class DriftingSimilarity:
+    """A query-to-map similarity that drifts slowly along a survey.
+
+    At keyframe ``k`` (time ``time[k]``) the transform is a similarity anchored at a query-frame
+    point: ``x_map = position[k] + exp(log_scale[k]) R(theta[k]) (x_query - anchor[k])``. The
+    anchor is the vehicle's query-frame position at the keyframe, so ``position[k]`` is its
+    position in the map's frame and the parameters of neighbouring keyframes stay close however
+    far the query frame's origin is. A point observed at time ``t`` is transformed by the
+    keyframes around ``t`` (:class:`Interpolation`).
+
+    Attributes
+    ----------
+    time : (K,) float64
+        Keyframe times (s), strictly increasing.
+    anchor : (K, 2) float64
+        Query-frame anchor points (m).
+    position : (K, 2) float64
+        Their map-frame positions (m).
+    theta : (K,) float64
+        Rotations (rad, counter-clockwise), unwrapped along the keyframes.
+    log_scale : (K,) float64
+        Natural log of the scales (map metres per query metre).
+    interpolation : Interpolation
+    """
+
+    time: np.ndarray
+    anchor: np.ndarray
+    position: np.ndarray
+    theta: np.ndarray
+    log_scale: np.ndarray
+    interpolation: Interpolation = Interpolation.LINEAR
+
+    def __post_init__(self) -> None:
+        k = np.asarray(self.time).shape[0]
+        shapes = (np.shape(self.anchor), np.shape(self.position), np.shape(self.theta),
+                  np.shape(self.log_scale))  # fmt: skip
+        if shapes != ((k, 2), (k, 2), (k,), (k,)) or k == 0:
+            raise ValueError("DriftingSimilarity needs K >= 1 keyframes of matching shapes")
+        if k > 1 and np.any(np.diff(self.time) <= 0):
+            raise ValueError("keyframe times must be strictly increasing")
+
+    def __len__(self) -> int:
+        return int(np.asarray(self.time).shape[0])
+
+    def at(self, k: int) -> Similarity2D:
+        """The similarity of keyframe ``k`` as a :class:`Similarity2D`."""
+        scale = float(np.exp(self.log_scale[k]))
+        theta = float(self.theta[k])
+        c, s = np.cos(theta), np.sin(theta)
+        rot = np.array([[c, -s], [s, c]])
+        t = np.asarray(self.position[k], dtype=np.float64) - scale * rot @ self.anchor[k]
+        return Similarity2D(scale, theta, t)
+
+    def keyframes(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Keyframes ``(k0, k1, a)`` (each (N,)) that transform points at times ``t`` (N,).
+
+        The transform at ``t`` is ``(1 - a) T[k0] + a T[k1]``. Before the first keyframe and
+        after the last, the end keyframe is used (held).
+        """
+        t = np.asarray(t, dtype=np.float64).ravel()
+        kt = np.asarray(self.time, dtype=np.float64)
+        n = kt.size
+        k0 = np.clip(np.searchsorted(kt, t, side="right") - 1, 0, n - 1)
+        if self.interpolation is Interpolation.HOLD or n == 1:
+            return k0, k0, np.zeros(t.size)
+        k1 = np.minimum(k0 + 1, n - 1)
+        span = kt[k1] - kt[k0]
+        a = np.where(span > 0, (t - kt[k0]) / np.where(span > 0, span, 1.0), 0.0)
+        return k0, k1, np.clip(a, 0.0, 1.0)
+
+    def _one(self, k: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        scale = np.exp(self.log_scale[k])
+        c, s = np.cos(self.theta[k]), np.sin(self.theta[k])
+        d = xy - self.anchor[k]
+        return self.position[k] + scale[:, None] * np.column_stack(
+            [c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]]
+        )
+
+    def apply(self, xy: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """(N, 2) query-frame points observed at times ``t`` (N,) -> (N, 2) map-frame points."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        k0, k1, a = self.keyframes(np.broadcast_to(np.asarray(t, dtype=np.float64), xy.shape[:1]))
+        return (1.0 - a)[:, None] * self._one(k0, xy) + a[:, None] * self._one(k1, xy)
+
+    def rotation_at(self, t: np.ndarray) -> np.ndarray:
+        """(N,) rotation (rad) at times ``t`` (N,)."""
+        k0, k1, a = self.keyframes(t)
+        return (1.0 - a) * self.theta[k0] + a * self.theta[k1]
+
+    def apply_yaw(self, yaw: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Query-frame headings (rad) at times ``t`` -> map-frame headings, wrapped to (-pi, pi]."""
+        yaw = np.asarray(yaw, dtype=np.float64).ravel()
+        theta = self.rotation_at(np.broadcast_to(np.asarray(t, dtype=np.float64), yaw.shape))
+        return np.angle(np.exp(1j * (yaw + theta)))

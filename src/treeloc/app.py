@@ -116,13 +116,20 @@ class LocaliseSummary:
     direction: Direction
     n_confident: int
     seconds: float
+    poses: Path | None = None
+    n_poses: int = 0
+    median_std_m: float = float("nan")
 
     def __str__(self) -> str:
-        return (
+        text = (
             f"{self.output}: {self.n_trees} trees in {self.n_passes} passes matched to "
             f"{self.n_map_trees} map trees ({self.mode.value}, direction {self.direction.value}); "
             f"{self.n_confident} with probability > 0.9; {self.seconds:.1f} s"
         )
+        if self.poses is not None:
+            text += (f"\n{self.poses}: {self.n_poses} poses in the map's frame "
+                     f"(median std_m {self.median_std_m:.2f} m)")  # fmt: skip
+        return text
 
 
 def run_localise(
@@ -139,8 +146,13 @@ def run_localise(
     progress: Progress = None,
     model: MotionModel = MotionModel.MIRRORED,
     overrides: list[str] | None = None,
+    poses: Path | None = None,
 ) -> LocaliseSummary:
-    """``treeloc localise``: segment the query survey, match its trees to the map, write MATCHES.csv."""
+    """``treeloc localise``: segment the query survey, match its trees to the map, write MATCHES.csv.
+
+    With ``poses``, also the vehicle's poses in the map's frame (POSES.csv, :mod:`treeloc.pose`),
+    written together with MATCHES.csv: all outputs or none.
+    """
     import numpy as np
 
     from treeloc.io.export import MATCHES_COLUMNS, write_csv
@@ -152,6 +164,10 @@ def run_localise(
 
     mode, direction, model = Mode(mode), Direction(direction), MotionModel(model)
     outputs = [output, run_json_path(output)]
+    if poses is not None:
+        outputs += [poses, run_json_path(poses)]
+    if len({o.resolve() for o in outputs}) < len(outputs):
+        raise InputError(poses or output, "--poses must differ from -o")
     for o in outputs:
         check_output(o, overwrite)
     t0 = time.perf_counter()
@@ -183,12 +199,22 @@ def run_localise(
         model=model.value,
         start_row=start_row,
     )
-    with atomic_paths(outputs, overwrite) as (tmp_csv, tmp_run):
-        write_csv(tmp_csv, MATCHES_COLUMNS, columns, overwrite=True)
-        tmp_run.write_text(json.dumps(record, indent=1))
+    estimate = None
+    if poses is not None:
+        from treeloc.pose import POSES_COLUMNS, platform_poses
+
+        estimate = platform_poses(tree_map, result, matches, cfg.pose)
+    with atomic_paths(outputs, overwrite) as tmps:
+        write_csv(tmps[0], MATCHES_COLUMNS, columns, overwrite=True)
+        tmps[1].write_text(json.dumps(record, indent=1))
+        if estimate is not None:
+            write_csv(tmps[2], POSES_COLUMNS, estimate.poses.columns(), overwrite=True)
+            tmps[3].write_text(json.dumps({**record, "matches": str(output)}, indent=1))
+    n_poses = 0 if estimate is None else len(estimate.poses)
     return LocaliseSummary(
         output, len(t), len(result.passes), tree_map.n_trees, mode, direction,
-        int((matches.probability > 0.9).sum()), time.perf_counter() - t0,
+        int((matches.probability > 0.9).sum()), time.perf_counter() - t0, poses, n_poses,
+        float(np.median(estimate.poses.std_m)) if n_poses else float("nan"),
     )  # fmt: skip
 
 

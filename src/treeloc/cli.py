@@ -137,6 +137,7 @@ def localise_cmd(
     sensor_side: SideOpt = SensorSide.right,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output.")] = False,
     quiet: QuietOpt = False,
+    poses: Annotated[Path | None, typer.Option("--poses", help="Also write POSES.csv: the vehicle's pose in the map's frame at the trajectory's times (time,x,y,yaw,std_m,...), filtered (online) or smoothed (offline).")] = None,
 ) -> None:
     """Localise a survey's trees against a map by their height signatures (HMM over map trees)."""
     try:
@@ -145,7 +146,7 @@ def localise_cmd(
         summary = run_localise(
             survey, map_path, output, trajectory, mode, direction, start_row, config,
             1 if sensor_side is SensorSide.right else -1, overwrite, _progress(quiet), model,
-            overrides,
+            overrides, poses,
         )
     except TreelocError as exc:
         _fail(str(exc))

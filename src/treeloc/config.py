@@ -33,6 +33,7 @@ __all__ = [
     "Model",
     "MotionModel",
     "NoiseModel",
+    "PoseConfig",
     "RowConfig",
     "SegmentationConfig",
     "SelfCalibrationConfig",
@@ -469,6 +470,77 @@ class SelfCalibrationConfig(BaseModel):
     smoother_iterations: int = Field(2, ge=1)
 
 
+class PoseConfig(BaseModel):
+    """Platform pose in the map's frame from matched trees (ours; :mod:`treeloc.pose`).
+
+    The query->map transform is a similarity that drifts slowly along the survey: a random walk
+    per metre travelled (and per radian turned) between keyframes, corrected by matched trees.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    keyframe_spacing_m: float = Field(
+        0.5, gt=0, description="distance travelled between keyframes of the drifting transform"
+    )
+    keyframe_turn_rad: float = Field(
+        0.05, gt=0, description="heading change between keyframes (turning on the spot)"
+    )
+    tree_along_sigma_m: float = Field(
+        0.25, gt=0, description="1-sigma along-row disagreement of a matched trunk pair"
+    )
+    tree_lateral_sigma_m: float = Field(
+        0.05, gt=0, description="1-sigma across-row disagreement of a matched trunk pair"
+    )
+    odometry_along_sigma_m_per_sqrt_m: float = Field(
+        0.02, gt=0, description="random walk of the position along the travel, per metre travelled"
+    )
+    odometry_across_sigma_m_per_sqrt_m: float = Field(
+        0.005, gt=0, description="random walk of the position across the travel, per metre travelled"
+    )
+    odometry_heading_sigma_rad_per_sqrt_m: float = Field(
+        5e-4, gt=0, description="random walk of the transform's rotation per metre travelled"
+    )
+    odometry_turn_sigma_rad_per_sqrt_rad: float = Field(
+        0.01, ge=0, description="random walk of the transform's rotation per radian turned"
+    )
+    odometry_scale_sigma_per_sqrt_m: float = Field(
+        1e-4, ge=0, description="random walk of the log odometry scale per metre travelled"
+    )
+    scale_prior_sigma: float = Field(
+        0.01, gt=0, description="prior 1-sigma of the log odometry scale (its relative error)"
+    )
+    min_probability: float = Field(
+        0.5, ge=0, le=1, description="matches less probable than this are not used"
+    )
+    confident_probability: float = Field(
+        0.9, ge=0, le=1, description="the localiser is confident in a match this probable"
+    )
+    init_min_trees: int = Field(
+        2, ge=2, description="confident matches needed before the first pose (kidnapped start)"
+    )
+    init_min_span_m: float = Field(
+        3.0, gt=0, description="the first pose's matches span at least this far"
+    )
+    init_window_m: float = Field(
+        25.0, gt=0, description="the first pose uses confident matches this recent (travelled)"
+    )
+    gate_sigma: float = Field(
+        4.0, gt=0, description="online: a match whose innovation exceeds this (Mahalanobis) is rejected"
+    )
+    robust_sigma: float = Field(
+        2.0, gt=0, description="scale of the robust loss on whitened residuals (soft L1)"
+    )
+    outlier_sigma: float = Field(
+        8.0, gt=0, description="offline: matches with a whitened residual beyond this are left out"
+    )
+    reinit_after: int = Field(
+        3, ge=1, description="online: consecutive rejected confident matches that restart the pose"
+    )
+    max_std_m: float = Field(
+        3.0, gt=0, description="poses less certain than this (std_m) are not reported"
+    )
+
+
 class TreelocConfig(BaseModel):
     """The whole pipeline's settings, paper defaults.
 
@@ -486,6 +558,7 @@ class TreelocConfig(BaseModel):
     localisation: LocaliserConfig = Field(default_factory=LocaliserConfig)
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     self_calibration: SelfCalibrationConfig = Field(default_factory=SelfCalibrationConfig)
+    pose: PoseConfig = Field(default_factory=PoseConfig)
 
     @model_validator(mode="before")
     @classmethod

@@ -37,10 +37,17 @@ def _figs45(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> N
     say(f"wrote {out / 'fig4.png'} and {out / 'fig5.png'} (row pass {sp.passes[k].row.row_id} of {sp.label})")
 
 
+def _poses(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> None:
+    from treeloc.experiments.poses import experiment
+
+    experiment(out, seeds, small, say)
+
+
 EXPERIMENTS: dict[str, Callable[[Path, int, bool, Callable[[str], None]], None]] = {
     "table1": _table1,
     "fig4": _figs45,
     "fig5": _figs45,
+    "poses": _poses,
 }
 
 
