@@ -486,7 +486,7 @@ class PoseConfig(BaseModel):
         0.05, gt=0, description="heading change between keyframes (turning on the spot)"
     )
     tree_along_sigma_m: float = Field(
-        0.25, gt=0, description="1-sigma along-row disagreement of a matched trunk pair"
+        0.22, gt=0, description="1-sigma along-row disagreement of a matched trunk pair"
     )
     tree_lateral_sigma_m: float = Field(
         0.05, gt=0, description="1-sigma across-row disagreement of a matched trunk pair"
@@ -506,6 +506,9 @@ class PoseConfig(BaseModel):
     odometry_scale_sigma_per_sqrt_m: float = Field(
         1e-4, ge=0, description="random walk of the log odometry scale per metre travelled"
     )
+    odometry_turn_scale_sigma_per_sqrt_rad: float = Field(
+        0.003, ge=0, description="random walk of the log odometry scale per radian turned"
+    )
     scale_prior_sigma: float = Field(
         0.01, gt=0, description="prior 1-sigma of the log odometry scale (its relative error)"
     )
@@ -516,7 +519,16 @@ class PoseConfig(BaseModel):
         0.9, ge=0, le=1, description="the localiser is confident in a match this probable"
     )
     init_min_trees: int = Field(
-        2, ge=2, description="confident matches needed before the first pose (kidnapped start)"
+        1,
+        ge=1,
+        description="confident matches needed before the first pose (kidnapped start); with "
+        "one, the heading comes from the map row's direction",
+    )
+    init_heading_window_m: float = Field(
+        5.0, gt=0, description="a one-match first pose takes the mean heading over this distance"
+    )
+    init_heading_sigma_rad: float = Field(
+        0.02, gt=0, description="1-sigma of that heading against the map row's direction"
     )
     init_min_span_m: float = Field(
         3.0, gt=0, description="the first pose's matches span at least this far"

@@ -58,7 +58,7 @@ from numpy.typing import NDArray
 from scipy import sparse
 from scipy.linalg import solveh_banded
 
-from treeloc.alignment import DriftingSimilarity, Interpolation, fit_similarity
+from treeloc.alignment import DriftingSimilarity, Interpolation, Similarity2D, fit_similarity
 from treeloc.config import Mode, PoseConfig
 
 if TYPE_CHECKING:
@@ -209,17 +209,23 @@ class _Problem:
     s_tree: NDArray[np.float64]  # (J,) distance travelled at the tree (m)
     s_kf: NDArray[np.float64]  # (K,)
     tree_q: NDArray[np.float64]  # (J, 2) query trunks (relative)
+    heading_kf: NDArray[np.float64]  # (K,) mean query yaw over the last metres (causal)
+    along: NDArray[np.float64]  # (J,) map direction of travel of the map pass at the tree
+    side: NDArray[np.float64]  # (J,) +1 tree left of that travel, -1 right, 0 unknown
 
     @property
     def n_kf(self) -> int:
         return int(self.kf_index.size)
 
-    def predict(self, x: NDArray, P: NDArray, k: int) -> tuple[NDArray, NDArray]:
-        """Keyframe k -> k + 1 by odometry."""
+    def predict(self, x: NDArray, P: NDArray, k: int, backward: bool = False
+                ) -> tuple[NDArray, NDArray]:  # fmt: skip
+        """Keyframe k -> k + 1 by odometry (``backward``: k + 1 -> k)."""
         es = np.exp(x[3])
         c, s = np.cos(x[2]), np.sin(x[2])
         dq = self.dq[k]
         d = es * np.array([c * dq[0] - s * dq[1], s * dq[0] + c * dq[1]])
+        if backward:
+            d = -d
         xn = x.copy()
         xn[:2] = x[:2] + d
         f = np.eye(_N)
@@ -249,8 +255,9 @@ def _keyframes(
     """Trajectory indices of the keyframes, and the distance travelled / turned per sample."""
     step = np.hypot(*np.diff(q, axis=0).T) if len(q) > 1 else np.zeros(0)
     s = np.concatenate([[0.0], np.cumsum(step)])
-    turn = np.abs(np.angle(np.exp(1j * np.diff(yaw))))
-    a = np.concatenate([[0.0], np.cumsum(turn)])
+    # net (signed, unwrapped) heading: sample-to-sample jitter neither makes keyframes nor
+    # counts as turning
+    a = np.unwrap(yaw) - yaw[0]
     ks = np.floor(s / cfg.keyframe_spacing_m)
     ka = np.floor(a / cfg.keyframe_turn_rad)
     base = np.flatnonzero((np.diff(ks) != 0) | (np.diff(ka) != 0)) + 1
@@ -258,9 +265,19 @@ def _keyframes(
     return idx, s, a
 
 
+def _causal_heading(s: NDArray, yaw: NDArray, at: NDArray, window_m: float) -> NDArray:
+    """Circular mean of the yaw over the last ``window_m`` travelled before samples ``at``."""
+    cs = np.concatenate([[0.0], np.cumsum(np.cos(yaw))])
+    sn = np.concatenate([[0.0], np.cumsum(np.sin(yaw))])
+    lo = np.searchsorted(s, s[at] - window_m, side="left")
+    hi = at + 1
+    return np.arctan2(sn[hi] - sn[lo], cs[hi] - cs[lo])
+
+
 def _problem(
     traj_time: NDArray, traj_q: NDArray, traj_yaw: NDArray, tree_q: NDArray, tree_m: NDArray,
-    along: NDArray, w: NDArray, attach_time: NDArray, ready_time: NDArray, cfg: PoseConfig,
+    along: NDArray, side: NDArray, w: NDArray, attach_time: NDArray, ready_time: NDArray,
+    cfg: PoseConfig,
 ) -> tuple[_Problem, NDArray, NDArray]:  # fmt: skip
     """Build the keyframes and factors; also the per-sample travelled and turned distances."""
     n = traj_time.size
@@ -273,7 +290,7 @@ def _problem(
     kf, s, a = _keyframes(traj_time, traj_q, traj_yaw, np.concatenate([attach, ready]), cfg)
     q = traj_q[kf]
     d = np.diff(s[kf])
-    turned = np.diff(a[kf])
+    turned = np.abs(np.diff(a[kf]))
     dq = np.diff(q, axis=0)
     # direction of travel (either sense); the body's heading where the vehicle barely moved
     phi = np.where(np.hypot(dq[:, 0], dq[:, 1]) > 1e-3, np.arctan2(dq[:, 1], dq[:, 0]),
@@ -283,7 +300,8 @@ def _problem(
         cfg.odometry_across_sigma_m_per_sqrt_m**2 * d,
         cfg.odometry_heading_sigma_rad_per_sqrt_m**2 * d
         + cfg.odometry_turn_sigma_rad_per_sqrt_rad**2 * turned,
-        cfg.odometry_scale_sigma_per_sqrt_m**2 * d,
+        cfg.odometry_scale_sigma_per_sqrt_m**2 * d
+        + cfg.odometry_turn_scale_sigma_per_sqrt_rad**2 * turned,
     ]) + _FLOOR_VAR  # fmt: skip
     tree_k = np.searchsorted(kf, attach)
     ready_k = np.searchsorted(kf, ready)
@@ -298,6 +316,8 @@ def _problem(
         cov=cov, tree_ready_k=ready_k.astype(np.int64),
         confident=w >= cfg.confident_probability, s_tree=np.interp(attach_time, traj_time, s),
         s_kf=s[kf], tree_q=tree_q,
+        heading_kf=_causal_heading(s, traj_yaw, kf, cfg.init_heading_window_m), along=along,
+        side=side,
     )  # fmt: skip
     return prob, s, a
 
@@ -306,25 +326,43 @@ def _problem(
 
 
 def _init_state(
-    pb: _Problem, cand: NDArray[np.int64], k: int, cfg: PoseConfig
+    pb: _Problem, cand: NDArray[np.int64], k: int, cfg: PoseConfig, single_ok: bool = True
 ) -> tuple[NDArray, NDArray, NDArray[np.int64]] | None:
-    """A first state at keyframe k from confident matches ``cand`` (or None if they disagree)."""
-    if cand.size < cfg.init_min_trees:
+    """A first state at keyframe k from confident matches ``cand`` (or None if they disagree).
+
+    Two or more matches spanning ``init_min_span_m``: a robust rigid fit of them. Otherwise,
+    when the map's row geometry is known, the latest match alone: its position, and the rotation
+    that turns the query's heading (over the last metres) onto the map row's direction, in the
+    sense that puts the tree on the same side of the vehicle in both frames.
+    """
+    if cand.size == 0:
         return None
     tq = pb.tree_q[cand]
     span = np.max(np.linalg.norm(tq[:, None] - tq[None], axis=-1))
-    if span < cfg.init_min_span_m:
-        return None
-    try:
-        fit = fit_similarity(tq, pb.m[cand], with_scale=False,
-                             huber_m=cfg.robust_sigma * cfg.tree_along_sigma_m)  # fmt: skip
-    except ValueError:
+    theta_sigma = _INIT_THETA_SIGMA_RAD
+    if cand.size >= max(2, cfg.init_min_trees) and span >= cfg.init_min_span_m:
+        try:
+            fit = fit_similarity(tq, pb.m[cand], with_scale=False,
+                                 huber_m=cfg.robust_sigma * cfg.tree_along_sigma_m)  # fmt: skip
+        except ValueError:
+            return None
+        theta = fit.theta
+        keep = cand
+    elif single_ok and cfg.init_min_trees <= 1 and pb.side[cand[-1]] != 0:
+        j = int(cand[-1])
+        keep = cand[-1:]
+        heading = pb.heading_kf[k]
+        lever = pb.tree_q[j] - pb.q[k]
+        side_q = np.sign(np.cos(heading) * lever[1] - np.sin(heading) * lever[0])
+        theta = pb.along[j] - heading + (0.0 if side_q == pb.side[j] else np.pi)
+        theta_sigma = cfg.init_heading_sigma_rad
+        fit = Similarity2D(1.0, theta, pb.m[j] - _rot(theta) @ pb.tree_q[j])
+    else:
         return None
     qk = pb.q[k]
-    x0 = np.array([*fit.apply(qk[None])[0], fit.theta, 0.0])
-    p0 = np.diag([_INIT_POSITION_SIGMA_M**2, _INIT_POSITION_SIGMA_M**2,
-                  _INIT_THETA_SIGMA_RAD**2, cfg.scale_prior_sigma**2])  # fmt: skip
-    keep = cand
+    x0 = np.array([*fit.apply(qk[None])[0], theta, 0.0])
+    p0 = np.diag([_INIT_POSITION_SIGMA_M**2, _INIT_POSITION_SIGMA_M**2, theta_sigma**2,
+                  cfg.scale_prior_sigma**2])  # fmt: skip
     for _ in range(3):
         # iterated EKF of the stacked matches around the fit (levers relative to keyframe k)
         levers = pb.tree_q[keep] - qk
@@ -343,7 +381,7 @@ def _init_state(
         if ok.all():
             return x, 0.5 * (p + p.T), keep
         keep = keep[ok]
-        if keep.size < cfg.init_min_trees:
+        if keep.size < 2:
             return None
     return None
 
@@ -361,33 +399,45 @@ class _FilterResult:
     n_restarts: int
 
 
-def _filter(pb: _Problem, order: NDArray[np.int64], cfg: PoseConfig, online: bool) -> _FilterResult:
-    """Forward EKF over keyframes; trees enter at ``tree_ready_k`` (online) or ``tree_k``."""
+def _filter(
+    pb: _Problem,
+    cfg: PoseConfig,
+    online: bool,
+    backward: bool = False,
+    start: tuple[NDArray, NDArray] | None = None,
+) -> _FilterResult:
+    """EKF over the keyframes (forward, or ``backward`` from ``start`` at the last keyframe).
+
+    Trees enter at ``tree_ready_k`` online, at ``tree_k`` (where they are seen) offline. A
+    start from a single match is allowed online only (offline, a start needs two consistent
+    matches: coverage comes from the smoother there, robustness first).
+    """
     k_all = pb.n_kf
     xs = np.full((k_all, _N), np.nan)
     ps = np.full((k_all, _N, _N), np.nan)
     valid = np.zeros(k_all, dtype=bool)
     used = np.zeros(pb.m.shape[0], dtype=bool)
     enter = pb.tree_ready_k if online else pb.tree_k
-    by_k = np.argsort(enter[order], kind="stable")
-    trees_in = order[by_k]
+    trees_in = np.argsort(enter, kind="stable")
     bounds = np.searchsorted(enter[trees_in], np.arange(k_all + 1))
-    x: NDArray | None = None
-    P: NDArray | None = None
+    x, P = (None, None) if start is None else (start[0].copy(), start[1].copy())
     seen: list[int] = []  # confident trees seen so far (candidates for a (re)start)
     streak: list[int] = []  # consecutive confident matches rejected
     restarts = 0
-    for k in range(k_all):
-        if x is not None and k > 0:
-            x, P = pb.predict(x, P, k - 1)
+    steps = range(k_all - 1, -1, -1) if backward else range(k_all)
+    for n_step, k in enumerate(steps):
+        if x is not None and n_step > 0:
+            x, P = pb.predict(x, P, k if backward else k - 1, backward)
         new = trees_in[bounds[k] : bounds[k + 1]]
+        if backward:
+            new = new[::-1]
         if x is None:
             seen.extend(int(j) for j in new if pb.confident[j])
-            recent = np.array([j for j in seen if pb.s_tree[j] >= pb.s_kf[k] - cfg.init_window_m],
+            recent = np.array([j for j in seen if abs(pb.s_tree[j] - pb.s_kf[k]) <= cfg.init_window_m],
                               dtype=np.int64)  # fmt: skip
-            start = _init_state(pb, recent, k, cfg)
-            if start is not None:
-                x, P, keep = start
+            got = _init_state(pb, recent, k, cfg, single_ok=online)
+            if got is not None:
+                x, P, keep = got
                 used[keep] = True
         else:
             for j in new:
@@ -401,9 +451,9 @@ def _filter(pb: _Problem, order: NDArray[np.int64], cfg: PoseConfig, online: boo
                     if pb.confident[j]:
                         streak.append(int(j))
                     if len(streak) >= cfg.reinit_after:
-                        start = _init_state(pb, np.array(streak, dtype=np.int64), k, cfg)
-                        if start is not None:
-                            x, P, keep = start
+                        got = _init_state(pb, np.array(streak, dtype=np.int64), k, cfg, online)
+                        if got is not None:
+                            x, P, keep = got
                             used[keep] = True
                             restarts += 1
                         streak = []
@@ -637,9 +687,11 @@ def _whitened(pb: _Problem, x: NDArray, trees: NDArray[np.int64]) -> NDArray:
 
 def _smooth(pb: _Problem, fr: _FilterResult, candidates: NDArray[np.int64], cfg: PoseConfig
             ) -> tuple[NDArray, NDArray, NDArray[np.bool_]] | None:  # fmt: skip
-    """The offline solution, started from the forward filter (carried back before its start)."""
-    first = int(np.argmax(fr.valid))
-    x = _back_propagate(pb, np.where(fr.valid[:, None], fr.x, 0.0), first)
+    """The offline solution, started from a backward filter that starts where the forward one
+    ends (so a wrong start of the forward filter does not seed the smoother)."""
+    back = _filter(pb, cfg, online=False, backward=True, start=(fr.x[-1], fr.P[-1]))
+    first = int(np.argmax(back.valid))
+    x = _back_propagate(pb, np.where(back.valid[:, None], back.x, 0.0), first)
     trees = np.zeros(0, dtype=np.int64)
     cov = np.zeros((pb.n_kf, _N, _N))
     for _ in range(4):
@@ -707,6 +759,7 @@ def estimate_poses(
     tree_xy: NDArray[np.float64],
     map_xy: NDArray[np.float64],
     along_rad: NDArray[np.float64],
+    map_side: NDArray[np.float64] | None,
     probability: NDArray[np.float64],
     tree_time: NDArray[np.float64],
     mode: Mode,
@@ -728,7 +781,11 @@ def estimate_poses(
     map_xy : (J, 2) float64
         Map-frame trunk positions of the map trees they are matched to (m).
     along_rad : (J,) float64
-        Map-frame direction of the map row at each matched tree (rad; either sense).
+        Map-frame direction of the map row at each matched tree (rad): the direction of travel
+        of the map pass that saw it.
+    map_side : (J,) float64 or None
+        Side of that direction of travel the map tree lies on (+1 left, -1 right, 0 unknown);
+        with it a single confident match can give the first pose.
     probability : (J,) float64
         Posterior of each match (filtered online, smoothed offline).
     tree_time : (J,) float64
@@ -758,7 +815,9 @@ def estimate_poses(
     ready = tree_time if ready_time is None else np.asarray(ready_time, dtype=np.float64).ravel()
     along = np.asarray(along_rad, dtype=np.float64).ravel()
     n_trees = tree_xy.shape[0]
-    if not (map_xy.shape[0] == prob.size == tree_time.size == ready.size == along.size == n_trees):
+    side = np.zeros(n_trees) if map_side is None else np.asarray(map_side, np.float64).ravel()
+    if not (map_xy.shape[0] == prob.size == tree_time.size == ready.size == along.size
+            == side.size == n_trees):  # fmt: skip
         raise ValueError("tree arrays must all have one entry per observed tree")
     if traj_xy.shape[0] != traj_time.size or traj_yaw.size != traj_time.size:
         raise ValueError("trajectory arrays must have one entry per time")
@@ -776,10 +835,10 @@ def estimate_poses(
     m_ref = np.median(map_xy[sel], axis=0)
     pb, s, a = _problem(
         traj_time, traj_xy - q_ref, traj_yaw, tree_xy[sel] - q_ref, map_xy[sel] - m_ref,
-        along[sel], prob[sel], tree_time[sel], ready[sel], cfg,
+        along[sel], side[sel], prob[sel], tree_time[sel], ready[sel], cfg,
     )  # fmt: skip
     order = np.arange(sel.size)
-    fr = _filter(pb, order, cfg, online)
+    fr = _filter(pb, cfg, online)
     if not fr.valid.any():
         return nothing
     if online:
@@ -812,25 +871,30 @@ def estimate_poses(
     return PoseEstimate(poses, transform, kf_std, used_all, fr.n_restarts if online else 0)
 
 
-def _along_row(tree_map: TreeMap, tree: NDArray[np.int64]) -> NDArray[np.float64]:
-    """(J,) map-frame direction (rad) of the map row pass at each map tree ``tree``."""
+def _map_row_geometry(tree_map: TreeMap, tree: NDArray[np.int64]) -> tuple[NDArray, NDArray]:
+    """Per map tree ``tree`` (J,): the map pass's direction of travel there (rad) and the side
+    of that travel the tree is on (+1 left, -1 right, 0 unknown), from the row pass paths."""
     trees, rows = tree_map.trees, tree_map.rows
-    heading = dict(zip(rows.row_id.tolist(), rows.heading.tolist(), strict=True))
-    paths = dict(zip(rows.row_id.tolist(), rows.paths, strict=False)) if rows.paths else {}
-    out = np.array([heading.get(int(r), 0.0) for r in trees.row_id[tree]], dtype=np.float64)
-    for r, path in paths.items():
+    travel = rows.heading + np.where(rows.gear < 0, np.pi, 0.0)
+    by_row = dict(zip(rows.row_id.tolist(), travel.tolist(), strict=True))
+    along = np.array([by_row.get(int(r), 0.0) for r in trees.row_id[tree]], dtype=np.float64)
+    side = np.zeros(tree.size)
+    for r, path in zip(rows.row_id.tolist(), rows.paths, strict=False):
         path = np.asarray(path, dtype=np.float64)
         mine = np.flatnonzero(trees.row_id[tree] == r)
         if mine.size == 0 or path.shape[0] < 2:
             continue
         xy = np.column_stack([trees.x[tree[mine]], trees.y[tree[mine]]])
         near = np.argmin(((xy[:, None, :] - path[None, :, :]) ** 2).sum(-1), axis=1)
+        # the path runs in time order: its local direction is the direction of travel
         lo = np.clip(near - 4, 0, path.shape[0] - 1)
         hi = np.clip(near + 4, 0, path.shape[0] - 1)
         d = path[hi] - path[lo]
         good = np.hypot(d[:, 0], d[:, 1]) > 0
-        out[mine[good]] = np.arctan2(d[good, 1], d[good, 0])
-    return out
+        along[mine[good]] = np.arctan2(d[good, 1], d[good, 0])
+        off = xy - path[near]
+        side[mine[good]] = np.sign(d[good, 0] * off[good, 1] - d[good, 1] * off[good, 0])
+    return along, side
 
 
 def _ready(query: SurveyTrees, ready_time: NDArray[np.float64] | None) -> NDArray[np.float64]:
@@ -871,6 +935,6 @@ def platform_poses(
     return estimate_poses(
         traj.time, traj.xyz[:, :2] + origin, traj.yaw,
         np.column_stack([t.x, t.y]) + origin, np.column_stack([mt.x[tree], mt.y[tree]]),
-        _along_row(tree_map, tree), matches.probability, t.time, matches.mode,
+        *_map_row_geometry(tree_map, tree), matches.probability, t.time, matches.mode,
         ready_time=_ready(query, ready_time) if matches.mode is Mode.ONLINE else None, cfg=cfg,
     )  # fmt: skip
