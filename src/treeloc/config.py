@@ -495,7 +495,9 @@ class PoseConfig(BaseModel):
         0.02, gt=0, description="random walk of the position along the travel, per metre travelled"
     )
     odometry_across_sigma_m_per_sqrt_m: float = Field(
-        0.005, gt=0, description="random walk of the position across the travel, per metre travelled"
+        0.005,
+        gt=0,
+        description="random walk of the position across the travel, per metre travelled",
     )
     odometry_heading_sigma_rad_per_sqrt_m: float = Field(
         5e-4, gt=0, description="random walk of the transform's rotation per metre travelled"
@@ -537,7 +539,9 @@ class PoseConfig(BaseModel):
         25.0, gt=0, description="the first pose uses confident matches this recent (travelled)"
     )
     gate_sigma: float = Field(
-        4.0, gt=0, description="online: a match whose innovation exceeds this (Mahalanobis) is rejected"
+        4.0,
+        gt=0,
+        description="online: a match whose innovation exceeds this (Mahalanobis) is rejected",
     )
     robust_sigma: float = Field(
         2.0, gt=0, description="scale of the robust loss on whitened residuals (soft L1)"

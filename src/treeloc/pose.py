@@ -309,7 +309,9 @@ def _problem(
     rot_t = np.stack([np.stack([c, sn], -1), np.stack([-sn, c], -1)], -2)  # R(-phi)
     sig = np.array([cfg.tree_along_sigma_m, cfg.tree_lateral_sigma_m])
     whiten = np.sqrt(w)[:, None, None] * (rot_t / sig[None, :, None])
-    cov = np.linalg.inv(np.einsum("jki,jkl->jil", whiten, whiten)) if w.size else np.zeros((0, 2, 2))
+    cov = (
+        np.linalg.inv(np.einsum("jki,jkl->jil", whiten, whiten)) if w.size else np.zeros((0, 2, 2))
+    )
     prob = _Problem(
         kf_index=kf, kf_time=traj_time[kf], q=q, dq=dq, phi=phi, var=var,
         tree_k=tree_k.astype(np.int64), lever=tree_q - q[tree_k], m=tree_m, whiten=whiten,
@@ -420,7 +422,8 @@ def _filter(
     enter = pb.tree_ready_k if online else pb.tree_k
     trees_in = np.argsort(enter, kind="stable")
     bounds = np.searchsorted(enter[trees_in], np.arange(k_all + 1))
-    x, P = (None, None) if start is None else (start[0].copy(), start[1].copy())
+    x: NDArray | None = None if start is None else start[0].copy()
+    P: NDArray = np.eye(_N) if start is None else start[1].copy()
     seen: list[int] = []  # confident trees seen so far (candidates for a (re)start)
     streak: list[int] = []  # consecutive confident matches rejected
     restarts = 0
@@ -582,7 +585,9 @@ def block_tridiagonal_marginals(info: sparse.spmatrix, block: int) -> NDArray[np
     n = a.shape[0] // block
     ii, jj = np.meshgrid(np.arange(block), np.arange(block), indexing="ij")
     k = np.arange(n)[:, None, None]
-    diag = np.asarray(a[(k * block + ii).ravel(), (k * block + jj).ravel()]).reshape(n, block, block)
+    diag = np.asarray(a[(k * block + ii).ravel(), (k * block + jj).ravel()]).reshape(
+        n, block, block
+    )
     k1 = np.arange(max(n - 1, 0))[:, None, None]
     off = np.asarray(a[(k1 * block + ii).ravel(), ((k1 + 1) * block + jj).ravel()]).reshape(
         -1, block, block
@@ -735,7 +740,9 @@ def _sample_poses(
     da = np.abs(a - a[pb.kf_index[kn]])
     rot = np.stack([np.stack([np.cos(x[kn, 2] + traj_yaw), -np.sin(x[kn, 2] + traj_yaw)], -1),
                     np.stack([np.sin(x[kn, 2] + traj_yaw), np.cos(x[kn, 2] + traj_yaw)], -1)], -2)  # fmt: skip
-    odo = np.array([cfg.odometry_along_sigma_m_per_sqrt_m**2, cfg.odometry_across_sigma_m_per_sqrt_m**2])
+    odo = np.array(
+        [cfg.odometry_along_sigma_m_per_sqrt_m**2, cfg.odometry_across_sigma_m_per_sqrt_m**2]
+    )
     pos_cov = pos_cov + np.einsum("nab,b,ncb->nac", rot, odo, rot) * ds[:, None, None]
     pos_var = pos_cov[:, [0, 1], [0, 1]]
     yaw_var = (ckn[:, 2, 2] + cfg.odometry_heading_sigma_rad_per_sqrt_m**2 * ds
@@ -802,7 +809,7 @@ def estimate_poses(
         Poses at the trajectory times that have one (none before the localiser is confident
         online; none less certain than ``cfg.max_std_m``).
     """
-    cfg = cfg or PoseConfig()
+    cfg = cfg or PoseConfig.model_validate({})
     mode = Mode(mode)
     online = mode is Mode.ONLINE
     traj_time = np.asarray(traj_time, dtype=np.float64).ravel()

@@ -167,7 +167,10 @@ class PosesResult:
 
 
 def pose_truth(
-    frame: FrameTransform, time: NDArray[np.float64], xy: NDArray[np.float64], yaw: NDArray[np.float64]
+    frame: FrameTransform,
+    time: NDArray[np.float64],
+    xy: NDArray[np.float64],
+    yaw: NDArray[np.float64],
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """True map-frame positions (M, 2) and headings (M,) of query-frame poses at times (M,).
 
@@ -183,8 +186,9 @@ def _slim(query: SurveyTrees) -> SurveyTrees:
     e = np.zeros(0, dtype=np.int64)
     z = np.zeros(0)
     passes = [
-        dataclasses.replace(p, point_index=e, point_s=z, point_lateral=z, point_height=z,
-                            point_slice=e)  # fmt: skip
+        dataclasses.replace(
+            p, point_index=e, point_s=z, point_lateral=z, point_height=z, point_slice=e
+        )  # fmt: skip
         for p in query.passes
     ]
     return dataclasses.replace(query, survey=survey, passes=passes)
