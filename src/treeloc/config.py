@@ -544,7 +544,9 @@ class PoseConfig(BaseModel):
         description="online: a match whose innovation exceeds this (Mahalanobis) is rejected",
     )
     robust_sigma: float = Field(
-        2.0, gt=0, description="scale of the robust loss on whitened residuals (soft L1)"
+        2.0,
+        gt=0,
+        description="scale of the robust loss on whitened residuals (Cauchy offline, Huber online)",
     )
     outlier_sigma: float = Field(
         8.0, gt=0, description="offline: matches with a whitened residual beyond this are left out"

@@ -37,12 +37,18 @@ innovation lies beyond ``gate_sigma`` (Mahalanobis) is rejected, one beyond ``ro
 down-weighted (Huber); ``reinit_after`` confident matches rejected in a row restart it from
 them (the localiser has changed its mind).
 
-Offline (smoothing, all the data): the same factors over all keyframes solved jointly by
-:func:`scipy.optimize.least_squares` (analytic sparse Jacobian, soft-L1 loss on whitened
-residuals), started from the forward filter of the smoothed matches; matches farther than
-``outlier_sigma`` from the solution are left out and the problem solved again. The covariance of
-each keyframe is the marginal of the inverse Gauss-Newton Hessian, which is block tridiagonal
-(every factor touches one keyframe or two neighbours), so all marginals cost O(K).
+Offline (smoothing, all the data): the same factors over all keyframes solved jointly, a pose
+graph. Its initial guess is a backward filter started where the forward filter of the smoothed
+matches ends (a wrong start of the forward filter does not seed it). The solver is
+Levenberg-Marquardt with an analytic sparse Jacobian and a Cauchy loss on the whitened tree
+residuals (by iterative reweighting; trunk errors are heavy-tailed: a trunk hidden by weeds or
+a merged pair is metres off), the odometry residuals plain least squares. Every factor touches
+one keyframe or two neighbours, so the normal equations are block tridiagonal and each step is
+one banded Cholesky solve (:func:`scipy.linalg.solveh_banded`), exact and O(K). (The sparse
+solver of :func:`scipy.optimize.least_squares`, LSMR, was tried first: on these long chains it
+did not converge in 100 evaluations.) Matches farther than ``outlier_sigma`` from the solution
+are left out and the problem solved again. The covariance of each keyframe is the marginal of
+the inverse Gauss-Newton Hessian, by a block-tridiagonal recursion (O(K)).
 
 ``std_m`` = sqrt(var_x + var_y) of the position: about 63-68% of the true errors fall within it
 if the model is right (63% for an isotropic Gaussian, 68% for a one-dimensional one).
@@ -628,7 +634,7 @@ def _banded(a: sparse.spmatrix, bandwidth: int) -> NDArray[np.float64]:
 
 def _solve_graph(pb: _Problem, x0: NDArray, trees: NDArray[np.int64], cfg: PoseConfig,
                  max_iterations: int = 50) -> tuple[NDArray, NDArray, NDArray]:  # fmt: skip
-    """Levenberg-Marquardt on the pose graph, soft-L1 loss on the tree residuals (by IRLS).
+    """Levenberg-Marquardt on the pose graph, Cauchy loss on the tree residuals (by IRLS).
 
     Every factor touches one keyframe or two neighbours, so the normal equations are block
     tridiagonal: each step is one banded Cholesky solve (exact, O(K)). Returns the states
