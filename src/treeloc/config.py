@@ -491,6 +491,10 @@ class PoseConfig(BaseModel):
     tree_lateral_sigma_m: float = Field(
         0.05, gt=0, description="1-sigma across-row disagreement of a matched trunk pair"
     )
+    estimate_tree_noise: bool = Field(
+        True,
+        description="offline: rescale the trunk noise to the survey's own residuals (robust)",
+    )
     odometry_along_sigma_m_per_sqrt_m: float = Field(
         0.02, gt=0, description="random walk of the position along the travel, per metre travelled"
     )

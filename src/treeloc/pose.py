@@ -56,6 +56,7 @@ if the model is right (63% for an isotropic Gaussian, 68% for a one-dimensional 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -88,7 +89,8 @@ POSES_COLUMNS = ("time", "x", "y", "yaw", "std_m", "std_x", "std_y", "std_yaw")
 _N = 4  # state per keyframe: px, py, theta, lambda
 _INIT_POSITION_SIGMA_M = 10.0  # prior of the first pose around the similarity fit (uninformative)
 _INIT_THETA_SIGMA_RAD = 0.3
-_FLOOR_VAR = 1e-10  # keyframes that coincide in space still get a proper random walk
+_FLOOR_VAR = 1e-10
+_MIN_TREES_FOR_NOISE = 20  # fewer matches: the configured trunk noise is kept  # keyframes that coincide in space still get a proper random walk
 
 
 @dataclass(frozen=True)
@@ -713,9 +715,43 @@ def _smooth(pb: _Problem, fr: _FilterResult, candidates: NDArray[np.int64], cfg:
         x, cov, _w = _solve_graph(pb, x, trees, cfg)
     if trees.size < 2:
         return None
+    if cfg.estimate_tree_noise and trees.size >= _MIN_TREES_FOR_NOISE:
+        # the trunk noise of this survey: robust scale of the leverage-corrected whitened
+        # residuals, along and across the rows, then solved again with it
+        factor = _noise_factor(pb, x, cov, trees)
+        pb = dataclasses.replace(
+            pb, whiten=pb.whiten / factor[None, :, None], cov=pb.cov * np.outer(factor, factor)
+        )
+        x, cov, _w = _solve_graph(pb, x, trees, cfg)
     used = np.zeros(pb.m.shape[0], dtype=bool)
     used[trees] = True
     return x, cov, used
+
+
+def _noise_factor(pb: _Problem, x: NDArray, cov: NDArray, trees: NDArray[np.int64]) -> NDArray:
+    """(2,) ratio of the measured to the assumed trunk noise, along and across the rows.
+
+    Whitened residuals ``r`` of the trees at the solution shrink by the fit: ``var(r_c) = 1 -
+    h_c`` for a component of leverage ``h_c = (J Sigma J^T)_cc``. The ratio is the robust scale
+    (1.4826 MAD) of ``r_c / sqrt(1 - h_c)``, clipped to [1/2, 2] (a survey is one sample).
+    """
+    xt = x[pb.tree_k[trees]]
+    lev = pb.lever[trees]
+    es = np.exp(xt[:, 3])
+    c, sn = np.cos(xt[:, 2]), np.sin(xt[:, 2])
+    v = es[:, None] * np.column_stack(
+        [c * lev[:, 0] - sn * lev[:, 1], sn * lev[:, 0] + c * lev[:, 1]]
+    )
+    w = pb.whiten[trees]
+    r = np.einsum("jab,jb->ja", w, xt[:, :2] + v - pb.m[trees])
+    dh = np.zeros((trees.size, 2, _N))
+    dh[:, 0, 0] = dh[:, 1, 1] = 1.0
+    dh[:, 0, 2], dh[:, 1, 2] = -v[:, 1], v[:, 0]
+    dh[:, :, 3] = v
+    jt = np.einsum("jab,jbc->jac", w, dh)
+    h = np.einsum("jab,jbc,jac->ja", jt, cov[pb.tree_k[trees]], jt)
+    scaled = np.abs(r) / np.sqrt(np.clip(1.0 - h, 0.05, 1.0))
+    return np.clip(1.4826 * np.median(scaled, axis=0), 0.5, 2.0)
 
 
 # --- poses at the trajectory's times -----------------------------------------------------------
