@@ -409,6 +409,13 @@ class _FilterResult:
     n_restarts: int
 
 
+def _scaled_cov(whiten: NDArray, factor: NDArray) -> NDArray:
+    """(2, 2) covariance of a trunk pair whose whitening is ``whiten`` (2, 2), with the noise
+    along and across the row scaled by ``factor`` (2,)."""
+    w = whiten / factor[:, None]
+    return np.linalg.inv(w.T @ w)
+
+
 def _filter(
     pb: _Problem,
     cfg: PoseConfig,
@@ -435,6 +442,11 @@ def _filter(
     seen: list[int] = []  # confident trees seen so far (candidates for a (re)start)
     streak: list[int] = []  # consecutive confident matches rejected
     restarts = 0
+    # online: the trunk noise of this survey, from the innovations so far (along, across)
+    adapt = online and cfg.estimate_tree_noise
+    factor = np.ones(2)
+    innov: list[NDArray] = []
+    explained: list[NDArray] = []
     steps = range(k_all - 1, -1, -1) if backward else range(k_all)
     for n_step, k in enumerate(steps):
         if x is not None and n_step > 0:
@@ -455,7 +467,7 @@ def _filter(
                 lever = pb.tree_q[j] - pb.q[k]
                 h_pred, h = pb.observe(x, lever)
                 nu = pb.m[j] - h_pred
-                r = pb.cov[j]
+                r = _scaled_cov(pb.whiten[j], factor) if adapt else pb.cov[j]
                 s = h @ P @ h.T + r
                 d = float(np.sqrt(nu @ np.linalg.solve(s, nu)))
                 if d > cfg.gate_sigma:
@@ -474,6 +486,16 @@ def _filter(
                 if d > cfg.robust_sigma:  # Huber: the weight of a linear loss beyond it
                     r = r * (d / cfg.robust_sigma)
                     s = h @ P @ h.T + r
+                if adapt:
+                    # the innovation in the configured trunk-noise units, and what the state's
+                    # own uncertainty explains of it
+                    w = pb.whiten[j]
+                    innov.append((w @ nu) ** 2)
+                    explained.append(np.diag(w @ h @ P @ h.T @ w.T))
+                    if len(innov) >= _MIN_TREES_FOR_NOISE:
+                        # median of a chi-square with 1 dof: 0.455
+                        excess = np.median(innov, axis=0) / 0.455 - np.median(explained, axis=0)
+                        factor = np.clip(np.sqrt(np.maximum(excess, 0.25)), 0.5, 2.0)
                 gain = P @ h.T @ np.linalg.inv(s)
                 x = x + gain @ nu
                 ikh = np.eye(_N) - gain @ h
