@@ -404,10 +404,10 @@ def plot_poses(res: PosesResult, tree_xy: NDArray[np.float64], path: Path, orcha
         ax = axes[0, c]
         ax.scatter(tree_xy[:, 0], tree_xy[:, 1], s=3, c="0.6", label="map trees")
         any_run = next(iter(by_mode.values()))
-        ax.plot(any_run.path_xy[:, 0], any_run.path_xy[:, 1], "k-", lw=2.5, label="true path")
         for mode, r in by_mode.items():
             ax.plot(r.xy[:, 0], r.xy[:, 1], ".", ms=1, color=colours[mode],
                     label=f"{mode.value} estimate")  # fmt: skip
+        ax.plot(any_run.path_xy[:, 0], any_run.path_xy[:, 1], "k--", lw=0.8, label="true path")
         ax.set_aspect("equal")
         pad = 15.0
         ax.set_xlim(any_run.path_xy[:, 0].min() - pad, any_run.path_xy[:, 0].max() + pad)
