@@ -349,3 +349,38 @@ def test_poses_all_or_nothing(orchard: dict[str, Path], tmp_path: Path) -> None:
     res = CliRunner().invoke(app, ["localise", str(orchard["repeat"]), "-m", str(orchard["gpkg"]),
                                    "-o", str(out), "--poses", str(out), "--quiet"])  # fmt: skip
     assert res.exit_code == 2 and not out.exists()
+
+
+# --- the experiment's pooling, table and plot ---------------------------------------------------
+
+
+def test_experiment_pools_runs_and_plots(tmp_path: Path) -> None:
+    from treeloc.experiments.poses import PoseRun, PosesResult, _stats, format_poses, write_poses
+
+    def run(
+        mode: Mode, err: np.ndarray, std: np.ndarray, in_row: np.ndarray, n_in_row: int
+    ) -> PoseRun:
+        t = np.arange(err.size, dtype=np.float64)
+        xy = np.column_stack([t, np.zeros_like(t)])
+        return PoseRun("repeat", 0, 1, mode, t, xy + err[:, None] * [0.0, 1.0], xy, err,
+                       np.zeros_like(t), std, in_row, in_row.sum() / n_in_row, n_in_row, 0, xy)  # fmt: skip
+
+    a = run(
+        Mode.OFFLINE,
+        np.array([0.1, 0.2, 0.3, 0.4]),
+        np.full(4, 0.25),
+        np.array([1, 1, 1, 0], bool),
+        4,
+    )
+    b = run(Mode.OFFLINE, np.array([0.5, 0.6]), np.full(2, 0.55), np.array([1, 1], bool), 6)
+    st = _stats("repeat", Mode.OFFLINE, [a, b])
+    assert st.median_m == pytest.approx(np.median([0.1, 0.2, 0.3, 0.5, 0.6]))
+    assert st.within_1sigma == pytest.approx(3 / 6)  # 0.1, 0.2 and 0.5 within their std
+    assert st.coverage == pytest.approx((3 + 2) / (4 + 6))  # pooled over in-row samples
+    res = PosesResult([a, b], [st, _stats("all", Mode.OFFLINE, [a, b])], 1, True)
+    text = format_poses(res)
+    assert "repeat" in text and "offline: median NOT met" in text  # 0.3 m > 0.15 m
+    write_poses(res, tmp_path, np.array([[0.0, 1.0], [2.0, 1.0]]))
+    png = (tmp_path / "poses.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tmp_path / "poses.csv").read_text().splitlines()[1].startswith("repeat,offline,2,")

@@ -41,6 +41,8 @@ _EXPORTS = {
     "Signatures": "treeloc.signatures",
     "MatchLikelihood": "treeloc.likelihood",
     "self_calibrate": "treeloc.calibration",
+    "platform_poses": "treeloc.pose",
+    "Poses": "treeloc.pose",
 }
 
 __all__ = [
@@ -50,6 +52,7 @@ __all__ = [
     "Mode",
     "MotionModel",
     "OnlineLocaliser",
+    "Poses",
     "Signatures",
     "SurveyTrees",
     "TreeMap",
@@ -61,6 +64,7 @@ __all__ = [
     "localise",
     "localise_trees",
     "map_survey",
+    "platform_poses",
     "read_map",
     "self_calibrate",
     "write_map",
@@ -74,6 +78,7 @@ if TYPE_CHECKING:
     from treeloc.likelihood import MatchLikelihood
     from treeloc.localise import Matches, OnlineLocaliser, localise, localise_trees
     from treeloc.pipeline import SurveyTrees, map_survey
+    from treeloc.pose import Poses, platform_poses
     from treeloc.signatures import Signatures
     from treeloc.treemap import TreeMap, TreeTable
 
