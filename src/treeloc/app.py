@@ -11,7 +11,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from treeloc.config import Direction, DirectionModel, Mode, MotionModel, TreelocConfig, load_config
 from treeloc.errors import InputError
@@ -52,14 +52,17 @@ class MapSummary:
             f"passes from {self.n_points:,} points; {self.seconds:.1f} s (read {self.read_seconds:.1f} s)"
         )
 
+if TYPE_CHECKING:
+    from treeloc.io.survey import SurveySource
+
 
 def run_map(
-    survey: Path,
+    survey: Path | SurveySource,
     output: Path,
     trajectory: Path | None = None,
     config: Path | None = None,
     crs: str | None = None,
-    sensor_side: int = 1,
+    sensor_side: int | None = None,
     overwrite: bool = False,
     progress: Progress = None,
     overrides: list[str] | None = None,
@@ -82,7 +85,7 @@ def run_map(
         "map",
         inputs=s.sources,
         origin=s.origin.tolist(),
-        sensor_side=sensor_side,
+        sensor_side=s.sensor_side,
         likelihood_source="default",
     )
     provenance.pop("command")
@@ -133,7 +136,7 @@ class LocaliseSummary:
 
 
 def run_localise(
-    survey: Path,
+    survey: Path | SurveySource,
     map_path: Path,
     output: Path,
     trajectory: Path | None = None,
@@ -141,7 +144,7 @@ def run_localise(
     direction: Direction = Direction.KNOWN,
     start_row: int | None = None,
     config: Path | None = None,
-    sensor_side: int = 1,
+    sensor_side: int | None = None,
     overwrite: bool = False,
     progress: Progress = None,
     model: MotionModel = MotionModel.MIRRORED,
@@ -211,16 +214,16 @@ def run_localise(
             write_csv(tmps[2], POSES_COLUMNS, estimate.poses.columns(), overwrite=True)
             tmps[3].write_text(json.dumps({**record, "matches": str(output)}, indent=1))
     n_poses = 0 if estimate is None else len(estimate.poses)
+    std = float(np.median(estimate.poses.std_m)) if estimate is not None and n_poses else np.nan
     return LocaliseSummary(
         output, len(t), len(result.passes), tree_map.n_trees, mode, direction,
-        int((matches.probability > 0.9).sum()), time.perf_counter() - t0, poses, n_poses,
-        float(np.median(estimate.poses.std_m)) if n_poses else float("nan"),
+        int((matches.probability > 0.9).sum()), time.perf_counter() - t0, poses, n_poses, std,
     )  # fmt: skip
 
 
 def run_calibrate(
     map_path: Path,
-    surveys: list[Path],
+    surveys: list[Path] | list[SurveySource],
     config: Path | None = None,
     progress: Progress = None,
     overrides: list[str] | None = None,
@@ -262,7 +265,7 @@ def run_calibrate(
                 )  # fmt: skip
                 methods.add(f"HMM smoother, p >= {cfg.self_calibration.smoother_min_probability}")
             except ValueError as exc:
-                raise InputError(sv, f"cannot self-calibrate ({exc})") from None
+                raise InputError(getattr(sv, "path", sv), f"cannot self-calibrate ({exc})") from None
         same.append(sc.same_diffs)
     lik = calibrate(np.concatenate(same), cfg=cfg.calibration)
     pairs = sum(int(x.size) for x in same)
@@ -273,7 +276,7 @@ def run_calibrate(
             "likelihood_source": f"self-calibrated ({'; '.join(sorted(methods))})",
             "calibration_inputs": [
                 {"path": str(p), "sha256": file_checksum(p) if p.is_file() else None}
-                for p in surveys
+                for p in (Path(getattr(sv, "path", sv)) for sv in surveys)
             ],
         },
     )
@@ -299,3 +302,71 @@ def config_text(map_path: Path | None = None, fmt: str = "yaml", config: Path | 
     import yaml
 
     return str(yaml.safe_dump(data, sort_keys=False, default_flow_style=False))
+
+
+def run_report(
+    map_path: Path,
+    output: Path,
+    matches: Path | None = None,
+    survey: Path | None = None,
+    overwrite: bool = False,
+    progress: Progress = None,
+) -> str:
+    """``treeloc report``: one self-contained HTML page of a map (and matches, survey)."""
+    from treeloc.io.atomic import write_text
+    from treeloc.io.mapfile import read_map
+    from treeloc.report import build_report
+    from treeloc.viz import read_matches
+
+    check_output(output, overwrite)
+    tree_map = read_map(map_path)
+    m = read_matches(matches) if matches is not None else None
+    result = None
+    if survey is not None:
+        from treeloc.io.survey import load_survey
+        from treeloc.pipeline import map_survey
+
+        s = load_survey(survey)
+        result = map_survey(s, tree_map.config, progress)
+    history = None
+    read_history = getattr(__import__("treeloc.io.mapfile", fromlist=["read_history"]), "read_history", None)
+    if read_history is not None:
+        history = read_history(map_path)
+    page = build_report(tree_map, m, result, history, title=f"treeloc report: {map_path.name}")
+    write_text(output, page, overwrite=overwrite)
+    return f"{output}: report of {map_path} ({len(page) / 1e6:.1f} MB)"
+
+
+def run_plot(what: str, source: Path, output: Path, row: int | None = None,
+             map_path: Path | None = None, overwrite: bool = True,
+             trajectory: Path | None = None) -> str:  # fmt: skip
+    """``treeloc plot row|points|matches``: one figure of a user's own data (PNG or SVG)."""
+    from treeloc import viz
+    from treeloc.io.mapfile import read_map
+
+    check_output(output, overwrite)
+    if what == "row":
+        tree_map = read_map(source)
+        if row is None:
+            raise InputError("--row", "give the row pass to plot (see `treeloc export --rows`)")
+        fig = viz.row_figure(tree_map, row)
+    elif what == "points":
+        from treeloc.io.survey import load_survey
+        from treeloc.pipeline import map_survey
+
+        if row is None:
+            raise InputError("--row", "give the row pass to plot")
+        cfg = read_map(map_path).config if map_path is not None else None
+        result = map_survey(load_survey(source, trajectory), cfg)
+        passes = {p.row.row_id: p for p in result.passes}
+        if row not in passes:
+            raise InputError("--row", f"the survey has no row pass {row} (passes: {', '.join(map(str, passes))})")
+        fig = viz.points_figure(passes[row])
+    elif what == "matches":
+        if map_path is None:
+            raise InputError("-m", "plot matches needs the map: -m MAP.gpkg")
+        fig = viz.matches_figure(read_map(map_path), viz.read_matches(source))
+    else:
+        raise InputError(what, "unknown plot (row, points, matches)")
+    viz.save(fig, output)
+    return f"{output}: {what} plot"

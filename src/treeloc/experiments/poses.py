@@ -164,6 +164,16 @@ class PosesResult:
     stats: list[PoseStats]
     seeds: int
     small: bool
+    tree_xy: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
+    """Map trunks of the first orchard (for the plot)."""
+
+    def format(self) -> str:
+        """The table (:func:`format_poses`)."""
+        return format_poses(self)
+
+    def write(self, out: Path) -> None:
+        """``poses.txt``, ``poses.csv`` and ``poses.png`` under ``out``."""
+        write_poses(self, out, self.tree_xy)
 
 
 def pose_truth(
@@ -324,8 +334,11 @@ def run_poses(seeds: int = 2, small: bool = False, cache_dir: Path | None = None
     """
     cfg = cfg or TreelocConfig()
     runs: list[PoseRun] = []
+    tree_xy = np.zeros((0, 2))
     for k in range(int(seeds)):
         tree_map = load_map(k, small, cfg, cache_dir, say)
+        if k == 0:
+            tree_xy = np.column_stack([tree_map.trees.x, tree_map.trees.y])
         for scenario, survey_seeds in POSE_SCENARIOS:
             for s in survey_seeds:
                 case = load_case(scenario, k, s, small, cfg, cache_dir, say)
@@ -337,7 +350,7 @@ def run_poses(seeds: int = 2, small: bool = False, cache_dir: Path | None = None
             sel = [r for r in runs if r.scenario == scenario and r.mode is mode]
             stats.append(_stats(scenario, mode, sel))
         stats.append(_stats("all", mode, [r for r in runs if r.mode is mode]))
-    return PosesResult(runs, stats, int(seeds), bool(small))
+    return PosesResult(runs, stats, int(seeds), bool(small), tree_xy)
 
 
 #: targets of the platform-pose issue: (median m, p95 m) per mode; coverage; 1-sigma band
@@ -445,12 +458,3 @@ def write_poses(res: PosesResult, out: Path, tree_xy: NDArray[np.float64]) -> st
     write_text(out / "poses.csv", "\n".join(rows) + "\n")
     plot_poses(res, tree_xy, out / "poses.png")
     return text
-
-
-def experiment(out: Path, seeds: int, small: bool, say: Say) -> None:
-    """The CLI's ``treeloc experiment poses``."""
-    cfg = TreelocConfig()
-    res = run_poses(seeds, small, out / "poses_cache", say, cfg)
-    tree_map = load_map(0, small, cfg, out / "poses_cache")
-    say(write_poses(res, out, np.column_stack([tree_map.trees.x, tree_map.trees.y])))
-    say(f"wrote {out / 'poses.txt'}, {out / 'poses.csv'} and {out / 'poses.png'}")

@@ -18,23 +18,43 @@ class ScenarioChoice(StrEnum):
     reverse = "reverse"
     kidnap = "kidnap"
     dense = "dense"
+    stopreverse = "stopreverse"
 
+
+class FormatChoice(StrEnum):
+    laz = "laz"
+    rosbag2 = "rosbag2"
+    rosbag1 = "rosbag1"
+    ply = "ply"
+    pcd = "pcd"
+
+
+_FORMAT_HELP = (
+    "laz: points.laz + trajectory.csv; ply / pcd: points.ply / points.pcd + trajectory.csv; "
+    "rosbag2: OUTDIR is a ROS 2 bag (metadata.yaml + .mcap); rosbag1: OUTDIR/survey.bag. Bags "
+    "hold /scan (LaserScan, per-beam timing), /odom (Odometry, base_link) and /tf at the "
+    "trajectory rate, and the scanner's mounting off base_link in /tf_static."
+)
 
 _SCENARIO_HELP = (
     "map: all row sides of the orchard (paper d1), geo-referenced; repeat: both sides of one "
     "line on another day, odometry frame with drift (paper d2-d4); reverse: one side driven in "
     "reverse gear; kidnap: starts mid-row and continues into another row; dense: a harder "
-    "orchard (wider crowns, more gaps and replants, steeper slope)."
+    "orchard (wider crowns, more gaps and replants, steeper slope); stopreverse: both sides of "
+    "one line, then a 2 s stop and back along the last side in reverse gear."
 )
 
 
 def simulate_cmd(
     outdir: Annotated[
-        Path, typer.Argument(help="Folder to write points.laz, trajectory.csv and truth/ into.")
+        Path,
+        typer.Argument(help="Folder to write the survey (see --format) and truth/ into."),
     ],
     scenario: Annotated[
         str,
-        typer.Option("--scenario", metavar="map|repeat|reverse|kidnap|dense", help=_SCENARIO_HELP),
+        typer.Option(
+            "--scenario", metavar="map|repeat|reverse|kidnap|dense|stopreverse", help=_SCENARIO_HELP
+        ),
     ] = ScenarioChoice.map.value,
     seed: Annotated[
         int,
@@ -65,12 +85,25 @@ def simulate_cmd(
     range_noise_m: Annotated[
         float, typer.Option("--range-noise-m", help="Range noise standard deviation (m).")
     ] = 0.02,
+    format: Annotated[
+        str, typer.Option("--format", metavar="laz|rosbag2|rosbag1|ply|pcd", help=_FORMAT_HELP)
+    ] = FormatChoice.laz.value,
+    bag_storage: Annotated[
+        str,
+        typer.Option("--bag-storage", metavar="mcap|sqlite3", help="Storage of a rosbag2 survey."),
+    ] = "mcap",
+    sensor_side: Annotated[
+        str,
+        typer.Option(
+            "--sensor-side", metavar="right|left", help="Side of the vehicle the LiDAR looks to."
+        ),
+    ] = "right",
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Replace the files of a non-empty OUTDIR.")
     ] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing on success.")] = False,
 ) -> None:
-    """Simulate an orchard LiDAR survey (vertical 2D LiDAR on the vehicle's right) with ground truth."""
+    """Simulate an orchard LiDAR survey (vertical 2D LiDAR on the vehicle's side) with ground truth."""
     from treeloc.errors import OutputExistsError, TreelocError
 
     # one-line errors: treeloc's main turns a TreelocError into a single line and exit 1
@@ -79,12 +112,21 @@ def simulate_cmd(
         raise TreelocError(
             f"--scenario: unknown scenario {scenario!r} (choose one of {', '.join(choices)})"
         )
+    formats = [c.value for c in FormatChoice]
+    if format not in formats:
+        raise TreelocError(
+            f"--format: unknown format {format!r} (choose one of {', '.join(formats)})"
+        )
+    if bag_storage not in ("mcap", "sqlite3"):
+        raise TreelocError(f"--bag-storage: must be mcap or sqlite3, not {bag_storage!r}")
     if rate_hz is not None and not (0.0 < rate_hz <= 75.0):
         raise TreelocError(f"--rate-hz: scan rate must be in (0, 75] Hz, not {rate_hz:g}")
     if angular_resolution_deg not in (0.5, 1.0):
         raise TreelocError(
             f"--angular-resolution-deg: must be 0.5 or 1, not {angular_resolution_deg:g}"
         )
+    if sensor_side not in ("right", "left"):
+        raise TreelocError(f"--sensor-side: must be right or left, not {sensor_side!r}")
     if range_noise_m < 0:
         raise TreelocError(f"--range-noise-m: must be >= 0, not {range_noise_m:g}")
     if outdir.exists() and (not outdir.is_dir() or (any(outdir.iterdir()) and not overwrite)):
@@ -100,8 +142,9 @@ def simulate_cmd(
         rate_hz=rate_hz,
         angular_resolution_deg=angular_resolution_deg,
         range_noise_m=range_noise_m,
+        sensor_side=1 if sensor_side == "right" else -1,
     )
-    write_survey(outdir, sim, overwrite=overwrite)
+    write_survey(outdir, sim, overwrite=overwrite, format=format, bag_storage=bag_storage)
     if not quiet:
         typer.echo(summary(sim))
         typer.echo(f"wrote {outdir}")
