@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from treeloc.config import Direction, DirectionModel, Mode, MotionModel, TreelocConfig, load_config
 from treeloc.errors import InputError
-from treeloc.io.atomic import check_output, with_run_json, write_all
+from treeloc.io.atomic import check_output, run_json_path, with_run_json, write_all
 
 #: a ``progress(iterable, label, total)`` wrapper (a progress bar), or None
 Progress = Any
@@ -122,13 +122,20 @@ class LocaliseSummary:
     direction: Direction
     n_confident: int
     seconds: float
+    poses: Path | None = None
+    n_poses: int = 0
+    median_std_m: float = float("nan")
 
     def __str__(self) -> str:
-        return (
+        text = (
             f"{self.output}: {self.n_trees} trees in {self.n_passes} passes matched to "
             f"{self.n_map_trees} map trees ({self.mode.value}, direction {self.direction.value}); "
             f"{self.n_confident} with probability > 0.9; {self.seconds:.1f} s"
         )
+        if self.poses is not None:
+            text += (f"\n{self.poses}: {self.n_poses} poses in the map's frame "
+                     f"(median std_m {self.median_std_m:.2f} m)")  # fmt: skip
+        return text
 
 
 def run_localise(
@@ -145,8 +152,13 @@ def run_localise(
     progress: Progress = None,
     model: MotionModel = MotionModel.MIRRORED,
     overrides: list[str] | None = None,
+    poses: Path | None = None,
 ) -> LocaliseSummary:
-    """``treeloc localise``: segment the query survey, match its trees to the map, write MATCHES.csv."""
+    """``treeloc localise``: segment the query survey, match its trees to the map, write MATCHES.csv.
+
+    With ``poses``, also the vehicle's poses in the map's frame (POSES.csv, :mod:`treeloc.pose`),
+    written together with MATCHES.csv: all outputs or none.
+    """
     import numpy as np
 
     from treeloc.io.export import MATCHES_COLUMNS, csv_text
@@ -159,6 +171,11 @@ def run_localise(
 
     mode, direction, model = Mode(mode), Direction(direction), MotionModel(model)
     outputs = with_run_json(output, overwrite)  # checked; `-o -` (stdout): no run.json
+    if poses is not None:
+        pose_outputs = with_run_json(poses, overwrite)
+        if {Path(o).resolve() for o in pose_outputs} & {Path(o).resolve() for o in outputs}:
+            raise InputError(poses, "--poses must differ from -o")
+        outputs = outputs + pose_outputs
     t0 = time.perf_counter()
     tree_map = read_map(map_path)
     cfg = query_config(tree_map, config, overrides)
@@ -194,11 +211,22 @@ def run_localise(
         model=model.value,
         start_row=start_row,
     )
+    estimate = None
     contents = [csv_text(MATCHES_COLUMNS, columns), json.dumps(record, indent=1)]
-    write_all(list(zip(outputs, contents, strict=False)), overwrite)
+    contents = contents[: 2 if run_json_path(output) in outputs else 1]
+    if poses is not None:
+        from treeloc.pose import POSES_COLUMNS, platform_poses
+
+        estimate = platform_poses(tree_map, result, matches, cfg.pose)
+        contents.append(csv_text(POSES_COLUMNS, estimate.poses.columns()))
+        if run_json_path(poses) in outputs:
+            contents.append(json.dumps({**record, "matches": str(output)}, indent=1))
+    write_all(list(zip(outputs, contents, strict=True)), overwrite)
+    n_poses = 0 if estimate is None else len(estimate.poses)
+    std = float(np.median(estimate.poses.std_m)) if estimate is not None and n_poses else np.nan
     return LocaliseSummary(
         output, len(t), len(result.passes), tree_map.n_trees, mode, direction,
-        int((matches.probability > 0.9).sum()), time.perf_counter() - t0,
+        int((matches.probability > 0.9).sum()), time.perf_counter() - t0, poses, n_poses, std,
     )  # fmt: skip
 
 

@@ -157,6 +157,7 @@ def localise_cmd(
     extrinsic: ExtrinsicOpt = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output.")] = False,
     quiet: QuietOpt = False,
+    poses: Annotated[Path | None, typer.Option("--poses", help="Also write POSES.csv: the vehicle's pose in the map's frame at the trajectory's times (time,x,y,yaw,std_m,...), filtered (online) or smoothed (offline).")] = None,
 ) -> None:
     """Localise a survey's trees against a map by their height signatures (HMM over map trees)."""
     try:
@@ -165,7 +166,7 @@ def localise_cmd(
         src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
         summary = run_localise(
             src, map_path, output, None, mode, direction, start_row, config,
-            None, overwrite, _progress(quiet), model, overrides,
+            None, overwrite, _progress(quiet), model, overrides, poses,
         )
     except TreelocError as exc:
         _fail(str(exc))

@@ -76,6 +76,7 @@ class ExperimentName(StrEnum):
     REVERSE = "reverse"
     CALIBRATION = "calibration"
     LOCALISATION = "localisation"
+    POSES = "poses"
     ALL = "all"
 
 
@@ -113,6 +114,7 @@ EXPERIMENTS: dict[ExperimentName, Runner] = {
     ExperimentName.REVERSE: _lazy(_RUNS, "run_reverse"),
     ExperimentName.CALIBRATION: _lazy(_RUNS, "run_calibration"),
     ExperimentName.LOCALISATION: _lazy(_RUNS, "run_localisation"),
+    ExperimentName.POSES: _lazy("treeloc.experiments.poses", "run_poses"),
 }
 
 
