@@ -1,4 +1,6 @@
-"""HMM kernels: the band operator against its dense form, hmmlearn, and brute force."""
+"""HMM kernels: the band and jump operators against their dense forms, hmmlearn, brute force;
+the sparse pruned filter step against the exact one; the checkpointed smoother against the
+full tables."""
 
 from __future__ import annotations
 
@@ -9,12 +11,18 @@ import pytest
 
 from treeloc.hmm import (
     BandTransition,
+    FilterStep,
+    FilterWorkspace,
+    JumpStep,
     MotionWeights,
+    SparseJump,
     TransitionKind,
     backward,
+    filter_step,
     forward,
     forward_backward,
     forward_backward_best,
+    smooth,
 )
 
 KINDS = list(TransitionKind)
@@ -46,9 +54,12 @@ class DenseOp:
 
 
 @pytest.mark.parametrize("kind", KINDS)
-def test_dense_rows_sum_to_one_and_ops_agree(kind):
+@pytest.mark.parametrize("clamp", [False, True])
+def test_dense_rows_sum_to_one_and_ops_agree(kind, clamp):
     row_starts = np.array([0, 1, 4, 12, 13, 20])  # includes rows of length 1
     op = BandTransition.from_motion(kind, row_starts, 26, MOTION)
+    if clamp:
+        op = op.with_clamped_ends()
     by_cols, by_rows = dense_from_operator(op)
     np.testing.assert_allclose(by_cols, by_rows, atol=1e-15)
     np.testing.assert_allclose(by_rows.sum(axis=1), 1.0, atol=1e-12)
@@ -86,6 +97,37 @@ def test_mirrored_structure():
     np.testing.assert_allclose(a[12 + 4, [16, 15, 14]], band)
     # no crossing between blocks without turning
     assert a[:12, 12:].sum() == pytest.approx(a[:12, [12 + 5, 12 + 11]].sum())
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_clamped_ends_structure(kind):
+    """A clamped band keeps every move in its row: the moves past an end land on the end tree."""
+    row_starts = np.array([0, 6, 14])
+    n = 20
+    spread = dense_from_operator(BandTransition.from_motion(kind, row_starts, n, MOTION))[1]
+    clamped_op = BandTransition.from_motion(kind, row_starts, n, MOTION).with_clamped_ends()
+    clamped = dense_from_operator(clamped_op)[1]
+    nb = clamped_op.n_blocks
+    bounds = np.append(row_starts, n)
+    for b in range(nb):
+        for r in range(row_starts.size):
+            lo, hi = bounds[r], bounds[r + 1]
+            rows = slice(b * n + lo, b * n + hi)
+            cols = np.concatenate([np.arange(bb * n + lo, bb * n + hi) for bb in range(nb)])
+            # all of a row's mass stays in the row (both blocks)
+            np.testing.assert_allclose(clamped[rows][:, cols].sum(axis=1), 1.0, atol=1e-12)
+            # the clamped matrix differs from the in-row part of the spread one only at the ends
+            inner = [c for c in cols if (c % n) not in (lo, hi - 1)]
+            np.testing.assert_allclose(clamped[rows][:, inner], spread[rows][:, inner], atol=1e-15)
+    assert not clamped_op.overhang.any()
+    # the backward pass agrees with the prediction
+    by_cols = dense_from_operator(clamped_op)[0]
+    np.testing.assert_allclose(by_cols, clamped, atol=1e-15)
+    alpha = np.random.default_rng(1).dirichlet(np.ones(clamped_op.n_states))
+    support = np.flatnonzero(alpha > np.median(alpha))
+    a2 = np.zeros_like(alpha)
+    a2[support] = alpha[support]
+    np.testing.assert_allclose(clamped_op.predict_sparse(a2, support), clamped.T @ a2, atol=1e-15)
 
 
 def random_problem(kind, seed, n_rows=4, t_len=50):
@@ -219,3 +261,230 @@ def test_predict_sparse_equals_dense(kind):
     support = np.sort(rng.choice(op.n_states, size=op.n_states // 3, replace=False))
     alpha[support] = rng.uniform(size=support.size)
     np.testing.assert_allclose(op.predict_sparse(alpha, support), op.predict(alpha), atol=1e-15)
+
+
+# --- jumps, the sparse filter step, checkpointed smoothing ------------------------------------
+
+
+def random_jump(op: BandTransition, seed: int, density: float = 0.2) -> SparseJump:
+    """A random jump: each source keeps a random share (some none) on a few random targets."""
+    rng = np.random.default_rng(seed)
+    s = op.n_states
+    j = np.where(rng.random((s, s)) < density, rng.random((s, s)), 0.0)
+    j[rng.random(s) < 0.2] = 0.0  # sources with no target: all to the entries
+    tot = j.sum(axis=1, keepdims=True)
+    keep = rng.uniform(0.3, 1.0, size=(s, 1))
+    j = np.divide(j, tot, out=np.zeros_like(j), where=tot > 0) * keep
+    return SparseJump.from_dense(j)
+
+
+def dense_oracle(start, lik, mats):
+    """Forward-backward with explicit per-step (S, S) matrices (mats[t] into step t)."""
+    t_len, s = lik.shape
+    alpha = np.zeros((t_len, s))
+    c = np.zeros(t_len)
+    a = start * lik[0]
+    c[0] = a.sum()
+    alpha[0] = a / c[0]
+    for t in range(1, t_len):
+        a = (mats[t].T @ alpha[t - 1]) * lik[t]
+        c[t] = a.sum()
+        alpha[t] = a / c[t]
+    beta = np.ones((t_len, s))
+    for t in range(t_len - 2, -1, -1):
+        beta[t] = mats[t + 1] @ (lik[t + 1] * beta[t + 1]) / c[t + 1]
+    return alpha * beta, float(np.log(c).sum()), alpha
+
+
+def jump_problem(kind, seed, t_len=30, clamp=False):
+    op, start, loglik = random_problem(kind, seed, t_len=t_len)
+    if clamp:
+        op = op.with_clamped_ends()
+    lik = np.exp(loglik - loglik.max(axis=1, keepdims=True))
+    rng = np.random.default_rng(seed + 100)
+    jumps = [random_jump(op, seed * 31 + t) if t > 0 and rng.random() < 0.3 else None for t in range(t_len)]
+    a_band = dense_from_operator(op)[1]
+    mats = [a_band if j is None else dense_from_operator(JumpStep(j, op.entries, op.n_states))[1] for j in jumps]
+    return op, start, lik, jumps, mats
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_jump_step_is_stochastic_and_ops_agree(kind):
+    op, _, _ = random_problem(kind, 12)
+    js = JumpStep(random_jump(op, 12), op.entries, op.n_states)
+    by_cols, by_rows = dense_from_operator(js)
+    np.testing.assert_allclose(by_cols, by_rows, atol=1e-15)
+    np.testing.assert_allclose(by_rows.sum(axis=1), 1.0, atol=1e-12)
+    assert np.all(by_rows >= 0)
+    # a source with no jump target sends everything evenly to the entries
+    j = js.jump
+    empty = np.flatnonzero(np.diff(j.indptr) == 0)
+    assert empty.size
+    row = by_rows[empty[0]]
+    np.testing.assert_allclose(row[op.entries], 1.0 / op.entries.size * np.bincount(op.entries)[op.entries])
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("clamp", [False, True])
+def test_forward_backward_with_jumps_equals_dense_oracle(kind, clamp):
+    op, start, lik, jumps, mats = jump_problem(kind, 4, clamp=clamp)
+    post, ll, alpha_ref = dense_oracle(start, lik, mats)
+    p2, l2 = forward_backward(start, lik, op, jumps)
+    np.testing.assert_allclose(p2, post, atol=1e-12)
+    assert l2 == pytest.approx(ll, abs=1e-10)
+    alpha, _ = forward(start, lik, op, jumps)
+    np.testing.assert_allclose(alpha, alpha_ref, atol=1e-12)
+
+
+def test_brute_force_with_a_jump():
+    # N = 5 (two rows), T = 4, a jump into step 2: sum over all paths
+    row_starts = np.array([0, 2])
+    op = BandTransition.from_motion("directed", row_starts, 5, MOTION)
+    jump = random_jump(op, 3, density=0.5)
+    jumps = [None, None, jump, None]
+    mats = [dense_from_operator(op)[1]] * 4
+    mats[2] = dense_from_operator(JumpStep(jump, op.entries, 5))[1]
+    rng = np.random.default_rng(13)
+    start = rng.dirichlet(np.ones(5))
+    lik = rng.uniform(0.01, 1.0, size=(4, 5))
+    joint = np.zeros((4, 5))
+    total = 0.0
+    for path in itertools.product(range(5), repeat=4):
+        p = start[path[0]] * lik[0, path[0]]
+        for t in range(1, 4):
+            p *= mats[t][path[t - 1], path[t]] * lik[t, path[t]]
+        total += p
+        for t, s in enumerate(path):
+            joint[t, s] += p
+    post, ll = forward_backward(start, lik, op, jumps)
+    np.testing.assert_allclose(post, joint / total, atol=1e-13)
+    assert ll == pytest.approx(np.log(total), abs=1e-12)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("every", [1, 2, 3, 7, None, 100])
+@pytest.mark.parametrize("with_jumps", [False, True])
+def test_checkpointed_smoother_equals_full_table(kind, every, with_jumps):
+    op, start, lik, jumps, _ = jump_problem(kind, 6, t_len=23)
+    jumps = jumps if with_jumps else None
+    ref, ll_ref = forward_backward(start, lik, op, jumps)
+    got = np.full_like(ref, np.nan)
+    order = []
+
+    def visit(t, post):
+        got[t] = post
+        order.append(t)
+
+    ll = smooth(start, lambda t: lik[t], lik.shape[0], op, visit, jumps, every)
+    assert order == list(range(lik.shape[0] - 1, -1, -1))
+    np.testing.assert_allclose(got, ref, atol=1e-10, rtol=0)
+    assert ll == pytest.approx(ll_ref, abs=1e-10)
+    res = forward_backward_best(start, lambda t: lik[t], lik.shape[0], op, jumps=jumps, checkpoint_every=every)
+    np.testing.assert_array_equal(res.best, ref.argmax(axis=1))
+
+
+def test_smoother_memory_is_sqrt_of_steps():
+    # the smoother holds O(sqrt(T)) state vectors: count the (S,) arrays alive at each visit
+    import gc
+
+    op, start, loglik = random_problem("directed", 2, t_len=2)
+    t_len = 200
+    lik = np.random.default_rng(2).uniform(0.01, 1.0, size=(t_len, op.n_states))
+    peak = 0
+
+    def visit(t, post):
+        nonlocal peak
+        n = sum(
+            1
+            for o in gc.get_objects()
+            if isinstance(o, FilterStep)
+        )
+        peak = max(peak, n)
+
+    smooth(start, lambda t: lik[t], t_len, op, visit)
+    k = int(np.ceil(np.sqrt(t_len / 2)))
+    print(f"T={t_len} k={k} peak live filter steps={peak}")
+    assert peak <= t_len // k + 2 * k + 2
+
+
+@pytest.fixture
+def always_sparse(monkeypatch):
+    """Steps stay sparse whatever their support (the small problems here are dense)."""
+    import treeloc.hmm
+
+    monkeypatch.setattr(treeloc.hmm, "DENSE_ABOVE", 1.0)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("clamp", [False, True])
+def test_sparse_step_equals_dense_step(kind, clamp, always_sparse):
+    # a negligible budget makes every step sparse but drops nothing of consequence
+    op, start, lik, jumps, _ = jump_problem(kind, 8, clamp=clamp)
+    alpha, _ = forward(start, lik, op, jumps)
+    ws = FilterWorkspace(op.n_states)
+    step = None
+    n_sparse = 0
+    for t in range(lik.shape[0]):
+        row = lik[t]
+        step = filter_step(step, start, op, lambda s, r=row: r if s is None else r[s],
+                           prune_mass=1e-300, t=t, jump=jumps[t] if t else None, workspace=ws)
+        n_sparse += step.support is not None
+        np.testing.assert_allclose(step.alpha, alpha[t], atol=1e-13)
+    assert n_sparse == lik.shape[0]
+    assert not ws.acc.any() and not ws.mark.any()  # the accumulator is left clean
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("prune_mass", [1e-6, 1e-3, 0.05])
+def test_pruned_step_within_its_bound(kind, prune_mass, always_sparse):
+    """Each pruned step is within tv_bound of the exact update of the same prior."""
+    op, start, lik, jumps, _ = jump_problem(kind, 9, t_len=40)
+    # concentrate the likelihoods so that pruning has something to drop
+    lik = lik**6
+    ws = FilterWorkspace(op.n_states)
+    step = None
+    dropped_any = False
+    for t in range(lik.shape[0]):
+        row = lik[t]
+        emis = lambda s, r=row: r if s is None else r[s]  # noqa: E731
+        jump = jumps[t] if t else None
+        exact = filter_step(step, start, op, emis, t=t, jump=jump)
+        step = filter_step(step, start, op, emis, prune_mass=prune_mass, t=t, jump=jump, workspace=ws)
+        tv = 0.5 * np.abs(step.alpha - exact.alpha).sum()
+        assert step.dropped <= prune_mass * (1 + 1e-12)
+        assert tv <= step.tv_bound + 1e-12
+        dropped_any |= step.dropped > 0
+    assert dropped_any
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_prune_budget_drops_smallest_within_budget(seed):
+    from treeloc.hmm import _prune_budget
+
+    rng = np.random.default_rng(seed)
+    vals = np.exp(rng.uniform(-60, 0, size=500))
+    vals[rng.random(500) < 0.05] = 0.0
+    budget = float(rng.uniform(0, 0.3) * vals.sum())
+    keep, cut = _prune_budget(vals, budget)
+    assert cut <= budget
+    assert cut == pytest.approx(vals[~keep].sum(), rel=1e-12, abs=1e-300)
+    if keep.any() and (~keep).any():
+        assert vals[~keep].max() <= 2 * vals[keep].min()  # whole binary-exponent groups
+    assert not keep[vals == 0].any()
+
+
+def test_allowed_range_with_pending_spread(always_sparse):
+    # known gear in the mirrored model: the pending row-end spread lands on allowed entries only
+    op, start, loglik = random_problem("mirrored", 10)
+    lik = np.exp(loglik - loglik.max(axis=1, keepdims=True))
+    n = op.n_trees
+    ws = FilterWorkspace(op.n_states)
+    step_p = step_e = None
+    for t in range(lik.shape[0]):
+        row = lik[t]
+        emis = lambda s, r=row: r if s is None else r[s]  # noqa: E731
+        allowed = (0, n) if (t // 7) % 2 == 0 else (n, 2 * n)
+        step_e = filter_step(step_e, start, op, emis, allowed=allowed, t=t)
+        step_p = filter_step(step_p, start, op, emis, allowed=allowed, prune_mass=1e-300, t=t, workspace=ws)
+        np.testing.assert_allclose(step_p.alpha, step_e.alpha, atol=1e-13)
+        assert step_p.alpha[: allowed[0]].sum() == 0 and step_p.alpha[allowed[1] :].sum() == 0

@@ -39,6 +39,7 @@ __all__ = [
     "SliceConfig",
     "TreeConfig",
     "TreelocConfig",
+    "Transitions",
     "load_config",
     "parse_override",
 ]
@@ -410,6 +411,16 @@ class DirectionModel(StrEnum):
     MIRRORED = "mirrored"
 
 
+class Transitions(StrEnum):
+    """How the map HMM moves the vehicle from one row pass to the next (``--transitions``)."""
+
+    TURN = "turn"
+    """Ours: the turn's odometry (relative motion in the query's own frame) weights where it
+    enters, compared with the map's tree positions; a floor on every row entry."""
+    PAPER = "paper"
+    """The paper's: the row-end mass spread evenly over every row entry of the map."""
+
+
 class LocaliserConfig(BaseModel):
     """Map HMM parameters (paper 3.3).
 
@@ -428,7 +439,22 @@ class LocaliserConfig(BaseModel):
         Emission floor (on top of the match likelihood's own floor).
     direction : DirectionModel
     prune_mass : float
-        Online only: predicted mass that may be dropped per step (0 = exact filter).
+        Online only: predicted mass that may be dropped per step (0 = exact filter); the
+        posterior of a step is then within ``prune_mass / c`` (c its normaliser) of the exact
+        update in total variation (:mod:`treeloc.hmm`).
+    transitions : Transitions
+        TURN (ours) or PAPER (uniform row-end spread).
+    turn_floor : float
+        TURN: share of the mass at a turn spread evenly over every row entry, whatever the
+        odometry says (wrong odometry or a kidnapped start cannot lock the filter out).
+    turn_along_sigma_m, turn_lateral_sigma_m : float
+        TURN: 1-sigma disagreement, along and across the last pass's heading, between the
+        turn's odometry (from the last tree of a pass to the first of the next) and the map's
+        tree positions.
+    turn_heading_sigma_deg : float
+        TURN: 1-sigma disagreement of the heading change.
+    turn_cutoff_sigma : float
+        TURN: map trees beyond this many sigmas get no odometry weight (only the floor).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -441,7 +467,27 @@ class LocaliserConfig(BaseModel):
     p_turn: float = Field(0.01, ge=0.0, le=1.0)
     likelihood_floor: float = Field(1e-3, gt=0.0, le=1.0)
     direction: DirectionModel = DirectionModel.DIRECTED
-    prune_mass: float = Field(1e-10, ge=0.0, lt=1.0)
+    prune_mass: float = Field(
+        1e-6, ge=0.0, lt=1.0, description="online: predicted mass a step may drop (0: exact)"
+    )
+    transitions: Transitions = Field(
+        Transitions.TURN, description="turn: odometry-weighted row entries; paper: even spread"
+    )
+    turn_floor: float = Field(
+        1e-5, gt=0.0, le=1.0, description="share of a turn's mass spread evenly over every entry"
+    )
+    turn_along_sigma_m: float = Field(
+        1.5, gt=0.0, description="odometry vs map disagreement along the last heading (1 sigma)"
+    )
+    turn_lateral_sigma_m: float = Field(
+        1.0, gt=0.0, description="odometry vs map disagreement across the last heading (1 sigma)"
+    )
+    turn_heading_sigma_deg: float = Field(
+        15.0, gt=0.0, description="odometry vs map disagreement of the heading change (1 sigma)"
+    )
+    turn_cutoff_sigma: float = Field(
+        4.0, gt=0.0, description="map trees beyond this many sigmas get only the floor"
+    )
 
 
 class SelfCalibrationConfig(BaseModel):

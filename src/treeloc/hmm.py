@@ -29,13 +29,60 @@ memory. The weight builders below give the band:
 (p_self, p_next, p_skip are normalised to sum to 1.) Entries E: directed = first tree of
 every row; undirected = first and last tree of every row; mirrored = first tree of every row
 in the forward block and last tree of every row in the backward block.
+
+Row ends within a pass (ours)
+-----------------------------
+When the caller knows that a step stays in the same row pass (its odometry shows no turn), the
+vehicle cannot have left its row: ``clamp_ends`` sends every move past a row end to the row's end
+tree (in the move's target block) instead of spreading it over the entries, so ``o = 0``:
+
+    A[(b, i), (b', clip(i + k, lo, hi - 1))] += W[b, b', k]
+
+Jumps (ours)
+------------
+A step may replace the band by a *jump* (:class:`Jump`): from each source state s a sparse set
+of targets with weights ``J[s, .]`` summing to at most 1, the rest of s's mass spread evenly
+over the entries::
+
+    A_t[s, s'] = J[s, s'] + (1 - sum_s'' J[s, s'']) [s' in E] / |E|
+
+(:class:`JumpStep`; rows sum to 1 by construction). The map model uses it where the query goes
+from one row pass to the next: the turn's odometry says where the vehicle went, and the rest
+is a floor on every entry (:mod:`treeloc.localise`).
+
+Sparse filtering and pruning (exact up to a stated bound)
+---------------------------------------------------------
+:func:`filter_step` is the one forward step. Once a step's posterior is sparse (a ``support``
+of M states), the next prediction is scattered from those M states into a sparse accumulator
+(:class:`FilterWorkspace`) in O(M (2K+1) B); the even row-end spread (rank one) is carried as
+one *pending* scalar and put on the E entries only if it does not fit the pruning budget; the
+emission is asked for the kept states only. Nothing per step is O(S).
+
+Pruning drops predicted mass, at most ``prune_mass`` per step: first the pending spread whole
+(if it fits), then the smallest predicted states, grouped by binary exponent, while their total
+fits what is left. If ``d`` is the mass dropped and ``c`` the normaliser of the kept states,
+the posterior differs from the exact Bayes update of the same prior by at most ``d / c`` in
+total variation (for emissions <= 1: the dropped states could have held at most ``d`` of the
+normaliser); since ``c >= floor * m`` (floor = the emission's floor, m = the predicted mass
+kept, 1 - d unless a known gear closed part of the states) it is at most ``d / (floor m)``
+whatever the emission does. :attr:`FilterStep.tv_bound` reports ``d / c`` for every step.
+
+Offline smoothing in O(sqrt(T) S) memory
+----------------------------------------
+:func:`smooth` keeps the forward pass's filtered step every ``k ~ sqrt(T / 2)`` steps and, on
+the backward pass, recomputes each segment from its checkpoint with the same
+:func:`filter_step`: the posteriors are those of the full (T, S) tables (:func:`forward_backward`)
+while holding ``T / k + 2 k`` vectors of S float64.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
+from functools import cached_property
 from typing import Protocol
 
 import numba
@@ -45,16 +92,23 @@ from treeloc._kernels import sized_kernel
 
 __all__ = [
     "BandTransition",
+    "FilterStep",
+    "FilterWorkspace",
+    "Jump",
+    "JumpStep",
     "MotionWeights",
+    "SmoothedBest",
+    "SparseJump",
     "TransitionKind",
     "TransitionOperator",
     "backward",
+    "csr_rows",
+    "filter_step",
     "forward",
     "forward_backward",
     "forward_backward_best",
-    "filter_step",
-    "FilterStep",
-    "SmoothedBest",
+    "smooth",
+    "step_operator",
 ]
 
 
@@ -142,9 +196,14 @@ class BandTransition:
     weights : (B, B, 2K+1) float64
         ``weights[b, b2, k + K]`` = probability of moving from block b to block b2 by k trees.
     entries : (E,) int64
-        Entry states (indices in [0, B*N)); overhang mass is spread evenly over them.
+        Entry states (indices in [0, B*N)), sorted; overhang mass is spread evenly over them
+        (a state listed twice, e.g. the one tree of a one-tree row, gets two shares).
     overhang : (B*N,) float64
-        Row-end overhang mass of every state.
+        Row-end overhang mass of every state (all zero with ``clamp_ends``).
+    clamp_ends : bool
+        Moves past a row end stop at the row's end tree (in the target block) instead of being
+        spread over the entries: the row-end term of a step known to stay in its row pass
+        (module docstring, "Row ends within a pass").
     """
 
     n_trees: int
@@ -153,6 +212,7 @@ class BandTransition:
     weights: np.ndarray
     entries: np.ndarray
     overhang: np.ndarray
+    clamp_ends: bool = False
 
     @property
     def n_blocks(self) -> int:
@@ -171,7 +231,12 @@ class BandTransition:
 
     @classmethod
     def build(
-        cls, row_starts: np.ndarray, n_trees: int, weights: np.ndarray, entries: np.ndarray
+        cls,
+        row_starts: np.ndarray,
+        n_trees: int,
+        weights: np.ndarray,
+        entries: np.ndarray,
+        clamp_ends: bool = False,
     ) -> BandTransition:
         """General constructor.
 
@@ -185,6 +250,8 @@ class BandTransition:
             Band weights; ``weights[b].sum() == 1`` for each b.
         entries : (E,) int
             Entry states.
+        clamp_ends : bool
+            Stop moves at row ends instead of spreading them (see the class docstring).
         """
         bounds = _row_bounds(row_starts, n_trees)
         w = np.ascontiguousarray(weights, dtype=np.float64)
@@ -192,12 +259,21 @@ class BandTransition:
             raise ValueError("weights must be (B, B, 2K+1)")
         if np.any(w < 0) or not np.allclose(w.sum(axis=(1, 2)), 1.0, atol=1e-12):
             raise ValueError("weights must be >= 0 and sum to 1 per source block")
-        ent = np.ascontiguousarray(entries, dtype=np.int64)
+        ent = np.sort(np.asarray(entries, dtype=np.int64).ravel())
         if ent.size == 0 or ent.min() < 0 or ent.max() >= w.shape[0] * n_trees:
             raise ValueError("entries must be a non-empty set of valid states")
         row_of = np.repeat(np.arange(bounds.size - 1, dtype=np.int32), np.diff(bounds))
-        over = _overhang.sized(w.shape[0] * n_trees)(w, bounds, row_of, n_trees)
-        return cls(int(n_trees), bounds, row_of, w, ent, over)
+        if clamp_ends:
+            over = np.zeros(w.shape[0] * n_trees)
+        else:
+            over = _overhang.sized(w.shape[0] * n_trees)(w, bounds, row_of, n_trees)
+        return cls(int(n_trees), bounds, row_of, w, ent, over, bool(clamp_ends))
+
+    def with_clamped_ends(self) -> BandTransition:
+        """The same band with ``clamp_ends`` (entries kept: jumps still spread over them)."""
+        if self.clamp_ends:
+            return self
+        return dataclasses.replace(self, overhang=np.zeros(self.n_states), clamp_ends=True)
 
     @classmethod
     def from_motion(
@@ -236,11 +312,19 @@ class BandTransition:
             entries = np.concatenate([first, last + n_trees])
         return cls.build(row_starts, n_trees, w, entries)
 
+    def predict_parts(self, alpha: np.ndarray) -> tuple[np.ndarray, float]:
+        """``A^T alpha`` without the row-end spread, and the mass of that spread (overhang)."""
+        alpha = np.ascontiguousarray(alpha, dtype=np.float64)
+        out = _predict.sized(self.n_states)(
+            alpha, self.weights, self.row_bounds, self.n_trees, self.clamp_ends
+        )
+        if self.clamp_ends:
+            return out, 0.0
+        return out, float(np.dot(alpha, self.overhang))
+
     def predict(self, alpha: np.ndarray) -> np.ndarray:
         """``A^T alpha`` (S,) -> (S,): the predicted state distribution of the next step."""
-        alpha = np.ascontiguousarray(alpha, dtype=np.float64)
-        out = _predict.sized(self.n_states)(alpha, self.weights, self.row_bounds, self.n_trees)
-        mass = float(np.dot(alpha, self.overhang))
+        out, mass = self.predict_parts(alpha)
         _spread(out, self.entries, mass / self.entries.size)
         return out
 
@@ -252,7 +336,7 @@ class BandTransition:
         alpha = np.ascontiguousarray(alpha, dtype=np.float64)
         support = np.ascontiguousarray(support, dtype=np.int64)
         out = _predict_sparse(
-            alpha, support, self.weights, self.row_bounds, self.row_of, self.n_trees
+            alpha, support, self.weights, self.row_bounds, self.row_of, self.n_trees, self.clamp_ends
         )
         mass = float(np.dot(alpha[support], self.overhang[support]))
         _spread(out, self.entries, mass / self.entries.size)
@@ -269,6 +353,7 @@ class BandTransition:
             self.n_trees,
             self.overhang,
             mean_entry,
+            self.clamp_ends,
         )
 
 
@@ -304,9 +389,10 @@ def _overhang(w, bounds, row_of, n):
 
 
 @sized_kernel()
-def _predict(alpha, w, bounds, n):
+def _predict(alpha, w, bounds, n, clamp):
     # out[b, j] = sum_{b1, k} w[b1, b, k] alpha[b1, j - k], j and j - k in the same row;
-    # row by row so the innermost loop is a contiguous axpy
+    # row by row so the innermost loop is a contiguous axpy. With clamp, moves past a row end
+    # land on the row's end tree.
     nb = w.shape[0]
     kk = (w.shape[2] - 1) // 2
     out = np.zeros(nb * n)
@@ -324,11 +410,21 @@ def _predict(alpha, w, bounds, n):
                     ab = b1 * n - k
                     for j in range(max(lo, lo + k), min(hi, hi + k)):
                         out[ob + j] += wt * alpha[ab + j]
+                    if clamp and k > 0:
+                        acc = 0.0
+                        for i in range(max(lo, hi - k), hi):
+                            acc += alpha[b1 * n + i]
+                        out[ob + hi - 1] += wt * acc
+                    elif clamp and k < 0:
+                        acc = 0.0
+                        for i in range(lo, min(hi, lo - k)):
+                            acc += alpha[b1 * n + i]
+                        out[ob + lo] += wt * acc
     return out
 
 
 @numba.njit(cache=True)
-def _predict_sparse(alpha, support, w, bounds, row_of, n):
+def _predict_sparse(alpha, support, w, bounds, row_of, n, clamp):
     # scatter form of _predict from the states in `support` only (alpha is 0 elsewhere)
     nb = w.shape[0]
     kk = (w.shape[2] - 1) // 2
@@ -347,8 +443,11 @@ def _predict_sparse(alpha, support, w, bounds, row_of, n):
                 if wt == 0.0:
                     continue
                 j = i + m - kk
-                if j >= lo and j < hi:
-                    out[base + j] += wt * a
+                if j < lo or j >= hi:
+                    if not clamp:
+                        continue
+                    j = lo if j < lo else hi - 1
+                out[base + j] += wt * a
     return out
 
 
@@ -359,8 +458,9 @@ def _spread(out, entries, share):
 
 
 @sized_kernel()
-def _backward(beta, w, bounds, n, overhang, mean_entry):
-    # out[b, i] = o[b, i] mean(beta[E]) + sum_{b2, k} w[b, b2, k] beta[b2, i + k] (same row)
+def _backward(beta, w, bounds, n, overhang, mean_entry, clamp):
+    # out[b, i] = o[b, i] mean(beta[E]) + sum_{b2, k} w[b, b2, k] beta[b2, i + k] (same row;
+    # with clamp, i + k past a row end is the row's end tree)
     nb = w.shape[0]
     kk = (w.shape[2] - 1) // 2
     out = overhang * mean_entry
@@ -378,7 +478,160 @@ def _backward(beta, w, bounds, n, overhang, mean_entry):
                     bb = b2 * n + k
                     for i in range(max(lo, lo - k), min(hi, hi - k)):
                         out[ob + i] += wt * beta[bb + i]
+                    if clamp and k > 0:
+                        end = beta[b2 * n + hi - 1]
+                        for i in range(max(lo, hi - k), hi):
+                            out[ob + i] += wt * end
+                    elif clamp and k < 0:
+                        end = beta[b2 * n + lo]
+                        for i in range(lo, min(hi, lo - k)):
+                            out[ob + i] += wt * end
     return out
+
+
+class Jump(Protocol):
+    """A one-step transition that replaces the band (module docstring, "Jumps").
+
+    ``weights(states)`` gives, for each source state, sparse target states with weights summing
+    to at most 1; the rest of the source's mass is spread evenly over the entries.
+    """
+
+    def weights(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """CSR rows of the sources ``states`` (M,) int64.
+
+        Returns
+        -------
+        indptr : (M+1,) int64
+        targets : (nnz,) int64
+            Target states; ``targets[indptr[m]:indptr[m+1]]`` are those of ``states[m]``.
+        weights : (nnz,) float64
+            >= 0, summing to at most 1 per source.
+        """
+        ...
+
+
+@dataclass(frozen=True)
+class SparseJump:
+    """A :class:`Jump` held as an explicit CSR matrix over all S source states.
+
+    Parameters
+    ----------
+    indptr : (S+1,) int64
+    targets : (nnz,) int64
+    weights : (nnz,) float64
+        Row s: ``targets[indptr[s]:indptr[s+1]]`` with ``weights[...]``, summing to <= 1.
+    """
+
+    indptr: np.ndarray
+    targets: np.ndarray
+    weights_: np.ndarray
+
+    @classmethod
+    def from_dense(cls, j: np.ndarray) -> SparseJump:
+        """From a dense (S, S) matrix of jump weights (rows summing to <= 1)."""
+        j = np.asarray(j, dtype=np.float64)
+        if j.ndim != 2 or j.shape[0] != j.shape[1] or np.any(j < 0):
+            raise ValueError("a jump matrix must be (S, S) and >= 0")
+        if np.any(j.sum(axis=1) > 1 + 1e-12):
+            raise ValueError("jump weights must sum to at most 1 per source state")
+        rows, cols = np.nonzero(j)
+        indptr = np.zeros(j.shape[0] + 1, dtype=np.int64)
+        np.cumsum(np.bincount(rows, minlength=j.shape[0]), out=indptr[1:])
+        return cls(indptr, cols.astype(np.int64), j[rows, cols])
+
+    def weights(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """CSR rows of ``states`` (see :meth:`Jump.weights`)."""
+        return csr_rows(self.indptr, self.targets, self.weights_, states)
+
+
+def csr_rows(
+    indptr: np.ndarray, targets: np.ndarray, weights: np.ndarray, states: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rows ``states`` (M,) of a CSR matrix, as a CSR matrix of M rows."""
+    states = np.asarray(states, dtype=np.int64)
+    a = indptr[states]
+    counts = indptr[states + 1] - a
+    out_ptr = np.zeros(states.size + 1, dtype=np.int64)
+    np.cumsum(counts, out=out_ptr[1:])
+    pos = np.repeat(a - out_ptr[:-1], counts) + np.arange(out_ptr[-1])
+    return out_ptr, targets[pos], weights[pos]
+
+
+@dataclass(frozen=True)
+class JumpStep:
+    """The transition of a step with a jump: ``A[s] = J[s] + (1 - sum J[s]) u_E`` (module doc).
+
+    Parameters
+    ----------
+    jump : Jump
+    entries : (E,) int64
+        Entry states over which the rest of each source's mass is spread evenly.
+    n_states : int
+        S.
+    """
+
+    jump: Jump
+    entries: np.ndarray
+    n_states: int
+
+    def predict_parts(self, alpha: np.ndarray) -> tuple[np.ndarray, float]:
+        """``A^T alpha`` without the even spread over the entries, and the mass of that spread."""
+        src = np.flatnonzero(alpha)
+        indptr, targets, w = self.jump.weights(src)
+        counts = np.diff(indptr)
+        a = np.repeat(alpha[src], counts)
+        out = np.bincount(targets, weights=w * a, minlength=self.n_states).astype(np.float64)
+        kept = np.bincount(np.repeat(np.arange(src.size), counts), weights=w, minlength=src.size)
+        pending = float(np.dot(alpha[src], np.clip(1.0 - kept, 0.0, None)))
+        return out, pending
+
+    def predict(self, alpha: np.ndarray) -> np.ndarray:
+        """``A^T alpha`` (S,) -> (S,)."""
+        out, pending = self.predict_parts(np.asarray(alpha, dtype=np.float64))
+        _spread(out, self.entries, pending / self.entries.size)
+        return out
+
+    def backward(self, beta: np.ndarray) -> np.ndarray:
+        """``A beta`` (S,) -> (S,)."""
+        beta = np.asarray(beta, dtype=np.float64)
+        indptr, targets, w = self.jump.weights(np.arange(self.n_states, dtype=np.int64))
+        src = np.repeat(np.arange(self.n_states), np.diff(indptr))
+        out = np.bincount(src, weights=w * beta[targets], minlength=self.n_states)
+        kept = np.bincount(src, weights=w, minlength=self.n_states)
+        mean_entry = float(beta[self.entries].sum()) / self.entries.size
+        return out + np.clip(1.0 - kept, 0.0, None) * mean_entry
+
+
+def step_operator(transition: TransitionOperator, jump: Jump | None) -> TransitionOperator:
+    """The transition into a step: ``transition``, or the :class:`JumpStep` of ``jump``."""
+    if jump is None:
+        return transition
+    entries = getattr(transition, "entries", None)
+    if entries is None:
+        raise ValueError("a jump needs a transition with entry states (BandTransition)")
+    return JumpStep(jump, entries, transition.n_states)
+
+
+# --- the forward step ---------------------------------------------------------------------------
+
+
+#: a step whose kept support exceeds this fraction of the states is evaluated densely
+DENSE_ABOVE = 0.25
+
+
+class FilterWorkspace:
+    """Scratch arrays of the sparse filter step (one per running filter; not thread-safe).
+
+    A sparse accumulator over the S states: ``acc`` (S,) float64 and ``mark`` (S,) bool are
+    all zero between steps; ``touched`` lists the states written in the current step, so a step
+    costs O(states touched), never O(S).
+    """
+
+    def __init__(self, n_states: int) -> None:
+        self.n_states = int(n_states)
+        self.acc = np.zeros(self.n_states)
+        self.mark = np.zeros(self.n_states, dtype=np.bool_)
+        self.touched = np.empty(self.n_states, dtype=np.int64)
 
 
 @dataclass(frozen=True)
@@ -387,18 +640,37 @@ class FilterStep:
 
     Attributes
     ----------
-    alpha : (S,) float64
-        Filtered posterior ``p(state_t | o_0..t)``, sums to 1.
+    values : (M,) or (S,) float64
+        The filtered posterior ``p(state_t | o_0..t)`` on ``support`` (sums to 1), or on every
+        state when ``support`` is None.
+    support : (M,) int64 or None
+        States where the posterior may be non-zero (sparse step), None for a dense step.
     log_scale : float
         ``log c_t``, the log of the normaliser (the step's log-likelihood contribution).
-    support : (M,) int64 or None
-        States where ``alpha`` may be non-zero when the emission was evaluated on a subset
-        (pruning); None when it was evaluated everywhere.
+    n_states : int
+        S.
+    dropped : float
+        Predicted probability mass dropped by pruning at this step (0 for an exact step).
+    tv_bound : float
+        ``dropped / c_t``: bound on the total variation between this posterior and the exact
+        Bayes update of the same prior (emissions <= 1; module docstring).
     """
 
-    alpha: np.ndarray
-    log_scale: float
+    values: np.ndarray
     support: np.ndarray | None
+    log_scale: float
+    n_states: int
+    dropped: float = 0.0
+    tv_bound: float = 0.0
+
+    @cached_property
+    def alpha(self) -> np.ndarray:
+        """(S,) float64, the posterior as a dense vector (built on first use for a sparse step)."""
+        if self.support is None:
+            return self.values
+        out = np.zeros(self.n_states)
+        out[self.support] = self.values
+        return out
 
 
 #: an emission callback: ``emission(None)`` -> (S,) likelihoods of every state,
@@ -421,18 +693,23 @@ def filter_step(
     transition: TransitionOperator,
     emission: Emission,
     allowed: tuple[int, int] | None = None,
-    prune_below: float = 0.0,
+    prune_mass: float = 0.0,
     t: int = 0,
+    jump: Jump | None = None,
+    workspace: FilterWorkspace | None = None,
 ) -> FilterStep:
     """One step of the scaled forward algorithm (filtering) [Rabiner 1989]: the only one.
 
-    predict (``startprob`` on the first step, else ``A^T alpha``), restrict to the ``allowed``
-    state range ``[lo, hi)``, multiply by the emission, normalise.
+    predict (``startprob`` on the first step, else ``A_t^T alpha`` with ``A_t`` the band or the
+    step's ``jump``), restrict to the ``allowed`` state range ``[lo, hi)``, prune, multiply by
+    the emission, normalise.
 
-    Pruning (exact up to a bound): with ``prune_below > 0``, after the first step, the emission
-    is evaluated only on states whose predicted probability exceeds ``prune_below`` (unless
-    they are more than a quarter of all states). The dropped predicted mass is at most
-    ``S * prune_below``.
+    With ``prune_mass = 0`` the step is exact. With ``prune_mass > 0`` it drops at most that
+    much predicted mass (module docstring, "Sparse filtering"): the even row-end spread is
+    kept as one pending term and dropped whole if it fits the budget, then the smallest
+    predicted states are dropped while their total fits what is left of it. A sparse previous
+    step (``prev.support`` not None) over a :class:`BandTransition` is predicted in
+    O(support), never O(S); the emission is then asked only for the kept states.
 
     Parameters
     ----------
@@ -441,41 +718,245 @@ def filter_step(
     transition : TransitionOperator
     emission : Emission (see :data:`Emission`)
     allowed : (lo, hi), optional; states outside get probability 0 (e.g. a known gear).
-    prune_below : float, predicted probability below which a state is not evaluated.
+    prune_mass : float, predicted mass that may be dropped (0: exact).
     t : step number, for error messages.
+    jump : Jump, optional; replaces the band for this step (ignored on the first step).
+    workspace : FilterWorkspace, optional; scratch for sparse steps (made if needed).
     """
     n_s = transition.n_states
+    lo, hi = allowed if allowed is not None else (0, n_s)
+    budget = float(prune_mass)
+    dropped = 0.0
+    entries = getattr(transition, "entries", None)
+    # sparse: predicted into the workspace's accumulator in O(support); dense: an (S,) vector
+    sparse = (
+        prev is not None and prev.support is not None and isinstance(transition, BandTransition)
+    )
+    ws = workspace if workspace is not None or not sparse else FilterWorkspace(n_s)
+    n_t = 0
+    pred = np.empty(0)
     if prev is None:
         pred = np.array(startprob, dtype=np.float64)
-    elif prev.support is not None and hasattr(transition, "predict_sparse"):
-        pred = transition.predict_sparse(prev.alpha, prev.support)  # type: ignore[attr-defined]
+        pending = 0.0
+    elif sparse:
+        assert ws is not None and isinstance(transition, BandTransition)
+        n_t, pending = _scatter_predict(prev, transition, jump, ws)
     else:
-        pred = transition.predict(prev.alpha)
-    if allowed is not None:
-        lo, hi = allowed
+        op = step_operator(transition, jump)
+        if hasattr(op, "predict_parts"):
+            pred, pending = op.predict_parts(prev.alpha)
+        else:
+            pred, pending = np.array(op.predict(prev.alpha), dtype=np.float64), 0.0
+    # the even row-end spread is one pending term, dropped whole when it fits the budget
+    share = 0.0
+    ent_a = ent_b = 0
+    if pending > 0 and entries is not None:
+        share = pending / entries.size
+        ent_a, ent_b = (int(x) for x in np.searchsorted(entries, [lo, hi]))
+        allowed_mass = share * (ent_b - ent_a)
+        if allowed_mass <= budget:
+            budget -= allowed_mass
+            dropped += allowed_mass
+            share = 0.0
+    idx: np.ndarray | None = None
+    vals = np.empty(0)
+    if sparse:
+        assert ws is not None and entries is not None
+        if share > 0:
+            n_t = _scatter_const(entries[ent_a:ent_b], share, ws.acc, ws.mark, ws.touched, n_t)
+        idx, vals = _gather_reset(ws.acc, ws.mark, ws.touched, n_t, lo, hi)
+    else:
+        if share > 0:
+            assert entries is not None
+            _spread(pred, entries[ent_a:ent_b], share)
         pred[:lo] = 0.0
         pred[hi:] = 0.0
-    support = None
-    if prune_below > 0 and prev is not None:
-        support = np.flatnonzero(pred > prune_below)
-        if support.size > n_s // 4:
-            support = None
-    if support is None:
-        alpha = pred * emission(None)
-        c = float(alpha.sum())
+        if budget > 0:
+            idx = np.flatnonzero(pred)
+            vals = pred[idx]
+    if idx is not None and budget > 0:
+        keep, cut = _prune_budget(vals, budget)
+        idx, vals = idx[keep], vals[keep]
+        dropped += cut
+    if idx is not None and idx.size > DENSE_ABOVE * n_s:
+        if pred.size != n_s:
+            pred = np.zeros(n_s)
+        else:
+            pred[:] = 0.0
+        pred[idx] = vals
+        idx = None
+    if idx is None:
+        values = pred * emission(None)
+        c = float(values.sum())
     else:
-        alpha = np.zeros(n_s)
-        vals = pred[support] * emission(support)
-        alpha[support] = vals
-        c = float(vals.sum())
+        values = vals * emission(idx)
+        c = float(values.sum())
     if not c > 0 or not np.isfinite(c):
         raise FloatingPointError(f"step {t}: every state has zero (or non-finite) probability")
-    alpha /= c
-    return FilterStep(alpha, float(np.log(c)), support)
+    values /= c
+    return FilterStep(values, idx, float(np.log(c)), n_s, dropped, dropped / c)
+
+
+def _scatter_predict(
+    prev: FilterStep, band: BandTransition, jump: Jump | None, ws: FilterWorkspace
+) -> tuple[int, float]:
+    """Scatter ``A^T alpha`` of a sparse step into the workspace: (states touched, pending)."""
+    support = prev.support
+    assert support is not None
+    if jump is None:
+        return _band_scatter(
+            support,
+            prev.values,
+            band.weights,
+            band.row_bounds,
+            band.row_of,
+            band.n_trees,
+            band.overhang,
+            band.clamp_ends,
+            ws.acc,
+            ws.mark,
+            ws.touched,
+        )
+    indptr, targets, w = jump.weights(support)
+    return _jump_scatter(prev.values, indptr, targets, w, ws.acc, ws.mark, ws.touched)
+
+
+@numba.njit(cache=True)
+def _band_scatter(support, values, w, bounds, row_of, n, overhang, clamp, acc, mark, touched):
+    # scatter form of _predict from the states in `support`; the overhang is returned as one sum
+    nb = w.shape[0]
+    kk = (w.shape[2] - 1) // 2
+    n_t = 0
+    pending = 0.0
+    for q in range(support.size):
+        s = support[q]
+        a = values[q]
+        if a == 0.0:
+            continue
+        b = s // n
+        i = s - b * n
+        r = row_of[i]
+        lo = bounds[r]
+        hi = bounds[r + 1]
+        pending += a * overhang[s]
+        for b2 in range(nb):
+            base = b2 * n
+            for m in range(2 * kk + 1):
+                wt = w[b, b2, m]
+                if wt == 0.0:
+                    continue
+                j = i + m - kk
+                if j < lo or j >= hi:
+                    if not clamp:
+                        continue
+                    j = lo if j < lo else hi - 1
+                x = base + j
+                if not mark[x]:
+                    mark[x] = True
+                    touched[n_t] = x
+                    n_t += 1
+                acc[x] += wt * a
+    return n_t, pending
+
+
+@numba.njit(cache=True)
+def _jump_scatter(values, indptr, targets, w, acc, mark, touched):
+    n_t = 0
+    pending = 0.0
+    for q in range(values.size):
+        a = values[q]
+        kept = 0.0
+        for k in range(indptr[q], indptr[q + 1]):
+            x = targets[k]
+            if not mark[x]:
+                mark[x] = True
+                touched[n_t] = x
+                n_t += 1
+            acc[x] += w[k] * a
+            kept += w[k]
+        if kept < 1.0:
+            pending += a * (1.0 - kept)
+    return n_t, pending
+
+
+@numba.njit(cache=True)
+def _scatter_const(states, share, acc, mark, touched, n_t):
+    for x in states:
+        if not mark[x]:
+            mark[x] = True
+            touched[n_t] = x
+            n_t += 1
+        acc[x] += share
+    return n_t
+
+
+@numba.njit(cache=True)
+def _gather_reset(acc, mark, touched, n_t, lo, hi):
+    # the touched states in [lo, hi) with positive mass; every touched entry is reset to zero
+    idx = np.empty(n_t, dtype=np.int64)
+    vals = np.empty(n_t)
+    k = 0
+    for q in range(n_t):
+        x = touched[q]
+        v = acc[x]
+        acc[x] = 0.0
+        mark[x] = False
+        if x >= lo and x < hi and v > 0.0:
+            idx[k] = x
+            vals[k] = v
+            k += 1
+    return idx[:k], vals[:k]
+
+
+#: binary-exponent buckets of the pruning histogram (doubles: exponents -1073 .. 1024)
+_N_BUCKETS = 2100
+_BUCKET0 = 1075
+
+
+@numba.njit(cache=True)
+def _prune_budget(vals, budget):
+    """Keep mask dropping the smallest values while their total stays <= budget, and that total.
+
+    Values are grouped by binary exponent (a factor of 2 per group), smallest group first, so a
+    group is dropped whole or kept whole: O(M).
+    """
+    sums = np.zeros(_N_BUCKETS)
+    bucket = np.empty(vals.size, dtype=np.int64)
+    for q in range(vals.size):
+        v = vals[q]
+        if v > 0.0:
+            b = math.frexp(v)[1] + _BUCKET0
+            b = min(max(b, 0), _N_BUCKETS - 1)
+        else:
+            b = -1
+        bucket[q] = b
+        if b >= 0:
+            sums[b] += v
+    cum = 0.0
+    cut = -1
+    for b in range(_N_BUCKETS):
+        if cum + sums[b] > budget:
+            break
+        cum += sums[b]
+        cut = b
+    keep = np.empty(vals.size, dtype=np.bool_)
+    for q in range(vals.size):
+        keep[q] = bucket[q] > cut
+    return keep, cum
+
+
+# --- forward, backward, smoothing -----------------------------------------------------------
+
+
+def _jump_at(jumps: Sequence[Jump | None] | None, t: int) -> Jump | None:
+    return None if jumps is None or t == 0 else jumps[t]
 
 
 def forward(
-    startprob: np.ndarray, likelihood: np.ndarray, transition: TransitionOperator
+    startprob: np.ndarray,
+    likelihood: np.ndarray,
+    transition: TransitionOperator,
+    jumps: Sequence[Jump | None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Scaled forward algorithm (filtering) [Rabiner 1989].
 
@@ -487,6 +968,8 @@ def forward(
         Emission likelihoods ``p(o_t | state)`` (any positive scale per step).
     transition : TransitionOperator
         A, with rows summing to 1.
+    jumps : sequence of T Jump or None, optional
+        ``jumps[t]`` replaces the band into step t (see :class:`Jump`).
 
     Returns
     -------
@@ -502,36 +985,46 @@ def forward(
     log_scale = np.empty(n_t)
     step: FilterStep | None = None
     for t in range(n_t):
-        step = filter_step(step, startprob, transition, _table_emission(lik[t]), t=t)
+        step = filter_step(
+            step, startprob, transition, _table_emission(lik[t]), t=t, jump=_jump_at(jumps, t)
+        )
         alpha[t] = step.alpha
         log_scale[t] = step.log_scale
     return alpha, log_scale
 
 
 def backward(
-    likelihood: np.ndarray, transition: TransitionOperator, log_scale: np.ndarray
+    likelihood: np.ndarray,
+    transition: TransitionOperator,
+    log_scale: np.ndarray,
+    jumps: Sequence[Jump | None] | None = None,
 ) -> np.ndarray:
-    """Scaled backward pass: (T, S) beta with ``beta[t] = A (lik[t+1] beta[t+1]) / c[t+1]``."""
+    """Scaled backward pass: (T, S) beta with ``beta[t] = A_{t+1} (lik[t+1] beta[t+1]) / c[t+1]``."""
     lik = np.asarray(likelihood, dtype=np.float64)
     n_t, n_s = lik.shape
     scale = np.exp(np.asarray(log_scale, dtype=np.float64))
     beta = np.empty((n_t, n_s))
     beta[-1] = 1.0
     for t in range(n_t - 2, -1, -1):
-        beta[t] = transition.backward(lik[t + 1] * beta[t + 1]) / scale[t + 1]
+        op = step_operator(transition, _jump_at(jumps, t + 1))
+        beta[t] = op.backward(lik[t + 1] * beta[t + 1]) / scale[t + 1]
     return beta
 
 
 def forward_backward(
-    startprob: np.ndarray, likelihood: np.ndarray, transition: TransitionOperator
+    startprob: np.ndarray,
+    likelihood: np.ndarray,
+    transition: TransitionOperator,
+    jumps: Sequence[Jump | None] | None = None,
 ) -> tuple[np.ndarray, float]:
-    """Smoothed posteriors (forward-backward, Rabiner 1989).
+    """Smoothed posteriors (forward-backward, Rabiner 1989), holding the (T, S) tables.
 
     Parameters
     ----------
     startprob : (S,) float
     likelihood : (T, S) float
     transition : TransitionOperator
+    jumps : sequence of T Jump or None, optional
 
     Returns
     -------
@@ -540,9 +1033,89 @@ def forward_backward(
     log_likelihood : float
         ``log p(o_0..T-1)`` (in the units of ``likelihood``).
     """
-    alpha, log_scale = forward(startprob, likelihood, transition)
-    beta = backward(likelihood, transition, log_scale)
+    alpha, log_scale = forward(startprob, likelihood, transition, jumps)
+    beta = backward(likelihood, transition, log_scale, jumps)
     return alpha * beta, float(log_scale.sum())
+
+
+def smooth(
+    startprob: np.ndarray,
+    emission: Callable[[int], np.ndarray],
+    n_steps: int,
+    transition: TransitionOperator,
+    visit: Callable[[int, np.ndarray], None],
+    jumps: Sequence[Jump | None] | None = None,
+    checkpoint_every: int | None = None,
+) -> float:
+    """Forward-backward in O(sqrt(T) S) memory: a checkpointed forward pass.
+
+    The forward pass keeps the filtered step every ``checkpoint_every`` steps (default
+    ``ceil(sqrt(T / 2))``); the backward pass, segment by segment from the end, recomputes a
+    segment's filtered steps from its checkpoint with the same :func:`filter_step` (so they are
+    bit for bit those of the forward pass) and runs the backward recursion through it. Memory:
+    ``T / k`` checkpoints plus ``2 k`` vectors of a segment (filtered and emission), S float64
+    each; ``emission(t)`` is called twice per step (as the full-table form needs).
+
+    Parameters
+    ----------
+    startprob : (S,) float
+    emission : callable t -> (S,) float
+        Emission likelihoods of step t (must be the same on every call).
+    n_steps : int
+        T >= 1.
+    transition : TransitionOperator
+    visit : callable (t, posterior (S,)) -> None
+        Called with each smoothed posterior, t = T-1 down to 0 (the array is reused after the
+        call returns).
+    jumps : sequence of T Jump or None, optional
+    checkpoint_every : int, optional
+
+    Returns
+    -------
+    float
+        The log-likelihood ``sum_t log c_t``.
+    """
+    if n_steps < 1:
+        raise ValueError("need at least one step")
+    k = int(checkpoint_every or max(1, int(np.ceil(np.sqrt(n_steps / 2)))))
+    checkpoints: dict[int, FilterStep] = {}
+    log_scale = np.empty(n_steps)
+    step: FilterStep | None = None
+    for t in range(n_steps):
+        step = filter_step(
+            step,
+            startprob,
+            transition,
+            _table_emission(emission(t)),
+            t=t,
+            jump=_jump_at(jumps, t),
+        )
+        log_scale[t] = step.log_scale
+        if t % k == 0:
+            checkpoints[t] = step
+    y_next: np.ndarray | None = None  # lik[t+1] * beta[t+1] of the step after the segment
+    for a in range(((n_steps - 1) // k) * k, -1, -k):
+        b = min(a + k, n_steps)
+        alphas: list[np.ndarray] = []
+        liks: list[np.ndarray] = []
+        seg: FilterStep = checkpoints.pop(a)
+        for t in range(a, b):
+            lik_t = np.asarray(emission(t), dtype=np.float64)
+            if t > a:
+                seg = filter_step(
+                    seg, startprob, transition, _table_emission(lik_t), t=t, jump=_jump_at(jumps, t)
+                )
+            alphas.append(seg.alpha)
+            liks.append(lik_t)
+        for t in range(b - 1, a - 1, -1):
+            if y_next is None:
+                beta = np.ones(transition.n_states)
+            else:
+                op = step_operator(transition, _jump_at(jumps, t + 1))
+                beta = op.backward(y_next) / np.exp(log_scale[t + 1])
+            visit(t, alphas[t - a] * beta)
+            y_next = liks[t - a] * beta
+    return float(log_scale.sum())
 
 
 def forward_backward_best(
@@ -551,23 +1124,27 @@ def forward_backward_best(
     n_steps: int,
     transition: TransitionOperator,
     n_groups: int | None = None,
+    jumps: Sequence[Jump | None] | None = None,
+    checkpoint_every: int | None = None,
 ) -> SmoothedBest:
     """Forward-backward keeping only the most probable state (and group) per step.
 
-    Holds the (T, S) filtered table but no emission table: ``emission(t)`` is called twice per
-    step (forward and backward pass), so memory is T*S float64 plus O(S).
+    Runs :func:`smooth` (O(sqrt(T) S) memory, no (T, S) table).
 
     Parameters
     ----------
     startprob : (S,) float
     emission : callable t -> (S,) float
-        Emission likelihoods of step t (must be the same on both calls).
+        Emission likelihoods of step t (must be the same on every call).
     n_steps : int
         T.
     transition : TransitionOperator
     n_groups : int, optional
         G, dividing S: states ``s`` with the same ``s mod G`` form a group (e.g. the two
         directions of a tree); the group posterior is their sum.
+    jumps : sequence of T Jump or None, optional
+    checkpoint_every : int, optional
+        Checkpoint spacing of :func:`smooth`.
 
     Returns
     -------
@@ -575,26 +1152,18 @@ def forward_backward_best(
     """
     n_s = transition.n_states
     groups = n_groups or n_s
-    alpha = np.empty((n_steps, n_s))
-    log_scale = np.empty(n_steps)
-    step: FilterStep | None = None
-    for t in range(n_steps):
-        step = filter_step(step, startprob, transition, _table_emission(emission(t)), t=t)
-        alpha[t] = step.alpha
-        log_scale[t] = step.log_scale
     best_state = np.empty(n_steps, dtype=np.int64)
     best = np.empty(n_steps, dtype=np.int64)
     prob = np.empty(n_steps)
-    beta = np.ones(n_s)
-    for t in range(n_steps - 1, -1, -1):
-        if t < n_steps - 1:
-            beta = transition.backward(emission(t + 1) * beta) / np.exp(log_scale[t + 1])
-        post = alpha[t] * beta
+
+    def visit(t: int, post: np.ndarray) -> None:
         best_state[t] = int(np.argmax(post))
         grouped = post.reshape(-1, groups).sum(axis=0) if groups != n_s else post
         best[t] = int(np.argmax(grouped))
         prob[t] = grouped[best[t]]
-    return SmoothedBest(best, prob, best_state, float(log_scale.sum()))
+
+    ll = smooth(startprob, emission, n_steps, transition, visit, jumps, checkpoint_every)
+    return SmoothedBest(best, prob, best_state, ll)
 
 
 @dataclass(frozen=True)

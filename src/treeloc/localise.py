@@ -15,27 +15,64 @@ Direction models (:class:`DirectionModel`):
   reversing) and move -1; with probability ``p_turn`` it turns round. With a known gear per
   observation (+1 forward, -1 reverse) only that half of the states is allowed.
 
-Online pruning (ours, exact up to a bound): once the belief is concentrated, the emission is
-evaluated only on states whose predicted probability exceeds ``prune_mass / S``. The dropped
-predicted mass is at most ``prune_mass``, so the filtered posterior differs from the exact one
-by at most ``prune_mass / floor`` in total variation per step (floor = likelihood floor),
-and errors add up at most linearly over steps. ``prune_mass = 0`` gives the exact filter.
+Row transitions (:class:`Transitions`):
+
+* PAPER: the mass that runs past a row end is spread evenly over every row entry of the map
+  (the band's rank-one term); after a turn the filter must find its row again from the trees.
+* TURN (ours, the default): at the first tree of a new query row pass the band is replaced by a
+  jump (:class:`treeloc.hmm.Jump`, here :class:`TurnJump`) built from the turn's odometry: the
+  displacement from the last tree of the pass left to the first tree of the pass entered,
+  along and across the heading of the pass left, and the heading change (:class:`Turn`), all
+  measured in the query's own frame (relative motion only, never its absolute coordinates).
+  From a state (map tree i in row r) the vehicle is predicted at ``trunk_i + R(yaw_r) d`` with
+  heading ``yaw_r + dyaw``; every map tree j near that point gets the weight
+  ``exp(-q / 2)``, ``q = (df / s_along)^2 + (dl / s_lat)^2 + (dyaw_j / s_yaw)^2`` (residuals of
+  j's trunk and row heading, in the frame of ``yaw_r``; ``q <= cutoff^2``), split evenly over
+  the two directions of the mirrored model. The weights of a state are scaled to
+  ``1 - turn_floor``; the rest of its mass (all of it when no tree lies within the cutoff) is
+  spread evenly over the row entries, so no entry is ever ruled out. Comparing trunk with
+  trunk (rather than path ends) makes the weights independent of how far each driver went
+  into the headland; a partial row, a missed end tree or reversing along the same side are
+  the same rule. Between two trees of the same pass the vehicle cannot have left its row: the
+  band's moves past a row end stop at the end tree (``BandTransition.clamp_ends``) instead of
+  being spread over the map. Without map geometry, or when pass changes are not known (no
+  turns given), the PAPER spread is used.
+
+Online pruning (ours, exact up to a stated bound; :mod:`treeloc.hmm`): each step drops at most
+``prune_mass`` of predicted mass (the pending row-end spread first, then the smallest states);
+the step's posterior is then within ``dropped / c`` of the exact update in total variation
+(c its normaliser, >= the emission floor times the kept mass), reported as
+``StepResult.tv_bound``. Once the
+belief is concentrated a step costs O(support): nothing per step touches every state.
+``prune_mass = 0`` gives the exact filter. Offline smoothing holds O(sqrt(K) S) floats
+(:func:`treeloc.hmm.smooth`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
 
 from treeloc._kernels import FASTMATH, aligned_l1, lookup_one, segment_reduce, sized_kernel
-from treeloc.config import Direction, DirectionModel, LocaliserConfig, Mode, MotionModel
+from treeloc.config import (
+    Direction,
+    DirectionModel,
+    LocaliserConfig,
+    Mode,
+    MotionModel,
+    Transitions,
+)
 from treeloc.errors import InputError
 from treeloc.hmm import (
     BandTransition,
     FilterStep,
+    FilterWorkspace,
+    Jump,
     MotionWeights,
     TransitionKind,
     filter_step,
@@ -52,18 +89,24 @@ __all__ = [
     "Direction",
     "DirectionModel",
     "LocaliserConfig",
+    "MapGeometry",
     "MapModel",
     "Matches",
     "Mode",
     "MotionModel",
     "OnlineLocaliser",
     "StepResult",
+    "Transitions",
+    "Turn",
+    "TurnJump",
     "direction_model",
     "localise",
     "localise_offline",
     "localise_online",
     "localise_trees",
     "motion_weights",
+    "survey_turns",
+    "tree_turns",
 ]
 
 
@@ -80,6 +123,191 @@ def motion_weights(cfg: LocaliserConfig) -> MotionWeights:
 
 
 @dataclass(frozen=True)
+class Turn:
+    """The vehicle's relative motion from one observed tree to the next across a row pass change.
+
+    Measured in the query's own (odometry) frame: only differences of its coordinates.
+
+    Attributes
+    ----------
+    forward_m : float
+        Displacement from the trunk of the last tree of the pass left to the trunk of the first
+        tree of the pass entered, along the heading (yaw) of the pass left, metres.
+    left_m : float
+        The same displacement to the left of that heading (counter-clockwise normal), metres.
+    yaw_change_rad : float
+        Heading of the pass entered minus heading of the pass left, wrapped to (-pi, pi].
+    """
+
+    forward_m: float
+    left_m: float
+    yaw_change_rad: float
+
+    @classmethod
+    def between(
+        cls, xy_from: np.ndarray, yaw_from: float, xy_to: np.ndarray, yaw_to: float
+    ) -> Turn:
+        """The turn from trunk ``xy_from`` (2,) on a pass of heading ``yaw_from`` to ``xy_to``."""
+        d = np.asarray(xy_to, dtype=np.float64) - np.asarray(xy_from, dtype=np.float64)
+        c, s = np.cos(yaw_from), np.sin(yaw_from)
+        return cls(
+            float(c * d[0] + s * d[1]), float(-s * d[0] + c * d[1]), _wrap(yaw_to - yaw_from)
+        )
+
+
+def _wrap(a: float | np.ndarray) -> float | np.ndarray:
+    """Angle(s) wrapped to (-pi, pi]."""
+    w = np.pi - np.mod(np.pi - np.asarray(a, dtype=np.float64), 2 * np.pi)
+    return float(w) if np.ndim(w) == 0 else w
+
+
+def survey_turns(query: SurveyTrees) -> list[Turn | None]:
+    """Per observed tree of a query: its :class:`Turn` if it is the first tree of a new row pass.
+
+    See :func:`tree_turns`; the passes' headings come from ``query.passes``.
+    """
+    trees = query.trees
+    heading = {p.row.row_id: float(p.row.heading) for p in query.passes}
+    return tree_turns(trees.row_id, trees.x, trees.y, heading)
+
+
+def tree_turns(
+    pass_id: np.ndarray, x: np.ndarray, y: np.ndarray, heading: Mapping[int, float]
+) -> list[Turn | None]:
+    """Turns of a sequence of observed trees.
+
+    Parameters
+    ----------
+    pass_id : (K,) int
+        Row pass of each observed tree, in observation order.
+    x, y : (K,) float
+        Trunk positions in the query's own frame (only their differences are used).
+    heading : mapping pass id -> float
+        Heading (yaw) of each pass, radians, in the same frame.
+
+    Returns
+    -------
+    list of K Turn or None
+        At each tree whose pass differs from the previous tree's: the turn from that previous
+        tree (the last of the pass left) to it; None elsewhere and for the first tree.
+    """
+    rid = np.asarray(pass_id)
+    out: list[Turn | None] = [None] * rid.size
+    for t in np.flatnonzero(rid[1:] != rid[:-1]) + 1:
+        a, b = int(rid[t - 1]), int(rid[t])
+        out[t] = Turn.between(
+            np.array([x[t - 1], y[t - 1]]), heading[a], np.array([x[t], y[t]]), heading[b]
+        )
+    return out
+
+
+@dataclass(frozen=True)
+class MapGeometry:
+    """Where the map's trees are: what turn transitions compare a turn's odometry with.
+
+    Attributes
+    ----------
+    trunk_xy : (N, 2) float64
+        Trunk position of every map tree (state order), map frame, metres.
+    row_yaw : (R,) float64
+        Heading (vehicle yaw) of each row of the map HMM (its row pass), radians.
+    """
+
+    trunk_xy: np.ndarray
+    row_yaw: np.ndarray
+
+    @classmethod
+    def from_map(cls, tree_map: TreeMap) -> MapGeometry:
+        """The geometry of a :class:`~treeloc.treemap.TreeMap` (its trees' trunks, passes' yaw)."""
+        trees = tree_map.trees
+        yaw_of = dict(
+            zip(tree_map.rows.row_id.tolist(), tree_map.rows.heading.tolist(), strict=True)
+        )
+        rows = trees.row_id[tree_map.row_starts]
+        return cls(
+            np.column_stack([trees.x, trees.y]).astype(np.float64),
+            np.array([yaw_of[int(r)] for r in rows], dtype=np.float64),
+        )
+
+
+class TurnJump:
+    """The jump of one turn over a map (module docstring, "Row transitions"): a :class:`Jump`.
+
+    Parameters
+    ----------
+    model : MapModel
+        The map HMM (its geometry, rows, blocks, config).
+    turn : Turn
+    """
+
+    #: nearest map trees looked at around a predicted position
+    NEIGHBOURS = 16
+    #: sources per KD-tree query batch (bounds the temporaries of a dense step)
+    CHUNK = 65_536
+
+    def __init__(self, model: MapModel, turn: Turn) -> None:
+        if model.geometry is None:
+            raise ValueError("turn transitions need the map's geometry")
+        self.model = model
+        self.turn = turn
+
+    def weights(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """CSR jump weights of ``states`` (M,) (see :meth:`treeloc.hmm.Jump.weights`)."""
+        states = np.asarray(states, dtype=np.int64)
+        parts = [
+            self._weights(states[a : a + self.CHUNK]) for a in range(0, states.size, self.CHUNK)
+        ]
+        if not parts:
+            return np.zeros(1, dtype=np.int64), np.zeros(0, np.int64), np.zeros(0)
+        ptrs, tgts, ws = zip(*parts, strict=True)
+        shift = np.cumsum([0] + [int(p[-1]) for p in ptrs[:-1]])
+        indptr = np.concatenate(
+            [ptrs[0][:1]] + [p[1:] + o for p, o in zip(ptrs, shift, strict=True)]
+        )
+        return indptr, np.concatenate(tgts), np.concatenate(ws)
+
+    def _weights(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        m = self.model
+        geo = m.geometry
+        assert geo is not None
+        cfg = m.cfg
+        n = m.n_trees
+        tree = states % n
+        yaw = geo.row_yaw[m.transition.row_of[tree]]
+        c, s = np.cos(yaw), np.sin(yaw)
+        f, lt = self.turn.forward_m, self.turn.left_m
+        pred = geo.trunk_xy[tree] + np.column_stack([c * f - s * lt, s * f + c * lt])
+        s_f, s_l = cfg.turn_along_sigma_m, cfg.turn_lateral_sigma_m
+        s_y = np.deg2rad(cfg.turn_heading_sigma_deg)
+        cut = cfg.turn_cutoff_sigma
+        k = min(self.NEIGHBOURS, n)
+        _dist, nbr = m.trunk_tree.query(pred, k=k, distance_upper_bound=cut * max(s_f, s_l))
+        nbr = np.asarray(nbr).reshape(states.size, k)
+        ok = nbr < n
+        j = np.where(ok, nbr, 0)
+        rel = geo.trunk_xy[j] - pred[:, None, :]
+        d_f = (c[:, None] * rel[..., 0] + s[:, None] * rel[..., 1]) / s_f
+        d_l = (-s[:, None] * rel[..., 0] + c[:, None] * rel[..., 1]) / s_l
+        d_y = _wrap(geo.row_yaw[m.transition.row_of[j]] - (yaw + self.turn.yaw_change_rad)[:, None])
+        q = d_f**2 + d_l**2 + (d_y / s_y) ** 2
+        ok &= q <= cut * cut
+        g = np.where(ok, np.exp(-0.5 * np.where(ok, q, 0.0)), 0.0)
+        total = g.sum(axis=1, keepdims=True)
+        w = np.divide(g, total, out=np.zeros_like(g), where=total > 0) * (1.0 - cfg.turn_floor)
+        w /= m.n_blocks  # the tree's weight split evenly over its directions of travel
+        rows, cols = np.nonzero(ok)
+        tgt = j[rows, cols]
+        wt = w[rows, cols]
+        if m.n_blocks == 2:
+            rows = np.repeat(rows, 2)
+            tgt = np.stack([tgt, tgt + n], axis=1).ravel()
+            wt = np.repeat(wt, 2)
+        indptr = np.zeros(states.size + 1, dtype=np.int64)
+        np.cumsum(np.bincount(rows, minlength=states.size), out=indptr[1:])
+        return indptr, tgt.astype(np.int64), wt
+
+
+@dataclass(frozen=True)
 class StepResult:
     """One online step.
 
@@ -93,19 +321,40 @@ class StepResult:
         Most probable state (``tree`` or ``N + tree`` for a reverse state).
     reversed : bool
         The best state is a reverse (mirrored) state.
-    posterior : (S,) float64
-        Read-only view of the filtered distribution (valid until the next step).
+    support : (M,) int64 or None
+        States where the filtered posterior may be non-zero (None: all of them).
+    values : (M,) or (S,) float64
+        The filtered posterior on ``support`` (read-only).
+    n_states : int
+        S.
+    tv_bound : float
+        Bound on this step's total-variation distance from the exact Bayes update of the same
+        prior, from pruning (0 when exact).
     """
 
     best_tree: int
     probability: float
     best_state: int
     reversed: bool
-    posterior: np.ndarray
+    support: np.ndarray | None
+    values: np.ndarray
+    n_states: int
+    tv_bound: float = 0.0
+
+    @cached_property
+    def posterior(self) -> np.ndarray:
+        """(S,) float64, read-only: the filtered distribution as a dense vector (built on use)."""
+        if self.support is None:
+            out = self.values.view()
+        else:
+            out = np.zeros(self.n_states)
+            out[self.support] = self.values
+        out.flags.writeable = False
+        return out
 
 
 class MapModel:
-    """The map HMM: transition operator, start prior and emission (paper 3.3).
+    """The map HMM: transition operator, start prior, emission and turn jumps (paper 3.3).
 
     Parameters
     ----------
@@ -118,6 +367,8 @@ class MapModel:
     start_row_prior : (R,) float, optional
         Prior over rows for the first observation (spread uniformly over each row's trees);
         default uniform over all trees (kidnapped robot).
+    geometry : MapGeometry, optional
+        The map's tree positions and row headings; needed for TURN transitions.
     """
 
     def __init__(
@@ -127,6 +378,7 @@ class MapModel:
         likelihood: MatchLikelihood,
         cfg: LocaliserConfig | None = None,
         start_row_prior: np.ndarray | None = None,
+        geometry: MapGeometry | None = None,
     ) -> None:
         self.cfg = cfg or LocaliserConfig()
         self.map_sigs = map_sigs
@@ -142,6 +394,48 @@ class MapModel:
         # per-tree signature sums: a lower bound of Eq. 2 that skips hopeless trees exactly
         self.map_sums = segment_reduce(map_sigs.values, map_sigs.offsets, False)
         self.start = self._start(start_row_prior)
+        if geometry is not None:
+            n_rows = self.transition.row_bounds.size - 1
+            if geometry.trunk_xy.shape != (self.n_trees, 2) or geometry.row_yaw.shape != (n_rows,):
+                raise ValueError(
+                    f"geometry must hold ({self.n_trees}, 2) trunks and ({n_rows},) row headings"
+                )
+        self.geometry = geometry
+
+    @cached_property
+    def trunk_tree(self):  # type: ignore[no-untyped-def]
+        """KD-tree over the trunk positions (built on first use)."""
+        from scipy.spatial import cKDTree
+
+        assert self.geometry is not None
+        return cKDTree(self.geometry.trunk_xy)
+
+    @property
+    def uses_turns(self) -> bool:
+        """TURN transitions are configured and the map's geometry is known."""
+        return self.cfg.transitions is Transitions.TURN and self.geometry is not None
+
+    @cached_property
+    def pass_transition(self) -> BandTransition:
+        """The band of a step known to stay in its row pass (TURN): row ends clamped."""
+        return self.transition.with_clamped_ends()
+
+    def step_transition(
+        self, turn: Turn | None, in_pass: bool
+    ) -> tuple[BandTransition, Jump | None]:
+        """The transition into a step: (band, jump or None).
+
+        TURN: a ``turn`` (the step starts a new row pass) gives its :class:`TurnJump`; a step
+        known to stay in its pass (``in_pass``) the clamped band; otherwise, and with PAPER,
+        the band with the paper's even row-end spread.
+        """
+        if self.cfg.transitions is not Transitions.TURN:
+            return self.transition, None
+        if turn is not None:
+            if self.geometry is None:
+                raise ValueError("turn transitions need the map's geometry (MapGeometry)")
+            return self.transition, TurnJump(self, turn)
+        return (self.pass_transition if in_pass else self.transition), None
 
     def _start(self, row_prior: np.ndarray | None) -> np.ndarray:
         bounds = self.transition.row_bounds
@@ -165,7 +459,8 @@ class MapModel:
         if trees is None:
             _emission_all.sized(out.size)(obs, v, o, sums, per_slice, *args, out)
         else:
-            _emission_subset.sized(out.size)(obs, v, o, sums, trees, per_slice, *args, out)
+            kernel = _emission_subset.sized(out.size, SUBSET_PARALLEL_MIN)
+            kernel(obs, v, o, sums, trees, per_slice, *args, out)
 
     def allowed_states(self, gear: int | None) -> tuple[int, int] | None:
         """State range ``[lo, hi)`` open under a known gear (None: every state)."""
@@ -203,6 +498,9 @@ class MapModel:
         n = self.n_trees
         out = np.zeros(states.size)
         fwd, rev = self._allowed_blocks(gear)
+        if self.n_blocks == 1:
+            self._emit(obs, states, out)
+            return out
         is_rev = states >= n
         for allowed, mask, o in ((fwd, ~is_rev, obs), (rev, is_rev, obs[::-1].copy())):
             if not allowed or not mask.any():
@@ -217,11 +515,15 @@ class MapModel:
         return posterior.reshape(self.n_blocks, self.n_trees).sum(axis=0)
 
 
+#: subset emissions of at least this many trees run the parallel kernel variant
+SUBSET_PARALLEL_MIN = 20_000
+
+
 class OnlineLocaliser:
     """Online localisation by the forward algorithm (filtering), one observation at a time.
 
     Parameters are those of :class:`MapModel`. Call :meth:`step` with each observed signature
-    in observation order.
+    in observation order (with the :class:`Turn` at the first tree of each new row pass).
     """
 
     def __init__(
@@ -231,8 +533,11 @@ class OnlineLocaliser:
         likelihood: MatchLikelihood,
         cfg: LocaliserConfig | None = None,
         start_row_prior: np.ndarray | None = None,
+        geometry: MapGeometry | None = None,
     ) -> None:
-        self.model = MapModel(map_sigs, row_starts, likelihood, cfg, start_row_prior)
+        self.model = MapModel(map_sigs, row_starts, likelihood, cfg, start_row_prior, geometry)
+        self.workspace = FilterWorkspace(self.model.n_states)
+        self._tree_acc = np.zeros(self.model.n_trees)
         self.last: FilterStep | None = None
         self.log_likelihood = 0.0
         self.n_steps = 0
@@ -250,7 +555,14 @@ class OnlineLocaliser:
         base = cfg or tree_map.config.localisation
         lcfg = base.model_copy(update={"direction": DirectionModel(direction_model)})
         prior = _start_row_prior(tree_map, start_row)
-        return cls(tree_map.height_signature, tree_map.row_starts, tree_map.likelihood, lcfg, prior)
+        return cls(
+            tree_map.height_signature,
+            tree_map.row_starts,
+            tree_map.likelihood,
+            lcfg,
+            prior,
+            MapGeometry.from_map(tree_map),
+        )
 
     @property
     def alpha(self) -> np.ndarray | None:
@@ -263,46 +575,91 @@ class OnlineLocaliser:
         self.log_likelihood = 0.0
         self.n_steps = 0
 
-    def step(self, obs_signature: np.ndarray, gear: int | None = None) -> StepResult:
-        """Assimilate one observed signature (L,); gear +1 / -1 / None (unknown)."""
+    def step(
+        self,
+        obs_signature: np.ndarray,
+        gear: int | None = None,
+        turn: Turn | None = None,
+        in_pass: bool = False,
+    ) -> StepResult:
+        """Assimilate one observed signature (L,).
+
+        Parameters
+        ----------
+        obs_signature : (L,) float
+        gear : +1 / -1 / None (unknown)
+        turn : Turn, optional
+            Given at the first tree of a new row pass: the relative motion from the previous
+            observed tree (TURN transitions; ignored with PAPER).
+        in_pass : bool
+            The tree is on the same row pass as the previous one (TURN: the vehicle stays in
+            its row, no row-end spread). Leave False when pass changes are not known: the
+            row-end mass is then spread as in the paper.
+        """
         m = self.model
         obs = np.ascontiguousarray(obs_signature, dtype=np.float64)
-        # dropped predicted mass <= prune_mass (module docstring)
+        band, jump = (
+            m.step_transition(turn, in_pass) if self.last is not None else (m.transition, None)
+        )
         step = filter_step(
             self.last,
             m.start,
-            m.transition,
+            band,
             lambda states: (
                 m.emission(obs, gear) if states is None else m.emission_subset(obs, states, gear)
             ),
             allowed=m.allowed_states(gear),
-            prune_below=m.cfg.prune_mass / m.n_states,
+            prune_mass=m.cfg.prune_mass,
             t=self.n_steps,
+            jump=jump,
+            workspace=self.workspace,
         )
         self.last = step
         self.last_support = m.n_states if step.support is None else int(step.support.size)
         self.log_likelihood += step.log_scale
         self.n_steps += 1
-        best_tree, p_tree, best_state = self._best(step.alpha, step.support)
-        view = step.alpha.view()
-        view.flags.writeable = False
-        return StepResult(best_tree, p_tree, best_state, best_state >= m.n_trees, view)
+        best_tree, p_tree, best_state = self._best(step)
+        values = step.values.view()
+        values.flags.writeable = False
+        return StepResult(
+            best_tree,
+            p_tree,
+            best_state,
+            best_state >= m.n_trees,
+            step.support,
+            values,
+            m.n_states,
+            step.tv_bound,
+        )
 
-    def _best(self, alpha: np.ndarray, support: np.ndarray | None) -> tuple[int, float, int]:
+    def _best(self, step: FilterStep) -> tuple[int, float, int]:
         m = self.model
-        n = m.n_trees
-        if support is None:
-            trees = m.tree_posterior(alpha)
+        if step.support is None:
+            trees = m.tree_posterior(step.values)
             best_tree = int(np.argmax(trees))
-            return best_tree, float(trees[best_tree]), int(np.argmax(alpha))
-        a = alpha[support]
-        best_state = int(support[np.argmax(a)])
+            return best_tree, float(trees[best_tree]), int(np.argmax(step.values))
+        best_state = int(step.support[np.argmax(step.values)])
         if m.n_blocks == 1:
-            return best_state, float(alpha[best_state]), best_state
-        partner = np.where(support < n, support + n, support - n)
-        tree_p = a + alpha[partner]
-        k = int(np.argmax(tree_p))
-        return int(support[k] % n), float(tree_p[k]), best_state
+            return best_state, float(step.values.max()), best_state
+        tree, p = _best_tree(step.support, step.values, m.n_trees, self._tree_acc)
+        return int(tree), float(p), best_state
+
+
+@numba.njit(cache=True)
+def _best_tree(support, values, n, acc):
+    # the tree of highest summed (over blocks) posterior; acc (N,) is all zero before and after
+    for q in range(support.size):
+        acc[support[q] % n] += values[q]
+    best = -1
+    best_p = -1.0
+    for q in range(support.size):
+        j = support[q] % n
+        if acc[j] > best_p:
+            best_p = acc[j]
+            best = j
+    for q in range(support.size):
+        acc[support[q] % n] = 0.0
+    return best, best_p
 
 
 @numba.njit(cache=True, inline="always", fastmath=FASTMATH)
@@ -382,6 +739,15 @@ class Matches:
         return cls(z, np.zeros(0), z.copy(), int(n_trees), Mode(mode))
 
 
+def _turn_list(turns: Sequence[Turn | None] | None, n: int) -> list[Turn | None]:
+    if turns is None:
+        return [None] * n
+    out = list(turns)
+    if len(out) != n:
+        raise ValueError(f"turns must hold one entry (Turn or None) per observation ({n})")
+    return out
+
+
 def localise_online(
     map_sigs: Signatures,
     row_starts: np.ndarray,
@@ -390,6 +756,8 @@ def localise_online(
     cfg: LocaliserConfig | None = None,
     gear: np.ndarray | None = None,
     start_row_prior: np.ndarray | None = None,
+    turns: Sequence[Turn | None] | None = None,
+    geometry: MapGeometry | None = None,
 ) -> Matches:
     """Online localisation by filtering: the :class:`OnlineLocaliser` run over a sequence.
 
@@ -405,19 +773,24 @@ def localise_online(
     gear : (K,) int, optional
         +1 forward, -1 reverse, 0 unknown, per observation (MIRRORED only).
     start_row_prior : (R,) float, optional
+    turns : sequence of K Turn or None, optional
+        The turn into each observation that starts a new row pass (:func:`survey_turns`).
+    geometry : MapGeometry, optional
+        Needed with ``turns`` for TURN transitions (otherwise the PAPER spread is used).
 
     Returns
     -------
     Matches
         Filtered: each match from the observations up to it.
     """
-    loc = OnlineLocaliser(map_sigs, row_starts, likelihood, cfg, start_row_prior)
+    loc = OnlineLocaliser(map_sigs, row_starts, likelihood, cfg, start_row_prior, geometry)
     k = len(observations)
     best = np.empty(k, dtype=np.int64)
     state = np.empty(k, dtype=np.int64)
     prob = np.empty(k)
-    for t, g in enumerate(_gears(gear, k)):
-        r = loc.step(observations[t], g)
+    in_pass = turns is not None and loc.model.uses_turns
+    for t, (g, turn) in enumerate(zip(_gears(gear, k), _turn_list(turns, k), strict=True)):
+        r = loc.step(observations[t], g, turn if in_pass else None, in_pass)
         best[t] = r.best_tree
         state[t] = r.best_state
         prob[t] = r.probability
@@ -432,6 +805,8 @@ def localise_offline(
     cfg: LocaliserConfig | None = None,
     gear: np.ndarray | None = None,
     start_row_prior: np.ndarray | None = None,
+    turns: Sequence[Turn | None] | None = None,
+    geometry: MapGeometry | None = None,
 ) -> Matches:
     """Offline localisation by forward-backward (smoothing), paper 3.3.
 
@@ -439,17 +814,22 @@ def localise_offline(
 
     Notes
     -----
-    Holds the (K, S) filtered table (8 K S bytes); emissions are recomputed on the backward
-    pass rather than stored.
+    Exact (no pruning). Holds O(sqrt(K) S) float64 (a checkpointed forward pass,
+    :func:`treeloc.hmm.smooth`); each step's emissions are computed twice.
     """
-    model = MapModel(map_sigs, row_starts, likelihood, cfg, start_row_prior)
+    model = MapModel(map_sigs, row_starts, likelihood, cfg, start_row_prior, geometry)
     k = len(observations)
     gears = _gears(gear, k)
+    in_pass = turns is not None and model.uses_turns
+    steps = [model.step_transition(tr, in_pass) for tr in _turn_list(turns, k)]
+    # one band for every step of the run (clamped when passes are known), jumps at pass changes
+    band = model.pass_transition if in_pass else model.transition
+    jumps = [j for _b, j in steps]
 
     def emission(t: int) -> np.ndarray:
         return model.emission(observations[t], gears[t])
 
-    res = forward_backward_best(model.start, emission, k, model.transition, n_groups=model.n_trees)
+    res = forward_backward_best(model.start, emission, k, band, n_groups=model.n_trees, jumps=jumps)
     return Matches(res.best, res.probability, res.best_state, model.n_trees, Mode.OFFLINE)
 
 
@@ -462,12 +842,16 @@ def localise(
     cfg: LocaliserConfig | None = None,
     gear: np.ndarray | None = None,
     start_row_prior: np.ndarray | None = None,
+    turns: Sequence[Turn | None] | None = None,
+    geometry: MapGeometry | None = None,
 ) -> Matches:
     """Online (filtering) or offline (smoothing) localisation: the one switch between them."""
     run = localise_online if Mode(mode) is Mode.ONLINE else localise_offline
     if len(observations) == 0:
         return Matches.empty(len(map_sigs), Mode(mode))
-    return run(map_sigs, row_starts, observations, likelihood, cfg, gear, start_row_prior)
+    return run(
+        map_sigs, row_starts, observations, likelihood, cfg, gear, start_row_prior, turns, geometry
+    )
 
 
 def direction_model(model: MotionModel, direction: Direction) -> DirectionModel:
@@ -493,6 +877,7 @@ def localise_trees(
     model: MotionModel = MotionModel.MIRRORED,
     start_row: int | None = None,
     cfg: LocaliserConfig | None = None,
+    transitions: Transitions | None = None,
 ) -> Matches:
     """Match a mapped query survey's trees to a map (paper 3.3): the localisation policy.
 
@@ -514,6 +899,9 @@ def localise_trees(
         ``row_id`` of the map row the vehicle starts in; default: anywhere (kidnapped).
     cfg : LocaliserConfig, optional
         Motion parameters; default: the map's stored config.
+    transitions : Transitions, optional
+        TURN (the query's turns against the map's tree positions) or PAPER (even spread);
+        default: ``cfg.transitions``.
 
     Returns
     -------
@@ -521,7 +909,10 @@ def localise_trees(
     """
     base = cfg or tree_map.config.localisation
     chosen = direction_model(model, direction)
-    lcfg = base.model_copy(update={"direction": chosen})
+    update: dict[str, object] = {"direction": chosen}
+    if transitions is not None:
+        update["transitions"] = Transitions(transitions)
+    lcfg = base.model_copy(update=update)
     obs = query.trees.height_signature
     if tree_map.n_trees == 0:
         raise InputError(str(tree_map.provenance.get("path", "map")), "the map holds no trees")
@@ -529,15 +920,10 @@ def localise_trees(
     if chosen is DirectionModel.MIRRORED and Direction(direction) is Direction.KNOWN:
         gear_of_pass = {p.row.row_id: p.row.gear for p in query.passes}
         gear = np.array([gear_of_pass[int(r)] for r in query.trees.row_id], dtype=np.int64)
-    prior = None
-    if start_row is not None:
-        map_rows = tree_map.trees.row_id[tree_map.row_starts]
-        if start_row not in set(map_rows.tolist()):
-            raise InputError(
-                "--start-row",
-                f"map has no row {start_row} (rows: {map_rows.min()}..{map_rows.max()})",
-            )
-        prior = (map_rows == start_row).astype(np.float64)
+    prior = _start_row_prior(tree_map, start_row)
+    turns, geometry = None, None
+    if lcfg.transitions is Transitions.TURN:
+        turns, geometry = survey_turns(query), MapGeometry.from_map(tree_map)
     return localise(
         mode,
         tree_map.height_signature,
@@ -547,6 +933,8 @@ def localise_trees(
         lcfg,
         gear=gear,
         start_row_prior=prior,
+        turns=turns,
+        geometry=geometry,
     )
 
 

@@ -50,6 +50,7 @@ class ExperimentName(StrEnum):
     REVERSE = "reverse"
     CALIBRATION = "calibration"
     LOCALISATION = "localisation"
+    TURNS = "turns"
     ALL = "all"
 
 
@@ -87,6 +88,7 @@ EXPERIMENTS: dict[ExperimentName, Runner] = {
     ExperimentName.REVERSE: _lazy(_RUNS, "run_reverse"),
     ExperimentName.CALIBRATION: _lazy(_RUNS, "run_calibration"),
     ExperimentName.LOCALISATION: _lazy(_RUNS, "run_localisation"),
+    ExperimentName.TURNS: _lazy("treeloc.experiments.turns", "run_turns"),
 }
 
 

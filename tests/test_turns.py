@@ -1,0 +1,270 @@
+"""Turn-aware row transitions (TURN vs PAPER) and the fast online path against the exact filter.
+
+A synthetic orchard with geometry: lines of trees 7 m apart, trees 5.5 m apart along a line;
+every alley is a map row pass in both directions (one side of a line each). Query routes drive
+some rows with U-turns between them, their trunks and headings expressed in a rotated, shifted
+frame (odometry), so only relative motion can help.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from treeloc.likelihood import default_match_likelihood, noisy_copy, typical_profiles
+from treeloc.localise import (
+    DirectionModel,
+    LocaliserConfig,
+    MapGeometry,
+    MapModel,
+    OnlineLocaliser,
+    Transitions,
+    Turn,
+    TurnJump,
+    localise_offline,
+    localise_online,
+    tree_turns,
+)
+from treeloc.signatures import Signatures
+
+LIK = default_match_likelihood()
+LINE_M = 7.0
+TREE_M = 5.5
+
+
+def orchard(seed: int, n_lines: int = 6, n_pos: int = 24):
+    """Map rows: alley a (between lines a, a+1) driven +x (sees line a) and -x (sees line a+1).
+
+    Returns (map signatures, row_starts, geometry, profiles, rows) where rows[r] = (alley, dir).
+    """
+    rng = np.random.default_rng(seed)
+    trunk = np.stack(
+        [
+            np.add.outer(np.zeros(n_lines), np.arange(n_pos) * TREE_M) + rng.normal(0, 0.2, (n_lines, n_pos)),
+            np.add.outer(np.arange(n_lines) * LINE_M, np.zeros(n_pos)) + rng.normal(0, 0.1, (n_lines, n_pos)),
+        ],
+        axis=-1,
+    )
+    rows, xy, yaw, starts = [], [], [], []
+    for a in range(n_lines - 1):
+        for d in (1, -1):
+            line = a if d == 1 else a + 1
+            order = np.arange(n_pos) if d == 1 else np.arange(n_pos)[::-1]
+            starts.append(sum(len(o) for o in xy))
+            xy.append(trunk[line, order])
+            rows.append((a, d))
+            yaw.append(0.0 if d == 1 else np.pi)
+    xy_all = np.concatenate(xy)
+    prof = typical_profiles(xy_all.shape[0], rng)
+    mp = Signatures.from_list([noisy_copy(p, rng) for p in prof])
+    geo = MapGeometry(xy_all, np.array(yaw))
+    return mp, np.array(starts), geo, prof, rows
+
+
+def route(geo: MapGeometry, row_starts, prof, row_seq, rng, frame_deg=37.0, odo_noise_m=0.3):
+    """Observations over whole rows ``row_seq``; their turns in a rotated, shifted frame."""
+    n = geo.trunk_xy.shape[0]
+    bounds = np.append(row_starts, n)
+    states = np.concatenate([np.arange(bounds[r], bounds[r + 1]) for r in row_seq])
+    pass_id = np.concatenate([np.full(bounds[r + 1] - bounds[r], k) for k, r in enumerate(row_seq)])
+    th = np.deg2rad(frame_deg)
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    xy = (geo.trunk_xy[states] + rng.normal(0, odo_noise_m, (states.size, 2))) @ rot.T + [123.0, -45.0]
+    heading = {k: float(geo.row_yaw[r] + th + rng.normal(0, 0.02)) for k, r in enumerate(row_seq)}
+    turns = tree_turns(pass_id, xy[:, 0], xy[:, 1], heading)
+    obs = Signatures.from_list([noisy_copy(prof[i], rng) for i in states])
+    return obs, states, turns, pass_id
+
+
+def test_turn_is_relative_motion_only():
+    mp, starts, geo, prof, rows = orchard(0)
+    a = route(geo, starts, prof, [2, 1], np.random.default_rng(5), frame_deg=0.0, odo_noise_m=0.0)[2]
+    b = route(geo, starts, prof, [2, 1], np.random.default_rng(5), frame_deg=-123.0, odo_noise_m=0.0)[2]
+    ta, tb = a[24], b[24]  # first tree of the second pass
+    assert all(t is None for i, t in enumerate(a) if i != 24)
+    # the same motion in two frames: the same turn
+    assert ta.forward_m == pytest.approx(tb.forward_m, abs=1e-9)
+    assert ta.left_m == pytest.approx(tb.left_m, abs=1e-9)
+    assert ta.yaw_change_rad == pytest.approx(tb.yaw_change_rad, abs=1e-9)
+    # alley 1 +x (line 1 from above) then alley 0 -x (line 1 from below): a U-turn round the
+    # line's last tree, so the first trunk of the new pass is the last trunk of the old one
+    assert abs(abs(ta.yaw_change_rad) - np.pi) < 0.1
+    assert np.hypot(ta.forward_m, ta.left_m) < 1.0
+
+
+@pytest.mark.parametrize("direction", ["directed", "undirected", "mirrored"])
+def test_turn_jump_weights(direction):
+    mp, starts, geo, prof, rows = orchard(1)
+    cfg = LocaliserConfig(direction=direction)
+    model = MapModel(mp, starts, LIK, cfg, geometry=geo)
+    n = model.n_trees
+    # leaving row 2 (alley 1, +x) at its last tree; U-turn left into alley 1 -x (row 3), whose
+    # first tree is the last tree of line 2, one line (7 m) to the left
+    last = starts[3] - 1
+    turn = Turn.between(geo.trunk_xy[last], 0.0, geo.trunk_xy[starts[3]], np.pi)
+    jump = TurnJump(model, turn)
+    indptr, targets, w = jump.weights(np.array([last, 5, starts[5] + 3]))
+    # weights of a source sum to 1 - floor (a tree within the cutoff) and the best target is
+    # the entered row's first tree
+    np.testing.assert_allclose(np.add.reduceat(w, indptr[:-1]), 1 - cfg.turn_floor, atol=1e-12)
+    t0 = targets[indptr[0] : indptr[1]]
+    w0 = w[indptr[0] : indptr[1]]
+    assert t0[np.argmax(w0)] % n == starts[3]
+    assert w0[t0 % n == starts[3]].sum() > 0.95 * (1 - cfg.turn_floor)
+    # nothing can be predicted beyond the orchard's edge: a source with no target
+    far = Turn(0.0, -100.0, 0.0)
+    indptr, targets, w = TurnJump(model, far).weights(np.array([last]))
+    assert indptr[-1] == 0
+
+
+def _first_after_turn(best, states, pass_id, k=5):
+    new = np.flatnonzero(np.diff(pass_id)) + 1
+    sel = np.concatenate([np.arange(a, a + k) for a in new])
+    return float(np.mean(best[sel] == states[sel]))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_turn_transitions_find_the_row_after_a_turn(seed):
+    rng = np.random.default_rng(100 + seed)
+    mp, starts, geo, prof, rows = orchard(seed)
+    # alley 2 +x, U-turn into alley 1 -x, U-turn into alley 1 +x... (serpentine of one line)
+    seq = [4, 3, 2, 1]
+    obs, states, turns, pass_id = route(geo, starts, prof, seq, rng)
+    ratio = {}
+    for tr in Transitions:
+        cfg = LocaliserConfig(direction="directed", transitions=tr)
+        best = localise_online(mp, starts, obs, LIK, cfg, turns=turns, geometry=geo).tree
+        ratio[tr] = _first_after_turn(best, states, pass_id)
+    print(f"seed={seed} first 5 after each turn: {ratio}")
+    assert ratio[Transitions.TURN] == 1.0
+    assert ratio[Transitions.TURN] >= ratio[Transitions.PAPER]
+
+
+def test_paper_transitions_ignore_turns():
+    rng = np.random.default_rng(7)
+    mp, starts, geo, prof, rows = orchard(3)
+    obs, states, turns, pass_id = route(geo, starts, prof, [4, 3], rng)
+    cfg = LocaliserConfig(direction="directed", transitions="paper")
+    a = localise_online(mp, starts, obs, LIK, cfg, turns=turns, geometry=geo)
+    b = localise_online(mp, starts, obs, LIK, cfg)
+    np.testing.assert_array_equal(a.tree, b.tree)
+    np.testing.assert_array_equal(a.probability, b.probability)
+
+
+def test_wrong_odometry_recovers():
+    """Odometry pointing two alleys away: the floor on every entry lets the trees win."""
+    rng = np.random.default_rng(8)
+    mp, starts, geo, prof, rows = orchard(4)
+    obs, states, turns, pass_id = route(geo, starts, prof, [4, 3], rng)
+    t = int(np.flatnonzero(np.diff(pass_id))[0]) + 1
+    good = turns[t]
+    turns[t] = Turn(good.forward_m, good.left_m + 2 * LINE_M, good.yaw_change_rad)
+    cfg = LocaliserConfig(direction="directed")
+    best = localise_online(mp, starts, obs, LIK, cfg, turns=turns, geometry=geo).tree
+    after = best[t : t + 24] == states[t : t + 24]
+    print(f"wrong odometry: correct after the turn {after.astype(int)}")
+    assert after[6:].all()
+
+
+def test_kidnapped_start_with_turns_offline():
+    rng = np.random.default_rng(9)
+    mp, starts, geo, prof, rows = orchard(5)
+    obs, states, turns, pass_id = route(geo, starts, prof, [6, 5, 4], rng)
+    for tr in Transitions:
+        cfg = LocaliserConfig(direction="mirrored", transitions=tr)
+        gear = np.ones(len(obs), dtype=int)
+        best = localise_offline(mp, starts, obs, LIK, cfg, gear=gear, turns=turns, geometry=geo).tree
+        print(f"{tr}: offline correct {np.mean(best == states):.3f}")
+        assert np.mean(best == states) >= 0.97
+
+
+def test_turns_need_geometry():
+    mp, starts, geo, prof, rows = orchard(6)
+    loc = OnlineLocaliser(mp, starts, LIK, LocaliserConfig(direction="directed"))
+    loc.step(mp[0])
+    with pytest.raises(ValueError, match="geometry"):
+        loc.step(mp[1], turn=Turn(0.0, 7.0, np.pi))
+    with pytest.raises(ValueError):
+        MapModel(mp, starts, LIK, geometry=MapGeometry(geo.trunk_xy[:-1], geo.row_yaw))
+
+
+# --- the fast online path against the exact filter -------------------------------------------
+
+
+@pytest.mark.parametrize("direction", list(DirectionModel))
+@pytest.mark.parametrize("transitions", list(Transitions))
+@pytest.mark.parametrize("gear_known", [True, False])
+def test_fast_path_equals_exact_filter_within_bound(direction, transitions, gear_known):
+    """The pruned sparse filter against the exact one: each step's own bound holds and the
+    accumulated difference stays within the sum of the steps' bounds (times a small factor)."""
+    if gear_known and direction != "mirrored":
+        pytest.skip("gear only selects blocks of the mirrored model")
+    rng = np.random.default_rng(11)
+    mp, starts, geo, prof, rows = orchard(7, n_lines=5, n_pos=20)
+    obs, states, turns, pass_id = route(geo, starts, prof, [4, 3, 2, 5], rng)
+    gear = np.ones(len(obs), dtype=int) if gear_known else [None] * len(obs)
+    prune_mass = 1e-6
+    exact = OnlineLocaliser(
+        mp, starts, LIK, LocaliserConfig(direction=direction, transitions=transitions, prune_mass=0.0), geometry=geo
+    )
+    fast = OnlineLocaliser(
+        mp, starts, LIK, LocaliserConfig(direction=direction, transitions=transitions, prune_mass=prune_mass), geometry=geo
+    )
+    bound_sum = 0.0
+    supports = []
+    for t in range(len(obs)):
+        in_pass = t > 0 and turns[t] is None
+        a = exact.step(obs[t], gear[t], turns[t], in_pass)
+        b = fast.step(obs[t], gear[t], turns[t], in_pass)
+        bound_sum += b.tv_bound
+        tv = 0.5 * np.abs(a.posterior - b.posterior).sum()
+        assert tv <= 4 * bound_sum + 1e-12, (t, tv, bound_sum)
+        assert a.best_tree == b.best_tree or abs(a.probability - b.probability) < 1e-3
+        supports.append(fast.last_support)
+    print(f"{direction} {transitions} gear={gear_known}: accumulated bound {bound_sum:.2e}, "
+          f"support {min(supports)}..{max(supports)} of {exact.model.n_states}")
+    assert min(supports) < exact.model.n_states / 4  # the sparse path ran
+
+
+def test_in_pass_steps_keep_the_row_end_mass_in_the_row():
+    """TURN with known passes: no row-end spread before the turn, so the support stays small."""
+    rng = np.random.default_rng(12)
+    mp, starts, geo, prof, rows = orchard(8)
+    obs, states, turns, pass_id = route(geo, starts, prof, [4, 3], rng)
+    sizes = {}
+    for tr in Transitions:
+        loc = OnlineLocaliser(mp, starts, LIK, LocaliserConfig(direction="directed", transitions=tr), geometry=geo)
+        sup = []
+        for t in range(len(obs)):
+            r = loc.step(obs[t], None, turns[t], in_pass=t > 0 and turns[t] is None)
+            sup.append(loc.last_support)
+            assert tr is Transitions.PAPER or r.best_tree == states[t] or t < 5
+        sizes[tr] = sup
+    end = int(np.flatnonzero(np.diff(pass_id))[0]) + 1  # first tree after the turn
+    print({tr.value: v[end - 6 : end + 6] for tr, v in sizes.items()})
+    # the last trees of the first pass: TURN keeps a handful of states, PAPER spreads
+    assert max(sizes[Transitions.TURN][12 : end]) <= 20
+    assert max(sizes[Transitions.PAPER][12 : end]) > max(sizes[Transitions.TURN][12 : end])
+
+
+def test_localise_trees_on_a_simulated_survey(orchard):
+    """TURN and PAPER through localise_trees on the small simulated orchard (map vs repeat)."""
+    from treeloc.config import Mode, TreelocConfig
+    from treeloc.io.mapfile import read_map
+    from treeloc.io.survey import load_survey
+    from treeloc.localise import localise_trees, survey_turns
+    from treeloc.pipeline import map_survey
+
+    tree_map = read_map(orchard["gpkg"])
+    query = map_survey(load_survey(orchard["repeat"]), TreelocConfig())
+    turns = survey_turns(query)
+    changes = np.flatnonzero(np.diff(query.trees.row_id)) + 1
+    assert [t for t, x in enumerate(turns) if x is not None] == changes.tolist()
+    geo = MapGeometry.from_map(tree_map)
+    assert geo.trunk_xy.shape == (tree_map.n_trees, 2) and geo.row_yaw.size == tree_map.row_starts.size
+    for mode in Mode:
+        res = {tr: localise_trees(tree_map, query, mode=mode, transitions=tr) for tr in Transitions}
+        for m in res.values():
+            assert len(m) == len(query.trees) and np.all((m.probability > 0) & (m.probability <= 1 + 1e-9))
+        default = localise_trees(tree_map, query, mode=mode)
+        np.testing.assert_array_equal(default.tree, res[Transitions.TURN].tree)
