@@ -14,6 +14,7 @@ pruning:
   * the next steps while converging (steps 2-10, max);
   * p50 / p90 / p99 / max of the steps after that (every row end included), wall clock and
     process CPU time (the machine may be shared: CPU time is what the step itself costs);
+  * the largest CPU time of a step after step 10 (``T``: it was the first step after a turn);
   * median support (states evaluated) and correct ratio after step 10.
 Offline (smoothing, exact) of ``--offline-steps`` observations, each case in its own process:
 time and the resident memory above the map (sampled every 5 ms) against the (K, S) float64
@@ -191,7 +192,7 @@ def _warm(map_sigs, lik, geo_args) -> None:
                     loc = OnlineLocaliser(tiny, starts, lik, cfg, **kw)
                     gear = 1 if case == "mirrored-known" else None
                     for t in range(6):
-                        extra = {"turn": turns[t]} if geo is not None else {}
+                        extra = {"turn": turns[t], "in_pass": t != 3} if geo is not None else {}
                         loc.step(tiny[t + 17], gear, **extra)
                     kw2 = {"geometry": geo, "turns": turns} if geo is not None else {}
                     localise_offline(tiny, starts, tiny.take(list(range(17, 23))), lik, cfg, **kw2)
@@ -218,12 +219,21 @@ def main_online(n_trees: int, steps: int, cases: list[str], transitions: list[st
             if tr == "turn" and not has_turns:
                 continue
             t0 = time.perf_counter()
-            loc = OnlineLocaliser(map_sigs, row_starts, lik, _cfg(case, tr), **({"geometry": geo} if geo is not None else {}))
+            loc = OnlineLocaliser(
+                map_sigs,
+                row_starts,
+                lik,
+                _cfg(case, tr),
+                **({"geometry": geo} if geo is not None else {}),
+            )
             t_build = time.perf_counter() - t0
             gear = 1 if case == "mirrored-known" else None
             wall, cpu, best, support = [], [], [], []
             for t, s in enumerate(obs):
-                extra = {"turn": turns[t]} if has_turns else {}
+                # the route's passes are known: a turn at each row change, in-pass elsewhere
+                extra = (
+                    {"turn": turns[t], "in_pass": t > 0 and turns[t] is None} if has_turns else {}
+                )
                 w0, c0 = time.perf_counter(), time.process_time()
                 r = loc.step(s, gear, **extra)
                 cpu.append(time.process_time() - c0)
@@ -238,6 +248,8 @@ def main_online(n_trees: int, steps: int, cases: list[str], transitions: list[st
                 "converging_max_ms": float(wall_a[1:10].max()),
                 **{f"p{q}_ms": float(np.percentile(wall_a[late], q)) for q in (50, 90, 99)},
                 "max_ms": float(wall_a[late].max()),
+                "cpu_max_ms": float(cpu_a[late].max()),
+                "cpu_max_at_turn": bool(np.diff(geo_args[2])[9 + int(np.argmax(cpu_a[late]))] != 0),
                 **{f"cpu_p{q}_ms": float(np.percentile(cpu_a[late], q)) for q in (50, 90, 99)},
                 "support_p50": int(np.median(support[10:])),
                 "support_max": int(np.max(support[10:])),
@@ -260,7 +272,10 @@ def main_offline(n_trees: int, steps: int, case: str, transitions: str) -> dict:
         from treeloc.localise import MapGeometry, tree_turns
 
         trunk, row_yaw, row_of, q_xy, heading = geo_args
-        kw = {"geometry": MapGeometry(trunk, row_yaw), "turns": tree_turns(row_of, q_xy[:, 0], q_xy[:, 1], heading)}
+        kw = {
+            "geometry": MapGeometry(trunk, row_yaw),
+            "turns": tree_turns(row_of, q_xy[:, 0], q_xy[:, 1], heading),
+        }
     gear = np.ones(len(obs), dtype=np.int64) if case == "mirrored-known" else None
     import gc
 
@@ -268,7 +283,9 @@ def main_offline(n_trees: int, steps: int, case: str, transitions: str) -> dict:
     base = _rss_mb()
     t0 = time.perf_counter()
     with PeakRss() as peak:
-        best = localise_offline(map_sigs, row_starts, obs_sigs, lik, _cfg(case, transitions), gear=gear, **kw).tree
+        best = localise_offline(
+            map_sigs, row_starts, obs_sigs, lik, _cfg(case, transitions), gear=gear, **kw
+        ).tree
     n_states = len(map_sigs) * (2 if case.startswith("mirrored") else 1)
     return {
         "offline_s": time.perf_counter() - t0,
@@ -312,7 +329,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--offline-steps", type=int, default=100)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
-    ap.add_argument("--transitions", nargs="+", default=["turn", "paper"], choices=["turn", "paper"])
+    ap.add_argument(
+        "--transitions", nargs="+", default=["turn", "paper"], choices=["turn", "paper"]
+    )
     ap.add_argument("--no-offline", action="store_true")
     ap.add_argument("--one", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--offline-one", nargs=3, help=argparse.SUPPRESS)
@@ -327,10 +346,12 @@ def main() -> None:
     import treeloc
 
     print(f"machine: {machine()}")
-    print(f"treeloc {treeloc.__version__}; online steps={args.steps}, offline steps={args.offline_steps}")
+    print(
+        f"treeloc {treeloc.__version__}; online steps={args.steps}, offline steps={args.offline_steps}"
+    )
     hdr = (
         f"{'trees':>9} {'case':>27} {'kidnap s':>8} {'conv max':>8} {'p50 ms':>7} {'p90 ms':>7} "
-        f"{'p99 ms':>7} {'max ms':>7} {'cpu p99':>7} {'support':>8} {'ok':>6}"
+        f"{'p99 ms':>7} {'max ms':>7} {'cpu p99':>7} {'cpu max':>8} {'support':>8} {'ok':>6}"
     )
     print(hdr, flush=True)
     for n in args.sizes:
@@ -340,17 +361,22 @@ def main() -> None:
             print(
                 f"{n:>9} {name:>27} {c['kidnap_s']:>8.3f} {c['converging_max_ms']:>8.1f} "
                 f"{c['p50_ms']:>7.2f} {c['p90_ms']:>7.2f} {c['p99_ms']:>7.2f} {c['max_ms']:>7.1f} "
-                f"{c['cpu_p99_ms']:>7.2f} {c['support_p50']:>8} {c['correct_after_10']:>6.3f}",
+                f"{c['cpu_p99_ms']:>7.2f} {c['cpu_max_ms']:>7.1f}{'T' if c['cpu_max_at_turn'] else ' '} "
+                f"{c['support_p50']:>8} {c['correct_after_10']:>6.3f}",
                 flush=True,
             )
     if args.no_offline:
         return
     print(f"offline (smoothing, exact), {args.offline_steps} observations:")
-    print(f"{'trees':>9} {'case':>27} {'time s':>8} {'RSS above map MB':>17} {'(K,S) table MB':>15} {'ok':>6}")
+    print(
+        f"{'trees':>9} {'case':>27} {'time s':>8} {'RSS above map MB':>17} {'(K,S) table MB':>15} {'ok':>6}"
+    )
     trans = "turn" if _has_turns() and "turn" in args.transitions else "paper"
     for n in args.sizes:
         for case in args.cases:
-            r = _run(["--offline-one", str(n), case, trans, "--offline-steps", str(args.offline_steps)])
+            r = _run(
+                ["--offline-one", str(n), case, trans, "--offline-steps", str(args.offline_steps)]
+            )
             print(
                 f"{n:>9} {case + '/' + trans:>27} {r['offline_s']:>8.2f} {r['rss_peak_above_mb']:>17.0f} "
                 f"{r['full_table_mb']:>15.0f} {r['offline_correct']:>6.3f}",

@@ -302,9 +302,15 @@ def jump_problem(kind, seed, t_len=30, clamp=False):
         op = op.with_clamped_ends()
     lik = np.exp(loglik - loglik.max(axis=1, keepdims=True))
     rng = np.random.default_rng(seed + 100)
-    jumps = [random_jump(op, seed * 31 + t) if t > 0 and rng.random() < 0.3 else None for t in range(t_len)]
+    jumps = [
+        random_jump(op, seed * 31 + t) if t > 0 and rng.random() < 0.3 else None
+        for t in range(t_len)
+    ]
     a_band = dense_from_operator(op)[1]
-    mats = [a_band if j is None else dense_from_operator(JumpStep(j, op.entries, op.n_states))[1] for j in jumps]
+    mats = [
+        a_band if j is None else dense_from_operator(JumpStep(j, op.entries, op.n_states))[1]
+        for j in jumps
+    ]
     return op, start, lik, jumps, mats
 
 
@@ -321,7 +327,9 @@ def test_jump_step_is_stochastic_and_ops_agree(kind):
     empty = np.flatnonzero(np.diff(j.indptr) == 0)
     assert empty.size
     row = by_rows[empty[0]]
-    np.testing.assert_allclose(row[op.entries], 1.0 / op.entries.size * np.bincount(op.entries)[op.entries])
+    np.testing.assert_allclose(
+        row[op.entries], 1.0 / op.entries.size * np.bincount(op.entries)[op.entries]
+    )
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -379,7 +387,9 @@ def test_checkpointed_smoother_equals_full_table(kind, every, with_jumps):
     assert order == list(range(lik.shape[0] - 1, -1, -1))
     np.testing.assert_allclose(got, ref, atol=1e-10, rtol=0)
     assert ll == pytest.approx(ll_ref, abs=1e-10)
-    res = forward_backward_best(start, lambda t: lik[t], lik.shape[0], op, jumps=jumps, checkpoint_every=every)
+    res = forward_backward_best(
+        start, lambda t: lik[t], lik.shape[0], op, jumps=jumps, checkpoint_every=every
+    )
     np.testing.assert_array_equal(res.best, ref.argmax(axis=1))
 
 
@@ -394,11 +404,7 @@ def test_smoother_memory_is_sqrt_of_steps():
 
     def visit(t, post):
         nonlocal peak
-        n = sum(
-            1
-            for o in gc.get_objects()
-            if isinstance(o, FilterStep)
-        )
+        n = sum(1 for o in gc.get_objects() if isinstance(o, FilterStep))
         peak = max(peak, n)
 
     smooth(start, lambda t: lik[t], t_len, op, visit)
@@ -426,8 +432,16 @@ def test_sparse_step_equals_dense_step(kind, clamp, always_sparse):
     n_sparse = 0
     for t in range(lik.shape[0]):
         row = lik[t]
-        step = filter_step(step, start, op, lambda s, r=row: r if s is None else r[s],
-                           prune_mass=1e-300, t=t, jump=jumps[t] if t else None, workspace=ws)
+        step = filter_step(
+            step,
+            start,
+            op,
+            lambda s, r=row: r if s is None else r[s],
+            prune_mass=1e-300,
+            t=t,
+            jump=jumps[t] if t else None,
+            workspace=ws,
+        )
         n_sparse += step.support is not None
         np.testing.assert_allclose(step.alpha, alpha[t], atol=1e-13)
     assert n_sparse == lik.shape[0]
@@ -449,7 +463,9 @@ def test_pruned_step_within_its_bound(kind, prune_mass, always_sparse):
         emis = lambda s, r=row: r if s is None else r[s]  # noqa: E731
         jump = jumps[t] if t else None
         exact = filter_step(step, start, op, emis, t=t, jump=jump)
-        step = filter_step(step, start, op, emis, prune_mass=prune_mass, t=t, jump=jump, workspace=ws)
+        step = filter_step(
+            step, start, op, emis, prune_mass=prune_mass, t=t, jump=jump, workspace=ws
+        )
         tv = 0.5 * np.abs(step.alpha - exact.alpha).sum()
         assert step.dropped <= prune_mass * (1 + 1e-12)
         assert tv <= step.tv_bound + 1e-12
@@ -485,6 +501,8 @@ def test_allowed_range_with_pending_spread(always_sparse):
         emis = lambda s, r=row: r if s is None else r[s]  # noqa: E731
         allowed = (0, n) if (t // 7) % 2 == 0 else (n, 2 * n)
         step_e = filter_step(step_e, start, op, emis, allowed=allowed, t=t)
-        step_p = filter_step(step_p, start, op, emis, allowed=allowed, prune_mass=1e-300, t=t, workspace=ws)
+        step_p = filter_step(
+            step_p, start, op, emis, allowed=allowed, prune_mass=1e-300, t=t, workspace=ws
+        )
         np.testing.assert_allclose(step_p.alpha, step_e.alpha, atol=1e-13)
         assert step_p.alpha[: allowed[0]].sum() == 0 and step_p.alpha[allowed[1] :].sum() == 0

@@ -40,8 +40,10 @@ def orchard(seed: int, n_lines: int = 6, n_pos: int = 24):
     rng = np.random.default_rng(seed)
     trunk = np.stack(
         [
-            np.add.outer(np.zeros(n_lines), np.arange(n_pos) * TREE_M) + rng.normal(0, 0.2, (n_lines, n_pos)),
-            np.add.outer(np.arange(n_lines) * LINE_M, np.zeros(n_pos)) + rng.normal(0, 0.1, (n_lines, n_pos)),
+            np.add.outer(np.zeros(n_lines), np.arange(n_pos) * TREE_M)
+            + rng.normal(0, 0.2, (n_lines, n_pos)),
+            np.add.outer(np.arange(n_lines) * LINE_M, np.zeros(n_pos))
+            + rng.normal(0, 0.1, (n_lines, n_pos)),
         ],
         axis=-1,
     )
@@ -69,7 +71,10 @@ def route(geo: MapGeometry, row_starts, prof, row_seq, rng, frame_deg=37.0, odo_
     pass_id = np.concatenate([np.full(bounds[r + 1] - bounds[r], k) for k, r in enumerate(row_seq)])
     th = np.deg2rad(frame_deg)
     rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
-    xy = (geo.trunk_xy[states] + rng.normal(0, odo_noise_m, (states.size, 2))) @ rot.T + [123.0, -45.0]
+    xy = (geo.trunk_xy[states] + rng.normal(0, odo_noise_m, (states.size, 2))) @ rot.T + [
+        123.0,
+        -45.0,
+    ]
     heading = {k: float(geo.row_yaw[r] + th + rng.normal(0, 0.02)) for k, r in enumerate(row_seq)}
     turns = tree_turns(pass_id, xy[:, 0], xy[:, 1], heading)
     obs = Signatures.from_list([noisy_copy(prof[i], rng) for i in states])
@@ -78,8 +83,12 @@ def route(geo: MapGeometry, row_starts, prof, row_seq, rng, frame_deg=37.0, odo_
 
 def test_turn_is_relative_motion_only():
     mp, starts, geo, prof, rows = orchard(0)
-    a = route(geo, starts, prof, [2, 1], np.random.default_rng(5), frame_deg=0.0, odo_noise_m=0.0)[2]
-    b = route(geo, starts, prof, [2, 1], np.random.default_rng(5), frame_deg=-123.0, odo_noise_m=0.0)[2]
+    a = route(geo, starts, prof, [2, 1], np.random.default_rng(5), frame_deg=0.0, odo_noise_m=0.0)[
+        2
+    ]
+    b = route(
+        geo, starts, prof, [2, 1], np.random.default_rng(5), frame_deg=-123.0, odo_noise_m=0.0
+    )[2]
     ta, tb = a[24], b[24]  # first tree of the second pass
     assert all(t is None for i, t in enumerate(a) if i != 24)
     # the same motion in two frames: the same turn
@@ -173,7 +182,9 @@ def test_kidnapped_start_with_turns_offline():
     for tr in Transitions:
         cfg = LocaliserConfig(direction="mirrored", transitions=tr)
         gear = np.ones(len(obs), dtype=int)
-        best = localise_offline(mp, starts, obs, LIK, cfg, gear=gear, turns=turns, geometry=geo).tree
+        best = localise_offline(
+            mp, starts, obs, LIK, cfg, gear=gear, turns=turns, geometry=geo
+        ).tree
         print(f"{tr}: offline correct {np.mean(best == states):.3f}")
         assert np.mean(best == states) >= 0.97
 
@@ -205,10 +216,18 @@ def test_fast_path_equals_exact_filter_within_bound(direction, transitions, gear
     gear = np.ones(len(obs), dtype=int) if gear_known else [None] * len(obs)
     prune_mass = 1e-6
     exact = OnlineLocaliser(
-        mp, starts, LIK, LocaliserConfig(direction=direction, transitions=transitions, prune_mass=0.0), geometry=geo
+        mp,
+        starts,
+        LIK,
+        LocaliserConfig(direction=direction, transitions=transitions, prune_mass=0.0),
+        geometry=geo,
     )
     fast = OnlineLocaliser(
-        mp, starts, LIK, LocaliserConfig(direction=direction, transitions=transitions, prune_mass=prune_mass), geometry=geo
+        mp,
+        starts,
+        LIK,
+        LocaliserConfig(direction=direction, transitions=transitions, prune_mass=prune_mass),
+        geometry=geo,
     )
     bound_sum = 0.0
     supports = []
@@ -221,8 +240,10 @@ def test_fast_path_equals_exact_filter_within_bound(direction, transitions, gear
         assert tv <= 4 * bound_sum + 1e-12, (t, tv, bound_sum)
         assert a.best_tree == b.best_tree or abs(a.probability - b.probability) < 1e-3
         supports.append(fast.last_support)
-    print(f"{direction} {transitions} gear={gear_known}: accumulated bound {bound_sum:.2e}, "
-          f"support {min(supports)}..{max(supports)} of {exact.model.n_states}")
+    print(
+        f"{direction} {transitions} gear={gear_known}: accumulated bound {bound_sum:.2e}, "
+        f"support {min(supports)}..{max(supports)} of {exact.model.n_states}"
+    )
     assert min(supports) < exact.model.n_states / 4  # the sparse path ran
 
 
@@ -233,7 +254,9 @@ def test_in_pass_steps_keep_the_row_end_mass_in_the_row():
     obs, states, turns, pass_id = route(geo, starts, prof, [4, 3], rng)
     sizes = {}
     for tr in Transitions:
-        loc = OnlineLocaliser(mp, starts, LIK, LocaliserConfig(direction="directed", transitions=tr), geometry=geo)
+        loc = OnlineLocaliser(
+            mp, starts, LIK, LocaliserConfig(direction="directed", transitions=tr), geometry=geo
+        )
         sup = []
         for t in range(len(obs)):
             r = loc.step(obs[t], None, turns[t], in_pass=t > 0 and turns[t] is None)
@@ -243,8 +266,8 @@ def test_in_pass_steps_keep_the_row_end_mass_in_the_row():
     end = int(np.flatnonzero(np.diff(pass_id))[0]) + 1  # first tree after the turn
     print({tr.value: v[end - 6 : end + 6] for tr, v in sizes.items()})
     # the last trees of the first pass: TURN keeps a handful of states, PAPER spreads
-    assert max(sizes[Transitions.TURN][12 : end]) <= 20
-    assert max(sizes[Transitions.PAPER][12 : end]) > max(sizes[Transitions.TURN][12 : end])
+    assert max(sizes[Transitions.TURN][12:end]) <= 20
+    assert max(sizes[Transitions.PAPER][12:end]) > max(sizes[Transitions.TURN][12:end])
 
 
 def test_localise_trees_on_a_simulated_survey(orchard):
@@ -261,10 +284,95 @@ def test_localise_trees_on_a_simulated_survey(orchard):
     changes = np.flatnonzero(np.diff(query.trees.row_id)) + 1
     assert [t for t, x in enumerate(turns) if x is not None] == changes.tolist()
     geo = MapGeometry.from_map(tree_map)
-    assert geo.trunk_xy.shape == (tree_map.n_trees, 2) and geo.row_yaw.size == tree_map.row_starts.size
+    assert (
+        geo.trunk_xy.shape == (tree_map.n_trees, 2) and geo.row_yaw.size == tree_map.row_starts.size
+    )
     for mode in Mode:
         res = {tr: localise_trees(tree_map, query, mode=mode, transitions=tr) for tr in Transitions}
         for m in res.values():
-            assert len(m) == len(query.trees) and np.all((m.probability > 0) & (m.probability <= 1 + 1e-9))
+            assert len(m) == len(query.trees) and np.all(
+                (m.probability > 0) & (m.probability <= 1 + 1e-9)
+            )
         default = localise_trees(tree_map, query, mode=mode)
         np.testing.assert_array_equal(default.tree, res[Transitions.TURN].tree)
+
+
+@pytest.mark.parametrize("transitions", ["turn", "paper"])
+def test_cli_transitions_flag(orchard, tmp_path, transitions):
+    import json
+
+    from typer.testing import CliRunner
+
+    from treeloc.cli import app
+
+    out = tmp_path / "m.csv"
+    res = CliRunner().invoke(app, ["localise", str(orchard["repeat"]), "-m", str(orchard["gpkg"]), "-o", str(out),
+                                   "--mode", "online", "--transitions", transitions, "--quiet"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    record = json.loads((tmp_path / "m.csv.run.json").read_text())
+    assert record["transitions"] == transitions
+    assert record["config"]["localisation"]["transitions"] == transitions
+    bad = CliRunner().invoke(app, ["localise", str(orchard["repeat"]), "-m", str(orchard["gpkg"]), "-o",
+                                   str(tmp_path / "x.csv"), "--transitions", "sideways"])  # fmt: skip
+    assert bad.exit_code == 2
+
+
+# --- the turns experiment's library function ---------------------------------------------------
+
+
+def _mapped(mp, starts, geo, row_seq, rng, prof, frame_deg=0.0):
+    """A MappedSurvey of whole rows ``row_seq`` of the synthetic orchard (truth = state ids)."""
+    from treeloc.experiments.perturb import RowObservation
+    from treeloc.experiments.turns import MappedSurvey
+
+    n = geo.trunk_xy.shape[0]
+    bounds = np.append(starts, n)
+    th = np.deg2rad(frame_deg)
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    rows, pid, xy, heading = [], [], [], {}
+    for k, r in enumerate(row_seq):
+        ids = np.arange(bounds[r], bounds[r + 1])
+        sigs = [noisy_copy(prof[i], rng) for i in ids]
+        heights = np.concatenate(sigs)
+        stops = np.cumsum([s.size for s in sigs])
+        rows.append(RowObservation(heights=heights, volumes=heights, starts=stops - [s.size for s in sigs],
+                                   stops=stops, truth_ids=ids, row_key=int(r), gear=1))  # fmt: skip
+        pid.append(np.full(ids.size, 10 + k))
+        xy.append(geo.trunk_xy[ids] @ rot.T + [50.0, 60.0])
+        heading[10 + k] = float(geo.row_yaw[r] + th)
+    pass_id = np.concatenate(pid)
+    return MappedSurvey(
+        rows, pass_id, np.concatenate(xy), heading, np.ones(pass_id.size, dtype=np.int64)
+    )
+
+
+def test_turns_experiment_scores(tmp_path):
+    from treeloc.experiments.turns import VARIANTS, TurnsResult, _positions, score_turns
+
+    after, start = _positions(np.array([3, 3, 3, 4, 4, 4, 4, 4, 4, 4, 9]))
+    np.testing.assert_array_equal(after, [0, 0, 0, 1, 1, 1, 1, 1, 0, 0, 1])
+    np.testing.assert_array_equal(start, np.arange(11))
+    rng = np.random.default_rng(21)
+    mp, starts, geo, prof, rows = orchard(9, n_lines=5, n_pos=16)
+    the_map = _mapped(mp, starts, geo, range(len(starts)), rng, prof)
+    # the map made from its own survey: its geometry is the orchard's
+    np.testing.assert_allclose(the_map.geometry().trunk_xy, geo.trunk_xy + [50.0, 60.0])
+    queries = [("repeat1", _mapped(mp, starts, geo, [4, 3, 2], rng, prof, frame_deg=70.0)),
+               ("kidnap1", _mapped(mp, starts, geo, [6, 5], rng, prof, frame_deg=-20.0))]  # fmt: skip
+    res = TurnsResult(seeds=1, small=True, scores=score_turns(the_map, queries))
+    tab = res.table()
+    assert set(tab) == {v.name for v in VARIANTS}
+    on = tab["online turn"]
+    assert on["after_turn"][1] == 3 * 5  # three turns, five trees each
+    assert on["after_turn"][0] == 1.0 and on["overall"][0] >= 0.9
+    assert tab["offline turn"]["overall"][0] >= 0.95
+    text = res.format()
+    assert (
+        "first 5 after turn" in text
+        and "target: online turn, first 5 after each turn >= 95%: met" in text
+    )
+    res.write(tmp_path)
+    lines = (tmp_path / "turns.csv").read_text().splitlines()
+    assert lines[0] == "survey,variant,obs,correct,scorable,after_turn"
+    assert len(lines) == 1 + sum(s.correct.size for s in res.scores)
+    assert (tmp_path / "turns.txt").read_text().startswith("Turns:")

@@ -11,6 +11,7 @@ The public API, loaded lazily (``import treeloc as tl`` costs no numba import)::
     tl.read_map(path), tl.write_map(path, tree_map)                     # (treeloc.io.mapfile)
     tl.localise_trees(tree_map, query)   # match a query's trees to a map (treeloc.localise)
     tl.OnlineLocaliser(...)              # one observation at a time      (treeloc.localise)
+    tl.survey_turns(query)               # the turn into each new row pass (treeloc.localise)
     tl.load_config(path)                 # settings                       (treeloc.config)
 """
 
@@ -33,6 +34,7 @@ _EXPORTS = {
     "localise": "treeloc.localise",
     "Matches": "treeloc.localise",
     "OnlineLocaliser": "treeloc.localise",
+    "survey_turns": "treeloc.localise",
     "load_config": "treeloc.config",
     "TreelocConfig": "treeloc.config",
     "Mode": "treeloc.config",
@@ -63,6 +65,7 @@ __all__ = [
     "map_survey",
     "read_map",
     "self_calibrate",
+    "survey_turns",
     "write_map",
 ]
 
@@ -72,7 +75,7 @@ if TYPE_CHECKING:
     from treeloc.io.mapfile import read_map, write_map
     from treeloc.io.survey import load_survey
     from treeloc.likelihood import MatchLikelihood
-    from treeloc.localise import Matches, OnlineLocaliser, localise, localise_trees
+    from treeloc.localise import Matches, OnlineLocaliser, localise, localise_trees, survey_turns
     from treeloc.pipeline import SurveyTrees, map_survey
     from treeloc.signatures import Signatures
     from treeloc.treemap import TreeMap, TreeTable

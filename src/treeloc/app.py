@@ -13,7 +13,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from treeloc.config import Direction, DirectionModel, Mode, MotionModel, TreelocConfig, load_config
+from treeloc.config import (
+    Direction,
+    DirectionModel,
+    Mode,
+    MotionModel,
+    Transitions,
+    TreelocConfig,
+    load_config,
+)
 from treeloc.errors import InputError
 from treeloc.io.atomic import atomic_paths, check_output, run_json_path
 
@@ -139,6 +147,7 @@ def run_localise(
     progress: Progress = None,
     model: MotionModel = MotionModel.MIRRORED,
     overrides: list[str] | None = None,
+    transitions: Transitions | None = None,
 ) -> LocaliseSummary:
     """``treeloc localise``: segment the query survey, match its trees to the map, write MATCHES.csv."""
     import numpy as np
@@ -159,6 +168,9 @@ def run_localise(
     cfg = query_config(tree_map, config, overrides)
     s = load_survey(survey, trajectory, sensor_side=sensor_side)
     result = map_survey(s, cfg, progress)
+    if transitions is not None:  # --transitions wins over the config
+        loc_cfg = cfg.localisation.model_copy(update={"transitions": Transitions(transitions)})
+        cfg = cfg.model_copy(update={"localisation": loc_cfg})
     matches = localise_trees(tree_map, result, mode, direction, model, start_row, cfg.localisation)
     t = result.trees
     mt = tree_map.trees
@@ -181,6 +193,7 @@ def run_localise(
         mode=mode.value,
         direction=direction.value,
         model=model.value,
+        transitions=cfg.localisation.transitions.value,
         start_row=start_row,
     )
     with atomic_paths(outputs, overwrite) as (tmp_csv, tmp_run):

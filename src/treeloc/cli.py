@@ -13,7 +13,7 @@ from typing import Annotated
 import typer
 
 from treeloc import __version__
-from treeloc.config import Direction, Mode, MotionModel
+from treeloc.config import Direction, Mode, MotionModel, Transitions
 from treeloc.errors import TreelocError
 
 app = typer.Typer(
@@ -132,6 +132,7 @@ def localise_cmd(
     direction: Annotated[Direction, typer.Option("--direction", help="known: the gear (forward/reverse) is read from the trajectory; unknown: either way along a row.")] = Direction.KNOWN,
     start_row: Annotated[int | None, typer.Option("--start-row", help="Map row the vehicle starts in (default: anywhere, kidnapped).")] = None,
     model: Annotated[MotionModel, typer.Option("--model", help="mirrored: direction of travel is part of the state, reverse gear sees mirrored signatures (ours); paper: the paper's directed/undirected models.")] = MotionModel.MIRRORED,
+    transitions: Annotated[Transitions | None, typer.Option("--transitions", help="turn: where the vehicle enters the next row is weighted by the turn's odometry against the map (ours); paper: spread evenly over every row entry. Default: turn (the config's localisation.transitions).")] = None,
     config: ConfigOpt = None,
     overrides: SetOpt = None,
     sensor_side: SideOpt = SensorSide.right,
@@ -145,7 +146,7 @@ def localise_cmd(
         summary = run_localise(
             survey, map_path, output, trajectory, mode, direction, start_row, config,
             1 if sensor_side is SensorSide.right else -1, overwrite, _progress(quiet), model,
-            overrides,
+            overrides, transitions,
         )
     except TreelocError as exc:
         _fail(str(exc))

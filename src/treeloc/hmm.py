@@ -336,7 +336,13 @@ class BandTransition:
         alpha = np.ascontiguousarray(alpha, dtype=np.float64)
         support = np.ascontiguousarray(support, dtype=np.int64)
         out = _predict_sparse(
-            alpha, support, self.weights, self.row_bounds, self.row_of, self.n_trees, self.clamp_ends
+            alpha,
+            support,
+            self.weights,
+            self.row_bounds,
+            self.row_of,
+            self.n_trees,
+            self.clamp_ends,
         )
         mass = float(np.dot(alpha[support], self.overhang[support]))
         _spread(out, self.entries, mass / self.entries.size)

@@ -401,6 +401,8 @@ class MapModel:
                     f"geometry must hold ({self.n_trees}, 2) trunks and ({n_rows},) row headings"
                 )
         self.geometry = geometry
+        if self.uses_turns:
+            _ = self.trunk_tree  # built with the model, not on the first turn
 
     @cached_property
     def trunk_tree(self):  # type: ignore[no-untyped-def]

@@ -142,7 +142,11 @@ def load_mapped(
     from treeloc.pipeline import map_survey
     from treeloc.simulate import Scenario, simulate
 
-    path = None if cache is None else Path(cache) / (_cache_key(scenario, orchard_seed, seed, small) + ".pkl")
+    path = (
+        None
+        if cache is None
+        else Path(cache) / (_cache_key(scenario, orchard_seed, seed, small) + ".pkl")
+    )
     if path is not None and path.exists():
         return pickle.loads(path.read_bytes())  # type: ignore[no-any-return]
     sim = simulate(Scenario(scenario), orchard_seed=orchard_seed, seed=seed, small=small)
@@ -212,11 +216,15 @@ def score_turns(
                 v.mode, states.heights, states.row_starts, query.heights, lik, cfg,
                 gear=gear, turns=turns, geometry=geometry,
             )  # fmt: skip
-            out.append(SurveyScore(label, v.name, query.is_correct(m.tree), query.scorable, after, start))
+            out.append(
+                SurveyScore(label, v.name, query.is_correct(m.tree), query.scorable, after, start)
+            )
     return out
 
 
-def _ratio(scores: Sequence[SurveyScore], select: Callable[[SurveyScore], np.ndarray]) -> tuple[float, int]:
+def _ratio(
+    scores: Sequence[SurveyScore], select: Callable[[SurveyScore], np.ndarray]
+) -> tuple[float, int]:
     hits = n = 0
     for s in scores:
         sel = select(s) & s.scorable
@@ -246,7 +254,9 @@ class TurnsResult:
                 "after_turn": _ratio(sc, lambda s: s.after_turn),
                 "overall": _ratio(sc, lambda s: np.ones(s.correct.size, dtype=bool)),
                 "start_1_5": _ratio(sc, lambda s: s.start < AFTER_TURN),
-                "start_6_10": _ratio(sc, lambda s: (s.start >= AFTER_TURN) & (s.start < 2 * AFTER_TURN)),
+                "start_6_10": _ratio(
+                    sc, lambda s: (s.start >= AFTER_TURN) & (s.start < 2 * AFTER_TURN)
+                ),
                 "kidnap_6_10": _ratio(
                     [s for s in sc if s.survey.startswith("kidnap")],
                     lambda s: (s.start >= AFTER_TURN) & (s.start < 2 * AFTER_TURN),
@@ -269,8 +279,13 @@ class TurnsResult:
             "-" * len(head),
         ]
         for v, m in tab.items():
-            cells = [f"{_pct(m[k][0])} (n={m[k][1]})" for k in ("after_turn", "overall", "start_1_5", "start_6_10", "kidnap_6_10")]
-            lines.append(f"{v:24s} {cells[0]:>19s} {cells[1]:>13s} {cells[2]:>10s} {cells[3]:>11s} {cells[4]:>12s}")
+            cells = [
+                f"{_pct(m[k][0])} (n={m[k][1]})"
+                for k in ("after_turn", "overall", "start_1_5", "start_6_10", "kidnap_6_10")
+            ]
+            lines.append(
+                f"{v:24s} {cells[0]:>19s} {cells[1]:>13s} {cells[2]:>10s} {cells[3]:>11s} {cells[4]:>12s}"
+            )
         on = tab.get(TurnVariant(Transitions.TURN, Mode.ONLINE, Direction.KNOWN).name)
         if on is not None:
             checks = [
@@ -286,7 +301,9 @@ class TurnsResult:
         rows = ["survey,variant,obs,correct,scorable,after_turn"]
         for s in self.scores:
             for t in range(s.correct.size):
-                rows.append(f"{s.survey},{s.variant},{t},{int(s.correct[t])},{int(s.scorable[t])},{int(s.after_turn[t])}")
+                rows.append(
+                    f"{s.survey},{s.variant},{t},{int(s.correct[t])},{int(s.scorable[t])},{int(s.after_turn[t])}"
+                )
         write_text(out / "turns.csv", "\n".join(rows) + "\n")
 
 
@@ -294,7 +311,9 @@ def _pct(x: float) -> str:
     return "   nan" if not np.isfinite(x) else f"{100 * x:6.2f}"
 
 
-def run_turns(seeds: int, small: bool, cache: Path | None = None, say: Say | None = None) -> TurnsResult:
+def run_turns(
+    seeds: int, small: bool, cache: Path | None = None, say: Say | None = None
+) -> TurnsResult:
     """The experiment (module docstring): ``seeds`` orchards, repeat and kidnapped surveys."""
     res = TurnsResult(seeds=int(seeds), small=bool(small))
     for k in range(int(seeds)):
