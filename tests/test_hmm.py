@@ -467,26 +467,29 @@ def test_pruned_step_within_its_bound(kind, prune_mass, always_sparse):
             step, start, op, emis, prune_mass=prune_mass, t=t, jump=jump, workspace=ws
         )
         tv = 0.5 * np.abs(step.alpha - exact.alpha).sum()
-        assert step.dropped <= prune_mass * (1 + 1e-12)
+        assert step.tv_bound <= prune_mass * (1 + 1e-12)
         assert tv <= step.tv_bound + 1e-12
-        dropped_any |= step.dropped > 0
+        dropped_any |= step.tv_bound > 0
     assert dropped_any
 
 
 @pytest.mark.parametrize("seed", range(5))
-def test_prune_budget_drops_smallest_within_budget(seed):
-    from treeloc.hmm import _prune_budget
+def test_bucket_order_groups_by_binary_exponent(seed):
+    from treeloc.hmm import _bucket_order
 
     rng = np.random.default_rng(seed)
     vals = np.exp(rng.uniform(-60, 0, size=500))
-    vals[rng.random(500) < 0.05] = 0.0
-    budget = float(rng.uniform(0, 0.3) * vals.sum())
-    keep, cut = _prune_budget(vals, budget)
-    assert cut <= budget
-    assert cut == pytest.approx(vals[~keep].sum(), rel=1e-12, abs=1e-300)
-    if keep.any() and (~keep).any():
-        assert vals[~keep].max() <= 2 * vals[keep].min()  # whole binary-exponent groups
-    assert not keep[vals == 0].any()
+    vals[:3] = [0.5, 0.25, 1e-300]
+    order, starts, sums = _bucket_order(vals)
+    assert sorted(order.tolist()) == list(range(vals.size))
+    assert starts[0] == 0 and starts[-1] == vals.size and np.all(np.diff(starts) > 0)
+    expo = np.frexp(vals)[1]
+    for g in range(sums.size):
+        grp = order[starts[g] : starts[g + 1]]
+        assert np.unique(expo[grp]).size == 1  # one binary exponent per group
+        assert sums[g] == pytest.approx(vals[grp].sum(), rel=1e-12)
+        if g:
+            assert expo[grp[0]] < expo[order[starts[g - 1]]]  # largest group first
 
 
 def test_allowed_range_with_pending_spread(always_sparse):

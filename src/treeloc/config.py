@@ -439,9 +439,9 @@ class LocaliserConfig(BaseModel):
         Emission floor (on top of the match likelihood's own floor).
     direction : DirectionModel
     prune_mass : float
-        Online only: predicted mass that may be dropped per step (0 = exact filter); the
-        posterior of a step is then within ``prune_mass / c`` (c its normaliser) of the exact
-        update in total variation (:mod:`treeloc.hmm`).
+        Online only: bound on each step's total-variation error from pruning (0 = exact
+        filter): states whose predicted mass could hold at most this share of the posterior
+        are not evaluated (:mod:`treeloc.hmm`).
     transitions : Transitions
         TURN (ours) or PAPER (uniform row-end spread).
     turn_floor : float
@@ -468,7 +468,7 @@ class LocaliserConfig(BaseModel):
     likelihood_floor: float = Field(1e-3, gt=0.0, le=1.0)
     direction: DirectionModel = DirectionModel.DIRECTED
     prune_mass: float = Field(
-        1e-6, ge=0.0, lt=1.0, description="online: predicted mass a step may drop (0: exact)"
+        1e-6, ge=0.0, lt=1.0, description="online: bound on a step's pruning error (0: exact)"
     )
     transitions: Transitions = Field(
         Transitions.TURN, description="turn: odometry-weighted row entries; paper: even spread"

@@ -55,17 +55,20 @@ Sparse filtering and pruning (exact up to a stated bound)
 :func:`filter_step` is the one forward step. Once a step's posterior is sparse (a ``support``
 of M states), the next prediction is scattered from those M states into a sparse accumulator
 (:class:`FilterWorkspace`) in O(M (2K+1) B); the even row-end spread (rank one) is carried as
-one *pending* scalar and put on the E entries only if it does not fit the pruning budget; the
-emission is asked for the kept states only. Nothing per step is O(S).
+one *pending* scalar over the E entries. Nothing per step is O(S).
 
-Pruning drops predicted mass, at most ``prune_mass`` per step: first the pending spread whole
-(if it fits), then the smallest predicted states, grouped by binary exponent, while their total
-fits what is left. If ``d`` is the mass dropped and ``c`` the normaliser of the kept states,
-the posterior differs from the exact Bayes update of the same prior by at most ``d / c`` in
-total variation (for emissions <= 1: the dropped states could have held at most ``d`` of the
-normaliser); since ``c >= floor * m`` (floor = the emission's floor, m = the predicted mass
-kept, 1 - d unless a known gear closed part of the states) it is at most ``d / (floor m)``
-whatever the emission does. :attr:`FilterStep.tv_bound` reports ``d / c`` for every step.
+Pruning with a bound ``eps`` (``prune_mass``): the predicted states are grouped by the binary
+exponent of their mass (O(M)) and their emissions asked for largest first - a first group
+holding all but ``1e-3`` of the mass, then as many more as needed - until the unevaluated
+remainder ``d`` (states and, unless it is put on the entries, the pending spread) is at most
+``eps * c``, c the normaliser of the evaluated states. Emissions are at most 1, so the dropped
+states could have added at most ``d`` to the normaliser: the posterior differs from the exact
+Bayes update of the same prior by at most ``d / c <= eps`` in total variation
+(:attr:`FilterStep.tv_bound`). A well-explained step (c large) drops more, a surprised one
+(c small: wrong odometry, a kidnapped start) keeps more; a pending spread too heavy to drop is
+put on its entries and evaluated. What is left of ``eps`` then trims the posterior's tail
+(dropping posterior mass q moves it by q). Errors of successive steps add up in practice
+(tests).
 
 Offline smoothing in O(sqrt(T) S) memory
 ----------------------------------------
@@ -659,7 +662,7 @@ class FilterStep:
         Predicted probability mass dropped by pruning at this step (0 for an exact step).
     tv_bound : float
         ``dropped / c_t``: bound on the total variation between this posterior and the exact
-        Bayes update of the same prior (emissions <= 1; module docstring).
+        Bayes update of the same prior (emissions <= 1; module docstring); <= ``prune_mass``.
     """
 
     values: np.ndarray
@@ -707,15 +710,16 @@ def filter_step(
     """One step of the scaled forward algorithm (filtering) [Rabiner 1989]: the only one.
 
     predict (``startprob`` on the first step, else ``A_t^T alpha`` with ``A_t`` the band or the
-    step's ``jump``), restrict to the ``allowed`` state range ``[lo, hi)``, prune, multiply by
-    the emission, normalise.
+    step's ``jump``), restrict to the ``allowed`` state range ``[lo, hi)``, multiply by the
+    emission, normalise.
 
-    With ``prune_mass = 0`` the step is exact. With ``prune_mass > 0`` it drops at most that
-    much predicted mass (module docstring, "Sparse filtering"): the even row-end spread is
-    kept as one pending term and dropped whole if it fits the budget, then the smallest
-    predicted states are dropped while their total fits what is left of it. A sparse previous
-    step (``prev.support`` not None) over a :class:`BandTransition` is predicted in
-    O(support), never O(S); the emission is then asked only for the kept states.
+    With ``prune_mass = 0`` the step is exact. With ``prune_mass = eps > 0`` the emission is
+    asked only for the predicted states that matter, largest predicted mass first, and the
+    rest is dropped once it holds at most ``eps`` times the normaliser (module docstring,
+    "Sparse filtering"): the posterior is within ``eps`` of the exact update in total variation
+    (:attr:`FilterStep.tv_bound`). The even row-end spread is one pending term, put on the
+    entries only if it cannot be dropped. A sparse previous step (``prev.support`` not None)
+    over a :class:`BandTransition` is predicted in O(support), never O(S).
 
     Parameters
     ----------
@@ -724,15 +728,13 @@ def filter_step(
     transition : TransitionOperator
     emission : Emission (see :data:`Emission`)
     allowed : (lo, hi), optional; states outside get probability 0 (e.g. a known gear).
-    prune_mass : float, predicted mass that may be dropped (0: exact).
+    prune_mass : float, bound on the step's total-variation error from pruning (0: exact).
     t : step number, for error messages.
     jump : Jump, optional; replaces the band for this step (ignored on the first step).
     workspace : FilterWorkspace, optional; scratch for sparse steps (made if needed).
     """
     n_s = transition.n_states
     lo, hi = allowed if allowed is not None else (0, n_s)
-    budget = float(prune_mass)
-    dropped = 0.0
     entries = getattr(transition, "entries", None)
     # sparse: predicted into the workspace's accumulator in O(support); dense: an (S,) vector
     sparse = (
@@ -753,54 +755,149 @@ def filter_step(
             pred, pending = op.predict_parts(prev.alpha)
         else:
             pred, pending = np.array(op.predict(prev.alpha), dtype=np.float64), 0.0
-    # the even row-end spread is one pending term, dropped whole when it fits the budget
+    # the even row-end spread is one pending term, on the allowed entries
     share = 0.0
-    ent_a = ent_b = 0
+    ent = np.empty(0, dtype=np.int64)
     if pending > 0 and entries is not None:
         share = pending / entries.size
         ent_a, ent_b = (int(x) for x in np.searchsorted(entries, [lo, hi]))
-        allowed_mass = share * (ent_b - ent_a)
-        if allowed_mass <= budget:
-            budget -= allowed_mass
-            dropped += allowed_mass
-            share = 0.0
-    idx: np.ndarray | None = None
-    vals = np.empty(0)
+        ent = entries[ent_a:ent_b]
+    eps = float(prune_mass)
     if sparse:
-        assert ws is not None and entries is not None
-        if share > 0:
-            n_t = _scatter_const(entries[ent_a:ent_b], share, ws.acc, ws.mark, ws.touched, n_t)
+        assert ws is not None
+        if eps == 0 and ent.size:
+            n_t = _scatter_const(ent, share, ws.acc, ws.mark, ws.touched, n_t)
+            ent = ent[:0]
         idx, vals = _gather_reset(ws.acc, ws.mark, ws.touched, n_t, lo, hi)
     else:
-        if share > 0:
-            assert entries is not None
-            _spread(pred, entries[ent_a:ent_b], share)
+        if ent.size:
+            _spread(pred, ent, share)
+            ent = ent[:0]
         pred[:lo] = 0.0
         pred[hi:] = 0.0
-        if budget > 0:
-            idx = np.flatnonzero(pred)
-            vals = pred[idx]
-    if idx is not None and budget > 0:
-        keep, cut = _prune_budget(vals, budget)
-        idx, vals = idx[keep], vals[keep]
-        dropped += cut
-    if idx is not None and idx.size > DENSE_ABOVE * n_s:
-        if pred.size != n_s:
-            pred = np.zeros(n_s)
-        else:
-            pred[:] = 0.0
-        pred[idx] = vals
-        idx = None
+        idx = np.flatnonzero(pred) if eps > 0 else None
+        vals = pred[idx] if idx is not None else pred
     if idx is None:
         values = pred * emission(None)
-        c = float(values.sum())
+        c, dropped = float(values.sum()), 0.0
     else:
-        values = vals * emission(idx)
-        c = float(values.sum())
+        idx, values, c, dropped = _evaluate(idx, vals, ent, share, emission, eps, n_s)
     if not c > 0 or not np.isfinite(c):
         raise FloatingPointError(f"step {t}: every state has zero (or non-finite) probability")
     values /= c
-    return FilterStep(values, idx, float(np.log(c)), n_s, dropped, dropped / c)
+    tv = dropped / c
+    if eps > 0 and eps - tv > 0:
+        # trim the posterior's tail: dropping posterior mass q moves it by q in total variation
+        idx, values, q = _trim(idx, values, eps - tv)
+        tv += q
+    return FilterStep(values, idx, float(np.log(c)), n_s, dropped, tv)
+
+
+def _trim(
+    idx: np.ndarray | None, values: np.ndarray, budget: float
+) -> tuple[np.ndarray | None, np.ndarray, float]:
+    """Drop the smallest posterior values (whole binary-exponent groups) totalling <= budget."""
+    pos = np.flatnonzero(values) if idx is None else np.arange(values.size)
+    order, starts, bsum = _bucket_order(values[pos])
+    tail = np.cumsum(bsum[::-1])
+    n_drop = int(np.searchsorted(tail, budget, side="right"))  # groups dropped, smallest first
+    if n_drop == 0 and idx is not None:
+        return idx, values, 0.0
+    q = float(tail[n_drop - 1]) if n_drop else 0.0
+    keep = pos[order[: starts[bsum.size - n_drop]]]
+    if idx is None and keep.size > DENSE_ABOVE * values.size:  # stays a dense step
+        out = np.zeros_like(values)
+        out[keep] = values[keep] / (1.0 - q)
+        return None, out, q
+    keep.sort()
+    kept_idx = keep if idx is None else idx[keep]
+    return kept_idx, values[keep] / (1.0 - q), q
+
+
+#: the first emission call of a pruned step covers the states holding all but this share of the
+#: predicted mass (the rest is decided once their normaliser is known)
+FIRST_CALL_TAIL = 1e-3
+
+
+def _evaluate(
+    idx: np.ndarray,
+    vals: np.ndarray,
+    ent: np.ndarray,
+    share: float,
+    emission: Emission,
+    eps: float,
+    n_s: int,
+) -> tuple[np.ndarray | None, np.ndarray, float, float]:
+    """Emissions of the predicted states that matter, largest predicted mass first.
+
+    ``idx, vals`` (M,): predicted states and masses; ``ent`` (E',) the allowed entries holding
+    ``share`` each of the pending spread (not in ``vals``). With ``eps > 0`` states are
+    evaluated in binary-exponent groups of predicted mass, largest first, until what is left
+    (unevaluated states and the pending spread) is at most ``eps * c``, c the normaliser of the
+    evaluated states (it only grows as more are evaluated): the dropped mass ``d`` then gives
+    ``tv_bound = d / c <= eps``. Returns (states or None for dense, unnormalised posterior
+    values, c, d).
+    """
+    if eps == 0:
+        if idx.size <= DENSE_ABOVE * n_s and not ent.size:
+            values = vals * emission(idx)
+            return idx, values, float(values.sum()), 0.0
+        return _dense(idx, vals, ent, share, emission, n_s)
+    p_pend = share * ent.size
+    order, starts, bsum = _bucket_order(vals)
+    rem = np.concatenate([np.cumsum(bsum[::-1])[::-1][1:], [0.0]])  # mass after each group
+    total = float(bsum.sum())
+    c = 0.0
+    k1 = -1
+    liks: list[np.ndarray] = []
+    if total > 0:
+        k1 = int(np.argmax(rem <= FIRST_CALL_TAIL * total))
+        first = order[: starts[k1 + 1]]
+        if first.size > DENSE_ABOVE * n_s:
+            return _dense(idx, vals, ent, share, emission, n_s)
+        liks.append(np.asarray(emission(idx[first]), dtype=np.float64))
+        c = float(np.dot(vals[first], liks[0]))
+    drop_pending = p_pend <= 0.5 * eps * c
+    allow = eps * c - (p_pend if drop_pending else 0.0)
+    k2 = k1
+    if bsum.size and (k1 < 0 or rem[k1] > allow):
+        k2 = k1 + 1 + int(np.argmax(rem[k1 + 1 :] <= allow))
+        extra = order[starts[k1 + 1] : starts[k2 + 1]]
+        if starts[k2 + 1] > DENSE_ABOVE * n_s:
+            return _dense(idx, vals, ent, share, emission, n_s)
+        liks.append(np.asarray(emission(idx[extra]), dtype=np.float64))
+        c += float(np.dot(vals[extra], liks[-1]))
+    kept = order[: starts[k2 + 1]] if bsum.size else order[:0]
+    kept_idx = idx[kept]
+    kept_lik = np.concatenate(liks) if liks else np.zeros(0)
+    values = vals[kept] * kept_lik
+    dropped = float(rem[k2]) if bsum.size and k2 >= 0 else 0.0
+    if drop_pending:
+        return kept_idx, values, c, dropped + p_pend
+    # the pending spread holds too much to drop: its entries become states
+    e_u, e_n = np.unique(ent, return_counts=True)
+    srt = np.argsort(kept_idx)
+    pos = np.searchsorted(kept_idx[srt], e_u)
+    hit = pos < kept_idx.size
+    hit[hit] = kept_idx[srt[pos[hit]]] == e_u[hit]
+    at = srt[pos[hit]]
+    values[at] += share * e_n[hit] * kept_lik[at]
+    new = e_u[~hit]
+    new_vals = share * e_n[~hit] * np.asarray(emission(new), dtype=np.float64)
+    c = float(values.sum() + new_vals.sum())
+    return np.concatenate([kept_idx, new]), np.concatenate([values, new_vals]), c, dropped
+
+
+def _dense(
+    idx: np.ndarray, vals: np.ndarray, ent: np.ndarray, share: float, emission: Emission, n_s: int
+) -> tuple[None, np.ndarray, float, float]:
+    """Every state evaluated at once (a step whose states that matter are many)."""
+    pred = np.zeros(n_s)
+    pred[idx] = vals
+    if ent.size:
+        _spread(pred, ent, share)
+    values = pred * emission(None)
+    return None, values, float(values.sum()), 0.0
 
 
 def _scatter_predict(
@@ -914,41 +1011,50 @@ def _gather_reset(acc, mark, touched, n_t, lo, hi):
     return idx[:k], vals[:k]
 
 
-#: binary-exponent buckets of the pruning histogram (doubles: exponents -1073 .. 1024)
+#: binary-exponent groups of predicted mass (doubles: exponents -1073 .. 1024)
 _N_BUCKETS = 2100
 _BUCKET0 = 1075
 
 
 @numba.njit(cache=True)
-def _prune_budget(vals, budget):
-    """Keep mask dropping the smallest values while their total stays <= budget, and that total.
+def _bucket_order(vals):
+    """States grouped by binary exponent of their value, largest group first: O(M).
 
-    Values are grouped by binary exponent (a factor of 2 per group), smallest group first, so a
-    group is dropped whole or kept whole: O(M).
+    Returns ``order`` (M,) (positions into ``vals``, group by group), ``starts`` (G+1,) (group g
+    is ``order[starts[g]:starts[g+1]]``) and ``sums`` (G,) of the G non-empty groups.
     """
+    m = vals.size
+    bucket = np.empty(m, dtype=np.int64)
+    counts = np.zeros(_N_BUCKETS, dtype=np.int64)
     sums = np.zeros(_N_BUCKETS)
-    bucket = np.empty(vals.size, dtype=np.int64)
-    for q in range(vals.size):
+    for q in range(m):
         v = vals[q]
-        if v > 0.0:
-            b = math.frexp(v)[1] + _BUCKET0
-            b = min(max(b, 0), _N_BUCKETS - 1)
-        else:
-            b = -1
+        b = math.frexp(v)[1] + _BUCKET0 if v > 0.0 else 0
+        b = _N_BUCKETS - 1 - min(max(b, 0), _N_BUCKETS - 1)  # 0: the largest values
         bucket[q] = b
-        if b >= 0:
-            sums[b] += v
-    cum = 0.0
-    cut = -1
+        counts[b] += 1
+        sums[b] += v
+    rank = np.full(_N_BUCKETS, -1, dtype=np.int64)
+    n_groups = 0
     for b in range(_N_BUCKETS):
-        if cum + sums[b] > budget:
-            break
-        cum += sums[b]
-        cut = b
-    keep = np.empty(vals.size, dtype=np.bool_)
-    for q in range(vals.size):
-        keep[q] = bucket[q] > cut
-    return keep, cum
+        if counts[b] > 0:
+            rank[b] = n_groups
+            n_groups += 1
+    starts = np.zeros(n_groups + 1, dtype=np.int64)
+    gsum = np.zeros(n_groups)
+    for b in range(_N_BUCKETS):
+        if counts[b] > 0:
+            starts[rank[b] + 1] = counts[b]
+            gsum[rank[b]] = sums[b]
+    for g in range(n_groups):
+        starts[g + 1] += starts[g]
+    fill = starts[:-1].copy()
+    order = np.empty(m, dtype=np.int64)
+    for q in range(m):
+        g = rank[bucket[q]]
+        order[fill[g]] = q
+        fill[g] += 1
+    return order, starts, gsum
 
 
 # --- forward, backward, smoothing -----------------------------------------------------------

@@ -38,12 +38,12 @@ Row transitions (:class:`Transitions`):
   being spread over the map. Without map geometry, or when pass changes are not known (no
   turns given), the PAPER spread is used.
 
-Online pruning (ours, exact up to a stated bound; :mod:`treeloc.hmm`): each step drops at most
-``prune_mass`` of predicted mass (the pending row-end spread first, then the smallest states);
-the step's posterior is then within ``dropped / c`` of the exact update in total variation
-(c its normaliser, >= the emission floor times the kept mass), reported as
-``StepResult.tv_bound``. Once the
-belief is concentrated a step costs O(support): nothing per step touches every state.
+Online pruning (ours, exact up to a stated bound; :mod:`treeloc.hmm`): a step asks the emission
+only of the predicted states that matter, largest first, and drops the rest once it could hold
+at most ``prune_mass`` of the posterior: each step's posterior is within ``prune_mass`` of the
+exact update in total variation (``StepResult.tv_bound``). Once the belief is concentrated a
+step costs O(support): nothing per step touches every state; the pending row-end spread (the
+floor of a turn, the paper's spread) is put on the entries only when it cannot be dropped.
 ``prune_mass = 0`` gives the exact filter. Offline smoothing holds O(sqrt(K) S) floats
 (:func:`treeloc.hmm.smooth`).
 """
