@@ -394,23 +394,25 @@ def test_checkpointed_smoother_equals_full_table(kind, every, with_jumps):
 
 
 def test_smoother_memory_is_sqrt_of_steps():
-    # the smoother holds O(sqrt(T)) state vectors: count the (S,) arrays alive at each visit
-    import gc
+    """The smoother's peak allocation is O(sqrt(T) S), far below the (T, S) table."""
+    import tracemalloc
 
-    op, start, loglik = random_problem("directed", 2, t_len=2)
-    t_len = 200
-    lik = np.random.default_rng(2).uniform(0.01, 1.0, size=(t_len, op.n_states))
-    peak = 0
-
-    def visit(t, post):
-        nonlocal peak
-        n = sum(1 for o in gc.get_objects() if isinstance(o, FilterStep))
-        peak = max(peak, n)
-
-    smooth(start, lambda t: lik[t], t_len, op, visit)
+    rng = np.random.default_rng(2)
+    lengths = rng.integers(20, 60, size=60)
+    row_starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    op = BandTransition.from_motion("mirrored", row_starts, int(lengths.sum()), MOTION)
+    t_len, n_s = 200, op.n_states
+    lik = rng.uniform(0.01, 1.0, size=(t_len, n_s))
+    start = np.full(n_s, 1.0 / n_s)
+    table = t_len * n_s * 8
+    tracemalloc.start()
+    smooth(start, lambda t: lik[t], t_len, op, lambda t, post: None)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
     k = int(np.ceil(np.sqrt(t_len / 2)))
-    print(f"T={t_len} k={k} peak live filter steps={peak}")
-    assert peak <= t_len // k + 2 * k + 2
+    print(f"T={t_len} S={n_s} k={k}: peak {peak / 1e6:.2f} MB, (T, S) table {table / 1e6:.2f} MB")
+    assert peak <= (t_len / k + 2 * k + 8) * n_s * 8
+    assert peak < 0.3 * table
 
 
 @pytest.fixture

@@ -151,7 +151,7 @@ class Turn:
         d = np.asarray(xy_to, dtype=np.float64) - np.asarray(xy_from, dtype=np.float64)
         c, s = np.cos(yaw_from), np.sin(yaw_from)
         return cls(
-            float(c * d[0] + s * d[1]), float(-s * d[0] + c * d[1]), _wrap(yaw_to - yaw_from)
+            float(c * d[0] + s * d[1]), float(-s * d[0] + c * d[1]), float(_wrap(yaw_to - yaw_from))
         )
 
 
