@@ -22,8 +22,32 @@ def _table1(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> N
     text = format_table1(res)
     say(text)
     (out / "table1.txt").write_text(text + "\n")
-    rows = {k: {f: getattr(c, f) for f in ("truth_trees", "true_positives", "false_positives", "false_negatives", "merges", "splits", "boundary_errors", "touching_pairs")} for k, c in res.counts.items()}
-    (out / "table1.json").write_text(json.dumps({"counts": rows, "passes_found": res.passes_found, "fitted_config": res.fitted.model_dump(mode="json") if res.fitted else None}, indent=1))
+    rows = {
+        k: {
+            f: getattr(c, f)
+            for f in (
+                "truth_trees",
+                "true_positives",
+                "false_positives",
+                "false_negatives",
+                "merges",
+                "splits",
+                "boundary_errors",
+                "touching_pairs",
+            )
+        }
+        for k, c in res.counts.items()
+    }
+    (out / "table1.json").write_text(
+        json.dumps(
+            {
+                "counts": rows,
+                "passes_found": res.passes_found,
+                "fitted_config": res.fitted.model_dump(mode="json") if res.fitted else None,
+            },
+            indent=1,
+        )
+    )
 
 
 def _figs45(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> None:
@@ -35,7 +59,9 @@ def _figs45(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> N
     k = max(range(len(sp.passes)), key=lambda i: sp.passes[i].features.height.shape[0])
     fig4(sp.passes[k], sp.truth[k], out / "fig4.png")
     fig5(sp.passes[k], out / "fig5.png")
-    say(f"wrote {out / 'fig4.png'} and {out / 'fig5.png'} (row pass {sp.passes[k].row.row_id} of {sp.label})")
+    say(
+        f"wrote {out / 'fig4.png'} and {out / 'fig5.png'} (row pass {sp.passes[k].row.row_id} of {sp.label})"
+    )
 
 
 class ExperimentName(StrEnum):
@@ -114,4 +140,21 @@ def run_experiment(
     for fn in runners:
         t0 = time.perf_counter()
         fn(out, seeds, small, say)
-        say(f"[{fn.__name__.strip('_')}: {time.perf_counter() - t0:.0f} s]")
+        label = fn.__name__.strip("_")
+        _write_run_json(out / f"{label}.run.json", label, seeds, small, time.perf_counter() - t0)
+        say(f"[{label}: {time.perf_counter() - t0:.0f} s]")
+
+
+def _write_run_json(path: Path, name: str, seeds: int, small: bool, seconds: float) -> None:
+    """Provenance of an experiment's outputs: version, config, seeds, sizes."""
+    from treeloc.config import TreelocConfig
+    from treeloc.io.atomic import write_text
+    from treeloc.io.provenance import run_record
+
+    record = run_record(
+        f"experiment {name}",
+        config=TreelocConfig().model_dump(mode="json"),
+        seeds={"orchard_seeds": list(range(int(seeds))), "small": bool(small)},
+        seconds=round(seconds, 3),
+    )
+    write_text(path, json.dumps(record, indent=1) + "\n")
