@@ -13,7 +13,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from treeloc.config import Direction, DirectionModel, Mode, MotionModel, TreelocConfig, load_config
+from treeloc.config import (
+    Direction,
+    DirectionModel,
+    Mode,
+    MotionModel,
+    Transitions,
+    TreelocConfig,
+    load_config,
+)
 from treeloc.errors import InputError
 from treeloc.io.atomic import check_output, run_json_path, with_run_json, write_all
 
@@ -153,6 +161,7 @@ def run_localise(
     model: MotionModel = MotionModel.MIRRORED,
     overrides: list[str] | None = None,
     poses: Path | None = None,
+    transitions: Transitions | None = None,
 ) -> LocaliseSummary:
     """``treeloc localise``: segment the query survey, match its trees to the map, write MATCHES.csv.
 
@@ -185,6 +194,9 @@ def run_localise(
         _start_row_prior(tree_map, start_row)  # an unknown row fails before the survey is read
     s = load_survey(survey, trajectory, sensor_side=sensor_side)
     result = map_survey(s, cfg, progress)
+    if transitions is not None:  # --transitions wins over the config
+        loc_cfg = cfg.localisation.model_copy(update={"transitions": Transitions(transitions)})
+        cfg = cfg.model_copy(update={"localisation": loc_cfg})
     if len(result.trees) == 0:
         raise no_trees_error(s, result, cfg, "localisation")
     matches = localise_trees(tree_map, result, mode, direction, model, start_row, cfg.localisation)
@@ -209,6 +221,7 @@ def run_localise(
         mode=mode.value,
         direction=direction.value,
         model=model.value,
+        transitions=cfg.localisation.transitions.value,
         start_row=start_row,
     )
     estimate = None

@@ -13,7 +13,7 @@ from typing import Annotated
 import typer
 
 from treeloc import __version__
-from treeloc.config import Direction, Mode, MotionModel
+from treeloc.config import Direction, Mode, MotionModel, Transitions
 from treeloc.errors import TreelocError
 
 app = typer.Typer(
@@ -149,6 +149,7 @@ def localise_cmd(
     direction: Annotated[Direction, typer.Option("--direction", help="known: the gear (forward/reverse) is read from the trajectory; unknown: either way along a row.")] = Direction.KNOWN,
     start_row: Annotated[int | None, typer.Option("--start-row", help="Map row the vehicle starts in (default: anywhere, kidnapped).")] = None,
     model: Annotated[MotionModel, typer.Option("--model", help="mirrored: direction of travel is part of the state, reverse gear sees mirrored signatures (ours); paper: the paper's directed/undirected models.")] = MotionModel.MIRRORED,
+    transitions: Annotated[Transitions | None, typer.Option("--transitions", help="turn: where the vehicle enters the next row is weighted by the turn's odometry against the map (ours); paper: spread evenly over every row entry. Default: turn (the config's localisation.transitions).")] = None,
     config: ConfigOpt = None,
     overrides: SetOpt = None,
     sensor_side: SideOpt = None,
@@ -166,7 +167,7 @@ def localise_cmd(
         src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
         summary = run_localise(
             src, map_path, output, None, mode, direction, start_row, config,
-            None, overwrite, _progress(quiet), model, overrides, poses,
+            None, overwrite, _progress(quiet), model, overrides, poses, transitions,
         )
     except TreelocError as exc:
         _fail(str(exc))

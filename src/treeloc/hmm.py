@@ -29,13 +29,63 @@ memory. The weight builders below give the band:
 (p_self, p_next, p_skip are normalised to sum to 1.) Entries E: directed = first tree of
 every row; undirected = first and last tree of every row; mirrored = first tree of every row
 in the forward block and last tree of every row in the backward block.
+
+Row ends within a pass (ours)
+-----------------------------
+When the caller knows that a step stays in the same row pass (its odometry shows no turn), the
+vehicle cannot have left its row: ``clamp_ends`` sends every move past a row end to the row's end
+tree (in the move's target block) instead of spreading it over the entries, so ``o = 0``:
+
+    A[(b, i), (b', clip(i + k, lo, hi - 1))] += W[b, b', k]
+
+Jumps (ours)
+------------
+A step may replace the band by a *jump* (:class:`Jump`): from each source state s a sparse set
+of targets with weights ``J[s, .]`` summing to at most 1, the rest of s's mass spread evenly
+over the entries::
+
+    A_t[s, s'] = J[s, s'] + (1 - sum_s'' J[s, s'']) [s' in E] / |E|
+
+(:class:`JumpStep`; rows sum to 1 by construction). The map model uses it where the query goes
+from one row pass to the next: the turn's odometry says where the vehicle went, and the rest
+is a floor on every entry (:mod:`treeloc.localise`).
+
+Sparse filtering and pruning (exact up to a stated bound)
+---------------------------------------------------------
+:func:`filter_step` is the one forward step. Once a step's posterior is sparse (a ``support``
+of M states), the next prediction is scattered from those M states into a sparse accumulator
+(:class:`FilterWorkspace`) in O(M (2K+1) B); the even row-end spread (rank one) is carried as
+one *pending* scalar over the E entries. Nothing per step is O(S).
+
+Pruning with a bound ``eps`` (``prune_mass``): the predicted states are grouped by the binary
+exponent of their mass (O(M)) and their emissions asked for largest first - a first group
+holding all but ``1e-3`` of the mass, then as many more as needed - until the unevaluated
+remainder ``d`` (states and, unless it is put on the entries, the pending spread) is at most
+``eps * c``, c the normaliser of the evaluated states. Emissions are at most 1, so the dropped
+states could have added at most ``d`` to the normaliser: the posterior differs from the exact
+Bayes update of the same prior by at most ``d / c <= eps`` in total variation
+(:attr:`FilterStep.tv_bound`). A well-explained step (c large) drops more, a surprised one
+(c small: wrong odometry, a kidnapped start) keeps more; a pending spread too heavy to drop is
+put on its entries and evaluated. What is left of ``eps`` then trims the posterior's tail
+(dropping posterior mass q moves it by q). Errors of successive steps add up in practice
+(tests).
+
+Offline smoothing in O(sqrt(T) S) memory
+----------------------------------------
+:func:`smooth` keeps the forward pass's filtered step every ``k ~ sqrt(T / 2)`` steps and, on
+the backward pass, recomputes each segment from its checkpoint with the same
+:func:`filter_step`: the posteriors are those of the full (T, S) tables (:func:`forward_backward`)
+while holding ``T / k + 2 k`` vectors of S float64.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
+from functools import cached_property
 from typing import Protocol
 
 import numba
@@ -45,16 +95,23 @@ from treeloc._kernels import sized_kernel
 
 __all__ = [
     "BandTransition",
+    "FilterStep",
+    "FilterWorkspace",
+    "Jump",
+    "JumpStep",
     "MotionWeights",
+    "SmoothedBest",
+    "SparseJump",
     "TransitionKind",
     "TransitionOperator",
     "backward",
+    "csr_rows",
+    "filter_step",
     "forward",
     "forward_backward",
     "forward_backward_best",
-    "filter_step",
-    "FilterStep",
-    "SmoothedBest",
+    "smooth",
+    "step_operator",
 ]
 
 
@@ -142,9 +199,14 @@ class BandTransition:
     weights : (B, B, 2K+1) float64
         ``weights[b, b2, k + K]`` = probability of moving from block b to block b2 by k trees.
     entries : (E,) int64
-        Entry states (indices in [0, B*N)); overhang mass is spread evenly over them.
+        Entry states (indices in [0, B*N)), sorted; overhang mass is spread evenly over them
+        (a state listed twice, e.g. the one tree of a one-tree row, gets two shares).
     overhang : (B*N,) float64
-        Row-end overhang mass of every state.
+        Row-end overhang mass of every state (all zero with ``clamp_ends``).
+    clamp_ends : bool
+        Moves past a row end stop at the row's end tree (in the target block) instead of being
+        spread over the entries: the row-end term of a step known to stay in its row pass
+        (module docstring, "Row ends within a pass").
     """
 
     n_trees: int
@@ -153,6 +215,7 @@ class BandTransition:
     weights: np.ndarray
     entries: np.ndarray
     overhang: np.ndarray
+    clamp_ends: bool = False
 
     @property
     def n_blocks(self) -> int:
@@ -171,7 +234,12 @@ class BandTransition:
 
     @classmethod
     def build(
-        cls, row_starts: np.ndarray, n_trees: int, weights: np.ndarray, entries: np.ndarray
+        cls,
+        row_starts: np.ndarray,
+        n_trees: int,
+        weights: np.ndarray,
+        entries: np.ndarray,
+        clamp_ends: bool = False,
     ) -> BandTransition:
         """General constructor.
 
@@ -185,6 +253,8 @@ class BandTransition:
             Band weights; ``weights[b].sum() == 1`` for each b.
         entries : (E,) int
             Entry states.
+        clamp_ends : bool
+            Stop moves at row ends instead of spreading them (see the class docstring).
         """
         bounds = _row_bounds(row_starts, n_trees)
         w = np.ascontiguousarray(weights, dtype=np.float64)
@@ -192,12 +262,21 @@ class BandTransition:
             raise ValueError("weights must be (B, B, 2K+1)")
         if np.any(w < 0) or not np.allclose(w.sum(axis=(1, 2)), 1.0, atol=1e-12):
             raise ValueError("weights must be >= 0 and sum to 1 per source block")
-        ent = np.ascontiguousarray(entries, dtype=np.int64)
+        ent = np.sort(np.asarray(entries, dtype=np.int64).ravel())
         if ent.size == 0 or ent.min() < 0 or ent.max() >= w.shape[0] * n_trees:
             raise ValueError("entries must be a non-empty set of valid states")
         row_of = np.repeat(np.arange(bounds.size - 1, dtype=np.int32), np.diff(bounds))
-        over = _overhang.sized(w.shape[0] * n_trees)(w, bounds, row_of, n_trees)
-        return cls(int(n_trees), bounds, row_of, w, ent, over)
+        if clamp_ends:
+            over = np.zeros(w.shape[0] * n_trees)
+        else:
+            over = _overhang.sized(w.shape[0] * n_trees)(w, bounds, row_of, n_trees)
+        return cls(int(n_trees), bounds, row_of, w, ent, over, bool(clamp_ends))
+
+    def with_clamped_ends(self) -> BandTransition:
+        """The same band with ``clamp_ends`` (entries kept: jumps still spread over them)."""
+        if self.clamp_ends:
+            return self
+        return dataclasses.replace(self, overhang=np.zeros(self.n_states), clamp_ends=True)
 
     @classmethod
     def from_motion(
@@ -236,11 +315,19 @@ class BandTransition:
             entries = np.concatenate([first, last + n_trees])
         return cls.build(row_starts, n_trees, w, entries)
 
+    def predict_parts(self, alpha: np.ndarray) -> tuple[np.ndarray, float]:
+        """``A^T alpha`` without the row-end spread, and the mass of that spread (overhang)."""
+        alpha = np.ascontiguousarray(alpha, dtype=np.float64)
+        out = _predict.sized(self.n_states)(
+            alpha, self.weights, self.row_bounds, self.n_trees, self.clamp_ends
+        )
+        if self.clamp_ends:
+            return out, 0.0
+        return out, float(np.dot(alpha, self.overhang))
+
     def predict(self, alpha: np.ndarray) -> np.ndarray:
         """``A^T alpha`` (S,) -> (S,): the predicted state distribution of the next step."""
-        alpha = np.ascontiguousarray(alpha, dtype=np.float64)
-        out = _predict.sized(self.n_states)(alpha, self.weights, self.row_bounds, self.n_trees)
-        mass = float(np.dot(alpha, self.overhang))
+        out, mass = self.predict_parts(alpha)
         _spread(out, self.entries, mass / self.entries.size)
         return out
 
@@ -252,7 +339,13 @@ class BandTransition:
         alpha = np.ascontiguousarray(alpha, dtype=np.float64)
         support = np.ascontiguousarray(support, dtype=np.int64)
         out = _predict_sparse(
-            alpha, support, self.weights, self.row_bounds, self.row_of, self.n_trees
+            alpha,
+            support,
+            self.weights,
+            self.row_bounds,
+            self.row_of,
+            self.n_trees,
+            self.clamp_ends,
         )
         mass = float(np.dot(alpha[support], self.overhang[support]))
         _spread(out, self.entries, mass / self.entries.size)
@@ -269,6 +362,7 @@ class BandTransition:
             self.n_trees,
             self.overhang,
             mean_entry,
+            self.clamp_ends,
         )
 
 
@@ -304,9 +398,10 @@ def _overhang(w, bounds, row_of, n):
 
 
 @sized_kernel()
-def _predict(alpha, w, bounds, n):
+def _predict(alpha, w, bounds, n, clamp):
     # out[b, j] = sum_{b1, k} w[b1, b, k] alpha[b1, j - k], j and j - k in the same row;
-    # row by row so the innermost loop is a contiguous axpy
+    # row by row so the innermost loop is a contiguous axpy. With clamp, moves past a row end
+    # land on the row's end tree.
     nb = w.shape[0]
     kk = (w.shape[2] - 1) // 2
     out = np.zeros(nb * n)
@@ -324,11 +419,21 @@ def _predict(alpha, w, bounds, n):
                     ab = b1 * n - k
                     for j in range(max(lo, lo + k), min(hi, hi + k)):
                         out[ob + j] += wt * alpha[ab + j]
+                    if clamp and k > 0:
+                        acc = 0.0
+                        for i in range(max(lo, hi - k), hi):
+                            acc += alpha[b1 * n + i]
+                        out[ob + hi - 1] += wt * acc
+                    elif clamp and k < 0:
+                        acc = 0.0
+                        for i in range(lo, min(hi, lo - k)):
+                            acc += alpha[b1 * n + i]
+                        out[ob + lo] += wt * acc
     return out
 
 
 @numba.njit(cache=True)
-def _predict_sparse(alpha, support, w, bounds, row_of, n):
+def _predict_sparse(alpha, support, w, bounds, row_of, n, clamp):
     # scatter form of _predict from the states in `support` only (alpha is 0 elsewhere)
     nb = w.shape[0]
     kk = (w.shape[2] - 1) // 2
@@ -347,8 +452,11 @@ def _predict_sparse(alpha, support, w, bounds, row_of, n):
                 if wt == 0.0:
                     continue
                 j = i + m - kk
-                if j >= lo and j < hi:
-                    out[base + j] += wt * a
+                if j < lo or j >= hi:
+                    if not clamp:
+                        continue
+                    j = lo if j < lo else hi - 1
+                out[base + j] += wt * a
     return out
 
 
@@ -359,8 +467,9 @@ def _spread(out, entries, share):
 
 
 @sized_kernel()
-def _backward(beta, w, bounds, n, overhang, mean_entry):
-    # out[b, i] = o[b, i] mean(beta[E]) + sum_{b2, k} w[b, b2, k] beta[b2, i + k] (same row)
+def _backward(beta, w, bounds, n, overhang, mean_entry, clamp):
+    # out[b, i] = o[b, i] mean(beta[E]) + sum_{b2, k} w[b, b2, k] beta[b2, i + k] (same row;
+    # with clamp, i + k past a row end is the row's end tree)
     nb = w.shape[0]
     kk = (w.shape[2] - 1) // 2
     out = overhang * mean_entry
@@ -378,7 +487,160 @@ def _backward(beta, w, bounds, n, overhang, mean_entry):
                     bb = b2 * n + k
                     for i in range(max(lo, lo - k), min(hi, hi - k)):
                         out[ob + i] += wt * beta[bb + i]
+                    if clamp and k > 0:
+                        end = beta[b2 * n + hi - 1]
+                        for i in range(max(lo, hi - k), hi):
+                            out[ob + i] += wt * end
+                    elif clamp and k < 0:
+                        end = beta[b2 * n + lo]
+                        for i in range(lo, min(hi, lo - k)):
+                            out[ob + i] += wt * end
     return out
+
+
+class Jump(Protocol):
+    """A one-step transition that replaces the band (module docstring, "Jumps").
+
+    ``weights(states)`` gives, for each source state, sparse target states with weights summing
+    to at most 1; the rest of the source's mass is spread evenly over the entries.
+    """
+
+    def weights(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """CSR rows of the sources ``states`` (M,) int64.
+
+        Returns
+        -------
+        indptr : (M+1,) int64
+        targets : (nnz,) int64
+            Target states; ``targets[indptr[m]:indptr[m+1]]`` are those of ``states[m]``.
+        weights : (nnz,) float64
+            >= 0, summing to at most 1 per source.
+        """
+        ...
+
+
+@dataclass(frozen=True)
+class SparseJump:
+    """A :class:`Jump` held as an explicit CSR matrix over all S source states.
+
+    Parameters
+    ----------
+    indptr : (S+1,) int64
+    targets : (nnz,) int64
+    weights : (nnz,) float64
+        Row s: ``targets[indptr[s]:indptr[s+1]]`` with ``weights[...]``, summing to <= 1.
+    """
+
+    indptr: np.ndarray
+    targets: np.ndarray
+    weights_: np.ndarray
+
+    @classmethod
+    def from_dense(cls, j: np.ndarray) -> SparseJump:
+        """From a dense (S, S) matrix of jump weights (rows summing to <= 1)."""
+        j = np.asarray(j, dtype=np.float64)
+        if j.ndim != 2 or j.shape[0] != j.shape[1] or np.any(j < 0):
+            raise ValueError("a jump matrix must be (S, S) and >= 0")
+        if np.any(j.sum(axis=1) > 1 + 1e-12):
+            raise ValueError("jump weights must sum to at most 1 per source state")
+        rows, cols = np.nonzero(j)
+        indptr = np.zeros(j.shape[0] + 1, dtype=np.int64)
+        np.cumsum(np.bincount(rows, minlength=j.shape[0]), out=indptr[1:])
+        return cls(indptr, cols.astype(np.int64), j[rows, cols])
+
+    def weights(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """CSR rows of ``states`` (see :meth:`Jump.weights`)."""
+        return csr_rows(self.indptr, self.targets, self.weights_, states)
+
+
+def csr_rows(
+    indptr: np.ndarray, targets: np.ndarray, weights: np.ndarray, states: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rows ``states`` (M,) of a CSR matrix, as a CSR matrix of M rows."""
+    states = np.asarray(states, dtype=np.int64)
+    a = indptr[states]
+    counts = indptr[states + 1] - a
+    out_ptr = np.zeros(states.size + 1, dtype=np.int64)
+    np.cumsum(counts, out=out_ptr[1:])
+    pos = np.repeat(a - out_ptr[:-1], counts) + np.arange(out_ptr[-1])
+    return out_ptr, targets[pos], weights[pos]
+
+
+@dataclass(frozen=True)
+class JumpStep:
+    """The transition of a step with a jump: ``A[s] = J[s] + (1 - sum J[s]) u_E`` (module doc).
+
+    Parameters
+    ----------
+    jump : Jump
+    entries : (E,) int64
+        Entry states over which the rest of each source's mass is spread evenly.
+    n_states : int
+        S.
+    """
+
+    jump: Jump
+    entries: np.ndarray
+    n_states: int
+
+    def predict_parts(self, alpha: np.ndarray) -> tuple[np.ndarray, float]:
+        """``A^T alpha`` without the even spread over the entries, and the mass of that spread."""
+        src = np.flatnonzero(alpha)
+        indptr, targets, w = self.jump.weights(src)
+        counts = np.diff(indptr)
+        a = np.repeat(alpha[src], counts)
+        out = np.bincount(targets, weights=w * a, minlength=self.n_states).astype(np.float64)
+        kept = np.bincount(np.repeat(np.arange(src.size), counts), weights=w, minlength=src.size)
+        pending = float(np.dot(alpha[src], np.clip(1.0 - kept, 0.0, None)))
+        return out, pending
+
+    def predict(self, alpha: np.ndarray) -> np.ndarray:
+        """``A^T alpha`` (S,) -> (S,)."""
+        out, pending = self.predict_parts(np.asarray(alpha, dtype=np.float64))
+        _spread(out, self.entries, pending / self.entries.size)
+        return out
+
+    def backward(self, beta: np.ndarray) -> np.ndarray:
+        """``A beta`` (S,) -> (S,)."""
+        beta = np.asarray(beta, dtype=np.float64)
+        indptr, targets, w = self.jump.weights(np.arange(self.n_states, dtype=np.int64))
+        src = np.repeat(np.arange(self.n_states), np.diff(indptr))
+        out = np.bincount(src, weights=w * beta[targets], minlength=self.n_states)
+        kept = np.bincount(src, weights=w, minlength=self.n_states)
+        mean_entry = float(beta[self.entries].sum()) / self.entries.size
+        return out + np.clip(1.0 - kept, 0.0, None) * mean_entry
+
+
+def step_operator(transition: TransitionOperator, jump: Jump | None) -> TransitionOperator:
+    """The transition into a step: ``transition``, or the :class:`JumpStep` of ``jump``."""
+    if jump is None:
+        return transition
+    entries = getattr(transition, "entries", None)
+    if entries is None:
+        raise ValueError("a jump needs a transition with entry states (BandTransition)")
+    return JumpStep(jump, entries, transition.n_states)
+
+
+# --- the forward step ---------------------------------------------------------------------------
+
+
+#: a step whose kept support exceeds this fraction of the states is evaluated densely
+DENSE_ABOVE = 0.25
+
+
+class FilterWorkspace:
+    """Scratch arrays of the sparse filter step (one per running filter; not thread-safe).
+
+    A sparse accumulator over the S states: ``acc`` (S,) float64 and ``mark`` (S,) bool are
+    all zero between steps; ``touched`` lists the states written in the current step, so a step
+    costs O(states touched), never O(S).
+    """
+
+    def __init__(self, n_states: int) -> None:
+        self.n_states = int(n_states)
+        self.acc = np.zeros(self.n_states)
+        self.mark = np.zeros(self.n_states, dtype=np.bool_)
+        self.touched = np.empty(self.n_states, dtype=np.int64)
 
 
 @dataclass(frozen=True)
@@ -387,18 +649,37 @@ class FilterStep:
 
     Attributes
     ----------
-    alpha : (S,) float64
-        Filtered posterior ``p(state_t | o_0..t)``, sums to 1.
+    values : (M,) or (S,) float64
+        The filtered posterior ``p(state_t | o_0..t)`` on ``support`` (sums to 1), or on every
+        state when ``support`` is None.
+    support : (M,) int64 or None
+        States where the posterior may be non-zero (sparse step), None for a dense step.
     log_scale : float
         ``log c_t``, the log of the normaliser (the step's log-likelihood contribution).
-    support : (M,) int64 or None
-        States where ``alpha`` may be non-zero when the emission was evaluated on a subset
-        (pruning); None when it was evaluated everywhere.
+    n_states : int
+        S.
+    dropped : float
+        Predicted probability mass dropped by pruning at this step (0 for an exact step).
+    tv_bound : float
+        ``dropped / c_t``: bound on the total variation between this posterior and the exact
+        Bayes update of the same prior (emissions <= 1; module docstring); <= ``prune_mass``.
     """
 
-    alpha: np.ndarray
-    log_scale: float
+    values: np.ndarray
     support: np.ndarray | None
+    log_scale: float
+    n_states: int
+    dropped: float = 0.0
+    tv_bound: float = 0.0
+
+    @cached_property
+    def alpha(self) -> np.ndarray:
+        """(S,) float64, the posterior as a dense vector (built on first use for a sparse step)."""
+        if self.support is None:
+            return self.values
+        out = np.zeros(self.n_states)
+        out[self.support] = self.values
+        return out
 
 
 #: an emission callback: ``emission(None)`` -> (S,) likelihoods of every state,
@@ -421,18 +702,24 @@ def filter_step(
     transition: TransitionOperator,
     emission: Emission,
     allowed: tuple[int, int] | None = None,
-    prune_below: float = 0.0,
+    prune_mass: float = 0.0,
     t: int = 0,
+    jump: Jump | None = None,
+    workspace: FilterWorkspace | None = None,
 ) -> FilterStep:
     """One step of the scaled forward algorithm (filtering) [Rabiner 1989]: the only one.
 
-    predict (``startprob`` on the first step, else ``A^T alpha``), restrict to the ``allowed``
-    state range ``[lo, hi)``, multiply by the emission, normalise.
+    predict (``startprob`` on the first step, else ``A_t^T alpha`` with ``A_t`` the band or the
+    step's ``jump``), restrict to the ``allowed`` state range ``[lo, hi)``, multiply by the
+    emission, normalise.
 
-    Pruning (exact up to a bound): with ``prune_below > 0``, after the first step, the emission
-    is evaluated only on states whose predicted probability exceeds ``prune_below`` (unless
-    they are more than a quarter of all states). The dropped predicted mass is at most
-    ``S * prune_below``.
+    With ``prune_mass = 0`` the step is exact. With ``prune_mass = eps > 0`` the emission is
+    asked only for the predicted states that matter, largest predicted mass first, and the
+    rest is dropped once it holds at most ``eps`` times the normaliser (module docstring,
+    "Sparse filtering"): the posterior is within ``eps`` of the exact update in total variation
+    (:attr:`FilterStep.tv_bound`). The even row-end spread is one pending term, put on the
+    entries only if it cannot be dropped. A sparse previous step (``prev.support`` not None)
+    over a :class:`BandTransition` is predicted in O(support), never O(S).
 
     Parameters
     ----------
@@ -441,41 +728,347 @@ def filter_step(
     transition : TransitionOperator
     emission : Emission (see :data:`Emission`)
     allowed : (lo, hi), optional; states outside get probability 0 (e.g. a known gear).
-    prune_below : float, predicted probability below which a state is not evaluated.
+    prune_mass : float, bound on the step's total-variation error from pruning (0: exact).
     t : step number, for error messages.
+    jump : Jump, optional; replaces the band for this step (ignored on the first step).
+    workspace : FilterWorkspace, optional; scratch for sparse steps (made if needed).
     """
     n_s = transition.n_states
+    lo, hi = allowed if allowed is not None else (0, n_s)
+    entries = getattr(transition, "entries", None)
+    # sparse: predicted into the workspace's accumulator in O(support); dense: an (S,) vector
+    sparse = (
+        prev is not None and prev.support is not None and isinstance(transition, BandTransition)
+    )
+    ws = workspace if workspace is not None or not sparse else FilterWorkspace(n_s)
+    n_t = 0
+    pred = np.empty(0)
     if prev is None:
         pred = np.array(startprob, dtype=np.float64)
-    elif prev.support is not None and hasattr(transition, "predict_sparse"):
-        pred = transition.predict_sparse(prev.alpha, prev.support)  # type: ignore[attr-defined]
+        pending = 0.0
+    elif sparse:
+        assert ws is not None and isinstance(transition, BandTransition)
+        n_t, pending = _scatter_predict(prev, transition, jump, ws)
     else:
-        pred = transition.predict(prev.alpha)
-    if allowed is not None:
-        lo, hi = allowed
+        op = step_operator(transition, jump)
+        if hasattr(op, "predict_parts"):
+            pred, pending = op.predict_parts(prev.alpha)
+        else:
+            pred, pending = np.array(op.predict(prev.alpha), dtype=np.float64), 0.0
+    # the even row-end spread is one pending term, on the allowed entries
+    share = 0.0
+    ent = np.empty(0, dtype=np.int64)
+    if pending > 0 and entries is not None:
+        share = pending / entries.size
+        ent_a, ent_b = (int(x) for x in np.searchsorted(entries, [lo, hi]))
+        ent = entries[ent_a:ent_b]
+    eps = float(prune_mass)
+    if sparse:
+        assert ws is not None
+        if eps == 0 and ent.size:
+            n_t = _scatter_const(ent, share, ws.acc, ws.mark, ws.touched, n_t)
+            ent = ent[:0]
+        idx, vals = _gather_reset(ws.acc, ws.mark, ws.touched, n_t, lo, hi)
+    else:
+        if ent.size:
+            _spread(pred, ent, share)
+            ent = ent[:0]
         pred[:lo] = 0.0
         pred[hi:] = 0.0
-    support = None
-    if prune_below > 0 and prev is not None:
-        support = np.flatnonzero(pred > prune_below)
-        if support.size > n_s // 4:
-            support = None
-    if support is None:
-        alpha = pred * emission(None)
-        c = float(alpha.sum())
+        idx = np.flatnonzero(pred) if eps > 0 else None
+        vals = pred[idx] if idx is not None else pred
+    if idx is None:
+        values = pred * emission(None)
+        c, dropped = float(values.sum()), 0.0
     else:
-        alpha = np.zeros(n_s)
-        vals = pred[support] * emission(support)
-        alpha[support] = vals
-        c = float(vals.sum())
+        idx, values, c, dropped = _evaluate(idx, vals, ent, share, emission, eps, n_s)
     if not c > 0 or not np.isfinite(c):
         raise FloatingPointError(f"step {t}: every state has zero (or non-finite) probability")
-    alpha /= c
-    return FilterStep(alpha, float(np.log(c)), support)
+    values /= c
+    tv = dropped / c
+    if eps > 0 and eps - tv > 0:
+        # trim the posterior's tail: dropping posterior mass q moves it by q in total variation
+        idx, values, q = _trim(idx, values, eps - tv)
+        tv += q
+    return FilterStep(values, idx, float(np.log(c)), n_s, dropped, tv)
+
+
+def _trim(
+    idx: np.ndarray | None, values: np.ndarray, budget: float
+) -> tuple[np.ndarray | None, np.ndarray, float]:
+    """Drop the smallest posterior values (whole binary-exponent groups) totalling <= budget."""
+    pos = np.flatnonzero(values) if idx is None else np.arange(values.size)
+    order, starts, bsum = _bucket_order(values[pos])
+    tail = np.cumsum(bsum[::-1])
+    n_drop = int(np.searchsorted(tail, budget, side="right"))  # groups dropped, smallest first
+    if n_drop == 0 and idx is not None:
+        return idx, values, 0.0
+    q = float(tail[n_drop - 1]) if n_drop else 0.0
+    keep = pos[order[: starts[bsum.size - n_drop]]]
+    if idx is None and keep.size > DENSE_ABOVE * values.size:  # stays a dense step
+        out = np.zeros_like(values)
+        out[keep] = values[keep] / (1.0 - q)
+        return None, out, q
+    keep.sort()
+    kept_idx = keep if idx is None else idx[keep]
+    return kept_idx, values[keep] / (1.0 - q), q
+
+
+#: the first emission call of a pruned step covers the states holding all but this share of the
+#: predicted mass (the rest is decided once their normaliser is known)
+FIRST_CALL_TAIL = 1e-3
+
+
+def _evaluate(
+    idx: np.ndarray,
+    vals: np.ndarray,
+    ent: np.ndarray,
+    share: float,
+    emission: Emission,
+    eps: float,
+    n_s: int,
+) -> tuple[np.ndarray | None, np.ndarray, float, float]:
+    """Emissions of the predicted states that matter, largest predicted mass first.
+
+    ``idx, vals`` (M,): predicted states and masses; ``ent`` (E',) the allowed entries holding
+    ``share`` each of the pending spread (not in ``vals``). With ``eps > 0`` states are
+    evaluated in binary-exponent groups of predicted mass, largest first, until what is left
+    (unevaluated states and the pending spread) is at most ``eps * c``, c the normaliser of the
+    evaluated states (it only grows as more are evaluated): the dropped mass ``d`` then gives
+    ``tv_bound = d / c <= eps``. Returns (states or None for dense, unnormalised posterior
+    values, c, d).
+    """
+    if eps == 0:
+        if idx.size <= DENSE_ABOVE * n_s and not ent.size:
+            values = vals * emission(idx)
+            return idx, values, float(values.sum()), 0.0
+        return _dense(idx, vals, ent, share, emission, n_s)
+    p_pend = share * ent.size
+    order, starts, bsum = _bucket_order(vals)
+    rem = np.concatenate([np.cumsum(bsum[::-1])[::-1][1:], [0.0]])  # mass after each group
+    total = float(bsum.sum())
+    c = 0.0
+    k1 = -1
+    liks: list[np.ndarray] = []
+    if total > 0:
+        k1 = int(np.argmax(rem <= FIRST_CALL_TAIL * total))
+        first = order[: starts[k1 + 1]]
+        if first.size > DENSE_ABOVE * n_s:
+            return _dense(idx, vals, ent, share, emission, n_s)
+        liks.append(np.asarray(emission(idx[first]), dtype=np.float64))
+        c = float(np.dot(vals[first], liks[0]))
+    drop_pending = p_pend <= 0.5 * eps * c
+    allow = eps * c - (p_pend if drop_pending else 0.0)
+    k2 = k1
+    if bsum.size and (k1 < 0 or rem[k1] > allow):
+        k2 = k1 + 1 + int(np.argmax(rem[k1 + 1 :] <= allow))
+        extra = order[starts[k1 + 1] : starts[k2 + 1]]
+        if starts[k2 + 1] > DENSE_ABOVE * n_s:
+            return _dense(idx, vals, ent, share, emission, n_s)
+        liks.append(np.asarray(emission(idx[extra]), dtype=np.float64))
+        c += float(np.dot(vals[extra], liks[-1]))
+    kept = order[: starts[k2 + 1]] if bsum.size else order[:0]
+    kept_idx = idx[kept]
+    kept_lik = np.concatenate(liks) if liks else np.zeros(0)
+    values = vals[kept] * kept_lik
+    dropped = float(rem[k2]) if bsum.size and k2 >= 0 else 0.0
+    if drop_pending:
+        return kept_idx, values, c, dropped + p_pend
+    # the pending spread holds too much to drop: its entries become states
+    e_u, e_n = np.unique(ent, return_counts=True)
+    srt = np.argsort(kept_idx)
+    pos = np.searchsorted(kept_idx[srt], e_u)
+    hit = pos < kept_idx.size
+    hit[hit] = kept_idx[srt[pos[hit]]] == e_u[hit]
+    at = srt[pos[hit]]
+    values[at] += share * e_n[hit] * kept_lik[at]
+    new = e_u[~hit]
+    new_vals = share * e_n[~hit] * np.asarray(emission(new), dtype=np.float64)
+    c = float(values.sum() + new_vals.sum())
+    return np.concatenate([kept_idx, new]), np.concatenate([values, new_vals]), c, dropped
+
+
+def _dense(
+    idx: np.ndarray, vals: np.ndarray, ent: np.ndarray, share: float, emission: Emission, n_s: int
+) -> tuple[None, np.ndarray, float, float]:
+    """Every state evaluated at once (a step whose states that matter are many)."""
+    pred = np.zeros(n_s)
+    pred[idx] = vals
+    if ent.size:
+        _spread(pred, ent, share)
+    values = pred * emission(None)
+    return None, values, float(values.sum()), 0.0
+
+
+def _scatter_predict(
+    prev: FilterStep, band: BandTransition, jump: Jump | None, ws: FilterWorkspace
+) -> tuple[int, float]:
+    """Scatter ``A^T alpha`` of a sparse step into the workspace: (states touched, pending)."""
+    support = prev.support
+    assert support is not None
+    if jump is None:
+        return _band_scatter(
+            support,
+            prev.values,
+            band.weights,
+            band.row_bounds,
+            band.row_of,
+            band.n_trees,
+            band.overhang,
+            band.clamp_ends,
+            ws.acc,
+            ws.mark,
+            ws.touched,
+        )
+    indptr, targets, w = jump.weights(support)
+    return _jump_scatter(prev.values, indptr, targets, w, ws.acc, ws.mark, ws.touched)
+
+
+@numba.njit(cache=True)
+def _band_scatter(support, values, w, bounds, row_of, n, overhang, clamp, acc, mark, touched):
+    # scatter form of _predict from the states in `support`; the overhang is returned as one sum
+    nb = w.shape[0]
+    kk = (w.shape[2] - 1) // 2
+    n_t = 0
+    pending = 0.0
+    for q in range(support.size):
+        s = support[q]
+        a = values[q]
+        if a == 0.0:
+            continue
+        b = s // n
+        i = s - b * n
+        r = row_of[i]
+        lo = bounds[r]
+        hi = bounds[r + 1]
+        pending += a * overhang[s]
+        for b2 in range(nb):
+            base = b2 * n
+            for m in range(2 * kk + 1):
+                wt = w[b, b2, m]
+                if wt == 0.0:
+                    continue
+                j = i + m - kk
+                if j < lo or j >= hi:
+                    if not clamp:
+                        continue
+                    j = lo if j < lo else hi - 1
+                x = base + j
+                if not mark[x]:
+                    mark[x] = True
+                    touched[n_t] = x
+                    n_t += 1
+                acc[x] += wt * a
+    return n_t, pending
+
+
+@numba.njit(cache=True)
+def _jump_scatter(values, indptr, targets, w, acc, mark, touched):
+    n_t = 0
+    pending = 0.0
+    for q in range(values.size):
+        a = values[q]
+        kept = 0.0
+        for k in range(indptr[q], indptr[q + 1]):
+            x = targets[k]
+            if not mark[x]:
+                mark[x] = True
+                touched[n_t] = x
+                n_t += 1
+            acc[x] += w[k] * a
+            kept += w[k]
+        if kept < 1.0:
+            pending += a * (1.0 - kept)
+    return n_t, pending
+
+
+@numba.njit(cache=True)
+def _scatter_const(states, share, acc, mark, touched, n_t):
+    for x in states:
+        if not mark[x]:
+            mark[x] = True
+            touched[n_t] = x
+            n_t += 1
+        acc[x] += share
+    return n_t
+
+
+@numba.njit(cache=True)
+def _gather_reset(acc, mark, touched, n_t, lo, hi):
+    # the touched states in [lo, hi) with positive mass; every touched entry is reset to zero
+    idx = np.empty(n_t, dtype=np.int64)
+    vals = np.empty(n_t)
+    k = 0
+    for q in range(n_t):
+        x = touched[q]
+        v = acc[x]
+        acc[x] = 0.0
+        mark[x] = False
+        if x >= lo and x < hi and v > 0.0:
+            idx[k] = x
+            vals[k] = v
+            k += 1
+    return idx[:k], vals[:k]
+
+
+#: binary-exponent groups of predicted mass (doubles: exponents -1073 .. 1024)
+_N_BUCKETS = 2100
+_BUCKET0 = 1075
+
+
+@numba.njit(cache=True)
+def _bucket_order(vals):
+    """States grouped by binary exponent of their value, largest group first: O(M).
+
+    Returns ``order`` (M,) (positions into ``vals``, group by group), ``starts`` (G+1,) (group g
+    is ``order[starts[g]:starts[g+1]]``) and ``sums`` (G,) of the G non-empty groups.
+    """
+    m = vals.size
+    bucket = np.empty(m, dtype=np.int64)
+    counts = np.zeros(_N_BUCKETS, dtype=np.int64)
+    sums = np.zeros(_N_BUCKETS)
+    for q in range(m):
+        v = vals[q]
+        b = math.frexp(v)[1] + _BUCKET0 if v > 0.0 else 0
+        b = _N_BUCKETS - 1 - min(max(b, 0), _N_BUCKETS - 1)  # 0: the largest values
+        bucket[q] = b
+        counts[b] += 1
+        sums[b] += v
+    rank = np.full(_N_BUCKETS, -1, dtype=np.int64)
+    n_groups = 0
+    for b in range(_N_BUCKETS):
+        if counts[b] > 0:
+            rank[b] = n_groups
+            n_groups += 1
+    starts = np.zeros(n_groups + 1, dtype=np.int64)
+    gsum = np.zeros(n_groups)
+    for b in range(_N_BUCKETS):
+        if counts[b] > 0:
+            starts[rank[b] + 1] = counts[b]
+            gsum[rank[b]] = sums[b]
+    for g in range(n_groups):
+        starts[g + 1] += starts[g]
+    fill = starts[:-1].copy()
+    order = np.empty(m, dtype=np.int64)
+    for q in range(m):
+        g = rank[bucket[q]]
+        order[fill[g]] = q
+        fill[g] += 1
+    return order, starts, gsum
+
+
+# --- forward, backward, smoothing -----------------------------------------------------------
+
+
+def _jump_at(jumps: Sequence[Jump | None] | None, t: int) -> Jump | None:
+    return None if jumps is None or t == 0 else jumps[t]
 
 
 def forward(
-    startprob: np.ndarray, likelihood: np.ndarray, transition: TransitionOperator
+    startprob: np.ndarray,
+    likelihood: np.ndarray,
+    transition: TransitionOperator,
+    jumps: Sequence[Jump | None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Scaled forward algorithm (filtering) [Rabiner 1989].
 
@@ -487,6 +1080,8 @@ def forward(
         Emission likelihoods ``p(o_t | state)`` (any positive scale per step).
     transition : TransitionOperator
         A, with rows summing to 1.
+    jumps : sequence of T Jump or None, optional
+        ``jumps[t]`` replaces the band into step t (see :class:`Jump`).
 
     Returns
     -------
@@ -502,36 +1097,46 @@ def forward(
     log_scale = np.empty(n_t)
     step: FilterStep | None = None
     for t in range(n_t):
-        step = filter_step(step, startprob, transition, _table_emission(lik[t]), t=t)
+        step = filter_step(
+            step, startprob, transition, _table_emission(lik[t]), t=t, jump=_jump_at(jumps, t)
+        )
         alpha[t] = step.alpha
         log_scale[t] = step.log_scale
     return alpha, log_scale
 
 
 def backward(
-    likelihood: np.ndarray, transition: TransitionOperator, log_scale: np.ndarray
+    likelihood: np.ndarray,
+    transition: TransitionOperator,
+    log_scale: np.ndarray,
+    jumps: Sequence[Jump | None] | None = None,
 ) -> np.ndarray:
-    """Scaled backward pass: (T, S) beta with ``beta[t] = A (lik[t+1] beta[t+1]) / c[t+1]``."""
+    """Scaled backward pass: (T, S) beta with ``beta[t] = A_{t+1} (lik[t+1] beta[t+1]) / c[t+1]``."""
     lik = np.asarray(likelihood, dtype=np.float64)
     n_t, n_s = lik.shape
     scale = np.exp(np.asarray(log_scale, dtype=np.float64))
     beta = np.empty((n_t, n_s))
     beta[-1] = 1.0
     for t in range(n_t - 2, -1, -1):
-        beta[t] = transition.backward(lik[t + 1] * beta[t + 1]) / scale[t + 1]
+        op = step_operator(transition, _jump_at(jumps, t + 1))
+        beta[t] = op.backward(lik[t + 1] * beta[t + 1]) / scale[t + 1]
     return beta
 
 
 def forward_backward(
-    startprob: np.ndarray, likelihood: np.ndarray, transition: TransitionOperator
+    startprob: np.ndarray,
+    likelihood: np.ndarray,
+    transition: TransitionOperator,
+    jumps: Sequence[Jump | None] | None = None,
 ) -> tuple[np.ndarray, float]:
-    """Smoothed posteriors (forward-backward, Rabiner 1989).
+    """Smoothed posteriors (forward-backward, Rabiner 1989), holding the (T, S) tables.
 
     Parameters
     ----------
     startprob : (S,) float
     likelihood : (T, S) float
     transition : TransitionOperator
+    jumps : sequence of T Jump or None, optional
 
     Returns
     -------
@@ -540,9 +1145,89 @@ def forward_backward(
     log_likelihood : float
         ``log p(o_0..T-1)`` (in the units of ``likelihood``).
     """
-    alpha, log_scale = forward(startprob, likelihood, transition)
-    beta = backward(likelihood, transition, log_scale)
+    alpha, log_scale = forward(startprob, likelihood, transition, jumps)
+    beta = backward(likelihood, transition, log_scale, jumps)
     return alpha * beta, float(log_scale.sum())
+
+
+def smooth(
+    startprob: np.ndarray,
+    emission: Callable[[int], np.ndarray],
+    n_steps: int,
+    transition: TransitionOperator,
+    visit: Callable[[int, np.ndarray], None],
+    jumps: Sequence[Jump | None] | None = None,
+    checkpoint_every: int | None = None,
+) -> float:
+    """Forward-backward in O(sqrt(T) S) memory: a checkpointed forward pass.
+
+    The forward pass keeps the filtered step every ``checkpoint_every`` steps (default
+    ``ceil(sqrt(T / 2))``); the backward pass, segment by segment from the end, recomputes a
+    segment's filtered steps from its checkpoint with the same :func:`filter_step` (so they are
+    bit for bit those of the forward pass) and runs the backward recursion through it. Memory:
+    ``T / k`` checkpoints plus ``2 k`` vectors of a segment (filtered and emission), S float64
+    each; ``emission(t)`` is called twice per step (as the full-table form needs).
+
+    Parameters
+    ----------
+    startprob : (S,) float
+    emission : callable t -> (S,) float
+        Emission likelihoods of step t (must be the same on every call).
+    n_steps : int
+        T >= 1.
+    transition : TransitionOperator
+    visit : callable (t, posterior (S,)) -> None
+        Called with each smoothed posterior, t = T-1 down to 0 (the array is reused after the
+        call returns).
+    jumps : sequence of T Jump or None, optional
+    checkpoint_every : int, optional
+
+    Returns
+    -------
+    float
+        The log-likelihood ``sum_t log c_t``.
+    """
+    if n_steps < 1:
+        raise ValueError("need at least one step")
+    k = int(checkpoint_every or max(1, int(np.ceil(np.sqrt(n_steps / 2)))))
+    checkpoints: dict[int, FilterStep] = {}
+    log_scale = np.empty(n_steps)
+    step: FilterStep | None = None
+    for t in range(n_steps):
+        step = filter_step(
+            step,
+            startprob,
+            transition,
+            _table_emission(emission(t)),
+            t=t,
+            jump=_jump_at(jumps, t),
+        )
+        log_scale[t] = step.log_scale
+        if t % k == 0:
+            checkpoints[t] = step
+    y_next: np.ndarray | None = None  # lik[t+1] * beta[t+1] of the step after the segment
+    for a in range(((n_steps - 1) // k) * k, -1, -k):
+        b = min(a + k, n_steps)
+        alphas: list[np.ndarray] = []
+        liks: list[np.ndarray] = []
+        seg: FilterStep = checkpoints.pop(a)
+        for t in range(a, b):
+            lik_t = np.asarray(emission(t), dtype=np.float64)
+            if t > a:
+                seg = filter_step(
+                    seg, startprob, transition, _table_emission(lik_t), t=t, jump=_jump_at(jumps, t)
+                )
+            alphas.append(seg.alpha)
+            liks.append(lik_t)
+        for t in range(b - 1, a - 1, -1):
+            if y_next is None:
+                beta = np.ones(transition.n_states)
+            else:
+                op = step_operator(transition, _jump_at(jumps, t + 1))
+                beta = op.backward(y_next) / np.exp(log_scale[t + 1])
+            visit(t, alphas[t - a] * beta)
+            y_next = liks[t - a] * beta
+    return float(log_scale.sum())
 
 
 def forward_backward_best(
@@ -551,23 +1236,27 @@ def forward_backward_best(
     n_steps: int,
     transition: TransitionOperator,
     n_groups: int | None = None,
+    jumps: Sequence[Jump | None] | None = None,
+    checkpoint_every: int | None = None,
 ) -> SmoothedBest:
     """Forward-backward keeping only the most probable state (and group) per step.
 
-    Holds the (T, S) filtered table but no emission table: ``emission(t)`` is called twice per
-    step (forward and backward pass), so memory is T*S float64 plus O(S).
+    Runs :func:`smooth` (O(sqrt(T) S) memory, no (T, S) table).
 
     Parameters
     ----------
     startprob : (S,) float
     emission : callable t -> (S,) float
-        Emission likelihoods of step t (must be the same on both calls).
+        Emission likelihoods of step t (must be the same on every call).
     n_steps : int
         T.
     transition : TransitionOperator
     n_groups : int, optional
         G, dividing S: states ``s`` with the same ``s mod G`` form a group (e.g. the two
         directions of a tree); the group posterior is their sum.
+    jumps : sequence of T Jump or None, optional
+    checkpoint_every : int, optional
+        Checkpoint spacing of :func:`smooth`.
 
     Returns
     -------
@@ -575,26 +1264,18 @@ def forward_backward_best(
     """
     n_s = transition.n_states
     groups = n_groups or n_s
-    alpha = np.empty((n_steps, n_s))
-    log_scale = np.empty(n_steps)
-    step: FilterStep | None = None
-    for t in range(n_steps):
-        step = filter_step(step, startprob, transition, _table_emission(emission(t)), t=t)
-        alpha[t] = step.alpha
-        log_scale[t] = step.log_scale
     best_state = np.empty(n_steps, dtype=np.int64)
     best = np.empty(n_steps, dtype=np.int64)
     prob = np.empty(n_steps)
-    beta = np.ones(n_s)
-    for t in range(n_steps - 1, -1, -1):
-        if t < n_steps - 1:
-            beta = transition.backward(emission(t + 1) * beta) / np.exp(log_scale[t + 1])
-        post = alpha[t] * beta
+
+    def visit(t: int, post: np.ndarray) -> None:
         best_state[t] = int(np.argmax(post))
         grouped = post.reshape(-1, groups).sum(axis=0) if groups != n_s else post
         best[t] = int(np.argmax(grouped))
         prob[t] = grouped[best[t]]
-    return SmoothedBest(best, prob, best_state, float(log_scale.sum()))
+
+    ll = smooth(startprob, emission, n_steps, transition, visit, jumps, checkpoint_every)
+    return SmoothedBest(best, prob, best_state, ll)
 
 
 @dataclass(frozen=True)

@@ -77,6 +77,7 @@ class ExperimentName(StrEnum):
     CALIBRATION = "calibration"
     LOCALISATION = "localisation"
     POSES = "poses"
+    TURNS = "turns"
     ALL = "all"
 
 
@@ -115,6 +116,7 @@ EXPERIMENTS: dict[ExperimentName, Runner] = {
     ExperimentName.CALIBRATION: _lazy(_RUNS, "run_calibration"),
     ExperimentName.LOCALISATION: _lazy(_RUNS, "run_localisation"),
     ExperimentName.POSES: _lazy("treeloc.experiments.poses", "run_poses"),
+    ExperimentName.TURNS: _lazy("treeloc.experiments.turns", "run_turns"),
 }
 
 
