@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Similarity2D", "fit_similarity"]
+__all__ = ["AlongTrackSimilarity", "Similarity2D", "fit_along_track", "fit_similarity"]
 
 
 @dataclass(frozen=True)
@@ -144,3 +144,103 @@ def fit_similarity(
         else float(np.sqrt(np.mean(r**2)))
     )
     return Similarity2D(fit.scale, fit.theta, fit.translation, rms, int(inl.sum()))
+
+
+@dataclass(frozen=True)
+class AlongTrackSimilarity:
+    """Local query-to-map transforms along a pass, for a drifting odometry frame (ours).
+
+    The fit at anchor ``a`` weights each matched pair by its prior weight times
+    ``exp(-(along - a)^2 / (2 window^2))``; a point at ``along`` is mapped by the two anchors
+    around it and the results blended linearly, so the transform varies smoothly along the pass.
+
+    Attributes
+    ----------
+    anchors : (A,) float64
+        Along-pass positions of the local fits, increasing (m).
+    fits : tuple of Similarity2D
+        The fit at each anchor.
+    """
+
+    anchors: np.ndarray
+    fits: tuple[Similarity2D, ...]
+
+    def _blend(self, along: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        a = np.asarray(along, dtype=np.float64).ravel()
+        if self.anchors.size == 1:
+            z = np.zeros(a.size, np.int64)
+            return z, z, np.zeros(a.size)
+        hi = np.clip(np.searchsorted(self.anchors, a), 1, self.anchors.size - 1)
+        lo = hi - 1
+        span = self.anchors[hi] - self.anchors[lo]
+        f = np.clip((a - self.anchors[lo]) / np.where(span > 0, span, 1.0), 0.0, 1.0)
+        return lo, hi, f
+
+    def _map(self, xy: np.ndarray, along: np.ndarray, inverse: bool) -> np.ndarray:
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        lo, hi, f = self._blend(along)
+        fits = [g.inverse() if inverse else g for g in self.fits]
+        # out = (1 - f) T_lo(x) + f T_hi(x)
+        out = np.zeros_like(xy)
+        for k in np.unique(np.concatenate([lo, hi])).tolist():
+            m_lo, m_hi = lo == k, hi == k
+            if m_lo.any():
+                out[m_lo] += fits[k].apply(xy[m_lo]) * (1.0 - f[m_lo])[:, None]
+            if m_hi.any():
+                out[m_hi] += fits[k].apply(xy[m_hi]) * f[m_hi][:, None]
+        return out
+
+    def apply(self, xy: np.ndarray, along: np.ndarray) -> np.ndarray:
+        """(N, 2) query-frame points at along-pass positions (N,) -> (N, 2) map-frame points."""
+        return self._map(xy, along, inverse=False)
+
+    def inverse_apply(self, map_xy: np.ndarray, along: np.ndarray) -> np.ndarray:
+        """(N, 2) map-frame points expected at along-pass positions (N,) -> query frame."""
+        return self._map(map_xy, along, inverse=True)
+
+
+def fit_along_track(
+    query_xy: np.ndarray,
+    map_xy: np.ndarray,
+    along: np.ndarray,
+    weights: np.ndarray | None = None,
+    window_m: float = 25.0,
+    with_scale: bool = False,
+    huber_m: float = 0.3,
+) -> AlongTrackSimilarity:
+    """Local robust fits (:func:`fit_similarity`) at anchors every ``window_m / 2`` along a pass.
+
+    Parameters
+    ----------
+    query_xy, map_xy : (N, 2) float
+        Matched positions, query frame and map frame.
+    along : (N,) float
+        Along-pass position of each pair in the query (m).
+    weights : (N,) float, optional
+        Prior weight of each pair (e.g. the match posterior).
+    window_m : float
+        Gaussian sigma of the along-pass window of each fit (m).
+    with_scale, huber_m
+        As for :func:`fit_similarity` (rigid by default: a short, nearly straight stretch of
+        trunks fixes a rotation and a shift better than a scale).
+
+    Raises
+    ------
+    ValueError
+        Fewer than 2 distinct pairs with positive weight.
+    """
+    s = np.asarray(along, dtype=np.float64).ravel()
+    prior = np.ones(s.size) if weights is None else np.asarray(weights, dtype=np.float64).ravel()
+    ok = np.isfinite(s) & (prior > 0)
+    if ok.sum() < 2:
+        raise ValueError("need at least 2 distinct matched positions")
+    lo, hi = float(s[ok].min()), float(s[ok].max())
+    step = max(0.5 * window_m, 1e-6)
+    n = max(1, int(np.ceil((hi - lo) / step)) + 1)
+    anchors = lo + step * np.arange(n) if n > 1 else np.array([0.5 * (lo + hi)])
+    fits = []
+    for a in anchors:
+        w = prior * np.exp(-0.5 * ((s - a) / window_m) ** 2)
+        w = np.where(ok, np.maximum(w, 1e-12 * prior), 0.0)
+        fits.append(fit_similarity(query_xy, map_xy, w, with_scale=with_scale, huber_m=huber_m))
+    return AlongTrackSimilarity(np.asarray(anchors, dtype=np.float64), tuple(fits))

@@ -86,12 +86,30 @@ def run_map(
         likelihood_source="default",
     )
     provenance.pop("command")
-    tree_map = TreeMap.from_survey_trees(result, provenance, crs=crs)
+    survey_row = _survey_info(provenance["inputs"])
+    tree_map = TreeMap.from_survey_trees(result, provenance, crs=crs, survey=survey_row)
     write_map(output, tree_map, overwrite=overwrite)
     return MapSummary(
         output, len(result.trees), int(result.trees.small.sum()), len(result.passes), len(s),
         time.perf_counter() - t0, t_read,
     )  # fmt: skip
+
+
+def _utc_now() -> str:
+    """Now, as the GeoPackage DATETIME ``YYYY-MM-DDTHH:MM:SS.sssZ``."""
+    t = time.time()
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t)) + f".{int(t % 1 * 1000):03d}Z"
+
+
+def _survey_info(inputs: list[dict[str, Any]]) -> dict[str, Any]:
+    """A survey's identity for the map's surveys table: when, the checksums of its files."""
+    from treeloc.io.mapfile import survey_fingerprint
+
+    return {
+        "recorded_utc": _utc_now(),
+        "fingerprint": survey_fingerprint(inputs),
+        "inputs": json.dumps(inputs),
+    }
 
 
 def query_config(tree_map: Any, config: Path | None, overrides: list[str] | None) -> TreelocConfig:
@@ -170,6 +188,7 @@ def run_localise(
         "y": t.y + s.origin[1],
         "width": t.width,
         "tree_id": mt.tree_id[matches.tree],
+        "plant_id": mt.plant_id[matches.tree],
         "probability": matches.probability,
         "map_row_id": mt.row_id[matches.tree],
         "map_index": mt.index[matches.tree],
@@ -273,3 +292,123 @@ def config_text(map_path: Path | None = None, fmt: str = "yaml", config: Path | 
     import yaml
 
     return str(yaml.safe_dump(data, sort_keys=False, default_flow_style=False))
+
+
+@dataclass(frozen=True)
+class UpdateSummary:
+    """What ``treeloc update`` did."""
+
+    map_path: Path
+    survey_id: int
+    n_observed: int
+    n_recorded: int
+    n_missing: int
+    n_new: int
+    n_localised_passes: int
+    n_passes: int
+    forced: bool
+    seconds: float
+
+    def __str__(self) -> str:
+        again = " (recorded again, --force)" if self.forced else ""
+        return (
+            f"{self.map_path}: survey {self.survey_id}{again}: {self.n_observed} trees observed in "
+            f"{self.n_passes} passes ({self.n_localised_passes} tied to the map), {self.n_recorded} "
+            f"recorded in the history; {self.n_missing} plants missing, {self.n_new} new; "
+            f"{self.seconds:.1f} s"
+        )
+
+
+def run_update(
+    map_path: Path,
+    survey: Path,
+    changes: Path | None = None,
+    trajectory: Path | None = None,
+    force: bool = False,
+    config: Path | None = None,
+    sensor_side: int = 1,
+    overwrite: bool = False,
+    progress: Progress = None,
+    overrides: list[str] | None = None,
+) -> UpdateSummary:
+    """``treeloc update``: localise a survey against the map (offline, mirrored model, gear
+    known), record its observations in the map's history and the changes it saw; the map is
+    replaced atomically (copy, change, rename), CHANGES.csv (and its run.json) written with it.
+    """
+    import numpy as np
+
+    from treeloc.inventory import CHANGE_COLUMNS, update_inventory
+    from treeloc.io.export import write_csv
+    from treeloc.io.mapfile import apply_update, read_map
+    from treeloc.io.provenance import run_record
+    from treeloc.io.survey import load_survey
+    from treeloc.localise import localise_trees
+    from treeloc.pipeline import map_survey
+
+    outputs = [] if changes is None else [changes, run_json_path(changes)]
+    for o in outputs:
+        check_output(o, overwrite)
+    t0 = time.perf_counter()
+    tree_map = read_map(map_path, history=False)
+    cfg = query_config(tree_map, config, overrides)
+    s = load_survey(survey, trajectory, sensor_side=sensor_side)
+    record = run_record(
+        "update", config=cfg.model_dump(mode="json"), inputs=[*s.sources, map_path], force=force
+    )
+    info = _survey_info(run_record("update", inputs=s.sources)["inputs"])
+    known = tree_map.surveys.fingerprint
+    again = np.flatnonzero((known == info["fingerprint"]) & (known != ""))
+    if again.size and not force:
+        sid = int(tree_map.surveys.survey_id[again[0]])
+        raise InputError(
+            survey,
+            f"already recorded in {map_path} as survey {sid} (same file checksums); --force records it again",
+        )
+    result = map_survey(s, cfg, progress)
+    matches = localise_trees(
+        tree_map,
+        result,
+        Mode.OFFLINE,
+        Direction.KNOWN,
+        MotionModel.MIRRORED,
+        None,
+        cfg.localisation,
+    )
+    survey_id = int(tree_map.surveys.survey_id.max(initial=-1)) + 1
+    upd = update_inventory(tree_map, result, matches, survey_id, cfg.inventory)
+    row = {
+        **info, "survey_id": survey_id, "kind": "update", "n_observed": upd.n_observed,
+        "n_recorded": len(upd.history), "n_new": upd.n_new, "n_missing": upd.n_missing,
+        "forced": bool(again.size), "time_start": upd.time_start, "time_end": upd.time_end,
+    }  # fmt: skip
+    record["survey_id"] = survey_id
+    c = upd.changes
+    if changes is None:
+        apply_update(map_path, upd, row)
+    else:
+        with atomic_paths(outputs, overwrite) as (tmp_csv, tmp_run):
+            write_csv(
+                tmp_csv, CHANGE_COLUMNS, {k: c.column(k) for k in CHANGE_COLUMNS}, overwrite=True
+            )
+            tmp_run.write_text(json.dumps(record, indent=1))
+            apply_update(map_path, upd, row)
+    return UpdateSummary(
+        map_path, survey_id, upd.n_observed, len(upd.history), upd.n_missing, upd.n_new,
+        upd.n_localised_passes, upd.n_passes, bool(again.size), time.perf_counter() - t0,
+    )  # fmt: skip
+
+
+def run_history(
+    map_path: Path, output: Path, plant: int | None = None, overwrite: bool = False
+) -> str:
+    """``treeloc history``: the map's history (or one plant's) as HISTORY.csv (``-``: stdout)."""
+    from treeloc.io.export import STDOUT, export_history
+    from treeloc.io.mapfile import read_history
+
+    to_stdout = str(output) == STDOUT
+    if not to_stdout:
+        check_output(output, overwrite)
+    h = read_history(map_path, plant)
+    export_history(output, h, overwrite=overwrite)
+    what = f"plant {plant}" if plant is not None else f"{len(set(h.plant_id.tolist()))} plants"
+    return f"{'stdout' if to_stdout else output}: {len(h)} observations of {what} in {len(set(h.survey_id.tolist()))} surveys"

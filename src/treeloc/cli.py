@@ -43,7 +43,12 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
-    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")] = False,
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_version, is_eager=True, help="Print the version and exit."
+        ),
+    ] = False,
 ) -> None:
     """Tree recognition and GPS-free localisation in orchards from 2D LiDAR."""
 
@@ -66,10 +71,30 @@ def _console():  # type: ignore[no-untyped-def]
     return Console(stderr=True)
 
 
-SurveyArg = Annotated[Path, typer.Argument(help="A survey folder (points.laz + trajectory.csv), or a LAS/LAZ file with -t.")]
-TrajOpt = Annotated[Path | None, typer.Option("-t", "--trajectory", help="Trajectory CSV, when SURVEY names a points file.")]
-ConfigOpt = Annotated[Path | None, typer.Option("--config", help="JSON or YAML file of pipeline settings (see `treeloc config show`).")]
-SetOpt = Annotated[list[str] | None, typer.Option("--set", metavar="SECTION.KEY=VALUE", help="Override one setting, e.g. --set segmentation.gap_min_m=0.8 (repeatable).")]
+SurveyArg = Annotated[
+    Path,
+    typer.Argument(
+        help="A survey folder (points.laz + trajectory.csv), or a LAS/LAZ file with -t."
+    ),
+]
+TrajOpt = Annotated[
+    Path | None,
+    typer.Option("-t", "--trajectory", help="Trajectory CSV, when SURVEY names a points file."),
+]
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--config", help="JSON or YAML file of pipeline settings (see `treeloc config show`)."
+    ),
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set",
+        metavar="SECTION.KEY=VALUE",
+        help="Override one setting, e.g. --set segmentation.gap_min_m=0.8 (repeatable).",
+    ),
+]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or summaries.")]
 SideOpt = Annotated[SensorSide, typer.Option("--sensor-side", help="Side the LiDAR looks to.")]
 
@@ -81,9 +106,14 @@ def map_cmd(
     trajectory: TrajOpt = None,
     config: ConfigOpt = None,
     overrides: SetOpt = None,
-    crs: Annotated[str | None, typer.Option("--crs", help="CRS of the survey frame, e.g. EPSG:32754 (default: unset).")] = None,
+    crs: Annotated[
+        str | None,
+        typer.Option("--crs", help="CRS of the survey frame, e.g. EPSG:32754 (default: unset)."),
+    ] = None,
     sensor_side: SideOpt = SensorSide.right,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing map.")] = False,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an existing map.")
+    ] = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Map a survey: row passes, 0.2 m slices, HSMM segmentation, one tree per segment -> GeoPackage."""
@@ -91,8 +121,15 @@ def map_cmd(
         from treeloc.app import run_map
 
         summary = run_map(
-            survey, output, trajectory, config, crs, 1 if sensor_side is SensorSide.right else -1,
-            overwrite, _progress(quiet), overrides,
+            survey,
+            output,
+            trajectory,
+            config,
+            crs,
+            1 if sensor_side is SensorSide.right else -1,
+            overwrite,
+            _progress(quiet),
+            overrides,
         )
     except TreelocError as exc:
         _fail(str(exc))
@@ -102,22 +139,41 @@ def map_cmd(
 
 @app.command("export")
 def export_cmd(
-    map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="A map written by `treeloc map`.")],
-    trees: Annotated[Path | None, typer.Option("--trees", help="Write the trees as CSV here.")] = None,
-    rows: Annotated[Path | None, typer.Option("--rows", help="Write the row passes as CSV here.")] = None,
+    map_path: Annotated[
+        Path, typer.Argument(metavar="MAP.gpkg", help="A map written by `treeloc map`.")
+    ],
+    trees: Annotated[
+        Path | None, typer.Option("--trees", help="Write the per-side trees as CSV here.")
+    ] = None,
+    rows: Annotated[
+        Path | None, typer.Option("--rows", help="Write the row passes as CSV here.")
+    ] = None,
+    plants: Annotated[
+        Path | None,
+        typer.Option("--plants", help="Write the plants (one per physical tree) as CSV here."),
+    ] = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace existing outputs.")
+    ] = False,
 ) -> None:
-    """Export a map's trees and row passes as CSV (contract columns)."""
-    if trees is None and rows is None:
-        _fail("nothing to export: give --trees and/or --rows")
+    """Export a map's trees, row passes and plants as CSV (contract columns)."""
+    if trees is None and rows is None and plants is None:
+        _fail("nothing to export: give --trees, --rows and/or --plants")
     try:
-        from treeloc.io.export import export_rows, export_trees
+        from treeloc.io.atomic import check_output
+        from treeloc.io.export import export_plants, export_rows, export_trees
         from treeloc.io.mapfile import read_map
 
-        m = read_map(map_path)
-        if trees is not None:
-            export_trees(trees, m)
-        if rows is not None:
-            export_rows(rows, m)
+        jobs = [
+            (o, f)
+            for o, f in ((trees, export_trees), (rows, export_rows), (plants, export_plants))
+            if o is not None
+        ]
+        for o, _ in jobs:
+            check_output(o, overwrite)
+        m = read_map(map_path, history=False)
+        for o, f in jobs:
+            f(o, m, overwrite)
     except TreelocError as exc:
         _fail(str(exc))
 
@@ -125,17 +181,43 @@ def export_cmd(
 @app.command("localise")
 def localise_cmd(
     survey: SurveyArg,
-    map_path: Annotated[Path, typer.Option("-m", "--map", help="The map GeoPackage to localise against.")],
+    map_path: Annotated[
+        Path, typer.Option("-m", "--map", help="The map GeoPackage to localise against.")
+    ],
     output: Annotated[Path, typer.Option("-o", "--output", help="MATCHES.csv to write.")],
     trajectory: TrajOpt = None,
-    mode: Annotated[Mode, typer.Option("--mode", help="online: filtering (forward); offline: smoothing (forward-backward).")] = Mode.OFFLINE,
-    direction: Annotated[Direction, typer.Option("--direction", help="known: the gear (forward/reverse) is read from the trajectory; unknown: either way along a row.")] = Direction.KNOWN,
-    start_row: Annotated[int | None, typer.Option("--start-row", help="Map row the vehicle starts in (default: anywhere, kidnapped).")] = None,
-    model: Annotated[MotionModel, typer.Option("--model", help="mirrored: direction of travel is part of the state, reverse gear sees mirrored signatures (ours); paper: the paper's directed/undirected models.")] = MotionModel.MIRRORED,
+    mode: Annotated[
+        Mode,
+        typer.Option(
+            "--mode", help="online: filtering (forward); offline: smoothing (forward-backward)."
+        ),
+    ] = Mode.OFFLINE,
+    direction: Annotated[
+        Direction,
+        typer.Option(
+            "--direction",
+            help="known: the gear (forward/reverse) is read from the trajectory; unknown: either way along a row.",
+        ),
+    ] = Direction.KNOWN,
+    start_row: Annotated[
+        int | None,
+        typer.Option(
+            "--start-row", help="Map row the vehicle starts in (default: anywhere, kidnapped)."
+        ),
+    ] = None,
+    model: Annotated[
+        MotionModel,
+        typer.Option(
+            "--model",
+            help="mirrored: direction of travel is part of the state, reverse gear sees mirrored signatures (ours); paper: the paper's directed/undirected models.",
+        ),
+    ] = MotionModel.MIRRORED,
     config: ConfigOpt = None,
     overrides: SetOpt = None,
     sensor_side: SideOpt = SensorSide.right,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output.")] = False,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an existing output.")
+    ] = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Localise a survey's trees against a map by their height signatures (HMM over map trees)."""
@@ -143,8 +225,18 @@ def localise_cmd(
         from treeloc.app import run_localise
 
         summary = run_localise(
-            survey, map_path, output, trajectory, mode, direction, start_row, config,
-            1 if sensor_side is SensorSide.right else -1, overwrite, _progress(quiet), model,
+            survey,
+            map_path,
+            output,
+            trajectory,
+            mode,
+            direction,
+            start_row,
+            config,
+            1 if sensor_side is SensorSide.right else -1,
+            overwrite,
+            _progress(quiet),
+            model,
             overrides,
         )
     except TreelocError as exc:
@@ -153,9 +245,91 @@ def localise_cmd(
         typer.echo(summary)
 
 
+@app.command("update")
+def update_cmd(
+    map_path: Annotated[
+        Path, typer.Argument(metavar="MAP.gpkg", help="The map to update (replaced atomically).")
+    ],
+    survey: SurveyArg,
+    changes: Annotated[
+        Path | None,
+        typer.Option(
+            "--changes", help="Write the changes seen (missing and new plants) as CSV here."
+        ),
+    ] = None,
+    trajectory: TrajOpt = None,
+    force: Annotated[
+        bool,
+        typer.Option(
+            "--force", help="Record a survey the map already holds (same file checksums) again."
+        ),
+    ] = False,
+    config: ConfigOpt = None,
+    overrides: SetOpt = None,
+    sensor_side: SideOpt = SensorSide.right,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an existing CHANGES.csv.")
+    ] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Localise a survey against the map, record its observations in the history, mark missing plants and add new trees."""
+    try:
+        from treeloc.app import run_update
+
+        summary = run_update(
+            map_path,
+            survey,
+            changes,
+            trajectory,
+            force,
+            config,
+            1 if sensor_side is SensorSide.right else -1,
+            overwrite,
+            _progress(quiet),
+            overrides,
+        )
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(summary, err=changes is not None and str(changes) == "-")
+
+
+@app.command("history")
+def history_cmd(
+    map_path: Annotated[
+        Path, typer.Argument(metavar="MAP.gpkg", help="A map written by `treeloc map`.")
+    ],
+    output: Annotated[
+        Path, typer.Option("-o", "--output", help="HISTORY.csv to write (- for standard output).")
+    ],
+    plant: Annotated[
+        int | None, typer.Option("--plant", help="Only this plant's observations.")
+    ] = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an existing output.")
+    ] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Write the map's history: one row per observation of a tree, per survey."""
+    try:
+        from treeloc.app import run_history
+
+        summary = run_history(map_path, output, plant, overwrite)
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(summary, err=str(output) == "-")
+
+
 @app.command("calibrate")
 def calibrate_cmd(
-    map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="The map whose match likelihood is calibrated (updated in place, atomically).")],
+    map_path: Annotated[
+        Path,
+        typer.Argument(
+            metavar="MAP.gpkg",
+            help="The map whose match likelihood is calibrated (updated in place, atomically).",
+        ),
+    ],
     surveys: Annotated[list[Path], typer.Argument(help="Repeat surveys of mapped rows.")],
     config: ConfigOpt = None,
     overrides: SetOpt = None,
@@ -172,7 +346,9 @@ def calibrate_cmd(
         typer.echo(summary)
 
 
-config_app = typer.Typer(help="Pipeline settings: see the defaults or a map's stored config.", no_args_is_help=True)
+config_app = typer.Typer(
+    help="Pipeline settings: see the defaults or a map's stored config.", no_args_is_help=True
+)
 app.add_typer(config_app, name="config")
 
 
@@ -183,8 +359,13 @@ class ConfigFormat(str, Enum):
 
 @config_app.command("show")
 def config_show_cmd(
-    map_path: Annotated[Path | None, typer.Option("--map", "-m", help="Show this map's stored config instead of the defaults.")] = None,
-    fmt: Annotated[ConfigFormat, typer.Option("--format", help="Output format.")] = ConfigFormat.yaml,
+    map_path: Annotated[
+        Path | None,
+        typer.Option("--map", "-m", help="Show this map's stored config instead of the defaults."),
+    ] = None,
+    fmt: Annotated[
+        ConfigFormat, typer.Option("--format", help="Output format.")
+    ] = ConfigFormat.yaml,
     config: ConfigOpt = None,
     overrides: SetOpt = None,
 ) -> None:
@@ -202,10 +383,20 @@ def config_show_cmd(
 
 @app.command("experiment")
 def experiment_cmd(
-    name: Annotated[str, typer.Argument(help="table1, table2, fig4, fig5, fig11, fig12, segmentation, reverse, calibration, or all.")],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for plots and CSVs.")] = Path("experiments-out"),
+    name: Annotated[
+        str,
+        typer.Argument(
+            help="table1, table2, fig4, fig5, fig11, fig12, segmentation, reverse, calibration, or all."
+        ),
+    ],
+    output: Annotated[
+        Path, typer.Option("-o", "--output", help="Folder for plots and CSVs.")
+    ] = Path("experiments-out"),
     seeds: Annotated[int, typer.Option("--seeds", min=1, help="Orchard seeds to run over.")] = 3,
-    small: Annotated[bool, typer.Option("--small", help="Tiny orchards (a quick check, not the paper's numbers).")] = False,
+    small: Annotated[
+        bool,
+        typer.Option("--small", help="Tiny orchards (a quick check, not the paper's numbers)."),
+    ] = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Reproduce the paper's tables and figures on simulated surveys; prints ours beside the paper's."""
@@ -219,9 +410,21 @@ def experiment_cmd(
 
 @app.command("demo")
 def demo_cmd(
-    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for the simulated surveys, the map and the matches.")] = Path("treeloc-demo"),
-    orchard_seed: Annotated[int, typer.Option("--orchard-seed", help="Which simulated orchard.")] = 0,
-    full: Annotated[bool, typer.Option("--full", help="A full-size orchard (about a minute) instead of the tiny one.")] = False,
+    output: Annotated[
+        Path,
+        typer.Option(
+            "-o", "--output", help="Folder for the simulated surveys, the map and the matches."
+        ),
+    ] = Path("treeloc-demo"),
+    orchard_seed: Annotated[
+        int, typer.Option("--orchard-seed", help="Which simulated orchard.")
+    ] = 0,
+    full: Annotated[
+        bool,
+        typer.Option(
+            "--full", help="A full-size orchard (about a minute) instead of the tiny one."
+        ),
+    ] = False,
 ) -> None:
     """The main job on a built-in example: simulate an orchard and a repeat scan, map, localise, score."""
     try:

@@ -27,6 +27,7 @@ __all__ = [
     "DirectionModel",
     "Family",
     "GroundConfig",
+    "InventoryConfig",
     "Likelihood",
     "LocaliserConfig",
     "Mode",
@@ -469,6 +470,64 @@ class SelfCalibrationConfig(BaseModel):
     smoother_iterations: int = Field(2, ge=1)
 
 
+class InventoryConfig(BaseModel):
+    """Plants (one per physical tree) and their inventory across surveys (ours).
+
+    Attributes
+    ----------
+    plant_reach_m : float
+        Two per-side trees (of two passes) are one plant when their trunk estimates are at most
+        this far apart; an observed tree farther than this from every plant may be a new tree.
+    parallel_tolerance_rad : float
+        Passes whose headings differ by more than this (modulo pi) never see the same line.
+    line_min_overlap : float
+        Two passes see the same line when at least this fraction of the shorter one's trees has a
+        trunk within ``plant_reach_m`` of a trunk of the other.
+    match_min_probability : float
+        Matches of a survey at least this probable are used to align it to the map and are
+        recorded in the history (when their trunk maps within ``plant_reach_m`` of the tree).
+    pass_min_matches : int
+        A query pass is localised (aligned, searched for changes) with at least this many
+        such matches.
+    align_window_m : float
+        Scale of the along-pass window (Gaussian sigma) of the local query-to-map fits: the
+        odometry frame of a query drifts, so each stretch is aligned by its own neighbours.
+    empty_height_m : tuple of float
+        Slice evidence at a plant's expected position: a max slice height below the first
+        value is empty (nothing there), above the second is a tree; linear in between.
+    empty_window_m : float
+        Half-width of the window around the expected trunk position searched for a tree.
+    change_min_probability : float
+        A plant is reported missing (or an observation new) when at least this probable.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    plant_reach_m: float = Field(1.5, gt=0, description="max trunk distance of one plant's sides")
+    parallel_tolerance_rad: float = Field(
+        0.35, gt=0, lt=1.5708, description="max heading difference (mod pi) of passes of one line"
+    )
+    line_min_overlap: float = Field(
+        0.3, gt=0, le=1, description="fraction of coinciding trunks for two passes to share a line"
+    )
+    match_min_probability: float = Field(
+        0.5, ge=0, le=1, description="matches used for alignment and recorded in the history"
+    )
+    pass_min_matches: int = Field(3, ge=2, description="matches a query pass needs to be aligned")
+    align_window_m: float = Field(
+        25.0, gt=0, description="along-pass sigma of the local query-to-map fits"
+    )
+    empty_height_m: tuple[float, float] = Field(
+        (0.6, 1.1), description="slice heights: below = nothing there, above = a tree"
+    )
+    empty_window_m: float = Field(
+        0.6, gt=0, description="half-width of the window searched at an expected trunk"
+    )
+    change_min_probability: float = Field(
+        0.5, gt=0, le=1, description="probability above which a change is reported"
+    )
+
+
 class TreelocConfig(BaseModel):
     """The whole pipeline's settings, paper defaults.
 
@@ -486,6 +545,7 @@ class TreelocConfig(BaseModel):
     localisation: LocaliserConfig = Field(default_factory=LocaliserConfig)
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     self_calibration: SelfCalibrationConfig = Field(default_factory=SelfCalibrationConfig)
+    inventory: InventoryConfig = Field(default_factory=InventoryConfig)
 
     @model_validator(mode="before")
     @classmethod
@@ -523,6 +583,9 @@ class TreelocConfig(BaseModel):
         lo, hi = self.trees.trunk_band_m
         if not 0 <= lo < hi:
             raise ValueError("trees.trunk_band_m must be (low, high) with 0 <= low < high")
+        lo, hi = self.inventory.empty_height_m
+        if not 0 <= lo < hi:
+            raise ValueError("inventory.empty_height_m must be (low, high) with 0 <= low < high")
         return self
 
     def to_json(self) -> str:

@@ -1,20 +1,88 @@
-"""CSV exports (CONTRACT: TREES.csv, ROWS.csv, MATCHES.csv), written atomically."""
+"""CSV exports (CONTRACT: TREES.csv, ROWS.csv, PLANTS.csv, MATCHES.csv, CHANGES.csv,
+HISTORY.csv), written atomically; ``-`` writes to standard output."""
 
 from __future__ import annotations
 
 import csv
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 from numpy.typing import NDArray
 
 from treeloc.io.atomic import atomic_path
-from treeloc.treemap import TreeMap
+from treeloc.treemap import HistoryTable, TreeMap
 
-TREES_COLUMNS = ("tree_id", "row_id", "index", "x", "y", "width", "height", "volume", "n_points", "small")
-ROWS_COLUMNS = ("row_id", "x0", "y0", "x1", "y1", "n_trees", "t_start", "t_end", "gear", "length_m")
-MATCHES_COLUMNS = ("obs_id", "pass_id", "time", "x", "y", "width", "tree_id", "probability", "map_row_id", "map_index")
+TREES_COLUMNS = (
+    "tree_id",
+    "row_id",
+    "index",
+    "x",
+    "y",
+    "width",
+    "height",
+    "volume",
+    "n_points",
+    "small",
+    "plant_id",
+)
+ROWS_COLUMNS = (
+    "row_id",
+    "x0",
+    "y0",
+    "x1",
+    "y1",
+    "n_trees",
+    "t_start",
+    "t_end",
+    "gear",
+    "length_m",
+    "line_id",
+    "line_side",
+)
+PLANTS_COLUMNS = (
+    "plant_id",
+    "x",
+    "y",
+    "height",
+    "width",
+    "volume",
+    "n_sides",
+    "status",
+    "line_id",
+    "along_m",
+)
+MATCHES_COLUMNS = (
+    "obs_id",
+    "pass_id",
+    "time",
+    "x",
+    "y",
+    "width",
+    "tree_id",
+    "probability",
+    "map_row_id",
+    "map_index",
+    "plant_id",
+)
+CHANGES_COLUMNS = ("plant_id", "status", "x", "y", "probability", "survey_id", "n_sides")
+HISTORY_COLUMNS = (
+    "plant_id",
+    "survey_id",
+    "time",
+    "height",
+    "width",
+    "volume",
+    "probability",
+    "tree_id",
+    "x",
+    "y",
+)
+
+#: the output name meaning standard output
+STDOUT = "-"
 
 
 def _fmt(v: object) -> str:
@@ -25,15 +93,29 @@ def _fmt(v: object) -> str:
     return str(v)
 
 
-def write_csv(path: str | Path, columns: Sequence[str], data: Mapping[str, NDArray[np.generic]], overwrite: bool = True) -> None:
-    """Write columns of equal length as CSV (floats at full precision), atomically."""
+def _rows(fh: TextIO, columns: Sequence[str], data: Mapping[str, NDArray[np.generic]]) -> None:
     n = len(next(iter(data.values()))) if data else 0
+    w = csv.writer(fh, lineterminator="\n")
+    w.writerow(columns)
+    cols = [list(np.asarray(data[c]).tolist()) for c in columns]
+    for i in range(n):
+        w.writerow([_fmt(c[i]) for c in cols])
+
+
+def write_csv(
+    path: str | Path,
+    columns: Sequence[str],
+    data: Mapping[str, NDArray[np.generic]],
+    overwrite: bool = True,
+) -> None:
+    """Write columns of equal length as CSV (floats at full precision), atomically; ``-``
+    (:data:`STDOUT`) writes to standard output."""
+    if str(path) == STDOUT:
+        _rows(sys.stdout, columns, data)
+        sys.stdout.flush()
+        return
     with atomic_path(Path(path), overwrite) as tmp, tmp.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(columns)
-        cols = [list(np.asarray(data[c]).tolist()) for c in columns]
-        for i in range(n):
-            w.writerow([_fmt(c[i]) for c in cols])
+        _rows(fh, columns, data)
 
 
 def export_trees(path: str | Path, m: TreeMap, overwrite: bool = True) -> None:
@@ -44,3 +126,13 @@ def export_trees(path: str | Path, m: TreeMap, overwrite: bool = True) -> None:
 def export_rows(path: str | Path, m: TreeMap, overwrite: bool = True) -> None:
     """ROWS.csv: one row per row pass (columns :data:`ROWS_COLUMNS`)."""
     write_csv(path, ROWS_COLUMNS, {c: m.rows.column(c) for c in ROWS_COLUMNS}, overwrite)
+
+
+def export_plants(path: str | Path, m: TreeMap, overwrite: bool = True) -> None:
+    """PLANTS.csv: one row per plant, every status (columns :data:`PLANTS_COLUMNS`)."""
+    write_csv(path, PLANTS_COLUMNS, {c: m.plants.column(c) for c in PLANTS_COLUMNS}, overwrite)
+
+
+def export_history(path: str | Path, h: HistoryTable, overwrite: bool = True) -> None:
+    """HISTORY.csv: one row per observation of a per-side tree (columns :data:`HISTORY_COLUMNS`)."""
+    write_csv(path, HISTORY_COLUMNS, {c: h.column(c) for c in HISTORY_COLUMNS}, overwrite)
