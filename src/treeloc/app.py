@@ -309,6 +309,11 @@ class UpdateSummary:
     forced: bool
     seconds: float
 
+    @property
+    def n_trees(self) -> int:
+        """Trees the survey observed (``batch update``'s count)."""
+        return self.n_observed
+
     def __str__(self) -> str:
         again = " (recorded again, --force)" if self.forced else ""
         return (

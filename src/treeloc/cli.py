@@ -43,12 +43,7 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
-    version: Annotated[
-        bool,
-        typer.Option(
-            "--version", callback=_version, is_eager=True, help="Print the version and exit."
-        ),
-    ] = False,
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")] = False,
 ) -> None:
     """Tree recognition and GPS-free localisation in orchards from 2D LiDAR."""
 
@@ -71,30 +66,10 @@ def _console():  # type: ignore[no-untyped-def]
     return Console(stderr=True)
 
 
-SurveyArg = Annotated[
-    Path,
-    typer.Argument(
-        help="A survey folder (points.laz + trajectory.csv), or a LAS/LAZ file with -t."
-    ),
-]
-TrajOpt = Annotated[
-    Path | None,
-    typer.Option("-t", "--trajectory", help="Trajectory CSV, when SURVEY names a points file."),
-]
-ConfigOpt = Annotated[
-    Path | None,
-    typer.Option(
-        "--config", help="JSON or YAML file of pipeline settings (see `treeloc config show`)."
-    ),
-]
-SetOpt = Annotated[
-    list[str] | None,
-    typer.Option(
-        "--set",
-        metavar="SECTION.KEY=VALUE",
-        help="Override one setting, e.g. --set segmentation.gap_min_m=0.8 (repeatable).",
-    ),
-]
+SurveyArg = Annotated[Path, typer.Argument(help="A survey folder (points.laz + trajectory.csv), or a LAS/LAZ file with -t.")]
+TrajOpt = Annotated[Path | None, typer.Option("-t", "--trajectory", help="Trajectory CSV, when SURVEY names a points file.")]
+ConfigOpt = Annotated[Path | None, typer.Option("--config", help="JSON or YAML file of pipeline settings (see `treeloc config show`).")]
+SetOpt = Annotated[list[str] | None, typer.Option("--set", metavar="SECTION.KEY=VALUE", help="Override one setting, e.g. --set segmentation.gap_min_m=0.8 (repeatable).")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or summaries.")]
 SideOpt = Annotated[SensorSide, typer.Option("--sensor-side", help="Side the LiDAR looks to.")]
 
@@ -106,14 +81,9 @@ def map_cmd(
     trajectory: TrajOpt = None,
     config: ConfigOpt = None,
     overrides: SetOpt = None,
-    crs: Annotated[
-        str | None,
-        typer.Option("--crs", help="CRS of the survey frame, e.g. EPSG:32754 (default: unset)."),
-    ] = None,
+    crs: Annotated[str | None, typer.Option("--crs", help="CRS of the survey frame, e.g. EPSG:32754 (default: unset).")] = None,
     sensor_side: SideOpt = SensorSide.right,
-    overwrite: Annotated[
-        bool, typer.Option("--overwrite", help="Replace an existing map.")
-    ] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing map.")] = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Map a survey: row passes, 0.2 m slices, HSMM segmentation, one tree per segment -> GeoPackage."""
@@ -121,15 +91,8 @@ def map_cmd(
         from treeloc.app import run_map
 
         summary = run_map(
-            survey,
-            output,
-            trajectory,
-            config,
-            crs,
-            1 if sensor_side is SensorSide.right else -1,
-            overwrite,
-            _progress(quiet),
-            overrides,
+            survey, output, trajectory, config, crs, 1 if sensor_side is SensorSide.right else -1,
+            overwrite, _progress(quiet), overrides,
         )
     except TreelocError as exc:
         _fail(str(exc))
@@ -181,43 +144,17 @@ def export_cmd(
 @app.command("localise")
 def localise_cmd(
     survey: SurveyArg,
-    map_path: Annotated[
-        Path, typer.Option("-m", "--map", help="The map GeoPackage to localise against.")
-    ],
+    map_path: Annotated[Path, typer.Option("-m", "--map", help="The map GeoPackage to localise against.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="MATCHES.csv to write.")],
     trajectory: TrajOpt = None,
-    mode: Annotated[
-        Mode,
-        typer.Option(
-            "--mode", help="online: filtering (forward); offline: smoothing (forward-backward)."
-        ),
-    ] = Mode.OFFLINE,
-    direction: Annotated[
-        Direction,
-        typer.Option(
-            "--direction",
-            help="known: the gear (forward/reverse) is read from the trajectory; unknown: either way along a row.",
-        ),
-    ] = Direction.KNOWN,
-    start_row: Annotated[
-        int | None,
-        typer.Option(
-            "--start-row", help="Map row the vehicle starts in (default: anywhere, kidnapped)."
-        ),
-    ] = None,
-    model: Annotated[
-        MotionModel,
-        typer.Option(
-            "--model",
-            help="mirrored: direction of travel is part of the state, reverse gear sees mirrored signatures (ours); paper: the paper's directed/undirected models.",
-        ),
-    ] = MotionModel.MIRRORED,
+    mode: Annotated[Mode, typer.Option("--mode", help="online: filtering (forward); offline: smoothing (forward-backward).")] = Mode.OFFLINE,
+    direction: Annotated[Direction, typer.Option("--direction", help="known: the gear (forward/reverse) is read from the trajectory; unknown: either way along a row.")] = Direction.KNOWN,
+    start_row: Annotated[int | None, typer.Option("--start-row", help="Map row the vehicle starts in (default: anywhere, kidnapped).")] = None,
+    model: Annotated[MotionModel, typer.Option("--model", help="mirrored: direction of travel is part of the state, reverse gear sees mirrored signatures (ours); paper: the paper's directed/undirected models.")] = MotionModel.MIRRORED,
     config: ConfigOpt = None,
     overrides: SetOpt = None,
     sensor_side: SideOpt = SensorSide.right,
-    overwrite: Annotated[
-        bool, typer.Option("--overwrite", help="Replace an existing output.")
-    ] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output.")] = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Localise a survey's trees against a map by their height signatures (HMM over map trees)."""
@@ -225,18 +162,8 @@ def localise_cmd(
         from treeloc.app import run_localise
 
         summary = run_localise(
-            survey,
-            map_path,
-            output,
-            trajectory,
-            mode,
-            direction,
-            start_row,
-            config,
-            1 if sensor_side is SensorSide.right else -1,
-            overwrite,
-            _progress(quiet),
-            model,
+            survey, map_path, output, trajectory, mode, direction, start_row, config,
+            1 if sensor_side is SensorSide.right else -1, overwrite, _progress(quiet), model,
             overrides,
         )
     except TreelocError as exc:
@@ -323,13 +250,7 @@ def history_cmd(
 
 @app.command("calibrate")
 def calibrate_cmd(
-    map_path: Annotated[
-        Path,
-        typer.Argument(
-            metavar="MAP.gpkg",
-            help="The map whose match likelihood is calibrated (updated in place, atomically).",
-        ),
-    ],
+    map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="The map whose match likelihood is calibrated (updated in place, atomically).")],
     surveys: Annotated[list[Path], typer.Argument(help="Repeat surveys of mapped rows.")],
     config: ConfigOpt = None,
     overrides: SetOpt = None,
@@ -346,9 +267,7 @@ def calibrate_cmd(
         typer.echo(summary)
 
 
-config_app = typer.Typer(
-    help="Pipeline settings: see the defaults or a map's stored config.", no_args_is_help=True
-)
+config_app = typer.Typer(help="Pipeline settings: see the defaults or a map's stored config.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
 
 
@@ -359,13 +278,8 @@ class ConfigFormat(str, Enum):
 
 @config_app.command("show")
 def config_show_cmd(
-    map_path: Annotated[
-        Path | None,
-        typer.Option("--map", "-m", help="Show this map's stored config instead of the defaults."),
-    ] = None,
-    fmt: Annotated[
-        ConfigFormat, typer.Option("--format", help="Output format.")
-    ] = ConfigFormat.yaml,
+    map_path: Annotated[Path | None, typer.Option("--map", "-m", help="Show this map's stored config instead of the defaults.")] = None,
+    fmt: Annotated[ConfigFormat, typer.Option("--format", help="Output format.")] = ConfigFormat.yaml,
     config: ConfigOpt = None,
     overrides: SetOpt = None,
 ) -> None:
@@ -381,22 +295,67 @@ def config_show_cmd(
         _fail(str(exc))
 
 
+class BatchCmd(str, Enum):
+    map = "map"
+    localise = "localise"
+    update = "update"
+
+
+@app.command("batch")
+def batch_cmd(
+    command: Annotated[BatchCmd, typer.Argument(help="What to run on every survey: map, localise or update.")],
+    surveys: Annotated[list[Path], typer.Argument(help="Survey folders (or files), one task each.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for one output per survey and summary.csv (created if its parent exists).")],
+    map_path: Annotated[Path | None, typer.Option("-m", "--map", help="The map (localise, update).")] = None,
+    scheduler: Annotated[str | None, typer.Option("--scheduler", help="An existing Dask scheduler, e.g. tcp://host:8786 (default: a local cluster).")] = None,
+    workers: Annotated[int, typer.Option("--workers", min=1, help="Worker processes of the local cluster.")] = 2,
+    mode: Annotated[Mode, typer.Option("--mode", help="localise: online or offline.")] = Mode.OFFLINE,
+    direction: Annotated[Direction, typer.Option("--direction", help="localise: known or unknown.")] = Direction.KNOWN,
+    config: ConfigOpt = None,
+    overrides: SetOpt = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing outputs.")] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Run map, localise or update on many surveys on a Dask cluster; one bad survey fails alone.
+
+    Example: treeloc batch localise day2/* -m map.gpkg -o matches/ --workers 2
+    Exit status 0 if every survey is ok, 1 if any failed, 2 if nothing ran.
+    """
+    try:
+        from treeloc.batch import run_batch
+
+        result = run_batch(
+            command.value, surveys, output, map_path, scheduler, workers, overwrite,
+            {"mode": mode, "direction": direction, "config": config, "overrides": overrides},
+            _progress(quiet), _update_hook(),
+        )
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(str(result), err=any(o.status != "ok" for o in result.outcomes))
+    raise typer.Exit(result.exit_code)
+
+
+def _update_hook():  # type: ignore[no-untyped-def]
+    """``batch update``'s per-survey step, where the inventory provides one."""
+    import treeloc.app as app_mod
+
+    run_update = getattr(app_mod, "run_update", None)
+    if run_update is None:
+        return None
+
+    def apply(map_path: Path, survey: Path, changes: Path) -> int:
+        return int(run_update(map_path, survey, changes=changes).n_trees)
+
+    return apply
+
+
 @app.command("experiment")
 def experiment_cmd(
-    name: Annotated[
-        str,
-        typer.Argument(
-            help="table1, table2, fig4, fig5, fig11, fig12, segmentation, reverse, calibration, or all."
-        ),
-    ],
-    output: Annotated[
-        Path, typer.Option("-o", "--output", help="Folder for plots and CSVs.")
-    ] = Path("experiments-out"),
+    name: Annotated[str, typer.Argument(help="table1, fig4, fig5, table2, fig11, fig12, reverse, calibration, localisation, inventory, or all.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for plots and CSVs.")] = Path("experiments-out"),
     seeds: Annotated[int, typer.Option("--seeds", min=1, help="Orchard seeds to run over.")] = 3,
-    small: Annotated[
-        bool,
-        typer.Option("--small", help="Tiny orchards (a quick check, not the paper's numbers)."),
-    ] = False,
+    small: Annotated[bool, typer.Option("--small", help="Tiny orchards (a quick check, not the paper's numbers).")] = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Reproduce the paper's tables and figures on simulated surveys; prints ours beside the paper's."""
@@ -410,21 +369,9 @@ def experiment_cmd(
 
 @app.command("demo")
 def demo_cmd(
-    output: Annotated[
-        Path,
-        typer.Option(
-            "-o", "--output", help="Folder for the simulated surveys, the map and the matches."
-        ),
-    ] = Path("treeloc-demo"),
-    orchard_seed: Annotated[
-        int, typer.Option("--orchard-seed", help="Which simulated orchard.")
-    ] = 0,
-    full: Annotated[
-        bool,
-        typer.Option(
-            "--full", help="A full-size orchard (about a minute) instead of the tiny one."
-        ),
-    ] = False,
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for the simulated surveys, the map and the matches.")] = Path("treeloc-demo"),
+    orchard_seed: Annotated[int, typer.Option("--orchard-seed", help="Which simulated orchard.")] = 0,
+    full: Annotated[bool, typer.Option("--full", help="A full-size orchard (about a minute) instead of the tiny one.")] = False,
 ) -> None:
     """The main job on a built-in example: simulate an orchard and a repeat scan, map, localise, score."""
     try:

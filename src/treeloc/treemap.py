@@ -111,7 +111,7 @@ class TreeTable:
     ) -> TreeTable:
         """Build from scalar columns (every name of :data:`TREE_COLUMNS`, optionally
         ``plant_id``) and the signatures."""
-        cols = {c: np.asarray(columns[c]).astype(_dtype(c)) for c in TREE_COLUMNS}
+        cols: dict[str, Any] = {c: np.asarray(columns[c]).astype(_dtype(c)) for c in TREE_COLUMNS}
         plant = columns.get("plant_id")
         return cls(**cols, height_signature=height, volume_signature=volume,
                    plant_id=None if plant is None else np.asarray(plant, dtype=np.int64))  # fmt: skip
@@ -196,7 +196,7 @@ class RowTable:
         paths: tuple[NDArray[np.float64], ...] = (),
         slices: Mapping[int, RowSlices] | None = None,
     ) -> RowTable:
-        cols = {c: np.asarray(columns[c]).astype(_dtype(c)) for c in ROW_COLUMNS}
+        cols: dict[str, Any] = {c: np.asarray(columns[c]).astype(_dtype(c)) for c in ROW_COLUMNS}
         extra = {c: columns.get(c) for c in ("line_id", "line_side")}
         return cls(**cols, paths=tuple(paths), slices=dict(slices or {}), **extra)  # type: ignore[arg-type]
 

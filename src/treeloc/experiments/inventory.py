@@ -202,6 +202,20 @@ class InventoryResult:
     def recall(self) -> float:
         return self.matched / self.truth_trees if self.truth_trees else float("nan")
 
+    def format(self) -> str:
+        return format_inventory(self)
+
+    def write(self, out: Path) -> None:
+        """``inventory.txt`` (the table) and ``inventory.json`` (every count) under ``out``."""
+        import json
+
+        from treeloc.io.atomic import write_text
+
+        write_text(out / "inventory.txt", self.format() + "\n")
+        data = {f: getattr(self, f) for f in ("truth_trees", "matched", "duplicates", "false_plants", "plants")}
+        data["surveys"] = [dataclasses.asdict(s) for s in self.surveys]
+        write_text(out / "inventory.json", json.dumps(data, indent=1))
+
 
 def _changes(path: Path) -> dict[str, NDArray[np.generic]]:
     with path.open() as fh:
