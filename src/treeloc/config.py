@@ -499,6 +499,10 @@ class InventoryConfig(BaseModel):
         Half-width of the window around the expected trunk position searched for a tree.
     change_min_probability : float
         A plant is reported missing (or an observation new) when at least this probable.
+    reappear_min_likelihood, reappear_min_height_ratio : float
+        An observation at a ``missing`` plant is that plant again only if its signature matches
+        it (match likelihood at least this) and it is nearly as tall (at least this fraction
+        of its height); otherwise it is a new tree (a replant where a tree was removed).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -525,6 +529,12 @@ class InventoryConfig(BaseModel):
     )
     change_min_probability: float = Field(
         0.5, gt=0, le=1, description="probability above which a change is reported"
+    )
+    reappear_min_likelihood: float = Field(
+        0.05, ge=0, le=1, description="match likelihood for a missing plant to be seen again"
+    )
+    reappear_min_height_ratio: float = Field(
+        0.75, ge=0, description="height fraction for a missing plant to be seen again"
     )
 
 

@@ -277,6 +277,9 @@ def update_inventory(
         mapped[o] = tie.align.apply(qxy[o], qt.s_m[o])
         resid = np.hypot(*(mapped[o] - mxy[mtree[o]]).T)
         ok = conf[o] & (tree_key[mtree[o]] == tie.side_key) & (resid <= reach)
+        # at a missing plant: the same tree again, or a young one planted where it stood?
+        for j in np.flatnonzero(ok & ~plants.present[plant_pos[mtree[o]]]).tolist():
+            ok[j] = _same_tree(tree_map, qt, int(o[j]), int(mtree[o[j]]), tie.reversed, cfg)
         recorded[o[ok]] = True
         tie.good = o[ok]
     hist_obs = np.flatnonzero(recorded)
@@ -284,8 +287,11 @@ def update_inventory(
     seen_tree[mtree[hist_obs]] = True
 
     # 3. Missing: per-side trees the survey passed and did not see.
+    # the HMM's posterior that a tree was seen: of the observations matched to it that could be
+    # it (their trunks map within reach; a neighbour matched to it by a shifted stretch is not)
     best_post = np.zeros(len(mt))
-    np.maximum.at(best_post, mtree, prob)
+    plausible = np.isfinite(mapped[:, 0]) & (np.hypot(*(np.nan_to_num(mapped) - mxy[mtree]).T) <= reach)
+    np.maximum.at(best_post, mtree[plausible], prob[plausible])
     lo_h, hi_h = cfg.empty_height_m
     side_prob: dict[int, list[float]] = {}  # plant position -> probabilities of its covered sides
     for tie in ties:
@@ -331,7 +337,9 @@ def update_inventory(
     back_pos = np.flatnonzero(seen_plant & (plants.status == PlantStatus.MISSING.value))
 
     # 4. New trees: observations no plant explains.
-    present = plants.present
+    present = plants.present.copy()
+    present[np.array(miss_pos, dtype=np.int64)] = False
+    standing = present[plant_pos]  # per-side trees whose crowns still stand
     present_xy = np.column_stack([plants.x[present], plants.y[present]])
     present_line = plants.line_id[present]
     present_along = plants.along_m[present]
@@ -344,7 +352,8 @@ def update_inventory(
             continue
         line = tie.side_key // 2
         span_lo, span_hi = float(m_lo[members].min()), float(m_hi[members].max())
-        by_lo = members[np.argsort(m_lo[members])]
+        crowns = members[standing[members]]
+        by_lo = crowns[np.argsort(m_lo[crowns])]
         for o in tie.obs[~recorded[tie.obs]].tolist():
             xy = mapped[o]
             d_near = float(kd.query(xy)[0]) if kd is not None else np.inf
@@ -558,6 +567,19 @@ def update_inventory(
         time_start=float(t_query.min()) if t_query.size else float("nan"),
         time_end=float(t_query.max()) if t_query.size else float("nan"),
     )
+
+
+def _same_tree(tree_map: TreeMap, qt: TreeTable, o: int, k: int, reversed_: bool, cfg: InventoryConfig) -> bool:
+    """Whether observation ``o`` is map tree ``k`` itself (by its signature and height)."""
+    from treeloc.signatures import signature_difference
+
+    obs = qt.height_signature[o]
+    obs = obs[::-1] if reversed_ else obs
+    sig = tree_map.trees.height_signature[k]
+    lik = tree_map.likelihood
+    like = float(lik.of_raw(np.array([signature_difference(obs, sig)]), int(obs.size), np.array([sig.size]))[0])
+    tall = qt.height[o] >= cfg.reappear_min_height_ratio * tree_map.trees.height[k]
+    return like >= cfg.reappear_min_likelihood and bool(tall)
 
 
 def _root(parent: NDArray[np.int64], i: int) -> int:

@@ -15,7 +15,9 @@ needs one record per physical tree, a *plant*. The per-side trees are associated
    within reach (a numba kernel; with the KD-tree the whole association is O(N log N)).
 3. Merged crowns: a tree left alone whose along-line extent covers the trunk of a plant seen
    from another pass is that plant seen together with a neighbour (its side merged two crowns
-   into one segment): it joins the nearest such plant instead of becoming a false plant.
+   into one segment): it joins the nearest such plant instead of becoming a false plant (its
+   trunk estimate is not used). When that plant is a lone tree whose extent covers this one's
+   trunk too, the two are one tree whose trunk estimates disagree: both are used.
 4. A plant sits at the mean trunk of its trees (the lateral biases of the two sides, each seeing
    the near face of the trunk, cancel); its height, width and volume are the largest of its
    sides' (each side sees the crown partly occluded); ``n_sides`` counts the distinct sides of
@@ -443,10 +445,14 @@ def associate_plants(
                 if dd < best_d:
                     best, best_d = c, dd
             if best >= 0:
+                # a lone tree of the other side whose extent holds u's trunk as well: one tree
+                # whose two trunk estimates disagree (both count), not a merged crown
+                mates = by_cluster[cl_bounds[best] : cl_bounds[best + 1]]
+                mutual = mates.size == 1 and best not in received and lo[mates[0]] <= along[u] <= hi[mates[0]]
                 gone.add(int(cluster[u]))
                 received.add(best)
                 cluster[u] = best
-                primary[u] = False
+                primary[u] = bool(mutual)
                 members.setdefault(best, set()).add(int(row_pos[u]))
         _, cluster = np.unique(cluster, return_inverse=True)
         cluster = cluster.astype(np.int64)

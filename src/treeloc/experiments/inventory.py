@@ -4,7 +4,8 @@ and small trees planted in gaps; score plants, changes and history against the t
 Changed days are simulated by editing the simulated orchard through the simulator's Python API
 (:func:`simulate_with_changes`): the experiment's orchard has a few extra gaps on the surveyed
 line from the start (trees gone before the map was made), and each later day removes trees and
-plants small ones in gaps, cumulatively. Only the scoring reads ``truth/``.
+plants small ones, cumulatively: the first day in the orchard's gaps, each later day where the
+day before removed a tree. Only the scoring reads ``truth/``.
 
 Scores (CONTRACT "Precise meanings": a plant is at its trunk, matched one-to-one with a true
 trunk within 1.2 m):
@@ -229,7 +230,8 @@ def _changes(path: Path) -> dict[str, NDArray[np.generic]]:
 
 def _schedule(line_of: NDArray[np.int64], index: NDArray[np.int64], kind: NDArray[np.int64], line: int,
               n_days: int, k: int, rng: np.random.Generator, separation: int = 3) -> tuple[list[int], list[tuple[list[int], list[int]]]]:  # fmt: skip
-    """Extra gaps, and per day the trees removed and the gaps planted so far (cumulative).
+    """Extra gaps, and per day the trees removed and the gaps planted so far (cumulative): the
+    first day plants in gaps, each later day where the day before removed a tree.
 
     Changes are inner positions of ``line`` (not the two at each end), at least ``separation``
     positions from each other and from the orchard's own gaps, so each is a change of one tree.
@@ -245,18 +247,19 @@ def _schedule(line_of: NDArray[np.int64], index: NDArray[np.int64], kind: NDArra
         if all(abs(int(index[i]) - int(index[j])) >= separation for j in picks + gaps0):
             picks.append(i)
     inner_gaps = [i for i in gaps0 if i in set(inner.tolist())]
-    need_gaps = max(0, n_days * k - len(inner_gaps))
+    need_gaps = max(0, k - len(inner_gaps))
     if len(picks) < need_gaps + n_days * k:
         raise ValueError(f"line {line} is too short for {n_days} days of {k} changes")
     extra = picks[:need_gaps]
     rest = picks[need_gaps:]
-    gaps = inner_gaps + extra
+    gaps = (inner_gaps + extra)[:k]
     plan = []
     removed: list[int] = []
     planted: list[int] = []
     for d in range(n_days):
+        # day 1 plants in the orchard's gaps, later days where the day before removed a tree
+        planted = planted + (gaps if d == 0 else rest[(d - 1) * k : d * k])
         removed = removed + rest[d * k : (d + 1) * k]
-        planted = planted + gaps[d * k : (d + 1) * k]
         plan.append((list(removed), list(planted)))
     return extra, plan
 

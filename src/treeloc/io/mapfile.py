@@ -371,16 +371,15 @@ def _open(p: Path) -> Iterator[tuple[sqlite3.Connection, int]]:
         raise InputError(p, f"cannot open the map ({exc})") from None
     try:
         try:
-            names = {
-                r[0]
-                for r in conn.execute(
-                    "SELECT name FROM sqlite_master WHERE type IN ('table', 'view')"
-                )
-            }
+            app_id = conn.execute("PRAGMA application_id").fetchone()[0]
+            sql = "SELECT name FROM sqlite_master WHERE type IN ('table', 'view')"
+            names = {r[0] for r in conn.execute(sql)}
         except sqlite3.DatabaseError as exc:
-            raise InputError(p, f"not a GeoPackage (unreadable SQLite database: {exc})") from None
+            raise InputError(p, f"corrupt or truncated map ({exc})") from None
         if "gpkg_contents" not in names:
-            raise InputError(p, "not a GeoPackage (no gpkg_contents table)")
+            if app_id == _GPKG_APPLICATION_ID:
+                raise InputError(p, "corrupt map (a GeoPackage without its gpkg_contents table)")
+            raise InputError(p, "not a GeoPackage (an SQLite database without GeoPackage tables)")
         try:
             contents = {r[0] for r in conn.execute("SELECT table_name FROM gpkg_contents")} & names
             side = "side_trees" in contents
