@@ -8,9 +8,11 @@ localise_trees`), then this module turns the matches into changes of the map:
    matched trunks fix the local query-to-map transform along the pass
    (:func:`treeloc.alignment.fit_along_track`: the odometry frame drifts, so each stretch is
    aligned by its own neighbours).
-2. History: a confident match whose observed trunk maps within ``plant_reach_m`` of its map
-   tree is an observation of that tree (and plant); it is recorded with the survey id, its time,
-   height, width, volume and posterior.
+2. History: a match whose observed trunk maps within ``plant_reach_m`` of its map tree is an
+   observation of that tree (and plant); it is recorded with the survey id, its time, height,
+   width, volume and posterior. Where the HMM's choice is elsewhere (a stretch matched one tree
+   off, e.g. after a removed tree), the tree of the pass's side the trunk maps onto (within half
+   the reach) is recorded instead, with the posterior mass the HMM left (``1 - p``).
 3. Missing: a per-side tree of the pass's side that no observation of the survey matched, and
    whose expected position falls inside the query pass, is checked twice. The HMM's evidence:
    the smoothed matches passed it (the nearest matches before and after it along the pass are
@@ -269,22 +271,39 @@ def update_inventory(
         rev = bool(np.mean(matches.reversed[good]) > 0.5)
         ties.append(_PassTie(pass_of_row[int(rid)], obs, side, align, rev))
 
-    # 2. History: confident matches whose trunk maps onto their map tree.
+    # 2. History: matches whose trunk maps onto their map tree; where the HMM's choice does not,
+    # the tree of the pass's side the trunk maps onto (a stretch matched one tree off).
     recorded = np.zeros(qt.tree_id.shape[0], dtype=bool)
+    hist_tree = np.full(qt.tree_id.shape[0], -1, np.int64)
+    hist_prob = np.zeros(qt.tree_id.shape[0])
     mapped = np.full((qt.tree_id.shape[0], 2), np.nan)
     for tie in ties:
         o = tie.obs
         mapped[o] = tie.align.apply(qxy[o], qt.s_m[o])
         resid = np.hypot(*(mapped[o] - mxy[mtree[o]]).T)
-        ok = conf[o] & (tree_key[mtree[o]] == tie.side_key) & (resid <= reach)
-        # at a missing plant: the same tree again, or a young one planted where it stood?
-        for j in np.flatnonzero(ok & ~plants.present[plant_pos[mtree[o]]]).tolist():
-            ok[j] = _same_tree(tree_map, qt, int(o[j]), int(mtree[o[j]]), tie.reversed, cfg)
-        recorded[o[ok]] = True
-        tie.good = o[ok]
+        ok = (tree_key[mtree[o]] == tie.side_key) & (resid <= reach)
+        tie.good = o[ok & conf[o]]
+        members = side_members(tie.side_key)
+        target = np.where(ok, mtree[o], -1)
+        p_rec = np.where(ok, prob[o], 0.0)
+        if members.size and not ok.all():
+            d, j = cKDTree(mxy[members]).query(mapped[o[~ok]])
+            near = d <= 0.5 * reach
+            target[~ok] = np.where(near, members[np.minimum(j, members.size - 1)], -1)
+            # the HMM put the observation elsewhere: this tree has at most the rest of its mass
+            p_rec[~ok] = np.where(near, 1.0 - prob[o[~ok]], 0.0)
+        for j in np.flatnonzero(target >= 0).tolist():
+            if not plants.present[plant_pos[target[j]]]:
+                # at a missing plant: the same tree again, or a young one planted where it stood?
+                if not _same_tree(tree_map, qt, int(o[j]), int(target[j]), tie.reversed, cfg):
+                    target[j] = -1
+        hit = target >= 0
+        recorded[o[hit]] = True
+        hist_tree[o[hit]] = target[hit]
+        hist_prob[o[hit]] = p_rec[hit]
     hist_obs = np.flatnonzero(recorded)
     seen_tree = np.zeros(len(mt), dtype=bool)
-    seen_tree[mtree[hist_obs]] = True
+    seen_tree[hist_tree[hist_obs]] = True
 
     # 3. Missing: per-side trees the survey passed and did not see.
     # the HMM's posterior that a tree was seen: of the observations matched to it that could be
@@ -512,11 +531,11 @@ def update_inventory(
 
     # History of the matched observations.
     o = hist_obs
-    k = mtree[o]
+    k = hist_tree[o]
     matched = HistoryTable.from_columns({
         "plant_id": mt.plant_id[k], "survey_id": np.full(o.size, survey_id), "tree_id": mt.tree_id[k],
         "time": qt.time[o], "height": qt.height[o], "width": qt.width[o], "volume": qt.volume[o],
-        "probability": prob[o], "x": mapped[o, 0], "y": mapped[o, 1],
+        "probability": hist_prob[o], "x": mapped[o, 0], "y": mapped[o, 1],
     })  # fmt: skip
     history = HistoryTable.concatenate([matched, _hist_table(new_hist)])
     for pos, pm in zip(miss_pos, miss_p, strict=True):

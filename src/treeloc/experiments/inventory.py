@@ -240,7 +240,7 @@ def _schedule(line_of: NDArray[np.int64], index: NDArray[np.int64], kind: NDArra
     idx = index[on_line]
     inner = on_line[(idx >= 2) & (idx <= idx.max() - 2)]
     gaps0 = [int(i) for i in on_line if kind[i] == 2]
-    present = [int(i) for i in inner if kind[i] != 2]
+    present = [int(i) for i in inner if kind[i] == 0]  # grown trees are removed, not replants
     rng.shuffle(present)
     picks: list[int] = []
     for i in present:
