@@ -44,7 +44,9 @@ def synthetic_map(n_plants: int, seed: int = 0) -> tuple[TreeTable, RowTable]:
     line, pos = k // per_line, k % per_line
     u = pos * SPACING_M + rng.normal(0, 0.2, k.size)
     v = line * LINE_GAP_M + rng.normal(0, 0.1, k.size)
-    cols: dict[str, list[np.ndarray]] = {c: [] for c in ("tree_id", "row_id", "index", "x", "y", "s_m", "time")}
+    cols: dict[str, list[np.ndarray]] = {
+        c: [] for c in ("tree_id", "row_id", "index", "x", "y", "s_m", "time")
+    }
     paths, row_cols = [], {c: [] for c in ("row_id", "t_start", "t_end", "heading", "gear", "line_offset_m",
                                            "n_trees", "x0", "y0", "x1", "y1", "length_m")}  # fmt: skip
     next_id = 0
@@ -81,7 +83,9 @@ def synthetic_map(n_plants: int, seed: int = 0) -> tuple[TreeTable, RowTable]:
     sig = Signatures(rng.uniform(3, 7, n * N_SLICES), np.arange(n + 1) * N_SLICES)
     trees = TreeTable.from_columns(t, sig, sig)
     slices = {r: RowSlices(0.0, 0.2, np.zeros(1), np.zeros(1)) for r in range(2 * n_lines)}
-    rows = RowTable.from_columns({c: np.array(v) for c, v in row_cols.items()}, tuple(paths), slices)
+    rows = RowTable.from_columns(
+        {c: np.array(v) for c, v in row_cols.items()}, tuple(paths), slices
+    )
     return trees, rows
 
 
@@ -89,22 +93,30 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--plants", type=int, default=1_000_000)
     ap.add_argument("--surveys", type=int, default=20)
-    ap.add_argument("--out", type=Path, default=None, help="folder for the map (default: a temp folder)")
+    ap.add_argument(
+        "--out", type=Path, default=None, help="folder for the map (default: a temp folder)"
+    )
     ap.add_argument("--keep", action="store_true", help="keep the map")
     args = ap.parse_args()
     out = args.out or Path(tempfile.mkdtemp(prefix="bench-inventory-"))
     out.mkdir(parents=True, exist_ok=True)
     gpkg = out / "farm.gpkg"
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    )
 
     t0 = time.perf_counter()
     trees, rows = synthetic_map(args.plants)
-    print(f"synthetic map: {len(trees):,} per-side trees in {len(rows):,} row passes ({time.perf_counter() - t0:.1f} s)")
+    print(
+        f"synthetic map: {len(trees):,} per-side trees in {len(rows):,} row passes ({time.perf_counter() - t0:.1f} s)"
+    )
     associate_plants(*synthetic_map(2000))  # compile the numba kernel outside the timing
     t0 = time.perf_counter()
     assoc = associate_plants(trees, rows)
     t_assoc = time.perf_counter() - t0
-    print(f"plant association: {len(assoc.plants):,} plants ({np.mean(assoc.plants.n_sides == 2):.1%} two-sided) in {t_assoc:.1f} s")
+    print(
+        f"plant association: {len(assoc.plants):,} plants ({np.mean(assoc.plants.n_sides == 2):.1%} two-sided) in {t_assoc:.1f} s"
+    )
     # the map `treeloc map` would write for such a survey: plants, survey 0 in the history
     base = TreeMap(trees=trees, rows=rows, likelihood=default_match_likelihood(),
                    surveys=SurveyTable.from_columns({"survey_id": [0], "kind": ["map"], "recorded_utc": ["2026-12-01T00:00:00.000Z"],
@@ -116,7 +128,9 @@ def main() -> None:
         gpkg.unlink()
     t0 = time.perf_counter()
     write_map(gpkg, tree_map)
-    print(f"write map (plants, side trees, signatures, survey 0): {time.perf_counter() - t0:.1f} s, {gpkg.stat().st_size / 2**20:,.0f} MiB")
+    print(
+        f"write map (plants, side trees, signatures, survey 0): {time.perf_counter() - t0:.1f} s, {gpkg.stat().st_size / 2**20:,.0f} MiB"
+    )
 
     # surveys 1..S: every per-side tree observed again (what `treeloc update` appends)
     rng = np.random.default_rng(1)
@@ -130,7 +144,10 @@ def main() -> None:
         with conn:
             conn.execute("INSERT INTO surveys (survey_id, kind, recorded_utc, fingerprint, inputs) VALUES (?, 'update', ?, ?, '[]')",
                          (sid, f"2026-12-{1 + sid:02d}T00:00:00.000Z", str(sid)))  # fmt: skip
-            conn.executemany(f"INSERT INTO history ({', '.join(HISTORY_COLUMNS)}) VALUES ({', '.join('?' * 10)})", zip(*vals, strict=True))
+            conn.executemany(
+                f"INSERT INTO history ({', '.join(HISTORY_COLUMNS)}) VALUES ({', '.join('?' * 10)})",
+                zip(*vals, strict=True),
+            )
     n_hist = conn.execute("SELECT count(*) FROM history").fetchone()[0]
     conn.close()
     print(f"history: {args.surveys} surveys appended in {time.perf_counter() - t0:.1f} s; {n_hist:,} rows, "
@@ -150,8 +167,23 @@ def main() -> None:
           f"p95 {np.percentile(times_ms, 95):.2f} ms, max {times_ms.max():.2f} ms (target < 100 ms)")  # fmt: skip
     cli = shutil.which("treeloc") or str(Path(sys.executable).with_name("treeloc"))
     t0 = time.perf_counter()
-    subprocess.run([cli, "history", str(gpkg), "-o", str(out / "h.csv"), "--plant", str(int(ids[1])), "--overwrite", "--quiet"], check=True)
-    print(f"`treeloc history --plant` end to end (process start included): {time.perf_counter() - t0:.2f} s")
+    subprocess.run(
+        [
+            cli,
+            "history",
+            str(gpkg),
+            "-o",
+            str(out / "h.csv"),
+            "--plant",
+            str(int(ids[1])),
+            "--overwrite",
+            "--quiet",
+        ],
+        check=True,
+    )
+    print(
+        f"`treeloc history --plant` end to end (process start included): {time.perf_counter() - t0:.2f} s"
+    )
     if not args.keep and args.out is None:
         shutil.rmtree(out)
 

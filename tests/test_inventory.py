@@ -62,7 +62,9 @@ def days(orchard: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> 
         assert res.exit_code == 0, res.output
         out[day] = _csv(ch)
         snapshots[day] = gpkg.read_bytes()
-    truth = np.genfromtxt(orchard["map"] / "truth" / "trees.csv", delimiter=",", names=True, dtype=None, encoding=None)
+    truth = np.genfromtxt(
+        orchard["map"] / "truth" / "trees.csv", delimiter=",", names=True, dtype=None, encoding=None
+    )
     txy = np.column_stack([truth["x"], truth["y"]]).astype(np.float64)
     return {"root": root, "gpkg": gpkg, "surveys": surveys, "changes": out, "before": before, "txy": txy,
             "removed": removed, "planted": planted, "snapshots": snapshots}  # fmt: skip
@@ -101,7 +103,9 @@ def test_the_map_after_updates(days: dict) -> None:
     k = np.array([pos[int(t)] for t in b.tree_id.tolist()])
     for c in ("row_id", "x", "y", "width", "height", "plant_id", "s_m"):
         assert np.array_equal(b.column(c), a.column(c)[k]), c
-    assert np.allclose(b.height_signature.values, np.concatenate([a.height_signature[i] for i in k]))
+    assert np.allclose(
+        b.height_signature.values, np.concatenate([a.height_signature[i] for i in k])
+    )
     assert set(after.plants.plant_id.tolist()) >= set(before.plants.plant_id.tolist())
     new_id = int(next(r for r in days["changes"][1] if r["status"] == "new")["plant_id"])
     gone = int(next(r for r in days["changes"][1] if r["status"] == "missing")["plant_id"])
@@ -110,12 +114,18 @@ def test_the_map_after_updates(days: dict) -> None:
     assert sum(s == "missing" for s in status.values()) == 1
     # the new plant has per-side trees with signatures, in order in the passes they were seen along
     new_trees = np.flatnonzero(a.plant_id == new_id)
-    assert 1 <= new_trees.size <= 2 and int(after.plants.n_sides[after.plants.index_of(np.array([new_id]))][0]) == new_trees.size
+    assert (
+        1 <= new_trees.size <= 2
+        and int(after.plants.n_sides[after.plants.index_of(np.array([new_id]))][0])
+        == new_trees.size
+    )
     assert set(a.tree_id[new_trees].tolist()).isdisjoint(b.tree_id.tolist())
     for i in new_trees:
         row = a.row_id[i]
         sel = np.flatnonzero(a.row_id == row)
-        assert np.array_equal(a.index[sel], np.arange(sel.size))  # localisation order = (row, index)
+        assert np.array_equal(
+            a.index[sel], np.arange(sel.size)
+        )  # localisation order = (row, index)
         s = a.s_m[sel]
         assert np.all(np.diff(s) > 0) or np.all(np.diff(s) < 0)
         assert a.height_signature[i].size == a.slice_stop[i] - a.slice_start[i] > 0
@@ -144,14 +154,26 @@ def test_a_survey_recorded_twice_is_refused_unless_forced(days: dict, tmp_path: 
     res = CliRunner().invoke(app, ["update", str(gpkg), str(days["surveys"][1])])
     assert res.exit_code == 2 and "already recorded" in res.output and "survey 1" in res.output
     assert gpkg.read_bytes() == days["snapshots"][2]
-    res = CliRunner().invoke(app, ["update", str(gpkg), str(days["surveys"][1]), "--force", "--changes", str(tmp_path / "c.csv")])
+    res = CliRunner().invoke(
+        app,
+        [
+            "update",
+            str(gpkg),
+            str(days["surveys"][1]),
+            "--force",
+            "--changes",
+            str(tmp_path / "c.csv"),
+        ],
+    )
     assert res.exit_code == 0, res.output
     m = read_map(gpkg)
     assert m.surveys.survey_id.tolist() == [0, 1, 2, 3] and bool(m.surveys.forced[3])
     assert _csv(tmp_path / "c.csv") == []
 
 
-def test_a_failed_update_leaves_the_previous_map(days: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_failed_update_leaves_the_previous_map(
+    days: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     gpkg = tmp_path / "m.gpkg"
     gpkg.write_bytes(days["snapshots"][0])
     real = mapfile._apply
@@ -175,19 +197,43 @@ def test_history_and_plants_from_the_command_line(days: dict, tmp_path: Path) ->
     out = tmp_path / "h.csv"
     assert runner.invoke(app, ["history", str(gpkg), "-o", str(out)]).exit_code == 0
     rows = _csv(out)
-    assert list(rows[0])[:7] == ["plant_id", "survey_id", "time", "height", "width", "volume", "probability"]
+    assert list(rows[0])[:7] == [
+        "plant_id",
+        "survey_id",
+        "time",
+        "height",
+        "width",
+        "volume",
+        "probability",
+    ]
     assert "tree_id" in rows[0]
     pid = rows[-1]["plant_id"]
     one = tmp_path / "one.csv"
     assert runner.invoke(app, ["history", str(gpkg), "-o", str(one), "--plant", pid]).exit_code == 0
-    assert {r["plant_id"] for r in _csv(one)} == {pid} and len(_csv(one)) == sum(r["plant_id"] == pid for r in rows)
+    assert {r["plant_id"] for r in _csv(one)} == {pid} and len(_csv(one)) == sum(
+        r["plant_id"] == pid for r in rows
+    )
     res = runner.invoke(app, ["history", str(gpkg), "-o", str(one), "--plant", pid])
     assert res.exit_code == 2 and "already exists" in res.output
     plants = tmp_path / "p.csv"
     trees = tmp_path / "t.csv"
-    assert runner.invoke(app, ["export", str(gpkg), "--plants", str(plants), "--trees", str(trees)]).exit_code == 0
+    assert (
+        runner.invoke(
+            app, ["export", str(gpkg), "--plants", str(plants), "--trees", str(trees)]
+        ).exit_code
+        == 0
+    )
     p, t = _csv(plants), _csv(trees)
-    assert list(p[0])[:8] == ["plant_id", "x", "y", "height", "width", "volume", "n_sides", "status"]
+    assert list(p[0])[:8] == [
+        "plant_id",
+        "x",
+        "y",
+        "height",
+        "width",
+        "volume",
+        "n_sides",
+        "status",
+    ]
     assert {r["status"] for r in p} == {"present", "missing"}
     assert {r["plant_id"] for r in t} <= {r["plant_id"] for r in p}
     sides = {}
@@ -195,23 +241,31 @@ def test_history_and_plants_from_the_command_line(days: dict, tmp_path: Path) ->
         sides.setdefault(r["plant_id"], set()).add(r["row_id"])
     assert all(int(r["n_sides"]) <= len(sides[r["plant_id"]]) for r in p)
     matches = tmp_path / "m.csv"
-    res = runner.invoke(app, ["localise", str(days["surveys"][2]), "-m", str(gpkg), "-o", str(matches), "--quiet"])
+    res = runner.invoke(
+        app, ["localise", str(days["surveys"][2]), "-m", str(gpkg), "-o", str(matches), "--quiet"]
+    )
     assert res.exit_code == 0, res.output
     plant_of = {r["tree_id"]: r["plant_id"] for r in t}
     assert all(plant_of[r["tree_id"]] == r["plant_id"] for r in _csv(matches))
 
 
-def test_a_format1_map_is_updated_to_format2(days: dict, orchard: dict[str, Path], tmp_path: Path) -> None:
+def test_a_format1_map_is_updated_to_format2(
+    days: dict, orchard: dict[str, Path], tmp_path: Path
+) -> None:
     from tests.test_mapfile import _write_format1
 
     old = tmp_path / "old.gpkg"
     _write_format1(old, read_map(orchard["gpkg"]))
-    res = CliRunner().invoke(app, ["update", str(old), str(days["surveys"][1]), "--changes", str(tmp_path / "c.csv")])
+    res = CliRunner().invoke(
+        app, ["update", str(old), str(days["surveys"][1]), "--changes", str(tmp_path / "c.csv")]
+    )
     assert res.exit_code == 0, res.output
     mapfile_validate(old)
     with sqlite3.connect(old) as c:
         assert c.execute("SELECT count(*) FROM side_trees").fetchone()[0] > 0
-    assert [r["status"] for r in _csv(tmp_path / "c.csv")] == [r["status"] for r in days["changes"][1]]
+    assert [r["status"] for r in _csv(tmp_path / "c.csv")] == [
+        r["status"] for r in days["changes"][1]
+    ]
     with pytest.raises(InputError, match="already recorded"):
         from treeloc.app import run_update
 
@@ -226,7 +280,14 @@ def test_fit_along_track_follows_a_drifting_frame() -> None:
     # the odometry frame turns and slides as the vehicle drives: map = R(a(s)) q + t(s)
     ang = 0.3 + 4e-4 * s
     shift = np.column_stack([100 + 0.01 * s, 50 - 0.006 * s])
-    m = np.einsum("nij,nj->ni", np.array([[[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]] for a in ang]), q) + shift
+    m = (
+        np.einsum(
+            "nij,nj->ni",
+            np.array([[[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]] for a in ang]),
+            q,
+        )
+        + shift
+    )
     m_obs = m + rng.normal(0, 0.05, m.shape)
     m_obs[7] += [3.0, -2.0]  # a wrong match
     local = fit_along_track(q, m_obs, s, window_m=25.0)

@@ -48,8 +48,12 @@ def test_the_validator_catches_what_it_should(orchard: dict[str, Path], tmp_path
     shutil.copyfile(orchard["gpkg"], bad)
     with sqlite3.connect(bad) as c:
         c.execute("CREATE TABLE extra (name TEXT PRIMARY KEY, value TEXT)")
-        c.execute("INSERT INTO gpkg_contents (table_name, data_type, identifier) VALUES ('extra', 'attributes', 'extra')")
-    res = subprocess.run([sys.executable, str(_validator()), str(bad)], capture_output=True, text=True, timeout=120)
+        c.execute(
+            "INSERT INTO gpkg_contents (table_name, data_type, identifier) VALUES ('extra', 'attributes', 'extra')"
+        )
+    res = subprocess.run(
+        [sys.executable, str(_validator()), str(bad)], capture_output=True, text=True, timeout=120
+    )
     assert res.returncode != 0 and "119" in res.stdout + res.stderr
 
 
@@ -59,12 +63,37 @@ def test_layout(orchard: dict[str, Path]) -> None:
         assert {k: contents[k] for k in ("trees", "side_trees", "rows", "lines")} == dict.fromkeys(
             ("trees", "side_trees", "rows", "lines"), "features"
         )
-        for t in ("signatures", "row_slices", "match_likelihood", "metadata", "surveys", "history", "plant_history", "plant_latest"):
+        for t in (
+            "signatures",
+            "row_slices",
+            "match_likelihood",
+            "metadata",
+            "surveys",
+            "history",
+            "plant_history",
+            "plant_latest",
+        ):
             assert contents[t] == "attributes"
         # no made-up SRS without a CRS: the undefined Cartesian one
         assert {r[0] for r in c.execute("SELECT srs_id FROM gpkg_geometry_columns")} == {-1}
-        assert c.execute("SELECT count(*) FROM gpkg_spatial_ref_sys WHERE srs_id = 99999").fetchone()[0] == 0
-        for table in ("trees", "side_trees", "rows", "lines", "signatures", "row_slices", "match_likelihood", "metadata", "surveys", "history"):
+        assert (
+            c.execute("SELECT count(*) FROM gpkg_spatial_ref_sys WHERE srs_id = 99999").fetchone()[
+                0
+            ]
+            == 0
+        )
+        for table in (
+            "trees",
+            "side_trees",
+            "rows",
+            "lines",
+            "signatures",
+            "row_slices",
+            "match_likelihood",
+            "metadata",
+            "surveys",
+            "history",
+        ):
             info = c.execute(f'PRAGMA table_info("{table}")').fetchall()
             names = [r[1] for r in info]
             assert "index" not in names
@@ -84,7 +113,9 @@ def test_layout(orchard: dict[str, Path]) -> None:
         # provenance where GIS tools look
         md = " ".join(r[0] for r in c.execute("SELECT metadata FROM gpkg_metadata"))
         assert "treeloc_provenance" in md and "treeloc_version" in md
-        plan = " ".join(str(r) for r in c.execute("EXPLAIN QUERY PLAN SELECT * FROM history WHERE plant_id = 3"))
+        plan = " ".join(
+            str(r) for r in c.execute("EXPLAIN QUERY PLAN SELECT * FROM history WHERE plant_id = 3")
+        )
         assert "history_plant_id" in plan
         assert c.execute("PRAGMA foreign_key_check").fetchall() == []
         # survey 0 is the mapping survey: one history row per per-side tree
@@ -98,7 +129,16 @@ def test_ogr_reads_every_layer_with_its_keys(orchard: dict[str, Path]) -> None:
     import pyogrio.raw
 
     layers = {name for name, _ in pyogrio.list_layers(orchard["gpkg"])}
-    assert {"trees", "side_trees", "rows", "lines", "signatures", "history", "plant_history", "plant_latest"} <= layers
+    assert {
+        "trees",
+        "side_trees",
+        "rows",
+        "lines",
+        "signatures",
+        "history",
+        "plant_history",
+        "plant_latest",
+    } <= layers
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for layer, key in (("trees", "plant_id"), ("side_trees", "tree_id"), ("signatures", "tree_id"),
@@ -147,7 +187,9 @@ def test_history_of_one_plant(orchard: dict[str, Path]) -> None:
     pid = int(m.plants.plant_id[np.argmax(m.plants.n_sides)])
     h = read_history(orchard["gpkg"], pid)
     sel = m.trees.plant_id == pid
-    assert set(h.tree_id.tolist()) == set(m.trees.tree_id[sel].tolist()) and len(h) == int(sel.sum())
+    assert set(h.tree_id.tolist()) == set(m.trees.tree_id[sel].tolist()) and len(h) == int(
+        sel.sum()
+    )
     assert np.all(h.survey_id == 0) and np.all(h.probability == 1.0)
     with pytest.raises(InputError, match="no plant 999999"):
         read_history(orchard["gpkg"], 999999)
@@ -168,11 +210,15 @@ def _write_format1(path: Path, m: TreeMap) -> None:
                           [r.column(f) for f in ROW_COLUMNS], list(ROW_COLUMNS), layer="rows", driver="GPKG",
                           geometry_type="LineString", append=True)  # fmt: skip
     with sqlite3.connect(path) as c:
-        c.execute("CREATE TABLE signatures (tree_id INTEGER PRIMARY KEY, n_slices INTEGER, height BLOB, volume BLOB)")
+        c.execute(
+            "CREATE TABLE signatures (tree_id INTEGER PRIMARY KEY, n_slices INTEGER, height BLOB, volume BLOB)"
+        )
         c.executemany("INSERT INTO signatures VALUES (?, ?, ?, ?)",
                       [(int(i), len(h), np.asarray(h, "<f4").tobytes(), np.asarray(v, "<f4").tobytes())
                        for i, h, v in zip(t.tree_id, t.height_signature, t.volume_signature, strict=True)])  # fmt: skip
-        c.execute("CREATE TABLE row_slices (row_id INTEGER PRIMARY KEY, s0_m REAL, slice_width_m REAL, n_slices INTEGER, height BLOB, volume BLOB)")
+        c.execute(
+            "CREATE TABLE row_slices (row_id INTEGER PRIMARY KEY, s0_m REAL, slice_width_m REAL, n_slices INTEGER, height BLOB, volume BLOB)"
+        )
         c.executemany("INSERT INTO row_slices VALUES (?, ?, ?, ?, ?, ?)",
                       [(k, d.s0_m, d.slice_width_m, len(d.height), np.asarray(d.height, "<f4").tobytes(),
                         np.asarray(d.volume, "<f4").tobytes()) for k, d in r.slices.items()])  # fmt: skip
@@ -181,12 +227,19 @@ def _write_format1(path: Path, m: TreeMap) -> None:
                       [(k, json.dumps(np.asarray(v).tolist() if isinstance(v, np.ndarray) else v)) for k, v in m.likelihood.to_table().items()])  # fmt: skip
         c.execute("CREATE TABLE metadata (key TEXT PRIMARY KEY, value TEXT)")
         meta = {**dict(m.provenance), "config": m.config.model_dump(mode="json"), "crs": m.crs}
-        c.executemany("INSERT INTO metadata VALUES (?, ?)", [(k, json.dumps(v)) for k, v in meta.items()])
+        c.executemany(
+            "INSERT INTO metadata VALUES (?, ?)", [(k, json.dumps(v)) for k, v in meta.items()]
+        )
         for name in ("signatures", "row_slices", "match_likelihood", "metadata"):
-            c.execute("INSERT INTO gpkg_contents (table_name, data_type, identifier) VALUES (?, 'attributes', ?)", (name, name))
+            c.execute(
+                "INSERT INTO gpkg_contents (table_name, data_type, identifier) VALUES (?, 'attributes', ?)",
+                (name, name),
+            )
 
 
-def test_a_format1_map_still_reads_with_its_plants(orchard: dict[str, Path], tmp_path: Path) -> None:
+def test_a_format1_map_still_reads_with_its_plants(
+    orchard: dict[str, Path], tmp_path: Path
+) -> None:
     m = read_map(orchard["gpkg"])
     old = tmp_path / "old.gpkg"
     _write_format1(old, m)
@@ -201,7 +254,11 @@ def test_a_format1_map_still_reads_with_its_plants(orchard: dict[str, Path], tmp
     out = tmp_path / "plants.csv"
     res = CliRunner().invoke(app, ["export", str(old), "--plants", str(out)])
     assert res.exit_code == 0, res.output
-    assert out.read_text().splitlines()[0].startswith("plant_id,x,y,height,width,volume,n_sides,status")
+    assert (
+        out.read_text()
+        .splitlines()[0]
+        .startswith("plant_id,x,y,height,width,volume,n_sides,status")
+    )
 
 
 def _corrupt(kind: str, src: Path, dst: Path) -> str:
@@ -241,10 +298,14 @@ def _corrupt(kind: str, src: Path, dst: Path) -> str:
     }[kind]
     with sqlite3.connect(dst) as c:
         c.execute("PRAGMA foreign_keys = OFF")
-        for (name,) in c.execute("SELECT name FROM sqlite_master WHERE type = 'trigger'").fetchall():
+        for (name,) in c.execute(
+            "SELECT name FROM sqlite_master WHERE type = 'trigger'"
+        ).fetchall():
             c.execute(f'DROP TRIGGER "{name}"')  # GDAL's R-tree triggers need GDAL's SQL functions
         c.execute(sql)
-    return {"no_trees": "the map holds no trees", "no_contents": "corrupt map"}.get(kind, "corrupt map")
+    return {"no_trees": "the map holds no trees", "no_contents": "corrupt map"}.get(
+        kind, "corrupt map"
+    )
 
 
 @pytest.mark.parametrize(
@@ -252,7 +313,9 @@ def _corrupt(kind: str, src: Path, dst: Path) -> str:
     ["garbage", "sqlite_not_gpkg", "gpkg_not_treeloc", "truncated", "bad_geometry", "bad_wkb", "bad_signature",
      "missing_signature", "null_column", "bad_status", "orphan", "bad_json", "no_trees", "no_contents"],
 )  # fmt: skip
-def test_a_bad_map_is_one_line_naming_it(orchard: dict[str, Path], tmp_path: Path, kind: str) -> None:
+def test_a_bad_map_is_one_line_naming_it(
+    orchard: dict[str, Path], tmp_path: Path, kind: str
+) -> None:
     bad = tmp_path / f"{kind}.gpkg"
     needle = _corrupt(kind, orchard["gpkg"], bad)
     with pytest.raises(InputError) as info:

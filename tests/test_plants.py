@@ -37,7 +37,9 @@ def synthetic(
     row_cols: dict[str, list] = {k: [] for k in ("row_id", "t_start", "t_end", "heading", "gear", "line_offset_m",
                                                  "n_trees", "x0", "y0", "x1", "y1", "length_m")}  # fmt: skip
     paths, slices = [], {}
-    u_true = {(ln, k): k * SPACING + rng.normal(0, 0.2) for ln in range(n_lines) for k in range(n_pos)}
+    u_true = {
+        (ln, k): k * SPACING + rng.normal(0, 0.2) for ln in range(n_lines) for k in range(n_pos)
+    }
     tid = 0
     for r, (ln, side) in enumerate(sides):
         facing = -1 if side > 0 else 1
@@ -71,7 +73,9 @@ def synthetic(
             row_cols[key].append(val)
     sig = Signatures.from_list(heights)
     trees = TreeTable.from_columns({k: np.array(v) for k, v in cols.items()}, sig, sig)
-    rows = RowTable.from_columns({k: np.array(v) for k, v in row_cols.items()}, tuple(paths), slices)
+    rows = RowTable.from_columns(
+        {k: np.array(v) for k, v in row_cols.items()}, tuple(paths), slices
+    )
     return trees, rows, np.array(truth), np.array([s for _, s in sides])
 
 
@@ -165,7 +169,9 @@ def test_plant_reach_limits_association() -> None:
     assert len(a.plants) == len(trees)  # nothing within reach: every side tree is its own plant
 
 
-def _greedy_oracle(pairs: np.ndarray, pass_of: np.ndarray, x: np.ndarray, y: np.ndarray, reach: float) -> np.ndarray:
+def _greedy_oracle(
+    pairs: np.ndarray, pass_of: np.ndarray, x: np.ndarray, y: np.ndarray, reach: float
+) -> np.ndarray:
     groups = [{i} for i in range(x.size)]
     where = list(range(x.size))
     d = np.hypot(x[pairs[:, 0]] - x[pairs[:, 1]], y[pairs[:, 0]] - y[pairs[:, 1]])
@@ -192,8 +198,17 @@ def test_greedy_clusters_match_a_brute_force_oracle(seed: int) -> None:
     n = 60
     x, y = rng.uniform(0, 6, n), rng.uniform(0, 6, n)
     pass_of = rng.integers(0, 4, n)
-    pairs = np.array([(i, j) for i in range(n) for j in range(i + 1, n) if np.hypot(x[i] - x[j], y[i] - y[j]) <= 1.5])
-    order = np.argsort(np.hypot(x[pairs[:, 0]] - x[pairs[:, 1]], y[pairs[:, 0]] - y[pairs[:, 1]]), kind="stable")
+    pairs = np.array(
+        [
+            (i, j)
+            for i in range(n)
+            for j in range(i + 1, n)
+            if np.hypot(x[i] - x[j], y[i] - y[j]) <= 1.5
+        ]
+    )
+    order = np.argsort(
+        np.hypot(x[pairs[:, 0]] - x[pairs[:, 1]], y[pairs[:, 0]] - y[pairs[:, 1]]), kind="stable"
+    )
     got = _greedy_clusters(pairs[:, 0], pairs[:, 1], order.astype(np.int64), pass_of, x, y, 1.5)
     assert _partition(got) == _partition(_greedy_oracle(pairs, pass_of, x, y, 1.5))
     for lab in np.unique(got):  # at most one tree per pass in a cluster

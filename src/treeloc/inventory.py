@@ -309,7 +309,9 @@ def update_inventory(
     # the HMM's posterior that a tree was seen: of the observations matched to it that could be
     # it (their trunks map within reach; a neighbour matched to it by a shifted stretch is not)
     best_post = np.zeros(len(mt))
-    plausible = np.isfinite(mapped[:, 0]) & (np.hypot(*(np.nan_to_num(mapped) - mxy[mtree]).T) <= reach)
+    plausible = np.isfinite(mapped[:, 0]) & (
+        np.hypot(*(np.nan_to_num(mapped) - mxy[mtree]).T) <= reach
+    )
     np.maximum.at(best_post, mtree[plausible], prob[plausible])
     lo_h, hi_h = cfg.empty_height_m
     side_prob: dict[int, list[float]] = {}  # plant position -> probabilities of its covered sides
@@ -437,13 +439,13 @@ def update_inventory(
             line = tie0.side_key // 2
             sides_done: dict[int, int] = {}
             for g in grp.tolist():
-                o, ti, p_new = cand[g]
+                ob, ti, p_new = cand[g]
                 tie = ties[ti]
                 if tie.side_key in sides_done:
                     # the same side seen twice in the survey: one per-side tree, two observations
                     new_hist.append(
                         _hist(
-                            plant_id, survey_id, sides_done[tie.side_key], qt, o, p_new, mapped[o]
+                            plant_id, survey_id, sides_done[tie.side_key], qt, ob, p_new, mapped[ob]
                         )
                     )
                     continue
@@ -451,18 +453,21 @@ def update_inventory(
                 next_tree += 1
                 sides_done[tie.side_key] = tree_id
                 row = _insert_row(
-                    tie, side_members(tie.side_key), mt, m_along, lines, mapped[o], line
+                    tie, side_members(tie.side_key), mt, m_along, lines, mapped[ob], line
                 )
-                h_sig = qt.height_signature[o]
-                v_sig = qt.volume_signature[o]
+                h_sig = qt.height_signature[ob]
+                v_sig = qt.volume_signature[ob]
                 f = query.passes[tie.k].features
-                off_lo = f.s0_m + qt.slice_start[o] * f.slice_width_m - qt.s_m[o]
-                off_hi = f.s0_m + qt.slice_stop[o] * f.slice_width_m - qt.s_m[o]
+                off_lo = f.s0_m + qt.slice_start[ob] * f.slice_width_m - qt.s_m[ob]
+                off_hi = f.s0_m + qt.slice_stop[ob] * f.slice_width_m - qt.s_m[ob]
                 if tie.reversed:
                     h_sig, v_sig = h_sig[::-1], v_sig[::-1]
                     off_lo, off_hi = -off_hi, -off_lo
                 s_new = _s_in_pass(
-                    row, mt, m_along, lines.along(np.array([line]), mapped[o][:1], mapped[o][1:])[0]
+                    row,
+                    mt,
+                    m_along,
+                    lines.along(np.array([line]), mapped[ob][:1], mapped[ob][1:])[0],
                 )
                 rs = rows.slices.get(row)
                 s0, w = (
@@ -472,14 +477,14 @@ def update_inventory(
                 )
                 start = int(np.round((s_new + off_lo - s0) / w))
                 new_tree_rows.append({
-                    "tree_id": tree_id, "row_id": row, "index": -1, "x": mapped[o][0], "y": mapped[o][1],
-                    "width": qt.width[o], "height": qt.height[o], "volume": qt.volume[o],
-                    "n_points": qt.n_points[o], "small": qt.small[o], "time": qt.time[o], "s_m": s_new,
+                    "tree_id": tree_id, "row_id": row, "index": -1, "x": mapped[ob][0], "y": mapped[ob][1],
+                    "width": qt.width[ob], "height": qt.height[ob], "volume": qt.volume[ob],
+                    "n_points": qt.n_points[ob], "small": qt.small[ob], "time": qt.time[ob], "s_m": s_new,
                     "slice_start": start, "slice_stop": start + int(h_sig.shape[0]), "plant_id": plant_id,
                 })  # fmt: skip
                 new_h_sigs.append(np.asarray(h_sig, dtype=np.float64))
                 new_v_sigs.append(np.asarray(v_sig, dtype=np.float64))
-                new_hist.append(_hist(plant_id, survey_id, tree_id, qt, o, p_new, mapped[o]))
+                new_hist.append(_hist(plant_id, survey_id, tree_id, qt, ob, p_new, mapped[ob]))
             obs_g = [cand[g][0] for g in grp.tolist()]
             p_new = float(np.mean([cand[g][2] for g in grp.tolist()]))
             new_plant_rows.append({
@@ -588,7 +593,9 @@ def update_inventory(
     )
 
 
-def _same_tree(tree_map: TreeMap, qt: TreeTable, o: int, k: int, reversed_: bool, cfg: InventoryConfig) -> bool:
+def _same_tree(
+    tree_map: TreeMap, qt: TreeTable, o: int, k: int, reversed_: bool, cfg: InventoryConfig
+) -> bool:
     """Whether observation ``o`` is map tree ``k`` itself (by its signature and height)."""
     from treeloc.signatures import signature_difference
 
@@ -596,7 +603,11 @@ def _same_tree(tree_map: TreeMap, qt: TreeTable, o: int, k: int, reversed_: bool
     obs = obs[::-1] if reversed_ else obs
     sig = tree_map.trees.height_signature[k]
     lik = tree_map.likelihood
-    like = float(lik.of_raw(np.array([signature_difference(obs, sig)]), int(obs.size), np.array([sig.size]))[0])
+    like = float(
+        lik.of_raw(np.array([signature_difference(obs, sig)]), int(obs.size), np.array([sig.size]))[
+            0
+        ]
+    )
     tall = qt.height[o] >= cfg.reappear_min_height_ratio * tree_map.trees.height[k]
     return like >= cfg.reappear_min_likelihood and bool(tall)
 

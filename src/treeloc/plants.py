@@ -29,7 +29,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numba
 import numpy as np
@@ -148,9 +148,14 @@ class LineTable:
         return int(self.line_id.shape[0])
 
     @classmethod
-    def from_columns(cls, columns: Mapping[str, NDArray[np.generic]]) -> LineTable:
-        return cls(**{c: np.asarray(columns[c]).astype(np.int64 if c == "line_id" else np.float64)
-                      for c in LINE_COLUMNS})  # fmt: skip
+    def from_columns(cls, columns: Mapping[str, NDArray[np.generic] | list[float]]) -> LineTable:
+        cols: dict[str, Any] = {c: np.asarray(columns[c]).astype(np.int64 if c == "line_id" else np.float64)
+                                for c in LINE_COLUMNS}  # fmt: skip
+        return cls(**cols)
+
+    @classmethod
+    def empty(cls) -> LineTable:
+        return cls.from_columns({c: np.empty(0) for c in LINE_COLUMNS})
 
     def column(self, name: str) -> NDArray[np.generic]:
         if name not in LINE_COLUMNS:
@@ -448,7 +453,11 @@ def associate_plants(
                 # a lone tree of the other side whose extent holds u's trunk as well: one tree
                 # whose two trunk estimates disagree (both count), not a merged crown
                 mates = by_cluster[cl_bounds[best] : cl_bounds[best + 1]]
-                mutual = mates.size == 1 and best not in received and lo[mates[0]] <= along[u] <= hi[mates[0]]
+                mutual = (
+                    mates.size == 1
+                    and best not in received
+                    and lo[mates[0]] <= along[u] <= hi[mates[0]]
+                )
                 gone.add(int(cluster[u]))
                 received.add(best)
                 cluster[u] = best

@@ -87,14 +87,15 @@ class TreeTable:
     slice_stop: NDArray[np.int64]
     height_signature: Signatures
     volume_signature: Signatures
-    plant_id: NDArray[np.int64] | None = None
+    plant_id: NDArray[np.int64] = field(default_factory=lambda: np.empty(0, np.int64))
     """(K,) the plant of each tree in a map; -1 where none is assigned (a query's trees)."""
 
     def __post_init__(self) -> None:
-        if self.plant_id is None:
-            object.__setattr__(self, "plant_id", np.full(self.tree_id.shape[0], -1, np.int64))
-        else:
-            object.__setattr__(self, "plant_id", np.asarray(self.plant_id, dtype=np.int64))
+        plant = np.asarray(self.plant_id, dtype=np.int64)
+        k = self.tree_id.shape[0]
+        object.__setattr__(
+            self, "plant_id", np.full(k, -1, np.int64) if plant.size == 0 and k else plant
+        )
 
     def __len__(self) -> int:
         return int(self.tree_id.shape[0])
@@ -113,8 +114,9 @@ class TreeTable:
         ``plant_id``) and the signatures."""
         cols: dict[str, Any] = {c: np.asarray(columns[c]).astype(_dtype(c)) for c in TREE_COLUMNS}
         plant = columns.get("plant_id")
-        return cls(**cols, height_signature=height, volume_signature=volume,
-                   plant_id=None if plant is None else np.asarray(plant, dtype=np.int64))  # fmt: skip
+        if plant is not None:
+            cols["plant_id"] = np.asarray(plant, dtype=np.int64)
+        return cls(**cols, height_signature=height, volume_signature=volume)
 
     def with_plants(self, plant_id: NDArray[np.int64]) -> TreeTable:
         """The same trees with their plant ids (K,)."""
@@ -165,20 +167,16 @@ class RowTable:
     length_m: NDArray[np.float64]
     paths: tuple[NDArray[np.float64], ...] = ()
     slices: Mapping[int, RowSlices] = field(default_factory=dict)
-    line_id: NDArray[np.int64] | None = None
+    line_id: NDArray[np.int64] = field(default_factory=lambda: np.empty(0, np.int64))
     """(R,) the line of trees each pass scanned (a map's; -1 unknown)."""
-    line_side: NDArray[np.int64] | None = None
+    line_side: NDArray[np.int64] = field(default_factory=lambda: np.empty(0, np.int64))
     """(R,) the side of its line's axis the pass's vehicle path lies on (+1 / -1; 0 unknown)."""
 
     def __post_init__(self) -> None:
+        r = self.row_id.shape[0]
         for name, fill in (("line_id", -1), ("line_side", 0)):
-            v = getattr(self, name)
-            v = (
-                np.full(self.row_id.shape[0], fill, np.int64)
-                if v is None
-                else np.asarray(v, dtype=np.int64)
-            )
-            object.__setattr__(self, name, v)
+            v = np.asarray(getattr(self, name), dtype=np.int64)
+            object.__setattr__(self, name, np.full(r, fill, np.int64) if v.size == 0 and r else v)
 
     def __len__(self) -> int:
         return int(self.row_id.shape[0])
@@ -197,8 +195,10 @@ class RowTable:
         slices: Mapping[int, RowSlices] | None = None,
     ) -> RowTable:
         cols: dict[str, Any] = {c: np.asarray(columns[c]).astype(_dtype(c)) for c in ROW_COLUMNS}
-        extra = {c: columns.get(c) for c in ("line_id", "line_side")}
-        return cls(**cols, paths=tuple(paths), slices=dict(slices or {}), **extra)  # type: ignore[arg-type]
+        for c in ("line_id", "line_side"):
+            if columns.get(c) is not None:
+                cols[c] = np.asarray(columns[c], dtype=np.int64)
+        return cls(**cols, paths=tuple(paths), slices=dict(slices or {}))
 
     def with_lines(self, line_id: NDArray[np.int64], line_side: NDArray[np.int64]) -> RowTable:
         """The same passes with their lines and sides (R,) each."""
@@ -245,8 +245,9 @@ class HistoryTable:
 
     @classmethod
     def from_columns(cls, columns: Mapping[str, NDArray[np.generic]]) -> HistoryTable:
-        return cls(**{c: np.asarray(columns[c]).astype(np.int64 if c in _HISTORY_INT else np.float64)
-                      for c in HISTORY_COLUMNS})  # fmt: skip
+        cols: dict[str, Any] = {c: np.asarray(columns[c]).astype(np.int64 if c in _HISTORY_INT else np.float64)
+                                for c in HISTORY_COLUMNS}  # fmt: skip
+        return cls(**cols)
 
     @classmethod
     def empty(cls) -> HistoryTable:
@@ -354,8 +355,7 @@ class TreeMap:
     provenance: Mapping[str, Any] = field(default_factory=dict)
     crs: str | None = None
     plants: PlantTable = field(default_factory=PlantTable.empty)
-    lines: LineTable = field(default_factory=lambda: LineTable.from_columns(
-        {"line_id": [], "x0": [], "y0": [], "x1": [], "y1": []}))  # fmt: skip
+    lines: LineTable = field(default_factory=LineTable.empty)
     surveys: SurveyTable = field(default_factory=SurveyTable.empty)
     history: HistoryTable | None = field(default_factory=HistoryTable.empty)
 

@@ -213,7 +213,10 @@ class InventoryResult:
         from treeloc.io.atomic import write_text
 
         write_text(out / "inventory.txt", self.format() + "\n")
-        data = {f: getattr(self, f) for f in ("truth_trees", "matched", "duplicates", "false_plants", "plants")}
+        data = {
+            f: getattr(self, f)
+            for f in ("truth_trees", "matched", "duplicates", "false_plants", "plants")
+        }
         data["surveys"] = [dataclasses.asdict(s) for s in self.surveys]
         write_text(out / "inventory.json", json.dumps(data, indent=1))
 
