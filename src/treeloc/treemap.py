@@ -304,7 +304,7 @@ class SurveyTable:
         def typed(c: str) -> NDArray[np.generic]:
             a = np.asarray(columns[c])
             if c in _SURVEY_STR:
-                return a.astype(str)
+                return np.array(["" if v is None else str(v) for v in a.tolist()], dtype=str)
             if c == "forced":
                 return a.astype(bool)
             return a.astype(np.int64 if c in _SURVEY_INT else np.float64)

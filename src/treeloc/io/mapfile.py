@@ -293,7 +293,8 @@ def _create_tables(conn: sqlite3.Connection) -> None:
 def _insert_surveys(conn: sqlite3.Connection, s: SurveyTable) -> None:
     cols = list(SURVEY_COLUMNS)
     rows = [tuple(s.row(k)[c] for c in cols) for k in range(len(s))]
-    rows = [tuple(int(v) if isinstance(v, bool) else v for v in r) for r in rows]
+    # unknown text (e.g. when a format 1 map was made) is NULL, not an empty DATETIME
+    rows = [tuple(int(v) if isinstance(v, bool) else (None if v == "" else v) for v in r) for r in rows]
     conn.executemany(
         f"INSERT INTO surveys ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})", rows
     )
@@ -556,7 +557,7 @@ def read_map(path: str | Path, history: bool = True) -> TreeMap:
         if version == 1:
             inputs = metadata.get("inputs", [])
             surveys = SurveyTable.from_columns({
-                "survey_id": [0], "kind": ["map"], "recorded_utc": [""], "fingerprint": [survey_fingerprint(inputs)],
+                "survey_id": [0], "kind": ["map"], "recorded_utc": [_iso(metadata.get("created_unix"))], "fingerprint": [survey_fingerprint(inputs)],
                 "inputs": [json.dumps(inputs)], "n_observed": [len(trees)], "n_recorded": [len(trees)],
                 "n_new": [0], "n_missing": [0], "forced": [False],
                 "time_start": [float(rows.t_start.min())], "time_end": [float(rows.t_end.max())],
@@ -614,6 +615,15 @@ def read_history(path: str | Path, plant_id: int | None = None) -> HistoryTable:
         sel = np.flatnonzero(h.plant_id == plant_id)
         h = HistoryTable.from_columns({c: h.column(c)[sel] for c in HISTORY_COLUMNS})
     return h
+
+
+def _iso(unix: object) -> str:
+    """A Unix time as the GeoPackage DATETIME ``YYYY-MM-DDTHH:MM:SS.sssZ`` ("" if unknown)."""
+    if not isinstance(unix, int | float) or not np.isfinite(unix):
+        return ""
+    import time
+
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(unix)) + f".{int(unix % 1 * 1000):03d}Z"
 
 
 def survey_fingerprint(inputs: object) -> str:
