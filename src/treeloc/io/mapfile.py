@@ -144,7 +144,7 @@ def _unblob(b: bytes) -> NDArray[np.float64]:
     return np.frombuffer(b, dtype="<f4").astype(np.float64)
 
 
-def _register(conn: sqlite3.Connection, table: str, description: str) -> None:
+def _register_attributes(conn: sqlite3.Connection, table: str, description: str) -> None:
     conn.execute(
         "INSERT INTO gpkg_contents (table_name, data_type, identifier, description, last_change) "
         f"VALUES (?, 'attributes', ?, ?, {_NOW})",
@@ -287,7 +287,7 @@ def _create_tables(conn: sqlite3.Connection) -> None:
         ("plant_history", "view: the history with each survey's date and the plant's status"),
         ("plant_latest", "view: each plant's latest observation (join to trees on plant_id)"),
     ):
-        _register(conn, table, description)
+        _register_attributes(conn, table, description)
 
 
 def _insert_surveys(conn: sqlite3.Connection, s: SurveyTable) -> None:
