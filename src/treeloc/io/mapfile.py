@@ -248,8 +248,6 @@ def _create_tables(conn: sqlite3.Connection) -> None:
         'plant_id INTEGER NOT NULL REFERENCES "trees" ("plant_id"), '
         "survey_id INTEGER NOT NULL REFERENCES surveys (survey_id), tree_id INTEGER NOT NULL, "
         "time REAL, height REAL, width REAL, volume REAL, probability REAL, x REAL, y REAL)",
-        "CREATE INDEX history_plant_id ON history (plant_id, survey_id)",
-        "CREATE INDEX history_survey_id ON history (survey_id)",
         # one row per observation, with its survey's date and its plant's status
         'CREATE VIEW plant_history AS SELECT h.fid AS fid, h.plant_id AS plant_id, h.survey_id AS survey_id, '
         "s.recorded_utc AS recorded_utc, h.tree_id AS tree_id, h.time AS time, h.height AS height, "
@@ -290,11 +288,27 @@ def _create_tables(conn: sqlite3.Connection) -> None:
         _register_attributes(conn, table, description)
 
 
+#: created after the bulk inserts of a new map (faster than maintaining them row by row)
+_HISTORY_INDEXES = (
+    "CREATE INDEX history_plant_id ON history (plant_id, survey_id)",
+    "CREATE INDEX history_survey_id ON history (survey_id)",
+)
+
+
+def _fast(conn: sqlite3.Connection) -> None:
+    """Settings for writing a temporary copy: it is renamed into place only when complete (a
+    crash leaves the previous file), so no rollback journal on disk and no fsync per commit."""
+    conn.execute("PRAGMA journal_mode = MEMORY")
+    conn.execute("PRAGMA synchronous = OFF")
+
+
 def _insert_surveys(conn: sqlite3.Connection, s: SurveyTable) -> None:
     cols = list(SURVEY_COLUMNS)
     rows = [tuple(s.row(k)[c] for c in cols) for k in range(len(s))]
     # unknown text (e.g. when a format 1 map was made) is NULL, not an empty DATETIME
-    rows = [tuple(int(v) if isinstance(v, bool) else (None if v == "" else v) for v in r) for r in rows]
+    rows = [
+        tuple(int(v) if isinstance(v, bool) else (None if v == "" else v) for v in r) for r in rows
+    ]
     conn.executemany(
         f"INSERT INTO surveys ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})", rows
     )
@@ -310,10 +324,15 @@ def _insert_history(conn: sqlite3.Connection, h: HistoryTable) -> None:
 
 
 def _insert_signatures(conn: sqlite3.Connection, t: TreeTable) -> None:
+    h, v = t.height_signature, t.volume_signature
+    hb = np.ascontiguousarray(h.values, dtype="<f4").tobytes()
+    vb = np.ascontiguousarray(v.values, dtype="<f4").tobytes()
+    ho, vo = (4 * h.offsets).tolist(), (4 * v.offsets).tolist()
+    lengths = np.diff(h.offsets).tolist()
     conn.executemany(
         "INSERT INTO signatures (tree_id, n_slices, height, volume) VALUES (?, ?, ?, ?)",
-        ((int(tid), int(h.shape[0]), _blob(h), _blob(v))
-         for tid, h, v in zip(t.tree_id, t.height_signature, t.volume_signature, strict=True)),
+        ((tid, n, hb[ho[k] : ho[k + 1]], vb[vo[k] : vo[k + 1]])
+         for k, (tid, n) in enumerate(zip(t.tree_id.tolist(), lengths, strict=True))),
     )  # fmt: skip
 
 
@@ -322,6 +341,7 @@ def _write(tmp: Path, m: TreeMap) -> None:
         raise ValueError("write_map needs the map's history (read it with history=True)")
     _write_layers(tmp, m)
     conn = sqlite3.connect(tmp)
+    _fast(conn)
     try:
         with conn:
             _create_tables(conn)
@@ -341,6 +361,8 @@ def _write(tmp: Path, m: TreeMap) -> None:
             )
             _insert_surveys(conn, m.surveys)
             _insert_history(conn, m.history)
+            for statement in _HISTORY_INDEXES:
+                conn.execute(statement)
     finally:
         conn.close()
 
@@ -702,6 +724,7 @@ def apply_update(path: str | Path, update: Any, survey: Mapping[str, object]) ->
         else:
             shutil.copyfile(target, tmp)
         conn = sqlite3.connect(tmp)
+        _fast(conn)
         _st_functions(conn)
         try:
             with conn:
