@@ -12,6 +12,9 @@ The public API, loaded lazily (``import treeloc as tl`` costs no numba import)::
     tl.localise_trees(tree_map, query)   # match a query's trees to a map (treeloc.localise)
     tl.OnlineLocaliser(...)              # one observation at a time      (treeloc.localise)
     tl.load_config(path)                 # settings                       (treeloc.config)
+    tl.associate_plants(trees, rows)     # per-side trees -> plants       (treeloc.plants)
+    tl.update_inventory(map, query, m, id) # history, missing, new trees  (treeloc.inventory)
+    tl.read_history(path, plant_id)      # one plant's observations       (treeloc.io.mapfile)
 """
 
 from __future__ import annotations
@@ -41,6 +44,10 @@ _EXPORTS = {
     "Signatures": "treeloc.signatures",
     "MatchLikelihood": "treeloc.likelihood",
     "self_calibrate": "treeloc.calibration",
+    "associate_plants": "treeloc.plants",
+    "PlantTable": "treeloc.plants",
+    "update_inventory": "treeloc.inventory",
+    "read_history": "treeloc.io.mapfile",
 }
 
 __all__ = [
@@ -50,30 +57,36 @@ __all__ = [
     "Mode",
     "MotionModel",
     "OnlineLocaliser",
+    "PlantTable",
     "Signatures",
     "SurveyTrees",
     "TreeMap",
     "TreeTable",
     "TreelocConfig",
     "__version__",
+    "associate_plants",
     "load_config",
     "load_survey",
     "localise",
     "localise_trees",
     "map_survey",
+    "read_history",
     "read_map",
     "self_calibrate",
+    "update_inventory",
     "write_map",
 ]
 
 if TYPE_CHECKING:
     from treeloc.calibration import self_calibrate
     from treeloc.config import Direction, Mode, MotionModel, TreelocConfig, load_config
-    from treeloc.io.mapfile import read_map, write_map
+    from treeloc.inventory import update_inventory
+    from treeloc.io.mapfile import read_history, read_map, write_map
     from treeloc.io.survey import load_survey
     from treeloc.likelihood import MatchLikelihood
     from treeloc.localise import Matches, OnlineLocaliser, localise, localise_trees
     from treeloc.pipeline import SurveyTrees, map_survey
+    from treeloc.plants import PlantTable, associate_plants
     from treeloc.signatures import Signatures
     from treeloc.treemap import TreeMap, TreeTable
 
