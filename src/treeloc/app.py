@@ -350,7 +350,8 @@ def run_update(
     from treeloc.localise import localise_trees
     from treeloc.pipeline import map_survey
 
-    outputs = [] if changes is None else [changes, run_json_path(changes)]
+    to_stdout = changes is not None and str(changes) == "-"
+    outputs = [] if changes is None or to_stdout else [changes, run_json_path(changes)]
     for o in outputs:
         check_output(o, overwrite)
     t0 = time.perf_counter()
@@ -388,8 +389,10 @@ def run_update(
     }  # fmt: skip
     record["survey_id"] = survey_id
     c = upd.changes
-    if changes is None:
+    if not outputs:
         apply_update(map_path, upd, row)
+        if to_stdout:  # the map first: CHANGES on stdout are of a recorded update
+            write_csv("-", CHANGE_COLUMNS, {k: c.column(k) for k in CHANGE_COLUMNS})
     else:
         with atomic_paths(outputs, overwrite) as (tmp_csv, tmp_run):
             write_csv(
