@@ -478,7 +478,9 @@ def run_plot(what: str, source: Path, output: Path, row: int | None = None,
         result = map_survey(load_survey(source, trajectory), cfg)
         passes = {p.row.row_id: p for p in result.passes}
         if row not in passes:
-            raise InputError("--row", f"the survey has no row pass {row} (passes: {', '.join(map(str, passes))})")
+            raise InputError(
+                "--row", f"the survey has no row pass {row} (passes: {', '.join(map(str, passes))})"
+            )
         fig = viz.points_figure(passes[row])
     elif what == "matches":
         if map_path is None:

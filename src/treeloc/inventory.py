@@ -513,20 +513,19 @@ def update_inventory(
         old = np.flatnonzero(mt.row_id == row)
         old = old[np.argsort(mt.index[old], kind="stable")]
         new = np.flatnonzero(new_trees.row_id == row)
-        s_all = np.concatenate([mt.s_m[old], new_trees.s_m[new]])
         ids = np.concatenate([mt.tree_id[old], new_trees.tree_id[new]])
-        is_new = np.concatenate([np.zeros(old.size, bool), np.ones(new.size, bool)])
         # keep the old order; put each new tree where its s falls among them
         old_s = mt.s_m[old]
         increasing = old_s.size < 2 or old_s[-1] >= old_s[0]
         key = np.concatenate([np.arange(old.size, dtype=np.float64),
                               _insertion_keys(old_s, new_trees.s_m[new], increasing)])  # fmt: skip
-        order = np.argsort(key, kind="stable")
+        # new trees in one gap go in scanning order
+        s_dir = np.concatenate([old_s, new_trees.s_m[new]]) * (1.0 if increasing else -1.0)
+        order = np.lexsort((s_dir, key))
         row_orders[int(row)] = ids[order]
         pos_of = np.empty(order.size, np.int64)
         pos_of[order] = np.arange(order.size)
         index[new] = pos_of[old.size :]
-        del s_all, is_new
     new_trees = TreeTable.from_columns(
         {**{c: new_trees.column(c) for c in ("tree_id", "row_id", "x", "y", "width", "height", "volume",
                                              "n_points", "small", "time", "s_m", "slice_start", "slice_stop")},
