@@ -118,22 +118,30 @@ def map_cmd(
 @app.command("export")
 def export_cmd(
     map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="A map written by `treeloc map`.")],
-    trees: Annotated[Path | None, typer.Option("--trees", help="Write the trees as CSV here (- for stdout).")] = None,
+    trees: Annotated[Path | None, typer.Option("--trees", help="Write the per-side trees as CSV here (- for stdout).")] = None,
     rows: Annotated[Path | None, typer.Option("--rows", help="Write the row passes as CSV here (- for stdout).")] = None,
+    plants: Annotated[Path | None, typer.Option("--plants", help="Write the plants (one per physical tree) as CSV here (- for stdout).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing CSVs.")] = False,
 ) -> None:
-    """Export a map's trees and row passes as CSV (contract columns); all outputs or none."""
-    if trees is None and rows is None:
-        _fail("nothing to export: give --trees and/or --rows")
+    """Export a map's trees, row passes and plants as CSV (contract columns); all outputs or none.
+
+    Example: treeloc export map.gpkg --plants plants.csv --trees trees.csv --rows rows.csv
+    """
+    if trees is None and rows is None and plants is None:
+        _fail("nothing to export: give --trees, --rows and/or --plants")
     try:
         from treeloc.io.atomic import check_output, write_all
-        from treeloc.io.export import rows_csv, trees_csv
+        from treeloc.io.export import plants_csv, rows_csv, trees_csv
         from treeloc.io.mapfile import read_map
 
-        wanted = [(p, f) for p, f in ((trees, trees_csv), (rows, rows_csv)) if p is not None]
+        wanted = [
+            (p, f)
+            for p, f in ((trees, trees_csv), (rows, rows_csv), (plants, plants_csv))
+            if p is not None
+        ]
         for p, _ in wanted:
             check_output(p, overwrite, stream=True)  # every output, before reading the map
-        m = read_map(map_path)
+        m = read_map(map_path, history=False)
         write_all([(p, f(m)) for p, f in wanted], overwrite)
     except TreelocError as exc:
         _fail(str(exc))
@@ -173,6 +181,77 @@ def localise_cmd(
         _fail(str(exc))
     if not quiet:
         typer.echo(summary, err=str(output) == "-")  # with -o -, stdout holds the CSV only
+
+
+@app.command("update")
+def update_cmd(
+    map_path: Annotated[
+        Path, typer.Argument(metavar="MAP.gpkg", help="The map to update (replaced atomically).")
+    ],
+    survey: SurveyArg,
+    changes: Annotated[
+        Path | None,
+        typer.Option(
+            "--changes", help="Write the changes seen (missing and new plants) as CSV here."
+        ),
+    ] = None,
+    trajectory: TrajOpt = None,
+    force: Annotated[
+        bool,
+        typer.Option(
+            "--force", help="Record a survey the map already holds (same file checksums) again."
+        ),
+    ] = False,
+    config: ConfigOpt = None,
+    overrides: SetOpt = None,
+    sensor_side: SideOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    extrinsic: ExtrinsicOpt = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an existing CHANGES.csv.")
+    ] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Localise a survey against the map, record its observations in the history, mark missing plants and add new trees."""
+    try:
+        from treeloc.app import run_update
+
+        src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
+        summary = run_update(
+            map_path, src, changes, None, force, config, None, overwrite, _progress(quiet), overrides
+        )
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(summary, err=changes is not None and str(changes) == "-")
+
+
+@app.command("history")
+def history_cmd(
+    map_path: Annotated[
+        Path, typer.Argument(metavar="MAP.gpkg", help="A map written by `treeloc map`.")
+    ],
+    output: Annotated[
+        Path, typer.Option("-o", "--output", help="HISTORY.csv to write (- for standard output).")
+    ],
+    plant: Annotated[
+        int | None, typer.Option("--plant", help="Only this plant's observations.")
+    ] = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an existing output.")
+    ] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Write the map's history: one row per observation of a tree, per survey."""
+    try:
+        from treeloc.app import run_history
+
+        summary = run_history(map_path, output, plant, overwrite)
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(summary, err=str(output) == "-")
 
 
 @app.command("convert")
@@ -404,7 +483,7 @@ def plot_matches_cmd(
 
 @app.command("experiment")
 def experiment_cmd(
-    name: Annotated[str, typer.Argument(help="table1, fig4, fig5, table2, fig11, fig12, reverse, calibration, localisation, or all.")],
+    name: Annotated[str, typer.Argument(help="table1, fig4, fig5, table2, fig11, fig12, reverse, calibration, localisation, inventory, or all.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder for plots and CSVs.")] = Path("experiments-out"),
     seeds: Annotated[int, typer.Option("--seeds", min=1, help="Orchard seeds to run over.")] = 3,
     small: Annotated[bool, typer.Option("--small", help="Tiny orchards (a quick check, not the paper's numbers).")] = False,

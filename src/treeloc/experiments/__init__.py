@@ -78,6 +78,7 @@ class ExperimentName(StrEnum):
     LOCALISATION = "localisation"
     POSES = "poses"
     TURNS = "turns"
+    INVENTORY = "inventory"
     ALL = "all"
 
 
@@ -104,6 +105,14 @@ def _lazy(module: str, name: str) -> Runner:
 
 _RUNS = "treeloc.experiments.localisation_runs"
 
+
+def _inventory(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> None:
+    from treeloc.experiments.inventory import run_inventory
+
+    result = run_inventory(out / "inventory", seeds=seeds, small=small, say=say)
+    say(result.format())
+    result.write(out)
+
 #: name -> runner, static (experiments that make the same outputs share a runner)
 EXPERIMENTS: dict[ExperimentName, Runner] = {
     ExperimentName.TABLE1: _table1,
@@ -117,6 +126,7 @@ EXPERIMENTS: dict[ExperimentName, Runner] = {
     ExperimentName.LOCALISATION: _lazy(_RUNS, "run_localisation"),
     ExperimentName.POSES: _lazy("treeloc.experiments.poses", "run_poses"),
     ExperimentName.TURNS: _lazy("treeloc.experiments.turns", "run_turns"),
+    ExperimentName.INVENTORY: _inventory,
 }
 
 
