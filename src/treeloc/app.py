@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from treeloc.config import (
     Direction,
-from treeloc.io.atomic import atomic_paths, check_output, run_json_path, with_run_json, write_all
+    DirectionModel,
     Mode,
     MotionModel,
     Transitions,
@@ -23,7 +23,7 @@ from treeloc.io.atomic import atomic_paths, check_output, run_json_path, with_ru
     load_config,
 )
 from treeloc.errors import InputError
-from treeloc.io.atomic import check_output, run_json_path, with_run_json, write_all
+from treeloc.io.atomic import atomic_paths, check_output, run_json_path, with_run_json, write_all
 
 #: a ``progress(iterable, label, total)`` wrapper (a progress bar), or None
 Progress = Any
