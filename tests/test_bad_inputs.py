@@ -839,7 +839,7 @@ def survey_missing(e: Env) -> Expect:
 @case
 def survey_no_points(e: Env) -> Expect:
     (e.survey / "points.laz").unlink()
-    return Expect(_map(e), str(e.survey), r"no points.laz or points.las")
+    return Expect(_map(e), str(e.survey), r"survey folder has no points.laz")
 
 
 @case
