@@ -876,7 +876,9 @@ def trajectory_is_folder(e: Env) -> Expect:
     pts = e.survey / "points.laz"
     (e.tmp / "tdir").mkdir()
     return Expect(
-        ["map", str(pts), "-t", str(e.tmp / "tdir"), "-o", str(e.tmp / "m.gpkg")], "tdir", r"is a folder, not a file"
+        ["map", str(pts), "-t", str(e.tmp / "tdir"), "-o", str(e.tmp / "m.gpkg")],
+        "tdir",
+        r"is a folder, not a file",
     )
 
 
@@ -1139,7 +1141,24 @@ def row_pass_without_trees(e: Env) -> Expect:
     pts = e.survey / "points.laz"
     pts.unlink()
     write_points(pts, xyz, 100 + np.sort(s), origin=ORIGIN)
-    return Expect(_map(e), str(pts), r"row pass\(es\) found but no trees")
+    return Expect(_map(e), str(pts), r"row pass\(es\) found but no trees .*share a frame")
+
+
+@case
+def lidar_on_the_other_side(e: Env) -> Expect:
+    # everything the LiDAR saw lies to the vehicle's left; mapped as if it looked right
+    rows = straight_traj(n=301)
+    write_traj(e.survey / "trajectory.csv", rows)
+    rng = np.random.default_rng(3)
+    n = 6000
+    s = rng.uniform(0, 30, n)
+    xyz = np.column_stack([s, rng.uniform(1, 6, n), rng.uniform(0, 4, n)])
+    pts = e.survey / "points.laz"
+    pts.unlink()
+    write_points(pts, xyz, 100 + np.sort(s), origin=ORIGIN)
+    return Expect(
+        _map(e), str(pts), r"no points beside the vehicle on its right; .*--sensor-side left"
+    )
 
 
 # ---- faults: Ctrl-C, SIGTERM, internal errors, a full disk

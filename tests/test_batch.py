@@ -99,7 +99,7 @@ def test_batch_map_through_an_external_scheduler(orchard: dict[str, Path], tmp_p
 
 @pytest.mark.parametrize("args, message", [
     (["batch", "localise", "x", "-o", "o"], "needs -m"),
-    (["batch", "map", "-o", "o"], "Missing argument"),
+    (["batch", "map", "-o", "o"], "missing argument SURVEYS"),
 ])  # fmt: skip
 def test_batch_usage_errors(tmp_path: Path, args: list[str], message: str) -> None:
     res = subprocess.run([*TREELOC, *args], capture_output=True, text=True, cwd=tmp_path)

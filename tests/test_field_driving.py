@@ -239,11 +239,15 @@ def test_lidar_on_the_left_maps_with_the_same_recall(
     assert sorted(zip(pl["line"], pl["side"], strict=True)) == sorted(
         zip(pr["line"], pr["side"], strict=True)
     )
-    # mapped as if the LiDAR looked right, the band holds no line of trees
+    # mapped as if the LiDAR looked right, the band holds no line of trees (and a map without
+    # trees is refused, saying which side to try)
     res = runner.invoke(app, ["map", str(left), "-o", str(tmp_path / "wrong.gpkg"), "--quiet"])
-    assert res.exit_code == 0, res.output
-    n_wrong = len(_map_trees(tmp_path / "wrong.gpkg", tmp_path)["x"])
-    assert n_wrong < 0.2 * len(_map_trees(tmp_path / "left.gpkg", tmp_path)["x"])
+    if res.exit_code == 2:
+        assert "--sensor-side left" in res.output and not (tmp_path / "wrong.gpkg").exists()
+    else:
+        assert res.exit_code == 0, res.output
+        n_wrong = len(_map_trees(tmp_path / "wrong.gpkg", tmp_path)["x"])
+        assert n_wrong < 0.2 * len(_map_trees(tmp_path / "left.gpkg", tmp_path)["x"])
 
 
 def test_simulate_cli_sensor_side(tmp_path: Path) -> None:

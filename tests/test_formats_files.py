@@ -123,7 +123,7 @@ def test_optional_columns_default_to_zero(tmp_path: Path) -> None:
         ("1 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 1\n", "duplicated time"),
         ("1 0 0 0 0 0 0 1\n2 0 0 0 0 0 0\n", "line 2 has 7 fields; a TUM line has 8"),
         ("time,x,y,yaw\n1,0,0,0\n", "at least two poses"),
-        ("time,x,y,yaw\n1,0,0,0\n2,0,abc,0\n", "unreadable number"),
+        ("time,x,y,yaw\n1,0,0,0\n2,0,abc,0\n", "line 3, field 3: 'abc' is not a number"),
         ("time,x,x,y,yaw\n1,0,0,0,0\n2,0,0,0,0\n", "appear twice"),
         ("# only a comment\n", "is empty"),
     ],

@@ -267,4 +267,8 @@ def no_trees_error(
         length = float(np.hypot(*np.diff(traj.xyz[:, :2], axis=0).T).sum())
         return InputError(traj_path, f"no row pass found, so no {what}: no straight stretch of at least {num(rc.min_row_length_m)} m at over {num(rc.min_speed_m_s)} m/s with a steady heading (the vehicle travelled {length:.1f} m; is yaw in radians?)")  # fmt: skip
     n_band = sum(int(p.point_index.size) for p in result.passes)
-    return InputError(points, f"{len(result.passes)} row pass(es) found but no trees in them, so no {what} ({n_band} points near the scanned line): do the points and the trajectory share a frame and a clock?")  # fmt: skip
+    found = f"{len(result.passes)} row pass(es) found but no trees in them, so no {what}"
+    if n_band == 0:  # nothing beside the vehicle where the LiDAR is said to look
+        side, other = ("right", "left") if survey.sensor_side > 0 else ("left", "right")
+        return InputError(points, f"{found}: no points beside the vehicle on its {side}; does the LiDAR look {other} (--sensor-side {other})?")  # fmt: skip
+    return InputError(points, f"{found} ({n_band} points beside the vehicle): do the points and the trajectory share a frame and a clock?")  # fmt: skip
