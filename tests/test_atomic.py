@@ -251,7 +251,7 @@ def test_debug_shows_the_traceback(
 ) -> None:
     import treeloc.io.mapfile
 
-    def boom(_p: object) -> None:
+    def boom(_p: object, **_k: object) -> None:
         raise RuntimeError("boom")
 
     monkeypatch.setattr(treeloc.io.mapfile, "read_map", boom)

@@ -1236,7 +1236,7 @@ def internal_error_is_one_line(e: Env) -> Expect:
 def out_of_memory_is_one_line(e: Env) -> Expect:
     import treeloc.io.mapfile
 
-    def oom(_p: object) -> None:
+    def oom(_p: object, **_k: object) -> None:
         raise MemoryError
 
     e.monkeypatch.setattr(treeloc.io.mapfile, "read_map", oom)
