@@ -318,6 +318,15 @@ def test_a_bad_map_is_one_line_naming_it(
 ) -> None:
     bad = tmp_path / f"{kind}.gpkg"
     needle = _corrupt(kind, orchard["gpkg"], bad)
+    if kind == "no_trees":
+        # an empty map reads (and exports), but localising or updating against it is an error
+        assert read_map(bad).n_trees == 0
+        for args in (["localise", str(orchard["repeat"]), "-m", str(bad), "-o", str(tmp_path / "m.csv")],
+                     ["update", str(bad), str(orchard["repeat"])]):  # fmt: skip
+            res = CliRunner().invoke(app, args)
+            assert res.exit_code == 2 and res.output.strip() == f"treeloc: error: {bad}: {needle}"
+        assert not (tmp_path / "m.csv").exists()
+        return
     with pytest.raises(InputError) as info:
         read_map(bad)
     msg = str(info.value)

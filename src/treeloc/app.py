@@ -52,6 +52,7 @@ class MapSummary:
             f"passes from {self.n_points:,} points; {self.seconds:.1f} s (read {self.read_seconds:.1f} s)"
         )
 
+
 if TYPE_CHECKING:
     from treeloc.io.survey import SurveySource
 
@@ -177,6 +178,8 @@ def run_localise(
         check_output(o, overwrite)
     t0 = time.perf_counter()
     tree_map = read_map(map_path)
+    if tree_map.n_trees == 0:
+        raise InputError(map_path, "the map holds no trees")
     cfg = query_config(tree_map, config, overrides)
     s = load_survey(survey, trajectory, sensor_side=sensor_side)
     result = map_survey(s, cfg, progress)
@@ -258,7 +261,9 @@ def run_calibrate(
                 )  # fmt: skip
                 methods.add(f"HMM smoother, p >= {cfg.self_calibration.smoother_min_probability}")
             except ValueError as exc:
-                raise InputError(getattr(sv, "path", sv), f"cannot self-calibrate ({exc})") from None
+                raise InputError(
+                    getattr(sv, "path", sv), f"cannot self-calibrate ({exc})"
+                ) from None
         same.append(sc.same_diffs)
     lik = calibrate(np.concatenate(same), cfg=cfg.calibration)
     pairs = sum(int(x.size) for x in same)
@@ -359,6 +364,8 @@ def run_update(
         check_output(o, overwrite)
     t0 = time.perf_counter()
     tree_map = read_map(map_path, history=False)
+    if tree_map.n_trees == 0:
+        raise InputError(map_path, "the map holds no trees")
     cfg = query_config(tree_map, config, overrides)
     s = load_survey(survey, trajectory, sensor_side=sensor_side)
     record = run_record(

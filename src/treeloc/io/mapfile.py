@@ -548,8 +548,6 @@ def read_map(path: str | Path, history: bool = True) -> TreeMap:
         ) as exc:
             reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise InputError(p, f"corrupt map ({reason})") from None
-    if len(data["trees"]["tree_id"]) == 0:
-        raise InputError(p, "the map holds no trees")
     metadata = dict(data["metadata"])
     config_data = metadata.pop("config", {})
     crs = metadata.pop("crs", None)
