@@ -64,7 +64,8 @@ def _map_trees(gpkg: Path, tmp: Path) -> dict[str, np.ndarray]:
     of its row pass (ROWS.csv): a time inside the pass that saw it."""
     trees_csv, rows_csv = tmp / f"{gpkg.stem}-trees.csv", tmp / f"{gpkg.stem}-rows.csv"
     res = runner.invoke(
-        app, ["export", str(gpkg), "--trees", str(trees_csv), "--rows", str(rows_csv), "--overwrite"]
+        app,
+        ["export", str(gpkg), "--trees", str(trees_csv), "--rows", str(rows_csv), "--overwrite"],
     )
     assert res.exit_code == 0, res.output
     trees, rows = _matches(trees_csv), _matches(rows_csv)
