@@ -35,10 +35,14 @@ def main() -> None:
             subprocess.run([*TREELOC, "simulate", str(out), "--scenario", "repeat", "--small",
                             "--orchard-seed", str(i % 3), "--seed", str(1 + i), "-q"], check=True)  # fmt: skip
             surveys.append(out)
-        subprocess.run([*TREELOC, "map", str(surveys[0]), "-o", str(root / "warm.gpkg"), "-q"], check=True)
+        subprocess.run(
+            [*TREELOC, "map", str(surveys[0]), "-o", str(root / "warm.gpkg"), "-q"], check=True
+        )
         t0 = time.perf_counter()
         for i, s in enumerate(surveys):
-            subprocess.run([*TREELOC, "map", str(s), "-o", str(root / f"seq{i}.gpkg"), "-q"], check=True)
+            subprocess.run(
+                [*TREELOC, "map", str(s), "-o", str(root / f"seq{i}.gpkg"), "-q"], check=True
+            )
         t_seq = time.perf_counter() - t0
         t0 = time.perf_counter()
         subprocess.run([*TREELOC, "batch", "map", *map(str, surveys), "-o", str(root / "batch"),

@@ -24,13 +24,15 @@ def orchard(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("orchard")
     out = {}
     for scenario, seed in (("map", 0), ("repeat", 1), ("reverse", 2)):
-        out[scenario] = write_survey(root / scenario, simulate(Scenario(scenario), orchard_seed=3, seed=seed, small=True, rate_hz=15.0))
+        out[scenario] = write_survey(
+            root / scenario,
+            simulate(Scenario(scenario), orchard_seed=3, seed=seed, small=True, rate_hz=15.0),
+        )
     res = CliRunner().invoke(app, ["map", str(out["map"]), "-o", str(root / "map.gpkg"), "--quiet"])
     assert res.exit_code == 0, res.output
     out["gpkg"] = root / "map.gpkg"
     out["root"] = root
     return out
-
 
 
 #: modules the fork server imports once, so each forked command costs only its own work
@@ -89,7 +91,9 @@ def forked() -> object:
 
     def run(argv: list[str], kill_at: str | None = None, no_exchange: bool = False, timeout_s: float = 300.0) -> int:  # fmt: skip
         env = {k: v for k, v in os.environ.items() if k.startswith(("NUMBA_", "TREELOC_"))}
-        proc = ctx.Process(target=_forked_child, args=(list(argv), kill_at, env, likelihood, no_exchange))
+        proc = ctx.Process(
+            target=_forked_child, args=(list(argv), kill_at, env, likelihood, no_exchange)
+        )
         proc.start()
         proc.join(timeout_s)
         if proc.is_alive():

@@ -55,7 +55,9 @@ def _top_level_imports(path: Path) -> set[str]:
         for sub in ast.walk(node) if not isinstance(node, ast.FunctionDef | ast.ClassDef) else []:
             if isinstance(sub, ast.Import):
                 found.update(a.name for a in sub.names if a.name.startswith("treeloc"))
-            elif isinstance(sub, ast.ImportFrom) and sub.module and sub.module.startswith("treeloc"):
+            elif (
+                isinstance(sub, ast.ImportFrom) and sub.module and sub.module.startswith("treeloc")
+            ):
                 found.add(sub.module)
     return found
 
@@ -82,7 +84,7 @@ def test_import_graph_has_no_cycle() -> None:
         state[n] = 1
         for d in graph[n]:
             if state.get(d) == 1:
-                pytest.fail("import cycle: " + " -> ".join([*stack[stack.index(d):], n, d]))
+                pytest.fail("import cycle: " + " -> ".join([*stack[stack.index(d) :], n, d]))
             if d not in state:
                 visit(d, [*stack, n])
         state[n] = 2

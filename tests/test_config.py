@@ -69,7 +69,9 @@ def test_config_show_prints_defaults_and_a_maps_config(orchard: dict[str, Path])
     res = runner.invoke(app, ["config", "show", "--format", "json"])
     assert res.exit_code == 0, res.output
     assert json.loads(res.output) == TreelocConfig().model_dump(mode="json")
-    res = runner.invoke(app, ["config", "show", "--map", str(orchard["gpkg"]), "--set", "slices.max_fill_m=2"])
+    res = runner.invoke(
+        app, ["config", "show", "--map", str(orchard["gpkg"]), "--set", "slices.max_fill_m=2"]
+    )
     assert res.exit_code == 0, res.output
     assert "max_fill_m: 2" in res.output
     res = runner.invoke(app, ["config", "show", "--set", "slices.slice_width_m=0"])

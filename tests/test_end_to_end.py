@@ -50,7 +50,17 @@ def test_map_is_a_geopackage_a_gis_reader_opens(orchard: dict[str, Path]) -> Non
 
 
 def test_export_has_contract_columns(orchard: dict[str, Path], tmp_path: Path) -> None:
-    res = runner.invoke(app, ["export", str(orchard["gpkg"]), "--trees", str(tmp_path / "t.csv"), "--rows", str(tmp_path / "r.csv")])
+    res = runner.invoke(
+        app,
+        [
+            "export",
+            str(orchard["gpkg"]),
+            "--trees",
+            str(tmp_path / "t.csv"),
+            "--rows",
+            str(tmp_path / "r.csv"),
+        ],
+    )
     assert res.exit_code == 0, res.output
     trees, rows = _csv(tmp_path / "t.csv"), _csv(tmp_path / "r.csv")
     assert tuple(trees[0].keys())[: len(TREES_COLUMNS)] == TREES_COLUMNS
@@ -63,7 +73,20 @@ def test_export_has_contract_columns(orchard: dict[str, Path], tmp_path: Path) -
 @pytest.mark.parametrize("mode", ["offline", "online"])
 def test_localise_repeat_survey(orchard: dict[str, Path], mode: str, tmp_path: Path) -> None:
     out = tmp_path / "m.csv"
-    res = runner.invoke(app, ["localise", str(orchard["repeat"]), "-m", str(orchard["gpkg"]), "-o", str(out), "--mode", mode, "--quiet"])
+    res = runner.invoke(
+        app,
+        [
+            "localise",
+            str(orchard["repeat"]),
+            "-m",
+            str(orchard["gpkg"]),
+            "-o",
+            str(out),
+            "--mode",
+            mode,
+            "--quiet",
+        ],
+    )
     assert res.exit_code == 0, res.output
     rows = _csv(out)
     assert tuple(rows[0].keys())[: len(MATCHES_COLUMNS)] == MATCHES_COLUMNS
@@ -75,19 +98,38 @@ def test_localise_repeat_survey(orchard: dict[str, Path], mode: str, tmp_path: P
     assert ratio >= (0.8 if mode == "offline" else 0.6), ratio  # chance is ~2%
 
 
-def test_reverse_pass_localised_with_mirrored_model(orchard: dict[str, Path], tmp_path: Path) -> None:
+def test_reverse_pass_localised_with_mirrored_model(
+    orchard: dict[str, Path], tmp_path: Path
+) -> None:
     mkeys = map_truth(orchard["gpkg"], orchard["map"])
     ratios = {}
     for model, direction in (("mirrored", "known"), ("paper", "unknown")):
         out = tmp_path / f"{model}.csv"
-        res = runner.invoke(app, ["localise", str(orchard["reverse"]), "-m", str(orchard["gpkg"]), "-o", str(out), "--model", model, "--direction", direction, "--quiet"])
+        res = runner.invoke(
+            app,
+            [
+                "localise",
+                str(orchard["reverse"]),
+                "-m",
+                str(orchard["gpkg"]),
+                "-o",
+                str(out),
+                "--model",
+                model,
+                "--direction",
+                direction,
+                "--quiet",
+            ],
+        )
         assert res.exit_code == 0, res.output
         ratios[model] = score_matches(out, orchard["reverse"], mkeys)[0]
     assert ratios["mirrored"] >= 0.9
     assert ratios["mirrored"] > ratios["paper"]
 
 
-def test_refuses_to_overwrite_and_errors_are_one_line(orchard: dict[str, Path], tmp_path: Path) -> None:
+def test_refuses_to_overwrite_and_errors_are_one_line(
+    orchard: dict[str, Path], tmp_path: Path
+) -> None:
     res = runner.invoke(app, ["map", str(orchard["map"]), "-o", str(orchard["gpkg"]), "--quiet"])
     assert res.exit_code == 2
     assert "already exists" in res.output and "--overwrite" in res.output
@@ -101,7 +143,9 @@ def test_refuses_to_overwrite_and_errors_are_one_line(orchard: dict[str, Path], 
     assert not (tmp_path / "t.csv").exists()
 
 
-def test_failure_mid_write_leaves_no_map(orchard: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_failure_mid_write_leaves_no_map(
+    orchard: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from treeloc.io import mapfile
 
     m = read_map(orchard["gpkg"])
@@ -125,10 +169,17 @@ def test_failure_mid_write_leaves_no_map(orchard: dict[str, Path], tmp_path: Pat
 
 
 def test_help_is_fast_and_lists_commands() -> None:
-    out = subprocess.run([sys.executable, "-m", "treeloc", "--help"], capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "treeloc", "--help"], capture_output=True, text=True, check=True
+    )
     for cmd in ("simulate", "map", "export", "localise", "calibrate", "experiment", "demo"):
         assert cmd in out.stdout
-    mods = subprocess.run([sys.executable, "-c", "import treeloc.cli, sys; print(' '.join(sys.modules))"], capture_output=True, text=True, check=True).stdout.split()
+    mods = subprocess.run(
+        [sys.executable, "-c", "import treeloc.cli, sys; print(' '.join(sys.modules))"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
     assert "numba" not in mods and "laspy" not in mods
 
 
@@ -145,5 +196,10 @@ def test_calibrate_updates_the_map_likelihood(orchard: dict[str, Path], tmp_path
     assert not np.array_equal(after.likelihood.d, before.d)
     assert np.all(np.diff(after.likelihood.value) <= 0)  # L(d) = P(D_same > d) never rises
     out = tmp_path / "m.csv"
-    assert runner.invoke(app, ["localise", str(orchard["repeat"]), "-m", str(target), "-o", str(out), "--quiet"]).exit_code == 0
+    assert (
+        runner.invoke(
+            app, ["localise", str(orchard["repeat"]), "-m", str(target), "-o", str(out), "--quiet"]
+        ).exit_code
+        == 0
+    )
     assert score_matches(out, orchard["repeat"], map_truth(target, orchard["map"]))[0] >= 0.8

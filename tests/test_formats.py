@@ -134,7 +134,9 @@ def test_cli_maps_a_bag_and_converts_it(surveys: dict[str, Path], tmp_path: Path
 
     m = read_map(tmp_path / "m.gpkg")
     assert m.n_trees == len(_trees(bag)) and m.provenance["sensor_side"] == 1
-    assert any(p["path"].endswith(".bag") and len(p["sha256"]) == 64 for p in m.provenance["inputs"])
+    assert any(
+        p["path"].endswith(".bag") and len(p["sha256"]) == 64 for p in m.provenance["inputs"]
+    )
 
 
 def test_convert_writes_both_files_or_none(

@@ -23,7 +23,9 @@ def _write_traj(path: Path, rows: np.ndarray, header: str = ",".join(COLUMNS)) -
 def _good_survey(folder: Path, n: int = 200) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     t = np.linspace(100.0, 110.0, 101)
-    traj = np.column_stack([t, ORIGIN[0] + t, ORIGIN[1] + 0 * t, ORIGIN[2] + 0 * t, 0 * t, 0 * t, 0 * t])
+    traj = np.column_stack(
+        [t, ORIGIN[0] + t, ORIGIN[1] + 0 * t, ORIGIN[2] + 0 * t, 0 * t, 0 * t, 0 * t]
+    )
     _write_traj(folder / "trajectory.csv", traj)
     rng = np.random.default_rng(0)
     xyz = rng.uniform(0, 10, size=(n, 3))
@@ -75,7 +77,12 @@ def test_bad_input_is_one_line_naming_the_file(tmp_path: Path, mutate: str, need
         bad_file.write_text("")
     elif mutate == "outside":
         bad_file = folder / "points.laz"
-        write_points(bad_file, np.arange(15.0).reshape(5, 3), np.array([100.5, 101, 102, 103, 200.0]), origin=ORIGIN)
+        write_points(
+            bad_file,
+            np.arange(15.0).reshape(5, 3),
+            np.array([100.5, 101, 102, 103, 200.0]),
+            origin=ORIGIN,
+        )
     elif mutate == "no_gps_time":
         bad_file = folder / "points.laz"
         las = laspy.LasData(laspy.LasHeader(point_format=0, version="1.2"))

@@ -46,15 +46,23 @@ def lik():
 def _repeat_survey(rows, rng):
     """Re-scanned rows with truth ids: noisy heights and boundaries, no segmentation errors."""
     q = synthesise_query(rows, rng, 0.25, 1.0, 0.0)
-    return [RowObservation(r.heights, r.volumes, r.starts, r.stops,
-                           map_states(rows).truth_ids[r.truth_ids], r.row_key, r.gear)
-            for r in q.rows]
+    return [
+        RowObservation(
+            r.heights,
+            r.volumes,
+            r.starts,
+            r.stops,
+            map_states(rows).truth_ids[r.truth_ids],
+            r.row_key,
+            r.gear,
+        )
+        for r in q.rows
+    ]
 
 
 def test_self_similarity_oracle(rows, tmp_path):
     real = _repeat_survey(rows, np.random.default_rng(1))
-    same, diff = self_similarity(rows, real, max_different=None,
-                                 scale=DifferenceScale.PER_SLICE)
+    same, diff = self_similarity(rows, real, max_different=None, scale=DifferenceScale.PER_SLICE)
     st = map_states(rows)
     n = st.n_states
     assert same.size == n and diff.size == n * (n - 1)
@@ -72,9 +80,14 @@ def test_self_similarity_oracle(rows, tmp_path):
 
 
 def test_self_similarity_excludes_other_side(rows):
-    other = RowObservation(rows[1].heights, rows[1].volumes, rows[1].starts[: rows[0].n_trees],
-                           rows[1].stops[: rows[0].n_trees],
-                           rows[0].truth_ids[: rows[1].n_trees], row_key="B")
+    other = RowObservation(
+        rows[1].heights,
+        rows[1].volumes,
+        rows[1].starts[: rows[0].n_trees],
+        rows[1].stops[: rows[0].n_trees],
+        rows[0].truth_ids[: rows[1].n_trees],
+        row_key="B",
+    )
     map_rows = [rows[0], other]
     same, diff = self_similarity(map_rows, [rows[0]], max_different=None)
     k = min(rows[0].n_trees, rows[1].n_trees)
@@ -104,22 +117,46 @@ def test_reverse_gear_directed_uses_mirrored(rows, lik):
 
 def test_fig12_smoke_and_ordering(rows, lik, tmp_path):
     maker = panel_query_maker(Panel.SYNTH_SEGMENTATION, rows)
-    table = fig12_sweep(rows, maker, levels=(0.0, 0.25), variants=HMM_VARIANTS, repeats=3,
-                        rng_seed=SEED, panel=Panel.SYNTH_SEGMENTATION, likelihood=lik)
+    table = fig12_sweep(
+        rows,
+        maker,
+        levels=(0.0, 0.25),
+        variants=HMM_VARIANTS,
+        repeats=3,
+        rng_seed=SEED,
+        panel=Panel.SYNTH_SEGMENTATION,
+        likelihood=lik,
+    )
     assert len(table) == 2 * 3 * 4
     assert all(0.0 <= r["ratio"] <= 1.0 for r in table)
 
     def mean(v, level=None):
-        return np.mean([r["ratio"] for r in table
-                        if r["variant"] == v.value and (level is None or r["level"] == level)])
+        return np.mean(
+            [
+                r["ratio"]
+                for r in table
+                if r["variant"] == v.value and (level is None or r["level"] == level)
+            ]
+        )
 
     assert mean(Variant.OFFLINE_DIRECTED) >= mean(Variant.ONLINE_UNDIRECTED)
     assert mean(Variant.OFFLINE_DIRECTED, 0.0) > 0.9
     # reproducible: same seed, same numbers
-    again = fig12_sweep(rows, maker, levels=(0.25,), variants=(Variant.ONLINE_DIRECTED,),
-                        repeats=1, rng_seed=SEED, panel=Panel.SYNTH_SEGMENTATION, likelihood=lik)
-    first = [r for r in table if r["level"] == 0.25 and r["repeat"] == 0
-             and r["variant"] == Variant.ONLINE_DIRECTED.value]
+    again = fig12_sweep(
+        rows,
+        maker,
+        levels=(0.25,),
+        variants=(Variant.ONLINE_DIRECTED,),
+        repeats=1,
+        rng_seed=SEED,
+        panel=Panel.SYNTH_SEGMENTATION,
+        likelihood=lik,
+    )
+    first = [
+        r
+        for r in table
+        if r["level"] == 0.25 and r["repeat"] == 0 and r["variant"] == Variant.ONLINE_DIRECTED.value
+    ]
     assert again[0]["ratio"] == first[0]["ratio"]
     write_table_csv(table, tmp_path / "fig12.csv")
     with (tmp_path / "fig12.csv").open() as fh:

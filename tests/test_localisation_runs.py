@@ -26,7 +26,9 @@ def test_survey_rows_truth_follows_observation_order(repeat_rows):
     obs = sim.truth.observations
     assert len(rows) == len(passes["pass_id"])  # both sides of the line found
     matched = total = 0
-    for r, pid, line, side in zip(rows, passes["pass_id"], passes["line"], passes["side"], strict=True):
+    for r, pid, line, side in zip(
+        rows, passes["pass_id"], passes["line"], passes["side"], strict=True
+    ):
         assert r.row_key == int(line) * 2 + (side == "right")
         assert r.gear == 1
         sel = (obs["pass_id"] == pid) & (obs["kind"] != "missing")
@@ -46,7 +48,7 @@ def test_survey_rows_slices_match_pipeline(repeat_rows):
     for r in rows:
         assert r.heights.size == r.volumes.size
         assert np.all(r.stops > r.starts) and np.all(r.starts[1:] >= r.stops[:-1])
-        assert r.heights[r.starts[0]:r.stops[0]].max() > 1.0  # a tree, not ground
+        assert r.heights[r.starts[0] : r.stops[0]].max() > 1.0  # a tree, not ground
 
 
 def test_fig11_experiment_writes_its_files(tmp_path):

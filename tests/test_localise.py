@@ -62,9 +62,9 @@ def test_undirected_not_better_than_directed_on_average():
     for seed in range(4):
         mp, row_starts, _, _, route, obs, _ = synthetic(seed, height_noise_m=0.6, boundary=2.0)
         for model, acc in ((DirectionModel.DIRECTED, d_r), (DirectionModel.UNDIRECTED, u_r)):
-            best, _ = _tp(localise_online(
-                mp, row_starts, obs, LIK, LocaliserConfig(direction=model)
-            ))
+            best, _ = _tp(
+                localise_online(mp, row_starts, obs, LIK, LocaliserConfig(direction=model))
+            )
             acc.append(np.mean(best == route))
     print(f"online directed={np.mean(d_r):.4f} undirected={np.mean(u_r):.4f}")
     assert np.mean(u_r) <= np.mean(d_r)
@@ -80,9 +80,11 @@ def test_reversed_pass_mirrored_beats_undirected():
     for model in (DirectionModel.UNDIRECTED, DirectionModel.MIRRORED):
         best, _ = _tp(localise_offline(mp, row_starts, obs, LIK, LocaliserConfig(direction=model)))
         ratios[model] = np.mean(best == rev)
-    known, _ = _tp(localise_offline(
-        mp, row_starts, obs, LIK, LocaliserConfig(direction="mirrored"), gear=-np.ones(len(rev))
-    ))
+    known, _ = _tp(
+        localise_offline(
+            mp, row_starts, obs, LIK, LocaliserConfig(direction="mirrored"), gear=-np.ones(len(rev))
+        )
+    )
     print(f"reversed pass: {ratios}, mirrored+gear={np.mean(known == rev):.3f}")
     assert ratios[DirectionModel.MIRRORED] >= 0.95
     assert ratios[DirectionModel.MIRRORED] > ratios[DirectionModel.UNDIRECTED]
@@ -185,7 +187,9 @@ def test_segmentation_errors_offline_directed():
             sigs.append(noisy_copy(prof[tree], rng))
             ok_sets.append({tree})
         i += 1
-    best, _ = _tp(localise_offline(mp, row_starts, Signatures.from_list(sigs), LIK, LocaliserConfig()))
+    best, _ = _tp(
+        localise_offline(mp, row_starts, Signatures.from_list(sigs), LIK, LocaliserConfig())
+    )
     ratio = np.mean([b in ok for b, ok in zip(best, ok_sets, strict=True)])
     print(f"offline directed with 15% segmentation errors: {ratio:.3f}")
     assert ratio >= 0.85

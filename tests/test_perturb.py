@@ -86,13 +86,18 @@ def test_merges_hold_both_originals(rows):
     ids = np.stack([np.arange(10), np.full(10, -1)], axis=1)
     starts = np.arange(10) * 20
     stops = starts + 20
+
     # all merges: kind 0 for every tree
     class R:
         def random(self, n):
             return np.zeros(n)
 
         def integers(self, lo, hi, size):
-            return np.zeros(size, dtype=np.int64) if (lo, hi) == (0, 3) else np.ones(size, dtype=np.int64)
+            return (
+                np.zeros(size, dtype=np.int64)
+                if (lo, hi) == (0, 3)
+                else np.ones(size, dtype=np.int64)
+            )
 
     a, b, out_ids = P._segmentation_errors(starts, stops, ids, R(), 1.0)
     assert a.size == 5
@@ -107,9 +112,14 @@ def test_merges_hold_both_originals(rows):
     for t in np.flatnonzero(counts == 2):
         c = q.correct(t)
         assert c[1] == c[0] + 1 and st.row_index[c[0]] == st.row_index[c[1]]
-        np.testing.assert_array_equal(q.heights[t], st.rows[st.row_index[c[0]]].heights[
-            st.rows[st.row_index[c[0]]].starts[c[0] - st.row_starts[st.row_index[c[0]]]]:
-            st.rows[st.row_index[c[0]]].stops[c[1] - st.row_starts[st.row_index[c[0]]]]])
+        np.testing.assert_array_equal(
+            q.heights[t],
+            st.rows[st.row_index[c[0]]].heights[
+                st.rows[st.row_index[c[0]]].starts[
+                    c[0] - st.row_starts[st.row_index[c[0]]]
+                ] : st.rows[st.row_index[c[0]]].stops[c[1] - st.row_starts[st.row_index[c[0]]]]
+            ],
+        )
         for s in c:
             ans = np.zeros(q.n_observations, dtype=np.int64) - 1
             ans[t] = s
@@ -154,8 +164,14 @@ def test_real_rows_truth_mapping_and_sides():
     rng = np.random.default_rng(SEED + 2)
     base = synthetic_orchard_rows(rng, n_rows=2, trees_per_row=(20, 20))
     # the second row is the other side of the first line: same truth ids, other row key
-    other = RowObservation(base[1].heights, base[1].volumes, base[1].starts, base[1].stops,
-                           base[0].truth_ids, row_key="other side")
+    other = RowObservation(
+        base[1].heights,
+        base[1].volumes,
+        base[1].starts,
+        base[1].stops,
+        base[0].truth_ids,
+        row_key="other side",
+    )
     map_rows = [base[0], other]
     lookup = truth_state_lookup(map_rows)
     assert lookup[(base[0].row_key, int(base[0].truth_ids[3]))].tolist() == [3]
@@ -165,8 +181,14 @@ def test_real_rows_truth_mapping_and_sides():
     q2 = query_from_rows(map_rows, [other])
     np.testing.assert_array_equal(q2.correct_values, np.arange(20, 40))
     # unknown truth: not scorable
-    unk = RowObservation(base[0].heights, base[0].volumes, base[0].starts, base[0].stops,
-                         np.full(20, -1), row_key=base[0].row_key)
+    unk = RowObservation(
+        base[0].heights,
+        base[0].volumes,
+        base[0].starts,
+        base[0].stops,
+        np.full(20, -1),
+        row_key=base[0].row_key,
+    )
     assert not query_from_rows(map_rows, [unk]).scorable.any()
 
 
@@ -182,8 +204,9 @@ def test_inject_errors_real_rows(rows):
     for r_in, r_out in zip(rows, out, strict=True):
         # slices untouched; every new segment is a union of original trees or a part of one
         np.testing.assert_array_equal(r_in.heights, r_out.heights)
-        for a, b, i, j in zip(r_out.starts, r_out.stops, r_out.truth_ids, r_out.alt_truth_ids,
-                              strict=True):
+        for a, b, i, j in zip(
+            r_out.starts, r_out.stops, r_out.truth_ids, r_out.alt_truth_ids, strict=True
+        ):
             k = int(np.flatnonzero(r_in.truth_ids == i)[0])
             if j >= 0:  # merge: spans tree k and the next one, both ids acceptable
                 assert r_in.truth_ids[k + 1] == j

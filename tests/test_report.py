@@ -14,7 +14,9 @@ from typer.testing import CliRunner
 from treeloc.cli import app
 
 runner = CliRunner()
-CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
+CHROMIUM = shutil.which("chromium") or (
+    "/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None
+)
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
          "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]  # fmt: skip
 
@@ -47,8 +49,12 @@ def test_report_is_self_contained(report: Path, orchard: dict[str, Path]) -> Non
     assert text.count("<svg") >= 3 and "data:image/png;base64," in text
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no Chromium on this machine (apt-get install chromium)")
-def test_report_renders_in_headless_chromium(report: Path, orchard: dict[str, Path], tmp_path: Path) -> None:
+@pytest.mark.skipif(
+    CHROMIUM is None, reason="no Chromium on this machine (apt-get install chromium)"
+)
+def test_report_renders_in_headless_chromium(
+    report: Path, orchard: dict[str, Path], tmp_path: Path
+) -> None:
     profile = tmp_path / "profile"
     url = report.resolve().as_uri()
     dom = subprocess.run([CHROMIUM, *FLAGS, f"--user-data-dir={profile}", "--enable-logging=stderr",
@@ -75,7 +81,14 @@ def test_plot_commands_on_a_converted_survey(orchard: dict[str, Path], tmp_path:
                               "--row", "0", "-o", str(side)])  # fmt: skip
     assert res.exit_code == 0, res.output
     row = tmp_path / "row.svg"
-    assert runner.invoke(app, ["plot", "row", str(orchard["gpkg"]), "--row", "0", "-o", str(row)]).exit_code == 0
+    assert (
+        runner.invoke(
+            app, ["plot", "row", str(orchard["gpkg"]), "--row", "0", "-o", str(row)]
+        ).exit_code
+        == 0
+    )
     assert side.stat().st_size > 5000 and row.read_text().lstrip().startswith("<?xml")
-    bad = runner.invoke(app, ["plot", "row", str(orchard["gpkg"]), "--row", "999", "-o", str(tmp_path / "x.png")])
+    bad = runner.invoke(
+        app, ["plot", "row", str(orchard["gpkg"]), "--row", "999", "-o", str(tmp_path / "x.png")]
+    )
     assert bad.exit_code == 2 and "no row pass 999" in bad.output

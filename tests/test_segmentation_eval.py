@@ -14,7 +14,14 @@ def _row() -> np.ndarray:
 
 def test_perfect_segmentation() -> None:
     c = evaluate_pass(_row(), np.array([5, 15, 31]), np.array([15, 25, 39]))
-    assert (c.true_positives, c.false_positives, c.false_negatives, c.merges, c.splits, c.boundary_errors) == (3, 0, 0, 0, 0, 0)
+    assert (
+        c.true_positives,
+        c.false_positives,
+        c.false_negatives,
+        c.merges,
+        c.splits,
+        c.boundary_errors,
+    ) == (3, 0, 0, 0, 0, 0)
     assert c.touching_pairs == 1
 
 

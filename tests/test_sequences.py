@@ -70,8 +70,15 @@ def _brute_force(map_rows, query, descriptor, length):
 @pytest.mark.parametrize("descriptor", list(Descriptor))
 @pytest.mark.parametrize("reverse", [0.0, 1.0])
 def test_matches_brute_force(tiny, descriptor, reverse):
-    q = synthesise_query(tiny, np.random.default_rng(SEED + 1), 0.3, 1.0, 0.0,
-                         volume_std_m3=0.05, reverse_prob=reverse)
+    q = synthesise_query(
+        tiny,
+        np.random.default_rng(SEED + 1),
+        0.3,
+        1.0,
+        0.0,
+        volume_std_m3=0.05,
+        reverse_prob=reverse,
+    )
     st = map_states(tiny)
     d, d_m = _differences(descriptor, q, st, DifferenceScale.RAW)
     for n in (1, 2, 4):
@@ -136,8 +143,9 @@ def test_dtw_finds_exact_copy(tiny, backend, profile):
     assert res == {1: 1.0, 3: 1.0}
     assert q.is_correct(dtw_per_observation(tiny, q, 4, backend=backend, profile=profile)).all()
     qr = synthesise_query(tiny, np.random.default_rng(0), 0.0, 0.0, 0.0, reverse_prob=1.0)
-    assert dtw_sequence_matching(tiny, qr, (3,), backend=backend, max_windows=5,
-                                 profile=profile) == {3: 1.0}
+    assert dtw_sequence_matching(
+        tiny, qr, (3,), backend=backend, max_windows=5, profile=profile
+    ) == {3: 1.0}
 
 
 def test_dtw_raw_pass_blind_to_segmentation(tiny):

@@ -183,7 +183,9 @@ def test_wrong_odometry_recovers(seed):
             best.append(r.best_tree)
             c_turn = float(np.exp(loc.last.log_scale)) if k == t else c_turn
         after = np.array(best[t : t + 24]) == states[t : t + 24]
-        print(f"seed={seed} prune_mass={prune_mass}: c at the turn {c_turn:.3f}, correct after {after.astype(int)}")
+        print(
+            f"seed={seed} prune_mass={prune_mass}: c at the turn {c_turn:.3f}, correct after {after.astype(int)}"
+        )
         if prune_mass == 0 or c_turn < 2 * cfg.turn_floor / prune_mass:
             assert after[8:].all()
 

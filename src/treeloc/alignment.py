@@ -20,8 +20,14 @@ from enum import StrEnum
 
 import numpy as np
 
-__all__ = ["AlongTrackSimilarity", "DriftingSimilarity", "Interpolation", "Similarity2D", "fit_along_track",
-           "fit_similarity"]
+__all__ = [
+    "AlongTrackSimilarity",
+    "DriftingSimilarity",
+    "Interpolation",
+    "Similarity2D",
+    "fit_along_track",
+    "fit_similarity",
+]
 
 
 @dataclass(frozen=True)

@@ -43,8 +43,18 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
-    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")] = False,
-    debug: Annotated[bool, typer.Option("--debug", help="Show the full traceback of an internal error (also: TREELOC_DEBUG=1).")] = False,
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_version, is_eager=True, help="Print the version and exit."
+        ),
+    ] = False,
+    debug: Annotated[
+        bool,
+        typer.Option(
+            "--debug", help="Show the full traceback of an internal error (also: TREELOC_DEBUG=1)."
+        ),
+    ] = False,
 ) -> None:
     """Tree recognition and GPS-free localisation in orchards from 2D LiDAR."""
 
@@ -67,25 +77,87 @@ def _console():  # type: ignore[no-untyped-def]
     return Console(stderr=True)
 
 
-ConfigOpt = Annotated[Path | None, typer.Option("--config", help="JSON or YAML file of pipeline settings (see `treeloc config show`).")]
-SetOpt = Annotated[list[str] | None, typer.Option("--set", metavar="SECTION.KEY=VALUE", help="Override one setting, e.g. --set segmentation.gap_min_m=0.8 (repeatable).")]
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--config", help="JSON or YAML file of pipeline settings (see `treeloc config show`)."
+    ),
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set",
+        metavar="SECTION.KEY=VALUE",
+        help="Override one setting, e.g. --set segmentation.gap_min_m=0.8 (repeatable).",
+    ),
+]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or summaries.")]
 
 # --- the survey and the options that say how to read it (every command taking a SURVEY) ---
-SurveyArg = Annotated[Path, typer.Argument(help="A survey: a folder (points.laz/.las/.ply/.pcd + trajectory.csv), a points file with -t, a ROS 2 bag folder or a ROS 1 .bag.")]
-TrajOpt = Annotated[Path | None, typer.Option("-t", "--trajectory", help="Trajectory (CSV with yaw or qx,qy,qz,qw, or TUM), when SURVEY names a points file.")]
-SideOpt = Annotated[SensorSide | None, typer.Option("--sensor-side", help="Side the LiDAR looks to (default: from a bag's mounting, else right).")]
-ScanTopicOpt = Annotated[str | None, typer.Option("--scan-topic", help="Bag: the LaserScan/PointCloud2 topic (default: the only one).")]
-OdomTopicOpt = Annotated[str | None, typer.Option("--odom-topic", help="Bag: the Odometry (or TFMessage) topic (default: the only Odometry, else /tf).")]
-ExtrinsicOpt = Annotated[str | None, typer.Option("--extrinsic", metavar="x,y,z,roll,pitch,yaw", help="Bag: the scanner's pose in the body frame (m, rad, R = Rz Ry Rx), replacing /tf_static.")]
+SurveyArg = Annotated[
+    Path,
+    typer.Argument(
+        help="A survey: a folder (points.laz/.las/.ply/.pcd + trajectory.csv), a points file with -t, a ROS 2 bag folder or a ROS 1 .bag."
+    ),
+]
+TrajOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "-t",
+        "--trajectory",
+        help="Trajectory (CSV with yaw or qx,qy,qz,qw, or TUM), when SURVEY names a points file.",
+    ),
+]
+SideOpt = Annotated[
+    SensorSide | None,
+    typer.Option(
+        "--sensor-side",
+        help="Side the LiDAR looks to (default: from a bag's mounting, else right).",
+    ),
+]
+ScanTopicOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--scan-topic", help="Bag: the LaserScan/PointCloud2 topic (default: the only one)."
+    ),
+]
+OdomTopicOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--odom-topic",
+        help="Bag: the Odometry (or TFMessage) topic (default: the only Odometry, else /tf).",
+    ),
+]
+ExtrinsicOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--extrinsic",
+        metavar="x,y,z,roll,pitch,yaw",
+        help="Bag: the scanner's pose in the body frame (m, rad, R = Rz Ry Rx), replacing /tf_static.",
+    ),
+]
 
 
-def survey_source(survey: Path, trajectory: Path | None = None, sensor_side: SensorSide | None = None, scan_topic: str | None = None, odom_topic: str | None = None, extrinsic: str | None = None):  # type: ignore[no-untyped-def]
+def survey_source(
+    survey: Path,
+    trajectory: Path | None = None,
+    sensor_side: SensorSide | None = None,
+    scan_topic: str | None = None,
+    odom_topic: str | None = None,
+    extrinsic: str | None = None,
+):  # type: ignore[no-untyped-def]
     """The :class:`treeloc.io.survey.SurveySource` of a command's survey argument and options."""
     from treeloc.io.survey import SurveySource, parse_extrinsic
 
     side = None if sensor_side is None else (1 if sensor_side is SensorSide.right else -1)
-    return SurveySource(survey, trajectory, scan_topic, odom_topic, None if extrinsic is None else parse_extrinsic(extrinsic), side)
+    return SurveySource(
+        survey,
+        trajectory,
+        scan_topic,
+        odom_topic,
+        None if extrinsic is None else parse_extrinsic(extrinsic),
+        side,
+    )
 
 
 @app.command("map")
@@ -95,12 +167,17 @@ def map_cmd(
     trajectory: TrajOpt = None,
     config: ConfigOpt = None,
     overrides: SetOpt = None,
-    crs: Annotated[str | None, typer.Option("--crs", help="CRS of the survey frame, e.g. EPSG:32754 (default: unset).")] = None,
+    crs: Annotated[
+        str | None,
+        typer.Option("--crs", help="CRS of the survey frame, e.g. EPSG:32754 (default: unset)."),
+    ] = None,
     sensor_side: SideOpt = None,
     scan_topic: ScanTopicOpt = None,
     odom_topic: OdomTopicOpt = None,
     extrinsic: ExtrinsicOpt = None,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing map.")] = False,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an existing map.")
+    ] = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Map a survey: row passes, 0.2 m slices, HSMM segmentation, one tree per segment -> GeoPackage."""
@@ -108,7 +185,9 @@ def map_cmd(
         from treeloc.app import run_map
 
         src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
-        summary = run_map(src, output, None, config, crs, None, overwrite, _progress(quiet), overrides)
+        summary = run_map(
+            src, output, None, config, crs, None, overwrite, _progress(quiet), overrides
+        )
     except TreelocError as exc:
         _fail(str(exc))
     if not quiet:
@@ -117,10 +196,22 @@ def map_cmd(
 
 @app.command("export")
 def export_cmd(
-    map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="A map written by `treeloc map`.")],
-    trees: Annotated[Path | None, typer.Option("--trees", help="Write the per-side trees as CSV here (- for stdout).")] = None,
-    rows: Annotated[Path | None, typer.Option("--rows", help="Write the row passes as CSV here (- for stdout).")] = None,
-    plants: Annotated[Path | None, typer.Option("--plants", help="Write the plants (one per physical tree) as CSV here (- for stdout).")] = None,
+    map_path: Annotated[
+        Path, typer.Argument(metavar="MAP.gpkg", help="A map written by `treeloc map`.")
+    ],
+    trees: Annotated[
+        Path | None,
+        typer.Option("--trees", help="Write the per-side trees as CSV here (- for stdout)."),
+    ] = None,
+    rows: Annotated[
+        Path | None, typer.Option("--rows", help="Write the row passes as CSV here (- for stdout).")
+    ] = None,
+    plants: Annotated[
+        Path | None,
+        typer.Option(
+            "--plants", help="Write the plants (one per physical tree) as CSV here (- for stdout)."
+        ),
+    ] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing CSVs.")] = False,
 ) -> None:
     """Export a map's trees, row passes and plants as CSV (contract columns); all outputs or none.
@@ -150,23 +241,61 @@ def export_cmd(
 @app.command("localise")
 def localise_cmd(
     survey: SurveyArg,
-    map_path: Annotated[Path, typer.Option("-m", "--map", help="The map GeoPackage to localise against.")],
+    map_path: Annotated[
+        Path, typer.Option("-m", "--map", help="The map GeoPackage to localise against.")
+    ],
     output: Annotated[Path, typer.Option("-o", "--output", help="MATCHES.csv to write.")],
     trajectory: TrajOpt = None,
-    mode: Annotated[Mode, typer.Option("--mode", help="online: filtering (forward); offline: smoothing (forward-backward).")] = Mode.OFFLINE,
-    direction: Annotated[Direction, typer.Option("--direction", help="known: the gear (forward/reverse) is read from the trajectory; unknown: either way along a row.")] = Direction.KNOWN,
-    start_row: Annotated[int | None, typer.Option("--start-row", help="Map row the vehicle starts in (default: anywhere, kidnapped).")] = None,
-    model: Annotated[MotionModel, typer.Option("--model", help="mirrored: direction of travel is part of the state, reverse gear sees mirrored signatures (ours); paper: the paper's directed/undirected models.")] = MotionModel.MIRRORED,
-    transitions: Annotated[Transitions | None, typer.Option("--transitions", help="turn: where the vehicle enters the next row is weighted by the turn's odometry against the map (ours); paper: spread evenly over every row entry. Default: turn (the config's localisation.transitions).")] = None,
+    mode: Annotated[
+        Mode,
+        typer.Option(
+            "--mode", help="online: filtering (forward); offline: smoothing (forward-backward)."
+        ),
+    ] = Mode.OFFLINE,
+    direction: Annotated[
+        Direction,
+        typer.Option(
+            "--direction",
+            help="known: the gear (forward/reverse) is read from the trajectory; unknown: either way along a row.",
+        ),
+    ] = Direction.KNOWN,
+    start_row: Annotated[
+        int | None,
+        typer.Option(
+            "--start-row", help="Map row the vehicle starts in (default: anywhere, kidnapped)."
+        ),
+    ] = None,
+    model: Annotated[
+        MotionModel,
+        typer.Option(
+            "--model",
+            help="mirrored: direction of travel is part of the state, reverse gear sees mirrored signatures (ours); paper: the paper's directed/undirected models.",
+        ),
+    ] = MotionModel.MIRRORED,
+    transitions: Annotated[
+        Transitions | None,
+        typer.Option(
+            "--transitions",
+            help="turn: where the vehicle enters the next row is weighted by the turn's odometry against the map (ours); paper: spread evenly over every row entry. Default: turn (the config's localisation.transitions).",
+        ),
+    ] = None,
     config: ConfigOpt = None,
     overrides: SetOpt = None,
     sensor_side: SideOpt = None,
     scan_topic: ScanTopicOpt = None,
     odom_topic: OdomTopicOpt = None,
     extrinsic: ExtrinsicOpt = None,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output.")] = False,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an existing output.")
+    ] = False,
     quiet: QuietOpt = False,
-    poses: Annotated[Path | None, typer.Option("--poses", help="Also write POSES.csv: the vehicle's pose in the map's frame at the trajectory's times (time,x,y,yaw,std_m,...), filtered (online) or smoothed (offline).")] = None,
+    poses: Annotated[
+        Path | None,
+        typer.Option(
+            "--poses",
+            help="Also write POSES.csv: the vehicle's pose in the map's frame at the trajectory's times (time,x,y,yaw,std_m,...), filtered (online) or smoothed (offline).",
+        ),
+    ] = None,
 ) -> None:
     """Localise a survey's trees against a map by their height signatures (HMM over map trees)."""
     try:
@@ -174,8 +303,21 @@ def localise_cmd(
 
         src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
         summary = run_localise(
-            src, map_path, output, None, mode, direction, start_row, config,
-            None, overwrite, _progress(quiet), model, overrides, poses, transitions,
+            src,
+            map_path,
+            output,
+            None,
+            mode,
+            direction,
+            start_row,
+            config,
+            None,
+            overwrite,
+            _progress(quiet),
+            model,
+            overrides,
+            poses,
+            transitions,
         )
     except TreelocError as exc:
         _fail(str(exc))
@@ -219,7 +361,16 @@ def update_cmd(
 
         src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
         summary = run_update(
-            map_path, src, changes, None, force, config, None, overwrite, _progress(quiet), overrides
+            map_path,
+            src,
+            changes,
+            None,
+            force,
+            config,
+            None,
+            overwrite,
+            _progress(quiet),
+            overrides,
         )
     except TreelocError as exc:
         _fail(str(exc))
@@ -257,20 +408,33 @@ def history_cmd(
 @app.command("convert")
 def convert_cmd(
     survey: SurveyArg,
-    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for points.laz and trajectory.csv (created if its parent exists).")],
+    output: Annotated[
+        Path,
+        typer.Option(
+            "-o",
+            "--output",
+            help="Folder for points.laz and trajectory.csv (created if its parent exists).",
+        ),
+    ],
     trajectory: TrajOpt = None,
     sensor_side: SideOpt = None,
     scan_topic: ScanTopicOpt = None,
     odom_topic: OdomTopicOpt = None,
     extrinsic: ExtrinsicOpt = None,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing points.laz / trajectory.csv.")] = False,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace existing points.laz / trajectory.csv.")
+    ] = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Write any accepted survey (bag, PLY, PCD, LAS/LAZ with any trajectory) as OUTDIR/points.laz + OUTDIR/trajectory.csv."""
     try:
         from treeloc.io.convert import convert_survey
 
-        summary = convert_survey(survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic), output, overwrite)
+        summary = convert_survey(
+            survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic),
+            output,
+            overwrite,
+        )
     except TreelocError as exc:
         _fail(str(exc))
     if not quiet:
@@ -290,7 +454,9 @@ def info_cmd(
     try:
         from treeloc.io.convert import describe_survey
 
-        lines, problem = describe_survey(survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic))
+        lines, problem = describe_survey(
+            survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
+        )
     except TreelocError as exc:
         _fail(str(exc))
     typer.echo("\n".join(lines))
@@ -300,8 +466,19 @@ def info_cmd(
 
 @app.command("calibrate")
 def calibrate_cmd(
-    map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="The map whose match likelihood is calibrated (updated in place, atomically).")],
-    surveys: Annotated[list[Path], typer.Argument(help="Repeat surveys of mapped rows (any survey form; the options below apply to each).")],
+    map_path: Annotated[
+        Path,
+        typer.Argument(
+            metavar="MAP.gpkg",
+            help="The map whose match likelihood is calibrated (updated in place, atomically).",
+        ),
+    ],
+    surveys: Annotated[
+        list[Path],
+        typer.Argument(
+            help="Repeat surveys of mapped rows (any survey form; the options below apply to each)."
+        ),
+    ],
     config: ConfigOpt = None,
     overrides: SetOpt = None,
     sensor_side: SideOpt = None,
@@ -314,7 +491,10 @@ def calibrate_cmd(
     try:
         from treeloc.app import run_calibrate
 
-        sources = [survey_source(sv, None, sensor_side, scan_topic, odom_topic, extrinsic) for sv in surveys]
+        sources = [
+            survey_source(sv, None, sensor_side, scan_topic, odom_topic, extrinsic)
+            for sv in surveys
+        ]
         summary = run_calibrate(map_path, sources, config, _progress(quiet), overrides)
     except TreelocError as exc:
         _fail(str(exc))
@@ -322,7 +502,9 @@ def calibrate_cmd(
         typer.echo(summary)
 
 
-config_app = typer.Typer(help="Pipeline settings: see the defaults or a map's stored config.", no_args_is_help=True)
+config_app = typer.Typer(
+    help="Pipeline settings: see the defaults or a map's stored config.", no_args_is_help=True
+)
 app.add_typer(config_app, name="config")
 
 
@@ -333,8 +515,13 @@ class ConfigFormat(str, Enum):
 
 @config_app.command("show")
 def config_show_cmd(
-    map_path: Annotated[Path | None, typer.Option("--map", "-m", help="Show this map's stored config instead of the defaults.")] = None,
-    fmt: Annotated[ConfigFormat, typer.Option("--format", help="Output format.")] = ConfigFormat.yaml,
+    map_path: Annotated[
+        Path | None,
+        typer.Option("--map", "-m", help="Show this map's stored config instead of the defaults."),
+    ] = None,
+    fmt: Annotated[
+        ConfigFormat, typer.Option("--format", help="Output format.")
+    ] = ConfigFormat.yaml,
     config: ConfigOpt = None,
     overrides: SetOpt = None,
 ) -> None:
@@ -358,17 +545,44 @@ class BatchCmd(str, Enum):
 
 @app.command("batch")
 def batch_cmd(
-    command: Annotated[BatchCmd, typer.Argument(help="What to run on every survey: map, localise or update.")],
-    surveys: Annotated[list[Path], typer.Argument(help="Survey folders (or files), one task each.")],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for one output per survey and summary.csv (created if its parent exists).")],
-    map_path: Annotated[Path | None, typer.Option("-m", "--map", help="The map (localise, update).")] = None,
-    scheduler: Annotated[str | None, typer.Option("--scheduler", help="An existing Dask scheduler, e.g. tcp://host:8786 (default: a local cluster).")] = None,
-    workers: Annotated[int, typer.Option("--workers", min=1, help="Worker processes of the local cluster.")] = 2,
-    mode: Annotated[Mode, typer.Option("--mode", help="localise: online or offline.")] = Mode.OFFLINE,
-    direction: Annotated[Direction, typer.Option("--direction", help="localise: known or unknown.")] = Direction.KNOWN,
+    command: Annotated[
+        BatchCmd, typer.Argument(help="What to run on every survey: map, localise or update.")
+    ],
+    surveys: Annotated[
+        list[Path], typer.Argument(help="Survey folders (or files), one task each.")
+    ],
+    output: Annotated[
+        Path,
+        typer.Option(
+            "-o",
+            "--output",
+            help="Folder for one output per survey and summary.csv (created if its parent exists).",
+        ),
+    ],
+    map_path: Annotated[
+        Path | None, typer.Option("-m", "--map", help="The map (localise, update).")
+    ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(
+            "--scheduler",
+            help="An existing Dask scheduler, e.g. tcp://host:8786 (default: a local cluster).",
+        ),
+    ] = None,
+    workers: Annotated[
+        int, typer.Option("--workers", min=1, help="Worker processes of the local cluster.")
+    ] = 2,
+    mode: Annotated[
+        Mode, typer.Option("--mode", help="localise: online or offline.")
+    ] = Mode.OFFLINE,
+    direction: Annotated[
+        Direction, typer.Option("--direction", help="localise: known or unknown.")
+    ] = Direction.KNOWN,
     config: ConfigOpt = None,
     overrides: SetOpt = None,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing outputs.")] = False,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace existing outputs.")
+    ] = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Run map, localise or update on many surveys on a Dask cluster; one bad survey fails alone.
@@ -380,9 +594,16 @@ def batch_cmd(
         from treeloc.batch import BatchCommand, run_batch
 
         result = run_batch(
-            BatchCommand(command.value), surveys, output, map_path, scheduler, workers, overwrite,
+            BatchCommand(command.value),
+            surveys,
+            output,
+            map_path,
+            scheduler,
+            workers,
+            overwrite,
             {"mode": mode, "direction": direction, "config": config, "overrides": overrides},
-            _progress(quiet), _update_hook(),
+            _progress(quiet),
+            _update_hook(),
         )
     except TreelocError as exc:
         _fail(str(exc))
@@ -408,10 +629,18 @@ def _update_hook():  # type: ignore[no-untyped-def]
 @app.command("report")
 def report_cmd(
     map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="The map to report on.")],
-    output: Annotated[Path, typer.Option("-o", "--output", help="REPORT.html to write (one self-contained file).")],
-    matches: Annotated[Path | None, typer.Option("--matches", help="MATCHES.csv of a localised survey, to show.")] = None,
-    survey: Annotated[Path | None, typer.Option("--survey", help="The map's survey: adds each pass's side view.")] = None,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing report.")] = False,
+    output: Annotated[
+        Path, typer.Option("-o", "--output", help="REPORT.html to write (one self-contained file).")
+    ],
+    matches: Annotated[
+        Path | None, typer.Option("--matches", help="MATCHES.csv of a localised survey, to show.")
+    ] = None,
+    survey: Annotated[
+        Path | None, typer.Option("--survey", help="The map's survey: adds each pass's side view.")
+    ] = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an existing report.")
+    ] = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Write one self-contained HTML page: plan view, each pass's profile and segmentation, matches.
@@ -428,9 +657,14 @@ def report_cmd(
         typer.echo(summary)
 
 
-plot_app = typer.Typer(help="Figures of your own data: a row's segmentation, its points, matches.", no_args_is_help=True)
+plot_app = typer.Typer(
+    help="Figures of your own data: a row's segmentation, its points, matches.",
+    no_args_is_help=True,
+)
 app.add_typer(plot_app, name="plot")
-RowOpt = Annotated[int | None, typer.Option("--row", help="The row pass (row_id, see `treeloc export --rows`).")]
+RowOpt = Annotated[
+    int | None, typer.Option("--row", help="The row pass (row_id, see `treeloc export --rows`).")
+]
 PlotOut = Annotated[Path, typer.Option("-o", "--output", help="Figure to write (.png or .svg).")]
 
 
@@ -445,7 +679,11 @@ def _plot(what: str, source: Path, output: Path, row: int | None, map_path: Path
 
 
 @plot_app.command("row")
-def plot_row_cmd(map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg")], output: PlotOut, row: RowOpt = None) -> None:
+def plot_row_cmd(
+    map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg")],
+    output: PlotOut,
+    row: RowOpt = None,
+) -> None:
     """A row pass's height and volume profile with its segmentation (as Fig. 4).
 
     Example: treeloc plot row map.gpkg --row 3 -o row3.png
@@ -459,7 +697,9 @@ def plot_points_cmd(
     output: PlotOut,
     row: RowOpt = None,
     trajectory: TrajOpt = None,
-    map_path: Annotated[Path | None, typer.Option("-m", "--map", help="Segment as this map was (its config).")] = None,
+    map_path: Annotated[
+        Path | None, typer.Option("-m", "--map", help="Segment as this map was (its config).")
+    ] = None,
 ) -> None:
     """A row pass's points coloured by segment (as Fig. 5).
 
@@ -472,7 +712,9 @@ def plot_points_cmd(
 def plot_matches_cmd(
     matches: Annotated[Path, typer.Argument(metavar="MATCHES.csv")],
     output: PlotOut,
-    map_path: Annotated[Path | None, typer.Option("-m", "--map", help="The map the matches refer to.")] = None,
+    map_path: Annotated[
+        Path | None, typer.Option("-m", "--map", help="The map the matches refer to.")
+    ] = None,
 ) -> None:
     """Matched map tree and probability along the query.
 
@@ -483,10 +725,20 @@ def plot_matches_cmd(
 
 @app.command("experiment")
 def experiment_cmd(
-    name: Annotated[str, typer.Argument(help="table1, fig4, fig5, table2, fig11, fig12, reverse, calibration, localisation, inventory, or all.")],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for plots and CSVs.")] = Path("experiments-out"),
+    name: Annotated[
+        str,
+        typer.Argument(
+            help="table1, fig4, fig5, table2, fig11, fig12, reverse, calibration, localisation, inventory, or all."
+        ),
+    ],
+    output: Annotated[
+        Path, typer.Option("-o", "--output", help="Folder for plots and CSVs.")
+    ] = Path("experiments-out"),
     seeds: Annotated[int, typer.Option("--seeds", min=1, help="Orchard seeds to run over.")] = 3,
-    small: Annotated[bool, typer.Option("--small", help="Tiny orchards (a quick check, not the paper's numbers).")] = False,
+    small: Annotated[
+        bool,
+        typer.Option("--small", help="Tiny orchards (a quick check, not the paper's numbers)."),
+    ] = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Reproduce the paper's tables and figures on simulated surveys; prints ours beside the paper's."""
@@ -500,9 +752,21 @@ def experiment_cmd(
 
 @app.command("demo")
 def demo_cmd(
-    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for the simulated surveys, the map and the matches.")] = Path("treeloc-demo"),
-    orchard_seed: Annotated[int, typer.Option("--orchard-seed", help="Which simulated orchard.")] = 0,
-    full: Annotated[bool, typer.Option("--full", help="A full-size orchard (about a minute) instead of the tiny one.")] = False,
+    output: Annotated[
+        Path,
+        typer.Option(
+            "-o", "--output", help="Folder for the simulated surveys, the map and the matches."
+        ),
+    ] = Path("treeloc-demo"),
+    orchard_seed: Annotated[
+        int, typer.Option("--orchard-seed", help="Which simulated orchard.")
+    ] = 0,
+    full: Annotated[
+        bool,
+        typer.Option(
+            "--full", help="A full-size orchard (about a minute) instead of the tiny one."
+        ),
+    ] = False,
 ) -> None:
     """The main job on a built-in example: simulate an orchard and a repeat scan, map, localise, score."""
     try:

@@ -135,8 +135,8 @@ def duration_log_probs(cfg: SegmentationConfig) -> np.ndarray:
     out[State.TREE, :d_tree] = tree - np.logaddexp.reduce(tree)
     out[State.BOUNDARY, 0] = 0.0
     if cfg.model is Model.FOUR_STATE:
-        out[State.SMALL, s_lo - 1:s_hi] = -np.log(s_hi - s_lo + 1)
-        out[State.GAP, g_lo - 1:g_hi] = -np.log(g_hi - g_lo + 1)
+        out[State.SMALL, s_lo - 1 : s_hi] = -np.log(s_hi - s_lo + 1)
+        out[State.GAP, g_lo - 1 : g_hi] = -np.log(g_hi - g_lo + 1)
     else:
         gap = -0.5 * ((d[:g_hi] - mu) / (mu / 2.0)) ** 2
         out[State.GAP, :g_hi] = gap - np.logaddexp.reduce(gap)
@@ -207,8 +207,14 @@ def observation_log_likelihoods(features: SliceFeatures, cfg: SegmentationConfig
     h = features.height
     out[:, State.GAP] = cfg.gap_height_m.log_pdf(h)
     if cfg.gap_clutter_fraction > 0:
-        clutter = np.where((h >= 0) & (h <= cfg.clutter_max_height_m), np.log(cfg.gap_clutter_fraction / cfg.clutter_max_height_m), -np.inf)
-        out[:, State.GAP] = np.logaddexp(np.log1p(-cfg.gap_clutter_fraction) + out[:, State.GAP], clutter)
+        clutter = np.where(
+            (h >= 0) & (h <= cfg.clutter_max_height_m),
+            np.log(cfg.gap_clutter_fraction / cfg.clutter_max_height_m),
+            -np.inf,
+        )
+        out[:, State.GAP] = np.logaddexp(
+            np.log1p(-cfg.gap_clutter_fraction) + out[:, State.GAP], clutter
+        )
     if cfg.model is Model.FOUR_STATE:
         out[:, State.TREE] = cfg.tree_volume_m3.log_pdf(features.volume)
         out[:, State.BOUNDARY] = cfg.boundary_dma_m3.log_pdf(features.dma)
@@ -240,12 +246,14 @@ def segment_row(features: SliceFeatures, cfg: SegmentationConfig | None = None) 
     """
     cfg = cfg or SegmentationConfig()
     if not np.isclose(features.slice_width_m, cfg.slice_width_m):
-        raise ValueError(f"features have {features.slice_width_m} m slices, the config "
-                         f"{cfg.slice_width_m} m")
+        raise ValueError(
+            f"features have {features.slice_width_m} m slices, the config {cfg.slice_width_m} m"
+        )
     log_obs = observation_log_likelihoods(features, cfg)
     log_trans, log_start = transition_log_probs(cfg)
-    states, score = hsmm_viterbi(log_obs, log_trans, duration_log_probs(cfg), log_start,
-                                 censor_ends=cfg.censor_ends)
+    states, score = hsmm_viterbi(
+        log_obs, log_trans, duration_log_probs(cfg), log_start, censor_ends=cfg.censor_ends
+    )
     start, end, state = segments_from_states(states)
     return Segmentation(states=states, start=start, end=end, state=state, log_score=score)
 

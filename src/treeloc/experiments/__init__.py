@@ -113,6 +113,7 @@ def _inventory(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -
     say(result.format())
     result.write(out)
 
+
 #: name -> runner, static (experiments that make the same outputs share a runner)
 EXPERIMENTS: dict[ExperimentName, Runner] = {
     ExperimentName.TABLE1: _table1,

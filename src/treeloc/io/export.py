@@ -104,7 +104,12 @@ def csv_text(columns: Sequence[str], data: Mapping[str, NDArray[np.generic]]) ->
     return fh.getvalue()
 
 
-def write_csv(path: str | Path, columns: Sequence[str], data: Mapping[str, NDArray[np.generic]], overwrite: bool = True) -> None:
+def write_csv(
+    path: str | Path,
+    columns: Sequence[str],
+    data: Mapping[str, NDArray[np.generic]],
+    overwrite: bool = True,
+) -> None:
     """Write columns of equal length as CSV, atomically (``-``: stdout)."""
     text = csv_text(columns, data)
     with open_output(path, overwrite) as fh:
