@@ -70,8 +70,10 @@ def _machine() -> str:
     )
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     return (
-        f"treeloc {__version__} on {cpu}, {os.cpu_count()} logical cores (load average {load:.1f}), "
-        f"Python {platform.python_version()}, numpy {numpy.__version__}, numba {numba.__version__}, "
+        f"treeloc {__version__} on {cpu}, {os.cpu_count()} logical cores (load average "
+        f"{load:.1f}), "
+        f"Python {platform.python_version()}, numpy {numpy.__version__}, numba "
+        f"{numba.__version__}, "
         f"rosbags {version('rosbags')}"
     )
 
@@ -93,11 +95,15 @@ def _big_bag(path: Path, n_scans: int, beams: int = 181) -> int:
 
     def tf(parent: str, child: str, t: float, xyz, quat):  # type: ignore[no-untyped-def]
         return T["geometry_msgs/msg/TransformStamped"](
-            header=T["std_msgs/msg/Header"](stamp=stamp(t), frame_id=parent), child_frame_id=child,
+            header=T["std_msgs/msg/Header"](stamp=stamp(t), frame_id=parent),
+            child_frame_id=child,
             transform=T["geometry_msgs/msg/Transform"](
                 translation=T["geometry_msgs/msg/Vector3"](x=xyz[0], y=xyz[1], z=xyz[2]),
-                rotation=T["geometry_msgs/msg/Quaternion"](x=quat[0], y=quat[1], z=quat[2], w=quat[3])),
-        )  # fmt: skip
+                rotation=T["geometry_msgs/msg/Quaternion"](
+                    x=quat[0], y=quat[1], z=quat[2], w=quat[3]
+                ),
+            ),
+        )
 
     ranges = rng.uniform(1.0, 20.0, (64, beams)).astype(np.float32)
     ranges[:, ::5] = np.inf
@@ -118,18 +124,28 @@ def _big_bag(path: Path, n_scans: int, beams: int = 181) -> int:
                 orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
             )
             odo = T["nav_msgs/msg/Odometry"](
-                header=T["std_msgs/msg/Header"](stamp=stamp(t), frame_id="odom"), child_frame_id="base_link",
+                header=T["std_msgs/msg/Header"](stamp=stamp(t), frame_id="odom"),
+                child_frame_id="base_link",
                 pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
-                twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=T["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=np.zeros(36)),
-            )  # fmt: skip
+                twist=T["geometry_msgs/msg/TwistWithCovariance"](
+                    twist=T["geometry_msgs/msg/Twist"](linear=zero, angular=zero),
+                    covariance=np.zeros(36),
+                ),
+            )
             w.write(c_odom, int(t * 1e9), store.serialize_cdr(odo, odo.__msgtype__))
             if k % 2 == 1 and k // 2 < n_scans:
                 scan = T["sensor_msgs/msg/LaserScan"](
                     header=T["std_msgs/msg/Header"](stamp=stamp(t), frame_id="laser"),
-                    angle_min=-np.pi / 2, angle_max=np.pi / 2, angle_increment=np.pi / (beams - 1),
-                    time_increment=1 / (360 * 75), scan_time=0.04, range_min=0.05, range_max=30.0,
-                    ranges=ranges[(k // 2) % 64], intensities=np.zeros(0, np.float32),
-                )  # fmt: skip
+                    angle_min=-np.pi / 2,
+                    angle_max=np.pi / 2,
+                    angle_increment=np.pi / (beams - 1),
+                    time_increment=1 / (360 * 75),
+                    scan_time=0.04,
+                    range_min=0.05,
+                    range_max=30.0,
+                    ranges=ranges[(k // 2) % 64],
+                    intensities=np.zeros(0, np.float32),
+                )
                 w.write(c_scan, int(t * 1e9), store.serialize_cdr(scan, scan.__msgtype__))
     return n_scans * beams
 
@@ -169,8 +185,11 @@ def main() -> None:
             ),
             "ROS 1 bag": write_survey(root / "ros1", sim, format="rosbag1"),
         }
-        print(f"survey: {len(sim.survey):,} points, {len(sim.survey.trajectory):,} poses, "
-              f"{len(sim.truth.scan_time):,} scans (simulated and written in {time.perf_counter() - t0:.0f} s)")  # fmt: skip
+        print(
+            f"survey: {len(sim.survey):,} points, {len(sim.survey.trajectory):,} poses, "
+            f"{len(sim.truth.scan_time):,} scans (simulated and written in "
+            f"{time.perf_counter() - t0:.0f} s)"
+        )
         rows = []
         for name, path in forms.items():
             load_survey(path)  # warm: imports, JIT
@@ -231,8 +250,12 @@ def main() -> None:
             made = time.perf_counter() - t1
             cold = _cold(big)
             out_mb = cold["n"] * 32 / 2**20  # float64 xyz + time per point
-            print(f"streaming: {args.scans:,} LaserScans ({beams:,} beams, bag {_size_mb(big):.0f} MB, written in {made:.0f} s): "
-                  f"read {cold['s']:.1f} s, {cold['n']:,} points ({out_mb:.0f} MB of output arrays), peak RSS {cold['rss_mb']:.0f} MB")  # fmt: skip
+            print(
+                f"streaming: {args.scans:,} LaserScans ({beams:,} beams, bag {_size_mb(big):.0f} "
+                f"MB, written in {made:.0f} s): "
+                f"read {cold['s']:.1f} s, {cold['n']:,} points ({out_mb:.0f} MB of output arrays), "
+                f"peak RSS {cold['rss_mb']:.0f} MB"
+            )
 
 
 if __name__ == "__main__":

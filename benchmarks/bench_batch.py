@@ -32,8 +32,22 @@ def main() -> None:
         surveys = []
         for i in range(args.surveys):
             out = root / f"s{i}"
-            subprocess.run([*TREELOC, "simulate", str(out), "--scenario", "repeat", "--small",
-                            "--orchard-seed", str(i % 3), "--seed", str(1 + i), "-q"], check=True)  # fmt: skip
+            subprocess.run(
+                [
+                    *TREELOC,
+                    "simulate",
+                    str(out),
+                    "--scenario",
+                    "repeat",
+                    "--small",
+                    "--orchard-seed",
+                    str(i % 3),
+                    "--seed",
+                    str(1 + i),
+                    "-q",
+                ],
+                check=True,
+            )
             surveys.append(out)
         subprocess.run(
             [*TREELOC, "map", str(surveys[0]), "-o", str(root / "warm.gpkg"), "-q"], check=True
@@ -45,13 +59,30 @@ def main() -> None:
             )
         t_seq = time.perf_counter() - t0
         t0 = time.perf_counter()
-        subprocess.run([*TREELOC, "batch", "map", *map(str, surveys), "-o", str(root / "batch"),
-                        "--workers", str(args.workers), "-q"], check=True)  # fmt: skip
+        subprocess.run(
+            [
+                *TREELOC,
+                "batch",
+                "map",
+                *map(str, surveys),
+                "-o",
+                str(root / "batch"),
+                "--workers",
+                str(args.workers),
+                "-q",
+            ],
+            check=True,
+        )
         t_batch = time.perf_counter() - t0
-        print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} logical cores, "
-              f"python {platform.python_version()}")  # fmt: skip
-        print(f"{args.surveys} small surveys: one by one {t_seq:.1f} s, batch on {args.workers} "
-              f"workers {t_batch:.1f} s, speed-up {t_seq / t_batch:.2f}x (target >= 1.7x)")  # fmt: skip
+        print(
+            f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} logical "
+            "cores, "
+            f"python {platform.python_version()}"
+        )
+        print(
+            f"{args.surveys} small surveys: one by one {t_seq:.1f} s, batch on {args.workers} "
+            f"workers {t_batch:.1f} s, speed-up {t_seq / t_batch:.2f}x (target >= 1.7x)"
+        )
     finally:
         shutil.rmtree(root, ignore_errors=True)
 

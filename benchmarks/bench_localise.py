@@ -347,7 +347,8 @@ def main() -> None:
 
     print(f"machine: {machine()}")
     print(
-        f"treeloc {treeloc.__version__}; online steps={args.steps}, offline steps={args.offline_steps}"
+        f"treeloc {treeloc.__version__}; online steps={args.steps}, offline "
+        f"steps={args.offline_steps}"
     )
     hdr = (
         f"{'trees':>9} {'case':>27} {'kidnap s':>8} {'conv max':>8} {'p50 ms':>7} {'p90 ms':>7} "
@@ -355,13 +356,24 @@ def main() -> None:
     )
     print(hdr, flush=True)
     for n in args.sizes:
-        r = _run(["--one", str(n), "--steps", str(args.steps), "--cases", *args.cases,
-                  "--transitions", *args.transitions])  # fmt: skip
+        r = _run(
+            [
+                "--one",
+                str(n),
+                "--steps",
+                str(args.steps),
+                "--cases",
+                *args.cases,
+                "--transitions",
+                *args.transitions,
+            ]
+        )
         for name, c in r["cases"].items():
             print(
                 f"{n:>9} {name:>27} {c['kidnap_s']:>8.3f} {c['converging_max_ms']:>8.1f} "
                 f"{c['p50_ms']:>7.2f} {c['p90_ms']:>7.2f} {c['p99_ms']:>7.2f} {c['max_ms']:>7.1f} "
-                f"{c['cpu_p99_ms']:>7.2f} {c['cpu_max_ms']:>7.1f}{'T' if c['cpu_max_at_turn'] else ' '} "
+                f"{c['cpu_p99_ms']:>7.2f} "
+                f"{c['cpu_max_ms']:>7.1f}{'T' if c['cpu_max_at_turn'] else ' '} "
                 f"{c['support_p50']:>8} {c['correct_after_10']:>6.3f}",
                 flush=True,
             )
@@ -369,7 +381,8 @@ def main() -> None:
         return
     print(f"offline (smoothing, exact), {args.offline_steps} observations:")
     print(
-        f"{'trees':>9} {'case':>27} {'time s':>8} {'RSS above map MB':>17} {'(K,S) table MB':>15} {'ok':>6}"
+        f"{'trees':>9} {'case':>27} {'time s':>8} {'RSS above map MB':>17} {'(K,S) table MB':>15} "
+        f"{'ok':>6}"
     )
     trans = "turn" if _has_turns() and "turn" in args.transitions else "paper"
     for n in args.sizes:
@@ -378,7 +391,8 @@ def main() -> None:
                 ["--offline-one", str(n), case, trans, "--offline-steps", str(args.offline_steps)]
             )
             print(
-                f"{n:>9} {case + '/' + trans:>27} {r['offline_s']:>8.2f} {r['rss_peak_above_mb']:>17.0f} "
+                f"{n:>9} {case + '/' + trans:>27} {r['offline_s']:>8.2f} "
+                f"{r['rss_peak_above_mb']:>17.0f} "
                 f"{r['full_table_mb']:>15.0f} {r['offline_correct']:>6.3f}",
                 flush=True,
             )

@@ -156,7 +156,8 @@ def main() -> None:
         f"  ratio map / read      {m / r:6.2f}    (vs the read itself: {m / ri:.2f}; target <= 2)"
     )
     print(
-        f"imports: treeloc.config {imp_cfg:.2f} s (numba imported: {'yes' if numba_loaded else 'no'}); "
+        f"imports: treeloc.config {imp_cfg:.2f} s (numba imported: "
+        f"{'yes' if numba_loaded else 'no'}); "
         f"everything treeloc map imports {imp_all:.2f} s"
     )
     print("stages of one profiled treeloc map (cProfile, cumulative s):")

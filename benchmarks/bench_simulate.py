@@ -30,8 +30,14 @@ def main() -> None:
 
     simulate("reverse", small=True)  # JIT warm-up
     t = time.perf_counter()
-    sim = simulate(args.scenario, orchard_seed=args.orchard_seed, seed=args.seed, small=args.small,
-                   rate_hz=args.rate_hz, angular_resolution_deg=args.resolution)  # fmt: skip
+    sim = simulate(
+        args.scenario,
+        orchard_seed=args.orchard_seed,
+        seed=args.seed,
+        small=args.small,
+        rate_hz=args.rate_hz,
+        angular_resolution_deg=args.resolution,
+    )
     wall = time.perf_counter() - t
     n = len(sim.survey)
     print(summary(sim))
@@ -40,8 +46,10 @@ def main() -> None:
         t = time.perf_counter()
         write_survey(args.write, sim, overwrite=True)
         print(f"write_survey wall {time.perf_counter() - t:.2f} s")
-    print(f"machine: {platform.machine()} {platform.processor() or ''} {os.cpu_count()} cpus, "
-          f"numba threads {numba.get_num_threads()}, python {platform.python_version()}")  # fmt: skip
+    print(
+        f"machine: {platform.machine()} {platform.processor() or ''} {os.cpu_count()} cpus, "
+        f"numba threads {numba.get_num_threads()}, python {platform.python_version()}"
+    )
 
 
 if __name__ == "__main__":

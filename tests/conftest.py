@@ -36,12 +36,29 @@ def orchard(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 #: modules the fork server imports once, so each forked command costs only its own work
-_PRELOAD = ["treeloc.cli", "treeloc.app", "treeloc.pipeline", "treeloc.calibration",
-            "treeloc.io.survey", "treeloc.io.mapfile", "treeloc.io.export", "treeloc.simulate",
-            "laspy", "pyogrio", "shapely", "pyproj"]  # fmt: skip
+_PRELOAD = [
+    "treeloc.cli",
+    "treeloc.app",
+    "treeloc.pipeline",
+    "treeloc.calibration",
+    "treeloc.io.survey",
+    "treeloc.io.mapfile",
+    "treeloc.io.export",
+    "treeloc.simulate",
+    "laspy",
+    "pyogrio",
+    "shapely",
+    "pyproj",
+]
 
 
-def _forked_child(argv: list[str], kill_at: str | None, env: dict[str, str], likelihood: bytes | None, no_exchange: bool) -> None:  # fmt: skip
+def _forked_child(
+    argv: list[str],
+    kill_at: str | None,
+    env: dict[str, str],
+    likelihood: bytes | None,
+    no_exchange: bool,
+) -> None:
     """Body of a forked command: set the kill point, run ``treeloc.cli.main``, exit with it."""
     code = 99
     try:
@@ -89,7 +106,12 @@ def forked() -> object:
     ctx.set_forkserver_preload(_PRELOAD)
     likelihood = pickle.dumps(default_match_likelihood())
 
-    def run(argv: list[str], kill_at: str | None = None, no_exchange: bool = False, timeout_s: float = 300.0) -> int:  # fmt: skip
+    def run(
+        argv: list[str],
+        kill_at: str | None = None,
+        no_exchange: bool = False,
+        timeout_s: float = 300.0,
+    ) -> int:
         env = {k: v for k, v in os.environ.items() if k.startswith(("NUMBA_", "TREELOC_"))}
         proc = ctx.Process(
             target=_forked_child, args=(list(argv), kill_at, env, likelihood, no_exchange)

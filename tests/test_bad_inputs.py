@@ -322,7 +322,8 @@ for _opt, _val, _says in (
         return Expect(_sim(e, f"{opt}={val}"), opt, says, before_work=True)
 
     register(
-        f"simulate_{_opt.strip('-').replace('-', '_')}_{_val.replace('-', 'neg').replace('.', 'p')}",
+        f"simulate_{_opt.strip('-').replace('-', '_')}_"
+        f"{_val.replace('-', 'neg').replace('.', 'p')}",
         _make,
     )
 

@@ -36,10 +36,25 @@ def test_batch_localise_on_a_local_cluster_one_bad_survey_fails_alone(
     bad.mkdir()
     out = tmp_path / "out"
     res = subprocess.run(
-        [*TREELOC, "batch", "localise", str(orchard["repeat"]), str(bad), str(orchard["reverse"]),
-         "-m", str(orchard["gpkg"]), "-o", str(out), "--workers", "2", "-q"],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
+        [
+            *TREELOC,
+            "batch",
+            "localise",
+            str(orchard["repeat"]),
+            str(bad),
+            str(orchard["reverse"]),
+            "-m",
+            str(orchard["gpkg"]),
+            "-o",
+            str(out),
+            "--workers",
+            "2",
+            "-q",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert res.returncode == 1, res.stderr
     rows = _summary(out / "summary.csv")
     assert [r["status"] for r in rows] == ["ok", "error", "ok"]
@@ -51,8 +66,20 @@ def test_batch_localise_on_a_local_cluster_one_bad_survey_fails_alone(
         assert len(matches) >= 5 and "tree_id" in matches[0]
     assert not (out / "bad.csv").exists()
     # existing outputs are never replaced without --overwrite, and nothing runs
-    again = subprocess.run([*TREELOC, "batch", "localise", str(orchard["repeat"]), "-m",
-                            str(orchard["gpkg"]), "-o", str(out)], capture_output=True, text=True)  # fmt: skip
+    again = subprocess.run(
+        [
+            *TREELOC,
+            "batch",
+            "localise",
+            str(orchard["repeat"]),
+            "-m",
+            str(orchard["gpkg"]),
+            "-o",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert again.returncode == 2 and "already exists" in again.stderr
 
 
@@ -61,10 +88,22 @@ def test_batch_map_through_an_external_scheduler(orchard: dict[str, Path], tmp_p
     env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
     dask = [sys.executable, "-m", "distributed.cli"]
     sched = subprocess.Popen(
-        [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
-         "--no-dashboard", "--scheduler-file", str(sched_file)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "distributed.cli.dask_scheduler",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            "0",
+            "--no-dashboard",
+            "--scheduler-file",
+            str(sched_file),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
+    )
     worker = None
     try:
         for _ in range(300):
@@ -74,15 +113,41 @@ def test_batch_map_through_an_external_scheduler(orchard: dict[str, Path], tmp_p
         address = json.loads(sched_file.read_text())["address"]
         assert address.startswith("tcp://127.0.0.1:")
         worker = subprocess.Popen(
-            [sys.executable, "-m", "distributed.cli.dask_worker", "--scheduler-file", str(sched_file),
-             "--nworkers", "1", "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "distributed.cli.dask_worker",
+                "--scheduler-file",
+                str(sched_file),
+                "--nworkers",
+                "1",
+                "--nthreads",
+                "1",
+                "--host",
+                "127.0.0.1",
+                "--no-dashboard",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=env,
+        )
         out = tmp_path / "maps"
         res = subprocess.run(
-            [*TREELOC, "batch", "map", str(orchard["map"]), "-o", str(out), "--scheduler", address, "-q"],
-            capture_output=True, text=True, timeout=600,
-        )  # fmt: skip
+            [
+                *TREELOC,
+                "batch",
+                "map",
+                str(orchard["map"]),
+                "-o",
+                str(out),
+                "--scheduler",
+                address,
+                "-q",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         assert res.returncode == 0, res.stderr
         assert [r["status"] for r in _summary(out / "summary.csv")] == ["ok"]
         assert (out / "map.gpkg").stat().st_size > 0
@@ -97,10 +162,13 @@ def test_batch_map_through_an_external_scheduler(orchard: dict[str, Path], tmp_p
                     p.kill()
 
 
-@pytest.mark.parametrize("args, message", [
-    (["batch", "localise", "x", "-o", "o"], "needs -m"),
-    (["batch", "map", "-o", "o"], "missing argument SURVEYS"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["batch", "localise", "x", "-o", "o"], "needs -m"),
+        (["batch", "map", "-o", "o"], "missing argument SURVEYS"),
+    ],
+)
 def test_batch_usage_errors(tmp_path: Path, args: list[str], message: str) -> None:
     res = subprocess.run([*TREELOC, *args], capture_output=True, text=True, cwd=tmp_path)
     assert res.returncode == 2 and message in res.stderr

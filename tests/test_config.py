@@ -80,7 +80,16 @@ def test_config_show_prints_defaults_and_a_maps_config(orchard: dict[str, Path])
 
 def test_a_bad_config_fails_before_reading_the_survey(tmp_path: Path) -> None:
     # the survey does not even exist: the config error must come first
-    res = runner.invoke(app, ["map", str(tmp_path / "nosurvey"), "-o", str(tmp_path / "m.gpkg"),
-                              "--set", "slices.voxel_edge_m=0"])  # fmt: skip
+    res = runner.invoke(
+        app,
+        [
+            "map",
+            str(tmp_path / "nosurvey"),
+            "-o",
+            str(tmp_path / "m.gpkg"),
+            "--set",
+            "slices.voxel_edge_m=0",
+        ],
+    )
     assert res.exit_code == 2 and "voxel_edge_m" in res.output
     assert SliceConfig().voxel_edge_m == 0.2

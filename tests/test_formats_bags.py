@@ -146,21 +146,39 @@ class _Bag:
             ),
         )
         zero = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
-        self.write("/odom", t, T["nav_msgs/msg/Odometry"](
-            header=self.header(t, "odom"), child_frame_id=child,
-            pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
-            twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=T["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=np.zeros(36)),
-        ))  # fmt: skip
+        self.write(
+            "/odom",
+            t,
+            T["nav_msgs/msg/Odometry"](
+                header=self.header(t, "odom"),
+                child_frame_id=child,
+                pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+                twist=T["geometry_msgs/msg/TwistWithCovariance"](
+                    twist=T["geometry_msgs/msg/Twist"](linear=zero, angular=zero),
+                    covariance=np.zeros(36),
+                ),
+            ),
+        )
 
     def scan(
         self, t: float, ranges: np.ndarray, frame: str = "laser", topic: str = "/scan"
     ) -> None:
-        self.write(topic, t, self.T["sensor_msgs/msg/LaserScan"](
-            header=self.header(t, frame), angle_min=ANGLE_MIN, angle_max=ANGLE_MIN + (len(ranges) - 1) * ANGLE_INC,
-            angle_increment=ANGLE_INC, time_increment=TIME_INC, scan_time=1 / SCAN_HZ,
-            range_min=RANGE_MIN, range_max=RANGE_MAX, ranges=ranges.astype(np.float32),
-            intensities=np.zeros(0, np.float32),
-        ))  # fmt: skip
+        self.write(
+            topic,
+            t,
+            self.T["sensor_msgs/msg/LaserScan"](
+                header=self.header(t, frame),
+                angle_min=ANGLE_MIN,
+                angle_max=ANGLE_MIN + (len(ranges) - 1) * ANGLE_INC,
+                angle_increment=ANGLE_INC,
+                time_increment=TIME_INC,
+                scan_time=1 / SCAN_HZ,
+                range_min=RANGE_MIN,
+                range_max=RANGE_MAX,
+                ranges=ranges.astype(np.float32),
+                intensities=np.zeros(0, np.float32),
+            ),
+        )
 
     def cloud(
         self, t: float, pts: np.ndarray, times: np.ndarray, time_field: str, dtype: str
@@ -168,9 +186,15 @@ class _Bag:
         T = self.T
         PF = T["sensor_msgs/msg/PointField"]
         code = {"u4": 6, "f4": 7, "f8": 8}[dtype]
-        rec = np.zeros(len(pts), dtype={"names": ["x", "y", "z", "intensity", time_field],
-                                        "formats": ["<f4", "<f4", "<f4", "<f4", "<" + dtype],
-                                        "offsets": [0, 4, 8, 16, 20], "itemsize": 32})  # fmt: skip
+        rec = np.zeros(
+            len(pts),
+            dtype={
+                "names": ["x", "y", "z", "intensity", time_field],
+                "formats": ["<f4", "<f4", "<f4", "<f4", "<" + dtype],
+                "offsets": [0, 4, 8, 16, 20],
+                "itemsize": 32,
+            },
+        )
         rec["x"], rec["y"], rec["z"], rec[time_field] = pts[:, 0], pts[:, 1], pts[:, 2], times
         fields = [
             PF(name=n, offset=o, datatype=d, count=1)
@@ -182,10 +206,21 @@ class _Bag:
                 (time_field, 20, code),
             )
         ]
-        self.write("/points", t, T["sensor_msgs/msg/PointCloud2"](
-            header=self.header(t, "laser"), height=1, width=len(pts), fields=fields, is_bigendian=False,
-            point_step=32, row_step=32 * len(pts), data=np.frombuffer(rec.tobytes(), np.uint8), is_dense=False,
-        ))  # fmt: skip
+        self.write(
+            "/points",
+            t,
+            T["sensor_msgs/msg/PointCloud2"](
+                header=self.header(t, "laser"),
+                height=1,
+                width=len(pts),
+                fields=fields,
+                is_bigendian=False,
+                point_step=32,
+                row_step=32 * len(pts),
+                data=np.frombuffer(rec.tobytes(), np.uint8),
+                is_dense=False,
+            ),
+        )
 
 
 def _ranges(rng: np.random.Generator) -> np.ndarray:

@@ -50,8 +50,15 @@ def test_euler_csv_round_trip(tmp_path: Path) -> None:
 
 def test_spreadsheet_csv_with_bom_crlf_and_shuffled_columns(tmp_path: Path) -> None:
     tr = _trajectory()
-    cols = {"time": tr.time, "x": tr.xyz[:, 0], "y": tr.xyz[:, 1], "z": tr.xyz[:, 2],
-            "roll": tr.rpy[:, 0], "pitch": tr.rpy[:, 1], "yaw": tr.rpy[:, 2]}  # fmt: skip
+    cols = {
+        "time": tr.time,
+        "x": tr.xyz[:, 0],
+        "y": tr.xyz[:, 1],
+        "z": tr.xyz[:, 2],
+        "roll": tr.rpy[:, 0],
+        "pitch": tr.rpy[:, 1],
+        "yaw": tr.rpy[:, 2],
+    }
     order = ["Yaw", "x", "TIME", "pitch", "z", "roll", "y"]
     body = "\r\n".join(
         [",".join(f'"{c}"' for c in order)]
@@ -181,7 +188,8 @@ def test_ply_written_by_plyfile_reads(tmp_path: Path, text: bool, tname: str) ->
 
 def test_ply_by_hand_and_our_writer(tmp_path: Path) -> None:
     (tmp_path / "h.ply").write_text(
-        "ply\nformat ascii 1.0\ncomment by hand\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "ply\nformat ascii 1.0\ncomment by hand\nelement vertex 3\nproperty float x\nproperty "
+        "float y\n"
         "property float z\nproperty double time\nend_header\n1 2 3 10.5\n4 5 6 10.75\n7 8 9 11\n"
     )
     xyz, t, _ = read_ply(tmp_path / "h.ply")
@@ -200,8 +208,13 @@ def test_ply_by_hand_and_our_writer(tmp_path: Path) -> None:
 def test_pcd_written_by_pypcd4_reads(tmp_path: Path, encoding: Encoding) -> None:
     xyz, t = _cloud()
     local = xyz - ORIGIN
-    cols = [local[:, 0].astype(np.float32), local[:, 1].astype(np.float32), local[:, 2].astype(np.float32),
-            np.full(len(t), 3, np.uint16), t]  # fmt: skip
+    cols = [
+        local[:, 0].astype(np.float32),
+        local[:, 1].astype(np.float32),
+        local[:, 2].astype(np.float32),
+        np.full(len(t), 3, np.uint16),
+        t,
+    ]
     pc = PointCloud.from_points(
         cols,
         ("x", "y", "z", "ring", "timestamp"),
@@ -215,7 +228,8 @@ def test_pcd_written_by_pypcd4_reads(tmp_path: Path, encoding: Encoding) -> None
 def test_pcd_by_hand_ascii_with_any_whitespace(tmp_path: Path) -> None:
     (tmp_path / "h.pcd").write_text(
         "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z t\nSIZE 4 4 4 8\n"
-        "TYPE F F F F\nCOUNT 1 1 1 1\nWIDTH 3\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 3\nDATA ascii\n"
+        "TYPE F F F F\nCOUNT 1 1 1 1\nWIDTH 3\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 3\nDATA "
+        "ascii\n"
         "1 2 3 10.5\n4\t5  6 10.75 \n7 8 9 11\n"
     )
     xyz, t, _ = read_pcd(tmp_path / "h.pcd")

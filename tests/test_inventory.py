@@ -43,13 +43,30 @@ def days(orchard: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> 
     root = tmp_path_factory.mktemp("days")
     orch = build_orchard(3, default_orchard_config(Scenario.MAP, True), guarantee_kinds=True)
     t = orch.trees
-    _, plan = _schedule(t.line.astype(np.int64), t.index.astype(np.int64), t.kind.astype(np.int64), 1, 1, 1,
-                        np.random.default_rng(7), separation=2)  # fmt: skip
+    _, plan = _schedule(
+        t.line.astype(np.int64),
+        t.index.astype(np.int64),
+        t.kind.astype(np.int64),
+        1,
+        1,
+        1,
+        np.random.default_rng(7),
+        separation=2,
+    )
     removed, planted = plan[0]
     surveys = {
-        day: simulate_with_changes(root / f"day{day}", "repeat", 3, 10 + day, True, removed=removed, planted=planted, rate_hz=15.0)
+        day: simulate_with_changes(
+            root / f"day{day}",
+            "repeat",
+            3,
+            10 + day,
+            True,
+            removed=removed,
+            planted=planted,
+            rate_hz=15.0,
+        )
         for day in (1, 2)
-    }  # fmt: skip
+    }
     gpkg = root / "map.gpkg"
     shutil.copyfile(orchard["gpkg"], gpkg)
     before = read_map(gpkg)
@@ -66,8 +83,17 @@ def days(orchard: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> 
         orchard["map"] / "truth" / "trees.csv", delimiter=",", names=True, dtype=None, encoding=None
     )
     txy = np.column_stack([truth["x"], truth["y"]]).astype(np.float64)
-    return {"root": root, "gpkg": gpkg, "surveys": surveys, "changes": out, "before": before, "txy": txy,
-            "removed": removed, "planted": planted, "snapshots": snapshots}  # fmt: skip
+    return {
+        "root": root,
+        "gpkg": gpkg,
+        "surveys": surveys,
+        "changes": out,
+        "before": before,
+        "txy": txy,
+        "removed": removed,
+        "planted": planted,
+        "snapshots": snapshots,
+    }
 
 
 def test_the_removed_tree_is_missing_and_the_replant_new(days: dict) -> None:

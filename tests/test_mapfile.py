@@ -33,8 +33,10 @@ def validate(path: Path) -> None:
     """GDAL's GeoPackage validator, as a script (vector checks need no GDAL bindings)."""
     res = subprocess.run(
         [sys.executable, str(_validator()), "--extra", "--warning-as-error", str(path)],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0, res.stdout + res.stderr
 
 
@@ -49,7 +51,8 @@ def test_the_validator_catches_what_it_should(orchard: dict[str, Path], tmp_path
     with sqlite3.connect(bad) as c:
         c.execute("CREATE TABLE extra (name TEXT PRIMARY KEY, value TEXT)")
         c.execute(
-            "INSERT INTO gpkg_contents (table_name, data_type, identifier) VALUES ('extra', 'attributes', 'extra')"
+            "INSERT INTO gpkg_contents (table_name, data_type, identifier) VALUES ('extra', "
+            "'attributes', 'extra')"
         )
     res = subprocess.run(
         [sys.executable, str(_validator()), str(bad)], capture_output=True, text=True, timeout=120
@@ -104,11 +107,27 @@ def test_layout(orchard: dict[str, Path]) -> None:
         # keys are UNIQUE columns beside the fid
         uniq = {
             (t, c.execute(f'PRAGMA index_info("{i[1]}")').fetchone()[2])
-            for t in ("trees", "side_trees", "signatures", "row_slices", "surveys", "match_likelihood", "metadata")
-            for i in c.execute(f'PRAGMA index_list("{t}")').fetchall() if i[2]
-        }  # fmt: skip
-        for want in (("trees", "plant_id"), ("side_trees", "tree_id"), ("signatures", "tree_id"),
-                     ("row_slices", "row_id"), ("surveys", "survey_id"), ("match_likelihood", "name"), ("metadata", "key")):  # fmt: skip
+            for t in (
+                "trees",
+                "side_trees",
+                "signatures",
+                "row_slices",
+                "surveys",
+                "match_likelihood",
+                "metadata",
+            )
+            for i in c.execute(f'PRAGMA index_list("{t}")').fetchall()
+            if i[2]
+        }
+        for want in (
+            ("trees", "plant_id"),
+            ("side_trees", "tree_id"),
+            ("signatures", "tree_id"),
+            ("row_slices", "row_id"),
+            ("surveys", "survey_id"),
+            ("match_likelihood", "name"),
+            ("metadata", "key"),
+        ):
             assert want in uniq
         # provenance where GIS tools look
         md = " ".join(r[0] for r in c.execute("SELECT metadata FROM gpkg_metadata"))
@@ -141,9 +160,15 @@ def test_ogr_reads_every_layer_with_its_keys(orchard: dict[str, Path]) -> None:
     } <= layers
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for layer, key in (("trees", "plant_id"), ("side_trees", "tree_id"), ("signatures", "tree_id"),
-                           ("row_slices", "row_id"), ("history", "plant_id"), ("plant_history", "plant_id"),
-                           ("plant_latest", "plant_id")):  # fmt: skip
+        for layer, key in (
+            ("trees", "plant_id"),
+            ("side_trees", "tree_id"),
+            ("signatures", "tree_id"),
+            ("row_slices", "row_id"),
+            ("history", "plant_id"),
+            ("plant_history", "plant_id"),
+            ("plant_latest", "plant_id"),
+        ):
             meta, _idx, _geom, fields = pyogrio.raw.read(orchard["gpkg"], layer=layer)
             assert key in list(meta["fields"]), layer
         m = read_map(orchard["gpkg"])
@@ -203,28 +228,63 @@ def _write_format1(path: Path, m: TreeMap) -> None:
     t, r = m.trees, m.rows
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        pyogrio.raw.write(str(path), np.asarray(shapely.to_wkb(shapely.points(t.x, t.y)), dtype=object),
-                          [t.column(f).astype(np.int32) if f == "small" else t.column(f) for f in TREE_COLUMNS],
-                          list(TREE_COLUMNS), layer="trees", driver="GPKG", geometry_type="Point")  # fmt: skip
-        pyogrio.raw.write(str(path), np.asarray(shapely.to_wkb([shapely.linestrings(p) for p in r.paths]), dtype=object),
-                          [r.column(f) for f in ROW_COLUMNS], list(ROW_COLUMNS), layer="rows", driver="GPKG",
-                          geometry_type="LineString", append=True)  # fmt: skip
+        pyogrio.raw.write(
+            str(path),
+            np.asarray(shapely.to_wkb(shapely.points(t.x, t.y)), dtype=object),
+            [t.column(f).astype(np.int32) if f == "small" else t.column(f) for f in TREE_COLUMNS],
+            list(TREE_COLUMNS),
+            layer="trees",
+            driver="GPKG",
+            geometry_type="Point",
+        )
+        pyogrio.raw.write(
+            str(path),
+            np.asarray(shapely.to_wkb([shapely.linestrings(p) for p in r.paths]), dtype=object),
+            [r.column(f) for f in ROW_COLUMNS],
+            list(ROW_COLUMNS),
+            layer="rows",
+            driver="GPKG",
+            geometry_type="LineString",
+            append=True,
+        )
     with sqlite3.connect(path) as c:
         c.execute(
-            "CREATE TABLE signatures (tree_id INTEGER PRIMARY KEY, n_slices INTEGER, height BLOB, volume BLOB)"
+            "CREATE TABLE signatures (tree_id INTEGER PRIMARY KEY, n_slices INTEGER, height BLOB, "
+            "volume BLOB)"
         )
-        c.executemany("INSERT INTO signatures VALUES (?, ?, ?, ?)",
-                      [(int(i), len(h), np.asarray(h, "<f4").tobytes(), np.asarray(v, "<f4").tobytes())
-                       for i, h, v in zip(t.tree_id, t.height_signature, t.volume_signature, strict=True)])  # fmt: skip
+        c.executemany(
+            "INSERT INTO signatures VALUES (?, ?, ?, ?)",
+            [
+                (int(i), len(h), np.asarray(h, "<f4").tobytes(), np.asarray(v, "<f4").tobytes())
+                for i, h, v in zip(t.tree_id, t.height_signature, t.volume_signature, strict=True)
+            ],
+        )
         c.execute(
-            "CREATE TABLE row_slices (row_id INTEGER PRIMARY KEY, s0_m REAL, slice_width_m REAL, n_slices INTEGER, height BLOB, volume BLOB)"
+            "CREATE TABLE row_slices (row_id INTEGER PRIMARY KEY, s0_m REAL, slice_width_m REAL, "
+            "n_slices INTEGER, height BLOB, volume BLOB)"
         )
-        c.executemany("INSERT INTO row_slices VALUES (?, ?, ?, ?, ?, ?)",
-                      [(k, d.s0_m, d.slice_width_m, len(d.height), np.asarray(d.height, "<f4").tobytes(),
-                        np.asarray(d.volume, "<f4").tobytes()) for k, d in r.slices.items()])  # fmt: skip
+        c.executemany(
+            "INSERT INTO row_slices VALUES (?, ?, ?, ?, ?, ?)",
+            [
+                (
+                    k,
+                    d.s0_m,
+                    d.slice_width_m,
+                    len(d.height),
+                    np.asarray(d.height, "<f4").tobytes(),
+                    np.asarray(d.volume, "<f4").tobytes(),
+                )
+                for k, d in r.slices.items()
+            ],
+        )
         c.execute("CREATE TABLE match_likelihood (name TEXT PRIMARY KEY, value TEXT)")
-        c.executemany("INSERT INTO match_likelihood VALUES (?, ?)",
-                      [(k, json.dumps(np.asarray(v).tolist() if isinstance(v, np.ndarray) else v)) for k, v in m.likelihood.to_table().items()])  # fmt: skip
+        c.executemany(
+            "INSERT INTO match_likelihood VALUES (?, ?)",
+            [
+                (k, json.dumps(np.asarray(v).tolist() if isinstance(v, np.ndarray) else v))
+                for k, v in m.likelihood.to_table().items()
+            ],
+        )
         c.execute("CREATE TABLE metadata (key TEXT PRIMARY KEY, value TEXT)")
         meta = {**dict(m.provenance), "config": m.config.model_dump(mode="json"), "crs": m.crs}
         c.executemany(
@@ -232,7 +292,8 @@ def _write_format1(path: Path, m: TreeMap) -> None:
         )
         for name in ("signatures", "row_slices", "match_likelihood", "metadata"):
             c.execute(
-                "INSERT INTO gpkg_contents (table_name, data_type, identifier) VALUES (?, 'attributes', ?)",
+                "INSERT INTO gpkg_contents (table_name, data_type, identifier) VALUES (?, "
+                "'attributes', ?)",
                 (name, name),
             )
 
@@ -276,8 +337,15 @@ def _corrupt(kind: str, src: Path, dst: Path) -> str:
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            pyogrio.raw.write(str(dst), np.asarray(shapely.to_wkb(shapely.points([1.0], [2.0])), dtype=object),
-                              [np.array([1])], ["a"], layer="fields", driver="GPKG", geometry_type="Point")  # fmt: skip
+            pyogrio.raw.write(
+                str(dst),
+                np.asarray(shapely.to_wkb(shapely.points([1.0], [2.0])), dtype=object),
+                [np.array([1])],
+                ["a"],
+                layer="fields",
+                driver="GPKG",
+                geometry_type="Point",
+            )
         return "not a treeloc map"
     shutil.copyfile(src, dst)
     if kind == "truncated":
@@ -310,9 +378,23 @@ def _corrupt(kind: str, src: Path, dst: Path) -> str:
 
 @pytest.mark.parametrize(
     "kind",
-    ["garbage", "sqlite_not_gpkg", "gpkg_not_treeloc", "truncated", "bad_geometry", "bad_wkb", "bad_signature",
-     "missing_signature", "null_column", "bad_status", "orphan", "bad_json", "no_trees", "no_contents"],
-)  # fmt: skip
+    [
+        "garbage",
+        "sqlite_not_gpkg",
+        "gpkg_not_treeloc",
+        "truncated",
+        "bad_geometry",
+        "bad_wkb",
+        "bad_signature",
+        "missing_signature",
+        "null_column",
+        "bad_status",
+        "orphan",
+        "bad_json",
+        "no_trees",
+        "no_contents",
+    ],
+)
 def test_a_bad_map_is_one_line_naming_it(
     orchard: dict[str, Path], tmp_path: Path, kind: str
 ) -> None:
@@ -321,8 +403,10 @@ def test_a_bad_map_is_one_line_naming_it(
     if kind == "no_trees":
         # an empty map reads (and exports), but localising or updating against it is an error
         assert read_map(bad).n_trees == 0
-        for args in (["localise", str(orchard["repeat"]), "-m", str(bad), "-o", str(tmp_path / "m.csv")],
-                     ["update", str(bad), str(orchard["repeat"])]):  # fmt: skip
+        for args in (
+            ["localise", str(orchard["repeat"]), "-m", str(bad), "-o", str(tmp_path / "m.csv")],
+            ["update", str(bad), str(orchard["repeat"])],
+        ):
             res = CliRunner().invoke(app, args)
             assert res.exit_code == 2 and res.output.strip() == f"treeloc: error: {bad}: {needle}"
         assert not (tmp_path / "m.csv").exists()

@@ -31,11 +31,43 @@ def synthetic(
     rng = np.random.default_rng(seed)
     rot = np.array([[np.cos(bearing), -np.sin(bearing)], [np.sin(bearing), np.cos(bearing)]])
     origin = np.array([6.1e5, 6.1e6])
-    cols: dict[str, list] = {k: [] for k in ("tree_id", "row_id", "index", "x", "y", "width", "height", "volume",
-                                             "n_points", "small", "time", "s_m", "slice_start", "slice_stop")}  # fmt: skip
+    cols: dict[str, list] = {
+        k: []
+        for k in (
+            "tree_id",
+            "row_id",
+            "index",
+            "x",
+            "y",
+            "width",
+            "height",
+            "volume",
+            "n_points",
+            "small",
+            "time",
+            "s_m",
+            "slice_start",
+            "slice_stop",
+        )
+    }
     truth, heights = [], []
-    row_cols: dict[str, list] = {k: [] for k in ("row_id", "t_start", "t_end", "heading", "gear", "line_offset_m",
-                                                 "n_trees", "x0", "y0", "x1", "y1", "length_m")}  # fmt: skip
+    row_cols: dict[str, list] = {
+        k: []
+        for k in (
+            "row_id",
+            "t_start",
+            "t_end",
+            "heading",
+            "gear",
+            "line_offset_m",
+            "n_trees",
+            "x0",
+            "y0",
+            "x1",
+            "y1",
+            "length_m",
+        )
+    }
     paths, slices = [], {}
     u_true = {
         (ln, k): k * SPACING + rng.normal(0, 0.2) for ln in range(n_lines) for k in range(n_pos)
@@ -57,19 +89,42 @@ def synthetic(
             xy = rot @ [u, v] + origin
             s = abs(u - us[0])
             w = 4.6
-            for key, val in (("tree_id", tid), ("row_id", r), ("index", idx), ("x", xy[0]), ("y", xy[1]),
-                             ("width", w), ("height", 5.0 + 0.01 * k), ("volume", 10.0), ("n_points", 100),
-                             ("small", False), ("time", 100.0 * r + s), ("s_m", s),
-                             ("slice_start", int((s - w / 2) / 0.2)), ("slice_stop", int((s + w / 2) / 0.2))):  # fmt: skip
+            for key, val in (
+                ("tree_id", tid),
+                ("row_id", r),
+                ("index", idx),
+                ("x", xy[0]),
+                ("y", xy[1]),
+                ("width", w),
+                ("height", 5.0 + 0.01 * k),
+                ("volume", 10.0),
+                ("n_points", 100),
+                ("small", False),
+                ("time", 100.0 * r + s),
+                ("s_m", s),
+                ("slice_start", int((s - w / 2) / 0.2)),
+                ("slice_stop", int((s + w / 2) / 0.2)),
+            ):
                 cols[key].append(val)
             truth.append(ln * n_pos + k)
             heights.append(np.full(23, 5.0))
             tid += 1
         paths.append(path)
         slices[r] = RowSlices(0.0, 0.2, np.zeros(10), np.zeros(10))
-        for key, val in (("row_id", r), ("t_start", 100.0 * r), ("t_end", 100.0 * r + 90), ("heading", heading),
-                         ("gear", 1), ("line_offset_m", OFFSET), ("n_trees", len(ks)), ("x0", path[0, 0]),
-                         ("y0", path[0, 1]), ("x1", path[-1, 0]), ("y1", path[-1, 1]), ("length_m", s_path[-1])):  # fmt: skip
+        for key, val in (
+            ("row_id", r),
+            ("t_start", 100.0 * r),
+            ("t_end", 100.0 * r + 90),
+            ("heading", heading),
+            ("gear", 1),
+            ("line_offset_m", OFFSET),
+            ("n_trees", len(ks)),
+            ("x0", path[0, 0]),
+            ("y0", path[0, 1]),
+            ("x1", path[-1, 0]),
+            ("y1", path[-1, 1]),
+            ("length_m", s_path[-1]),
+        ):
             row_cols[key].append(val)
     sig = Signatures.from_list(heights)
     trees = TreeTable.from_columns({k: np.array(v) for k, v in cols.items()}, sig, sig)
@@ -149,12 +204,29 @@ def test_a_merged_crown_joins_a_plant_instead_of_becoming_a_false_one() -> None:
     hi = max(trees.slice_stop[a_i], trees.slice_stop[b_i])
     s_m = trees.s_m.copy()
     s_m[a_i] = 0.5 * (trees.s_m[a_i] + trees.s_m[b_i])
-    cols = {c: trees.column(c).copy() for c in ("tree_id", "row_id", "index", "width", "height", "volume",
-                                                "n_points", "small", "time", "slice_start", "slice_stop")}  # fmt: skip
+    cols = {
+        c: trees.column(c).copy()
+        for c in (
+            "tree_id",
+            "row_id",
+            "index",
+            "width",
+            "height",
+            "volume",
+            "n_points",
+            "small",
+            "time",
+            "slice_start",
+            "slice_stop",
+        )
+    }
     cols.update(x=x, y=y, s_m=s_m)
     cols["slice_start"][a_i], cols["slice_stop"][a_i] = lo, hi
-    merged = TreeTable.from_columns({c: v[keep] for c, v in cols.items()}, trees.height_signature.take(np.flatnonzero(keep)),
-                                    trees.volume_signature.take(np.flatnonzero(keep)))  # fmt: skip
+    merged = TreeTable.from_columns(
+        {c: v[keep] for c, v in cols.items()},
+        trees.height_signature.take(np.flatnonzero(keep)),
+        trees.volume_signature.take(np.flatnonzero(keep)),
+    )
     a = associate_plants(merged, rows)
     assert len(a.plants) == 30  # not 31: the merged segment is no plant of its own
     t = truth[keep]

@@ -35,8 +35,14 @@ class Synthetic:
     ready: np.ndarray
 
 
-def synthetic(seed: int, row_m: float = 60.0, spacing_m: float = 5.0, lateral_m: float = 2.5,
-              along_sigma: float = 0.2, lateral_sigma: float = 0.03) -> Synthetic:  # fmt: skip
+def synthetic(
+    seed: int,
+    row_m: float = 60.0,
+    spacing_m: float = 5.0,
+    lateral_m: float = 2.5,
+    along_sigma: float = 0.2,
+    lateral_sigma: float = 0.03,
+) -> Synthetic:
     """Drive +x along y=0 (trees at y=-lateral, on the right), U-turn of radius 3 m, drive -x
     along y=6 (trees at y=6+lateral, on the right); 10 Hz. The query frame is the map frame
     under a slowly drifting similarity (rotation, scale, translation) with a random offset."""
@@ -59,8 +65,9 @@ def synthetic(seed: int, row_m: float = 60.0, spacing_m: float = 5.0, lateral_m:
     trees1 = np.column_stack([tx, np.full(tx.size, -lateral_m)])
     trees2 = np.column_stack([tx[::-1], np.full(tx.size, 2 * radius + lateral_m)])
     trees = np.vstack([trees1, trees2])
-    t_seen = np.concatenate([np.interp(tx, x1, t[:n_row]), np.interp(tx[::-1], x1[::-1],
-                                                                     t[-n_row:][::-1])])  # fmt: skip
+    t_seen = np.concatenate(
+        [np.interp(tx, x1, t[:n_row]), np.interp(tx[::-1], x1[::-1], t[-n_row:][::-1])]
+    )
     along = np.concatenate([np.zeros(tx.size), np.full(tx.size, np.pi)])
     side = -np.ones(trees.shape[0])  # on the right of the direction of travel
     # the drifting query frame: query = s(t) R(th(t)) (map - c) + d(t)
@@ -81,22 +88,40 @@ def synthetic(seed: int, row_m: float = 60.0, spacing_m: float = 5.0, lateral_m:
     q_xy = to_query(xy, t)
     q_yaw = yaw + th0 + omega * (t - t[0])
     rot = np.where(along == 0, 0.0, np.pi)
-    noise = np.column_stack([rng.normal(0, along_sigma, trees.shape[0]),
-                             rng.normal(0, lateral_sigma, trees.shape[0])])  # fmt: skip
+    noise = np.column_stack(
+        [rng.normal(0, along_sigma, trees.shape[0]), rng.normal(0, lateral_sigma, trees.shape[0])]
+    )
     c, s = np.cos(rot), np.sin(rot)
     noise = np.column_stack([c * noise[:, 0] - s * noise[:, 1], s * noise[:, 0] + c * noise[:, 1]])
     tree_q = to_query(trees + noise / np.sqrt(2), t_seen)
     tree_map = trees - noise / np.sqrt(2)
-    return Synthetic(t, q_xy, q_yaw, xy, yaw, in_row, tree_q, tree_map, along, side, t_seen,
-                     t_seen + 1.5)  # fmt: skip
+    return Synthetic(
+        t, q_xy, q_yaw, xy, yaw, in_row, tree_q, tree_map, along, side, t_seen, t_seen + 1.5
+    )
 
 
-def _run(sy: Synthetic, mode: Mode, prob: np.ndarray | None = None, cfg: PoseConfig | None = None,
-         map_xy: np.ndarray | None = None):  # type: ignore[no-untyped-def]  # fmt: skip
+def _run(
+    sy: Synthetic,
+    mode: Mode,
+    prob: np.ndarray | None = None,
+    cfg: PoseConfig | None = None,
+    map_xy: np.ndarray | None = None,
+):  # type: ignore[no-untyped-def]
     p = np.full(sy.tree_q.shape[0], 0.99) if prob is None else prob
-    est = estimate_poses(sy.time, sy.query_xy, sy.query_yaw, sy.tree_q,
-                         sy.tree_map if map_xy is None else map_xy, sy.along, sy.side, p,
-                         sy.tree_time, mode, ready_time=sy.ready, cfg=cfg)  # fmt: skip
+    est = estimate_poses(
+        sy.time,
+        sy.query_xy,
+        sy.query_yaw,
+        sy.tree_q,
+        sy.tree_map if map_xy is None else map_xy,
+        sy.along,
+        sy.side,
+        p,
+        sy.tree_time,
+        mode,
+        ready_time=sy.ready,
+        cfg=cfg,
+    )
     idx = np.searchsorted(sy.time, est.poses.time)
     err = np.hypot(est.poses.x - sy.true_xy[idx, 0], est.poses.y - sy.true_xy[idx, 1])
     return est, idx, err
@@ -144,16 +169,28 @@ def test_online_poses_use_only_the_past() -> None:
     cut = sy.time[0] + 0.3 * (sy.time[-1] - sy.time[0])  # within the first row
     keep_t = sy.time <= cut
     keep_j = sy.ready <= cut
-    part = Synthetic(sy.time[keep_t], sy.query_xy[keep_t], sy.query_yaw[keep_t], sy.true_xy[keep_t],
-                     sy.true_yaw[keep_t], sy.in_row[keep_t], sy.tree_q[keep_j], sy.tree_map[keep_j],
-                     sy.along[keep_j], sy.side[keep_j], sy.tree_time[keep_j], sy.ready[keep_j])  # fmt: skip
+    part = Synthetic(
+        sy.time[keep_t],
+        sy.query_xy[keep_t],
+        sy.query_yaw[keep_t],
+        sy.true_xy[keep_t],
+        sy.true_yaw[keep_t],
+        sy.in_row[keep_t],
+        sy.tree_q[keep_j],
+        sy.tree_map[keep_j],
+        sy.along[keep_j],
+        sy.side[keep_j],
+        sy.tree_time[keep_j],
+        sy.ready[keep_j],
+    )
     early, _i, _e = _run(part, Mode.ONLINE)
     before = full.poses.time <= cut - 2.0  # the cut itself is a keyframe of the shorter survey
     n = int(before.sum())
     assert n > 100
     for c in POSES_COLUMNS:
-        np.testing.assert_allclose(early.poses.columns()[c][:n], full.poses.columns()[c][:n],
-                                   rtol=0, atol=1e-8, err_msg=c)  # fmt: skip
+        np.testing.assert_allclose(
+            early.poses.columns()[c][:n], full.poses.columns()[c][:n], rtol=0, atol=1e-8, err_msg=c
+        )
     off_full, _i, _e = _run(sy, Mode.OFFLINE)
     off_part, _i, _e = _run(part, Mode.OFFLINE)
     last = (off_part.poses.time > cut - 5.0) & (off_part.poses.time <= cut - 1.0)
@@ -228,8 +265,9 @@ def test_block_tridiagonal_marginals_match_the_dense_inverse() -> None:
     got = block_tridiagonal_marginals(info, b)
     dense = np.linalg.inv(info.toarray())
     for i in range(k):
-        np.testing.assert_allclose(got[i], dense[i * b : (i + 1) * b, i * b : (i + 1) * b],
-                                   rtol=1e-8, atol=1e-10)  # fmt: skip
+        np.testing.assert_allclose(
+            got[i], dense[i * b : (i + 1) * b, i * b : (i + 1) * b], rtol=1e-8, atol=1e-10
+        )
 
 
 def test_drifting_similarity_interpolates_its_keyframes() -> None:
@@ -279,9 +317,24 @@ def test_localise_writes_poses_against_truth(
     # Known gap (closing note): with the turn-aware transitions (the default) the online poses of
     # this small survey are over-confident (37% of errors within std_m); the pose estimate was
     # calibrated against the paper's transitions, which this test keeps until it is re-tuned.
-    res = CliRunner().invoke(app, ["localise", str(survey), "-m", str(orchard["gpkg"]), "-o", str(out),
-                                   "--mode", mode, "--poses", str(poses), "--quiet",
-                                   "--transitions", "paper"])  # fmt: skip
+    res = CliRunner().invoke(
+        app,
+        [
+            "localise",
+            str(survey),
+            "-m",
+            str(orchard["gpkg"]),
+            "-o",
+            str(out),
+            "--mode",
+            mode,
+            "--poses",
+            str(poses),
+            "--quiet",
+            "--transitions",
+            "paper",
+        ],
+    )
     assert res.exit_code == 0, res.output
     for f in (
         out,
@@ -309,8 +362,17 @@ def test_localise_writes_poses_against_truth(
     for a, b in zip(passes["t_start"], passes["t_end"], strict=True):
         in_row |= (traj["time"] >= a) & (traj["time"] <= b)
     row = in_row[i]
-    print(mode, "median", np.median(err[row]), "p95", np.percentile(err[row], 95),
-          "within", np.mean(err <= p["std_m"]), "coverage", row.sum() / in_row.sum())  # fmt: skip
+    print(
+        mode,
+        "median",
+        np.median(err[row]),
+        "p95",
+        np.percentile(err[row], 95),
+        "within",
+        np.mean(err <= p["std_m"]),
+        "coverage",
+        row.sum() / in_row.sum(),
+    )
     if mode == "offline":
         assert row.sum() > 0.95 * in_row.sum()
         assert np.median(err[row]) < 0.2 and np.percentile(err[row], 95) < 0.6
@@ -346,12 +408,36 @@ def test_poses_all_or_nothing(orchard: dict[str, Path], tmp_path: Path) -> None:
 
     out, poses = tmp_path / "m.csv", tmp_path / "p.csv"
     poses.write_text("keep\n")
-    res = CliRunner().invoke(app, ["localise", str(orchard["repeat"]), "-m", str(orchard["gpkg"]),
-                                   "-o", str(out), "--poses", str(poses), "--quiet"])  # fmt: skip
+    res = CliRunner().invoke(
+        app,
+        [
+            "localise",
+            str(orchard["repeat"]),
+            "-m",
+            str(orchard["gpkg"]),
+            "-o",
+            str(out),
+            "--poses",
+            str(poses),
+            "--quiet",
+        ],
+    )
     assert res.exit_code == 2
     assert not out.exists() and poses.read_text() == "keep\n"
-    res = CliRunner().invoke(app, ["localise", str(orchard["repeat"]), "-m", str(orchard["gpkg"]),
-                                   "-o", str(out), "--poses", str(out), "--quiet"])  # fmt: skip
+    res = CliRunner().invoke(
+        app,
+        [
+            "localise",
+            str(orchard["repeat"]),
+            "-m",
+            str(orchard["gpkg"]),
+            "-o",
+            str(out),
+            "--poses",
+            str(out),
+            "--quiet",
+        ],
+    )
     assert res.exit_code == 2 and not out.exists()
 
 
@@ -366,8 +452,23 @@ def test_experiment_pools_runs_and_plots(tmp_path: Path) -> None:
     ) -> PoseRun:
         t = np.arange(err.size, dtype=np.float64)
         xy = np.column_stack([t, np.zeros_like(t)])
-        return PoseRun("repeat", 0, 1, mode, t, xy + err[:, None] * [0.0, 1.0], xy, err,
-                       np.zeros_like(t), std, in_row, in_row.sum() / n_in_row, n_in_row, 0, xy)  # fmt: skip
+        return PoseRun(
+            "repeat",
+            0,
+            1,
+            mode,
+            t,
+            xy + err[:, None] * [0.0, 1.0],
+            xy,
+            err,
+            np.zeros_like(t),
+            std,
+            in_row,
+            in_row.sum() / n_in_row,
+            n_in_row,
+            0,
+            xy,
+        )
 
     a = run(
         Mode.OFFLINE,

@@ -28,8 +28,14 @@ def test_readme_python_example_runs_verbatim(orchard: dict[str, Path], tmp_path:
     assert len(blocks) == 1
     shutil.copyfile(orchard["gpkg"], tmp_path / "map.gpkg")
     shutil.copytree(orchard["repeat"], tmp_path / "repeat")
-    out = subprocess.run([sys.executable, "-c", blocks[0]], cwd=tmp_path, capture_output=True,
-                         text=True, env=os.environ.copy(), timeout=300)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", blocks[0]],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env=os.environ.copy(),
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     best_tree, probability = out.stdout.split("\n")[-2].split()
     assert 0 <= int(best_tree) and 0.0 < float(probability) <= 1.0

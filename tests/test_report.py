@@ -17,19 +17,52 @@ runner = CliRunner()
 CHROMIUM = shutil.which("chromium") or (
     "/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None
 )
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]  # fmt: skip
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+]
 
 
 @pytest.fixture(scope="module")
 def report(orchard: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("report")
     matches = out / "m.csv"
-    assert runner.invoke(app, ["localise", str(orchard["repeat"]), "-m", str(orchard["gpkg"]),
-                               "-o", str(matches), "-q"]).exit_code == 0  # fmt: skip
+    assert (
+        runner.invoke(
+            app,
+            [
+                "localise",
+                str(orchard["repeat"]),
+                "-m",
+                str(orchard["gpkg"]),
+                "-o",
+                str(matches),
+                "-q",
+            ],
+        ).exit_code
+        == 0
+    )
     page = out / "report.html"
-    res = runner.invoke(app, ["report", str(orchard["gpkg"]), "--matches", str(matches),
-                              "--survey", str(orchard["map"]), "-o", str(page), "-q"])  # fmt: skip
+    res = runner.invoke(
+        app,
+        [
+            "report",
+            str(orchard["gpkg"]),
+            "--matches",
+            str(matches),
+            "--survey",
+            str(orchard["map"]),
+            "-o",
+            str(page),
+            "-q",
+        ],
+    )
     assert res.exit_code == 0, res.output
     return page
 
@@ -57,8 +90,20 @@ def test_report_renders_in_headless_chromium(
 ) -> None:
     profile = tmp_path / "profile"
     url = report.resolve().as_uri()
-    dom = subprocess.run([CHROMIUM, *FLAGS, f"--user-data-dir={profile}", "--enable-logging=stderr",
-                          "--v=0", "--dump-dom", url], capture_output=True, text=True, timeout=120)  # fmt: skip
+    dom = subprocess.run(
+        [
+            CHROMIUM,
+            *FLAGS,
+            f"--user-data-dir={profile}",
+            "--enable-logging=stderr",
+            "--v=0",
+            "--dump-dom",
+            url,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert dom.returncode == 0, dom.stderr[-2000:]
     # the inline script ran to its end (it marks the body) and raised nothing
     assert 'data-ready="1"' in dom.stdout
@@ -67,8 +112,19 @@ def test_report_renders_in_headless_chromium(
     assert n == _n_features(orchard["gpkg"])
     shot = Path(__file__).resolve().parent / "artifacts" / "report.png"
     shot.parent.mkdir(exist_ok=True)
-    res = subprocess.run([CHROMIUM, *FLAGS, f"--user-data-dir={profile}-2", "--window-size=1400,2000",
-                          f"--screenshot={shot}", url], capture_output=True, text=True, timeout=120)  # fmt: skip
+    res = subprocess.run(
+        [
+            CHROMIUM,
+            *FLAGS,
+            f"--user-data-dir={profile}-2",
+            "--window-size=1400,2000",
+            f"--screenshot={shot}",
+            url,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0 and shot.stat().st_size > 10_000
 
 
@@ -77,8 +133,20 @@ def test_plot_commands_on_a_converted_survey(orchard: dict[str, Path], tmp_path:
     shutil.copyfile(orchard["repeat"] / "points.laz", tmp_path / "cloud.laz")
     shutil.copyfile(orchard["repeat"] / "trajectory.csv", tmp_path / "poses.csv")
     side = tmp_path / "side.png"
-    res = runner.invoke(app, ["plot", "points", str(tmp_path / "cloud.laz"), "-t", str(tmp_path / "poses.csv"),
-                              "--row", "0", "-o", str(side)])  # fmt: skip
+    res = runner.invoke(
+        app,
+        [
+            "plot",
+            "points",
+            str(tmp_path / "cloud.laz"),
+            "-t",
+            str(tmp_path / "poses.csv"),
+            "--row",
+            "0",
+            "-o",
+            str(side),
+        ],
+    )
     assert res.exit_code == 0, res.output
     row = tmp_path / "row.svg"
     assert (

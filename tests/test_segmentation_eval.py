@@ -55,8 +55,11 @@ def test_majority_label_equals_brute_force() -> None:
     from treeloc.experiments.truth import majority_label
 
     @settings(max_examples=60, deadline=None)
-    @given(st.lists(st.tuples(st.integers(-1, 5), st.integers(-1, 4)), max_size=60),
-           st.integers(1, 3), st.booleans())  # fmt: skip
+    @given(
+        st.lists(st.tuples(st.integers(-1, 5), st.integers(-1, 4)), max_size=60),
+        st.integers(1, 3),
+        st.booleans(),
+    )
     def check(points, min_points, of_total):
         g = np.array([p[0] for p in points], dtype=np.int64)
         lab = np.array([p[1] for p in points], dtype=np.int64)

@@ -184,7 +184,8 @@ def test_wrong_odometry_recovers(seed):
             c_turn = float(np.exp(loc.last.log_scale)) if k == t else c_turn
         after = np.array(best[t : t + 24]) == states[t : t + 24]
         print(
-            f"seed={seed} prune_mass={prune_mass}: c at the turn {c_turn:.3f}, correct after {after.astype(int)}"
+            f"seed={seed} prune_mass={prune_mass}: c at the turn {c_turn:.3f}, correct after "
+            f"{after.astype(int)}"
         )
         if prune_mass == 0 or c_turn < 2 * cfg.turn_floor / prune_mass:
             assert after[8:].all()
@@ -321,14 +322,39 @@ def test_cli_transitions_flag(orchard, tmp_path, transitions):
     from treeloc.cli import app
 
     out = tmp_path / "m.csv"
-    res = CliRunner().invoke(app, ["localise", str(orchard["repeat"]), "-m", str(orchard["gpkg"]), "-o", str(out),
-                                   "--mode", "online", "--transitions", transitions, "--quiet"])  # fmt: skip
+    res = CliRunner().invoke(
+        app,
+        [
+            "localise",
+            str(orchard["repeat"]),
+            "-m",
+            str(orchard["gpkg"]),
+            "-o",
+            str(out),
+            "--mode",
+            "online",
+            "--transitions",
+            transitions,
+            "--quiet",
+        ],
+    )
     assert res.exit_code == 0, res.output
     record = json.loads((tmp_path / "m.csv.run.json").read_text())
     assert record["transitions"] == transitions
     assert record["config"]["localisation"]["transitions"] == transitions
-    bad = CliRunner().invoke(app, ["localise", str(orchard["repeat"]), "-m", str(orchard["gpkg"]), "-o",
-                                   str(tmp_path / "x.csv"), "--transitions", "sideways"])  # fmt: skip
+    bad = CliRunner().invoke(
+        app,
+        [
+            "localise",
+            str(orchard["repeat"]),
+            "-m",
+            str(orchard["gpkg"]),
+            "-o",
+            str(tmp_path / "x.csv"),
+            "--transitions",
+            "sideways",
+        ],
+    )
     assert bad.exit_code == 2
 
 
@@ -350,8 +376,17 @@ def _mapped(mp, starts, geo, row_seq, rng, prof, frame_deg=0.0):
         sigs = [noisy_copy(prof[i], rng) for i in ids]
         heights = np.concatenate(sigs)
         stops = np.cumsum([s.size for s in sigs])
-        rows.append(RowObservation(heights=heights, volumes=heights, starts=stops - [s.size for s in sigs],
-                                   stops=stops, truth_ids=ids, row_key=int(r), gear=1))  # fmt: skip
+        rows.append(
+            RowObservation(
+                heights=heights,
+                volumes=heights,
+                starts=stops - [s.size for s in sigs],
+                stops=stops,
+                truth_ids=ids,
+                row_key=int(r),
+                gear=1,
+            )
+        )
         pid.append(np.full(ids.size, 10 + k))
         xy.append(geo.trunk_xy[ids] @ rot.T + [50.0, 60.0])
         heading[10 + k] = float(geo.row_yaw[r] + th)
@@ -372,8 +407,10 @@ def test_turns_experiment_scores(tmp_path):
     the_map = _mapped(mp, starts, geo, range(len(starts)), rng, prof)
     # the map made from its own survey: its geometry is the orchard's
     np.testing.assert_allclose(the_map.geometry().trunk_xy, geo.trunk_xy + [50.0, 60.0])
-    queries = [("repeat1", _mapped(mp, starts, geo, [4, 3, 2], rng, prof, frame_deg=70.0)),
-               ("kidnap1", _mapped(mp, starts, geo, [6, 5], rng, prof, frame_deg=-20.0))]  # fmt: skip
+    queries = [
+        ("repeat1", _mapped(mp, starts, geo, [4, 3, 2], rng, prof, frame_deg=70.0)),
+        ("kidnap1", _mapped(mp, starts, geo, [6, 5], rng, prof, frame_deg=-20.0)),
+    ]
     res = TurnsResult(seeds=1, small=True, scores=score_turns(the_map, queries))
     tab = res.table()
     assert set(tab) == {v.name for v in VARIANTS}

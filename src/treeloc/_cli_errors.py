@@ -228,7 +228,8 @@ def guard(args: Sequence[str]) -> Iterator[Status]:
             raise
         text = " ".join(str(exc).split())[:MAX_MESSAGE_CHARS]
         _line(
-            f"error: internal error: {type(exc).__name__}: {text} (rerun with --debug for the traceback)"
+            f"error: internal error: {type(exc).__name__}: {text} (rerun with --debug for the "
+            "traceback)"
         )
         status.code = 1
     finally:

@@ -200,8 +200,12 @@ class DriftingSimilarity:
 
     def __post_init__(self) -> None:
         k = np.asarray(self.time).shape[0]
-        shapes = (np.shape(self.anchor), np.shape(self.position), np.shape(self.theta),
-                  np.shape(self.log_scale))  # fmt: skip
+        shapes = (
+            np.shape(self.anchor),
+            np.shape(self.position),
+            np.shape(self.theta),
+            np.shape(self.log_scale),
+        )
         if shapes != ((k, 2), (k, 2), (k,), (k,)) or k == 0:
             raise ValueError("DriftingSimilarity needs K >= 1 keyframes of matching shapes")
         if k > 1 and np.any(np.diff(self.time) <= 0):

@@ -57,7 +57,8 @@ class MapSummary:
     def __str__(self) -> str:
         return (
             f"{self.output}: {self.n_trees} trees ({self.n_small} small) in {self.n_passes} row "
-            f"passes from {self.n_points:,} points; {self.seconds:.1f} s (read {self.read_seconds:.1f} s)"
+            f"passes from {self.n_points:,} points; {self.seconds:.1f} s (read "
+            f"{self.read_seconds:.1f} s)"
         )
 
 
@@ -105,9 +106,14 @@ def run_map(
     tree_map = TreeMap.from_survey_trees(result, provenance, crs=crs, survey=survey_row)
     write_map(output, tree_map, overwrite=overwrite)
     return MapSummary(
-        output, len(result.trees), int(result.trees.small.sum()), len(result.passes), len(s),
-        time.perf_counter() - t0, t_read,
-    )  # fmt: skip
+        output,
+        len(result.trees),
+        int(result.trees.small.sum()),
+        len(result.passes),
+        len(s),
+        time.perf_counter() - t0,
+        t_read,
+    )
 
 
 def _utc_now() -> str:
@@ -160,8 +166,10 @@ class LocaliseSummary:
             f"{self.n_confident} with probability > 0.9; {self.seconds:.1f} s"
         )
         if self.poses is not None:
-            text += (f"\n{self.poses}: {self.n_poses} poses in the map's frame "
-                     f"(median std_m {self.median_std_m:.2f} m)")  # fmt: skip
+            text += (
+                f"\n{self.poses}: {self.n_poses} poses in the map's frame "
+                f"(median std_m {self.median_std_m:.2f} m)"
+            )
         return text
 
 
@@ -182,7 +190,8 @@ def run_localise(
     poses: Path | None = None,
     transitions: Transitions | None = None,
 ) -> LocaliseSummary:
-    """``treeloc localise``: segment the query survey, match its trees to the map, write MATCHES.csv.
+    """``treeloc localise``: segment the query survey, match its trees to the map, write
+    MATCHES.csv.
 
     With ``poses``, also the vehicle's poses in the map's frame (POSES.csv, :mod:`treeloc.pose`),
     written together with MATCHES.csv: all outputs or none.
@@ -260,9 +269,18 @@ def run_localise(
     n_poses = 0 if estimate is None else len(estimate.poses)
     std = float(np.median(estimate.poses.std_m)) if estimate is not None and n_poses else np.nan
     return LocaliseSummary(
-        output, len(t), len(result.passes), tree_map.n_trees, mode, direction,
-        int((matches.probability > 0.9).sum()), time.perf_counter() - t0, poses, n_poses, std,
-    )  # fmt: skip
+        output,
+        len(t),
+        len(result.passes),
+        tree_map.n_trees,
+        mode,
+        direction,
+        int((matches.probability > 0.9).sum()),
+        time.perf_counter() - t0,
+        poses,
+        n_poses,
+        std,
+    )
 
 
 def run_calibrate(
@@ -304,10 +322,13 @@ def run_calibrate(
             # Rows too short for unambiguous sequences: confident smoother matches.
             try:
                 sc = self_calibrate(
-                    *args, method=SelfCalibrationMethod.HMM_SMOOTHER,
-                    localiser_cfg=cfg.localisation.model_copy(update={"direction": DirectionModel.MIRRORED}),
+                    *args,
+                    method=SelfCalibrationMethod.HMM_SMOOTHER,
+                    localiser_cfg=cfg.localisation.model_copy(
+                        update={"direction": DirectionModel.MIRRORED}
+                    ),
                     **kw,  # type: ignore[arg-type]
-                )  # fmt: skip
+                )
                 methods.add(f"HMM smoother, p >= {cfg.self_calibration.smoother_min_probability}")
             except ValueError as exc:
                 raise InputError(
@@ -333,8 +354,12 @@ def run_calibrate(
     )
 
 
-def config_text(map_path: Path | None = None, fmt: str = "yaml", config: Path | None = None,
-                overrides: list[str] | None = None) -> str:  # fmt: skip
+def config_text(
+    map_path: Path | None = None,
+    fmt: str = "yaml",
+    config: Path | None = None,
+    overrides: list[str] | None = None,
+) -> str:
     """``treeloc config show``: the defaults, or a map's stored config, as YAML or JSON."""
     if map_path is not None:
         from treeloc.io.mapfile import read_map
@@ -375,7 +400,8 @@ class UpdateSummary:
         again = " (recorded again, --force)" if self.forced else ""
         return (
             f"{self.map_path}: survey {self.survey_id}{again}: {self.n_observed} trees observed in "
-            f"{self.n_passes} passes ({self.n_localised_passes} tied to the map), {self.n_recorded} "
+            f"{self.n_passes} passes ({self.n_localised_passes} tied to the map), "
+            f"{self.n_recorded} "
             f"recorded in the history; {self.n_missing} plants missing, {self.n_new} new; "
             f"{self.seconds:.1f} s"
         )
@@ -427,7 +453,8 @@ def run_update(
         sid = int(tree_map.surveys.survey_id[again[0]])
         raise InputError(
             Path(getattr(survey, "path", survey)),
-            f"already recorded in {map_path} as survey {sid} (same file checksums); --force records it again",
+            f"already recorded in {map_path} as survey {sid} (same file checksums); --force "
+            "records it again",
         )
     result = map_survey(s, cfg, progress)
     matches = localise_trees(
@@ -442,10 +469,17 @@ def run_update(
     survey_id = int(tree_map.surveys.survey_id.max(initial=-1)) + 1
     upd = update_inventory(tree_map, result, matches, survey_id, cfg.inventory)
     row = {
-        **info, "survey_id": survey_id, "kind": "update", "n_observed": upd.n_observed,
-        "n_recorded": len(upd.history), "n_new": upd.n_new, "n_missing": upd.n_missing,
-        "forced": bool(again.size), "time_start": upd.time_start, "time_end": upd.time_end,
-    }  # fmt: skip
+        **info,
+        "survey_id": survey_id,
+        "kind": "update",
+        "n_observed": upd.n_observed,
+        "n_recorded": len(upd.history),
+        "n_new": upd.n_new,
+        "n_missing": upd.n_missing,
+        "forced": bool(again.size),
+        "time_start": upd.time_start,
+        "time_end": upd.time_end,
+    }
     record["survey_id"] = survey_id
     c = upd.changes
     if not outputs:
@@ -460,9 +494,17 @@ def run_update(
             tmp_run.write_text(json.dumps(record, indent=1))
             apply_update(map_path, upd, row)
     return UpdateSummary(
-        map_path, survey_id, upd.n_observed, len(upd.history), upd.n_missing, upd.n_new,
-        upd.n_localised_passes, upd.n_passes, bool(again.size), time.perf_counter() - t0,
-    )  # fmt: skip
+        map_path,
+        survey_id,
+        upd.n_observed,
+        len(upd.history),
+        upd.n_missing,
+        upd.n_new,
+        upd.n_localised_passes,
+        upd.n_passes,
+        bool(again.size),
+        time.perf_counter() - t0,
+    )
 
 
 def run_history(
@@ -478,7 +520,9 @@ def run_history(
     h = read_history(map_path, plant)
     export_history(output, h, overwrite=overwrite)
     what = f"plant {plant}" if plant is not None else f"{len(set(h.plant_id.tolist()))} plants"
-    return f"{'stdout' if to_stdout else output}: {len(h)} observations of {what} in {len(set(h.survey_id.tolist()))} surveys"
+    n_surveys = len(set(h.survey_id.tolist()))
+    where = "stdout" if to_stdout else output
+    return f"{where}: {len(h)} observations of {what} in {n_surveys} surveys"
 
 
 def run_report(
@@ -514,9 +558,15 @@ def run_report(
     return f"{output}: report of {map_path} ({len(page) / 1e6:.1f} MB)"
 
 
-def run_plot(what: str, source: Path, output: Path, row: int | None = None,
-             map_path: Path | None = None, overwrite: bool = True,
-             trajectory: Path | None = None) -> str:  # fmt: skip
+def run_plot(
+    what: str,
+    source: Path,
+    output: Path,
+    row: int | None = None,
+    map_path: Path | None = None,
+    overwrite: bool = True,
+    trajectory: Path | None = None,
+) -> str:
     """``treeloc plot row|points|matches``: one figure of a user's own data (PNG or SVG)."""
     from treeloc import viz
     from treeloc.io.mapfile import read_map

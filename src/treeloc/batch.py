@@ -96,15 +96,25 @@ def _task(command: str, survey: str, output: str, options: dict[str, Any]) -> Su
     t0 = time.perf_counter()
     try:
         if command == BatchCommand.MAP:
-            res: Any = app.run_map(Path(survey), Path(output), overwrite=options["overwrite"],
-                                   config=options.get("config"), overrides=options.get("overrides"))  # fmt: skip
+            res: Any = app.run_map(
+                Path(survey),
+                Path(output),
+                overwrite=options["overwrite"],
+                config=options.get("config"),
+                overrides=options.get("overrides"),
+            )
             trees = res.n_trees
         elif command == BatchCommand.LOCALISE:
             res = app.run_localise(
-                Path(survey), Path(options["map"]), Path(output), overwrite=options["overwrite"],
-                mode=options["mode"], direction=options["direction"],
-                config=options.get("config"), overrides=options.get("overrides"),
-            )  # fmt: skip
+                Path(survey),
+                Path(options["map"]),
+                Path(output),
+                overwrite=options["overwrite"],
+                mode=options["mode"],
+                direction=options["direction"],
+                config=options.get("config"),
+                overrides=options.get("overrides"),
+            )
             trees = res.n_trees
         else:  # update: applied by the caller, one at a time
             raise ValueError("update surveys are applied in order by run_batch")

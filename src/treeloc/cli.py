@@ -97,7 +97,8 @@ QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars 
 SurveyArg = Annotated[
     Path,
     typer.Argument(
-        help="A survey: a folder (points.laz/.las/.ply/.pcd + trajectory.csv), a points file with -t, a ROS 2 bag folder or a ROS 1 .bag."
+        help="A survey: a folder (points.laz/.las/.ply/.pcd + trajectory.csv), a points file with "
+        "-t, a ROS 2 bag folder or a ROS 1 .bag."
     ),
 ]
 TrajOpt = Annotated[
@@ -133,7 +134,8 @@ ExtrinsicOpt = Annotated[
     typer.Option(
         "--extrinsic",
         metavar="x,y,z,roll,pitch,yaw",
-        help="Bag: the scanner's pose in the body frame (m, rad, R = Rz Ry Rx), replacing /tf_static.",
+        help="Bag: the scanner's pose in the body frame (m, rad, R = Rz Ry Rx), replacing "
+        "/tf_static.",
     ),
 ]
 
@@ -180,7 +182,8 @@ def map_cmd(
     ] = False,
     quiet: QuietOpt = False,
 ) -> None:
-    """Map a survey: row passes, 0.2 m slices, HSMM segmentation, one tree per segment -> GeoPackage."""
+    """Map a survey: row passes, 0.2 m slices, HSMM segmentation, one tree per segment ->
+    GeoPackage."""
     try:
         from treeloc.app import run_map
 
@@ -256,7 +259,8 @@ def localise_cmd(
         Direction,
         typer.Option(
             "--direction",
-            help="known: the gear (forward/reverse) is read from the trajectory; unknown: either way along a row.",
+            help="known: the gear (forward/reverse) is read from the trajectory; unknown: either "
+            "way along a row.",
         ),
     ] = Direction.KNOWN,
     start_row: Annotated[
@@ -269,14 +273,17 @@ def localise_cmd(
         MotionModel,
         typer.Option(
             "--model",
-            help="mirrored: direction of travel is part of the state, reverse gear sees mirrored signatures (ours); paper: the paper's directed/undirected models.",
+            help="mirrored: direction of travel is part of the state, reverse gear sees mirrored "
+            "signatures (ours); paper: the paper's directed/undirected models.",
         ),
     ] = MotionModel.MIRRORED,
     transitions: Annotated[
         Transitions | None,
         typer.Option(
             "--transitions",
-            help="turn: where the vehicle enters the next row is weighted by the turn's odometry against the map (ours); paper: spread evenly over every row entry. Default: turn (the config's localisation.transitions).",
+            help="turn: where the vehicle enters the next row is weighted by the turn's odometry "
+            "against the map (ours); paper: spread evenly over every row entry. Default: turn "
+            "(the config's localisation.transitions).",
         ),
     ] = None,
     config: ConfigOpt = None,
@@ -293,7 +300,8 @@ def localise_cmd(
         Path | None,
         typer.Option(
             "--poses",
-            help="Also write POSES.csv: the vehicle's pose in the map's frame at the trajectory's times (time,x,y,yaw,std_m,...), filtered (online) or smoothed (offline).",
+            help="Also write POSES.csv: the vehicle's pose in the map's frame at the trajectory's "
+            "times (time,x,y,yaw,std_m,...), filtered (online) or smoothed (offline).",
         ),
     ] = None,
 ) -> None:
@@ -355,7 +363,8 @@ def update_cmd(
     ] = False,
     quiet: QuietOpt = False,
 ) -> None:
-    """Localise a survey against the map, record its observations in the history, mark missing plants and add new trees."""
+    """Localise a survey against the map, record its observations in the history, mark missing
+    plants and add new trees."""
     try:
         from treeloc.app import run_update
 
@@ -426,7 +435,8 @@ def convert_cmd(
     ] = False,
     quiet: QuietOpt = False,
 ) -> None:
-    """Write any accepted survey (bag, PLY, PCD, LAS/LAZ with any trajectory) as OUTDIR/points.laz + OUTDIR/trajectory.csv."""
+    """Write any accepted survey (bag, PLY, PCD, LAS/LAZ with any trajectory) as OUTDIR/points.laz
+    + OUTDIR/trajectory.csv."""
     try:
         from treeloc.io.convert import convert_survey
 
@@ -450,7 +460,8 @@ def info_cmd(
     odom_topic: OdomTopicOpt = None,
     extrinsic: ExtrinsicOpt = None,
 ) -> None:
-    """Print what a survey holds: form, topics and message counts, time spans, frames, mounting, points."""
+    """Print what a survey holds: form, topics and message counts, time spans, frames, mounting,
+    points."""
     try:
         from treeloc.io.convert import describe_survey
 
@@ -487,7 +498,8 @@ def calibrate_cmd(
     extrinsic: ExtrinsicOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
-    """Calibrate the match likelihood L(d) from repeat surveys, without truth (long-sequence matches)."""
+    """Calibrate the match likelihood L(d) from repeat surveys, without truth (long-sequence
+    matches)."""
     try:
         from treeloc.app import run_calibrate
 
@@ -527,7 +539,8 @@ def config_show_cmd(
 ) -> None:
     """Print the resolved settings (defaults, or a map's; then --config and --set applied).
 
-    Example: treeloc config show --format json > cfg.json; edit; treeloc map SURVEY -o map.gpkg --config cfg.json
+    Example: treeloc config show --format json > cfg.json; edit; treeloc map SURVEY -o map.gpkg
+    --config cfg.json
     """
     try:
         from treeloc.app import config_text
@@ -668,8 +681,14 @@ RowOpt = Annotated[
 PlotOut = Annotated[Path, typer.Option("-o", "--output", help="Figure to write (.png or .svg).")]
 
 
-def _plot(what: str, source: Path, output: Path, row: int | None, map_path: Path | None,
-          trajectory: Path | None = None) -> None:  # fmt: skip
+def _plot(
+    what: str,
+    source: Path,
+    output: Path,
+    row: int | None,
+    map_path: Path | None,
+    trajectory: Path | None = None,
+) -> None:
     try:
         from treeloc.app import run_plot
 
@@ -728,7 +747,8 @@ def experiment_cmd(
     name: Annotated[
         str,
         typer.Argument(
-            help="table1, fig4, fig5, table2, fig11, fig12, reverse, calibration, localisation, inventory, or all."
+            help="table1, fig4, fig5, table2, fig11, fig12, reverse, calibration, localisation, "
+            "inventory, or all."
         ),
     ],
     output: Annotated[
@@ -741,7 +761,8 @@ def experiment_cmd(
     ] = False,
     quiet: QuietOpt = False,
 ) -> None:
-    """Reproduce the paper's tables and figures on simulated surveys; prints ours beside the paper's."""
+    """Reproduce the paper's tables and figures on simulated surveys; prints ours beside the
+    paper's."""
     try:
         from treeloc.experiments import run_experiment
 
@@ -768,7 +789,8 @@ def demo_cmd(
         ),
     ] = False,
 ) -> None:
-    """The main job on a built-in example: simulate an orchard and a repeat scan, map, localise, score."""
+    """The main job on a built-in example: simulate an orchard and a repeat scan, map, localise,
+    score."""
     try:
         from treeloc.experiments.demo import run_demo
 

@@ -1,4 +1,5 @@
-"""Every tunable number of treeloc, one typed, frozen model per stage, nested in :class:`TreelocConfig`.
+"""Every tunable number of treeloc, one typed, frozen model per stage, nested in
+:class:`TreelocConfig`.
 
 This module is a leaf: it imports nothing of the pipeline (loading or printing a config costs no
 numba import). Units are in the field names (``slice_width_m``, ``gap_min_m``); every field has

@@ -1111,7 +1111,8 @@ def backward(
     log_scale: np.ndarray,
     jumps: Sequence[Jump | None] | None = None,
 ) -> np.ndarray:
-    """Scaled backward pass: (T, S) beta with ``beta[t] = A_{t+1} (lik[t+1] beta[t+1]) / c[t+1]``."""
+    """Scaled backward pass: (T, S) beta with
+    ``beta[t] = A_{t+1} (lik[t+1] beta[t+1]) / c[t+1]``."""
     lik = np.asarray(likelihood, dtype=np.float64)
     n_t, n_s = lik.shape
     scale = np.exp(np.asarray(log_scale, dtype=np.float64))

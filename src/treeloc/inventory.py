@@ -476,24 +476,44 @@ def update_inventory(
                     else (0.0, tree_map.config.slices.slice_width_m)
                 )
                 start = int(np.round((s_new + off_lo - s0) / w))
-                new_tree_rows.append({
-                    "tree_id": tree_id, "row_id": row, "index": -1, "x": mapped[ob][0], "y": mapped[ob][1],
-                    "width": qt.width[ob], "height": qt.height[ob], "volume": qt.volume[ob],
-                    "n_points": qt.n_points[ob], "small": qt.small[ob], "time": qt.time[ob], "s_m": s_new,
-                    "slice_start": start, "slice_stop": start + int(h_sig.shape[0]), "plant_id": plant_id,
-                })  # fmt: skip
+                new_tree_rows.append(
+                    {
+                        "tree_id": tree_id,
+                        "row_id": row,
+                        "index": -1,
+                        "x": mapped[ob][0],
+                        "y": mapped[ob][1],
+                        "width": qt.width[ob],
+                        "height": qt.height[ob],
+                        "volume": qt.volume[ob],
+                        "n_points": qt.n_points[ob],
+                        "small": qt.small[ob],
+                        "time": qt.time[ob],
+                        "s_m": s_new,
+                        "slice_start": start,
+                        "slice_stop": start + int(h_sig.shape[0]),
+                        "plant_id": plant_id,
+                    }
+                )
                 new_h_sigs.append(np.asarray(h_sig, dtype=np.float64))
                 new_v_sigs.append(np.asarray(v_sig, dtype=np.float64))
                 new_hist.append(_hist(plant_id, survey_id, tree_id, qt, ob, p_new, mapped[ob]))
             obs_g = [cand[g][0] for g in grp.tolist()]
             p_new = float(np.mean([cand[g][2] for g in grp.tolist()]))
-            new_plant_rows.append({
-                "plant_id": plant_id, "x": pxy[0], "y": pxy[1],
-                "height": float(np.max(qt.height[obs_g])), "width": float(np.max(qt.width[obs_g])),
-                "volume": float(np.max(qt.volume[obs_g])), "n_sides": len({s % 2 for s in sides_done}),
-                "status": PlantStatus.PRESENT.value, "line_id": line,
-                "along_m": float(lines.along(np.array([line]), pxy[:1], pxy[1:])[0]),
-            })  # fmt: skip
+            new_plant_rows.append(
+                {
+                    "plant_id": plant_id,
+                    "x": pxy[0],
+                    "y": pxy[1],
+                    "height": float(np.max(qt.height[obs_g])),
+                    "width": float(np.max(qt.width[obs_g])),
+                    "volume": float(np.max(qt.volume[obs_g])),
+                    "n_sides": len({s % 2 for s in sides_done}),
+                    "status": PlantStatus.PRESENT.value,
+                    "line_id": line,
+                    "along_m": float(lines.along(np.array([line]), pxy[:1], pxy[1:])[0]),
+                }
+            )
             change_rows.append(
                 (
                     plant_id,
@@ -517,8 +537,12 @@ def update_inventory(
         # keep the old order; put each new tree where its s falls among them
         old_s = mt.s_m[old]
         increasing = old_s.size < 2 or old_s[-1] >= old_s[0]
-        key = np.concatenate([np.arange(old.size, dtype=np.float64),
-                              _insertion_keys(old_s, new_trees.s_m[new], increasing)])  # fmt: skip
+        key = np.concatenate(
+            [
+                np.arange(old.size, dtype=np.float64),
+                _insertion_keys(old_s, new_trees.s_m[new], increasing),
+            ]
+        )
         # new trees in one gap go in scanning order
         s_dir = np.concatenate([old_s, new_trees.s_m[new]]) * (1.0 if increasing else -1.0)
         order = np.lexsort((s_dir, key))
@@ -527,20 +551,49 @@ def update_inventory(
         pos_of[order] = np.arange(order.size)
         index[new] = pos_of[old.size :]
     new_trees = TreeTable.from_columns(
-        {**{c: new_trees.column(c) for c in ("tree_id", "row_id", "x", "y", "width", "height", "volume",
-                                             "n_points", "small", "time", "s_m", "slice_start", "slice_stop")},
-         "index": index, "plant_id": new_trees.plant_id},
-        new_trees.height_signature, new_trees.volume_signature,
-    )  # fmt: skip
+        {
+            **{
+                c: new_trees.column(c)
+                for c in (
+                    "tree_id",
+                    "row_id",
+                    "x",
+                    "y",
+                    "width",
+                    "height",
+                    "volume",
+                    "n_points",
+                    "small",
+                    "time",
+                    "s_m",
+                    "slice_start",
+                    "slice_stop",
+                )
+            },
+            "index": index,
+            "plant_id": new_trees.plant_id,
+        },
+        new_trees.height_signature,
+        new_trees.volume_signature,
+    )
 
     # History of the matched observations.
     o = hist_obs
     k = hist_tree[o]
-    matched = HistoryTable.from_columns({
-        "plant_id": mt.plant_id[k], "survey_id": np.full(o.size, survey_id), "tree_id": mt.tree_id[k],
-        "time": qt.time[o], "height": qt.height[o], "width": qt.width[o], "volume": qt.volume[o],
-        "probability": hist_prob[o], "x": mapped[o, 0], "y": mapped[o, 1],
-    })  # fmt: skip
+    matched = HistoryTable.from_columns(
+        {
+            "plant_id": mt.plant_id[k],
+            "survey_id": np.full(o.size, survey_id),
+            "tree_id": mt.tree_id[k],
+            "time": qt.time[o],
+            "height": qt.height[o],
+            "width": qt.width[o],
+            "volume": qt.volume[o],
+            "probability": hist_prob[o],
+            "x": mapped[o, 0],
+            "y": mapped[o, 1],
+        }
+    )
     history = HistoryTable.concatenate([matched, _hist_table(new_hist)])
     for pos, pm in zip(miss_pos, miss_p, strict=True):
         change_rows.append(
@@ -626,9 +679,18 @@ def _hist(
     p: float,
     xy: NDArray[np.float64],
 ) -> dict[str, float]:
-    return {"plant_id": plant_id, "survey_id": survey_id, "tree_id": tree_id, "time": float(qt.time[o]),
-            "height": float(qt.height[o]), "width": float(qt.width[o]), "volume": float(qt.volume[o]),
-            "probability": p, "x": float(xy[0]), "y": float(xy[1])}  # fmt: skip
+    return {
+        "plant_id": plant_id,
+        "survey_id": survey_id,
+        "tree_id": tree_id,
+        "time": float(qt.time[o]),
+        "height": float(qt.height[o]),
+        "width": float(qt.width[o]),
+        "volume": float(qt.volume[o]),
+        "probability": p,
+        "x": float(xy[0]),
+        "y": float(xy[1]),
+    }
 
 
 def _hist_table(rows: list[dict[str, float]]) -> HistoryTable:
@@ -637,8 +699,15 @@ def _hist_table(rows: list[dict[str, float]]) -> HistoryTable:
     return HistoryTable.from_columns({c: np.array([r[c] for r in rows]) for c in rows[0]})
 
 
-def _insert_row(tie: _PassTie, members: NDArray[np.int64], mt: TreeTable, m_along: NDArray[np.float64],
-                lines: object, xy: NDArray[np.float64], line: int) -> int:  # fmt: skip
+def _insert_row(
+    tie: _PassTie,
+    members: NDArray[np.int64],
+    mt: TreeTable,
+    m_along: NDArray[np.float64],
+    lines: object,
+    xy: NDArray[np.float64],
+    line: int,
+) -> int:
     """The map pass of a side whose stretch holds along-line position of ``xy`` (or the nearest)."""
     a = float(lines.along(np.array([line]), xy[:1], xy[1:])[0])  # type: ignore[attr-defined]
     best, best_d = int(mt.row_id[members[0]]), np.inf
@@ -680,8 +749,22 @@ def _insertion_keys(
 def _new_tree_table(
     rows: list[dict[str, object]], h: list[NDArray[np.float64]], v: list[NDArray[np.float64]]
 ) -> TreeTable:
-    cols = ("tree_id", "row_id", "index", "x", "y", "width", "height", "volume", "n_points", "small",
-            "time", "s_m", "slice_start", "slice_stop")  # fmt: skip
+    cols = (
+        "tree_id",
+        "row_id",
+        "index",
+        "x",
+        "y",
+        "width",
+        "height",
+        "volume",
+        "n_points",
+        "small",
+        "time",
+        "s_m",
+        "slice_start",
+        "slice_stop",
+    )
     data = {c: np.array([r[c] for r in rows]) if rows else np.empty(0) for c in cols}
     plant = (
         np.array([r["plant_id"] for r in rows], dtype=np.int64) if rows else np.empty(0, np.int64)

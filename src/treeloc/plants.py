@@ -61,8 +61,18 @@ class PlantStatus(StrEnum):
 
 
 #: the columns of a :class:`PlantTable`, in file order
-PLANT_COLUMNS = ("plant_id", "x", "y", "height", "width", "volume", "n_sides", "status",
-                 "line_id", "along_m")  # fmt: skip
+PLANT_COLUMNS = (
+    "plant_id",
+    "x",
+    "y",
+    "height",
+    "width",
+    "volume",
+    "n_sides",
+    "status",
+    "line_id",
+    "along_m",
+)
 #: the columns of a :class:`LineTable`
 LINE_COLUMNS = ("line_id", "x0", "y0", "x1", "y1")
 _PLANT_INT = frozenset({"plant_id", "n_sides", "line_id"})
@@ -149,8 +159,10 @@ class LineTable:
 
     @classmethod
     def from_columns(cls, columns: Mapping[str, NDArray[np.generic] | list[float]]) -> LineTable:
-        cols: dict[str, Any] = {c: np.asarray(columns[c]).astype(np.int64 if c == "line_id" else np.float64)
-                                for c in LINE_COLUMNS}  # fmt: skip
+        cols: dict[str, Any] = {
+            c: np.asarray(columns[c]).astype(np.int64 if c == "line_id" else np.float64)
+            for c in LINE_COLUMNS
+        }
         return cls(**cols)
 
     @classmethod
@@ -366,8 +378,10 @@ def associate_plants(
     tree_line = line_of_row[row_pos] if n else np.zeros(0, np.int64)
     w2 = np.bincount(tree_line, weights=np.cos(2 * heading), minlength=n_lines)
     s2 = np.bincount(tree_line, weights=np.sin(2 * heading), minlength=n_lines)
-    row_dir = 0.5 * np.arctan2(np.bincount(line_of_row, weights=np.sin(2 * rows.heading), minlength=n_lines),
-                               np.bincount(line_of_row, weights=np.cos(2 * rows.heading), minlength=n_lines))  # fmt: skip
+    row_dir = 0.5 * np.arctan2(
+        np.bincount(line_of_row, weights=np.sin(2 * rows.heading), minlength=n_lines),
+        np.bincount(line_of_row, weights=np.cos(2 * rows.heading), minlength=n_lines),
+    )
     angle = np.where((w2 != 0) | (s2 != 0), 0.5 * np.arctan2(s2, w2), row_dir)
     d = np.column_stack([np.cos(angle), np.sin(angle)])
     cnt = np.maximum(np.bincount(tree_line, minlength=n_lines), 1)
@@ -380,11 +394,15 @@ def associate_plants(
     np.maximum.at(t_max, tree_line, t)
     t_min = np.where(np.isfinite(t_min), t_min, 0.0)
     t_max = np.where(np.isfinite(t_max), t_max, 0.0)
-    lines = LineTable.from_columns({
-        "line_id": np.arange(n_lines),
-        "x0": cx + d[:, 0] * t_min, "y0": cy + d[:, 1] * t_min,
-        "x1": cx + d[:, 0] * np.maximum(t_max, t_min + 1.0), "y1": cy + d[:, 1] * np.maximum(t_max, t_min + 1.0),
-    })  # fmt: skip
+    lines = LineTable.from_columns(
+        {
+            "line_id": np.arange(n_lines),
+            "x0": cx + d[:, 0] * t_min,
+            "y0": cy + d[:, 1] * t_min,
+            "x1": cx + d[:, 0] * np.maximum(t_max, t_min + 1.0),
+            "y1": cy + d[:, 1] * np.maximum(t_max, t_min + 1.0),
+        }
+    )
 
     # Side of each pass: where its vehicle path lies relative to its trees, across the axis.
     side_of_row = np.ones(n_rows, dtype=np.int64)
@@ -407,8 +425,19 @@ def associate_plants(
     i, j = i[same_line], j[same_line]
     dist = np.hypot(xy[i, 0] - xy[j, 0], xy[i, 1] - xy[j, 1])
     order = np.argsort(dist, kind="stable").astype(np.int64)
-    root = _greedy_clusters(i, j, order, row_pos, trees.x.astype(np.float64), trees.y.astype(np.float64),
-                            float(cfg.plant_reach_m)) if n else np.zeros(0, np.int64)  # fmt: skip
+    root = (
+        _greedy_clusters(
+            i,
+            j,
+            order,
+            row_pos,
+            trees.x.astype(np.float64),
+            trees.y.astype(np.float64),
+            float(cfg.plant_reach_m),
+        )
+        if n
+        else np.zeros(0, np.int64)
+    )
     _, cluster = np.unique(root, return_inverse=True)
     cluster = cluster.astype(np.int64)
     n_cl = int(cluster.max(initial=-1)) + 1
@@ -486,11 +515,18 @@ def associate_plants(
     rank = np.lexsort((p_along, p_line))
     new_id = np.empty(n_cl, np.int64)
     new_id[rank] = first_plant_id + np.arange(n_cl)
-    plants = PlantTable.from_columns({
-        "plant_id": new_id[rank], "x": px[rank], "y": py[rank],
-        "height": largest(trees.height)[rank], "width": largest(trees.width)[rank],
-        "volume": largest(trees.volume)[rank], "n_sides": n_sides[rank],
-        "status": np.full(n_cl, PlantStatus.PRESENT.value), "line_id": p_line[rank],
-        "along_m": p_along[rank],
-    })  # fmt: skip
+    plants = PlantTable.from_columns(
+        {
+            "plant_id": new_id[rank],
+            "x": px[rank],
+            "y": py[rank],
+            "height": largest(trees.height)[rank],
+            "width": largest(trees.width)[rank],
+            "volume": largest(trees.volume)[rank],
+            "n_sides": n_sides[rank],
+            "status": np.full(n_cl, PlantStatus.PRESENT.value),
+            "line_id": p_line[rank],
+            "along_m": p_along[rank],
+        }
+    )
     return PlantAssociation(plants, lines, new_id[cluster], line_of_row, side_of_row)

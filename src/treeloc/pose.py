@@ -90,7 +90,8 @@ _N = 4  # state per keyframe: px, py, theta, lambda
 _INIT_POSITION_SIGMA_M = 10.0  # prior of the first pose around the similarity fit (uninformative)
 _INIT_THETA_SIGMA_RAD = 0.3
 _FLOOR_VAR = 1e-10
-_MIN_TREES_FOR_NOISE = 20  # fewer matches: the configured trunk noise is kept  # keyframes that coincide in space still get a proper random walk
+#: fewer matches than this: the configured trunk noise is kept (not rescaled to the residuals)
+_MIN_TREES_FOR_NOISE = 20
 
 
 @dataclass(frozen=True)
@@ -225,8 +226,9 @@ class _Problem:
     def n_kf(self) -> int:
         return int(self.kf_index.size)
 
-    def predict(self, x: NDArray, P: NDArray, k: int, backward: bool = False
-                ) -> tuple[NDArray, NDArray]:  # fmt: skip
+    def predict(
+        self, x: NDArray, P: NDArray, k: int, backward: bool = False
+    ) -> tuple[NDArray, NDArray]:
         """Keyframe k -> k + 1 by odometry (``backward``: k + 1 -> k)."""
         es = np.exp(x[3])
         c, s = np.cos(x[2]), np.sin(x[2])
@@ -283,10 +285,18 @@ def _causal_heading(s: NDArray, yaw: NDArray, at: NDArray, window_m: float) -> N
 
 
 def _problem(
-    traj_time: NDArray, traj_q: NDArray, traj_yaw: NDArray, tree_q: NDArray, tree_m: NDArray,
-    along: NDArray, side: NDArray, w: NDArray, attach_time: NDArray, ready_time: NDArray,
+    traj_time: NDArray,
+    traj_q: NDArray,
+    traj_yaw: NDArray,
+    tree_q: NDArray,
+    tree_m: NDArray,
+    along: NDArray,
+    side: NDArray,
+    w: NDArray,
+    attach_time: NDArray,
+    ready_time: NDArray,
     cfg: PoseConfig,
-) -> tuple[_Problem, NDArray, NDArray]:  # fmt: skip
+) -> tuple[_Problem, NDArray, NDArray]:
     """Build the keyframes and factors; also the per-sample travelled and turned distances."""
     n = traj_time.size
     attach = np.clip(np.searchsorted(traj_time, attach_time, side="left"), 0, n - 1)
@@ -301,16 +311,22 @@ def _problem(
     turned = np.abs(np.diff(a[kf]))
     dq = np.diff(q, axis=0)
     # direction of travel (either sense); the body's heading where the vehicle barely moved
-    phi = np.where(np.hypot(dq[:, 0], dq[:, 1]) > 1e-3, np.arctan2(dq[:, 1], dq[:, 0]),
-                   traj_yaw[kf[:-1]])  # fmt: skip
-    var = np.column_stack([
-        cfg.odometry_along_sigma_m_per_sqrt_m**2 * d,
-        cfg.odometry_across_sigma_m_per_sqrt_m**2 * d,
-        cfg.odometry_heading_sigma_rad_per_sqrt_m**2 * d
-        + cfg.odometry_turn_sigma_rad_per_sqrt_rad**2 * turned,
-        cfg.odometry_scale_sigma_per_sqrt_m**2 * d
-        + cfg.odometry_turn_scale_sigma_per_sqrt_rad**2 * turned,
-    ]) + _FLOOR_VAR  # fmt: skip
+    phi = np.where(
+        np.hypot(dq[:, 0], dq[:, 1]) > 1e-3, np.arctan2(dq[:, 1], dq[:, 0]), traj_yaw[kf[:-1]]
+    )
+    var = (
+        np.column_stack(
+            [
+                cfg.odometry_along_sigma_m_per_sqrt_m**2 * d,
+                cfg.odometry_across_sigma_m_per_sqrt_m**2 * d,
+                cfg.odometry_heading_sigma_rad_per_sqrt_m**2 * d
+                + cfg.odometry_turn_sigma_rad_per_sqrt_rad**2 * turned,
+                cfg.odometry_scale_sigma_per_sqrt_m**2 * d
+                + cfg.odometry_turn_scale_sigma_per_sqrt_rad**2 * turned,
+            ]
+        )
+        + _FLOOR_VAR
+    )
     tree_k = np.searchsorted(kf, attach)
     ready_k = np.searchsorted(kf, ready)
     c, sn = np.cos(along), np.sin(along)
@@ -321,14 +337,26 @@ def _problem(
         np.linalg.inv(np.einsum("jki,jkl->jil", whiten, whiten)) if w.size else np.zeros((0, 2, 2))
     )
     prob = _Problem(
-        kf_index=kf, kf_time=traj_time[kf], q=q, dq=dq, phi=phi, var=var,
-        tree_k=tree_k.astype(np.int64), lever=tree_q - q[tree_k], m=tree_m, whiten=whiten,
-        cov=cov, tree_ready_k=ready_k.astype(np.int64),
-        confident=w >= cfg.confident_probability, s_tree=np.interp(attach_time, traj_time, s),
-        s_kf=s[kf], tree_q=tree_q,
-        heading_kf=_causal_heading(s, traj_yaw, kf, cfg.init_heading_window_m), along=along,
+        kf_index=kf,
+        kf_time=traj_time[kf],
+        q=q,
+        dq=dq,
+        phi=phi,
+        var=var,
+        tree_k=tree_k.astype(np.int64),
+        lever=tree_q - q[tree_k],
+        m=tree_m,
+        whiten=whiten,
+        cov=cov,
+        tree_ready_k=ready_k.astype(np.int64),
+        confident=w >= cfg.confident_probability,
+        s_tree=np.interp(attach_time, traj_time, s),
+        s_kf=s[kf],
+        tree_q=tree_q,
+        heading_kf=_causal_heading(s, traj_yaw, kf, cfg.init_heading_window_m),
+        along=along,
         side=side,
-    )  # fmt: skip
+    )
     return prob, s, a
 
 
@@ -352,8 +380,9 @@ def _init_state(
     theta_sigma = _INIT_THETA_SIGMA_RAD
     if cand.size >= max(2, cfg.init_min_trees) and span >= cfg.init_min_span_m:
         try:
-            fit = fit_similarity(tq, pb.m[cand], with_scale=False,
-                                 huber_m=cfg.robust_sigma * cfg.tree_along_sigma_m)  # fmt: skip
+            fit = fit_similarity(
+                tq, pb.m[cand], with_scale=False, huber_m=cfg.robust_sigma * cfg.tree_along_sigma_m
+            )
         except ValueError:
             return None
         theta = fit.theta
@@ -371,8 +400,14 @@ def _init_state(
         return None
     qk = pb.q[k]
     x0 = np.array([*fit.apply(qk[None])[0], theta, 0.0])
-    p0 = np.diag([_INIT_POSITION_SIGMA_M**2, _INIT_POSITION_SIGMA_M**2, theta_sigma**2,
-                  cfg.scale_prior_sigma**2])  # fmt: skip
+    p0 = np.diag(
+        [
+            _INIT_POSITION_SIGMA_M**2,
+            _INIT_POSITION_SIGMA_M**2,
+            theta_sigma**2,
+            cfg.scale_prior_sigma**2,
+        ]
+    )
     for _ in range(3):
         # iterated EKF of the stacked matches around the fit (levers relative to keyframe k)
         levers = pb.tree_q[keep] - qk
@@ -456,8 +491,10 @@ def _filter(
             new = new[::-1]
         if x is None:
             seen.extend(int(j) for j in new if pb.confident[j])
-            recent = np.array([j for j in seen if abs(pb.s_tree[j] - pb.s_kf[k]) <= cfg.init_window_m],
-                              dtype=np.int64)  # fmt: skip
+            recent = np.array(
+                [j for j in seen if abs(pb.s_tree[j] - pb.s_kf[k]) <= cfg.init_window_m],
+                dtype=np.int64,
+            )
             got = _init_state(pb, recent, k, cfg, single_ok=online)
             if got is not None:
                 x, P, keep = got
@@ -514,8 +551,11 @@ def _scatter(rows0: NDArray, cols0: NDArray, blocks: NDArray) -> tuple[NDArray, 
     n, a, b = blocks.shape
     r = rows0[:, None, None] + np.arange(a)[None, :, None]
     c = cols0[:, None, None] + np.arange(b)[None, None, :]
-    return (np.broadcast_to(r, blocks.shape).ravel(), np.broadcast_to(c, blocks.shape).ravel(),
-            blocks.ravel())  # fmt: skip
+    return (
+        np.broadcast_to(r, blocks.shape).ravel(),
+        np.broadcast_to(c, blocks.shape).ravel(),
+        blocks.ravel(),
+    )
 
 
 def _residuals(pb: _Problem, trees: NDArray[np.int64], sigma_l0: float):  # type: ignore[no-untyped-def]
@@ -556,8 +596,13 @@ def _residuals(pb: _Problem, trees: NDArray[np.int64], sigma_l0: float):  # type
 
     def fun(flat: NDArray) -> NDArray:
         x, _u, e = parts(flat)
-        odo = np.column_stack([np.einsum("kab,kb->ka", a_mat, e), np.diff(x[:, 2]) / sd[:, 2],
-                               np.diff(x[:, 3]) / sd[:, 3]])  # fmt: skip
+        odo = np.column_stack(
+            [
+                np.einsum("kab,kb->ka", a_mat, e),
+                np.diff(x[:, 2]) / sd[:, 2],
+                np.diff(x[:, 3]) / sd[:, 3],
+            ]
+        )
         h, _v = tree_pred(x)
         rt = np.einsum("jab,jb->ja", wt, h - mt)
         return np.concatenate([odo.ravel(), [x[0, 3] / sigma_l0], rt.ravel()])
@@ -647,7 +692,8 @@ def _back_propagate(pb: _Problem, x: NDArray, first: int) -> NDArray:
 
 
 def _banded(a: sparse.spmatrix, bandwidth: int) -> NDArray[np.float64]:
-    """Upper banded storage of a symmetric sparse matrix (for :func:`scipy.linalg.solveh_banded`)."""
+    """Upper banded storage of a symmetric sparse matrix (for
+    :func:`scipy.linalg.solveh_banded`)."""
     a = sparse.csr_matrix(a)
     n = a.shape[0]
     ab = np.zeros((bandwidth + 1, n))
@@ -656,8 +702,9 @@ def _banded(a: sparse.spmatrix, bandwidth: int) -> NDArray[np.float64]:
     return ab
 
 
-def _solve_graph(pb: _Problem, x0: NDArray, trees: NDArray[np.int64], cfg: PoseConfig,
-                 max_iterations: int = 50) -> tuple[NDArray, NDArray, NDArray]:  # fmt: skip
+def _solve_graph(
+    pb: _Problem, x0: NDArray, trees: NDArray[np.int64], cfg: PoseConfig, max_iterations: int = 50
+) -> tuple[NDArray, NDArray, NDArray]:
     """Levenberg-Marquardt on the pose graph, Cauchy loss on the tree residuals (by IRLS).
 
     Every factor touches one keyframe or two neighbours, so the normal equations are block
@@ -713,15 +760,18 @@ def _whitened(pb: _Problem, x: NDArray, trees: NDArray[np.int64]) -> NDArray:
     """(J,) norm of each tree's whitened residual at states x (K, 4)."""
     xt = x[pb.tree_k[trees]]
     lev = pb.lever[trees]
-    h = xt[:, :2] + np.exp(xt[:, 3])[:, None] * np.column_stack([
-        np.cos(xt[:, 2]) * lev[:, 0] - np.sin(xt[:, 2]) * lev[:, 1],
-        np.sin(xt[:, 2]) * lev[:, 0] + np.cos(xt[:, 2]) * lev[:, 1],
-    ])  # fmt: skip
+    h = xt[:, :2] + np.exp(xt[:, 3])[:, None] * np.column_stack(
+        [
+            np.cos(xt[:, 2]) * lev[:, 0] - np.sin(xt[:, 2]) * lev[:, 1],
+            np.sin(xt[:, 2]) * lev[:, 0] + np.cos(xt[:, 2]) * lev[:, 1],
+        ]
+    )
     return np.linalg.norm(np.einsum("jab,jb->ja", pb.whiten[trees], h - pb.m[trees]), axis=1)
 
 
-def _smooth(pb: _Problem, fr: _FilterResult, candidates: NDArray[np.int64], cfg: PoseConfig
-            ) -> tuple[NDArray, NDArray, NDArray[np.bool_]] | None:  # fmt: skip
+def _smooth(
+    pb: _Problem, fr: _FilterResult, candidates: NDArray[np.int64], cfg: PoseConfig
+) -> tuple[NDArray, NDArray, NDArray[np.bool_]] | None:
     """The offline solution, started from a backward filter that starts where the forward one
     ends (so a wrong start of the forward filter does not seed the smoother)."""
     back = _filter(pb, cfg, online=False, backward=True, start=(fr.x[-1], fr.P[-1]))
@@ -780,10 +830,19 @@ def _noise_factor(pb: _Problem, x: NDArray, cov: NDArray, trees: NDArray[np.int6
 
 
 def _sample_poses(
-    pb: _Problem, x: NDArray, cov: NDArray, valid: NDArray[np.bool_], traj_time: NDArray,
-    traj_q: NDArray, traj_yaw: NDArray, s: NDArray, a: NDArray, transform: DriftingSimilarity,
-    online: bool, cfg: PoseConfig,
-) -> Poses:  # fmt: skip
+    pb: _Problem,
+    x: NDArray,
+    cov: NDArray,
+    valid: NDArray[np.bool_],
+    traj_time: NDArray,
+    traj_q: NDArray,
+    traj_yaw: NDArray,
+    s: NDArray,
+    a: NDArray,
+    transform: DriftingSimilarity,
+    online: bool,
+    cfg: PoseConfig,
+) -> Poses:
     k0, k1, frac = transform.keyframes(traj_time)
     # the keyframe whose covariance is carried to the sample: the last one (filtered) or the
     # nearest one (smoothed)
@@ -802,25 +861,39 @@ def _sample_poses(
     pos_cov = np.einsum("nab,nbc,ndc->nad", g, ckn, g)
     ds = np.abs(s - s[pb.kf_index[kn]])
     da = np.abs(a - a[pb.kf_index[kn]])
-    rot = np.stack([np.stack([np.cos(x[kn, 2] + traj_yaw), -np.sin(x[kn, 2] + traj_yaw)], -1),
-                    np.stack([np.sin(x[kn, 2] + traj_yaw), np.cos(x[kn, 2] + traj_yaw)], -1)], -2)  # fmt: skip
+    rot = np.stack(
+        [
+            np.stack([np.cos(x[kn, 2] + traj_yaw), -np.sin(x[kn, 2] + traj_yaw)], -1),
+            np.stack([np.sin(x[kn, 2] + traj_yaw), np.cos(x[kn, 2] + traj_yaw)], -1),
+        ],
+        -2,
+    )
     odo = np.array(
         [cfg.odometry_along_sigma_m_per_sqrt_m**2, cfg.odometry_across_sigma_m_per_sqrt_m**2]
     )
     pos_cov = pos_cov + np.einsum("nab,b,ncb->nac", rot, odo, rot) * ds[:, None, None]
     pos_var = pos_cov[:, [0, 1], [0, 1]]
-    yaw_var = (ckn[:, 2, 2] + cfg.odometry_heading_sigma_rad_per_sqrt_m**2 * ds
-               + cfg.odometry_turn_sigma_rad_per_sqrt_rad**2 * da)  # fmt: skip
+    yaw_var = (
+        ckn[:, 2, 2]
+        + cfg.odometry_heading_sigma_rad_per_sqrt_m**2 * ds
+        + cfg.odometry_turn_sigma_rad_per_sqrt_rad**2 * da
+    )
     std_xy = np.sqrt(np.maximum(pos_var, 0.0))
     std_m = np.hypot(std_xy[:, 0], std_xy[:, 1])
     ok &= np.isfinite(std_m) & (std_m <= cfg.max_std_m)
     xy = transform.apply(traj_q[ok], traj_time[ok])
     yaw = transform.apply_yaw(traj_yaw[ok], traj_time[ok])
     return Poses(
-        time=traj_time[ok], x=xy[:, 0], y=xy[:, 1], yaw=yaw, std_m=std_m[ok],
-        std_x=std_xy[ok, 0], std_y=std_xy[ok, 1], std_yaw=np.sqrt(yaw_var[ok]),
+        time=traj_time[ok],
+        x=xy[:, 0],
+        y=xy[:, 1],
+        yaw=yaw,
+        std_m=std_m[ok],
+        std_x=std_xy[ok, 0],
+        std_y=std_xy[ok, 1],
+        std_yaw=np.sqrt(yaw_var[ok]),
         mode=Mode.ONLINE if online else Mode.OFFLINE,
-    )  # fmt: skip
+    )
 
 
 def estimate_poses(
@@ -887,8 +960,15 @@ def estimate_poses(
     along = np.asarray(along_rad, dtype=np.float64).ravel()
     n_trees = tree_xy.shape[0]
     side = np.zeros(n_trees) if map_side is None else np.asarray(map_side, np.float64).ravel()
-    if not (map_xy.shape[0] == prob.size == tree_time.size == ready.size == along.size
-            == side.size == n_trees):  # fmt: skip
+    if not (
+        map_xy.shape[0]
+        == prob.size
+        == tree_time.size
+        == ready.size
+        == along.size
+        == side.size
+        == n_trees
+    ):
         raise ValueError("tree arrays must all have one entry per observed tree")
     if traj_xy.shape[0] != traj_time.size or traj_yaw.size != traj_time.size:
         raise ValueError("trajectory arrays must have one entry per time")
@@ -905,9 +985,18 @@ def estimate_poses(
     q_ref = traj_xy[0].copy()
     m_ref = np.median(map_xy[sel], axis=0)
     pb, s, a = _problem(
-        traj_time, traj_xy - q_ref, traj_yaw, tree_xy[sel] - q_ref, map_xy[sel] - m_ref,
-        along[sel], side[sel], prob[sel], tree_time[sel], ready[sel], cfg,
-    )  # fmt: skip
+        traj_time,
+        traj_xy - q_ref,
+        traj_yaw,
+        tree_xy[sel] - q_ref,
+        map_xy[sel] - m_ref,
+        along[sel],
+        side[sel],
+        prob[sel],
+        tree_time[sel],
+        ready[sel],
+        cfg,
+    )
     order = np.arange(sel.size)
     fr = _filter(pb, cfg, online)
     if not fr.valid.any():
@@ -923,19 +1012,46 @@ def estimate_poses(
     xv = np.where(valid[:, None], x, x[int(np.argmax(valid))])
     theta = xv[:, 2].copy()
     transform_rel = DriftingSimilarity(
-        pb.kf_time, pb.q, xv[:, :2], theta, xv[:, 3],
+        pb.kf_time,
+        pb.q,
+        xv[:, :2],
+        theta,
+        xv[:, 3],
         Interpolation.HOLD if online else Interpolation.LINEAR,
-    )  # fmt: skip
+    )
     poses = _sample_poses(
-        pb, xv, np.where(valid[:, None, None], cov, np.nan), valid, traj_time, traj_xy - q_ref,
-        traj_yaw, s, a, transform_rel, online, cfg,
-    )  # fmt: skip
-    poses = Poses(poses.time, poses.x + m_ref[0], poses.y + m_ref[1], poses.yaw, poses.std_m,
-                  poses.std_x, poses.std_y, poses.std_yaw, mode)  # fmt: skip
+        pb,
+        xv,
+        np.where(valid[:, None, None], cov, np.nan),
+        valid,
+        traj_time,
+        traj_xy - q_ref,
+        traj_yaw,
+        s,
+        a,
+        transform_rel,
+        online,
+        cfg,
+    )
+    poses = Poses(
+        poses.time,
+        poses.x + m_ref[0],
+        poses.y + m_ref[1],
+        poses.yaw,
+        poses.std_m,
+        poses.std_x,
+        poses.std_y,
+        poses.std_yaw,
+        mode,
+    )
     transform = DriftingSimilarity(
-        pb.kf_time, pb.q + q_ref, xv[:, :2] + m_ref, theta, xv[:, 3],
+        pb.kf_time,
+        pb.q + q_ref,
+        xv[:, :2] + m_ref,
+        theta,
+        xv[:, 3],
         transform_rel.interpolation,
-    )  # fmt: skip
+    )
     kf_std = np.where(valid, np.sqrt(np.abs(cov[:, 0, 0]) + np.abs(cov[:, 1, 1])), np.nan)
     used_all = np.zeros(n_trees, dtype=bool)
     used_all[sel[used]] = True
@@ -1004,8 +1120,15 @@ def platform_poses(
     mt = tree_map.trees
     tree = np.asarray(matches.tree, dtype=np.int64)
     return estimate_poses(
-        traj.time, traj.xyz[:, :2] + origin, traj.yaw,
-        np.column_stack([t.x, t.y]) + origin, np.column_stack([mt.x[tree], mt.y[tree]]),
-        *_map_row_geometry(tree_map, tree), matches.probability, t.time, matches.mode,
-        ready_time=_ready(query, ready_time) if matches.mode is Mode.ONLINE else None, cfg=cfg,
-    )  # fmt: skip
+        traj.time,
+        traj.xyz[:, :2] + origin,
+        traj.yaw,
+        np.column_stack([t.x, t.y]) + origin,
+        np.column_stack([mt.x[tree], mt.y[tree]]),
+        *_map_row_geometry(tree_map, tree),
+        matches.probability,
+        t.time,
+        matches.mode,
+        ready_time=_ready(query, ready_time) if matches.mode is Mode.ONLINE else None,
+        cfg=cfg,
+    )

@@ -66,7 +66,8 @@ def _png_of(fig: Any) -> str:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)
-    return f'<img alt="figure" src="data:image/png;base64,{base64.b64encode(buf.getvalue()).decode()}">'
+    data = base64.b64encode(buf.getvalue()).decode()
+    return f'<img alt="figure" src="data:image/png;base64,{data}">'
 
 
 def _features(tree_map: TreeMap) -> dict[str, np.ndarray]:
@@ -81,8 +82,15 @@ def _features(tree_map: TreeMap) -> dict[str, np.ndarray]:
         return cols
     t = tree_map.trees
     n = len(t)
-    return {"plant_id": t.tree_id, "x": t.x, "y": t.y, "height": t.height, "width": t.width,
-            "n_sides": np.ones(n, dtype=np.int64), "status": np.full(n, "present")}  # fmt: skip
+    return {
+        "plant_id": t.tree_id,
+        "x": t.x,
+        "y": t.y,
+        "height": t.height,
+        "width": t.width,
+        "n_sides": np.ones(n, dtype=np.int64),
+        "status": np.full(n, "present"),
+    }
 
 
 def _plan_svg(tree_map: TreeMap, feats: dict[str, np.ndarray]) -> tuple[str, str]:
@@ -108,8 +116,10 @@ def _plan_svg(tree_map: TreeMap, feats: dict[str, np.ndarray]) -> tuple[str, str
     ]
     for rid, p in zip(tree_map.rows.row_id, paths, strict=False):
         pts = " ".join(f"{a:.1f},{b:.1f}" for a, b in zip(px(p[:, 0]), py(p[:, 1]), strict=True))
-        parts.append(f'<polyline points="{pts}" fill="none" stroke="#aaa" stroke-width="1">'
-                     f"<title>row pass {int(rid)}</title></polyline>")  # fmt: skip
+        parts.append(
+            f'<polyline points="{pts}" fill="none" stroke="#aaa" stroke-width="1">'
+            f"<title>row pass {int(rid)}</title></polyline>"
+        )
     n = x.size
     pick = np.arange(n)
     note = ""
@@ -124,17 +134,22 @@ def _plan_svg(tree_map: TreeMap, feats: dict[str, np.ndarray]) -> tuple[str, str
         status = str(feats["status"][i])
         r = max(2.0, min(8.0, 0.25 * float(feats["width"][i]) * r_scale))
         attrs = {
-            "plant": int(feats["plant_id"][i]), "height": f"{float(h[i]):.2f} m",
-            "width": f"{float(feats['width'][i]):.2f} m", "n_sides": int(feats["n_sides"][i]),
-            "status": status, "x": f"{float(x[i]):.2f}", "y": f"{float(y[i]):.2f}",
-        }  # fmt: skip
+            "plant": int(feats["plant_id"][i]),
+            "height": f"{float(h[i]):.2f} m",
+            "width": f"{float(feats['width'][i]):.2f} m",
+            "n_sides": int(feats["n_sides"][i]),
+            "status": status,
+            "x": f"{float(x[i]):.2f}",
+            "y": f"{float(y[i]):.2f}",
+        }
         data = " ".join(
             f'data-{k.replace("_", "-")}="{html.escape(str(v))}"' for k, v in attrs.items()
         )
         tip = ", ".join(f"{k} {v}" for k, v in attrs.items())
         cls = "plant missing" if status == "missing" else "plant"
         parts.append(
-            f'<circle class="{cls}" cx="{px(x[i : i + 1])[0]:.1f}" cy="{py(y[i : i + 1])[0]:.1f}" r="{r:.1f}" '
+            f'<circle class="{cls}" cx="{px(x[i : i + 1])[0]:.1f}" cy="{py(y[i : i + 1])[0]:.1f}" '
+            f'r="{r:.1f}" '
             f'fill="rgb(40,{g},60)" {data}><title>{html.escape(tip)}</title></circle>'
         )
     parts.append("</svg>")
@@ -176,7 +191,8 @@ def build_report(
         f'<span><b id="n-plants">{n_plants}</b> plants</span>',
         f"<span><b>{tree_map.n_trees}</b> trees seen per row side</span>",
         f"<span><b>{len(tree_map.rows)}</b> row passes</span>",
-        f"<span>made by treeloc {esc(str(prov.get('treeloc_version', '?')))} from {inputs or 'unknown inputs'}</span>",
+        f"<span>made by treeloc {esc(str(prov.get('treeloc_version', '?')))} from "
+        f"{inputs or 'unknown inputs'}</span>",
         f"<span>report by treeloc {esc(__version__)}</span></p>",
         "<h2>Plan view</h2>",
         '<div class="plan">' + plan + '<div id="details"><p class="note">Hover a plant for its '
@@ -200,7 +216,8 @@ def build_report(
         if int(rid) not in tree_map.rows.slices:
             continue
         body.append(
-            f'<h3 id="row-{rid}">Row pass {rid}</h3><figure>{_svg_of(row_figure(tree_map, rid))}</figure>'
+            f'<h3 id="row-{rid}">Row pass '
+            f"{rid}</h3><figure>{_svg_of(row_figure(tree_map, rid))}</figure>"
         )
         if rid in passes:
             body.append(f"<figure>{_png_of(points_figure(passes[rid]))}</figure>")

@@ -442,9 +442,20 @@ def row_coordinates(
     xy = np.asarray(xy, dtype=np.float64)
     path = path_table(row.path_s, row.path_xy, _path_tangents(row))
     return project_onto_path(  # type: ignore[no-any-return]
-        xy[:, 0], xy[:, 1], np.asarray(gps_time, dtype=np.float64), row.knot_time, row.knot_index,
-        path, float(d[0]), float(d[1]), cos_min, sin_max, float(n[0]), float(n[1]), NEWTON_STEPS,
-    )  # fmt: skip
+        xy[:, 0],
+        xy[:, 1],
+        np.asarray(gps_time, dtype=np.float64),
+        row.knot_time,
+        row.knot_index,
+        path,
+        float(d[0]),
+        float(d[1]),
+        cos_min,
+        sin_max,
+        float(n[0]),
+        float(n[1]),
+        NEWTON_STEPS,
+    )
 
 
 def estimate_line_offset(

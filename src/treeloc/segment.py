@@ -24,7 +24,8 @@ Two models share one explicit-duration HSMM kernel (:func:`treeloc.hsmm.hsmm_vit
 
 Every observation likelihood is a density on one feature (Gaussian; gamma for tree volume),
 floored at ``log_likelihood_floor`` per slice (a single outlying slice cannot veto a state).
-Densities are compared across features of different units (m, m^3), as in the paper, whose likelihoods
+Densities are compared across features of different units (m, m^3), as in the paper, whose
+likelihoods
 were hand-tuned; :func:`fit_likelihoods` (ours) fits them by maximum likelihood from labelled
 slices instead.
 

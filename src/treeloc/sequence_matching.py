@@ -116,8 +116,14 @@ def best_windows(
     n_w = cost.shape[0]
     if n_w == 0 or m == 0:
         empty = np.zeros(0)
-        return WindowMatches(int(length), np.zeros(0, np.int64), np.zeros(0, np.int64),
-                             -1 if mirrored else 1, empty, empty)  # fmt: skip
+        return WindowMatches(
+            int(length),
+            np.zeros(0, np.int64),
+            np.zeros(0, np.int64),
+            -1 if mirrored else 1,
+            empty,
+            empty,
+        )
     col = np.argmin(cost, axis=1)
     best = cost[np.arange(n_w), col]
     far = np.abs(np.arange(m)[None, :] - col[:, None]) >= length

@@ -114,7 +114,8 @@ class Signatures:
         return [np.array(s) for s in self]
 
     def mirrored(self) -> Signatures:
-        """Every signature reversed (the tree seen while driving the other way); same order of trees."""
+        """Every signature reversed (the tree seen while driving the other way); same order of
+        trees."""
         return Signatures(_mirror(self.values, self.offsets), self.offsets)
 
     def take(self, indices: np.ndarray | Sequence[int]) -> Signatures:

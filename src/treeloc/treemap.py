@@ -46,13 +46,40 @@ __all__ = [
 ]
 
 #: the scalar columns of a :class:`TreeTable`, in file order
-TREE_COLUMNS = ("tree_id", "row_id", "index", "x", "y", "width", "height", "volume", "n_points",
-                "small", "time", "s_m", "slice_start", "slice_stop")  # fmt: skip
+TREE_COLUMNS = (
+    "tree_id",
+    "row_id",
+    "index",
+    "x",
+    "y",
+    "width",
+    "height",
+    "volume",
+    "n_points",
+    "small",
+    "time",
+    "s_m",
+    "slice_start",
+    "slice_stop",
+)
 #: the columns of a :class:`RowTable`, in file order
-ROW_COLUMNS = ("row_id", "t_start", "t_end", "heading", "gear", "line_offset_m", "n_trees",
-               "x0", "y0", "x1", "y1", "length_m")  # fmt: skip
-_INT_COLUMNS = frozenset({"tree_id", "row_id", "index", "n_points", "slice_start", "slice_stop",
-                          "gear", "n_trees"})  # fmt: skip
+ROW_COLUMNS = (
+    "row_id",
+    "t_start",
+    "t_end",
+    "heading",
+    "gear",
+    "line_offset_m",
+    "n_trees",
+    "x0",
+    "y0",
+    "x1",
+    "y1",
+    "length_m",
+)
+_INT_COLUMNS = frozenset(
+    {"tree_id", "row_id", "index", "n_points", "slice_start", "slice_stop", "gear", "n_trees"}
+)
 
 
 def _dtype(name: str) -> type:
@@ -208,8 +235,18 @@ class RowTable:
 
 
 #: the columns of a :class:`HistoryTable`, in file order
-HISTORY_COLUMNS = ("plant_id", "survey_id", "tree_id", "time", "height", "width", "volume",
-                   "probability", "x", "y")  # fmt: skip
+HISTORY_COLUMNS = (
+    "plant_id",
+    "survey_id",
+    "tree_id",
+    "time",
+    "height",
+    "width",
+    "volume",
+    "probability",
+    "x",
+    "y",
+)
 _HISTORY_INT = frozenset({"plant_id", "survey_id", "tree_id"})
 
 
@@ -245,8 +282,10 @@ class HistoryTable:
 
     @classmethod
     def from_columns(cls, columns: Mapping[str, NDArray[np.generic]]) -> HistoryTable:
-        cols: dict[str, Any] = {c: np.asarray(columns[c]).astype(np.int64 if c in _HISTORY_INT else np.float64)
-                                for c in HISTORY_COLUMNS}  # fmt: skip
+        cols: dict[str, Any] = {
+            c: np.asarray(columns[c]).astype(np.int64 if c in _HISTORY_INT else np.float64)
+            for c in HISTORY_COLUMNS
+        }
         return cls(**cols)
 
     @classmethod
@@ -261,8 +300,20 @@ class HistoryTable:
 
 
 #: the columns of a :class:`SurveyTable`, in file order
-SURVEY_COLUMNS = ("survey_id", "kind", "recorded_utc", "fingerprint", "inputs", "n_observed",
-                  "n_recorded", "n_new", "n_missing", "forced", "time_start", "time_end")  # fmt: skip
+SURVEY_COLUMNS = (
+    "survey_id",
+    "kind",
+    "recorded_utc",
+    "fingerprint",
+    "inputs",
+    "n_observed",
+    "n_recorded",
+    "n_new",
+    "n_missing",
+    "forced",
+    "time_start",
+    "time_end",
+)
 _SURVEY_INT = frozenset({"survey_id", "n_observed", "n_recorded", "n_new", "n_missing"})
 _SURVEY_STR = frozenset({"kind", "recorded_utc", "fingerprint", "inputs"})
 
@@ -389,11 +440,20 @@ class TreeMap:
         trees = self.trees.with_plants(assoc.plant_of_tree)
         rows = self.rows.with_lines(assoc.line_of_row, assoc.side_of_row)
         t = trees
-        history = HistoryTable.from_columns({
-            "plant_id": t.plant_id, "survey_id": np.zeros(len(t)), "tree_id": t.tree_id,
-            "time": t.time, "height": t.height, "width": t.width, "volume": t.volume,
-            "probability": np.ones(len(t)), "x": t.x, "y": t.y,
-        })  # fmt: skip
+        history = HistoryTable.from_columns(
+            {
+                "plant_id": t.plant_id,
+                "survey_id": np.zeros(len(t)),
+                "tree_id": t.tree_id,
+                "time": t.time,
+                "height": t.height,
+                "width": t.width,
+                "volume": t.volume,
+                "probability": np.ones(len(t)),
+                "x": t.x,
+                "y": t.y,
+            }
+        )
         return dataclasses.replace(
             self, trees=trees, rows=rows, plants=assoc.plants, lines=assoc.lines, history=history
         )
@@ -447,14 +507,22 @@ class TreeMap:
         )
         info = dict(survey or {})
         t = trees
-        surveys = SurveyTable.from_columns({
-            "survey_id": [0], "kind": ["map"], "recorded_utc": [str(info.get("recorded_utc", ""))],
-            "fingerprint": [str(info.get("fingerprint", ""))], "inputs": [str(info.get("inputs", "[]"))],
-            "n_observed": [len(t)], "n_recorded": [len(t)], "n_new": [0], "n_missing": [0],
-            "forced": [False],
-            "time_start": [float(rows.t_start.min()) if len(rows) else np.nan],
-            "time_end": [float(rows.t_end.max()) if len(rows) else np.nan],
-        })  # fmt: skip
+        surveys = SurveyTable.from_columns(
+            {
+                "survey_id": [0],
+                "kind": ["map"],
+                "recorded_utc": [str(info.get("recorded_utc", ""))],
+                "fingerprint": [str(info.get("fingerprint", ""))],
+                "inputs": [str(info.get("inputs", "[]"))],
+                "n_observed": [len(t)],
+                "n_recorded": [len(t)],
+                "n_new": [0],
+                "n_missing": [0],
+                "forced": [False],
+                "time_start": [float(rows.t_start.min()) if len(rows) else np.nan],
+                "time_end": [float(rows.t_end.max()) if len(rows) else np.nan],
+            }
+        )
         return cls(
             trees=trees,
             rows=rows,

@@ -89,8 +89,10 @@ def row_figure(tree_map: TreeMap, row_id: int) -> Any:
             if prev_stop is not None and a - prev_stop <= 1:
                 ax.axvline(lo, color=BOUNDARY_COLOUR, lw=1.0)
             prev_stop = b
-    ax_h.set_title(f"Row pass {row_id}: {len(starts)} trees ({int(small.sum())} small); "
-                   "shaded: trees, orange: small trees, red: boundaries, white: gaps")  # fmt: skip
+    ax_h.set_title(
+        f"Row pass {row_id}: {len(starts)} trees ({int(small.sum())} small); "
+        "shaded: trees, orange: small trees, red: boundaries, white: gaps"
+    )
     ax_v.set_xlabel("distance along the pass [m]")
     fig.tight_layout()
     return fig
@@ -153,8 +155,10 @@ def matches_figure(tree_map: TreeMap, matches: dict[str, NDArray[Any]]) -> Any:
     ax_p.set_ylim(0, 1.02)
     ax_p.set_ylabel("probability")
     ax_p.set_xlabel("observed tree (observation order)")
-    ax_t.set_title(f"{tree_id.size} observed trees matched to {tree_map.n_trees} map trees "
-                   f"({int((prob > 0.9).sum())} with probability > 0.9)")  # fmt: skip
+    ax_t.set_title(
+        f"{tree_id.size} observed trees matched to {tree_map.n_trees} map trees "
+        f"({int((prob > 0.9).sum())} with probability > 0.9)"
+    )
     fig.tight_layout()
     return fig
 

@@ -60,7 +60,8 @@ def _figs45(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> N
     fig4(sp.passes[k], sp.truth[k], out / "fig4.png")
     fig5(sp.passes[k], out / "fig5.png")
     say(
-        f"wrote {out / 'fig4.png'} and {out / 'fig5.png'} (row pass {sp.passes[k].row.row_id} of {sp.label})"
+        f"wrote {out / 'fig4.png'} and {out / 'fig5.png'} (row pass {sp.passes[k].row.row_id} of "
+        f"{sp.label})"
     )
 
 

@@ -95,6 +95,7 @@ def run_demo(out: Path, orchard_seed: int = 0, small: bool = True) -> str:
         )
         ratio, n = score_matches(matches, surveys["repeat"], mkeys)
         lines.append(
-            f"  {mode}: {100 * ratio:.1f}% of {n} observed trees matched to the right map tree (truth)"
+            f"  {mode}: {100 * ratio:.1f}% of {n} observed trees matched to the right map tree "
+            "(truth)"
         )
     return "\n".join(lines)

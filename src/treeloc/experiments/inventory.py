@@ -231,8 +231,16 @@ def _changes(path: Path) -> dict[str, NDArray[np.generic]]:
     )
 
 
-def _schedule(line_of: NDArray[np.int64], index: NDArray[np.int64], kind: NDArray[np.int64], line: int,
-              n_days: int, k: int, rng: np.random.Generator, separation: int = 3) -> tuple[list[int], list[tuple[list[int], list[int]]]]:  # fmt: skip
+def _schedule(
+    line_of: NDArray[np.int64],
+    index: NDArray[np.int64],
+    kind: NDArray[np.int64],
+    line: int,
+    n_days: int,
+    k: int,
+    rng: np.random.Generator,
+    separation: int = 3,
+) -> tuple[list[int], list[tuple[list[int], list[int]]]]:
     """Extra gaps, and per day the trees removed and the gaps planted so far (cumulative): the
     first day plants in gaps, each later day where the day before removed a tree.
 
@@ -267,8 +275,9 @@ def _schedule(line_of: NDArray[np.int64], index: NDArray[np.int64], kind: NDArra
     return extra, plan
 
 
-def run_inventory(out: Path, seeds: int = 1, small: bool = False, n_days: int = 3, k: int = 3,
-                  say=print) -> InventoryResult:  # type: ignore[no-untyped-def]  # fmt: skip
+def run_inventory(
+    out: Path, seeds: int = 1, small: bool = False, n_days: int = 3, k: int = 3, say=print
+) -> InventoryResult:  # type: ignore[no-untyped-def]
     """Map each orchard, then ``n_days`` repeat surveys with ``k`` removals and ``k`` plantings
     each (module docstring); the files stay under ``out``."""
     from treeloc.app import run_map, run_update
@@ -288,8 +297,16 @@ def run_inventory(out: Path, seeds: int = 1, small: bool = False, n_days: int = 
         orch = build_orchard(seed, ocfg, guarantee_kinds=small)
         line = scanned_alleys(ocfg.n_lines)[0] + 1  # the line a repeat survey scans
         t = orch.trees
-        extra, plan = _schedule(t.line.astype(np.int64), t.index.astype(np.int64), t.kind.astype(np.int64),
-                                line, n_days, k, np.random.default_rng([seed, 0x1A7]), 2 if small else 3)  # fmt: skip
+        extra, plan = _schedule(
+            t.line.astype(np.int64),
+            t.index.astype(np.int64),
+            t.kind.astype(np.int64),
+            line,
+            n_days,
+            k,
+            np.random.default_rng([seed, 0x1A7]),
+            2 if small else 3,
+        )
         map_dir = simulate_with_changes(
             root / "map", "map", seed, 0, small, gaps=extra, rate_hz=rate
         )
@@ -305,8 +322,17 @@ def run_inventory(out: Path, seeds: int = 1, small: bool = False, n_days: int = 
         prev_removed: list[int] = []
         prev_planted: list[int] = []
         for day, (removed, planted) in enumerate(plan, start=1):
-            q = simulate_with_changes(root / f"day{day}", "repeat", seed, day, small, gaps=extra,
-                                      removed=removed, planted=planted, rate_hz=rate)  # fmt: skip
+            q = simulate_with_changes(
+                root / f"day{day}",
+                "repeat",
+                seed,
+                day,
+                small,
+                gaps=extra,
+                removed=removed,
+                planted=planted,
+                rate_hz=rate,
+            )
             changes = root / f"changes{day}.csv"
             summary = run_update(gpkg, q, changes, overwrite=True)
             say(str(summary))
@@ -318,8 +344,15 @@ def run_inventory(out: Path, seeds: int = 1, small: bool = False, n_days: int = 
     return InventoryResult(totals[0], totals[1], totals[2], totals[3], totals[4], scores)
 
 
-def _score(survey_id: int, ch: dict[str, NDArray[np.generic]], txy: NDArray[np.float64], removed: list[int],
-           planted: list[int], summary, survey: Path) -> SurveyScore:  # type: ignore[no-untyped-def]  # fmt: skip
+def _score(
+    survey_id: int,
+    ch: dict[str, NDArray[np.generic]],
+    txy: NDArray[np.float64],
+    removed: list[int],
+    planted: list[int],
+    summary,
+    survey: Path,
+) -> SurveyScore:  # type: ignore[no-untyped-def]
     def right(status: str, ids: list[int]) -> tuple[int, int]:
         if not ch:
             return 0, 0
@@ -334,8 +367,18 @@ def _score(survey_id: int, ch: dict[str, NDArray[np.generic]], txy: NDArray[np.f
     nr, nok = right("new", planted)
     obs = read_truth_csv(survey / "truth" / "observations.csv")
     passed = int(np.sum(np.asarray(obs["kind"]) != "missing")) if obs else 0
-    return SurveyScore(survey_id, len(removed), len(planted), mr, mok, nr, nok,
-                       summary.n_recorded, summary.n_observed, passed)  # fmt: skip
+    return SurveyScore(
+        survey_id,
+        len(removed),
+        len(planted),
+        mr,
+        mok,
+        nr,
+        nok,
+        summary.n_recorded,
+        summary.n_observed,
+        passed,
+    )
 
 
 def format_inventory(res: InventoryResult) -> str:
@@ -347,12 +390,15 @@ def format_inventory(res: InventoryResult) -> str:
         f"  duplicates  {100 * res.duplicates / n:6.2f}%   ({res.duplicates}; target <= 0.5%)",
         f"  false       {100 * res.false_plants / n:6.2f}%   ({res.false_plants}; target <= 0.5%)",
         "",
-        "survey  removed  missing reported/right  planted  new reported/right  history/detected  history/passed",
+        "survey  removed  missing reported/right  planted  new reported/right  history/detected  "
+        "history/passed",
     ]
     for s in res.surveys:
         lines.append(
-            f"{s.survey_id:6d}  {s.removed:7d}  {s.missing_reported:8d}/{s.missing_right:<5d}        "
-            f"{s.planted:7d}  {s.new_reported:8d}/{s.new_right:<5d}    {100 * s.recorded / max(s.detected, 1):7.1f}%"
+            f"{s.survey_id:6d}  {s.removed:7d}  {s.missing_reported:8d}/{s.missing_right:<5d}      "
+            "  "
+            f"{s.planted:7d}  {s.new_reported:8d}/{s.new_right:<5d}    "
+            f"{100 * s.recorded / max(s.detected, 1):7.1f}%"
             f"          {100 * s.recorded / max(s.truth_passed, 1):6.1f}%"
         )
     tot = lambda f: sum(getattr(s, f) for s in res.surveys)  # noqa: E731
@@ -360,11 +406,12 @@ def format_inventory(res: InventoryResult) -> str:
     mrc = tot("missing_right") / max(tot("removed"), 1)
     npr = tot("new_right") / max(tot("new_reported"), 1)
     nrc = tot("new_right") / max(tot("planted"), 1)
+    worst = min((100 * s.recorded / max(s.detected, 1) for s in res.surveys), default=float("nan"))
     lines += [
         "",
-        f"missing: precision {100 * mp:.1f}%, recall {100 * mrc:.1f}%; new: precision {100 * npr:.1f}%, recall {100 * nrc:.1f}%"
+        f"missing: precision {100 * mp:.1f}%, recall {100 * mrc:.1f}%; new: precision "
+        f"{100 * npr:.1f}%, recall {100 * nrc:.1f}%"
         " (target: 100% each)",
-        f"history: {min((100 * s.recorded / max(s.detected, 1) for s in res.surveys), default=float('nan')):.1f}% of a"
-        " survey's detected trees at worst (target >= 95%)",
+        f"history: {worst:.1f}% of a survey's detected trees at worst (target >= 95%)",
     ]
     return "\n".join(lines)

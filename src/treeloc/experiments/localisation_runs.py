@@ -14,7 +14,8 @@ Surveys per orchard seed ``k`` (``seeds`` orchards, ``k = 0 .. seeds-1``): the m
 (``Scenario.MAP``, seed 0) and three repeat surveys (``Scenario.REPEAT``, seeds 1, 2, 3: the
 paper's d2-d4, another day each, the two sides of one line in a drifting odometry frame);
 ``reverse`` and ``kidnap`` surveys use seed 1. Mapped rows are cached in-process and on disk
-under ``out/rows_cache`` (keyed by scenario, orchard, seed, size, the pipeline config, treeloc's version and a hash of
+under ``out/rows_cache`` (keyed by scenario, orchard, seed, size, the pipeline config, treeloc's
+version and a hash of
 its sources).
 """
 
@@ -163,7 +164,8 @@ def load_rows(
     cache_dir: Path | None = None,
     say: Say | None = None,
 ) -> list[RowObservation]:
-    """Simulate, map and convert one survey (cached in-process and, given ``cache_dir``, on disk)."""
+    """Simulate, map and convert one survey (cached in-process and, given ``cache_dir``, on
+    disk)."""
     from treeloc.config import TreelocConfig
     from treeloc.pipeline import map_survey
     from treeloc.simulate import Scenario, simulate
@@ -189,7 +191,8 @@ def load_rows(
         n = sum(r.n_trees for r in rows)
         lab = sum(int((r.truth_ids >= 0).sum()) for r in rows)
         say(
-            f"  {scenario} orchard {orchard_seed} seed {seed}: {len(rows)} row passes, {n} trees ({lab} with truth)"
+            f"  {scenario} orchard {orchard_seed} seed {seed}: {len(rows)} row passes, {n} trees "
+            f"({lab} with truth)"
         )
     _ROWS_CACHE[key] = rows
     if path is not None:
@@ -243,8 +246,10 @@ class Table2Result:
 
     def format(self) -> str:
         text = format_table2(self.pooled)
-        return text + (f"\n(orchards {self.seeds}, repeat surveys {len(REPEAT_SEEDS)} each; dtw on "
-                       f"<= {self.dtw_max_windows} windows per length per orchard)")  # fmt: skip
+        return text + (
+            f"\n(orchards {self.seeds}, repeat surveys {len(REPEAT_SEEDS)} each; dtw on "
+            f"<= {self.dtw_max_windows} windows per length per orchard)"
+        )
 
     def write(self, out: Path) -> None:
         write_text(out / "table2.txt", self.format() + "\n")
@@ -257,8 +262,13 @@ class Table2Result:
         write_text(out / "table2.csv", "\n".join(lines) + "\n")
 
 
-def run_table2(seeds: int, small: bool, cache: Path | None = None, say: Say | None = None,
-               dtw_max_windows: int = 40) -> Table2Result:  # fmt: skip
+def run_table2(
+    seeds: int,
+    small: bool,
+    cache: Path | None = None,
+    say: Say | None = None,
+    dtw_max_windows: int = 40,
+) -> Table2Result:
     """Table 2: exhaustive sequence matching per descriptor and length, pooled over orchards
     (weighted by scorable windows), plus the DTW baseline (a seeded subset of windows)."""
     data = _surveys(seeds, small, cache, say)
@@ -319,7 +329,8 @@ class Fig11Result:
         q = [0.1, 0.5, 0.9]
         med = np.array([np.median(same)])
         return (
-            f"Fig. 11 (Eq. 2, RAW scale: metres summed over slices), {self.seeds} orchard(s) x {len(REPEAT_SEEDS)} repeat surveys\n"
+            f"Fig. 11 (Eq. 2, RAW scale: metres summed over slices), {self.seeds} orchard(s) x "
+            f"{len(REPEAT_SEEDS)} repeat surveys\n"
             f"  same tree      n={same.size:7d}  quantiles 10/50/90%: "
             + " ".join(f"{v:7.2f}" for v in np.quantile(same, q))
             + "\n"
@@ -327,7 +338,8 @@ class Fig11Result:
             + " ".join(f"{v:7.2f}" for v in np.quantile(diff, q))
             + "\n"
             f"  P(different < median same) = {float(np.mean(diff < np.median(same))):.4f}\n"
-            f"  default (paper noise model) L(d) at the same-tree median: {float(default_match_likelihood()(med)[0]):.3f}"
+            "  default (paper noise model) L(d) at the same-tree median: "
+            f"{float(default_match_likelihood()(med)[0]):.3f}"
             f"; truth-calibrated: {float(lik(med)[0]):.3f}"
         )
 
@@ -380,13 +392,15 @@ class CalibrationResult:
     def format(self) -> str:
         head = f"{'likelihood':18s} {'offline directed %':>19s} {'online directed %':>18s}"
         text = [
-            f"Calibration: correct ratio on {self.seeds} orchard(s) x {len(REPEAT_SEEDS)} repeat surveys (pooled)",
+            f"Calibration: correct ratio on {self.seeds} orchard(s) x {len(REPEAT_SEEDS)} repeat "
+            "surveys (pooled)",
             head,
             "-" * len(head),
         ]
         for name, per in self.results.items():
             text.append(
-                f"{name:18s} {_pct(_pool(per['offline_directed'])):>19s} {_pct(_pool(per['online_directed'])):>18s}"
+                f"{name:18s} {_pct(_pool(per['offline_directed'])):>19s} "
+                f"{_pct(_pool(per['online_directed'])):>18s}"
             )
         text += self.notes
         text.append(
@@ -456,8 +470,9 @@ class Fig12Result:
         write_text(out / "fig12.txt", self.format() + "\n")
 
 
-def run_fig12(seeds: int, small: bool, cache: Path | None = None, say: Say | None = None,
-              repeats: int = 2) -> Fig12Result:  # fmt: skip
+def run_fig12(
+    seeds: int, small: bool, cache: Path | None = None, say: Say | None = None, repeats: int = 2
+) -> Fig12Result:
     """Fig. 12 panels a-d: (a) per real repeat survey with injected segmentation errors,
     (b-d) synthesised from the map rows; four HMM variants plus sequence matching and DTW."""
     from treeloc.experiments.localisation import DEFAULT_VARIANTS, Panel, fig12
@@ -530,8 +545,10 @@ def _format_fig12(table: list[dict]) -> str:
 
     off, on = pooled("offline_directed"), pooled("online_directed")
     lines.append(
-        f"targets on the real repeat surveys at 0 injected error: offline directed {_pct(off)}% (>= 98: "
-        f"{'met' if off >= 0.98 else 'NOT met'}), online directed {_pct(on)}% (>= 90: {'met' if on >= 0.90 else 'NOT met'})"
+        f"targets on the real repeat surveys at 0 injected error: offline directed {_pct(off)}% "
+        "(>= 98: "
+        f"{'met' if off >= 0.98 else 'NOT met'}), online directed {_pct(on)}% (>= 90: "
+        f"{'met' if on >= 0.90 else 'NOT met'})"
     )
     return "\n".join(lines)
 
@@ -570,8 +587,11 @@ class VariantsResult:
     def format(self) -> str:
         names = self.variants
         short = [n.replace("offline ", "off ").replace("online ", "on ") for n in names]
-        lines = [self.title, "  correct ratio (%), columns: " + ", ".join(names),
-                 " " * 33 + " ".join(f"{s[:10]:>10s}" for s in short)]  # fmt: skip
+        lines = [
+            self.title,
+            "  correct ratio (%), columns: " + ", ".join(names),
+            " " * 33 + " ".join(f"{s[:10]:>10s}" for s in short),
+        ]
         lines += self.per_rows
         lines.append(
             "  pooled"

@@ -212,7 +212,8 @@ class Query:
         T observed signatures (as scanned: mirrored for reverse-gear rows).
     correct_values : (C,) int64
     correct_offsets : (T+1,) int64
-        Correct map states of observation t: ``correct_values[correct_offsets[t]:correct_offsets[t+1]]``
+        Correct map states of observation t:
+        ``correct_values[correct_offsets[t]:correct_offsets[t+1]]``
         (may be empty: a tree that is in no map row side, e.g. a false detection).
     gear : (T,) int8
         Gear of each observation's row.

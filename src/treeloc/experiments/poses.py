@@ -198,7 +198,7 @@ def _slim(query: SurveyTrees) -> SurveyTrees:
     passes = [
         dataclasses.replace(
             p, point_index=e, point_s=z, point_lateral=z, point_height=z, point_slice=e
-        )  # fmt: skip
+        )
         for p in query.passes
     ]
     return dataclasses.replace(query, survey=survey, passes=passes)
@@ -227,8 +227,13 @@ def _cfg_key(cfg: TreelocConfig) -> str:
     return hashlib.sha1(repr(sorted(d.items())).encode()).hexdigest()[:10]
 
 
-def load_map(orchard_seed: int, small: bool, cfg: TreelocConfig, cache_dir: Path | None = None,
-             say: Say | None = None) -> TreeMap:  # fmt: skip
+def load_map(
+    orchard_seed: int,
+    small: bool,
+    cfg: TreelocConfig,
+    cache_dir: Path | None = None,
+    say: Say | None = None,
+) -> TreeMap:
     """The map of orchard ``orchard_seed`` (simulated map survey, seed 0), cached."""
 
     def make() -> TreeMap:
@@ -246,8 +251,15 @@ def load_map(orchard_seed: int, small: bool, cfg: TreelocConfig, cache_dir: Path
     return _cached(key, cache_dir, make)  # type: ignore[return-value]
 
 
-def load_case(scenario: str, orchard_seed: int, seed: int, small: bool, cfg: TreelocConfig,
-              cache_dir: Path | None = None, say: Say | None = None) -> PoseCase:  # fmt: skip
+def load_case(
+    scenario: str,
+    orchard_seed: int,
+    seed: int,
+    small: bool,
+    cfg: TreelocConfig,
+    cache_dir: Path | None = None,
+    say: Say | None = None,
+) -> PoseCase:
     """Simulate and map one query survey (cached)."""
 
     def make() -> PoseCase:
@@ -260,13 +272,20 @@ def load_case(scenario: str, orchard_seed: int, seed: int, small: bool, cfg: Tre
         p = sim.truth.passes
         tr = sim.truth.trees
         case = PoseCase(
-            scenario, orchard_seed, seed, _slim(query), tree_ready_times(query), sim.truth.frame,
+            scenario,
+            orchard_seed,
+            seed,
+            _slim(query),
+            tree_ready_times(query),
+            sim.truth.frame,
             np.column_stack([p["t_start"], p["t_end"]]).astype(np.float64),
             np.column_stack([tr["orchard_x"], tr["orchard_y"]]).astype(np.float64),
-        )  # fmt: skip
+        )
         if say is not None:
-            say(f"  {scenario} orchard {orchard_seed} seed {seed}: {len(query.trees)} trees, "
-                f"{len(query.passes)} row passes")  # fmt: skip
+            say(
+                f"  {scenario} orchard {orchard_seed} seed {seed}: {len(query.trees)} trees, "
+                f"{len(query.passes)} row passes"
+            )
         return case
 
     key = (scenario, orchard_seed, seed, "small" if small else "full", _cfg_key(cfg))
@@ -280,8 +299,13 @@ def evaluate_poses(tree_map: TreeMap, case: PoseCase, mode: Mode, cfg: TreelocCo
 
     q = case.query
     matches = localise_trees(tree_map, q, Mode(mode), cfg=cfg.localisation)
-    est = platform_poses(tree_map, q, matches, cfg.pose,
-                         ready_time=case.ready_time if Mode(mode) is Mode.ONLINE else None)  # fmt: skip
+    est = platform_poses(
+        tree_map,
+        q,
+        matches,
+        cfg.pose,
+        ready_time=case.ready_time if Mode(mode) is Mode.ONLINE else None,
+    )
     traj = q.survey.trajectory
     origin = np.asarray(q.survey.origin, dtype=np.float64)[:2]
     path_xy, path_yaw = pose_truth(case.frame, traj.time, traj.xyz[:, :2] + origin, traj.yaw)
@@ -296,9 +320,22 @@ def evaluate_poses(tree_map: TreeMap, case: PoseCase, mode: Mode, cfg: TreelocCo
     in_row = in_row_all[idx]
     coverage = float(in_row.sum() / max(int(in_row_all.sum()), 1))
     return PoseRun(
-        case.scenario, case.orchard_seed, case.seed, Mode(mode), ps.time, xy, path_xy[idx], err,
-        yaw_err, ps.std_m, in_row, coverage, int(in_row_all.sum()), est.n_restarts, path_xy,
-    )  # fmt: skip
+        case.scenario,
+        case.orchard_seed,
+        case.seed,
+        Mode(mode),
+        ps.time,
+        xy,
+        path_xy[idx],
+        err,
+        yaw_err,
+        ps.std_m,
+        in_row,
+        coverage,
+        int(in_row_all.sum()),
+        est.n_restarts,
+        path_xy,
+    )
 
 
 def _stats(name: str, mode: Mode, runs: Sequence[PoseRun]) -> PoseStats:
@@ -316,15 +353,26 @@ def _stats(name: str, mode: Mode, runs: Sequence[PoseRun]) -> PoseStats:
         return float(np.percentile(v, p)) if v.size else float("nan")
 
     return PoseStats(
-        name, mode, len(runs), q(e, 50), q(e, 95), q(y, 50), q(y, 95),
+        name,
+        mode,
+        len(runs),
+        q(e, 50),
+        q(e, 95),
+        q(y, 50),
+        q(y, 95),
         float(within.mean()) if within.size else float("nan"),
         float(within_row.mean()) if within_row.size else float("nan"),
         float(covered.sum() / n_in.sum()) if n_in.sum() > 0 else float("nan"),
-    )  # fmt: skip
+    )
 
 
-def run_poses(seeds: int = 2, small: bool = False, cache_dir: Path | None = None,
-              say: Say | None = None, cfg: TreelocConfig | None = None) -> PosesResult:  # fmt: skip
+def run_poses(
+    seeds: int = 2,
+    small: bool = False,
+    cache_dir: Path | None = None,
+    say: Say | None = None,
+    cfg: TreelocConfig | None = None,
+) -> PosesResult:
     """Poses of the repeat, reverse and kidnap surveys of ``seeds`` orchards, online and offline.
 
     Returns
@@ -361,9 +409,11 @@ TARGET_WITHIN = (0.60, 0.76)
 
 def format_poses(res: PosesResult) -> str:
     """The result as a table with the targets."""
-    head = (f"{'scenario':9s} {'mode':8s} {'n':>3s} {'median m':>9s} {'p95 m':>7s} "
-            f"{'yaw med deg':>11s} {'yaw p95 deg':>11s} {'<=1sigma':>8s} {'(in row)':>8s} "
-            f"{'in-row covered':>14s}")  # fmt: skip
+    head = (
+        f"{'scenario':9s} {'mode':8s} {'n':>3s} {'median m':>9s} {'p95 m':>7s} "
+        f"{'yaw med deg':>11s} {'yaw p95 deg':>11s} {'<=1sigma':>8s} {'(in row)':>8s} "
+        f"{'in-row covered':>14s}"
+    )
     lines = [
         f"Platform pose vs truth: {res.seeds} orchard(s) ({'small' if res.small else 'full'}); "
         "errors at in-row trajectory times; 1-sigma over all poses (and in-row only)",
@@ -376,8 +426,10 @@ def format_poses(res: PosesResult) -> str:
             f"{s.yaw_median_deg:11.3f} {s.yaw_p95_deg:11.3f} {100 * s.within_1sigma:7.1f}% "
             f"{100 * s.within_1sigma_in_row:7.1f}% {100 * s.coverage:13.1f}%"
         )
-    lines.append("targets: offline median <= 0.15 m, p95 <= 0.5 m; online median <= 0.3 m, "
-                 "p95 <= 1.0 m; >= 95% of in-row time covered; 60-76% within 1 sigma")  # fmt: skip
+    lines.append(
+        "targets: offline median <= 0.15 m, p95 <= 0.5 m; online median <= 0.3 m, "
+        "p95 <= 1.0 m; >= 95% of in-row time covered; 60-76% within 1 sigma"
+    )
     for s in res.stats:
         if s.scenario != "all":
             continue
@@ -388,15 +440,18 @@ def format_poses(res: PosesResult) -> str:
             "coverage": s.coverage >= TARGET_COVERAGE,
             "1-sigma": TARGET_WITHIN[0] <= s.within_1sigma <= TARGET_WITHIN[1],
         }
-        lines.append(f"  {s.mode.value}: " + ", ".join(f"{k} {'met' if v else 'NOT met'}"
-                                                      for k, v in ok.items()))  # fmt: skip
+        lines.append(
+            f"  {s.mode.value}: "
+            + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in ok.items())
+        )
     restarts = sum(r.n_restarts for r in res.runs if r.mode is Mode.ONLINE)
     lines.append(f"online filter restarts (localiser changed its mind): {restarts}")
     return "\n".join(lines)
 
 
-def plot_poses(res: PosesResult, tree_xy: NDArray[np.float64], path: Path, orchard_seed: int = 0
-               ) -> None:  # fmt: skip
+def plot_poses(
+    res: PosesResult, tree_xy: NDArray[np.float64], path: Path, orchard_seed: int = 0
+) -> None:
     """True and estimated paths over the map (top) and error with std_m along time (bottom)."""
     import matplotlib
 
@@ -405,8 +460,11 @@ def plot_poses(res: PosesResult, tree_xy: NDArray[np.float64], path: Path, orcha
 
     shown = []
     for scenario, seeds in POSE_SCENARIOS:
-        off = [r for r in res.runs if r.scenario == scenario and r.orchard_seed == orchard_seed
-               and r.seed == seeds[0]]  # fmt: skip
+        off = [
+            r
+            for r in res.runs
+            if r.scenario == scenario and r.orchard_seed == orchard_seed and r.seed == seeds[0]
+        ]
         if off:
             shown.append((scenario, {r.mode: r for r in off}))
     if not shown:
@@ -418,8 +476,14 @@ def plot_poses(res: PosesResult, tree_xy: NDArray[np.float64], path: Path, orcha
         ax.scatter(tree_xy[:, 0], tree_xy[:, 1], s=3, c="0.6", label="map trees")
         any_run = next(iter(by_mode.values()))
         for mode, r in by_mode.items():
-            ax.plot(r.xy[:, 0], r.xy[:, 1], ".", ms=1, color=colours[mode],
-                    label=f"{mode.value} estimate")  # fmt: skip
+            ax.plot(
+                r.xy[:, 0],
+                r.xy[:, 1],
+                ".",
+                ms=1,
+                color=colours[mode],
+                label=f"{mode.value} estimate",
+            )
         ax.plot(any_run.path_xy[:, 0], any_run.path_xy[:, 1], "k--", lw=0.8, label="true path")
         ax.set_aspect("equal")
         pad = 15.0
@@ -428,13 +492,18 @@ def plot_poses(res: PosesResult, tree_xy: NDArray[np.float64], path: Path, orcha
         ax.set_title(f"{scenario} (orchard {orchard_seed})")
         ax.legend(loc="best", fontsize=8, markerscale=8)
         ax = axes[1, c]
-        t0 = min(r.time[0] for r in by_mode.values() if r.time.size) if any(
-            r.time.size for r in by_mode.values()) else 0.0  # fmt: skip
+        t0 = (
+            min(r.time[0] for r in by_mode.values() if r.time.size)
+            if any(r.time.size for r in by_mode.values())
+            else 0.0
+        )
         for mode, r in by_mode.items():
-            ax.plot(r.time - t0, r.error_m, "-", color=colours[mode], lw=1,
-                    label=f"{mode.value} error")  # fmt: skip
-            ax.plot(r.time - t0, r.std_m, "--", color=colours[mode], lw=1,
-                    label=f"{mode.value} std_m")  # fmt: skip
+            ax.plot(
+                r.time - t0, r.error_m, "-", color=colours[mode], lw=1, label=f"{mode.value} error"
+            )
+            ax.plot(
+                r.time - t0, r.std_m, "--", color=colours[mode], lw=1, label=f"{mode.value} std_m"
+            )
         ax.set_xlabel("time (s)")
         ax.set_ylabel("position error (m)")
         ax.set_ylim(0, 1.0)
@@ -449,12 +518,16 @@ def write_poses(res: PosesResult, out: Path, tree_xy: NDArray[np.float64]) -> st
     """Write ``poses.txt``, ``poses.csv`` (pooled statistics) and ``poses.png``; the text."""
     text = format_poses(res)
     write_text(out / "poses.txt", text + "\n")
-    rows = ["scenario,mode,n_surveys,median_m,p95_m,yaw_median_deg,yaw_p95_deg,within_1sigma,"
-            "within_1sigma_in_row,coverage"]  # fmt: skip
+    rows = [
+        "scenario,mode,n_surveys,median_m,p95_m,yaw_median_deg,yaw_p95_deg,within_1sigma,"
+        "within_1sigma_in_row,coverage"
+    ]
     for s in res.stats:
-        rows.append(f"{s.scenario},{s.mode.value},{s.n_surveys},{s.median_m:.6f},{s.p95_m:.6f},"
-                    f"{s.yaw_median_deg:.6f},{s.yaw_p95_deg:.6f},{s.within_1sigma:.6f},"
-                    f"{s.within_1sigma_in_row:.6f},{s.coverage:.6f}")  # fmt: skip
+        rows.append(
+            f"{s.scenario},{s.mode.value},{s.n_surveys},{s.median_m:.6f},{s.p95_m:.6f},"
+            f"{s.yaw_median_deg:.6f},{s.yaw_p95_deg:.6f},{s.within_1sigma:.6f},"
+            f"{s.within_1sigma_in_row:.6f},{s.coverage:.6f}"
+        )
     write_text(out / "poses.csv", "\n".join(rows) + "\n")
     plot_poses(res, tree_xy, out / "poses.png")
     return text

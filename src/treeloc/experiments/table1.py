@@ -123,15 +123,22 @@ def run_table1(
 
 
 def format_table1(res: Table1Result) -> str:
-    head = f"{'survey / model':34s} {'trees':>6s} {'TP':>6s} {'FP':>4s} {'FN':>4s} {'merge':>5s} {'split':>5s} {'bnd.err':>7s} {'recall%':>8s} {'FP%':>5s} {'m+s%':>5s}"
+    head = f"{'survey / model':34s} " + " ".join(
+        f"{name:>{width}s}"
+        for name, width in (("trees", 6), ("TP", 6), ("FP", 4), ("FN", 4), ("merge", 5))
+        + (("split", 5), ("bnd.err", 7), ("recall%", 8), ("FP%", 5), ("m+s%", 5))
+    )
     lines = [head, "-" * len(head)]
     lines.append(
-        f"{'paper d1 (579 trees, by eye)':34s} {579:6d} {579:6d} {0:4d} {0:4d} {'-':>5s} {'-':>5s} {2:7d} {100.0:8.2f} {0.0:5.2f} {'-':>5s}"
+        f"{'paper d1 (579 trees, by eye)':34s} {579:6d} {579:6d} {0:4d} {0:4d} {'-':>5s} {'-':>5s} "
+        f"{2:7d} {100.0:8.2f} {0.0:5.2f} {'-':>5s}"
     )
     for key, c in res.counts.items():
         lines.append(
-            f"{key:34s} {c.truth_trees:6d} {c.true_positives:6d} {c.false_positives:4d} {c.false_negatives:4d} {c.merges:5d} {c.splits:5d} {c.boundary_errors:7d} "
-            f"{100 * c.recall:8.2f} {100 * c.false_positive_rate:5.2f} {100 * c.merge_split_rate:5.2f}"
+            f"{key:34s} {c.truth_trees:6d} {c.true_positives:6d} {c.false_positives:4d} "
+            f"{c.false_negatives:4d} {c.merges:5d} {c.splits:5d} {c.boundary_errors:7d} "
+            f"{100 * c.recall:8.2f} {100 * c.false_positive_rate:5.2f} "
+            f"{100 * c.merge_split_rate:5.2f}"
         )
     for scen, (found, total) in res.passes_found.items():
         lines.append(f"row sides found ({scen}): {found} of {total}")

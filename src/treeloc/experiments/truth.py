@@ -36,7 +36,8 @@ class TruthKeys:
     def same(
         self, other: TruthKeys, i: NDArray[np.int64], j: NDArray[np.int64]
     ) -> NDArray[np.bool_]:
-        """Whether detections ``i`` of self and ``j`` of other are the same tree seen from the same side."""
+        """Whether detections ``i`` of self and ``j`` of other are the same tree seen from the same
+        side."""
         return (
             (self.tree_id[i] >= 0)
             & (self.tree_id[i] == other.tree_id[j])
@@ -90,9 +91,12 @@ def assign_truth(
 
 
 def majority_label(
-    group: NDArray[np.integer], label: NDArray[np.integer], n_groups: int, min_points: int = 1,
+    group: NDArray[np.integer],
+    label: NDArray[np.integer],
+    n_groups: int,
+    min_points: int = 1,
     of_total: bool = False,
-) -> NDArray[np.int64]:  # fmt: skip
+) -> NDArray[np.int64]:
     """The most frequent non-negative label in each group (ties: the smallest label).
 
     Parameters

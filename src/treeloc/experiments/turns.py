@@ -213,9 +213,16 @@ def score_turns(
             cfg = LocaliserConfig(direction=DirectionModel.MIRRORED, transitions=v.transitions)
             gear = q.gear if v.direction is Direction.KNOWN else None
             m = localise(
-                v.mode, states.heights, states.row_starts, query.heights, lik, cfg,
-                gear=gear, turns=turns, geometry=geometry,
-            )  # fmt: skip
+                v.mode,
+                states.heights,
+                states.row_starts,
+                query.heights,
+                lik,
+                cfg,
+                gear=gear,
+                turns=turns,
+                geometry=geometry,
+            )
             out.append(
                 SurveyScore(label, v.name, query.is_correct(m.tree), query.scorable, after, start)
             )
@@ -284,7 +291,8 @@ class TurnsResult:
                 for k in ("after_turn", "overall", "start_1_5", "start_6_10", "kidnap_6_10")
             ]
             lines.append(
-                f"{v:24s} {cells[0]:>19s} {cells[1]:>13s} {cells[2]:>10s} {cells[3]:>11s} {cells[4]:>12s}"
+                f"{v:24s} {cells[0]:>19s} {cells[1]:>13s} {cells[2]:>10s} {cells[3]:>11s} "
+                f"{cells[4]:>12s}"
             )
         on = tab.get(TurnVariant(Transitions.TURN, Mode.ONLINE, Direction.KNOWN).name)
         if on is not None:

@@ -174,7 +174,9 @@ def resolve_output(target: str | Path, overwrite: bool = False, stream: bool = F
         # /dev/stdout, /dev/fd/N, /proc/self/fd/N: the user means the open descriptor, never
         # the file (or pipe) behind it, which must not be replaced.
         if not stream:
-            raise InputError(given, "names an open file descriptor (like stdout); this output needs a file name")  # fmt: skip
+            raise InputError(
+                given, "names an open file descriptor (like stdout); this output needs a file name"
+            )
         return Output(given, given, True)
     real = Path(os.path.realpath(given))
     try:
@@ -585,7 +587,8 @@ def atomic_dir(
     ``target`` removes (or puts back, if the target is missing). An existing non-empty folder
     needs ``overwrite``: the files the new folder holds replace theirs, and every other entry of
     the old folder is kept (hard-linked into the new one before the swap), except top-level
-    entries matching a glob pattern in ``replaces`` (what the writer owns in any variant). The swap itself is
+    entries matching a glob pattern in ``replaces`` (what the writer owns in any variant). The swap
+    itself is
     one atomic exchange on Linux, two renames elsewhere.
     """
     real = check_output_dir(target, overwrite)  # also clears what killed runs left

@@ -340,12 +340,17 @@ class BagReport:
             )
             out.append(f"  {name}  {typ}  {n} messages{mark}")
         if self.scan_topic:
-            out.append(f"scans: {self.scan_topic} ({self.scan_type}), {self.n_scans} messages, "
-                       f"frame {', '.join(self.scan_frames) or '?'}, "
-                       f"time {self.scan_span[0]:.3f} .. {self.scan_span[1]:.3f} s")  # fmt: skip
+            out.append(
+                f"scans: {self.scan_topic} ({self.scan_type}), {self.n_scans} messages, "
+                f"frame {', '.join(self.scan_frames) or '?'}, "
+                f"time {self.scan_span[0]:.3f} .. {self.scan_span[1]:.3f} s"
+            )
         if self.pose_source:
-            out.append(f"poses: {self.pose_source} {self.pose_topic}, {self.odom_frame} -> {self.body_frame}, "
-                       f"{self.n_poses} poses, time {self.pose_span[0]:.3f} .. {self.pose_span[1]:.3f} s")  # fmt: skip
+            out.append(
+                f"poses: {self.pose_source} {self.pose_topic}, {self.odom_frame} -> "
+                f"{self.body_frame}, "
+                f"{self.n_poses} poses, time {self.pose_span[0]:.3f} .. {self.pose_span[1]:.3f} s"
+            )
         if self.static_edges:
             out.append(
                 "static transforms: " + ", ".join(f"{a} -> {b}" for a, b in self.static_edges)
@@ -353,12 +358,14 @@ class BagReport:
         for frame, m in self.mounting.items():
             out.append(
                 f"mounting ({self.mounting_source}): {self.body_frame} -> {frame}: "
-                f"x {m[0]:.3f} y {m[1]:.3f} z {m[2]:.3f} m, roll {m[3]:.4f} pitch {m[4]:.4f} yaw {m[5]:.4f} rad"
+                f"x {m[0]:.3f} y {m[1]:.3f} z {m[2]:.3f} m, roll {m[3]:.4f} pitch {m[4]:.4f} yaw "
+                f"{m[5]:.4f} rad"
             )
         if self.n_beams:
             out.append(
                 f"returns: {self.n_points:,} points placed of {self.n_beams:,} "
-                f"({self.n_no_return:,} no return, {self.n_outside_poses:,} outside the poses' time span)"
+                f"({self.n_no_return:,} no return, {self.n_outside_poses:,} outside the poses' "
+                "time span)"
             )
             side = "right" if self.sensor_side > 0 else "left"
             out.append(f"sensor side: {side} ({self.sensor_side_basis})")
@@ -681,9 +688,16 @@ class _Placer:
         np.cumsum(np.concatenate([g[2] for g in groups]), out=start[1:])
         ranges = np.concatenate([g[3] for g in groups]).astype(np.float32, copy=False)
         xyz, tt, no_return, outside = place_laser_scans(
-            stamps, *(np.ascontiguousarray(params[:, c]) for c in (0, 2, 3, 5, 6)), start, ranges,
-            self.track.time, self.table, rot, trans, self.origin,
-        )  # fmt: skip
+            stamps,
+            *(np.ascontiguousarray(params[:, c]) for c in (0, 2, 3, 5, 6)),
+            start,
+            ranges,
+            self.track.time,
+            self.table,
+            rot,
+            trans,
+            self.origin,
+        )
         self.report.n_beams += int(ranges.size)
         self.report.n_no_return += int(no_return)
         self.report.n_outside_poses += int(outside)

@@ -70,7 +70,8 @@ def _survey_lines(s: Survey) -> list[str]:
     return [
         f"points: {len(s):,}, time {_span(s.gps_time)}",
         f"poses: {len(traj):,} at {rate:.1f} Hz, time {_span(traj.time)}",
-        f"extent: x {lo[0]:.2f} .. {hi[0]:.2f}, y {lo[1]:.2f} .. {hi[1]:.2f}, z {lo[2]:.2f} .. {hi[2]:.2f} m",
+        f"extent: x {lo[0]:.2f} .. {hi[0]:.2f}, y {lo[1]:.2f} .. {hi[1]:.2f}, z {lo[2]:.2f} .. "
+        f"{hi[2]:.2f} m",
         f"sensor side: {'right' if s.sensor_side > 0 else 'left'}",
     ]
 

@@ -87,8 +87,23 @@ _GPKG_APPLICATION_ID = 0x47504B47
 _REQUIRED = ("trees", "side_trees", "rows", "signatures", "metadata", "surveys", "history")
 _REQUIRED_V1 = ("trees", "rows", "signatures", "metadata")
 #: side_trees columns in file order (TREE_COLUMNS with ``index`` named ``row_index``)
-_SIDE_COLUMNS = ("tree_id", "plant_id", "row_id", "row_index", "x", "y", "width", "height", "volume",
-                 "n_points", "small", "time", "s_m", "slice_start", "slice_stop")  # fmt: skip
+_SIDE_COLUMNS = (
+    "tree_id",
+    "plant_id",
+    "row_id",
+    "row_index",
+    "x",
+    "y",
+    "width",
+    "height",
+    "volume",
+    "n_points",
+    "small",
+    "time",
+    "s_m",
+    "slice_start",
+    "slice_stop",
+)
 _ROW_FILE_COLUMNS = (*ROW_COLUMNS, "line_id", "line_side")
 _NOW = "strftime('%Y-%m-%dT%H:%M:%fZ','now')"
 
@@ -205,26 +220,61 @@ def _write_layers(tmp: Path, m: TreeMap) -> None:
         else [np.array([[a, b], [c, d]]) for a, b, c, d in zip(r.x0, r.y0, r.x1, r.y1, strict=True)]
     )
     layers = [
-        ("trees", "Point", _points(p.x, p.y), {c: p.column(c).astype(object) if c == "status" else p.column(c) for c in PLANT_COLUMNS},
-         "one point per plant (physical tree) at its trunk"),
-        ("side_trees", "Point", _points(t.x, t.y),
-         {c: (t.column("index") if c == "row_index" else t.column(c)) for c in _SIDE_COLUMNS},
-         "one point per tree per row side (localisation state) at its trunk estimate"),
-        ("rows", "LineString", _lines(rows_paths), {c: r.column(c) for c in _ROW_FILE_COLUMNS},
-         "row passes: smoothed vehicle path in scanning order"),
-        ("lines", "LineString", _lines([np.array([[a, b], [c, d]]) for a, b, c, d in zip(ln.x0, ln.y0, ln.x1, ln.y1, strict=True)]),
-         {c: ln.column(c) for c in LINE_COLUMNS}, "lines of trees: the axis along_m is measured on"),
-    ]  # fmt: skip
+        (
+            "trees",
+            "Point",
+            _points(p.x, p.y),
+            {
+                c: p.column(c).astype(object) if c == "status" else p.column(c)
+                for c in PLANT_COLUMNS
+            },
+            "one point per plant (physical tree) at its trunk",
+        ),
+        (
+            "side_trees",
+            "Point",
+            _points(t.x, t.y),
+            {c: (t.column("index") if c == "row_index" else t.column(c)) for c in _SIDE_COLUMNS},
+            "one point per tree per row side (localisation state) at its trunk estimate",
+        ),
+        (
+            "rows",
+            "LineString",
+            _lines(rows_paths),
+            {c: r.column(c) for c in _ROW_FILE_COLUMNS},
+            "row passes: smoothed vehicle path in scanning order",
+        ),
+        (
+            "lines",
+            "LineString",
+            _lines(
+                [
+                    np.array([[a, b], [c, d]])
+                    for a, b, c, d in zip(ln.x0, ln.y0, ln.x1, ln.y1, strict=True)
+                ]
+            ),
+            {c: ln.column(c) for c in LINE_COLUMNS},
+            "lines of trees: the axis along_m is measured on",
+        ),
+    ]
     with warnings.catch_warnings():
         # A survey frame may have no known CRS: the layers then use the undefined Cartesian SRS.
         warnings.filterwarnings("ignore", message=".*'crs' was not provided.*")
         for k, (name, gtype, geom, fields, description) in enumerate(layers):
             pyogrio.raw.write(
-                str(tmp), geom, list(fields.values()), list(fields), layer=name, driver="GPKG",
-                geometry_type=gtype, crs=m.crs, append=k > 0, layer_options=layer_opts,
+                str(tmp),
+                geom,
+                list(fields.values()),
+                list(fields),
+                layer=name,
+                driver="GPKG",
+                geometry_type=gtype,
+                crs=m.crs,
+                append=k > 0,
+                layer_options=layer_opts,
                 dataset_metadata=dataset_meta if k == 0 else None,
                 layer_metadata={"DESCRIPTION": description},
-            )  # fmt: skip
+            )
 
 
 def _create_tables(conn: sqlite3.Connection) -> None:
@@ -235,38 +285,48 @@ def _create_tables(conn: sqlite3.Connection) -> None:
         'CREATE INDEX "side_trees_row" ON "side_trees" ("row_id", "row_index")',
         'CREATE UNIQUE INDEX "rows_row_id" ON "rows" ("row_id")',
         'CREATE UNIQUE INDEX "lines_line_id" ON "lines" ("line_id")',
-        "CREATE TABLE signatures (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, tree_id INTEGER NOT NULL UNIQUE, "
+        "CREATE TABLE signatures (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, tree_id INTEGER "
+        "NOT NULL UNIQUE, "
         "n_slices INTEGER NOT NULL, height BLOB NOT NULL, volume BLOB NOT NULL)",
-        "CREATE TABLE row_slices (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, row_id INTEGER NOT NULL UNIQUE, "
+        "CREATE TABLE row_slices (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, row_id INTEGER "
+        "NOT NULL UNIQUE, "
         "s0_m REAL, slice_width_m REAL, n_slices INTEGER, height BLOB, volume BLOB)",
-        "CREATE TABLE match_likelihood (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, name TEXT NOT NULL UNIQUE, value TEXT)",
-        "CREATE TABLE metadata (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, key TEXT NOT NULL UNIQUE, value TEXT)",
-        "CREATE TABLE surveys (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, survey_id INTEGER NOT NULL UNIQUE, "
-        "kind TEXT, recorded_utc DATETIME, fingerprint TEXT, inputs TEXT, n_observed INTEGER, n_recorded INTEGER, "
+        "CREATE TABLE match_likelihood (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, name TEXT "
+        "NOT NULL UNIQUE, value TEXT)",
+        "CREATE TABLE metadata (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, key TEXT NOT NULL "
+        "UNIQUE, value TEXT)",
+        "CREATE TABLE surveys (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, survey_id INTEGER "
+        "NOT NULL UNIQUE, "
+        "kind TEXT, recorded_utc DATETIME, fingerprint TEXT, inputs TEXT, n_observed INTEGER, "
+        "n_recorded INTEGER, "
         "n_new INTEGER, n_missing INTEGER, forced BOOLEAN, time_start REAL, time_end REAL)",
         "CREATE TABLE history (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, "
         'plant_id INTEGER NOT NULL REFERENCES "trees" ("plant_id"), '
         "survey_id INTEGER NOT NULL REFERENCES surveys (survey_id), tree_id INTEGER NOT NULL, "
         "time REAL, height REAL, width REAL, volume REAL, probability REAL, x REAL, y REAL)",
         # one row per observation, with its survey's date and its plant's status
-        'CREATE VIEW plant_history AS SELECT h.fid AS fid, h.plant_id AS plant_id, h.survey_id AS survey_id, '
+        "CREATE VIEW plant_history AS SELECT h.fid AS fid, h.plant_id AS plant_id, h.survey_id AS "
+        "survey_id, "
         "s.recorded_utc AS recorded_utc, h.tree_id AS tree_id, h.time AS time, h.height AS height, "
         "h.width AS width, h.volume AS volume, h.probability AS probability, p.status AS status "
-        'FROM history h JOIN surveys s ON s.survey_id = h.survey_id JOIN "trees" p ON p.plant_id = h.plant_id',
+        'FROM history h JOIN surveys s ON s.survey_id = h.survey_id JOIN "trees" p ON p.plant_id = '
+        "h.plant_id",
         # one row per plant: its latest observation (a one-to-one join to the trees layer)
-        'CREATE VIEW plant_latest AS SELECT p.fid AS fid, p.plant_id AS plant_id, h.survey_id AS survey_id, '
+        "CREATE VIEW plant_latest AS SELECT p.fid AS fid, p.plant_id AS plant_id, h.survey_id AS "
+        "survey_id, "
         "s.recorded_utc AS recorded_utc, h.height AS height, h.width AS width, h.volume AS volume, "
         'h.probability AS probability, p.status AS status FROM "trees" p '
         "JOIN history h ON h.fid = (SELECT h2.fid FROM history h2 WHERE h2.plant_id = p.plant_id "
         "ORDER BY h2.survey_id DESC, h2.probability DESC LIMIT 1) "
         "JOIN surveys s ON s.survey_id = h.survey_id",
-    ]  # fmt: skip
+    ]
     for statement in ddl:
         conn.execute(statement)
     for table, description in (
         (
             "signatures",
-            "per side tree: height and volume signatures (float32 little-endian, one value per slice)",
+            "per side tree: height and volume signatures (float32 little-endian, one value per "
+            "slice)",
         ),
         ("row_slices", "per row pass: slice height and volume profiles"),
         (
@@ -331,9 +391,11 @@ def _insert_signatures(conn: sqlite3.Connection, t: TreeTable) -> None:
     lengths = np.diff(h.offsets).tolist()
     conn.executemany(
         "INSERT INTO signatures (tree_id, n_slices, height, volume) VALUES (?, ?, ?, ?)",
-        ((tid, n, hb[ho[k] : ho[k + 1]], vb[vo[k] : vo[k + 1]])
-         for k, (tid, n) in enumerate(zip(t.tree_id.tolist(), lengths, strict=True))),
-    )  # fmt: skip
+        (
+            (tid, n, hb[ho[k] : ho[k + 1]], vb[vo[k] : vo[k + 1]])
+            for k, (tid, n) in enumerate(zip(t.tree_id.tolist(), lengths, strict=True))
+        ),
+    )
 
 
 def _write(tmp: Path, m: TreeMap) -> None:
@@ -347,10 +409,20 @@ def _write(tmp: Path, m: TreeMap) -> None:
             _create_tables(conn)
             _insert_signatures(conn, m.trees)
             conn.executemany(
-                "INSERT INTO row_slices (row_id, s0_m, slice_width_m, n_slices, height, volume) VALUES (?, ?, ?, ?, ?, ?)",
-                ((int(rid), d.s0_m, d.slice_width_m, int(d.height.shape[0]), _blob(d.height), _blob(d.volume))
-                 for rid, d in m.rows.slices.items()),
-            )  # fmt: skip
+                "INSERT INTO row_slices (row_id, s0_m, slice_width_m, n_slices, height, volume) "
+                "VALUES (?, ?, ?, ?, ?, ?)",
+                (
+                    (
+                        int(rid),
+                        d.s0_m,
+                        d.slice_width_m,
+                        int(d.height.shape[0]),
+                        _blob(d.height),
+                        _blob(d.volume),
+                    )
+                    for rid, d in m.rows.slices.items()
+                ),
+            )
             conn.executemany(
                 "INSERT INTO match_likelihood (name, value) VALUES (?, ?)",
                 _json_items(m.likelihood.to_table()),
@@ -472,7 +544,8 @@ def _read(conn: sqlite3.Connection, version: int, with_history: bool) -> dict[st
     if version == 1:
         trees = _columns(
             conn,
-            f'SELECT {", ".join(chr(34) + f + chr(34) for f in TREE_COLUMNS)} FROM trees ORDER BY row_id, "index"',
+            f"SELECT {', '.join(chr(34) + f + chr(34) for f in TREE_COLUMNS)} FROM trees ORDER BY "
+            'row_id, "index"',
             TREE_COLUMNS,
         )
     else:
@@ -572,26 +645,44 @@ def read_map(path: str | Path, history: bool = True) -> TreeMap:
         rows = RowTable.from_columns(data["rows"], tuple(data["paths"]), data["slices"])
         if len(rows.paths) != len(rows):
             raise ValueError("row passes and their geometries differ in number")
-        base = TreeMap(trees=trees, rows=rows, likelihood=lik, config=config, provenance=metadata,
-                       crs=str(crs) if crs is not None else None)  # fmt: skip
+        base = TreeMap(
+            trees=trees,
+            rows=rows,
+            likelihood=lik,
+            config=config,
+            provenance=metadata,
+            crs=str(crs) if crs is not None else None,
+        )
         if version == 1:
             inputs = metadata.get("inputs", [])
-            surveys = SurveyTable.from_columns({
-                "survey_id": [0], "kind": ["map"], "recorded_utc": [_iso(metadata.get("created_unix"))], "fingerprint": [survey_fingerprint(inputs)],
-                "inputs": [json.dumps(inputs)], "n_observed": [len(trees)], "n_recorded": [len(trees)],
-                "n_new": [0], "n_missing": [0], "forced": [False],
-                "time_start": [float(rows.t_start.min())], "time_end": [float(rows.t_end.max())],
-            })  # fmt: skip
+            surveys = SurveyTable.from_columns(
+                {
+                    "survey_id": [0],
+                    "kind": ["map"],
+                    "recorded_utc": [_iso(metadata.get("created_unix"))],
+                    "fingerprint": [survey_fingerprint(inputs)],
+                    "inputs": [json.dumps(inputs)],
+                    "n_observed": [len(trees)],
+                    "n_recorded": [len(trees)],
+                    "n_new": [0],
+                    "n_missing": [0],
+                    "forced": [False],
+                    "time_start": [float(rows.t_start.min())],
+                    "time_end": [float(rows.t_end.max())],
+                }
+            )
             legacy = dataclasses.replace(base, surveys=surveys).with_plants()
             return legacy if history else dataclasses.replace(legacy, history=None)
         plants = PlantTable.from_columns(data["plants"])
         if np.any(~np.isin(trees.plant_id, plants.plant_id)):
             raise ValueError("a side tree names a plant the map does not have")
         return dataclasses.replace(
-            base, plants=plants, lines=LineTable.from_columns(data["lines"]),
+            base,
+            plants=plants,
+            lines=LineTable.from_columns(data["lines"]),
             surveys=SurveyTable.from_columns(data["surveys"]),
             history=HistoryTable.from_columns(data["history"]) if history else None,
-        )  # fmt: skip
+        )
     except (ValueError, TypeError, KeyError, IndexError) as exc:
         raise InputError(
             p, f"corrupt map ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
@@ -610,7 +701,8 @@ def read_history(path: str | Path, plant_id: int | None = None) -> HistoryTable:
             args: tuple[int, ...] = () if plant_id is None else (int(plant_id),)
             try:
                 rows = conn.execute(
-                    f"SELECT {', '.join(HISTORY_COLUMNS)} FROM history{where} ORDER BY plant_id, survey_id, fid",
+                    f"SELECT {', '.join(HISTORY_COLUMNS)} FROM history{where} ORDER BY plant_id, "
+                    "survey_id, fid",
                     args,
                 ).fetchall()
                 if plant_id is not None and not rows:
@@ -682,7 +774,8 @@ def update_likelihood(
                     _json_items(likelihood),
                 )
                 conn.executemany(
-                    "INSERT INTO metadata (key, value) VALUES (?, ?) ON CONFLICT(key) DO UPDATE SET value = excluded.value",
+                    "INSERT INTO metadata (key, value) VALUES (?, ?) ON CONFLICT(key) DO UPDATE "
+                    "SET value = excluded.value",
                     ((k, json.dumps(v)) for k, v in extra_metadata.items()),
                 )
         finally:
@@ -738,18 +831,30 @@ def _apply(conn: sqlite3.Connection, u: Any, survey: Mapping[str, object], srs_i
         cols = ["geom", *PLANT_COLUMNS]
         conn.executemany(
             f'INSERT INTO "trees" ({", ".join(cols)}) VALUES ({", ".join("?" * len(cols))})',
-            [(_point_blob(float(p.x[k]), float(p.y[k]), srs_id), *[p.column(c)[k].item() for c in PLANT_COLUMNS])
-             for k in range(len(p))],
-        )  # fmt: skip
+            [
+                (
+                    _point_blob(float(p.x[k]), float(p.y[k]), srs_id),
+                    *[p.column(c)[k].item() for c in PLANT_COLUMNS],
+                )
+                for k in range(len(p))
+            ],
+        )
     t: TreeTable = u.new_trees
     if len(t):
         cols = ["geom", *_SIDE_COLUMNS]
         conn.executemany(
-            f'INSERT INTO side_trees ({", ".join(cols)}) VALUES ({", ".join("?" * len(cols))})',
-            [(_point_blob(float(t.x[k]), float(t.y[k]), srs_id),
-              *[(t.column("index") if c == "row_index" else t.column(c))[k].item() for c in _SIDE_COLUMNS])
-             for k in range(len(t))],
-        )  # fmt: skip
+            f"INSERT INTO side_trees ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})",
+            [
+                (
+                    _point_blob(float(t.x[k]), float(t.y[k]), srs_id),
+                    *[
+                        (t.column("index") if c == "row_index" else t.column(c))[k].item()
+                        for c in _SIDE_COLUMNS
+                    ],
+                )
+                for k in range(len(t))
+            ],
+        )
         _insert_signatures(conn, t)
     for row, ids in u.row_orders.items():
         conn.executemany(
@@ -769,15 +874,19 @@ def _apply(conn: sqlite3.Connection, u: Any, survey: Mapping[str, object], srs_i
     for table in ("trees", "side_trees"):
         if (table == "trees" and len(p)) or (table == "side_trees" and len(t)):
             conn.execute(
-                f'UPDATE gpkg_contents SET min_x = (SELECT MIN(x) FROM "{table}"), max_x = (SELECT MAX(x) FROM "{table}"), '
-                f'min_y = (SELECT MIN(y) FROM "{table}"), max_y = (SELECT MAX(y) FROM "{table}") WHERE table_name = ?',
+                f'UPDATE gpkg_contents SET min_x = (SELECT MIN(x) FROM "{table}"), max_x = (SELECT '
+                f'MAX(x) FROM "{table}"), '
+                f'min_y = (SELECT MIN(y) FROM "{table}"), max_y = (SELECT MAX(y) FROM "{table}") '
+                "WHERE table_name = ?",
                 (table,),
             )
     conn.execute(
         f"UPDATE gpkg_contents SET last_change = {_NOW} WHERE table_name IN "
-        "('trees', 'side_trees', 'rows', 'signatures', 'surveys', 'history', 'plant_history', 'plant_latest')"
+        "('trees', 'side_trees', 'rows', 'signatures', 'surveys', 'history', 'plant_history', "
+        "'plant_latest')"
     )
     conn.execute(
-        "INSERT INTO metadata (key, value) VALUES ('last_update', ?) ON CONFLICT(key) DO UPDATE SET value = excluded.value",
+        "INSERT INTO metadata (key, value) VALUES ('last_update', ?) ON CONFLICT(key) DO UPDATE "
+        "SET value = excluded.value",
         (json.dumps({"survey_id": int(u.survey_id), "recorded_utc": survey["recorded_utc"]}),),
     )

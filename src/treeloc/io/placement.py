@@ -23,7 +23,8 @@ from numpy.typing import NDArray
 def pose_table(
     time: NDArray[np.float64], xyz: NDArray[np.float64], quat: NDArray[np.float64]
 ) -> NDArray[np.float64]:
-    """(M-1, 13) per-interval rows: ``x_k`` (3), ``x_k+1 - x_k`` (3), ``q_k`` (4, xyzw), ``w_k`` (3)."""
+    """(M-1, 13) per-interval rows: ``x_k`` (3), ``x_k+1 - x_k`` (3), ``q_k`` (4, xyzw), ``w_k``
+    (3)."""
     from scipy.spatial.transform import Rotation
 
     rot = Rotation.from_quat(quat)
@@ -73,8 +74,21 @@ def _place(pose_t, table, k, t, bx, by, bz, origin, out, j):
 
 
 @nb.njit(cache=True)
-def place_laser_scans(stamp, angle_min, angle_inc, time_inc, range_min, range_max, start, ranges,
-                      pose_t, table, mount_r, mount_t, origin):  # fmt: skip
+def place_laser_scans(
+    stamp,
+    angle_min,
+    angle_inc,
+    time_inc,
+    range_min,
+    range_max,
+    start,
+    ranges,
+    pose_t,
+    table,
+    mount_r,
+    mount_t,
+    origin,
+):
     """Place LaserScan returns.
 
     Parameters

@@ -117,7 +117,8 @@ def _loadtxt(
 
 
 def trajectory_form(path: str | Path) -> str:
-    """Which accepted form a trajectory file is in (``TUM``, ``CSV (yaw)``, ``CSV (qx,qy,qz,qw)``)."""
+    """Which accepted form a trajectory file is in (``TUM``, ``CSV (yaw)``,
+    ``CSV (qx,qy,qz,qw)``)."""
     path = Path(path)
     lines = _text(path).split("\n")
     first = _first_data_line(lines)

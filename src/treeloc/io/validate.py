@@ -80,10 +80,18 @@ def read_las(path: Path) -> Any:
     if not head.startswith(_LAS_SIGNATURE):
         raise InputError(path, "not a LAS/LAZ file (it does not start with 'LASF')")
     if len(head) < _LAS_MIN_HEADER_BYTES:
-        raise InputError(path, f"truncated or incomplete file (only {size} bytes: the LAS header alone needs {_LAS_MIN_HEADER_BYTES})")  # fmt: skip
+        raise InputError(
+            path,
+            f"truncated or incomplete file (only {size} bytes: the LAS header alone needs "
+            f"{_LAS_MIN_HEADER_BYTES})",
+        )
     offset_to_points = struct.unpack_from("<I", head, 96)[0]
     if size < offset_to_points:
-        raise InputError(path, f"truncated or incomplete file ({size} bytes; its header says the points start at byte {offset_to_points})")  # fmt: skip
+        raise InputError(
+            path,
+            f"truncated or incomplete file ({size} bytes; its header says the points start at byte "
+            f"{offset_to_points})",
+        )
     try:
         with laspy.open(path) as reader:
             header = reader.header
@@ -95,12 +103,20 @@ def read_las(path: Path) -> Any:
     if not compressed:
         expected = offset_to_points + n_promised * fmt.size
         if size < expected:
-            raise InputError(path, f"truncated or incomplete file ({size} bytes; its header promises {n_promised} points, {expected} bytes)")  # fmt: skip
+            raise InputError(
+                path,
+                f"truncated or incomplete file ({size} bytes; its header promises {n_promised} "
+                f"points, {expected} bytes)",
+            )
     try:
         las = laspy.read(path)
     except Exception as exc:  # noqa: BLE001  (lazrs/laspy errors have no common base)
         if compressed:
-            raise InputError(path, f"truncated or incomplete file (its header promises {n_promised} points; the compressed point data ends early or is damaged)") from None  # fmt: skip
+            raise InputError(
+                path,
+                f"truncated or incomplete file (its header promises {n_promised} points; the "
+                "compressed point data ends early or is damaged)",
+            ) from None
         raise InputError(path, f"not a readable LAS/LAZ file ({_short(exc)})") from None
     if len(las.points) == 0:
         raise InputError(path, "holds no points")
@@ -121,11 +137,21 @@ def check_las_header(path: Path, scales: NDArray[np.float64], offsets: NDArray[n
     for k in range(3):
         s, o = float(scales[k]), float(offsets[k])
         if not math.isfinite(s) or s <= 0:
-            raise InputError(path, f"the LAS header's {axes[k]} scale is {num(s)}: it must be a positive number of metres per unit (usually 0.001)")  # fmt: skip
+            raise InputError(
+                path,
+                f"the LAS header's {axes[k]} scale is {num(s)}: it must be a positive number of "
+                "metres per unit (usually 0.001)",
+            )
         if s > MAX_LAS_SCALE_M:
-            raise InputError(path, f"the LAS header's {axes[k]} scale is {num(s)} m: coarser than {num(MAX_LAS_SCALE_M)} m cannot resolve trees (usually 0.001)")  # fmt: skip
+            raise InputError(
+                path,
+                f"the LAS header's {axes[k]} scale is {num(s)} m: coarser than "
+                f"{num(MAX_LAS_SCALE_M)} m cannot resolve trees (usually 0.001)",
+            )
         if not math.isfinite(o) or abs(o) > MAX_COORDINATE_M:
-            raise InputError(path, f"the LAS header's {axes[k]} offset is {num(o)}: not a coordinate in metres")  # fmt: skip
+            raise InputError(
+                path, f"the LAS header's {axes[k]} offset is {num(o)}: not a coordinate in metres"
+            )
 
 
 def check_points(path: Path, xyz: NDArray[np.float64], origin: NDArray[np.float64]) -> None:
@@ -140,9 +166,17 @@ def check_points(path: Path, xyz: NDArray[np.float64], origin: NDArray[np.float6
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         raise InputError(path, "coordinates hold NaN or inf")
     if max(np.abs(lo).max(), np.abs(hi).max()) > MAX_COORDINATE_M:
-        raise InputError(path, f"coordinates reach ({_numbers(np.where(np.abs(lo) > np.abs(hi), lo, hi))}) m: the LAS header's scale or offset is wrong")  # fmt: skip
+        raise InputError(
+            path,
+            f"coordinates reach ({_numbers(np.where(np.abs(lo) > np.abs(hi), lo, hi))}) m: the LAS "
+            "header's scale or offset is wrong",
+        )
     if float((hi - lo).max()) < MIN_POINT_SPREAD_M:
-        raise InputError(path, f"all {xyz.shape[0]} points are at one spot ({_numbers(lo)}): the coordinates are unset (or a LAS header's scale is 0)")  # fmt: skip
+        raise InputError(
+            path,
+            f"all {xyz.shape[0]} points are at one spot ({_numbers(lo)}): the coordinates are "
+            "unset (or a LAS header's scale is 0)",
+        )
 
 
 def check_points_near_trajectory(
@@ -158,7 +192,11 @@ def check_points_near_trajectory(
     far = np.any((xyz[:, :2] < lo) | (xyz[:, :2] > hi), axis=1)
     n = int(far.sum())
     if n:
-        raise InputError(points_path, f"{n} of {xyz.shape[0]} points lie more than {num(MAX_POINT_DISTANCE_M)} m from the trajectory in {traj_path.name}: are both in the same frame?")  # fmt: skip
+        raise InputError(
+            points_path,
+            f"{n} of {xyz.shape[0]} points lie more than {num(MAX_POINT_DISTANCE_M)} m from the "
+            f"trajectory in {traj_path.name}: are both in the same frame?",
+        )
 
 
 # ---------------------------------------------------------------- trajectories
@@ -191,7 +229,9 @@ def number_table_error(
                 return InputError(path, f"line {lineno} is not text (bytes that are not UTF-8)")
             fields = line.rstrip("\r\n").split(delimiter)
             if len(fields) != n_fields:
-                return InputError(path, f"line {lineno} has {len(fields)} fields; {fields_of} has {n_fields}")  # fmt: skip
+                return InputError(
+                    path, f"line {lineno} has {len(fields)} fields; {fields_of} has {n_fields}"
+                )
             for k, f in enumerate(fields, start=1):
                 try:
                     float(f)
@@ -211,7 +251,10 @@ def check_trajectory(path: Path, traj: Trajectory) -> None:
     spread = float(np.ptp(xy, axis=0).max())
     if spread < MIN_TRAJECTORY_SPREAD_M:
         duration = float(traj.time[-1] - traj.time[0])
-        raise InputError(path, f"the vehicle did not move (its positions span {spread:.2f} m over {duration:.1f} s)")  # fmt: skip
+        raise InputError(
+            path,
+            f"the vehicle did not move (its positions span {spread:.2f} m over {duration:.1f} s)",
+        )
     yaw = traj.yaw
     span = float(np.ptp(yaw))
     if span <= 2 * np.pi + 0.1:
@@ -221,7 +264,11 @@ def check_trajectory(path: Path, traj: Trajectory) -> None:
     if as_rad is None or as_deg is None:
         return  # too little motion to tell
     if as_rad > DEGREES_MISFIT_RAD and as_deg < RADIANS_FIT_RAD:
-        raise InputError(path, f"yaw spans {span:.1f} (more than 2 pi) and follows the direction of travel only when read as degrees: yaw must be in radians")  # fmt: skip
+        raise InputError(
+            path,
+            f"yaw spans {span:.1f} (more than 2 pi) and follows the direction of travel only when "
+            "read as degrees: yaw must be in radians",
+        )
 
 
 def _heading_misfit(
@@ -265,10 +312,23 @@ def no_trees_error(
     if not result.passes:
         traj = survey.trajectory
         length = float(np.hypot(*np.diff(traj.xyz[:, :2], axis=0).T).sum())
-        return InputError(traj_path, f"no row pass found, so no {what}: no straight stretch of at least {num(rc.min_row_length_m)} m at over {num(rc.min_speed_m_s)} m/s with a steady heading (the vehicle travelled {length:.1f} m; is yaw in radians?)")  # fmt: skip
+        return InputError(
+            traj_path,
+            f"no row pass found, so no {what}: no straight stretch of at least "
+            f"{num(rc.min_row_length_m)} m at over {num(rc.min_speed_m_s)} m/s with a steady "
+            f"heading (the vehicle travelled {length:.1f} m; is yaw in radians?)",
+        )
     n_band = sum(int(p.point_index.size) for p in result.passes)
     found = f"{len(result.passes)} row pass(es) found but no trees in them, so no {what}"
     if n_band == 0:  # nothing beside the vehicle where the LiDAR is said to look
         side, other = ("right", "left") if survey.sensor_side > 0 else ("left", "right")
-        return InputError(points, f"{found}: no points beside the vehicle on its {side}; does the LiDAR look {other} (--sensor-side {other})?")  # fmt: skip
-    return InputError(points, f"{found} ({n_band} points beside the vehicle): do the points and the trajectory share a frame and a clock?")  # fmt: skip
+        return InputError(
+            points,
+            f"{found}: no points beside the vehicle on its {side}; does the LiDAR look {other} "
+            f"(--sensor-side {other})?",
+        )
+    return InputError(
+        points,
+        f"{found} ({n_band} points beside the vehicle): do the points and the trajectory share a "
+        "frame and a clock?",
+    )

@@ -110,7 +110,8 @@ def simulate_cmd(
     ] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing on success.")] = False,
 ) -> None:
-    """Simulate an orchard LiDAR survey (vertical 2D LiDAR on the vehicle's side) with ground truth."""
+    """Simulate an orchard LiDAR survey (vertical 2D LiDAR on the vehicle's side) with ground
+    truth."""
     import math
 
     from treeloc.errors import InputError
@@ -119,10 +120,14 @@ def simulate_cmd(
     # one-line errors: treeloc's main turns an InputError into a single line and exit 2
     choices = [c.value for c in ScenarioChoice]
     if scenario not in choices:
-        raise InputError("--scenario", f"unknown scenario {scenario!r} (choose one of {', '.join(choices)})")  # fmt: skip
+        raise InputError(
+            "--scenario", f"unknown scenario {scenario!r} (choose one of {', '.join(choices)})"
+        )
     formats = [c.value for c in FormatChoice]
     if format not in formats:
-        raise InputError("--format", f"unknown format {format!r} (choose one of {', '.join(formats)})")  # fmt: skip
+        raise InputError(
+            "--format", f"unknown format {format!r} (choose one of {', '.join(formats)})"
+        )
     if bag_storage not in ("mcap", "sqlite3"):
         raise InputError("--bag-storage", f"must be mcap or sqlite3, not {bag_storage!r}")
     for name, value in (("--seed", seed), ("--orchard-seed", orchard_seed)):
@@ -131,11 +136,15 @@ def simulate_cmd(
     if rate_hz is not None and not (0.0 < rate_hz <= 75.0):  # False for nan too
         raise InputError("--rate-hz", f"scan rate must be in (0, 75] Hz, not {rate_hz:g}")
     if angular_resolution_deg not in (0.5, 1.0):
-        raise InputError("--angular-resolution-deg", f"must be 0.5 or 1, not {angular_resolution_deg:g}")  # fmt: skip
+        raise InputError(
+            "--angular-resolution-deg", f"must be 0.5 or 1, not {angular_resolution_deg:g}"
+        )
     if sensor_side not in ("right", "left"):
         raise InputError("--sensor-side", f"must be right or left, not {sensor_side!r}")
     if not (math.isfinite(range_noise_m) and 0.0 <= range_noise_m <= MAX_RANGE_NOISE_M):
-        raise InputError("--range-noise-m", f"must be from 0 to {MAX_RANGE_NOISE_M:g} m, not {range_noise_m:g}")  # fmt: skip
+        raise InputError(
+            "--range-noise-m", f"must be from 0 to {MAX_RANGE_NOISE_M:g} m, not {range_noise_m:g}"
+        )
     check_output_dir(outdir, overwrite)  # before the simulation, not after it
 
     from treeloc.simulate import Scenario, simulate, summary, write_survey

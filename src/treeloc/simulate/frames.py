@@ -2,7 +2,8 @@
 
 * orchard = ``R(bearing) @ site_xy + offset_xy``, ``z + offset_z`` (shared by every survey of
   one orchard seed; the ``map`` and ``dense`` surveys are written in it).
-* survey (odometry, with slow drift) = ``R(theta(t)) @ (orchard_xy - anchor) + shift + drift_rate * tau``,
+* survey (odometry, with slow drift) =
+``R(theta(t)) @ (orchard_xy - anchor) + shift + drift_rate * tau``,
   ``theta(t) = theta0 + omega * tau``, ``tau = t - t_ref``; ``z - anchor_z + dz_rate * tau``.
   The map survey uses the identity (theta0 = omega = 0, anchor = shift = 0).
 """

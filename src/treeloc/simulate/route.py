@@ -230,9 +230,15 @@ def _with_stops(motion: Motion, stops: NDArray, stop_s: NDArray) -> Motion:
         return np.insert(a, at, a[stops], axis=0)
 
     return Motion(
-        dup(motion.s), t, dup(motion.xy), dup(motion.yaw), np.insert(motion.speed, at, 0.0),
-        pid, dup(motion.roll_noise), dup(motion.pitch_noise),
-    )  # fmt: skip
+        dup(motion.s),
+        t,
+        dup(motion.xy),
+        dup(motion.yaw),
+        np.insert(motion.speed, at, 0.0),
+        pid,
+        dup(motion.roll_noise),
+        dup(motion.pitch_noise),
+    )
 
 
 def rotation(roll: NDArray, pitch: NDArray, yaw: NDArray) -> NDArray[np.float64]:
@@ -266,7 +272,8 @@ class Poses:
 
 
 def poses_at(motion: Motion, orch: Orchard, t: NDArray[np.float64], mount_height_m: float) -> Poses:
-    """Sensor pose at times ``t``: on the terrain, tilted by its slope, LiDAR ``mount_height_m`` up."""
+    """Sensor pose at times ``t``: on the terrain, tilted by its slope, LiDAR ``mount_height_m``
+    up."""
     s = np.interp(t, motion.t, motion.s)
     x = np.interp(s, motion.s, motion.xy[:, 0])
     y = np.interp(s, motion.s, motion.xy[:, 1])

@@ -99,7 +99,8 @@ class Simulation:
     def to_orchard_frame(
         self, xy: NDArray[np.float64], time: NDArray[np.float64]
     ) -> NDArray[np.float64]:
-        """Survey-frame coordinates (n,2|3) *relative to* ``survey.origin`` at times (n,) -> orchard frame."""
+        """Survey-frame coordinates (n,2|3) *relative to* ``survey.origin`` at times (n,) ->
+        orchard frame."""
         xy = np.asarray(xy, dtype=np.float64)
         absolute = xy + self.survey.origin[: xy.shape[1]]
         return self.truth.frame.to_orchard(absolute, time)
@@ -228,8 +229,11 @@ def simulate(
     base = build_orchard(orchard_seed, ocfg, guarantee_kinds=small)
     rng = np.random.default_rng([seed, _SCENARIO_CODE[scenario], orchard_seed, 0x51A])
     odometry = scenario in (
-        Scenario.REPEAT, Scenario.REVERSE, Scenario.KIDNAP, Scenario.STOPREVERSE
-    )  # fmt: skip
+        Scenario.REPEAT,
+        Scenario.REVERSE,
+        Scenario.KIDNAP,
+        Scenario.STOPREVERSE,
+    )
     orch = day_changes(base, rng) if odometry else base
     site = SiteToOrchard(orch.bearing_rad, tuple(float(x) for x in orch.geo_offset))
 
@@ -266,12 +270,29 @@ def simulate(
     for a in range(0, len(scan_t), SCAN_CHUNK):
         b = min(a + SCAN_CHUNK, len(scan_t))
         r, h = cast_scans(
-            scans.xyz[a:b], scan_rot[a:b], np.arange(a, b, dtype=np.int64), dirs,
-            prim.center, prim.axes, prim.yaw, prim.kind, prim.extinction, bc, br,
-            start, items, gorigin, cell, nx, ny,
-            orch.terrain.params, orch.terrain.lipschitz, sensor.max_range_m, sensor.range_noise_m,
+            scans.xyz[a:b],
+            scan_rot[a:b],
+            np.arange(a, b, dtype=np.int64),
+            dirs,
+            prim.center,
+            prim.axes,
+            prim.yaw,
+            prim.kind,
+            prim.extinction,
+            bc,
+            br,
+            start,
+            items,
+            gorigin,
+            cell,
+            nx,
+            ny,
+            orch.terrain.params,
+            orch.terrain.lipschitz,
+            sensor.max_range_m,
+            sensor.range_noise_m,
             noise_seed,
-        )  # fmt: skip
+        )
         ranges.append(r)
         hits.append(h)
     rr = np.concatenate(ranges) if ranges else np.zeros((0, len(dirs)), np.float32)
@@ -310,15 +331,41 @@ def simulate(
     passes, observations, t_seen = _pass_tables(plans, motion, orch, frame, site)
     trees = _tree_table(orch, frame, site, t_seen, t0)
     truth = Truth(
-        trees, passes, observations, tree_id, surface, frame, site, orch,
-        scan_t, scans.speed, scans.xyz, scans.pass_id,
-    )  # fmt: skip
+        trees,
+        passes,
+        observations,
+        tree_id,
+        surface,
+        frame,
+        site,
+        orch,
+        scan_t,
+        scans.speed,
+        scans.xyz,
+        scans.pass_id,
+    )
     return Simulation(scenario, orchard_seed, seed, survey, truth, sensor, small, vehicle, ocfg)
 
 
 def _pass_tables(plans, motion, orch: Orchard, frame: FrameTransform, site: SiteToOrchard):
-    cols: dict[str, list] = {k: [] for k in ("pass_id", "t_start", "t_end", "line", "side", "gear",
-                                             "direction", "alley", "x0", "y0", "x1", "y1", "n_trees")}  # fmt: skip
+    cols: dict[str, list] = {
+        k: []
+        for k in (
+            "pass_id",
+            "t_start",
+            "t_end",
+            "line",
+            "side",
+            "gear",
+            "direction",
+            "alley",
+            "x0",
+            "y0",
+            "x1",
+            "y1",
+            "n_trees",
+        )
+    }
     obs: dict[str, list] = {
         k: [] for k in ("pass_id", "order", "tree_id", "line", "index", "time", "kind")
     }
@@ -347,11 +394,21 @@ def _pass_tables(plans, motion, orch: Orchard, frame: FrameTransform, site: Site
             obs["kind"].append(KIND_NAMES[int(tr.kind[ti])])
             if np.isnan(t_seen[ti]):
                 t_seen[ti] = tim
-        for k, v in (("pass_id", i), ("t_start", float(ts[0])), ("t_end", float(ts[-1])),
-                     ("line", p.line), ("side", p.side), ("gear", p.gear.value),
-                     ("direction", "increasing" if p.motion > 0 else "decreasing"),
-                     ("alley", p.alley), ("x0", e[0, 0]), ("y0", e[0, 1]), ("x1", e[1, 0]),
-                     ("y1", e[1, 1]), ("n_trees", int(np.sum(tr.kind[within] != 2)))):  # fmt: skip
+        for k, v in (
+            ("pass_id", i),
+            ("t_start", float(ts[0])),
+            ("t_end", float(ts[-1])),
+            ("line", p.line),
+            ("side", p.side),
+            ("gear", p.gear.value),
+            ("direction", "increasing" if p.motion > 0 else "decreasing"),
+            ("alley", p.alley),
+            ("x0", e[0, 0]),
+            ("y0", e[0, 1]),
+            ("x1", e[1, 0]),
+            ("y1", e[1, 1]),
+            ("n_trees", int(np.sum(tr.kind[within] != 2))),
+        ):
             cols[k].append(v)
     return (
         {k: np.asarray(v) for k, v in cols.items()},

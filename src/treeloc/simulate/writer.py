@@ -16,10 +16,39 @@ from treeloc.io.trajectory import write_trajectory
 from treeloc.simulate.rosbag import MOUNT_XYZ, write_rosbag1, write_rosbag2
 from treeloc.simulate.scenarios import Simulation
 
-TREE_COLUMNS = ("tree_id", "line", "index", "x", "y", "z", "height", "width", "depth", "kind",
-                "seen", "time", "orchard_x", "orchard_y", "orchard_z", "trunk_radius")  # fmt: skip
-PASS_COLUMNS = ("pass_id", "t_start", "t_end", "line", "side", "gear", "direction", "alley",
-                "x0", "y0", "x1", "y1", "n_trees")  # fmt: skip
+TREE_COLUMNS = (
+    "tree_id",
+    "line",
+    "index",
+    "x",
+    "y",
+    "z",
+    "height",
+    "width",
+    "depth",
+    "kind",
+    "seen",
+    "time",
+    "orchard_x",
+    "orchard_y",
+    "orchard_z",
+    "trunk_radius",
+)
+PASS_COLUMNS = (
+    "pass_id",
+    "t_start",
+    "t_end",
+    "line",
+    "side",
+    "gear",
+    "direction",
+    "alley",
+    "x0",
+    "y0",
+    "x1",
+    "y1",
+    "n_trees",
+)
 OBSERVATION_COLUMNS = ("pass_id", "order", "tree_id", "line", "index", "time", "kind")
 
 
@@ -49,8 +78,17 @@ FORMATS = ("laz", "rosbag2", "rosbag1", "ply", "pcd")
 #: top-level entries of a survey folder that a new survey replaces, in whatever format it is
 #: written (so a rewrite in another format does not leave two surveys); anything else in the
 #: folder is the user's and is kept
-SURVEY_ENTRIES = ("points.laz", "points.ply", "points.pcd", "survey.bag", "trajectory.csv",
-                  "metadata.yaml", "*.mcap", "*.db3", "truth")  # fmt: skip
+SURVEY_ENTRIES = (
+    "points.laz",
+    "points.ply",
+    "points.pcd",
+    "survey.bag",
+    "trajectory.csv",
+    "metadata.yaml",
+    "*.mcap",
+    "*.db3",
+    "truth",
+)
 
 
 def write_survey(
