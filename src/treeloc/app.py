@@ -66,6 +66,11 @@ if TYPE_CHECKING:
     from treeloc.io.survey import SurveySource
 
 
+def _survey_path(survey: Path | SurveySource) -> Path:
+    """The path a survey argument names (a bare path, or a :class:`SurveySource`'s)."""
+    return Path(survey) if isinstance(survey, (str, Path)) else Path(survey.path)
+
+
 def run_map(
     survey: Path | SurveySource,
     output: Path,
@@ -313,27 +318,28 @@ def run_calibrate(
     for sv in surveys:
         result = map_survey(load_survey(sv), cfg, progress)
         obs = result.trees.height_signature
-        args = (obs, sigs, row_starts)
-        kw = {"cfg": cfg.calibration, "settings": cfg.self_calibration}
         try:
-            sc = self_calibrate(*args, **kw)  # type: ignore[arg-type]
+            sc = self_calibrate(
+                obs, sigs, row_starts, cfg=cfg.calibration, settings=cfg.self_calibration
+            )
             methods.add(f"sequence matching, length {cfg.self_calibration.sequence_length}")
         except ValueError:
             # Rows too short for unambiguous sequences: confident smoother matches.
             try:
                 sc = self_calibrate(
-                    *args,
+                    obs,
+                    sigs,
+                    row_starts,
                     method=SelfCalibrationMethod.HMM_SMOOTHER,
                     localiser_cfg=cfg.localisation.model_copy(
                         update={"direction": DirectionModel.MIRRORED}
                     ),
-                    **kw,  # type: ignore[arg-type]
+                    cfg=cfg.calibration,
+                    settings=cfg.self_calibration,
                 )
                 methods.add(f"HMM smoother, p >= {cfg.self_calibration.smoother_min_probability}")
             except ValueError as exc:
-                raise InputError(
-                    getattr(sv, "path", sv), f"cannot self-calibrate ({exc})"
-                ) from None
+                raise InputError(_survey_path(sv), f"cannot self-calibrate ({exc})") from None
         same.append(sc.same_diffs)
     lik = calibrate(np.concatenate(same), cfg=cfg.calibration)
     pairs = sum(int(x.size) for x in same)
@@ -344,7 +350,7 @@ def run_calibrate(
             "likelihood_source": f"self-calibrated ({'; '.join(sorted(methods))})",
             "calibration_inputs": [
                 {"path": str(p), "sha256": file_checksum(p) if p.is_file() else None}
-                for p in (Path(getattr(sv, "path", sv)) for sv in surveys)
+                for p in (_survey_path(sv) for sv in surveys)
             ],
         },
     )
@@ -452,7 +458,7 @@ def run_update(
     if again.size and not force:
         sid = int(tree_map.surveys.survey_id[again[0]])
         raise InputError(
-            Path(getattr(survey, "path", survey)),
+            _survey_path(survey),
             f"already recorded in {map_path} as survey {sid} (same file checksums); --force "
             "records it again",
         )

@@ -297,7 +297,7 @@ def fit_likelihoods(
     cfg = cfg or SegmentationConfig()
     if len(features_list) != len(states_list):
         raise ValueError("features_list and states_list differ in length")
-    feats = {"height": [], "volume": [], "dma": []}
+    feats: dict[str, list[np.ndarray]] = {"height": [], "volume": [], "dma": []}
     labels = []
     for f, st in zip(features_list, states_list, strict=True):
         st = np.asarray(st)

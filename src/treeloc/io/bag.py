@@ -687,7 +687,8 @@ class _Placer:
         start = np.zeros(len(stamps) + 1, dtype=np.int64)
         np.cumsum(np.concatenate([g[2] for g in groups]), out=start[1:])
         ranges = np.concatenate([g[3] for g in groups]).astype(np.float32, copy=False)
-        xyz, tt, no_return, outside = place_laser_scans(
+        place: Any = place_laser_scans  # a numba dispatcher: its signature is the kernel's
+        xyz, tt, no_return, outside = place(
             stamps,
             *(np.ascontiguousarray(params[:, c]) for c in (0, 2, 3, 5, 6)),
             start,

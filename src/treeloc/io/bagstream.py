@@ -71,7 +71,7 @@ def _mcap(storage: Any, connections: list[Any]) -> Iterator[tuple[Any, int, byte
             bio.read(chunk.compressed_size), chunk.compression, chunk.uncompressed_size, crc
         )
         view = memoryview(raw)
-        found = []
+        found: list[tuple[int, int, Any, memoryview]] = []
         pos, end = 0, len(raw)
         while pos < end:
             op = raw[pos]

@@ -143,7 +143,10 @@ def laser_scan(
     d.pos += 28
     n = d.u32()
     ranges = np.frombuffer(
-        d.buf, dtype=np.dtype(np.float32).newbyteorder(d.order), count=n, offset=d.pos
+        d.buf,
+        dtype=np.dtype(np.float32).newbyteorder("<" if d.order == "<" else ">"),
+        count=n,
+        offset=d.pos,
     )
     return sec, nsec, frame, params, ranges.astype(np.float32)
 
@@ -209,7 +212,7 @@ def odometry_batch(
             done[good] = True
             frames.add(frame)
             children.add(child)
-    for i in np.flatnonzero(~done):
+    for i in map(int, np.flatnonzero(~done)):
         s, ns, frame, child, pose = odometry(raws[i], ros1)
         sec[i], nsec[i], poses[i] = s, ns, pose
         frames.add(frame)

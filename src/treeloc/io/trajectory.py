@@ -218,7 +218,7 @@ def _build(
 ) -> Trajectory:
     if t.shape[0] < 2:
         raise InputError(path, "needs at least two poses")
-    values = [t, xyz, rpy if rpy is not None else quat]
+    values = [v for v in (t, xyz, rpy if rpy is not None else quat) if v is not None]
     if not all(np.all(np.isfinite(v)) for v in values):
         raise InputError(path, "holds NaN or inf")
     dt = np.diff(t)

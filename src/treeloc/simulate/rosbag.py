@@ -25,6 +25,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -152,12 +153,12 @@ class _Messages:
             self.seq[topic] = kw["seq"] + 1
         return self.types["std_msgs/msg/Header"](**kw)
 
-    def serialize(self, msg) -> bytes:  # type: ignore[no-untyped-def]
+    def serialize(self, msg: Any) -> memoryview:
         if self.ros1:
             return self.store.serialize_ros1(msg, msg.__msgtype__)
         return self.store.serialize_cdr(msg, msg.__msgtype__)
 
-    def scan(self, scans: LaserScans, s: int) -> bytes:
+    def scan(self, scans: LaserScans, s: int) -> memoryview:
         msg = self.types["sensor_msgs/msg/LaserScan"](
             header=self.header(SCAN_TOPIC, float(scans.stamp[s]), LASER_FRAME),
             angle_min=scans.angle_min,
@@ -187,13 +188,13 @@ class _Messages:
             ),
         )
 
-    def tf(self, topic: str, t: float, parent: str, child: str, xyz, quat) -> bytes:  # type: ignore[no-untyped-def]
+    def tf(self, topic: str, t: float, parent: str, child: str, xyz: Any, quat: Any) -> memoryview:
         msg = self.types["tf2_msgs/msg/TFMessage"](
             transforms=[self._transform(topic, t, parent, child, xyz, quat)]
         )
         return self.serialize(msg)
 
-    def odometry(self, poses: BodyPoses, k: int) -> bytes:
+    def odometry(self, poses: BodyPoses, k: int) -> memoryview:
         T = self.types
         p, q, v = poses.xyz[k], poses.quat[k], poses.velocity[k]
         pose = T["geometry_msgs/msg/Pose"](
