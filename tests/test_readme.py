@@ -15,6 +15,9 @@ def test_ci_runs_the_readme_test_command() -> None:
     assert len(commands) == 2, commands
     test_cmd = next(c for c in commands if "pytest" in c)
     assert test_cmd in ci.splitlines()
+    lint = re.findall(r"^\.venv/bin/ruff check .*$", readme, flags=re.M)
+    assert len(lint) == 1 and "mypy src" in lint[0] and "format --check" in lint[0], lint
+    assert lint[0] in ci.splitlines()
 
 
 def test_readme_python_example_runs_verbatim(orchard: dict[str, Path], tmp_path: Path) -> None:
