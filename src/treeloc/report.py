@@ -243,6 +243,9 @@ def _history_figure(history: dict[str, np.ndarray]) -> Any:
         m = pid == p
         order = np.argsort(sid[m])
         ax.plot(sid[m][order], h[m][order], marker="o", lw=0.8, ms=3)
+    surveys = np.unique(sid)
+    ax.set_xticks(surveys)  # survey ids are whole numbers
+    ax.set_xlim(surveys[0] - 0.5, surveys[-1] + 0.5)
     ax.set_xlabel("survey")
     ax.set_ylabel("height [m]")
     ax.set_title(f"height over surveys ({shown.size} of {ids.size} plants shown)")
