@@ -136,6 +136,68 @@ def test_std_m_is_calibrated_on_synthetic_surveys() -> None:
         assert 0.5 <= frac <= 0.85, (mode, frac)
 
 
+def test_online_std_m_stays_honest_with_trunk_outliers() -> None:
+    """About a fifth of the trunk pairs 0.7-1.5 m off along the row (a trunk hidden by the lowest
+    canopy, a merged pair), as simulated and real surveys have them: online, an outlier early in
+    a row must neither bias the pose for the rest of it while std_m stays small, nor get the
+    next good trees rejected. Pooled over seeds, the errors within 1 std_m stay in the band."""
+    within, med = [], []
+    for seed in range(12):
+        sy = synthetic(seed)
+        rng = np.random.default_rng(100 + seed)
+        n = sy.tree_q.shape[0]
+        bad = rng.random(n) < 0.15
+        bad[[2, 4, n // 2 + 2, n // 2 + 4]] = True  # early in each row, where it hurts most
+        off = rng.uniform(0.7, 1.5, bad.sum()) * rng.choice([-1.0, 1.0], bad.sum())
+        map_xy = sy.tree_map.copy()
+        map_xy[bad] += off[:, None] * np.column_stack(
+            [np.cos(sy.along[bad]), np.sin(sy.along[bad])]
+        )
+        est, idx, err = _run(sy, Mode.ONLINE, map_xy=map_xy)
+        within.append(err <= est.poses.std_m)
+        med.append(np.median(err[sy.in_row[idx]]))
+    frac = float(np.concatenate(within).mean())
+    print("online within 1 std_m", frac, "median error", np.median(med))
+    # (a Huber update with a hard gate: 54%, the outliers pulling the pose while std_m shrank)
+    assert 0.6 <= frac <= 0.85
+    assert np.median(med) < 0.25
+
+
+def test_mixture_update_is_continuous_and_widens_when_in_doubt() -> None:
+    """The online update weighs a match by its inlier responsibility: the state moves
+    continuously (no jump where a hard threshold would be) and hardly at all for a gross outlier,
+    and an innovation of doubtful nature leaves the pose less certain than a clean one."""
+    from treeloc.pose import _inlier_responsibility, _mixture_update
+
+    cfg = PoseConfig()
+    x = np.array([0.0, 0.0, 0.1, 0.0])
+    P = np.diag([0.04, 0.04, 1e-4, 1e-4])
+    h = np.hstack([np.eye(2), np.zeros((2, 2))])
+    r = np.diag([0.2**2, 0.05**2])
+    s_sd = np.sqrt(P[0, 0] + r[0, 0])
+    ds = np.linspace(0.0, 6.0, 601)
+    moved, var = [], []
+    for d in ds:
+        nu = np.array([d * s_sd, 0.0])
+        beta = _inlier_responsibility(nu, h @ P @ h.T, r, 0.99, cfg)
+        xn, pn = _mixture_update(x, P, h, nu, r, beta)
+        moved.append(xn[0] - x[0])
+        var.append(pn[0, 0])
+    moved_a = np.array(moved)
+    assert np.abs(np.diff(moved_a)).max() < 0.01  # 1 cm per 0.01 sigma: no knife edge
+    assert moved_a[ds <= 1.0][-1] > 0.9 * ds[ds <= 1.0][-1] * s_sd * P[0, 0] / s_sd**2
+    assert moved_a[-1] < 0.01 * ds[-1] * s_sd  # a gross outlier barely moves it
+    var_a = np.array(var)
+    clean = var_a[0]
+    assert var_a.max() > 1.5 * clean  # in doubt (about 3-4 sigma): wider than a clean update
+    assert var_a[-1] == pytest.approx(P[0, 0], rel=0.05)  # an outlier: nearly the prior
+    # a less probable match is believed less
+    nu = np.array([2.0 * s_sd, 0.0])
+    assert _inlier_responsibility(nu, h @ P @ h.T, r, 0.6, cfg) < _inlier_responsibility(
+        nu, h @ P @ h.T, r, 0.99, cfg
+    )
+
+
 def test_online_poses_use_only_the_past() -> None:
     """Cutting the survey at time T (trajectory and matches usable after T) leaves every online
     pose before T unchanged; offline poses before T do change (they are smoothed)."""
@@ -265,9 +327,11 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
 
 
-@pytest.mark.parametrize("mode", ["offline", "online"])
+@pytest.mark.parametrize(
+    ("mode", "transitions"), [("offline", None), ("online", None), ("online", "paper")]
+)
 def test_localise_writes_poses_against_truth(
-    orchard: dict[str, Path], tmp_path: Path, mode: str
+    orchard: dict[str, Path], tmp_path: Path, mode: str, transitions: str | None
 ) -> None:
     from typer.testing import CliRunner
 
@@ -276,12 +340,11 @@ def test_localise_writes_poses_against_truth(
 
     survey = orchard["repeat"]
     out, poses = tmp_path / "m.csv", tmp_path / "p.csv"
-    # Known gap (closing note): with the turn-aware transitions (the default) the online poses of
-    # this small survey are over-confident (37% of errors within std_m); the pose estimate was
-    # calibrated against the paper's transitions, which this test keeps until it is re-tuned.
+    # the default (turn-aware) transitions, and the paper's: online, the pose must stay honest
+    # whichever way the localiser's posteriors come out
+    extra = [] if transitions is None else ["--transitions", transitions]
     res = CliRunner().invoke(app, ["localise", str(survey), "-m", str(orchard["gpkg"]), "-o", str(out),
-                                   "--mode", mode, "--poses", str(poses), "--quiet",
-                                   "--transitions", "paper"])  # fmt: skip
+                                   "--mode", mode, "--poses", str(poses), "--quiet", *extra])  # fmt: skip
     assert res.exit_code == 0, res.output
     for f in (
         out,
@@ -323,7 +386,12 @@ def test_localise_writes_poses_against_truth(
     else:  # a small survey: the localiser becomes confident a few trees in
         assert row.sum() > 0.5 * in_row.sum()
         assert np.median(err[row]) < 0.35 and np.percentile(err[row], 95) < 1.0
-        assert np.mean(err <= p["std_m"]) >= 0.5
+        # honest std_m online too: most errors within 1 std_m, nearly all within 3, and it is not
+        # vacuous. (Before the mixture update an along-row trunk outlier early in the first pass
+        # biased the filter while std_m stayed small: 37% within 1 std_m here.)
+        assert np.mean(err <= p["std_m"]) >= 0.6
+        assert np.mean(err <= 3 * p["std_m"]) >= 0.97
+        assert np.median(p["std_m"]) < 0.4
 
 
 def _read_csv_text(path: Path) -> dict[str, np.ndarray]:

@@ -609,10 +609,21 @@ class PoseConfig(BaseModel):
     robust_sigma: float = Field(
         2.0,
         gt=0,
-        description="scale of the robust loss on whitened residuals (Cauchy offline, Huber online)",
+        description="scale of the robust loss on whitened residuals (Cauchy offline, Huber fits)",
     )
     outlier_sigma: float = Field(
         8.0, gt=0, description="offline: matches with a whitened residual beyond this are left out"
+    )
+    trunk_outlier_probability: float = Field(
+        0.1,
+        ge=0,
+        lt=1,
+        description="online: prior share of right matches whose trunk pair is an outlier",
+    )
+    trunk_outlier_scale: float = Field(
+        5.0,
+        gt=1,
+        description="online: an outlier trunk pair disagrees this many times the trunk noise",
     )
     reinit_after: int = Field(
         3, ge=1, description="online: consecutive rejected confident matches that restart the pose"

@@ -32,10 +32,15 @@ keyframes. A match is used from the time of its tree's last point (its segmentat
 whole pass) and only if its filtered posterior is at least ``min_probability``. Kidnapped start:
 there is no pose until the localiser is confident (``init_min_trees`` matches of posterior
 ``>= confident_probability`` spanning ``init_min_span_m``), then a robust similarity fit of
-those matches (:func:`~treeloc.alignment.fit_similarity`) starts the filter. A match whose
-innovation lies beyond ``gate_sigma`` (Mahalanobis) is rejected, one beyond ``robust_sigma``
-down-weighted (Huber); ``reinit_after`` confident matches rejected in a row restart it from
-them (the localiser has changed its mind).
+those matches (:func:`~treeloc.alignment.fit_similarity`) starts the filter. Each match is an
+inlier (noise ``C_j``) with prior probability ``w_j (1 - trunk_outlier_probability)``, else an
+outlier (a wrong match, or a trunk estimate metres off along the row) that disagrees
+``trunk_outlier_scale`` times more; the update weighs the Kalman step by the match's inlier
+responsibility and collapses the two hypotheses to one Gaussian by their moments, so a match
+whose nature is in doubt widens the pose instead of pulling it with full confidence (a
+filter cannot revisit a decision, as the smoother does). A match whose innovation lies beyond
+``gate_sigma`` (Mahalanobis) is rejected; ``reinit_after`` confident matches rejected in a row
+restart it from them (the localiser has changed its mind).
 
 Offline (smoothing, all the data): the same factors over all keyframes solved jointly, a pose
 graph. Its initial guess is a backward filter started where the forward filter of the smoothed
@@ -220,6 +225,7 @@ class _Problem:
     heading_kf: NDArray[np.float64]  # (K,) mean query yaw over the last metres (causal)
     along: NDArray[np.float64]  # (J,) map direction of travel of the map pass at the tree
     side: NDArray[np.float64]  # (J,) +1 tree left of that travel, -1 right, 0 unknown
+    probability: NDArray[np.float64]  # (J,) posterior of each match
 
     @property
     def n_kf(self) -> int:
@@ -327,7 +333,7 @@ def _problem(
         confident=w >= cfg.confident_probability, s_tree=np.interp(attach_time, traj_time, s),
         s_kf=s[kf], tree_q=tree_q,
         heading_kf=_causal_heading(s, traj_yaw, kf, cfg.init_heading_window_m), along=along,
-        side=side,
+        side=side, probability=w,
     )  # fmt: skip
     return prob, s, a
 
@@ -416,6 +422,46 @@ def _scaled_cov(whiten: NDArray, factor: NDArray) -> NDArray:
     return np.linalg.inv(w.T @ w)
 
 
+def _inlier_responsibility(
+    nu: NDArray, hph: NDArray, r: NDArray, probability: float, cfg: PoseConfig
+) -> float:
+    """Posterior probability that a match is an inlier, given its innovation ``nu`` (2,).
+
+    Two hypotheses: the match is right and its trunk pair agrees within ``r`` (prior
+    ``probability * (1 - trunk_outlier_probability)``), or it is an outlier (a wrong match, or
+    a trunk estimate metres off: the rest), whose pair disagrees ``trunk_outlier_scale`` times
+    more; ``hph`` (2, 2) is the state's share of the innovation covariance.
+    """
+    prior = float(np.clip(probability * (1.0 - cfg.trunk_outlier_probability), 1e-9, 1 - 1e-9))
+    s_in = hph + r
+    s_out = hph + cfg.trunk_outlier_scale**2 * r
+    d_in = float(nu @ np.linalg.solve(s_in, nu))
+    d_out = float(nu @ np.linalg.solve(s_out, nu))
+    # log N(nu; 0, s_in) - log N(nu; 0, s_out)
+    log_ratio = 0.5 * (d_out - d_in) + 0.5 * np.log(np.linalg.det(s_out) / np.linalg.det(s_in))
+    odds = np.log(prior / (1.0 - prior)) + log_ratio
+    return float(0.5 * (1.0 + np.tanh(0.5 * odds)))  # the logistic of the log odds
+
+
+def _mixture_update(
+    x: NDArray, P: NDArray, h: NDArray, nu: NDArray, r: NDArray, beta: float
+) -> tuple[NDArray, NDArray]:
+    """EKF update with a match that is an inlier with probability ``beta`` (else ignored).
+
+    The two hypotheses' posteriors, collapsed to one Gaussian by their first two moments: the
+    mean moves by ``beta`` of the Kalman step, the covariance is the mixture of the updated and
+    the prior one plus the spread between them, ``beta (1 - beta) (K nu)(K nu)^T`` (a match whose
+    nature is in doubt widens the pose instead of pulling it with full confidence).
+    """
+    s = h @ P @ h.T + r
+    gain = P @ h.T @ np.linalg.inv(s)
+    step = gain @ nu
+    ikh = np.eye(_N) - gain @ h
+    p_in = ikh @ P @ ikh.T + gain @ r @ gain.T
+    p_mix = beta * p_in + (1.0 - beta) * P + beta * (1.0 - beta) * np.outer(step, step)
+    return x + beta * step, 0.5 * (p_mix + p_mix.T)
+
+
 def _filter(
     pb: _Problem,
     cfg: PoseConfig,
@@ -467,7 +513,9 @@ def _filter(
                 lever = pb.tree_q[j] - pb.q[k]
                 h_pred, h = pb.observe(x, lever)
                 nu = pb.m[j] - h_pred
-                r = _scaled_cov(pb.whiten[j], factor) if adapt else pb.cov[j]
+                # the trunk pair's own noise C (the match posterior enters as the prior
+                # probability that the pair is an inlier, not as a wider noise)
+                r = (_scaled_cov(pb.whiten[j], factor) if adapt else pb.cov[j]) * pb.probability[j]
                 s = h @ P @ h.T + r
                 d = float(np.sqrt(nu @ np.linalg.solve(s, nu)))
                 if d > cfg.gate_sigma:
@@ -483,24 +531,20 @@ def _filter(
                     continue
                 if pb.confident[j]:
                     streak = []
-                if d > cfg.robust_sigma:  # Huber: the weight of a linear loss beyond it
-                    r = r * (d / cfg.robust_sigma)
-                    s = h @ P @ h.T + r
-                if adapt:
+                hph = h @ P @ h.T
+                beta = _inlier_responsibility(nu, hph, r, float(pb.probability[j]), cfg)
+                if adapt and beta >= 0.5:
                     # the innovation in the configured trunk-noise units, and what the state's
                     # own uncertainty explains of it
                     w = pb.whiten[j]
                     innov.append((w @ nu) ** 2)
-                    explained.append(np.diag(w @ h @ P @ h.T @ w.T))
+                    explained.append(np.diag(w @ hph @ w.T))
                     if len(innov) >= _MIN_TREES_FOR_NOISE:
                         # median of a chi-square with 1 dof: 0.455
                         excess = np.median(innov, axis=0) / 0.455 - np.median(explained, axis=0)
                         factor = np.clip(np.sqrt(np.maximum(excess, 0.25)), 0.5, 2.0)
-                gain = P @ h.T @ np.linalg.inv(s)
-                x = x + gain @ nu
-                ikh = np.eye(_N) - gain @ h
-                P = ikh @ P @ ikh.T + gain @ r @ gain.T
-                used[j] = True
+                x, P = _mixture_update(x, P, h, nu, r, beta)
+                used[j] = beta >= 0.5
         if x is not None:
             xs[k], ps[k], valid[k] = x, P, True
     return _FilterResult(xs, ps, valid, used, restarts)
