@@ -15,6 +15,9 @@ def test_ci_runs_the_readme_test_command() -> None:
     assert len(commands) == 2, commands
     test_cmd = next(c for c in commands if "pytest" in c)
     assert test_cmd in ci.splitlines()
+    lint = re.findall(r"^\.venv/bin/ruff check .*$", readme, flags=re.M)
+    assert len(lint) == 1 and "mypy src" in lint[0] and "format --check" in lint[0], lint
+    assert lint[0] in ci.splitlines()
 
 
 def test_readme_python_example_runs_verbatim(orchard: dict[str, Path], tmp_path: Path) -> None:
@@ -28,8 +31,14 @@ def test_readme_python_example_runs_verbatim(orchard: dict[str, Path], tmp_path:
     assert len(blocks) == 1
     shutil.copyfile(orchard["gpkg"], tmp_path / "map.gpkg")
     shutil.copytree(orchard["repeat"], tmp_path / "repeat")
-    out = subprocess.run([sys.executable, "-c", blocks[0]], cwd=tmp_path, capture_output=True,
-                         text=True, env=os.environ.copy(), timeout=300)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", blocks[0]],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env=os.environ.copy(),
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     best_tree, probability = out.stdout.split("\n")[-2].split()
     assert 0 <= int(best_tree) and 0.0 < float(probability) <= 1.0

@@ -60,7 +60,8 @@ def _figs45(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> N
     fig4(sp.passes[k], sp.truth[k], out / "fig4.png")
     fig5(sp.passes[k], out / "fig5.png")
     say(
-        f"wrote {out / 'fig4.png'} and {out / 'fig5.png'} (row pass {sp.passes[k].row.row_id} of {sp.label})"
+        f"wrote {out / 'fig4.png'} and {out / 'fig5.png'} (row pass {sp.passes[k].row.row_id} of "
+        f"{sp.label})"
     )
 
 
@@ -112,6 +113,7 @@ def _inventory(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -
     result = run_inventory(out / "inventory", seeds=seeds, small=small, say=say)
     say(result.format())
     result.write(out)
+
 
 #: name -> runner, static (experiments that make the same outputs share a runner)
 EXPERIMENTS: dict[ExperimentName, Runner] = {
