@@ -203,3 +203,29 @@ def test_calibrate_updates_the_map_likelihood(orchard: dict[str, Path], tmp_path
         == 0
     )
     assert score_matches(out, orchard["repeat"], map_truth(target, orchard["map"]))[0] >= 0.8
+
+
+def test_a_wrong_start_row_does_not_lock_the_online_filter_out(
+    orchard: dict[str, Path], tmp_path: Path
+) -> None:
+    """In-pass steps never leave a row: a start row given with full trust and wrong holds the
+    filter in the wrong row for the whole (single-pass) reverse survey; the default trust
+    (``localisation.start_row_trust``) spreads the rest of the prior over every tree."""
+    mkeys = map_truth(orchard["gpkg"], orchard["map"])
+    with sqlite3.connect(orchard["gpkg"]) as con:
+        rows = [r for (r,) in con.execute("SELECT row_id FROM rows ORDER BY row_id")]
+
+    def ratio(start_row: int, *extra: str) -> float:
+        out = tmp_path / f"m{start_row}{len(extra)}.csv"
+        argv = ["localise", str(orchard["reverse"]), "-m", str(orchard["gpkg"]), "-o", str(out)]
+        argv += ["--mode", "online", "--start-row", str(start_row), "--quiet", *extra]
+        res = runner.invoke(app, argv)
+        assert res.exit_code == 0, res.output
+        return score_matches(out, orchard["reverse"], mkeys)[0]
+
+    default = {r: ratio(r) for r in rows}
+    right = max(default, key=default.__getitem__)
+    assert default[right] >= 0.9, default
+    assert all(v >= 0.5 for v in default.values()), default  # wrong rows recover within the pass
+    wrong = next(r for r in rows if r != right)
+    assert ratio(wrong, "--set", "localisation.start_row_trust=1") < 0.2

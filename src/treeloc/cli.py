@@ -266,7 +266,10 @@ def localise_cmd(
     start_row: Annotated[
         int | None,
         typer.Option(
-            "--start-row", help="Map row the vehicle starts in (default: anywhere, kidnapped)."
+            "--start-row",
+            help="Map row the vehicle starts in, trusted with probability "
+            "localisation.start_row_trust (default 0.999; the rest on every tree), "
+            "default: anywhere (kidnapped).",
         ),
     ] = None,
     model: Annotated[

@@ -459,6 +459,10 @@ class LocaliserConfig(BaseModel):
         are not evaluated (:mod:`treeloc.hmm`).
     transitions : Transitions
         TURN (ours) or PAPER (uniform row-end spread).
+    start_row_trust : float
+        With a start row given: the prior probability that the vehicle starts in it; the rest is
+        spread over every map tree, so a wrong start row cannot lock the filter out of the right
+        one (in-pass steps never leave a row).
     turn_floor : float
         TURN: share of the mass at a turn spread evenly over every row entry, whatever the
         odometry says (wrong odometry or a kidnapped start cannot lock the filter out).
@@ -487,6 +491,9 @@ class LocaliserConfig(BaseModel):
     )
     transitions: Transitions = Field(
         Transitions.TURN, description="turn: odometry-weighted row entries; paper: even spread"
+    )
+    start_row_trust: float = Field(
+        0.999, gt=0.0, le=1.0, description="prior probability that a given start row is right"
     )
     turn_floor: float = Field(
         1e-5, gt=0.0, le=1.0, description="share of a turn's mass spread evenly over every entry"

@@ -556,7 +556,7 @@ class OnlineLocaliser:
         """A live localiser over a map's trees (``start_row``: its ``row_id``; None: kidnapped)."""
         base = cfg or tree_map.config.localisation
         lcfg = base.model_copy(update={"direction": DirectionModel(direction_model)})
-        prior = _start_row_prior(tree_map, start_row)
+        prior = _start_row_prior(tree_map, start_row, lcfg.start_row_trust)
         return cls(
             tree_map.height_signature,
             tree_map.row_starts,
@@ -922,7 +922,7 @@ def localise_trees(
     if chosen is DirectionModel.MIRRORED and Direction(direction) is Direction.KNOWN:
         gear_of_pass = {p.row.row_id: p.row.gear for p in query.passes}
         gear = np.array([gear_of_pass[int(r)] for r in query.trees.row_id], dtype=np.int64)
-    prior = _start_row_prior(tree_map, start_row)
+    prior = _start_row_prior(tree_map, start_row, lcfg.start_row_trust)
     turns, geometry = None, None
     if lcfg.transitions is Transitions.TURN:
         turns, geometry = survey_turns(query), MapGeometry.from_map(tree_map)
@@ -940,8 +940,11 @@ def localise_trees(
     )
 
 
-def _start_row_prior(tree_map: TreeMap, start_row: int | None) -> np.ndarray | None:
-    """(R,) prior over the map's rows putting all mass on row ``start_row`` (a ``row_id``)."""
+def _start_row_prior(
+    tree_map: TreeMap, start_row: int | None, trust: float = 1.0
+) -> np.ndarray | None:
+    """(R,) prior over the map's rows: ``trust`` on row ``start_row`` (a ``row_id``), the rest
+    spread evenly over the map's trees (rows weighted by their number of trees)."""
     if start_row is None:
         return None
     map_rows = tree_map.trees.row_id[tree_map.row_starts]
@@ -949,4 +952,6 @@ def _start_row_prior(tree_map: TreeMap, start_row: int | None) -> np.ndarray | N
         raise InputError(
             "--start-row", f"map has no row {start_row} (rows: {map_rows.min()}..{map_rows.max()})"
         )
-    return (map_rows == start_row).astype(np.float64)
+    given = (map_rows == start_row).astype(np.float64)
+    n_in_row = np.diff(np.append(tree_map.row_starts, tree_map.n_trees)).astype(np.float64)
+    return trust * given + (1.0 - trust) * n_in_row / n_in_row.sum()
