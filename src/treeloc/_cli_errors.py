@@ -31,6 +31,7 @@ try:  # typer >= 0.22 vendors click
 except ImportError:  # pragma: no cover
     import click  # type: ignore[no-redef]
 
+from treeloc import _cli_log
 from treeloc.errors import TreelocError
 
 #: environment variables that ask for tracebacks of internal errors
@@ -63,10 +64,6 @@ def _line(text: str) -> None:
     one = " ".join(part.strip() for part in str(text).splitlines() if part.strip())
     sys.stderr.write(f"treeloc: {one}\n")
     sys.stderr.flush()
-
-
-def _one_line_warning(message: Any, category: type[Warning], *_args: Any, **_kw: Any) -> None:
-    _line(f"warning: {category.__name__}: {message}")
 
 
 def debug_requested(args: Sequence[str]) -> bool:
@@ -177,9 +174,9 @@ def guard(args: Sequence[str]) -> Iterator[Status]:
 
     committed.clear()  # what this run writes (the "interrupted" line names it)
     status = Status()
-    debug = debug_requested(args)
+    _cli_log.configure(debug=debug_requested(args))  # the root options refine it as parsed
     showwarning = warnings.showwarning
-    warnings.showwarning = _one_line_warning
+    warnings.showwarning = _cli_log.show_warning  # warnings are log records: -q silences them
     try:
         with _signals_raise():
             yield status
@@ -205,12 +202,12 @@ def guard(args: Sequence[str]) -> Iterator[Status]:
         os.dup2(devnull, sys.stdout.fileno())
         status.code = 128 + signal.SIGPIPE
     except MemoryError:
-        if debug:
+        if _cli_log.state.debug:
             raise
         _line("error: out of memory (is an input far larger than expected?)")
         status.code = 1
     except OSError as exc:
-        if debug:
+        if _cli_log.state.debug:
             raise
         where = f"{exc.filename}: " if exc.filename else ""
         _line(f"error: {where}{exc.strerror or exc}")
@@ -224,7 +221,7 @@ def guard(args: Sequence[str]) -> Iterator[Status]:
         }
         status.code = 2 if exc.filename and exc.errno in user_fixable else 1
     except Exception as exc:
-        if debug:
+        if _cli_log.state.debug:
             raise
         text = " ".join(str(exc).split())[:MAX_MESSAGE_CHARS]
         _line(

@@ -7,9 +7,13 @@ CLI formats.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import logging
+import math
 import time
 from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -27,6 +31,56 @@ from treeloc.io.atomic import atomic_paths, check_output, run_json_path, with_ru
 
 #: a ``progress(iterable, label, total)`` wrapper (a progress bar), or None
 Progress = Any
+
+log = logging.getLogger(__name__)
+
+
+def _plain(value: Any) -> Any:
+    """A summary's value as JSON: paths and enums as strings, NaN as null, tuples as lists."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return summary_dict(value)
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, Enum):
+        return _plain(value.value)
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "item") and not isinstance(value, str):  # a numpy scalar
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def summary_dict(summary: Any) -> dict[str, Any]:
+    """A command's summary (a result dataclass, or a dict) as a JSON-ready dict: its fields,
+    plus the properties it lists in ``JSON_EXTRA``. The keys are documented in docs/formats.md
+    ("--json summaries") and only ever grow."""
+    if dataclasses.is_dataclass(summary) and not isinstance(summary, type):
+        d = {f.name: getattr(summary, f.name) for f in dataclasses.fields(summary)}
+        d.update({k: getattr(summary, k) for k in getattr(summary, "JSON_EXTRA", ())})
+    else:
+        d = dict(summary)
+    out: dict[str, Any] = _plain(d)
+    return out
+
+
+def _log_survey(s: Any, seconds: float) -> None:
+    """INFO: what was read; DEBUG: where from and where it sits."""
+    log.info(
+        "read %s points and %s poses in %.1f s",
+        f"{len(s):,}",
+        f"{len(s.trajectory):,}",
+        seconds,
+    )
+    log.debug(
+        "survey origin %s, sensor side %s, inputs %s",
+        s.origin.tolist(),
+        "right" if s.sensor_side > 0 else "left",
+        ", ".join(str(x.get("path", x)) if isinstance(x, dict) else str(x) for x in s.sources),
+    )
 
 
 def check_crs(crs: str | None) -> str | None:
@@ -89,8 +143,10 @@ def run_map(
     crs = check_crs(crs)
     cfg = load_config(config, overrides)
     t0 = time.perf_counter()
+    log.info("reading survey %s", getattr(survey, "path", survey))
     s = load_survey(survey, trajectory, sensor_side=sensor_side)
     t_read = time.perf_counter() - t0
+    _log_survey(s, t_read)
     result = map_survey(s, cfg, progress)
     if len(result.trees) == 0:
         raise no_trees_error(s, result, cfg, "map")  # an empty map is never a success
@@ -104,6 +160,7 @@ def run_map(
     provenance.pop("command")
     survey_row = _survey_info(provenance["inputs"])
     tree_map = TreeMap.from_survey_trees(result, provenance, crs=crs, survey=survey_row)
+    log.info("writing %s: %d trees, %d plants", output, tree_map.n_trees, tree_map.n_plants)
     write_map(output, tree_map, overwrite=overwrite)
     return MapSummary(
         output,
@@ -214,22 +271,42 @@ def run_localise(
             raise InputError(poses, "--poses must differ from -o")
         outputs = outputs + pose_outputs
     t0 = time.perf_counter()
+    log.info("reading the map %s", map_path)
     tree_map = read_map(map_path)
     if tree_map.n_trees == 0:
         raise InputError(map_path, "the map holds no trees")
+    log.debug("map: %d trees, %d plants", tree_map.n_trees, tree_map.n_plants)
     cfg = query_config(tree_map, config, overrides)
     if start_row is not None:
         from treeloc.localise import _start_row_prior
 
         _start_row_prior(tree_map, start_row)  # an unknown row fails before the survey is read
+    log.info("reading survey %s", getattr(survey, "path", survey))
+    t_read = time.perf_counter()
     s = load_survey(survey, trajectory, sensor_side=sensor_side)
+    _log_survey(s, time.perf_counter() - t_read)
     result = map_survey(s, cfg, progress)
     if transitions is not None:  # --transitions wins over the config
         loc_cfg = cfg.localisation.model_copy(update={"transitions": Transitions(transitions)})
         cfg = cfg.model_copy(update={"localisation": loc_cfg})
     if len(result.trees) == 0:
         raise no_trees_error(s, result, cfg, "localisation")
+    log.info(
+        "localising %d trees against %d map trees (%s, direction %s, model %s, transitions %s)",
+        len(result.trees),
+        tree_map.n_trees,
+        mode.value,
+        direction.value,
+        model.value,
+        cfg.localisation.transitions.value,
+    )
     matches = localise_trees(tree_map, result, mode, direction, model, start_row, cfg.localisation)
+    log.debug(
+        "matches: median probability %.3f, %d of %d above 0.9",
+        float(np.median(matches.probability)),
+        int((matches.probability > 0.9).sum()),
+        len(matches.probability),
+    )
     t = result.trees
     mt = tree_map.trees
     columns = {
@@ -261,10 +338,12 @@ def run_localise(
     if poses is not None:
         from treeloc.pose import POSES_COLUMNS, platform_poses
 
+        log.info("estimating the vehicle's poses in the map's frame")
         estimate = platform_poses(tree_map, result, matches, cfg.pose)
         contents.append(csv_text(POSES_COLUMNS, estimate.poses.columns()))
         if run_json_path(poses) in outputs:
             contents.append(json.dumps({**record, "matches": str(output)}, indent=1))
+    log.info("writing %s", ", ".join(str(o) for o in outputs) or "stdout")
     write_all(list(zip(outputs, contents, strict=True)), overwrite)
     n_poses = 0 if estimate is None else len(estimate.poses)
     std = float(np.median(estimate.poses.std_m)) if estimate is not None and n_poses else np.nan
@@ -311,6 +390,7 @@ def run_calibrate(
     same = []
     methods: set[str] = set()
     for sv in surveys:
+        log.info("reading survey %s", getattr(sv, "path", sv))
         result = map_survey(load_survey(sv), cfg, progress)
         obs = result.trees.height_signature
         args = (obs, sigs, row_starts)
@@ -438,11 +518,15 @@ def run_update(
     for o in outputs:
         check_output(o, overwrite)
     t0 = time.perf_counter()
+    log.info("reading the map %s", map_path)
     tree_map = read_map(map_path, history=False)
     if tree_map.n_trees == 0:
         raise InputError(map_path, "the map holds no trees")
     cfg = query_config(tree_map, config, overrides)
+    log.info("reading survey %s", getattr(survey, "path", survey))
+    t_read = time.perf_counter()
     s = load_survey(survey, trajectory, sensor_side=sensor_side)
+    _log_survey(s, time.perf_counter() - t_read)
     record = run_record(
         "update", config=cfg.model_dump(mode="json"), inputs=[*s.sources, map_path], force=force
     )
@@ -457,6 +541,7 @@ def run_update(
             "records it again",
         )
     result = map_survey(s, cfg, progress)
+    log.info("localising %d trees against %d map trees", len(result.trees), tree_map.n_trees)
     matches = localise_trees(
         tree_map,
         result,
@@ -468,6 +553,14 @@ def run_update(
     )
     survey_id = int(tree_map.surveys.survey_id.max(initial=-1)) + 1
     upd = update_inventory(tree_map, result, matches, survey_id, cfg.inventory)
+    log.info(
+        "survey %d: %d observations recorded, %d plants missing, %d new; writing %s",
+        survey_id,
+        len(upd.history),
+        upd.n_missing,
+        upd.n_new,
+        map_path,
+    )
     row = {
         **info,
         "survey_id": survey_id,
@@ -507,9 +600,25 @@ def run_update(
     )
 
 
+@dataclass(frozen=True)
+class HistorySummary:
+    """What ``treeloc history`` wrote."""
+
+    output: Path | None  # None: stdout
+    n_observations: int
+    n_plants: int
+    n_surveys: int
+    plant: int | None = None
+
+    def __str__(self) -> str:
+        what = f"plant {self.plant}" if self.plant is not None else f"{self.n_plants} plants"
+        where = "stdout" if self.output is None else self.output
+        return f"{where}: {self.n_observations} observations of {what} in {self.n_surveys} surveys"
+
+
 def run_history(
     map_path: Path, output: Path, plant: int | None = None, overwrite: bool = False
-) -> str:
+) -> HistorySummary:
     """``treeloc history``: the map's history (or one plant's) as HISTORY.csv (``-``: stdout)."""
     from treeloc.io.export import STDOUT, export_history
     from treeloc.io.mapfile import read_history
@@ -517,12 +626,16 @@ def run_history(
     to_stdout = str(output) == STDOUT
     if not to_stdout:
         check_output(output, overwrite)
+    log.info("reading the history of %s", map_path)
     h = read_history(map_path, plant)
     export_history(output, h, overwrite=overwrite)
-    what = f"plant {plant}" if plant is not None else f"{len(set(h.plant_id.tolist()))} plants"
-    n_surveys = len(set(h.survey_id.tolist()))
-    where = "stdout" if to_stdout else output
-    return f"{where}: {len(h)} observations of {what} in {n_surveys} surveys"
+    return HistorySummary(
+        None if to_stdout else output,
+        len(h),
+        len(set(h.plant_id.tolist())),
+        len(set(h.survey_id.tolist())),
+        plant,
+    )
 
 
 def run_report(

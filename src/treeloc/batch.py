@@ -18,14 +18,17 @@ from __future__ import annotations
 
 import csv
 import io
+import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from treeloc.errors import InputError, TreelocError
+
+log = logging.getLogger(__name__)
 
 __all__ = ["BatchCommand", "BatchResult", "SurveyOutcome", "output_names", "run_batch"]
 
@@ -61,6 +64,17 @@ class BatchResult:
     outcomes: list[SurveyOutcome]
     summary: Path
     seconds: float
+
+    #: properties in the ``--json`` summary besides the fields
+    JSON_EXTRA: ClassVar[tuple[str, ...]] = ("n_ok", "n_failed", "exit_code")
+
+    @property
+    def n_ok(self) -> int:
+        return sum(o.status == "ok" for o in self.outcomes)
+
+    @property
+    def n_failed(self) -> int:
+        return len(self.outcomes) - self.n_ok
 
     @property
     def exit_code(self) -> int:
@@ -215,6 +229,7 @@ def run_batch(
                 outcomes.append(
                     SurveyOutcome(str(s), "error", time.perf_counter() - t1, 0, str(exc))
                 )
+            _log_outcome(outcomes[-1])
     else:
         client, cluster = _client(scheduler, workers)
         try:
@@ -230,11 +245,21 @@ def run_batch(
             it = progress(done, "surveys", len(futures)) if progress else done
             by_key = {}
             for fut in it:
-                by_key[fut.key] = fut.result()
+                by_key[fut.key] = done_one = fut.result()
+                _log_outcome(done_one)
             outcomes = [by_key[f.key] for f in futures]
         finally:
             client.close()
             if cluster is not None:
                 cluster.close()
+    log.info("writing %s", summary)
     _write_summary(summary, outcomes, overwrite)
     return BatchResult(outcomes, summary, time.perf_counter() - t0)
+
+
+def _log_outcome(o: SurveyOutcome) -> None:
+    """INFO: one line per finished survey (a failure is also in the summary: not a warning)."""
+    if o.status == "ok":
+        log.info("%s: ok, %d trees in %.1f s -> %s", o.survey, o.trees, o.seconds, o.output)
+    else:
+        log.info("%s: %s after %.1f s: %s", o.survey, o.status, o.seconds, o.error)

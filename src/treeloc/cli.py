@@ -1,20 +1,26 @@
 """The ``treeloc`` command line: thin; heavy imports happen inside the commands.
 
 Every expected failure (bad input, existing output) is one line on stderr and exit status 2.
+Every command takes ``-v/--verbose`` (stages; ``-vv`` details), ``--debug`` (details and
+tracebacks of internal errors) and ``-q/--quiet`` (errors only), logged through
+:mod:`treeloc._cli_log`; the commands that print a summary take ``--json`` (the summary as one
+JSON object on stdout, see docs/formats.md).
 """
 
 from __future__ import annotations
 
+import os
 import sys
+from collections.abc import Callable
 from enum import Enum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
-from treeloc import __version__
+from treeloc import __version__, _cli_log
 from treeloc.config import Direction, Mode, MotionModel, Transitions
-from treeloc.errors import TreelocError
+from treeloc.errors import InputError, TreelocError
 
 app = typer.Typer(
     name="treeloc",
@@ -22,6 +28,12 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    epilog="\nexamples:\n"
+    "  treeloc demo -o demo/               # the whole job on a simulated orchard\n"
+    "  treeloc map day1/ -o map.gpkg -v\n"
+    "  treeloc localise day2/ -m map.gpkg -o matches.csv --json\n"
+    "  treeloc COMMAND --help              # every command has examples\n"
+    '  eval "$(treeloc completion bash)"   # tab completion',
 )
 
 
@@ -49,19 +61,34 @@ def _root(
             "--version", callback=_version, is_eager=True, help="Print the version and exit."
         ),
     ] = False,
-    debug: Annotated[
-        bool,
-        typer.Option(
-            "--debug", help="Show the full traceback of an internal error (also: TREELOC_DEBUG=1)."
-        ),
-    ] = False,
+    verbose: Annotated[
+        int, typer.Option("--verbose", "-v", count=True, help=_cli_log.VERBOSE_HELP)
+    ] = 0,
+    debug: Annotated[bool, typer.Option("--debug", help=_cli_log.DEBUG_HELP)] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help=_cli_log.QUIET_HELP)] = False,
 ) -> None:
     """Tree recognition and GPS-free localisation in orchards from 2D LiDAR."""
+    from treeloc._cli_errors import debug_requested
+
+    # once per run, at the edge; a command's own -v/-q/--debug refine it as they are parsed
+    _cli_log.configure(verbose=verbose, debug=debug or debug_requested(()), quiet=quiet)
 
 
-def _progress(quiet: bool):  # type: ignore[no-untyped-def]
-    """A ``progress(iterable, label, total)`` wrapper showing a rich bar, or nothing."""
-    if quiet:
+def _examples(*lines: str) -> str:
+    """An ``examples:`` epilog for a command's ``--help`` (one command per line)."""
+    # the leading newline keeps the indentation through typer's inspect.cleandoc
+    return "\nexamples:\n" + "\n".join(f"  {line}" for line in lines)
+
+
+def _command(group: typer.Typer, name: str, *examples: str) -> Callable[[Any], Any]:
+    """``@group.command(name)`` with an examples epilog."""
+    return group.command(name, epilog=_examples(*examples))
+
+
+def _progress():  # type: ignore[no-untyped-def]
+    """A ``progress(iterable, label, total)`` wrapper showing a rich bar on stderr, or None
+    (``-q``, or stderr not a terminal)."""
+    if _cli_log.state.quiet or not sys.stderr.isatty():
         return None
     from rich.progress import track
 
@@ -75,6 +102,21 @@ def _console():  # type: ignore[no-untyped-def]
     from rich.console import Console
 
     return Console(stderr=True)
+
+
+def _emit_json(command: str, summary: Any, **extra: Any) -> None:
+    """``--json``: the command's summary as one JSON object on stdout (docs/formats.md)."""
+    import json
+
+    from treeloc.app import summary_dict
+
+    typer.echo(json.dumps({"command": command, **summary_dict(summary), **extra}, indent=2))
+
+
+def _json_needs_stdout(json_out: bool, *outputs: Path | None) -> None:
+    """``--json`` and an output on stdout (``-``) cannot share it."""
+    if json_out and any(o is not None and str(o) == "-" for o in outputs):
+        raise InputError("--json", "stdout holds the CSV (-): write it to a file, or drop --json")
 
 
 ConfigOpt = Annotated[
@@ -91,7 +133,17 @@ SetOpt = Annotated[
         help="Override one setting, e.g. --set segmentation.gap_min_m=0.8 (repeatable).",
     ),
 ]
-QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or summaries.")]
+QuietOpt = _cli_log.QuietOpt
+VerboseOpt = _cli_log.VerboseOpt
+DebugOpt = _cli_log.DebugOpt
+JsonOpt = Annotated[
+    bool,
+    typer.Option(
+        "--json",
+        help="Print the summary as one JSON object on stdout (keys: docs/formats.md); "
+        "progress and log lines stay on stderr.",
+    ),
+]
 
 # --- the survey and the options that say how to read it (every command taking a SURVEY) ---
 SurveyArg = Annotated[
@@ -162,7 +214,14 @@ def survey_source(
     )
 
 
-@app.command("map")
+@_command(
+    app,
+    "map",
+    "treeloc map day1/ -o map.gpkg",
+    "treeloc map points.laz -t trajectory.csv -o map.gpkg --crs EPSG:32754",
+    "treeloc map run.bag --scan-topic /scan -o map.gpkg -v",
+    "treeloc map day1/ -o map.gpkg --set segmentation.gap_min_m=0.8 --json",
+)
 def map_cmd(
     survey: SurveyArg,
     output: Annotated[Path, typer.Option("-o", "--output", help="The map GeoPackage to write.")],
@@ -181,6 +240,9 @@ def map_cmd(
         bool, typer.Option("--overwrite", help="Replace an existing map.")
     ] = False,
     quiet: QuietOpt = False,
+    json_out: JsonOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
     """Map a survey: row passes, 0.2 m slices, HSMM segmentation, one tree per segment ->
     GeoPackage."""
@@ -188,16 +250,21 @@ def map_cmd(
         from treeloc.app import run_map
 
         src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
-        summary = run_map(
-            src, output, None, config, crs, None, overwrite, _progress(quiet), overrides
-        )
+        summary = run_map(src, output, None, config, crs, None, overwrite, _progress(), overrides)
     except TreelocError as exc:
         _fail(str(exc))
-    if not quiet:
+    if json_out:
+        _emit_json("map", summary)
+    elif not _cli_log.state.quiet:
         typer.echo(summary)
 
 
-@app.command("export")
+@_command(
+    app,
+    "export",
+    "treeloc export map.gpkg --plants plants.csv --trees trees.csv",
+    "treeloc export map.gpkg --trees - | head",
+)
 def export_cmd(
     map_path: Annotated[
         Path, typer.Argument(metavar="MAP.gpkg", help="A map written by `treeloc map`.")
@@ -216,11 +283,12 @@ def export_cmd(
         ),
     ] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing CSVs.")] = False,
+    quiet: QuietOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
-    """Export a map's trees, row passes and plants as CSV (contract columns); all outputs or none.
-
-    Example: treeloc export map.gpkg --plants plants.csv --trees trees.csv --rows rows.csv
-    """
+    """Export a map's trees, row passes and plants as CSV (contract columns); all outputs or
+    none."""
     if trees is None and rows is None and plants is None:
         _fail("nothing to export: give --trees, --rows and/or --plants")
     try:
@@ -241,7 +309,14 @@ def export_cmd(
         _fail(str(exc))
 
 
-@app.command("localise")
+@_command(
+    app,
+    "localise",
+    "treeloc localise day2/ -m map.gpkg -o matches.csv",
+    "treeloc localise day2/ -m map.gpkg -o m.csv --mode online --poses poses.csv",
+    "treeloc localise day2/ -m map.gpkg -o - --direction unknown > matches.csv",
+    "treeloc localise day2/ -m map.gpkg -o m.csv --json | jq .n_confident",
+)
 def localise_cmd(
     survey: SurveyArg,
     map_path: Annotated[
@@ -304,11 +379,15 @@ def localise_cmd(
             "times (time,x,y,yaw,std_m,...), filtered (online) or smoothed (offline).",
         ),
     ] = None,
+    json_out: JsonOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
     """Localise a survey's trees against a map by their height signatures (HMM over map trees)."""
     try:
         from treeloc.app import run_localise
 
+        _json_needs_stdout(json_out, output)
         src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
         summary = run_localise(
             src,
@@ -321,7 +400,7 @@ def localise_cmd(
             config,
             None,
             overwrite,
-            _progress(quiet),
+            _progress(),
             model,
             overrides,
             poses,
@@ -329,11 +408,19 @@ def localise_cmd(
         )
     except TreelocError as exc:
         _fail(str(exc))
-    if not quiet:
+    if json_out:
+        _emit_json("localise", summary)
+    elif not _cli_log.state.quiet:
         typer.echo(summary, err=str(output) == "-")  # with -o -, stdout holds the CSV only
 
 
-@app.command("update")
+@_command(
+    app,
+    "update",
+    "treeloc update map.gpkg day2/ --changes changes.csv",
+    "treeloc update map.gpkg day3.bag --changes - > changes.csv",
+    "treeloc update map.gpkg day2/ --force --json",
+)
 def update_cmd(
     map_path: Annotated[
         Path, typer.Argument(metavar="MAP.gpkg", help="The map to update (replaced atomically).")
@@ -362,12 +449,16 @@ def update_cmd(
         bool, typer.Option("--overwrite", help="Replace an existing CHANGES.csv.")
     ] = False,
     quiet: QuietOpt = False,
+    json_out: JsonOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
     """Localise a survey against the map, record its observations in the history, mark missing
     plants and add new trees."""
     try:
         from treeloc.app import run_update
 
+        _json_needs_stdout(json_out, changes)
         src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
         summary = run_update(
             map_path,
@@ -378,16 +469,24 @@ def update_cmd(
             config,
             None,
             overwrite,
-            _progress(quiet),
+            _progress(),
             overrides,
         )
     except TreelocError as exc:
         _fail(str(exc))
-    if not quiet:
+    if json_out:
+        _emit_json("update", summary)
+    elif not _cli_log.state.quiet:
         typer.echo(summary, err=changes is not None and str(changes) == "-")
 
 
-@app.command("history")
+@_command(
+    app,
+    "history",
+    "treeloc history map.gpkg -o history.csv",
+    "treeloc history map.gpkg --plant 17 -o -",
+    "treeloc history map.gpkg -o history.csv --json",
+)
 def history_cmd(
     map_path: Annotated[
         Path, typer.Argument(metavar="MAP.gpkg", help="A map written by `treeloc map`.")
@@ -402,19 +501,30 @@ def history_cmd(
         bool, typer.Option("--overwrite", help="Replace an existing output.")
     ] = False,
     quiet: QuietOpt = False,
+    json_out: JsonOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
     """Write the map's history: one row per observation of a tree, per survey."""
     try:
         from treeloc.app import run_history
 
+        _json_needs_stdout(json_out, output)
         summary = run_history(map_path, output, plant, overwrite)
     except TreelocError as exc:
         _fail(str(exc))
-    if not quiet:
+    if json_out:
+        _emit_json("history", summary)
+    elif not _cli_log.state.quiet:
         typer.echo(summary, err=str(output) == "-")
 
 
-@app.command("convert")
+@_command(
+    app,
+    "convert",
+    "treeloc convert run.bag -o day1/",
+    "treeloc convert cloud.ply -t poses.tum -o day1/ --overwrite",
+)
 def convert_cmd(
     survey: SurveyArg,
     output: Annotated[
@@ -434,6 +544,8 @@ def convert_cmd(
         bool, typer.Option("--overwrite", help="Replace existing points.laz / trajectory.csv.")
     ] = False,
     quiet: QuietOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
     """Write any accepted survey (bag, PLY, PCD, LAS/LAZ with any trajectory) as OUTDIR/points.laz
     + OUTDIR/trajectory.csv."""
@@ -447,11 +559,17 @@ def convert_cmd(
         )
     except TreelocError as exc:
         _fail(str(exc))
-    if not quiet:
+    if not _cli_log.state.quiet:
         typer.echo(summary)
 
 
-@app.command("info")
+@_command(
+    app,
+    "info",
+    "treeloc info day1/",
+    "treeloc info run.bag --scan-topic /scan",
+    "treeloc info points.laz -t trajectory.csv --json",
+)
 def info_cmd(
     survey: SurveyArg,
     trajectory: TrajOpt = None,
@@ -459,23 +577,35 @@ def info_cmd(
     scan_topic: ScanTopicOpt = None,
     odom_topic: OdomTopicOpt = None,
     extrinsic: ExtrinsicOpt = None,
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
     """Print what a survey holds: form, topics and message counts, time spans, frames, mounting,
     points."""
     try:
-        from treeloc.io.convert import describe_survey
+        from treeloc.io.convert import survey_description
 
-        lines, problem = describe_survey(
+        d = survey_description(
             survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
         )
     except TreelocError as exc:
         _fail(str(exc))
-    typer.echo("\n".join(lines))
-    if problem is not None:
-        _fail(str(problem))
+    if json_out:  # a survey that cannot be read is described too, and still fails (exit 2)
+        _emit_json("info", d.facts, problem=None if d.problem is None else str(d.problem))
+    else:
+        typer.echo("\n".join(d.lines))
+    if d.problem is not None:
+        _fail(str(d.problem))
 
 
-@app.command("calibrate")
+@_command(
+    app,
+    "calibrate",
+    "treeloc calibrate map.gpkg day2/ day3/",
+    "treeloc calibrate map.gpkg run2.bag run3.bag --scan-topic /scan -v",
+)
 def calibrate_cmd(
     map_path: Annotated[
         Path,
@@ -497,6 +627,8 @@ def calibrate_cmd(
     odom_topic: OdomTopicOpt = None,
     extrinsic: ExtrinsicOpt = None,
     quiet: QuietOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
     """Calibrate the match likelihood L(d) from repeat surveys, without truth (long-sequence
     matches)."""
@@ -507,10 +639,10 @@ def calibrate_cmd(
             survey_source(sv, None, sensor_side, scan_topic, odom_topic, extrinsic)
             for sv in surveys
         ]
-        summary = run_calibrate(map_path, sources, config, _progress(quiet), overrides)
+        summary = run_calibrate(map_path, sources, config, _progress(), overrides)
     except TreelocError as exc:
         _fail(str(exc))
-    if not quiet:
+    if not _cli_log.state.quiet:
         typer.echo(summary)
 
 
@@ -525,7 +657,14 @@ class ConfigFormat(str, Enum):
     json = "json"
 
 
-@config_app.command("show")
+@_command(
+    config_app,
+    "show",
+    "treeloc config show",
+    "treeloc config show --format json > cfg.json        # edit it, then:",
+    "treeloc map day1/ -o map.gpkg --config cfg.json",
+    "treeloc config show -m map.gpkg --set segmentation.gap_min_m=0.8",
+)
 def config_show_cmd(
     map_path: Annotated[
         Path | None,
@@ -536,12 +675,11 @@ def config_show_cmd(
     ] = ConfigFormat.yaml,
     config: ConfigOpt = None,
     overrides: SetOpt = None,
+    quiet: QuietOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
-    """Print the resolved settings (defaults, or a map's; then --config and --set applied).
-
-    Example: treeloc config show --format json > cfg.json; edit; treeloc map SURVEY -o map.gpkg
-    --config cfg.json
-    """
+    """Print the resolved settings (defaults, or a map's; then --config and --set applied)."""
     try:
         from treeloc.app import config_text
 
@@ -556,7 +694,14 @@ class BatchCmd(str, Enum):
     update = "update"
 
 
-@app.command("batch")
+@_command(
+    app,
+    "batch",
+    "treeloc batch map day1/ day2/ -o maps/",
+    "treeloc batch localise day2/* -m map.gpkg -o matches/ --workers 2",
+    "treeloc batch update d2/ d3/ -m map.gpkg -o out/ --scheduler tcp://host:8786",
+    "treeloc batch localise day2/* -m map.gpkg -o matches/ --json",
+)
 def batch_cmd(
     command: Annotated[
         BatchCmd, typer.Argument(help="What to run on every survey: map, localise or update.")
@@ -597,10 +742,12 @@ def batch_cmd(
         bool, typer.Option("--overwrite", help="Replace existing outputs.")
     ] = False,
     quiet: QuietOpt = False,
+    json_out: JsonOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
     """Run map, localise or update on many surveys on a Dask cluster; one bad survey fails alone.
 
-    Example: treeloc batch localise day2/* -m map.gpkg -o matches/ --workers 2
     Exit status 0 if every survey is ok, 1 if any failed, 2 if nothing ran.
     """
     try:
@@ -615,12 +762,14 @@ def batch_cmd(
             workers,
             overwrite,
             {"mode": mode, "direction": direction, "config": config, "overrides": overrides},
-            _progress(quiet),
+            _progress(),
             _update_hook(),
         )
     except TreelocError as exc:
         _fail(str(exc))
-    if not quiet:
+    if json_out:
+        _emit_json("batch", result)
+    elif not _cli_log.state.quiet:
         typer.echo(str(result), err=any(o.status != "ok" for o in result.outcomes))
     raise typer.Exit(result.exit_code)
 
@@ -639,7 +788,12 @@ def _update_hook():  # type: ignore[no-untyped-def]
     return apply
 
 
-@app.command("report")
+@_command(
+    app,
+    "report",
+    "treeloc report map.gpkg -o report.html",
+    "treeloc report map.gpkg --matches m.csv --survey day1/ -o report.html",
+)
 def report_cmd(
     map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="The map to report on.")],
     output: Annotated[
@@ -655,18 +809,18 @@ def report_cmd(
         bool, typer.Option("--overwrite", help="Replace an existing report.")
     ] = False,
     quiet: QuietOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
-    """Write one self-contained HTML page: plan view, each pass's profile and segmentation, matches.
-
-    Example: treeloc report map.gpkg --matches matches.csv -o report.html
-    """
+    """Write one self-contained HTML page: plan view, each pass's profile and segmentation,
+    matches."""
     try:
         from treeloc.app import run_report
 
-        summary = run_report(map_path, output, matches, survey, overwrite, _progress(quiet))
+        summary = run_report(map_path, output, matches, survey, overwrite, _progress())
     except TreelocError as exc:
         _fail(str(exc))
-    if not quiet:
+    if not _cli_log.state.quiet:
         typer.echo(summary)
 
 
@@ -697,20 +851,30 @@ def _plot(
         _fail(str(exc))
 
 
-@plot_app.command("row")
+@_command(
+    plot_app,
+    "row",
+    "treeloc plot row map.gpkg --row 3 -o row3.png",
+    "treeloc plot row map.gpkg --row 0 -o row0.svg",
+)
 def plot_row_cmd(
     map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg")],
     output: PlotOut,
     row: RowOpt = None,
+    quiet: QuietOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
-    """A row pass's height and volume profile with its segmentation (as Fig. 4).
-
-    Example: treeloc plot row map.gpkg --row 3 -o row3.png
-    """
+    """A row pass's height and volume profile with its segmentation (as Fig. 4)."""
     _plot("row", map_path, output, row, None)
 
 
-@plot_app.command("points")
+@_command(
+    plot_app,
+    "points",
+    "treeloc plot points day1/ --row 3 -o side3.png",
+    "treeloc plot points day2/ --row 1 -m map.gpkg -o side1.png",
+)
 def plot_points_cmd(
     survey: SurveyArg,
     output: PlotOut,
@@ -719,30 +883,39 @@ def plot_points_cmd(
     map_path: Annotated[
         Path | None, typer.Option("-m", "--map", help="Segment as this map was (its config).")
     ] = None,
+    quiet: QuietOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
-    """A row pass's points coloured by segment (as Fig. 5).
-
-    Example: treeloc plot points survey/ --row 3 -o side3.png
-    """
+    """A row pass's points coloured by segment (as Fig. 5)."""
     _plot("points", survey, output, row, map_path, trajectory)
 
 
-@plot_app.command("matches")
+@_command(
+    plot_app,
+    "matches",
+    "treeloc plot matches matches.csv -m map.gpkg -o matches.png",
+)
 def plot_matches_cmd(
     matches: Annotated[Path, typer.Argument(metavar="MATCHES.csv")],
     output: PlotOut,
     map_path: Annotated[
         Path | None, typer.Option("-m", "--map", help="The map the matches refer to.")
     ] = None,
+    quiet: QuietOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
-    """Matched map tree and probability along the query.
-
-    Example: treeloc plot matches matches.csv -m map.gpkg -o matches.png
-    """
+    """Matched map tree and probability along the query."""
     _plot("matches", matches, output, None, map_path)
 
 
-@app.command("experiment")
+@_command(
+    app,
+    "experiment",
+    "treeloc experiment table1 --small -o out/",
+    "treeloc experiment all --seeds 3 -o experiments-out/",
+)
 def experiment_cmd(
     name: Annotated[
         str,
@@ -760,18 +933,25 @@ def experiment_cmd(
         typer.Option("--small", help="Tiny orchards (a quick check, not the paper's numbers)."),
     ] = False,
     quiet: QuietOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
     """Reproduce the paper's tables and figures on simulated surveys; prints ours beside the
     paper's."""
     try:
         from treeloc.experiments import run_experiment
 
-        run_experiment(name, output, seeds=seeds, small=small, quiet=quiet)
+        run_experiment(name, output, seeds=seeds, small=small, quiet=_cli_log.state.quiet)
     except TreelocError as exc:
         _fail(str(exc))
 
 
-@app.command("demo")
+@_command(
+    app,
+    "demo",
+    "treeloc demo",
+    "treeloc demo -o demo/ --orchard-seed 2 --full -v",
+)
 def demo_cmd(
     output: Annotated[
         Path,
@@ -788,6 +968,9 @@ def demo_cmd(
             "--full", help="A full-size orchard (about a minute) instead of the tiny one."
         ),
     ] = False,
+    quiet: QuietOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
     """The main job on a built-in example: simulate an orchard and a repeat scan, map, localise,
     score."""
@@ -801,7 +984,42 @@ def demo_cmd(
 
 from treeloc.simulate.cli import simulate_cmd  # noqa: E402  (light: typer and enums only)
 
-app.command("simulate")(simulate_cmd)
+_command(
+    app,
+    "simulate",
+    "treeloc simulate day1/ --scenario map --small",
+    "treeloc simulate day2/ --scenario repeat --seed 1 --small",
+    "treeloc simulate run/ --scenario repeat --format rosbag2",
+)(simulate_cmd)
+
+
+class Shell(str, Enum):
+    bash = "bash"
+    zsh = "zsh"
+    fish = "fish"
+
+
+#: the environment variable that asks ``treeloc`` for completions (click's convention)
+COMPLETE_VAR = "_TREELOC_COMPLETE"
+
+
+@_command(
+    app,
+    "completion",
+    'eval "$(treeloc completion bash)"          # in ~/.bashrc',
+    "treeloc completion zsh > ~/.zfunc/_treeloc   # fpath+=~/.zfunc; compinit",
+    "treeloc completion fish > ~/.config/fish/completions/treeloc.fish",
+)
+def completion_cmd(
+    shell: Annotated[Shell, typer.Argument(help="The shell to print the script for.")] = Shell.bash,
+) -> None:
+    """Print the tab-completion script of a shell: commands, options and their choices."""
+    from typer._completion_classes import completion_init
+    from typer._completion_shared import get_completion_script
+
+    completion_init()
+    script = get_completion_script(prog_name="treeloc", complete_var=COMPLETE_VAR, shell=shell)
+    typer.echo(script)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -814,6 +1032,10 @@ def main(argv: list[str] | None = None) -> int:
     from treeloc import _cli_errors as ce
 
     args = sys.argv[1:] if argv is None else list(argv)
+    if COMPLETE_VAR in os.environ:  # the shell asks for completions (`treeloc completion`)
+        from typer._completion_classes import completion_init
+
+        completion_init()
     with ce.guard(args) as status:
         status.code = app(args=args, prog_name="treeloc", standalone_mode=False) or 0
     return status.code

@@ -5,6 +5,7 @@ Every stage is a function of arrays; files are read and written by :mod:`treeloc
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 
@@ -37,6 +38,9 @@ Progress = Callable[[Iterable[int], str, int], Iterable[int]]
 
 def _no_progress(it: Iterable[int], _label: str, _total: int) -> Iterable[int]:
     return it
+
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -279,16 +283,37 @@ def map_survey(
     rows = find_row_passes(survey.trajectory, cfg.rows)
     indices = pass_point_indices(survey.gps_time, rows)
     timings["rows"] = time.perf_counter() - t0
+    log.info("segmenting %d row passes", len(rows))
     passes: list[PassResult] = []
     for k in progress(range(len(rows)), "row passes", len(rows)):
         idx = indices[k]
         if idx.size == 0:
+            log.debug("pass %d: no points, skipped", rows[k].row_id)
             continue
         passes.append(process_pass(survey, rows[k], idx, cfg))
+        seg = passes[-1].segmentation
+        log.debug(
+            "pass %d: %.1f m, gear %+d, %d points, %d slices, %d segments",
+            rows[k].row_id,
+            float(rows[k].path_s[-1]) if rows[k].path_s.size else 0.0,
+            rows[k].gear,
+            idx.size,
+            seg.states.size,
+            seg.start.size,
+        )
     timings["passes"] = time.perf_counter() - t0 - timings["rows"]
     t1 = time.perf_counter()
     # 3.2 Characterisation: one tree per tree/small segment, with its height signature.
     per_pass = [pass_trees(p, survey, survey.sensor_side, cfg.trees) for p in passes]
     trees = build_tree_table(per_pass, [p.row.row_id for p in passes])
     timings["trees"] = time.perf_counter() - t1
+    log.info(
+        "%d trees (%d small) in %d passes; rows %.1f s, passes %.1f s, trees %.1f s",
+        len(trees),
+        int(trees.small.sum()),
+        len(passes),
+        timings["rows"],
+        timings["passes"],
+        timings["trees"],
+    )
     return SurveyTrees(survey=survey, passes=passes, trees=trees, config=cfg, timings=timings)

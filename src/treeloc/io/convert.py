@@ -3,7 +3,9 @@ and a description of what a survey holds."""
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -76,35 +78,81 @@ def _survey_lines(s: Survey) -> list[str]:
     ]
 
 
-def describe_survey(src: SurveySource) -> tuple[list[str], InputError | None]:
-    """Lines describing what ``src`` holds (form, topics, counts, spans, frames, mounting,
-    points), and the problem that stops it being read, if any."""
+def _survey_facts(s: Survey) -> dict[str, Any]:
+    """What a read survey holds, for ``treeloc info --json`` (keys: docs/formats.md)."""
+    traj = s.trajectory
+    rate = (len(traj) - 1) / (traj.time[-1] - traj.time[0]) if len(traj) > 1 else float("nan")
+    lo, hi = s.xyz.min(axis=0) + s.origin, s.xyz.max(axis=0) + s.origin
+
+    def span(t: np.ndarray) -> list[float] | None:
+        return [float(t[0]), float(t[-1])] if t.size else None
+
+    return {
+        "n_points": len(s),
+        "points_time_s": span(s.gps_time),
+        "n_poses": len(traj),
+        "pose_rate_hz": float(rate),
+        "poses_time_s": span(traj.time),
+        "extent_m": {a: [float(lo[i]), float(hi[i])] for i, a in enumerate("xyz")},
+        "sensor_side": "right" if s.sensor_side > 0 else "left",
+    }
+
+
+@dataclass
+class SurveyDescription:
+    """What ``treeloc info`` says of a survey: ``lines`` for people, ``facts`` for programs
+    (``--json``), and the problem that stops it being read, if any."""
+
+    lines: list[str]
+    facts: dict[str, Any] = field(default_factory=dict)
+    problem: InputError | None = None
+
+
+def survey_description(src: SurveySource) -> SurveyDescription:
+    """Describe what ``src`` holds (form, topics, counts, spans, frames, mounting, points)."""
     form = survey_form(src.path, src.trajectory)
-    lines = [f"survey: {src.path}"]
+    d = SurveyDescription([f"survey: {src.path}"], {"survey": str(src.path), "form": form.value})
     try:
         if form in (SurveyForm.ROS1_BAG, SurveyForm.ROS2_BAG):
             survey, report = load_bag_survey(src)
-            lines += report.lines()
-            lines += _survey_lines(survey)[2:3]  # the extent; the rest is in the report
+            d.lines += report.lines()
+            d.lines += _survey_lines(survey)[2:3]  # the extent; the rest is in the report
             if src.sensor_side is not None:
-                lines.append(
+                d.lines.append(
                     f"sensor side: {'right' if src.sensor_side > 0 else 'left'} (--sensor-side)"
                 )
-            return lines, None
+            d.facts.update(_survey_facts(survey))
+            d.facts["bag"] = {k: v for k, v in asdict(report).items() if k != "path"}
+            return d
         from treeloc.io.trajectory import trajectory_form
 
         points, traj = resolve_survey(src.path, src.trajectory)
-        lines += [
+        d.lines += [
             f"form: {form.value}",
             f"points file: {points}",
             f"trajectory file: {traj} ({trajectory_form(traj)})",
         ]
-        lines += _survey_lines(load_source(src))
-        return lines, None
+        d.facts.update(
+            points_file=str(points),
+            trajectory_file=str(traj),
+            trajectory_form=trajectory_form(traj),
+        )
+        survey = load_source(src)
+        d.lines += _survey_lines(survey)
+        d.facts.update(_survey_facts(survey))
+        return d
     except InputError as exc:
         if form in (SurveyForm.ROS1_BAG, SurveyForm.ROS2_BAG):
-            lines += _bag_topics(src)
-        return lines, exc
+            d.lines += _bag_topics(src)
+        d.problem = exc
+        return d
+
+
+def describe_survey(src: SurveySource) -> tuple[list[str], InputError | None]:
+    """Lines describing what ``src`` holds (form, topics, counts, spans, frames, mounting,
+    points), and the problem that stops it being read, if any."""
+    d = survey_description(src)
+    return d.lines, d.problem
 
 
 def _bag_topics(src: SurveySource) -> list[str]:

@@ -11,6 +11,9 @@ from typing import Annotated
 
 import typer
 
+from treeloc import _cli_log
+from treeloc._cli_log import DebugOpt, QuietOpt, VerboseOpt
+
 
 class ScenarioChoice(StrEnum):
     map = "map"
@@ -108,7 +111,9 @@ def simulate_cmd(
             "--overwrite", help="Replace the survey files of a non-empty OUTDIR (others are kept)."
         ),
     ] = False,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing on success.")] = False,
+    quiet: QuietOpt = False,
+    verbose: VerboseOpt = 0,
+    debug: DebugOpt = False,
 ) -> None:
     """Simulate an orchard LiDAR survey (vertical 2D LiDAR on the vehicle's side) with ground
     truth."""
@@ -160,6 +165,6 @@ def simulate_cmd(
         sensor_side=1 if sensor_side == "right" else -1,
     )
     write_survey(outdir, sim, overwrite=overwrite, format=format, bag_storage=bag_storage)
-    if not quiet:
+    if not (quiet or _cli_log.state.quiet):
         typer.echo(summary(sim))
         typer.echo(f"wrote {outdir}")
