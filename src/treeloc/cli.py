@@ -11,16 +11,23 @@ from __future__ import annotations
 
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
 import typer
 
 from treeloc import __version__, _cli_log
 from treeloc.config import Direction, Mode, MotionModel, Transitions
 from treeloc.errors import InputError, TreelocError
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+    from treeloc.io.survey import SurveySource
+
+_T = TypeVar("_T")
 
 app = typer.Typer(
     name="treeloc",
@@ -85,20 +92,20 @@ def _command(group: typer.Typer, name: str, *examples: str) -> Callable[[Any], A
     return group.command(name, epilog=_examples(*examples))
 
 
-def _progress():  # type: ignore[no-untyped-def]
+def _progress() -> Callable[[Iterable[_T], str, int | None], Iterable[_T]] | None:
     """A ``progress(iterable, label, total)`` wrapper showing a rich bar on stderr, or None
     (``-q``, or stderr not a terminal)."""
     if _cli_log.state.quiet or not sys.stderr.isatty():
         return None
     from rich.progress import track
 
-    def wrap(it, label, total):  # type: ignore[no-untyped-def]
+    def wrap(it: Iterable[_T], label: str, total: int | None) -> Iterable[_T]:
         return track(it, description=label, total=total, transient=True, console=_console())
 
     return wrap
 
 
-def _console():  # type: ignore[no-untyped-def]
+def _console() -> Console:
     from rich.console import Console
 
     return Console(stderr=True)
@@ -199,7 +206,7 @@ def survey_source(
     scan_topic: str | None = None,
     odom_topic: str | None = None,
     extrinsic: str | None = None,
-):  # type: ignore[no-untyped-def]
+) -> SurveySource:
     """The :class:`treeloc.io.survey.SurveySource` of a command's survey argument and options."""
     from treeloc.io.survey import SurveySource, parse_extrinsic
 
@@ -777,7 +784,7 @@ def batch_cmd(
     raise typer.Exit(result.exit_code)
 
 
-def _update_hook():  # type: ignore[no-untyped-def]
+def _update_hook() -> Callable[[Path, Path, Path], int] | None:
     """``batch update``'s per-survey step, where the inventory provides one."""
     import treeloc.app as app_mod
 

@@ -26,7 +26,7 @@ import pickle
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypeVar, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -61,7 +61,8 @@ POSE_SCENARIOS: tuple[tuple[str, tuple[int, ...]], ...] = (
     ("kidnap", (1,)),
 )
 
-_CACHE: dict[tuple, object] = {}
+_CACHE: dict[tuple[object, ...], object] = {}
+_T = TypeVar("_T")
 
 
 @dataclass(frozen=True)
@@ -204,15 +205,15 @@ def _slim(query: SurveyTrees) -> SurveyTrees:
     return dataclasses.replace(query, survey=survey, passes=passes)
 
 
-def _cached(key: tuple, cache_dir: Path | None, make: Callable[[], object]) -> object:
+def _cached(key: tuple[object, ...], cache_dir: Path | None, make: Callable[[], _T]) -> _T:
     if key in _CACHE:
-        return _CACHE[key]
+        return cast(_T, _CACHE[key])
     path = None
     if cache_dir is not None:
         path = cache_dir / ("_".join(str(k) for k in key) + ".pkl")
         if path.exists():
             _CACHE[key] = pickle.loads(path.read_bytes())
-            return _CACHE[key]
+            return cast(_T, _CACHE[key])
     value = make()
     _CACHE[key] = value
     if path is not None:
@@ -248,7 +249,7 @@ def load_map(
         return tm
 
     key = ("map", orchard_seed, 0, "small" if small else "full", _cfg_key(cfg))
-    return _cached(key, cache_dir, make)  # type: ignore[return-value]
+    return _cached(key, cache_dir, make)
 
 
 def load_case(
@@ -289,7 +290,7 @@ def load_case(
         return case
 
     key = (scenario, orchard_seed, seed, "small" if small else "full", _cfg_key(cfg))
-    return _cached(key, cache_dir, make)  # type: ignore[return-value]
+    return _cached(key, cache_dir, make)
 
 
 def evaluate_poses(tree_map: TreeMap, case: PoseCase, mode: Mode, cfg: TreelocConfig) -> PoseRun:

@@ -26,12 +26,16 @@ import pickle
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
 from treeloc.config import Direction, Mode, Transitions
 from treeloc.experiments.perturb import RowObservation, map_states, query_from_rows
 from treeloc.io.atomic import write_bytes, write_text
+
+if TYPE_CHECKING:
+    from treeloc.localise import MapGeometry, Turn
 
 __all__ = [
     "AFTER_TURN",
@@ -106,14 +110,14 @@ class MappedSurvey:
         r = self.pass_id
         return np.flatnonzero(np.concatenate([[True], r[1:] != r[:-1]])).astype(np.int64)
 
-    def geometry(self):  # type: ignore[no-untyped-def]
+    def geometry(self) -> MapGeometry:
         """The :class:`~treeloc.localise.MapGeometry` of this survey used as a map."""
         from treeloc.localise import MapGeometry
 
         yaw = np.array([self.heading[int(p)] for p in self.pass_id[self.row_starts]])
         return MapGeometry(self.trunk_xy, yaw)
 
-    def turns(self) -> list:  # type: ignore[type-arg]
+    def turns(self) -> list[Turn | None]:
         """Per tree: the :class:`~treeloc.localise.Turn` into it, or None (:func:`tree_turns`)."""
         from treeloc.localise import tree_turns
 
@@ -148,7 +152,7 @@ def load_mapped(
         else Path(cache) / (_cache_key(scenario, orchard_seed, seed, small) + ".pkl")
     )
     if path is not None and path.exists():
-        return pickle.loads(path.read_bytes())  # type: ignore[no-any-return]
+        return cast(MappedSurvey, pickle.loads(path.read_bytes()))
     sim = simulate(Scenario(scenario), orchard_seed=orchard_seed, seed=seed, small=small)
     result = map_survey(sim.survey, TreelocConfig())
     rows = survey_rows(sim, result)
