@@ -18,6 +18,7 @@ class Scenario(StrEnum):
     REVERSE = "reverse"
     KIDNAP = "kidnap"
     DENSE = "dense"
+    CROWDED = "crowded"
 
 
 class Gear(StrEnum):
@@ -33,6 +34,7 @@ class Surface(int, Enum):
     CANOPY = 2
     WEED = 3
     CLUTTER = 4
+    BRANCH = 5
 
 
 class TreeKind(StrEnum):
@@ -42,7 +44,14 @@ class TreeKind(StrEnum):
 
 
 class OrchardConfig(BaseModel):
-    """The orchard block: lines, trees, terrain, weeds and clutter (all lengths in metres)."""
+    """The orchard block: lines, trees, terrain, weeds and clutter (all lengths in metres).
+
+    The tree fields below the sizes make each tree an individual (see
+    :func:`treeloc.simulate.orchard.normal_tree`): a trunk forking into scaffold leaders, each
+    ending in a sub-crown of foliage clumps; leaning, forked and dead leaders; topping and side
+    cuts; hedged lines; low branches hiding the trunk; leaf density varying between trees; and a
+    smooth vigour field along each line (soil) shared by neighbours.
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -61,12 +70,70 @@ class OrchardConfig(BaseModel):
     width_over_spacing: float = 0.98  # mean crown width / tree spacing: neighbours often touch
     width_sd_m: float = 0.6
     depth_over_width: tuple[float, float] = (0.75, 0.95)
-    clumps: tuple[int, int] = (5, 9)
+    #: share of the height and width variance that is a smooth field along each line
+    vigour_fraction: float = Field(0.4, ge=0.0, le=1.0)
+    vigour_wavelength_m: tuple[float, float] = (40.0, 200.0)
+    #: every this many positions of a line a pollinizer cultivar of upright habit (0: none)
+    pollinizer_period: int = Field(3, ge=0)
+    upright_tilt_deg: tuple[float, float] = (8.0, 25.0)
+    #: younger trees (replanted a few years before) among the grown ones, 0.6-0.85 of the size
+    young_fraction: float = Field(0.08, ge=0.0, le=1.0)
+    #: scaffold leaders per tree, and height of the fork above ground
+    leaders: tuple[int, int] = (2, 5)
+    fork_height_m: tuple[float, float] = (0.55, 1.2)
+    leader_tilt_deg: tuple[float, float] = (20.0, 50.0)
+    #: leader length relative to the longest one of its tree (the tips' heights differ)
+    leader_length: tuple[float, float] = (0.45, 1.0)
+    forked_leader_fraction: float = Field(0.3, ge=0.0, le=1.0)
+    #: the sub-crown at a leader's tip: radius / crown width, half height / crown height
+    subcrown_radius: tuple[float, float] = (0.2, 0.3)
+    subcrown_height: tuple[float, float] = (0.18, 0.3)
+    clumps_per_leader: tuple[int, int] = (3, 5)
+    #: water sprouts (thin shoots above the crown) per tree, Poisson mean
+    sprouts_per_tree: float = Field(2.0, ge=0.0)
+    #: crown lean: |N(0, sd)| for most trees, a strong lean for a few (over the neighbour)
+    lean_sd_deg: float = Field(5.0, ge=0.0)
+    strong_lean_fraction: float = Field(0.08, ge=0.0, le=1.0)
+    strong_lean_deg: tuple[float, float] = (12.0, 25.0)
+    #: the trunk leans by this fraction of the crown's lean
+    trunk_lean_fraction: float = Field(0.4, ge=0.0, le=1.0)
+    #: a dead or broken leader: its sub-crown is gone (a gap in the crown)
+    dead_limb_fraction: float = Field(0.25, ge=0.0, le=1.0)
+    clump_dropout: float = Field(0.08, ge=0.0, lt=1.0)
+    #: topping cut at this fraction of the tree's height
+    topped_fraction: float = Field(0.2, ge=0.0, le=1.0)
+    topping_height: tuple[float, float] = (0.8, 0.95)
+    #: a vertical cut across the row on one side of the crown (kept off the neighbour)
+    side_cut_fraction: float = Field(0.15, ge=0.0, le=1.0)
+    #: lines hedged on both alley faces, at this fraction of the half depth
+    hedged_line_fraction: float = Field(0.4, ge=0.0, le=1.0)
+    hedge_depth: tuple[float, float] = (0.75, 0.9)
+    #: low branches near the trunk (they hide it from the scanner)
+    low_canopy_fraction: float = Field(0.2, ge=0.0, le=1.0)
+    #: log-normal spread of a tree's leaf density (multiplies the clumps' extinction)
+    density_sd: float = Field(0.3, ge=0.0)
+    #: the crown's ends along its line are sparser: extinction falls by up to this fraction
+    end_thinning: float = Field(0.6, ge=0.0, lt=1.0)
     foliage_extinction_per_m: tuple[float, float] = (0.9, 1.8)
     slope: tuple[float, float] = (0.01, 0.03)
     undulation_amplitude_m: tuple[float, float] = (0.08, 0.3)
+    undulation_wavelength_m: tuple[float, float] = (25.0, 90.0)
     weeds_per_m2: float = 0.12
     bearing_deg: tuple[float, float] = (0.0, 360.0)
+    #: lines bent into concentric arcs of this radius at the first line (m; sign: + bends
+    #: towards increasing line index); None = straight lines
+    curve_radius_m: float | None = None
+
+    @field_validator("curve_radius_m")
+    @classmethod
+    def _radius(cls, v: float | None) -> float | None:
+        if v is not None and abs(v) < 50.0:
+            raise ValueError(f"curve radius must be at least 50 m in magnitude, not {v}")
+        return v
+
+
+#: rolling terrain (``--terrain rolling``): long gentle hills of 1-2 m
+ROLLING_TERRAIN = {"undulation_amplitude_m": (1.0, 2.0), "undulation_wavelength_m": (70.0, 160.0)}
 
 
 class VehicleConfig(BaseModel):
@@ -113,7 +180,12 @@ class SensorConfig(BaseModel):
 
 
 def default_orchard_config(scenario: Scenario, small: bool) -> OrchardConfig:
-    """Orchard settings of a scenario: ``dense`` is a harder orchard; ``small`` a tiny one."""
+    """Orchard settings of a scenario.
+
+    ``dense`` is a harder orchard (wider crowns, more gaps and replants, steeper slope);
+    ``crowded`` packs the crowns so that nearly all neighbours touch (~89 %) with ~8 % small
+    trees (replants and stunted trees) between them; ``small`` is a tiny orchard.
+    """
     kw: dict[str, object] = {}
     if small:
         kw.update(n_lines=4, n_positions=10)
@@ -129,6 +201,15 @@ def default_orchard_config(scenario: Scenario, small: bool) -> OrchardConfig:
             undulation_amplitude_m=(0.2, 0.45),
             depth_over_width=(0.85, 1.0),
             weeds_per_m2=0.2,
+        )
+    if scenario is Scenario.CROWDED:
+        kw.update(
+            width_over_spacing=1.12,
+            width_sd_m=0.45,
+            width_m=(4.0, 7.0),
+            tree_spacing_m=(4.8, 5.6),
+            missing_fraction=0.02,
+            small_fraction=0.08,
         )
     return OrchardConfig(**kw)
 

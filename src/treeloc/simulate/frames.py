@@ -1,5 +1,7 @@
-"""Frames: site (simulation) -> orchard (geo-referenced, UTM-like) -> survey (map or odometry).
+"""Frames: row -> site (simulation) -> orchard (geo-referenced, UTM-like) -> survey (map or odometry).
 
+* row frame ``(u, v)``: ``u`` along the lines, ``v`` across them; site = :class:`Bend` of it
+  (the identity for straight lines).
 * orchard = ``R(bearing) @ site_xy + offset_xy``, ``z + offset_z`` (shared by every survey of
   one orchard seed; the ``map`` and ``dense`` surveys are written in it).
 * survey (odometry, with slow drift) = ``R(theta(t)) @ (orchard_xy - anchor) + shift + drift_rate * tau``,
@@ -14,6 +16,61 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+
+@dataclass(frozen=True)
+class Bend:
+    """Row frame ``(u, v)`` -> site frame ``(x, y)`` for lines bent into concentric arcs.
+
+    With ``R = 1 / curvature_per_m`` (signed; > 0 bends towards +v), the line at ``v`` is the
+    arc of radius ``R - v`` about the centre ``(0, R)``, and ``u`` is the arc length along the
+    line ``v = 0``: ``phi = u / R``, ``x = (R - v) sin(phi)``, ``y = R - (R - v) cos(phi)``. A
+    line at ``v`` then has arc length ``u (1 - v / R)``: to keep the trees of every line at
+    their spacing, place them at ``u = a / (1 - v / R)`` (:meth:`u_of_arc`). The scan plane of
+    a vehicle at ``u`` (perpendicular to its heading: a radius) crosses every line at the same
+    ``u``. ``curvature_per_m = 0`` is the identity (straight lines).
+    """
+
+    curvature_per_m: float = 0.0
+
+    @property
+    def is_straight(self) -> bool:
+        return self.curvature_per_m == 0.0
+
+    def heading(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(n,) direction of +u in the site frame (radians from +x)."""
+        return self.curvature_per_m * np.asarray(u, dtype=np.float64)
+
+    def u_of_arc(self, arc_m: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Row-frame ``u`` of the point at arc length ``arc_m`` along the line at ``v``."""
+        return np.asarray(arc_m, dtype=np.float64) / (1.0 - self.curvature_per_m * np.asarray(v))
+
+    def to_site(self, uv: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(n,2+) row frame -> site frame (columns beyond the second, e.g. z, are kept)."""
+        uv = np.asarray(uv, dtype=np.float64)
+        out = uv.copy()
+        if self.is_straight:
+            return out
+        k = self.curvature_per_m
+        phi = k * uv[:, 0]
+        v = uv[:, 1]
+        out[:, 0] = (1.0 - k * v) * np.sin(phi) / k
+        out[:, 1] = 2.0 * np.sin(0.5 * phi) ** 2 / k + v * np.cos(phi)
+        return out
+
+    def to_row(self, xy: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(n,2+) site frame -> row frame (inverse of :meth:`to_site`)."""
+        xy = np.asarray(xy, dtype=np.float64)
+        out = xy.copy()
+        if self.is_straight:
+            return out
+        big_r = 1.0 / self.curvature_per_m
+        sgn = np.sign(big_r)
+        r = sgn * np.hypot(xy[:, 0], xy[:, 1] - big_r)
+        phi = np.arctan2(xy[:, 0] / r, (big_r - xy[:, 1]) / r)
+        out[:, 0] = phi * big_r
+        out[:, 1] = big_r - r
+        return out
 
 
 def _rot(theta: NDArray[np.float64]) -> tuple[NDArray, NDArray]:

@@ -1,13 +1,21 @@
-"""The simulated orchard: terrain, trees (trunk + foliage clumps), weeds and clutter.
+"""The simulated orchard: terrain, trees (trunk, scaffold leaders, foliage), weeds and clutter.
 
-Everything here lives in the *site frame*: ``u`` along the lines (tree index increasing), ``v``
-across them (line index increasing), ``z`` up, metres. The orchard frame (geo-referenced,
-UTM-like) is a rotation by ``bearing_rad`` plus a large offset, see :mod:`.frames`.
+Trees are laid out in the *row frame*: ``u`` along the lines (tree index increasing), ``v``
+across them (line index increasing). The *site frame* (``x, y``, ``z`` up, metres) is the
+physical one the ray caster works in: the row frame bent by :class:`~.frames.Bend` (the
+identity for straight lines). The orchard frame (geo-referenced, UTM-like) is a rotation of
+the site frame by ``bearing_rad`` plus a large offset, see :mod:`.frames`.
+
+A tree is built in its own frame (``x`` along its line, ``y`` across, ``z`` up, origin at the
+trunk's foot) by :func:`normal_tree` or :func:`small_tree`, then placed at its trunk and turned
+with its line (:func:`_assemble`).
 
 The scene is a flat list of primitives the ray caster understands:
 
-* kind 0, porous ellipsoid (canopy clump or weed): centre, semi-axes, yaw about z, extinction;
-* kind 1, solid vertical cylinder (trunk or post): centre = base point, axes = (r, r, height).
+* kind 0, porous ellipsoid (canopy clump or weed): centre, semi-axes, yaw about z, extinction,
+  and up to four clipping half-spaces ``n . p <= d`` (pruning cuts);
+* kind 1, solid vertical cylinder (trunk segment, branch, post): centre = base point,
+  axes = (r, r, height).
 """
 
 from __future__ import annotations
@@ -18,18 +26,22 @@ import numpy as np
 from numpy.typing import NDArray
 
 from treeloc.simulate.config import OrchardConfig, Surface, TreeKind
+from treeloc.simulate.frames import Bend
 
 POROUS_ELLIPSOID = 0
 SOLID_CYLINDER = 1
 KIND_CODES = {TreeKind.NORMAL: 0, TreeKind.SMALL: 1, TreeKind.MISSING: 2}
 KIND_NAMES = {v: k.value for k, v in KIND_CODES.items()}
+#: clipping half-spaces per primitive; an unused slot is ``(0, 0, 0, 1)`` (0 <= 1: everywhere)
+N_CLIP = 4
+NO_CLIP = np.array([0.0, 0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True)
 class Terrain:
-    """Ground height ``z = z0 + a u + b v + sum_k A_k sin(ku_k u + kv_k v + phi_k)``.
+    """Ground height ``z = z0 + a x + b y + sum_k A_k sin(kx_k x + ky_k y + phi_k)`` (site frame).
 
-    ``params`` packs (z0, a, b, then A, ku, kv, phi per wave) for the numba kernel.
+    ``params`` packs (z0, a, b, then A, kx, ky, phi per wave) for the numba kernel.
     """
 
     params: NDArray[np.float64]
@@ -65,7 +77,8 @@ class Primitives:
     """Flat arrays of scene primitives (K of them), site frame.
 
     center (K,3), axes (K,3), yaw (K,), kind (K,) int8, extinction (K,) per metre (0 = solid),
-    tree (K,) int32 tree id or -1, surface (K,) uint8 (:class:`Surface`).
+    tree (K,) int32 tree id or -1, surface (K,) uint8 (:class:`Surface`), clip (K, N_CLIP, 4)
+    half-spaces ``clip[k, j, :3] . p <= clip[k, j, 3]`` that ellipsoid ``k`` is cut to.
     """
 
     center: NDArray[np.float64]
@@ -75,6 +88,7 @@ class Primitives:
     extinction: NDArray[np.float64]
     tree: NDArray[np.int32]
     surface: NDArray[np.uint8]
+    clip: NDArray[np.float64]
 
     def __len__(self) -> int:
         return int(self.kind.shape[0])
@@ -101,24 +115,110 @@ class Primitives:
         return c, r
 
 
+def no_clip(n: int) -> NDArray[np.float64]:
+    """(n, N_CLIP, 4) clipping planes that cut nothing."""
+    return np.broadcast_to(NO_CLIP, (n, N_CLIP, 4)).copy()
+
+
+def _solid(center, radius, height, tree, surface) -> Primitives:
+    n = len(radius)
+    return Primitives(
+        np.asarray(center, dtype=np.float64).reshape(n, 3),
+        np.column_stack([radius, radius, height]).astype(np.float64),
+        np.zeros(n),
+        np.full(n, SOLID_CYLINDER, np.int8),
+        np.zeros(n),
+        np.broadcast_to(np.asarray(tree, np.int32), (n,)).copy(),
+        np.broadcast_to(np.asarray(surface, np.uint8), (n,)).copy(),
+        no_clip(n),
+    )
+
+
 @dataclass(frozen=True)
 class Trees:
-    """One row per tree position (N), site frame. ``tree_id`` is stable for an orchard seed."""
+    """One row per tree position (N). ``tree_id`` is stable for an orchard seed.
+
+    ``u, v`` row frame; ``x, y`` site frame; ``ground_z`` at the trunk. ``height`` is the crown
+    top above the trunk's foot, ``width`` / ``depth`` the crown's extent along / across its
+    line, ``crown_lo`` / ``crown_hi`` that along-line extent relative to the trunk (a leaning
+    or lopsided crown is off centre), all in metres; zero for a missing tree.
+    """
 
     tree_id: NDArray[np.int32]
     line: NDArray[np.int32]
     index: NDArray[np.int32]
     u: NDArray[np.float64]
     v: NDArray[np.float64]
+    x: NDArray[np.float64]
+    y: NDArray[np.float64]
     ground_z: NDArray[np.float64]
     kind: NDArray[np.int8]
     height: NDArray[np.float64]
     width: NDArray[np.float64]
     depth: NDArray[np.float64]
     trunk_radius: NDArray[np.float64]
+    crown_lo: NDArray[np.float64]
+    crown_hi: NDArray[np.float64]
 
     def __len__(self) -> int:
         return int(self.tree_id.shape[0])
+
+
+@dataclass(frozen=True)
+class TreeModel:
+    """One tree in its own frame (x along its line, y across, z up, origin at the trunk's foot).
+
+    Foliage clumps: ``cen`` (C,3), ``ax`` (C,3) semi-axes, ``yaw`` (C,), ``ext`` (C,) extinction
+    per metre, ``clip`` (C, N_CLIP, 4) pruning cuts. Wood (vertical cylinders, the first ones
+    the trunk): ``wood_base`` (B,3) foot points, ``wood_r`` (B,), ``wood_h`` (B,),
+    ``wood_surface`` (B,) :class:`Surface` codes. ``trunk_r`` is the trunk's radius.
+    """
+
+    cen: NDArray
+    ax: NDArray
+    yaw: NDArray
+    ext: NDArray
+    clip: NDArray
+    wood_base: NDArray
+    wood_r: NDArray
+    wood_h: NDArray
+    wood_surface: NDArray
+    trunk_r: float
+
+    def crown_extent(self) -> tuple[float, float, float, float, float]:
+        """(lo, hi) along x, (lo, hi) along y and top z of the clipped crown."""
+        lo_x, hi_x = crown_extent_u(self.cen, self.ax, self.yaw)
+        hy = np.hypot(self.ax[:, 0] * np.sin(self.yaw), self.ax[:, 1] * np.cos(self.yaw))
+        lo_y, hi_y = float(np.min(self.cen[:, 1] - hy)), float(np.max(self.cen[:, 1] + hy))
+        top = self.cen[:, 2] + self.ax[:, 2]
+        # axis-aligned cuts (the only ones trees get) bound the extents exactly enough
+        n = self.clip[:, :, :3]
+        d = self.clip[:, :, 3]
+        for axis in range(3):
+            pos = (n[:, :, axis] > 0.5) & (np.abs(n).sum(axis=2) < 1.0 + 1e-9)
+            neg = (n[:, :, axis] < -0.5) & (np.abs(n).sum(axis=2) < 1.0 + 1e-9)
+            if axis == 2 and pos.any():
+                cut = np.where(pos, d, np.inf).min(axis=1)
+                top = np.minimum(top, cut)
+            if axis == 0 and pos.any():
+                hi_x = min(hi_x, float(np.where(pos, d, np.inf).min()))
+            if axis == 0 and neg.any():
+                lo_x = max(lo_x, -float(np.where(neg, d, np.inf).min()))
+            if axis == 1 and pos.any():
+                hi_y = min(hi_y, float(np.where(pos, d, np.inf).min()))
+            if axis == 1 and neg.any():
+                lo_y = max(lo_y, -float(np.where(neg, d, np.inf).min()))
+        return lo_x, hi_x, lo_y, hi_y, float(np.max(top))
+
+    def scaled(self, g: float, rng: np.random.Generator, jitter_m: float, size_sd: float) -> TreeModel:
+        """The same tree grown by ``g`` about its foot, clumps jittered (another day)."""
+        c = len(self.yaw)
+        cen = self.cen * g + rng.normal(0, jitter_m, (c, 3))
+        ax = self.ax * g * rng.normal(1.0, size_sd, (c, 3))
+        clip = self.clip.copy()
+        clip[:, :, 3] = np.where(np.all(clip[:, :, :3] == 0, axis=2), 1.0, clip[:, :, 3] * g)
+        yaw = self.yaw + rng.normal(0, 0.03, c)
+        return replace(self, cen=cen, ax=ax, yaw=yaw, clip=clip)
 
 
 @dataclass(frozen=True)
@@ -135,6 +235,8 @@ class Orchard:
     geo_offset: NDArray[np.float64]
     models: tuple = ()
     clutter: Primitives | None = None
+    bend: Bend = Bend()
+    extra: Primitives | None = None
 
 
 def _terrain(rng: np.random.Generator, cfg: OrchardConfig) -> Terrain:
@@ -143,60 +245,12 @@ def _terrain(rng: np.random.Generator, cfg: OrchardConfig) -> Terrain:
     waves = []
     for _ in range(3):
         amp = rng.uniform(*cfg.undulation_amplitude_m) / 2.0
-        wavelength = rng.uniform(25.0, 90.0)
+        wavelength = rng.uniform(*cfg.undulation_wavelength_m)
         ang = rng.uniform(0, 2 * np.pi)
         k = 2 * np.pi / wavelength
         waves.append((amp, k * np.cos(ang), k * np.sin(ang), rng.uniform(0, 2 * np.pi)))
     head = [0.0, slope * np.cos(direction), slope * np.sin(direction)]
     return Terrain(np.array(head + [x for w in waves for x in w], dtype=np.float64))
-
-
-def _tree_clumps(
-    rng: np.random.Generator, cfg: OrchardConfig, small: bool, width_mean_m: float
-) -> tuple[NDArray, NDArray, NDArray, NDArray, float, float, float, float]:
-    """Clumps of one tree relative to its trunk base: offsets (C,3), axes (C,3), yaw, extinction.
-
-    The clump cloud is scaled so the crown's along-row extent and top are exactly the drawn
-    width and height. Returns also (width, height, depth, trunk radius).
-    """
-    if small:
-        height = rng.uniform(1.3, 2.6)
-        width = rng.uniform(0.8, 1.8)
-        base = rng.uniform(0.35, 0.6)
-        n = int(rng.integers(1, 4))
-        trunk_r = rng.uniform(0.03, 0.05)
-    else:
-        height = float(np.clip(rng.normal(cfg.height_mean_m, cfg.height_sd_m), *cfg.height_m))
-        width = float(np.clip(rng.normal(width_mean_m, cfg.width_sd_m), *cfg.width_m))
-        base = rng.uniform(0.8, 1.3)
-        n = int(rng.integers(cfg.clumps[0], cfg.clumps[1] + 1))
-        trunk_r = rng.uniform(0.08, 0.15)
-    depth = width * rng.uniform(*cfg.depth_over_width)
-    crown_h = height - base
-    # clump sizes relative to the crown, centres inside it
-    ax = np.column_stack(
-        [
-            rng.uniform(0.22, 0.36, n) * width,
-            rng.uniform(0.22, 0.36, n) * depth,
-            rng.uniform(0.22, 0.4, n) * crown_h,
-        ]
-    )
-    cen = np.column_stack(
-        [
-            rng.uniform(-0.5, 0.5, n) * (width - 2 * ax[:, 0]),
-            rng.uniform(-0.5, 0.5, n) * (depth - 2 * ax[:, 1]),
-            base + ax[:, 2] + rng.uniform(0, 1, n) * np.maximum(crown_h - 2 * ax[:, 2], 0.0),
-        ]
-    )
-    if n >= 3:  # almond crowns are vase-shaped: one high central clump, two lateral ones
-        cen[0, :2] = rng.normal(0, 0.1, 2)
-        cen[0, 2] = height - ax[0, 2]
-        cen[1, 0] = -0.5 * width + ax[1, 0]
-        cen[2, 0] = 0.5 * width - ax[2, 0]
-    yaw = rng.uniform(-0.4, 0.4, n)
-    ext = rng.uniform(*cfg.foliage_extinction_per_m, n)
-    cen, ax = _fit_crown(cen, ax, yaw, width, height, base)
-    return cen, ax, yaw, ext, width, height, depth, trunk_r
 
 
 def crown_extent_u(cen: NDArray, ax: NDArray, yaw: NDArray) -> tuple[float, float]:
@@ -205,7 +259,12 @@ def crown_extent_u(cen: NDArray, ax: NDArray, yaw: NDArray) -> tuple[float, floa
     return float(np.min(cen[:, 0] - half)), float(np.max(cen[:, 0] + half))
 
 
-def _fit_crown(cen, ax, yaw, width, height, base):
+def _fit_crown(cen, ax, yaw, width, depth, height, base):
+    """Scale clump offsets so the crown is ``width`` long, ``depth`` deep and ``height`` tall.
+
+    Along x and y the crown is centred on the trunk (lean is added afterwards); z is scaled
+    about ``base`` so that the highest clump top is at ``height``.
+    """
     cen = cen.copy()
     ax = ax.copy()
     for _ in range(6):  # the extent of a yawed clump mixes both axes: iterate to the width
@@ -214,6 +273,11 @@ def _fit_crown(cen, ax, yaw, width, height, base):
         mid = 0.5 * (lo + hi)
         cen[:, 0] = (cen[:, 0] - mid) * s
         ax[:, 0] *= s
+        hy = np.hypot(ax[:, 0] * np.sin(yaw), ax[:, 1] * np.cos(yaw))
+        lo_y, hi_y = np.min(cen[:, 1] - hy), np.max(cen[:, 1] + hy)
+        sy = depth / (hi_y - lo_y)
+        cen[:, 1] = (cen[:, 1] - 0.5 * (lo_y + hi_y)) * sy
+        ax[:, 1] *= sy
     top = float(np.max(cen[:, 2] + ax[:, 2]))
     sz = (height - base) / max(top - base, 1e-6)
     cen[:, 2] = base + (cen[:, 2] - base) * sz
@@ -221,17 +285,221 @@ def _fit_crown(cen, ax, yaw, width, height, base):
     return cen, ax
 
 
+def _lean_offset(z: NDArray, fork: float, lean_xy: NDArray, trunk_fraction: float) -> NDArray:
+    """(n,2) horizontal displacement at heights ``z`` of a tree leaning by ``lean_xy`` (tan of
+    the crown's lean along x, y): the trunk leans by ``trunk_fraction`` of it up to the fork,
+    the leaders by the full lean above."""
+    z = np.asarray(z, dtype=np.float64)
+    below = np.minimum(np.maximum(z, 0.0), fork) * trunk_fraction
+    above = np.maximum(z - fork, 0.0)
+    return (below + above)[:, None] * lean_xy[None, :]
+
+
+def _lean(rng: np.random.Generator, cfg: OrchardConfig) -> NDArray:
+    if rng.uniform() < cfg.strong_lean_fraction:
+        angle = np.deg2rad(rng.uniform(*cfg.strong_lean_deg))
+    else:
+        angle = abs(np.deg2rad(rng.normal(0.0, cfg.lean_sd_deg)))
+    az = rng.uniform(0, 2 * np.pi)
+    return np.tan(angle) * np.array([np.cos(az), np.sin(az)])
+
+
+def normal_tree(
+    rng: np.random.Generator,
+    cfg: OrchardConfig,
+    height: float,
+    width: float,
+    hedge: float | None = None,
+    tilt_deg: tuple[float, float] | None = None,
+) -> TreeModel:
+    """A grown tree of crown ``height`` and along-row ``width`` (m), in its own frame.
+
+    The trunk forks at ``fork_height_m`` into 2-5 scaffold leaders (open vase), each tilted
+    outwards at its own azimuth and ending in a sub-crown of foliage clumps; a leader may fork
+    again into two tips. The tips' heights differ, so the crown's top edge seen from the alley
+    has several bumps, at places and heights of its own. The crown is fitted to ``width`` and
+    ``height``, then made individual: a dead leader's sub-crown removed (a gap), clumps
+    dropped, the whole tree leaned (the trunk less than the crown), a topping cut, a side cut,
+    the hedge faces of its line (``hedge``: half depth of the cut, m; None = not hedged), and
+    low branches near the trunk. Leaf density varies from tree to tree. ``tilt_deg`` (the
+    leaders' tilt from vertical, degrees) is the cultivar's habit; default the config's.
+    """
+    depth = width * rng.uniform(*cfg.depth_over_width)
+    fork = rng.uniform(*cfg.fork_height_m)
+    crown_h = height - fork
+    n_lead = int(rng.integers(cfg.leaders[0], cfg.leaders[1] + 1))
+    az = rng.uniform(0, 2 * np.pi) + 2 * np.pi * np.arange(n_lead) / n_lead
+    az += rng.normal(0.0, 0.35, n_lead)
+    tilt = np.deg2rad(rng.uniform(*(tilt_deg or cfg.leader_tilt_deg), n_lead))
+    length = rng.uniform(*cfg.leader_length, n_lead)
+    tips: list[tuple[float, float, float, int]] = []
+    for i in range(n_lead):
+        if rng.uniform() < cfg.forked_leader_fraction:
+            spread = rng.uniform(0.25, 0.6)
+            tips.append((az[i] - spread, tilt[i] * rng.uniform(0.8, 1.2), length[i], i))
+            tips.append((az[i] + spread, tilt[i] * rng.uniform(0.8, 1.2),
+                         length[i] * rng.uniform(0.8, 1.0), i))  # fmt: skip
+        else:
+            tips.append((az[i], tilt[i], length[i], i))
+    cen_l, ax_l, group = [], [], []
+    for j, (a, t, r, _i) in enumerate(tips):
+        # a leader of relative length r tilted by t: its sub-crown sits at its tip
+        rs_h = rng.uniform(*cfg.subcrown_radius) * width
+        rs_z = rng.uniform(*cfg.subcrown_height) * crown_h
+        zc = fork + max(crown_h * r * np.cos(t) - rs_z, 0.3)
+        reach = crown_h * r * np.sin(t)
+        c = np.array([reach * np.cos(a), reach * np.sin(a), zc])
+        m = int(rng.integers(cfg.clumps_per_leader[0], cfg.clumps_per_leader[1] + 1))
+        d = rng.normal(size=(m, 3))
+        d[:, 2] = np.abs(d[:, 2]) * 0.8 - 0.3  # leaves sit mostly on top and outside
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        size = np.array([rs_h, rs_h, rs_z])
+        cen_l.append(c + d * rng.uniform(0.3, 0.7, (m, 1)) * size)
+        ax_l.append(rng.uniform(0.45, 0.75, (m, 3)) * size)
+        # inner foliage along the leader, between the fork and the sub-crown: seen from the
+        # alley the other leaders' wood and leaves fill the vase, it is rarely see-through
+        f = rng.uniform(0.35, 0.6)
+        mid = np.array([c[0] * f, c[1] * f, fork + (zc - fork) * f])
+        cen_l.append(mid[None, :])
+        ax_l.append((rng.uniform(0.5, 0.8, 3) * np.array([rs_h, rs_h, 0.8 * rs_z]))[None, :])
+        group.append(np.append(np.full(m, j), -1))
+    # the crown's core above the fork, where the leaders' inner shoots meet
+    cen_l.append(np.array([[0.0, 0.0, fork + rng.uniform(0.35, 0.5) * crown_h]]))
+    ax_l.append((rng.uniform(0.22, 0.32, 3) * np.array([width, depth, crown_h]))[None, :])
+    group.append(np.array([-1]))
+    cen = np.concatenate(cen_l)
+    ax = np.concatenate(ax_l)
+    grp = np.concatenate(group)
+    yaw = rng.uniform(-0.4, 0.4, len(grp))
+    # gaps: a dead or broken leader's sub-crown is gone, and a few clumps are
+    keep = np.ones(len(grp), bool)
+    if len(tips) >= 3 and rng.uniform() < cfg.dead_limb_fraction:
+        keep &= grp != int(rng.integers(len(tips)))
+    keep &= (rng.uniform(size=len(grp)) >= cfg.clump_dropout) | (grp < 0)
+    cen, ax, yaw, grp = cen[keep], ax[keep], yaw[keep], grp[keep]
+    cen, ax = _fit_crown(cen, ax, yaw, width, depth, height, fork)
+    density = float(np.exp(rng.normal(0.0, cfg.density_sd)))
+    ext = rng.uniform(*cfg.foliage_extinction_per_m, len(grp)) * density
+    # the ends of the crown along its line are sparser (shaded by, and trimmed off, the
+    # neighbours): a crown thins towards where it meets the next one
+    xn = np.abs(cen[:, 0]) / (0.5 * width)
+    ext *= 1.0 - cfg.end_thinning * np.clip(2.0 * xn - 1.0, 0.0, 1.0)
+    lean = _lean(rng, cfg)
+    cen[:, :2] += _lean_offset(cen[:, 2], fork, lean, cfg.trunk_lean_fraction)
+    clip = no_clip(len(grp))
+    slot = 0
+    lo, hi = crown_extent_u(cen, ax, yaw)
+    if rng.uniform() < cfg.topped_fraction:
+        top = float(np.max(cen[:, 2] + ax[:, 2]))
+        clip[:, slot] = (0.0, 0.0, 1.0, top * rng.uniform(*cfg.topping_height))
+        slot += 1
+    if rng.uniform() < cfg.side_cut_fraction:
+        side = 1.0 if rng.uniform() < 0.5 else -1.0
+        reach = hi if side > 0 else -lo
+        if reach > 0.5:
+            clip[:, slot] = (side, 0.0, 0.0, reach * rng.uniform(0.75, 0.9))
+            slot += 1
+    if hedge is not None:
+        clip[:, slot] = (0.0, 1.0, 0.0, hedge)
+        clip[:, slot + 1] = (0.0, -1.0, 0.0, hedge)
+    n_sprout = int(rng.poisson(cfg.sprouts_per_tree))
+    if n_sprout:
+        # water sprouts: thin vertical shoots standing above the crown
+        tops = cen[:, 2] + ax[:, 2]
+        pick = rng.choice(np.flatnonzero(tops >= np.median(tops)), n_sprout)
+        top = cen[pick] + np.column_stack([rng.uniform(-0.5, 0.5, (n_sprout, 2)) * ax[pick, :2],
+                                            ax[pick, 2]])  # fmt: skip
+        sp_ax = np.column_stack([rng.uniform(0.1, 0.2, n_sprout), rng.uniform(0.1, 0.2, n_sprout),
+                                 rng.uniform(0.3, 0.7, n_sprout)])  # fmt: skip
+        cen = np.vstack([cen, top + np.column_stack([np.zeros((n_sprout, 2)), 0.4 * sp_ax[:, 2]])])
+        ax = np.vstack([ax, sp_ax])
+        yaw = np.concatenate([yaw, np.zeros(n_sprout)])
+        ext = np.concatenate([ext, rng.uniform(2.5, 4.0, n_sprout) * density])
+        clip = np.concatenate([clip, no_clip(n_sprout)])  # they grow back through the cuts
+    if rng.uniform() < cfg.low_canopy_fraction:
+        k = int(rng.integers(1, 3))
+        a = rng.uniform(0, 2 * np.pi, k)
+        r = rng.uniform(0.2, 1.0, k)
+        low = np.column_stack([r * np.cos(a), r * np.sin(a), rng.uniform(0.3, 0.8, k)])
+        low_ax = np.column_stack(
+            [rng.uniform(0.35, 0.7, k), rng.uniform(0.35, 0.7, k), rng.uniform(0.2, 0.35, k)]
+        )
+        cen = np.vstack([cen, low])
+        ax = np.vstack([ax, low_ax])
+        yaw = np.concatenate([yaw, rng.uniform(-0.4, 0.4, k)])
+        ext = np.concatenate([ext, rng.uniform(1.5, 3.0, k) * density])
+        clip = np.concatenate([clip, no_clip(k)])
+    # wood: a trunk of three stacked segments up to the fork, two per leader above it
+    trunk_r = rng.uniform(0.08, 0.15)
+    z = np.array([-0.2, fork / 3, 2 * fork / 3])
+    seg_h = np.array([fork / 3 + 0.2, fork / 3, fork / 3 + 0.1])
+    off = _lean_offset(z + 0.5 * seg_h, fork, lean, cfg.trunk_lean_fraction)
+    base = [np.column_stack([off, z])]
+    radius = [np.full(3, trunk_r)]
+    heights = [seg_h]
+    for a, t, r, _i in tips[:: 2 if len(tips) > 5 else 1]:
+        length = 0.35 * crown_h * r
+        zs = fork + np.array([0.0, 0.5]) * length * np.cos(t)
+        reach = (zs + 0.25 * length * np.cos(t) - fork) * np.tan(t)
+        xy = reach[:, None] * np.array([np.cos(a), np.sin(a)])[None, :]
+        xy += _lean_offset(zs + 0.25 * length, fork, lean, cfg.trunk_lean_fraction)
+        base.append(np.column_stack([xy, zs]))
+        radius.append(np.full(2, trunk_r * rng.uniform(0.4, 0.6)))
+        heights.append(np.full(2, 0.5 * length * np.cos(t)))
+    wood_base = np.concatenate(base)
+    n_wood = len(wood_base)
+    surf = np.full(n_wood, Surface.BRANCH.value, np.uint8)
+    surf[:3] = Surface.TRUNK.value
+    return TreeModel(cen, ax, yaw, ext, clip, wood_base, np.concatenate(radius),
+                     np.concatenate(heights), surf, float(trunk_r))  # fmt: skip
+
+
+def small_tree(
+    rng: np.random.Generator,
+    cfg: OrchardConfig,
+    height: tuple[float, float] = (1.3, 2.6),
+    width: tuple[float, float] = (0.8, 1.8),
+) -> TreeModel:
+    """A young replant or a stunted tree: a thin stem and one to three clumps, a slight lean."""
+    h = rng.uniform(*height)
+    w = rng.uniform(*width)
+    base = rng.uniform(0.35, 0.6)
+    n = int(rng.integers(1, 4))
+    trunk_r = rng.uniform(0.03, 0.05)
+    depth = w * rng.uniform(*cfg.depth_over_width)
+    crown_h = h - base
+    ax = np.column_stack(
+        [rng.uniform(0.3, 0.45, n) * w, rng.uniform(0.3, 0.45, n) * depth,
+         rng.uniform(0.3, 0.45, n) * crown_h]
+    )  # fmt: skip
+    cen = np.column_stack(
+        [rng.uniform(-0.5, 0.5, n) * (w - 2 * ax[:, 0]), rng.uniform(-0.5, 0.5, n) * (depth - 2 * ax[:, 1]),
+         base + ax[:, 2] + rng.uniform(0, 1, n) * np.maximum(crown_h - 2 * ax[:, 2], 0.0)]
+    )  # fmt: skip
+    yaw = rng.uniform(-0.4, 0.4, n)
+    cen, ax = _fit_crown(cen, ax, yaw, w, depth, h, base)
+    lean = np.tan(abs(np.deg2rad(rng.normal(0.0, cfg.lean_sd_deg)))) * np.array([1.0, 0.0])
+    lean = lean * np.sign(rng.uniform(-1, 1))
+    cen[:, :2] += _lean_offset(cen[:, 2], base, lean, 1.0)
+    density = float(np.exp(rng.normal(0.0, cfg.density_sd)))
+    ext = rng.uniform(*cfg.foliage_extinction_per_m, n) * density
+    stem_h = float(np.min(cen[:, 2])) + 0.2
+    return TreeModel(
+        cen, ax, yaw, ext, no_clip(n), np.array([[0.0, 0.0, -0.2]]), np.array([trunk_r]),
+        np.array([stem_h + 0.2]), np.array([Surface.TRUNK.value], np.uint8), float(trunk_r),
+    )  # fmt: skip
+
+
 def _weeds(
-    rng: np.random.Generator, cfg: OrchardConfig, terrain: Terrain, u_rng, v_rng
+    rng: np.random.Generator, cfg: OrchardConfig, terrain: Terrain, bend: Bend, u_rng, v_rng
 ) -> Primitives:
     area = (u_rng[1] - u_rng[0]) * (v_rng[1] - v_rng[0])
     n = int(rng.poisson(cfg.weeds_per_m2 * area))
-    u = rng.uniform(*u_rng, n)
-    v = rng.uniform(*v_rng, n)
+    xy = bend.to_site(np.column_stack([rng.uniform(*u_rng, n), rng.uniform(*v_rng, n)]))
     axes = np.column_stack(
         [rng.uniform(0.15, 0.6, n), rng.uniform(0.15, 0.6, n), rng.uniform(0.08, 0.3, n)]
     )
-    center = np.column_stack([u, v, terrain.height(u, v) + 0.3 * axes[:, 2]])
+    center = np.column_stack([xy, terrain.height(xy[:, 0], xy[:, 1]) + 0.3 * axes[:, 2]])
     return Primitives(
         center,
         axes,
@@ -240,10 +508,11 @@ def _weeds(
         rng.uniform(3.0, 8.0, n),
         np.full(n, -1, np.int32),
         np.full(n, Surface.WEED.value, np.uint8),
+        no_clip(n),
     )
 
 
-def _clutter(rng: np.random.Generator, terrain: Terrain, line_v, u_rng) -> Primitives:
+def _clutter(rng: np.random.Generator, terrain: Terrain, bend: Bend, line_v, u_rng) -> Primitives:
     """Line-end posts and a few bins/tanks in the headlands (surface 'clutter')."""
     cu, cv, r, h = [], [], [], []
     for v in line_v:
@@ -258,27 +527,20 @@ def _clutter(rng: np.random.Generator, terrain: Terrain, line_v, u_rng) -> Primi
         r.append(rng.uniform(0.3, 0.8))
         h.append(rng.uniform(0.8, 1.8))
     cu, cv, r, h = map(np.asarray, (cu, cv, r, h))
-    n = cu.shape[0]
-    center = np.column_stack([cu, cv, terrain.height(cu, cv) - 0.2])
-    return Primitives(
-        center,
-        np.column_stack([r, r, h + 0.2]),
-        np.zeros(n),
-        np.full(n, SOLID_CYLINDER, np.int8),
-        np.zeros(n),
-        np.full(n, -1, np.int32),
-        np.full(n, Surface.CLUTTER.value, np.uint8),
-    )
+    xy = bend.to_site(np.column_stack([cu, cv]))
+    center = np.column_stack([xy, terrain.height(xy[:, 0], xy[:, 1]) - 0.2])
+    return _solid(center, r, h + 0.2, -1, Surface.CLUTTER.value)
 
 
-@dataclass(frozen=True)
-class _TreeModel:
-    cen: NDArray
-    ax: NDArray
-    yaw: NDArray
-    ext: NDArray
-    trunk_r: float
-    trunk_h: float
+def _vigour(rng: np.random.Generator, cfg: OrchardConfig, u: NDArray, line: NDArray) -> NDArray:
+    """(n,) zero-mean, unit-variance smooth field along each line (soil, water, rootstock)."""
+    out = np.zeros(len(u))
+    for ln in np.unique(line):
+        sel = line == ln
+        for _ in range(3):
+            k = 2 * np.pi / rng.uniform(*cfg.vigour_wavelength_m)
+            out[sel] += np.sqrt(2.0 / 3.0) * np.sin(k * u[sel] + rng.uniform(0, 2 * np.pi))
+    return out
 
 
 def build_orchard(orchard_seed: int, cfg: OrchardConfig, guarantee_kinds: bool = False) -> Orchard:
@@ -297,8 +559,10 @@ def build_orchard(orchard_seed: int, cfg: OrchardConfig, guarantee_kinds: bool =
     line = np.repeat(np.arange(cfg.n_lines), cfg.n_positions).astype(np.int32)
     index = np.tile(np.arange(cfg.n_positions), cfg.n_lines).astype(np.int32)
     start = rng.normal(0, 0.6, cfg.n_lines)
-    u = index * tree_spacing + start[line] + rng.normal(0, cfg.along_jitter_m, n)
+    arc = index * tree_spacing + start[line] + rng.normal(0, cfg.along_jitter_m, n)
     v = line_v[line] + rng.normal(0, cfg.across_jitter_m, n)
+    bend = Bend(0.0 if cfg.curve_radius_m is None else 1.0 / cfg.curve_radius_m)
+    u = bend.u_of_arc(arc, line_v[line])
     draw = rng.uniform(size=n)
     kind = np.where(
         draw < cfg.missing_fraction,
@@ -315,75 +579,107 @@ def build_orchard(orchard_seed: int, cfg: OrchardConfig, guarantee_kinds: bool =
             if not np.any(kind[sel] == 1):
                 kind[inner[(gap + 2) % len(inner)]] = 1
     kind = kind.astype(np.int8)
-    models: list[_TreeModel | None] = []
+    vig = _vigour(rng, cfg, arc, line)
+    a, b = np.sqrt(cfg.vigour_fraction), np.sqrt(1.0 - cfg.vigour_fraction)
+    z_h = a * vig + b * rng.normal(size=n)
+    z_w = 0.6 * a * vig + np.sqrt(1.0 - 0.36 * cfg.vigour_fraction) * rng.normal(size=n)
+    # cultivars: a pollinizer (upright habit) every few trees, the main one spreading
+    period = cfg.pollinizer_period
+    phase = rng.integers(0, max(period, 1), cfg.n_lines)
+    upright = (period > 0) & ((index + phase[line]) % max(period, 1) == 0)
+    # younger trees: replanted a few years ago, between grown ones
+    young = rng.uniform(size=n) < cfg.young_fraction
+    age = np.where(young, rng.uniform(0.6, 0.85, n), 1.0)
+    size_h = np.where(upright, 1.08, 0.97) * age
+    size_w = np.where(upright, 0.88, 1.05) * np.sqrt(age)
+    h_mean = cfg.height_mean_m + cfg.height_sd_m * z_h
+    heights = np.clip(h_mean * size_h, min(cfg.height_m[0], 0.6 * cfg.height_mean_m), cfg.height_m[1])
+    w_mean = cfg.width_over_spacing * tree_spacing + cfg.width_sd_m * z_w
+    widths = np.clip(w_mean * size_w, 0.6 * cfg.width_m[0], cfg.width_m[1])
+    hedged = rng.uniform(size=cfg.n_lines) < cfg.hedged_line_fraction
+    # a hedged line is cut to one half depth (m) on both faces: the wider crowns lose most
+    mean_half_depth = 0.25 * float(np.mean(widths)) * float(np.sum(cfg.depth_over_width))
+    hedge_m = mean_half_depth * rng.uniform(*cfg.hedge_depth, cfg.n_lines)
+    models: list[TreeModel | None] = []
     for i in range(n):
         if kind[i] == 2:
             models.append(None)
-            continue
-        cen, ax, yaw, ext, _w, _h, _d, tr = _tree_clumps(
-            rng, cfg, small=bool(kind[i] == 1), width_mean_m=cfg.width_over_spacing * tree_spacing
-        )
-        models.append(_TreeModel(cen, ax, yaw, ext, tr, float(np.min(cen[:, 2])) + 0.2))
+        elif kind[i] == 1:
+            models.append(small_tree(rng, cfg))
+        else:
+            hedge = float(hedge_m[line[i]]) if hedged[line[i]] else None
+            habit = cfg.upright_tilt_deg if upright[i] else cfg.leader_tilt_deg
+            models.append(
+                normal_tree(rng, cfg, float(heights[i]), float(widths[i]), hedge, habit)
+            )
     u_rng = (float(u.min()) - 6.0, float(u.max()) + 6.0)
     v_rng = (float(line_v[0]) - 4.0, float(line_v[-1]) + 4.0)
-    weeds = _weeds(rng, cfg, terrain, u_rng, v_rng)
-    clutter = _clutter(rng, terrain, line_v, u_rng)
+    weeds = _weeds(rng, cfg, terrain, bend, u_rng, v_rng)
+    clutter = _clutter(rng, terrain, bend, line_v, u_rng)
     bearing = np.deg2rad(rng.uniform(*cfg.bearing_deg))
     geo = np.array(
         [6.0e5 + rng.uniform(-8e4, 8e4), 6.0e6 + rng.uniform(-8e4, 8e4), rng.uniform(20, 120)]
     )
     tree_id = np.arange(n, dtype=np.int32)
-    gz = terrain.height(u, v)
-    trees = Trees(tree_id, line, index, u, v, gz, kind, *(np.zeros(n) for _ in range(4)))
-    orch = Orchard(cfg, trees, terrain, clutter, line_v, u_rng, float(bearing), geo, (), clutter)
+    xy = bend.to_site(np.column_stack([u, v]))
+    gz = terrain.height(xy[:, 0], xy[:, 1])
+    zeros = [np.zeros(n) for _ in range(6)]
+    trees = Trees(tree_id, line, index, u, v, xy[:, 0], xy[:, 1], gz, kind, *zeros[:4],
+                  zeros[4], zeros[5])  # fmt: skip
+    orch = Orchard(cfg, trees, terrain, clutter, line_v, u_rng, float(bearing), geo, (), clutter,
+                   bend)  # fmt: skip
     return _assemble(orch, models, weeds, clutter)
 
 
 def _assemble(
-    orch: Orchard, models: list[_TreeModel | None] | tuple, weeds: Primitives, clutter: Primitives
+    orch: Orchard,
+    models: list[TreeModel | None] | tuple,
+    weeds: Primitives,
+    clutter: Primitives,
+    extra: Primitives | None = None,
 ) -> Orchard:
+    """Place every tree model at its trunk, turned with its line; truth sizes from the models."""
     t = orch.trees
     parts = []
-    height = np.zeros(len(t))
-    width = np.zeros(len(t))
-    depth = np.zeros(len(t))
-    trunk_r = np.zeros(len(t))
+    size = {k: np.zeros(len(t)) for k in ("height", "width", "depth", "trunk_r", "lo", "hi")}
+    heading = orch.bend.heading(t.u)
     for i, m in enumerate(models):
         if m is None:
             continue
-        base = np.array([t.u[i], t.v[i], t.ground_z[i]])
-        c = len(m.yaw)
+        c, s = np.cos(heading[i]), np.sin(heading[i])
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        base = np.array([t.x[i], t.y[i], t.ground_z[i]])
+        clip = m.clip.copy()
+        normal = clip[:, :, :3] @ rot.T
+        clip[:, :, :3] = normal
+        clip[:, :, 3] = clip[:, :, 3] + normal @ base
+        k = len(m.yaw)
         parts.append(
             Primitives(
-                m.cen + base,
+                m.cen @ rot.T + base,
                 m.ax.copy(),
-                m.yaw.copy(),
-                np.zeros(c, np.int8),
+                m.yaw + heading[i],
+                np.zeros(k, np.int8),
                 m.ext.copy(),
-                np.full(c, t.tree_id[i], np.int32),
-                np.full(c, Surface.CANOPY.value, np.uint8),
+                np.full(k, t.tree_id[i], np.int32),
+                np.full(k, Surface.CANOPY.value, np.uint8),
+                clip,
             )
         )
-        parts.append(
-            Primitives(
-                (base - [0, 0, 0.2])[None, :],
-                np.array([[m.trunk_r, m.trunk_r, m.trunk_h + 0.2]]),
-                np.zeros(1),
-                np.full(1, SOLID_CYLINDER, np.int8),
-                np.zeros(1),
-                np.full(1, t.tree_id[i], np.int32),
-                np.full(1, Surface.TRUNK.value, np.uint8),
-            )
-        )
-        lo, hi = crown_extent_u(m.cen, m.ax, m.yaw)
-        width[i] = hi - lo
-        height[i] = float(np.max(m.cen[:, 2] + m.ax[:, 2]))
-        dh = np.hypot(m.ax[:, 0] * np.sin(m.yaw), m.ax[:, 1] * np.cos(m.yaw))
-        depth[i] = float(np.max(m.cen[:, 1] + dh) - np.min(m.cen[:, 1] - dh))
-        trunk_r[i] = m.trunk_r
-    trees = replace(t, height=height, width=width, depth=depth, trunk_radius=trunk_r)
-    prims = Primitives.concat(parts + [weeds, clutter])
-    return replace(orch, trees=trees, primitives=prims, models=tuple(models), clutter=clutter)
+        parts.append(_solid(m.wood_base @ rot.T + base, m.wood_r, m.wood_h, t.tree_id[i],
+                            m.wood_surface))  # fmt: skip
+        lo, hi, lo_y, hi_y, top = m.crown_extent()
+        size["height"][i] = top
+        size["width"][i] = hi - lo
+        size["depth"][i] = hi_y - lo_y
+        size["trunk_r"][i] = m.trunk_r
+        size["lo"][i] = lo
+        size["hi"][i] = hi
+    trees = replace(t, height=size["height"], width=size["width"], depth=size["depth"],
+                    trunk_radius=size["trunk_r"], crown_lo=size["lo"], crown_hi=size["hi"])  # fmt: skip
+    prims = Primitives.concat(parts + [weeds, clutter] + ([extra] if extra is not None else []))
+    return replace(orch, trees=trees, primitives=prims, models=tuple(models), clutter=clutter,
+                   extra=extra)  # fmt: skip
 
 
 def day_changes(orch: Orchard, rng: np.random.Generator) -> Orchard:
@@ -392,29 +688,22 @@ def day_changes(orch: Orchard, rng: np.random.Generator) -> Orchard:
     Trunks stay where they are; each crown grows a little (~2 %), its clumps move a few
     centimetres and change size a little, and about one tree in six has a clump pruned back.
     """
-    models = orch.models
-    t = orch.trees
-    new: list[_TreeModel | None] = []
-    for m in models:
+    new: list[TreeModel | None] = []
+    for m in orch.models:
         if m is None:
             new.append(None)
             continue
         g = rng.normal(1.02, 0.01)
-        c = len(m.yaw)
-        cen = m.cen.copy()
-        cen[:, :2] *= g
-        cen[:, 2] = m.cen[:, 2] * g
-        cen += rng.normal(0, 0.04, (c, 3))
-        ax = m.ax * g * rng.normal(1.0, 0.03, (c, 3))
+        grown = m.scaled(g, rng, 0.04, 0.03)
         if rng.uniform() < 0.17:
-            k = int(rng.integers(c))
+            ax = grown.ax.copy()
+            k = int(rng.integers(len(ax)))
             ax[k] *= rng.uniform(0.6, 0.85)
-        yaw = m.yaw + rng.normal(0, 0.03, c)
-        new.append(_TreeModel(cen, ax, yaw, m.ext.copy(), m.trunk_r, m.trunk_h))
+            grown = replace(grown, ax=ax)
+        # the wood does not grow in a season: keep the trunk where it is
+        new.append(replace(grown, wood_base=m.wood_base, wood_r=m.wood_r, wood_h=m.wood_h))
     u_rng = orch.u_range
     v_rng = (float(orch.line_v[0]) - 4.0, float(orch.line_v[-1]) + 4.0)
-    weeds = _weeds(rng, orch.config, orch.terrain, u_rng, v_rng)
-    zero = replace(t, height=np.zeros(len(t)))
-    base = replace(orch, trees=zero)
+    weeds = _weeds(rng, orch.config, orch.terrain, orch.bend, u_rng, v_rng)
     assert orch.clutter is not None
-    return _assemble(base, new, weeds, orch.clutter)
+    return _assemble(orch, new, weeds, orch.clutter, orch.extra)

@@ -1,6 +1,7 @@
 """Numba ray caster: a vertical 2D scan against ground, solid trunks/posts and porous foliage.
 
-Foliage is a Beer-Lambert medium: inside clump ``k`` a ray is stopped with rate
+Foliage is a Beer-Lambert medium: inside clump ``k`` (an ellipsoid cut by up to four
+half-spaces, the pruning cuts) a ray is stopped with rate
 ``extinction_k`` per metre. Where clumps overlap their rates add, which is exactly what
 drawing one exponential free path per clump and keeping the earliest stop does (superposition
 of independent Poisson processes), so rays pass through thin foliage and hit farther lines or
@@ -159,6 +160,7 @@ def cast_scans(
     yaw,
     kind,
     extinction,
+    clip,
     bcenter,
     bradius,
     cell_start,
@@ -181,6 +183,8 @@ def cast_scans(
     scan_index : (S,) int64 global scan numbers (for the random stream).
     ray_dirs : (J, 3) unit ray directions in the vehicle frame (x forward, y left, z up).
     center, axes, yaw, kind, extinction : primitives (see :mod:`.orchard`).
+    clip : (K, C, 4) half-spaces ``n . p <= d`` each ellipsoid is cut to (``(0, 0, 0, 1)``:
+        no cut); ignored for cylinders.
     bcenter, bradius : (K, 3), (K,) bounding spheres.
     cell_start, cell_items : CSR grid of primitive indices, ``nx * ny`` cells of ``cell_m``.
     terrain : ground parameters; lip : their Lipschitz bound.
@@ -275,7 +279,18 @@ def cast_scans(
                         dy,
                         dz,
                     )
-                    if t1 <= 0.0 or t0 >= tbest:
+                    for c in range(clip.shape[1]):
+                        nd = clip[k, c, 0] * dx + clip[k, c, 1] * dy + clip[k, c, 2] * dz
+                        slack = clip[k, c, 3] - (
+                            clip[k, c, 0] * ox + clip[k, c, 1] * oy + clip[k, c, 2] * oz
+                        )
+                        if nd > 1e-12:
+                            t1 = min(t1, slack / nd)
+                        elif nd < -1e-12:
+                            t0 = max(t0, slack / nd)
+                        elif slack < 0.0:
+                            t1 = -np.inf
+                    if t1 <= 0.0 or t0 >= tbest or t0 >= t1:
                         continue
                     if t0 < 0.0:
                         t0 = 0.0

@@ -72,7 +72,9 @@ class Path:
 
 
 def build_path(orch: Orchard, plans: list[PassPlan]) -> Path:
-    """Straight alley centre lines joined by U-turn Bezier curves out into the headland."""
+    """Alley centre lines joined by U-turn Bezier curves out into the headland (site frame).
+
+    Laid out in the row frame (straight alleys), then bent with the orchard's lines."""
     alley_v = 0.5 * (orch.line_v[:-1] + orch.line_v[1:])
     pieces, ids, rev = [], [], []
     for i, p in enumerate(plans):
@@ -92,7 +94,7 @@ def build_path(orch: Orchard, plans: list[PassPlan]) -> Path:
         pieces.append(seg)
         ids.append(np.full(n, i))
         rev.append(np.full(n, p.gear is Gear.REVERSE))
-    xy = np.concatenate(pieces)
+    xy = orch.bend.to_site(np.concatenate(pieces))  # laid out in the row frame
     pid = np.concatenate(ids).astype(np.int32)
     reverse = np.concatenate(rev)
     d = np.hypot(*np.diff(xy, axis=0).T)

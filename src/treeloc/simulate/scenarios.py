@@ -110,7 +110,7 @@ def plan_passes(scenario: Scenario, orch: Orchard, headland_m: float) -> list[Pa
     def fwd(a: int, h: int) -> PassPlan:
         return PassPlan(a, h, Gear.FORWARD, u0 if h > 0 else u1, u1 if h > 0 else u0)
 
-    if scenario in (Scenario.MAP, Scenario.DENSE):
+    if scenario in (Scenario.MAP, Scenario.DENSE, Scenario.CROWDED):
         m = len(alleys)
         first = [(alleys[j], 1 if j % 2 == 0 else -1) for j in range(m)]
         order = list(range(m)) if m % 2 == 1 else list(range(1, m)) + [0]
@@ -223,7 +223,7 @@ def simulate(
         b = min(a + SCAN_CHUNK, len(scan_t))
         r, h = cast_scans(
             scans.xyz[a:b], scans.R[a:b], np.arange(a, b, dtype=np.int64), dirs,
-            prim.center, prim.axes, prim.yaw, prim.kind, prim.extinction, bc, br,
+            prim.center, prim.axes, prim.yaw, prim.kind, prim.extinction, prim.clip, bc, br,
             start, items, gorigin, cell, nx, ny,
             orch.terrain.params, orch.terrain.lipschitz, sensor.max_range_m, sensor.range_noise_m,
             noise_seed,
@@ -283,8 +283,9 @@ def _pass_tables(plans, motion, orch: Orchard, frame: FrameTransform, site: Site
     for i, p in enumerate(plans):
         sel = motion.pass_id == i
         ts = motion.t[sel]
-        us = motion.xy[sel, 0]
-        ends = np.array([[us[0], motion.xy[sel, 1][0], 0.0], [us[-1], motion.xy[sel, 1][-1], 0.0]])
+        us = orch.bend.to_row(motion.xy[sel])[:, 0]
+        xy = motion.xy[sel]
+        ends = np.array([[xy[0, 0], xy[0, 1], 0.0], [xy[-1, 0], xy[-1, 1], 0.0]])
         e = frame.from_orchard(site.apply(ends)[:, :2], np.array([ts[0], ts[-1]]))
         on_line = np.flatnonzero(tr.line == p.line)
         # time the scan plane crosses each trunk (u is monotonic along a pass)
@@ -318,7 +319,7 @@ def _pass_tables(plans, motion, orch: Orchard, frame: FrameTransform, site: Site
 
 def _tree_table(orch: Orchard, frame: FrameTransform, site: SiteToOrchard, t_seen, t0: float):
     tr = orch.trees
-    base = np.column_stack([tr.u, tr.v, tr.ground_z])
+    base = np.column_stack([tr.x, tr.y, tr.ground_z])
     o = site.apply(base)
     seen = ~np.isnan(t_seen)
     t = np.where(seen, t_seen, t0)
@@ -340,4 +341,6 @@ def _tree_table(orch: Orchard, frame: FrameTransform, site: SiteToOrchard, t_see
         "orchard_y": o[:, 1],
         "orchard_z": o[:, 2],
         "trunk_radius": tr.trunk_radius,
+        "crown_lo": tr.crown_lo,
+        "crown_hi": tr.crown_hi,
     }

@@ -16,7 +16,7 @@ from treeloc.io.trajectory import write_trajectory
 from treeloc.simulate.scenarios import Simulation
 
 TREE_COLUMNS = ("tree_id", "line", "index", "x", "y", "z", "height", "width", "depth", "kind",
-                "seen", "time", "orchard_x", "orchard_y", "orchard_z", "trunk_radius")  # fmt: skip
+                "seen", "time", "orchard_x", "orchard_y", "orchard_z", "trunk_radius", "crown_lo", "crown_hi")  # fmt: skip
 PASS_COLUMNS = ("pass_id", "t_start", "t_end", "line", "side", "gear", "direction", "alley",
                 "x0", "y0", "x1", "y1", "n_trees")  # fmt: skip
 OBSERVATION_COLUMNS = ("pass_id", "order", "tree_id", "line", "index", "time", "kind")
