@@ -23,14 +23,35 @@ def site_points(sim):
     return sim.truth.site.invert(orch)
 
 
-def inside_ellipsoids(p, center, axes, yaw):
-    """(n,) max over primitives of 'inside' (<= 1 means inside), brute force."""
+def inside_ellipsoids(p, center, axes, yaw, clip=None):
+    """(n,) min over primitives of 'inside' (<= 1 means inside), brute force; with ``clip``
+    (K, C, 4), a primitive counts only where the point is in all its half-spaces."""
     c, s = np.cos(yaw), np.sin(yaw)
     d = p[:, None, :] - center[None, :, :]
     lx = (c * d[..., 0] + s * d[..., 1]) / axes[:, 0]
     ly = (-s * d[..., 0] + c * d[..., 1]) / axes[:, 1]
     lz = d[..., 2] / axes[:, 2]
-    return np.min(lx**2 + ly**2 + lz**2, axis=1)
+    q = lx**2 + ly**2 + lz**2
+    if clip is not None:
+        side = np.einsum("nd,kcd->nkc", p, clip[:, :, :3]) - clip[None, :, :, 3]
+        q = np.where(np.all(side <= 1e-6, axis=2), q, np.inf)
+    return np.min(q, axis=1)
+
+
+def on_cylinders(p, center, axes):
+    """(n,) whether each point lies on the side or a cap of one of the vertical cylinders."""
+    r = np.hypot(p[:, None, 0] - center[None, :, 0], p[:, None, 1] - center[None, :, 1])
+    z0 = center[None, :, 2]
+    z1 = z0 + axes[None, :, 2]
+    side = (
+        (np.abs(r - axes[None, :, 0]) < 1e-6)
+        & (p[:, None, 2] >= z0 - 1e-6)
+        & (p[:, None, 2] <= z1 + 1e-6)
+    )
+    cap = ((np.abs(p[:, None, 2] - z1) < 1e-6) | (np.abs(p[:, None, 2] - z0) < 1e-6)) & (
+        r <= axes[None, :, 0] + 1e-6
+    )
+    return np.any(side | cap, axis=1)
 
 
 @pytest.mark.parametrize("scenario", ["map", "repeat"])
@@ -46,23 +67,22 @@ def test_every_hit_lies_on_its_surface(scenario):
     g = surf == Surface.GROUND
     assert g.sum() > 1000
     np.testing.assert_allclose(p[g, 2], orch.terrain.height(p[g, 0], p[g, 1]), atol=2e-3)
-    # canopy: inside a clump of the labelled tree; trunk: on the labelled tree's trunk
-    for code, kind in ((Surface.CANOPY, POROUS_ELLIPSOID), (Surface.TRUNK, SOLID_CYLINDER)):
+    # canopy: inside a (pruned) clump of the labelled tree; trunk and branches: on its wood
+    for code, kind in ((Surface.CANOPY, POROUS_ELLIPSOID), (Surface.TRUNK, SOLID_CYLINDER),
+                       (Surface.BRANCH, SOLID_CYLINDER)):  # fmt: skip
         sel = np.flatnonzero(surf == code)
-        assert len(sel) > 100
+        assert len(sel) > (100 if code != Surface.BRANCH else 5), code
         for t in np.unique(tid[sel]):
             pts = p[sel[tid[sel] == t]]
-            m = (prim.tree == t) & (prim.kind == kind)
+            m = (prim.tree == t) & (prim.kind == kind) & (prim.surface == code)
             if kind == POROUS_ELLIPSOID:
-                q = inside_ellipsoids(pts, prim.center[m], prim.axes[m], prim.yaw[m])
+                q = inside_ellipsoids(pts, prim.center[m], prim.axes[m], prim.yaw[m], prim.clip[m])
                 assert np.all(q <= 1 + 1e-6), (t, q.max())
             else:
-                (k,) = np.flatnonzero(m)
-                r = np.hypot(pts[:, 0] - prim.center[k, 0], pts[:, 1] - prim.center[k, 1])
-                top = prim.center[k, 2] + prim.axes[k, 2]
-                on_side = np.abs(r - prim.axes[k, 0]) < 1e-6
-                on_cap = (np.abs(pts[:, 2] - top) < 1e-6) & (r <= prim.axes[k, 0] + 1e-6)
-                assert np.all(on_side | on_cap)
+                assert np.all(on_cylinders(pts, prim.center[m], prim.axes[m])), (t, code)
+    # pruning cuts are real: some canopy hits lie where an uncut clump would reach farther
+    cut = np.any(np.any(prim.clip[:, :, :3] != 0, axis=2), axis=1)
+    assert cut.sum() > 10
     # weeds: inside some weed patch, and never labelled with a tree
     w = surf == Surface.WEED
     assert w.sum() > 50 and np.all(tid[w] == -1)
@@ -132,7 +152,9 @@ def test_rays_through_a_gap_reach_farther_lines_or_ground_beyond():
             if orch.trees.kind[k] == 0 and abs(orch.trees.u[k] - su.mean()) < 1.5:
                 far_trees.append(np.sum(far & (tl[pts] == next_line)))
     assert beyond_gap and far_trees, "the small orchard has no missing tree on a scanned line"
-    assert min(far_trees) > 20, far_trees  # the next line's trees are seen through every gap
+    # the next line's trees are seen through every gap (neighbours leaning into a gap close
+    # part of it, so not always by many points)
+    assert min(far_trees) > 10 and np.median(far_trees) > 20, far_trees
     assert np.mean(beyond_gap) > 0.15
     assert np.mean(beyond_gap) > 2.5 * np.mean(beyond_tree)
     assert np.mean(beyond_tree) > 0.0  # porous crowns: some rays get through trees too
@@ -176,12 +198,18 @@ def test_repeat_truth_maps_onto_the_map_frame():
     mxy = np.column_stack([tm["x"], tm["y"]])[seen]
     np.testing.assert_allclose(back, mxy, atol=1e-6)
     assert np.min(np.linalg.norm(xy - mxy, axis=1)) > 5.0  # the odometry frame is unrelated
-    # trunk points of the repeat, mapped through the frame, hit the map's trunks
+    # trunk points of the repeat, mapped through the frame, hit the map's trunks (a leaning
+    # trunk is stacked segments: the nearest segment axis of the tree)
     trunk = r.truth.point_surface == Surface.TRUNK
-    pts = r.to_orchard_frame(r.survey.xyz[trunk, :2], r.survey.gps_time[trunk])
+    pts = r.to_orchard_frame(r.survey.xyz[trunk], r.survey.gps_time[trunk])
+    site = m.truth.site.invert(pts)
     ids = r.truth.point_tree_id[trunk]
-    d = np.hypot(pts[:, 0] - tm["x"][ids], pts[:, 1] - tm["y"][ids])
-    assert np.all(d < tm["trunk_radius"][ids] + 5 * 0.02 + 0.01)
+    prim = m.truth.orchard.primitives
+    seg = np.flatnonzero(prim.surface == Surface.TRUNK)
+    same = prim.tree[seg][None, :] == ids[:, None]
+    d = np.hypot(site[:, None, 0] - prim.center[seg, 0], site[:, None, 1] - prim.center[seg, 1])
+    d = np.where(same, d - prim.axes[seg, 0], np.inf).min(axis=1)
+    assert np.all(d < 5 * 0.02 + 0.01)  # on a segment's side or cap, up to the range noise
 
 
 def test_repeat_changes_trees_a_little():
@@ -300,7 +328,7 @@ def test_scenarios_small_sizes_and_kinds(scenario):
     assert len(sim.truth.point_tree_id) == n == len(sim.truth.point_surface)
     assert np.all(np.diff(sim.survey.trajectory.time) > 0)
     assert np.all(np.diff(sim.survey.gps_time) >= 0)
-    assert set(np.unique(sim.truth.point_surface)) <= {0, 1, 2, 3, 4}
+    assert set(np.unique(sim.truth.point_surface)) <= {0, 1, 2, 3, 4, 5}
     hz = 1 / np.median(np.diff(sim.survey.trajectory.time))
     assert 49.99 <= hz <= 100.01
 
@@ -325,16 +353,26 @@ def test_widths_touch_and_heights_in_range(orchard_seed):
     from treeloc.simulate.config import OrchardConfig
     from treeloc.simulate.orchard import build_orchard
 
-    orch = build_orchard(orchard_seed, OrchardConfig())
+    cfg = OrchardConfig()
+    orch = build_orchard(orchard_seed, cfg)
     t = orch.trees
     normal = t.kind == 0
-    assert 3.5 - 1e-6 <= t.width[normal].min() and t.width[normal].max() <= 6.5 + 1e-6
-    assert 3.5 - 1e-9 <= t.height[normal].min() and t.height[normal].max() <= 7.5 + 1e-9
+    # grown trees: mostly within the configured ranges; younger trees and cuts below them
+    h, w = t.height[normal], t.width[normal]
+    assert np.mean((h >= cfg.height_m[0]) & (h <= cfg.height_m[1])) > 0.85
+    assert np.mean((w >= cfg.width_m[0]) & (w <= cfg.width_m[1] + 0.3)) > 0.85
+    assert 0.6 * cfg.height_m[0] <= h.min() and h.max() <= cfg.height_m[1] + 1.0  # sprouts
+    assert abs(np.median(h) - cfg.height_mean_m) < 0.5
+    # crowns lean and are lopsided: the crown's middle is off the trunk, by up to metres
+    mid = 0.5 * (t.crown_lo + t.crown_hi)[normal]
+    assert np.std(mid) > 0.1 and np.max(np.abs(mid)) > 0.8
+    np.testing.assert_allclose((t.crown_hi - t.crown_lo)[normal], w)
     # neighbours on a line often touch: crown extents overlap
     order = np.lexsort((t.index, t.line))
-    u, w, ln, k = t.u[order], t.width[order], t.line[order], t.kind[order]
+    u, lo, hi = t.u[order], t.crown_lo[order], t.crown_hi[order]
+    ln, k = t.line[order], t.kind[order]
     both = (ln[1:] == ln[:-1]) & (k[1:] == 0) & (k[:-1] == 0)
-    overlap = (u[:-1] + w[:-1] / 2) > (u[1:] - w[1:] / 2)
+    overlap = (u[:-1] + hi[:-1]) > (u[1:] + lo[1:])
     assert np.mean(overlap[both]) > 0.3
 
 
@@ -399,7 +437,7 @@ def test_candidate_culling_misses_no_hit():
     pos = tr.scan_site_xyz[pick]
     dirs, _ = ray_directions(sim.sensor)
     bc, br = prim.bounding_spheres()
-    args = (prim.center, prim.axes, prim.yaw, prim.kind, prim.extinction)
+    args = (prim.center, prim.axes, prim.yaw, prim.kind, prim.extinction, prim.clip)
     tail = (orch.terrain.params, orch.terrain.lipschitz, 30.0, 0.0, 11)
     cell = max(4.0, float(br.max()) + 1.5)
     g = build_grid(bc, cell)

@@ -1,6 +1,8 @@
-"""Ground model of a row pass and height above ground (NOTES 1: real terrain slopes).
+"""Ground model of a row pass and height above ground.
 
-The ground is a grid over (along-row ``s``, ``lateral``) holding the lowest return per cell.
+Real orchard terrain slopes along and across a row, so heights are taken above a ground
+surface fitted to each pass, not above one level for the whole survey. The ground is
+a grid over (along-row ``s``, ``lateral``) holding the lowest return per cell.
 Cells whose lowest return sits well above their neighbourhood (only canopy or trunk was hit
 there) are dropped and filled from the nearest ground cells, then the surface is smoothed.
 Heights are the point's z minus the bilinear ground at its (s, lateral).
@@ -12,19 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
 from scipy import ndimage
 
-
-class GroundConfig(BaseModel):
-    """Grid ground model."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    cell_m: float = Field(1.0, gt=0, description="grid cell edge (along-row and lateral)")
-    neighbourhood_cells: int = Field(7, ge=3, description="median window for outlier cells")
-    max_step_m: float = Field(0.3, gt=0, description="cells this far above the median are not ground")
-    smoothing_cells: float = Field(1.0, ge=0, description="Gaussian sigma of the final smoothing")
+from treeloc.config import GroundConfig
 
 
 @dataclass(frozen=True)
@@ -43,7 +35,9 @@ class GroundModel:
     cell_m: float
     z: NDArray[np.float64]
 
-    def height_at(self, s: NDArray[np.float64], lateral: NDArray[np.float64]) -> NDArray[np.float64]:
+    def height_at(
+        self, s: NDArray[np.float64], lateral: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
         """Bilinear ground height at (s, lateral); clamped at the grid's edges. Shape (N,)."""
         fi = np.clip((s - self.s0) / self.cell_m - 0.5, 0, self.z.shape[0] - 1)
         fj = np.clip((lateral - self.l0) / self.cell_m - 0.5, 0, self.z.shape[1] - 1)

@@ -1,6 +1,6 @@
 """Slice features of one row side: height, voxel volume, difference of moving averages.
 
-Paper section 3.1 (NOTES stage 2): the row is quantised along the direction of travel into
+Paper section 3.1: the row is quantised along the direction of travel into
 vertical slices 0.2 m wide. Per slice: the height is the maximum height above ground of its
 points; the volume is the number of occupied cubic voxels in the slice times the voxel volume;
 and, for the boundary state of the segmentation, the difference between a broad and a narrow
@@ -14,8 +14,9 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.ndimage import uniform_filter1d
+
+from treeloc.config import SliceConfig
 
 __all__ = [
     "SliceConfig",
@@ -25,42 +26,6 @@ __all__ = [
     "moving_average",
     "slice_of",
 ]
-
-
-class SliceConfig(BaseModel):
-    """Slicing and voxel parameters (paper 3.1).
-
-    Attributes
-    ----------
-    slice_width_m : float
-        Along-row width of a slice (paper: 0.2 m).
-    voxel_edge_m : float
-        Edge of the cubic voxels that measure volume (the paper does not say; 0.2 m).
-    dma_broad_m : float
-        Width of the broad moving-average window of volume (about half a tree: the local
-        surroundings of a slice).
-    dma_narrow_m : float
-        Width of the narrow moving-average window of volume (a few slices: the immediate
-        neighbourhood, wide enough to smooth single-slice noise).
-    volume_min_height_m : float
-        Points at or below this height above ground are ground returns: they count for the
-        slice's point count and height, not for its volume (a ground stripe would otherwise add
-        a constant to every slice).
-    """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    slice_width_m: float = Field(0.2, gt=0)
-    voxel_edge_m: float = Field(0.2, gt=0)
-    dma_broad_m: float = Field(4.0, gt=0)
-    dma_narrow_m: float = Field(0.6, gt=0)
-    volume_min_height_m: float = Field(0.1, ge=0)
-
-    @model_validator(mode="after")
-    def _windows_ordered(self) -> SliceConfig:
-        if self.dma_narrow_m >= self.dma_broad_m:
-            raise ValueError("dma_narrow_m must be smaller than dma_broad_m")
-        return self
 
 
 @dataclass(frozen=True)
@@ -160,8 +125,9 @@ def moving_average(x: np.ndarray, width_m: float, slice_width_m: float) -> np.nd
     return uniform_filter1d(x, size=_window_slices(width_m, slice_width_m), mode="nearest")
 
 
-def difference_of_moving_averages(volume: np.ndarray, observed: np.ndarray,
-                                  cfg: SliceConfig) -> np.ndarray:
+def difference_of_moving_averages(
+    volume: np.ndarray, observed: np.ndarray, cfg: SliceConfig
+) -> np.ndarray:
     """Broad minus narrow moving average of volume over the observed slices (paper Fig. 4).
 
     Slices that no scan line reached (no points at all: the scanner moved more than a slice
@@ -237,16 +203,18 @@ def compute_slices(
     lateral = np.asarray(lateral, dtype=np.float64).ravel()
     height = np.asarray(height, dtype=np.float64).ravel()
     if not (s.shape == lateral.shape == height.shape):
-        raise ValueError(f"s, lateral, height differ in length: {s.shape}, {lateral.shape}, "
-                         f"{height.shape}")
+        raise ValueError(
+            f"s, lateral, height differ in length: {s.shape}, {lateral.shape}, {height.shape}"
+        )
     if not (np.isfinite(s).all() and np.isfinite(lateral).all() and np.isfinite(height).all()):
         raise ValueError("s, lateral and height must be finite")
     w = cfg.slice_width_m
     if s_range is None:
         if s.size == 0:
             empty = np.zeros(0)
-            return SliceFeatures(0.0, w, empty, empty.copy(), empty.copy(),
-                                 np.zeros(0, dtype=np.int64))
+            return SliceFeatures(
+                0.0, w, empty, empty.copy(), empty.copy(), np.zeros(0, dtype=np.int64)
+            )
         s_lo, s_hi = float(s.min()), float(s.max())
     else:
         s_lo, s_hi = float(s_range[0]), float(s_range[1])
@@ -287,8 +255,9 @@ def compute_slices(
         volume = counts.astype(np.float64) * edge**3
 
     dma = difference_of_moving_averages(volume, n_pts > 0, cfg)
-    return SliceFeatures(s0_m=s_lo, slice_width_m=w, height=h_max, volume=volume, dma=dma,
-                         n_points=n_pts)
+    return SliceFeatures(
+        s0_m=s_lo, slice_width_m=w, height=h_max, volume=volume, dma=dma, n_points=n_pts
+    )
 
 
 def slice_of(s: float | np.ndarray, features: SliceFeatures) -> int | np.ndarray:

@@ -18,12 +18,20 @@ class Scenario(StrEnum):
     REVERSE = "reverse"
     KIDNAP = "kidnap"
     DENSE = "dense"
+    STOPREVERSE = "stopreverse"
     CROWDED = "crowded"
 
 
 class Gear(StrEnum):
     FORWARD = "forward"
     REVERSE = "reverse"
+
+
+class SensorSide(StrEnum):
+    """Side of the vehicle the LiDAR looks to."""
+
+    RIGHT = "right"
+    LEFT = "left"
 
 
 class Surface(int, Enum):
@@ -63,11 +71,13 @@ class OrchardConfig(BaseModel):
     across_jitter_m: float = 0.12
     missing_fraction: float = 0.03
     small_fraction: float = 0.04
+    #: gaps kept on the line later-day surveys scan, where ``--changes`` plants young trees
+    replant_gaps: int = Field(3, ge=0)
     height_m: tuple[float, float] = (3.5, 7.5)
     height_mean_m: float = 5.5
     height_sd_m: float = 0.8
     width_m: tuple[float, float] = (3.5, 6.5)
-    width_over_spacing: float = 0.98  # mean crown width / tree spacing: neighbours often touch
+    width_over_spacing: float = 1.02  # mean crown width / tree spacing: neighbours often touch
     width_sd_m: float = 0.6
     depth_over_width: tuple[float, float] = (0.75, 0.95)
     #: share of the height and width variance that is a smooth field along each line
@@ -152,7 +162,7 @@ class VehicleConfig(BaseModel):
 
 
 class SensorConfig(BaseModel):
-    """A vertical 2D LiDAR looking to the vehicle's right (LMS-291-like)."""
+    """A vertical 2D LiDAR looking to the vehicle's right or left (LMS-291-like)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -163,6 +173,7 @@ class SensorConfig(BaseModel):
     max_range_m: float = Field(30.0, gt=0.0)
     mount_height_m: float = 1.0
     mirror_rev_hz: float = 75.0
+    side: SensorSide = SensorSide.RIGHT
 
     @field_validator("rate_hz")
     @classmethod
@@ -188,10 +199,10 @@ def default_orchard_config(scenario: Scenario, small: bool) -> OrchardConfig:
     """
     kw: dict[str, object] = {}
     if small:
-        kw.update(n_lines=4, n_positions=10)
+        kw.update(n_lines=4, n_positions=10, replant_gaps=2)
     if scenario is Scenario.DENSE:
         kw.update(
-            width_over_spacing=1.1,
+            width_over_spacing=1.17,
             width_sd_m=0.5,
             width_m=(4.5, 7.0),
             tree_spacing_m=(5.0, 5.6),
@@ -204,9 +215,9 @@ def default_orchard_config(scenario: Scenario, small: bool) -> OrchardConfig:
         )
     if scenario is Scenario.CROWDED:
         kw.update(
-            width_over_spacing=1.12,
+            width_over_spacing=1.2,
             width_sd_m=0.45,
-            width_m=(4.0, 7.0),
+            width_m=(4.0, 7.5),
             tree_spacing_m=(4.8, 5.6),
             missing_fraction=0.02,
             small_fraction=0.08,

@@ -210,7 +210,9 @@ class TreeModel:
                 lo_y = max(lo_y, -float(np.where(neg, d, np.inf).min()))
         return lo_x, hi_x, lo_y, hi_y, float(np.max(top))
 
-    def scaled(self, g: float, rng: np.random.Generator, jitter_m: float, size_sd: float) -> TreeModel:
+    def scaled(
+        self, g: float, rng: np.random.Generator, jitter_m: float, size_sd: float
+    ) -> TreeModel:
         """The same tree grown by ``g`` about its foot, clumps jittered (another day)."""
         c = len(self.yaw)
         cen = self.cen * g + rng.normal(0, jitter_m, (c, 3))
@@ -547,7 +549,9 @@ def build_orchard(orchard_seed: int, cfg: OrchardConfig, guarantee_kinds: bool =
     """Draw an orchard from ``orchard_seed``: stable trees and ids for all its surveys.
 
     ``guarantee_kinds`` makes sure at least one missing and one small tree sit in each of the
-    inner lines (used by ``--small`` so tests always see a gap and a replant).
+    inner lines (used by ``--small`` so tests always see a gap and a replant). The line every
+    later-day survey scans (:func:`changes_line`) keeps ``cfg.replant_gaps`` gaps at inner
+    positions, where :func:`draw_changes` plants.
     """
     rng = np.random.default_rng([orchard_seed, 0x0C4A])
     line_spacing = rng.uniform(*cfg.line_spacing_m)
@@ -579,6 +583,7 @@ def build_orchard(orchard_seed: int, cfg: OrchardConfig, guarantee_kinds: bool =
             if not np.any(kind[sel] == 1):
                 kind[inner[(gap + 2) % len(inner)]] = 1
     kind = kind.astype(np.int8)
+    _reserve_gaps(kind, line, index, changes_line(cfg.n_lines), cfg.replant_gaps, orchard_seed)
     vig = _vigour(rng, cfg, arc, line)
     a, b = np.sqrt(cfg.vigour_fraction), np.sqrt(1.0 - cfg.vigour_fraction)
     z_h = a * vig + b * rng.normal(size=n)
@@ -593,7 +598,9 @@ def build_orchard(orchard_seed: int, cfg: OrchardConfig, guarantee_kinds: bool =
     size_h = np.where(upright, 1.08, 0.97) * age
     size_w = np.where(upright, 0.88, 1.05) * np.sqrt(age)
     h_mean = cfg.height_mean_m + cfg.height_sd_m * z_h
-    heights = np.clip(h_mean * size_h, min(cfg.height_m[0], 0.6 * cfg.height_mean_m), cfg.height_m[1])
+    heights = np.clip(
+        h_mean * size_h, min(cfg.height_m[0], 0.6 * cfg.height_mean_m), cfg.height_m[1]
+    )
     w_mean = cfg.width_over_spacing * tree_spacing + cfg.width_sd_m * z_w
     widths = np.clip(w_mean * size_w, 0.6 * cfg.width_m[0], cfg.width_m[1])
     hedged = rng.uniform(size=cfg.n_lines) < cfg.hedged_line_fraction
@@ -609,9 +616,7 @@ def build_orchard(orchard_seed: int, cfg: OrchardConfig, guarantee_kinds: bool =
         else:
             hedge = float(hedge_m[line[i]]) if hedged[line[i]] else None
             habit = cfg.upright_tilt_deg if upright[i] else cfg.leader_tilt_deg
-            models.append(
-                normal_tree(rng, cfg, float(heights[i]), float(widths[i]), hedge, habit)
-            )
+            models.append(normal_tree(rng, cfg, float(heights[i]), float(widths[i]), hedge, habit))
     u_rng = (float(u.min()) - 6.0, float(u.max()) + 6.0)
     v_rng = (float(line_v[0]) - 4.0, float(line_v[-1]) + 4.0)
     weeds = _weeds(rng, cfg, terrain, bend, u_rng, v_rng)
@@ -707,3 +712,134 @@ def day_changes(orch: Orchard, rng: np.random.Generator) -> Orchard:
     weeds = _weeds(rng, orch.config, orch.terrain, orch.bend, u_rng, v_rng)
     assert orch.clutter is not None
     return _assemble(orch, new, weeds, orch.clutter, orch.extra)
+
+
+# --- trees removed and planted between days ------------------------------------------------
+
+
+def changes_line(n_lines: int) -> int:
+    """The line every later-day scenario scans (``repeat`` sees both its sides; ``reverse``,
+    ``kidnap`` and ``stopreverse`` pass it too): where :func:`draw_changes` removes and plants.
+    The second scanned alley's line (see :func:`treeloc.simulate.scenarios.scanned_alleys`)."""
+    return 2 if n_lines >= 6 else 1
+
+
+def _inner(line: NDArray, index: NDArray, ln: int) -> NDArray[np.int64]:
+    """Positions of line ``ln`` but the two at each of its ends, in index order."""
+    sel = np.flatnonzero(line == ln)
+    sel = sel[np.argsort(index[sel])]
+    return sel[2:-2]
+
+
+def _reserve_gaps(kind: NDArray, line: NDArray, index: NDArray, ln: int, n: int, seed: int) -> None:
+    """Make at least ``n`` inner positions of line ``ln`` gaps (in place), two positions or more
+    from other gaps and small trees where there is room (so each is the gap of one tree)."""
+    inner = _inner(line, index, ln)
+    have = int(np.sum(kind[inner] == 2))
+    if have >= n or inner.size == 0:
+        return
+    rng = np.random.default_rng([seed, 0x6A95])
+    for i in rng.permutation(inner):
+        if have >= n:
+            break
+        busy = inner[kind[inner] != 0]
+        if kind[i] == 0 and np.all(np.abs(index[busy] - index[i]) >= 2):
+            kind[i] = 2
+            have += 1
+
+
+@dataclass(frozen=True)
+class Changes:
+    """Trees removed and planted between the map day and a later day (tree ids, in order).
+
+    ``removed`` were grown trees; ``stump`` (same length) tells whether each leaves a dead stump
+    or a gap. ``planted`` were gaps and hold a young tree now.
+    """
+
+    removed: tuple[int, ...] = ()
+    stump: tuple[bool, ...] = ()
+    planted: tuple[int, ...] = ()
+
+    def __len__(self) -> int:
+        return len(self.removed) + len(self.planted)
+
+
+#: fraction of removed trees that leave a dead stump rather than a gap
+STUMP_FRACTION = 0.4
+
+
+def draw_changes(orch: Orchard, k: int, orchard_seed: int) -> Changes:
+    """``k`` grown trees to remove and ``k`` gaps to plant, drawn from the orchard seed alone.
+
+    The draws are nested: the changes of ``k`` are the first ``k`` of those of any larger count,
+    so surveys of later and later days can add changes. Both come from the inner positions of
+    :func:`changes_line` first (plantings in its gaps, removals of grown trees two positions or
+    more from gaps, small trees and each other first, then next to them), then of the other
+    lines.
+
+    Raises
+    ------
+    ValueError
+        If the orchard has fewer than ``k`` such gaps or trees.
+    """
+    t = orch.trees
+    rng = np.random.default_rng([orchard_seed, 0xC4A6])
+    ln0 = changes_line(len(orch.line_v))
+    lines = [ln0] + [ln for ln in range(len(orch.line_v)) if ln != ln0]
+    gaps: list[int] = []
+    trees: list[int] = []
+    for ln in lines:
+        inner = _inner(t.line, t.index, ln)
+        gaps += [int(i) for i in rng.permutation(inner[t.kind[inner] == 2])]
+        busy = list(inner[t.kind[inner] != 0])
+        later = []
+        for i in rng.permutation(inner[t.kind[inner] == 0]):
+            if all(abs(int(t.index[i]) - int(t.index[j])) >= 2 for j in busy):
+                trees.append(int(i))
+                busy.append(i)
+            else:
+                later.append(int(i))
+        trees += later  # then next to a gap: a wider gap
+    if k > len(gaps) or k > len(trees):
+        raise ValueError(f"this orchard has room for {min(len(gaps), len(trees))} changes, not {k}")
+    removed = tuple(trees[:k])
+    stump = tuple(bool(rng.uniform() < STUMP_FRACTION) for _ in range(len(trees)))[:k]
+    return Changes(removed=removed, stump=stump, planted=tuple(gaps[:k]))
+
+
+def young_tree(cfg: OrchardConfig, tree_id: int) -> TreeModel:
+    """The young tree planted at position ``tree_id``: the same one on every later day."""
+    rng = np.random.default_rng([int(tree_id), 0x9EED])
+    return small_tree(rng, cfg, height=(1.0, 2.0), width=(0.6, 1.4))
+
+
+def _stump(orch: Orchard, i: int) -> Primitives:
+    """What a removed tree may leave: its trunk cut off 0.2-0.6 m above ground (not a tree)."""
+    t = orch.trees
+    rng = np.random.default_rng([int(t.tree_id[i]), 0x57A3])
+    r = t.trunk_radius[i] if t.trunk_radius[i] > 0 else 0.1
+    foot = np.array([[t.x[i], t.y[i], t.ground_z[i] - 0.2]])
+    return _solid(foot, np.array([r]), np.array([rng.uniform(0.4, 0.8)]), -1,
+                  Surface.CLUTTER.value)  # fmt: skip
+
+
+def edit_trees(orch: Orchard, changes: Changes) -> Orchard:
+    """The orchard with ``changes.removed`` gone (gaps, or dead stumps) and young trees at
+    ``changes.planted``; kinds become ``missing`` and ``small``; everything else is kept."""
+    models = list(orch.models)
+    kind = orch.trees.kind.copy()
+    extra = [orch.extra] if orch.extra is not None else []
+    for i, stump in zip(changes.removed, changes.stump or (False,) * len(changes.removed),
+                        strict=True):  # fmt: skip
+        if stump:
+            extra.append(_stump(orch, i))
+        models[i] = None
+        kind[i] = KIND_CODES[TreeKind.MISSING]
+    for i in changes.planted:
+        models[i] = young_tree(orch.config, int(orch.trees.tree_id[i]))
+        kind[i] = KIND_CODES[TreeKind.SMALL]
+    weeds = orch.primitives.select(orch.primitives.surface == Surface.WEED.value)
+    base = replace(orch, trees=replace(orch.trees, kind=kind))
+    assert orch.clutter is not None
+    return _assemble(base, models, weeds, orch.clutter,
+                     Primitives.concat(extra) if extra else None)  # fmt: skip
