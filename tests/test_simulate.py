@@ -13,8 +13,20 @@ from treeloc.simulate.orchard import POROUS_ELLIPSOID, SOLID_CYLINDER
 
 
 @cache
-def sim_of(scenario: str, seed: int = 0, orchard_seed: int = 0, noise: float = 0.02):
-    return simulate(scenario, orchard_seed=orchard_seed, seed=seed, small=True, range_noise_m=noise)
+def sim_of(
+    scenario: str, seed: int = 0, orchard_seed: int = 0, noise: float = 0.02, trees: str = "simple"
+):
+    from treeloc.simulate.config import default_orchard_config
+
+    cfg = default_orchard_config(Scenario(scenario), True, trees)
+    return simulate(
+        scenario,
+        orchard_seed=orchard_seed,
+        seed=seed,
+        small=True,
+        range_noise_m=noise,
+        orchard_config=cfg,
+    )
 
 
 def site_points(sim):
@@ -55,8 +67,10 @@ def on_cylinders(p, center, axes):
 
 
 @pytest.mark.parametrize("scenario", ["map", "repeat"])
-def test_every_hit_lies_on_its_surface(scenario):
-    sim = sim_of(scenario, noise=0.0)
+@pytest.mark.parametrize("trees", ["simple", "individual"])
+def test_every_hit_lies_on_its_surface(scenario, trees):
+    sim = sim_of(scenario, noise=0.0, trees=trees)
+    individual = trees == "individual"
     p = site_points(sim)
     surf = sim.truth.point_surface
     tid = sim.truth.point_tree_id
@@ -71,6 +85,9 @@ def test_every_hit_lies_on_its_surface(scenario):
     for code, kind in ((Surface.CANOPY, POROUS_ELLIPSOID), (Surface.TRUNK, SOLID_CYLINDER),
                        (Surface.BRANCH, SOLID_CYLINDER)):  # fmt: skip
         sel = np.flatnonzero(surf == code)
+        if code == Surface.BRANCH and not individual:
+            assert len(sel) == 0  # simple trees: a trunk, no branches
+            continue
         assert len(sel) > (100 if code != Surface.BRANCH else 5), code
         for t in np.unique(tid[sel]):
             pts = p[sel[tid[sel] == t]]
@@ -82,7 +99,7 @@ def test_every_hit_lies_on_its_surface(scenario):
                 assert np.all(on_cylinders(pts, prim.center[m], prim.axes[m])), (t, code)
     # pruning cuts are real: some canopy hits lie where an uncut clump would reach farther
     cut = np.any(np.any(prim.clip[:, :, :3] != 0, axis=2), axis=1)
-    assert cut.sum() > 10
+    assert cut.sum() > 10 if individual else cut.sum() == 0
     # weeds: inside some weed patch, and never labelled with a tree
     w = surf == Surface.WEED
     assert w.sum() > 50 and np.all(tid[w] == -1)
@@ -353,7 +370,7 @@ def test_widths_touch_and_heights_in_range(orchard_seed):
     from treeloc.simulate.config import OrchardConfig
     from treeloc.simulate.orchard import build_orchard
 
-    cfg = OrchardConfig()
+    cfg = OrchardConfig(tree_model="individual", width_over_spacing=1.02)
     orch = build_orchard(orchard_seed, cfg)
     t = orch.trees
     normal = t.kind == 0
@@ -397,6 +414,10 @@ def test_cli_bad_arguments_one_line_nonzero(tmp_path):
     for args in (
         ["simulate", str(tmp_path / "o"), "--rate-hz", "80"],
         ["simulate", str(tmp_path / "o"), "--angular-resolution-deg", "0.25"],
+        ["simulate", str(tmp_path / "o"), "--trees", "fancy"],
+        ["simulate", str(tmp_path / "o"), "--curve-radius-m", "20"],
+        ["simulate", str(tmp_path / "o"), "--terrain", "steep"],
+        ["simulate", str(tmp_path / "o"), "--changes", "-1"],
     ):
         res = run(args)
         assert isinstance(res, TreelocError)
@@ -547,3 +568,23 @@ def test_dense_orchard_is_harder():
     assert np.hypot(*dense.terrain.params[1:3]) >= 0.04 > np.hypot(*normal.terrain.params[1:3])
     # the map orchard holds ~3 % missing and ~4 % small trees
     assert 0.01 < np.mean(n.kind == 2) < 0.06 and 0.015 < np.mean(n.kind == 1) < 0.07
+
+
+def test_simple_trees_by_default_individual_trees_on_request():
+    from treeloc.simulate.config import default_orchard_config
+    from treeloc.simulate.orchard import NO_CLIP, build_orchard
+
+    simple = build_orchard(0, default_orchard_config(Scenario.MAP, small=True))
+    assert simple.config.tree_model == "simple"
+    grown = [m for m, k in zip(simple.models, simple.trees.kind, strict=True) if k == 0]
+    # one trunk, no cuts, the crown centred on it with exactly the drawn width
+    assert all(len(m.wood_r) == 1 and np.all(m.clip == NO_CLIP) for m in grown)
+    t = simple.trees
+    np.testing.assert_allclose(0.5 * (t.crown_lo + t.crown_hi)[t.kind == 0], 0.0, atol=1e-9)
+    ind = build_orchard(0, default_orchard_config(Scenario.MAP, small=True, trees="individual"))
+    grown = [m for m, k in zip(ind.models, ind.trees.kind, strict=True) if k == 0]
+    assert all(len(m.wood_r) > 3 for m in grown)  # a trunk and scaffold leaders
+    assert any(np.any(m.clip != NO_CLIP) for m in grown)  # pruning cuts
+    # the same positions, kinds aside from the gaps kept for later plantings
+    np.testing.assert_array_equal(ind.trees.u, simple.trees.u)
+    assert np.all((ind.trees.kind == simple.trees.kind) | (ind.trees.kind == 2))

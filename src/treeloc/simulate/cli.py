@@ -130,6 +130,16 @@ def simulate_cmd(
             "--terrain", metavar="gentle|rolling", help="gentle slope, or rolling hills of 1-2 m."
         ),
     ] = "gentle",
+    trees: Annotated[
+        str,
+        typer.Option(
+            "--trees",
+            metavar="simple|individual",
+            help="simple: crowns of a few foliage clumps (the README's numbers); individual: "
+            "every tree its own (leaders, sub-crowns, lean, forks, dead limbs, cuts, hedging, "
+            "low branches), as varied as real trees.",
+        ),
+    ] = "simple",
     overwrite: Annotated[
         bool,
         typer.Option(
@@ -170,12 +180,14 @@ def simulate_cmd(
         raise InputError("--curve-radius-m", f"must be at least 50 m in magnitude, not {curve_radius_m:g}")  # fmt: skip
     if terrain not in ("gentle", "rolling"):
         raise InputError("--terrain", f"must be gentle or rolling, not {terrain!r}")
+    if trees not in ("simple", "individual"):
+        raise InputError("--trees", f"must be simple or individual, not {trees!r}")
     check_output_dir(outdir, overwrite)  # before the simulation, not after it
 
     from treeloc.simulate import Scenario, simulate, summary, write_survey
     from treeloc.simulate.config import ROLLING_TERRAIN, default_orchard_config
 
-    ocfg = default_orchard_config(Scenario(scenario), small).model_copy(
+    ocfg = default_orchard_config(Scenario(scenario), small, trees).model_copy(
         update={
             "curve_radius_m": curve_radius_m,
             **(ROLLING_TERRAIN if terrain == "rolling" else {}),

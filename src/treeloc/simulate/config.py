@@ -51,17 +51,30 @@ class TreeKind(StrEnum):
     MISSING = "missing"
 
 
+class TreeModelName(StrEnum):
+    """How the simulator draws a tree (``OrchardConfig.tree_model``, ``--trees``)."""
+
+    SIMPLE = "simple"
+    INDIVIDUAL = "individual"
+
+
 class OrchardConfig(BaseModel):
     """The orchard block: lines, trees, terrain, weeds and clutter (all lengths in metres).
 
-    The tree fields below the sizes make each tree an individual (see
-    :func:`treeloc.simulate.orchard.normal_tree`): a trunk forking into scaffold leaders, each
-    ending in a sub-crown of foliage clumps; leaning, forked and dead leaders; topping and side
-    cuts; hedged lines; low branches hiding the trunk; leaf density varying between trees; and a
-    smooth vigour field along each line (soil) shared by neighbours.
+    ``tree_model``: ``simple`` (the default, every number of the README was made with it) draws
+    a crown as a few foliage clumps fitted to its width and height (``clumps``) on one trunk;
+    ``individual`` makes each tree an individual (see
+    :func:`treeloc.simulate.orchard.normal_tree`, the fields from ``vigour_fraction`` on): a
+    trunk forking into scaffold leaders, each ending in a sub-crown of foliage clumps; leaning,
+    forked and dead leaders; topping and side cuts; hedged lines; low branches hiding the trunk;
+    leaf density varying between trees; and a smooth vigour field along each line (soil) shared
+    by neighbours. The mapping pipeline does not yet hold on ``individual`` trees (issue 14
+    item 5: trunk positions and recall drop).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
+
+    tree_model: TreeModelName = TreeModelName.SIMPLE
 
     n_lines: int = Field(8, ge=2)
     n_positions: int = Field(56, ge=3)
@@ -72,14 +85,20 @@ class OrchardConfig(BaseModel):
     missing_fraction: float = 0.03
     small_fraction: float = 0.04
     #: gaps kept on the line later-day surveys scan, where ``--changes`` plants young trees
+    #: (``individual`` trees only: ``simple`` orchards stay as they were, ``--changes`` plants
+    #: in their own gaps)
     replant_gaps: int = Field(3, ge=0)
     height_m: tuple[float, float] = (3.5, 7.5)
     height_mean_m: float = 5.5
     height_sd_m: float = 0.8
     width_m: tuple[float, float] = (3.5, 6.5)
-    width_over_spacing: float = 1.02  # mean crown width / tree spacing: neighbours often touch
+    #: mean crown width / tree spacing: neighbours often touch (``individual``: 1.02, see
+    #: :func:`default_orchard_config`)
+    width_over_spacing: float = 0.98
     width_sd_m: float = 0.6
     depth_over_width: tuple[float, float] = (0.75, 0.95)
+    #: foliage clumps of a ``simple`` crown
+    clumps: tuple[int, int] = (5, 9)
     #: share of the height and width variance that is a smooth field along each line
     vigour_fraction: float = Field(0.4, ge=0.0, le=1.0)
     vigour_wavelength_m: tuple[float, float] = (40.0, 200.0)
@@ -190,19 +209,26 @@ class SensorConfig(BaseModel):
         return v
 
 
-def default_orchard_config(scenario: Scenario, small: bool) -> OrchardConfig:
+def default_orchard_config(
+    scenario: Scenario, small: bool, trees: TreeModelName | str = TreeModelName.SIMPLE
+) -> OrchardConfig:
     """Orchard settings of a scenario.
 
     ``dense`` is a harder orchard (wider crowns, more gaps and replants, steeper slope);
     ``crowded`` packs the crowns so that nearly all neighbours touch (~89 %) with ~8 % small
-    trees (replants and stunted trees) between them; ``small`` is a tiny orchard.
+    trees (replants and stunted trees) between them; ``small`` is a tiny orchard. ``trees``
+    chooses the tree model (:class:`OrchardConfig`); ``individual`` crowns are less full than
+    their fitted extent, so they are drawn a little wider.
     """
-    kw: dict[str, object] = {}
+    individual = TreeModelName(trees) is TreeModelName.INDIVIDUAL
+    kw: dict[str, object] = {"tree_model": TreeModelName(trees)}
+    if individual:
+        kw.update(width_over_spacing=1.02)
     if small:
         kw.update(n_lines=4, n_positions=10, replant_gaps=2)
     if scenario is Scenario.DENSE:
         kw.update(
-            width_over_spacing=1.17,
+            width_over_spacing=1.17 if individual else 1.1,
             width_sd_m=0.5,
             width_m=(4.5, 7.0),
             tree_spacing_m=(5.0, 5.6),

@@ -25,7 +25,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from treeloc.simulate.config import OrchardConfig, Surface, TreeKind
+from treeloc.simulate.config import OrchardConfig, Surface, TreeKind, TreeModelName
 from treeloc.simulate.frames import Bend
 
 POROUS_ELLIPSOID = 0
@@ -265,7 +265,7 @@ def _fit_crown(cen, ax, yaw, width, depth, height, base):
     """Scale clump offsets so the crown is ``width`` long, ``depth`` deep and ``height`` tall.
 
     Along x and y the crown is centred on the trunk (lean is added afterwards); z is scaled
-    about ``base`` so that the highest clump top is at ``height``.
+    about ``base`` so that the highest clump top is at ``height``. ``depth`` None: y is kept.
     """
     cen = cen.copy()
     ax = ax.copy()
@@ -275,6 +275,8 @@ def _fit_crown(cen, ax, yaw, width, depth, height, base):
         mid = 0.5 * (lo + hi)
         cen[:, 0] = (cen[:, 0] - mid) * s
         ax[:, 0] *= s
+        if depth is None:
+            continue
         hy = np.hypot(ax[:, 0] * np.sin(yaw), ax[:, 1] * np.cos(yaw))
         lo_y, hi_y = np.min(cen[:, 1] - hy), np.max(cen[:, 1] + hy)
         sy = depth / (hi_y - lo_y)
@@ -492,6 +494,67 @@ def small_tree(
     )  # fmt: skip
 
 
+def simple_tree(
+    rng: np.random.Generator, cfg: OrchardConfig, small: bool, width_mean_m: float
+) -> TreeModel:
+    """A ``simple`` tree (``OrchardConfig.tree_model``): a few foliage clumps on one trunk.
+
+    The clump cloud is scaled so the crown's along-row extent and top are exactly the drawn
+    width and height (its depth is what the clumps give); grown crowns are vase-shaped (one
+    high central clump, two lateral ones). The random draws are those of the simulator before
+    ``individual`` trees existed, so its orchards and the README's numbers stay as they were.
+    """
+    if small:
+        height = rng.uniform(1.3, 2.6)
+        width = rng.uniform(0.8, 1.8)
+        base = rng.uniform(0.35, 0.6)
+        n = int(rng.integers(1, 4))
+        trunk_r = rng.uniform(0.03, 0.05)
+    else:
+        height = float(np.clip(rng.normal(cfg.height_mean_m, cfg.height_sd_m), *cfg.height_m))
+        width = float(np.clip(rng.normal(width_mean_m, cfg.width_sd_m), *cfg.width_m))
+        base = rng.uniform(0.8, 1.3)
+        n = int(rng.integers(cfg.clumps[0], cfg.clumps[1] + 1))
+        trunk_r = rng.uniform(0.08, 0.15)
+    depth = width * rng.uniform(*cfg.depth_over_width)
+    crown_h = height - base
+    ax = np.column_stack(
+        [
+            rng.uniform(0.22, 0.36, n) * width,
+            rng.uniform(0.22, 0.36, n) * depth,
+            rng.uniform(0.22, 0.4, n) * crown_h,
+        ]
+    )
+    cen = np.column_stack(
+        [
+            rng.uniform(-0.5, 0.5, n) * (width - 2 * ax[:, 0]),
+            rng.uniform(-0.5, 0.5, n) * (depth - 2 * ax[:, 1]),
+            base + ax[:, 2] + rng.uniform(0, 1, n) * np.maximum(crown_h - 2 * ax[:, 2], 0.0),
+        ]
+    )
+    if n >= 3:
+        cen[0, :2] = rng.normal(0, 0.1, 2)
+        cen[0, 2] = height - ax[0, 2]
+        cen[1, 0] = -0.5 * width + ax[1, 0]
+        cen[2, 0] = 0.5 * width - ax[2, 0]
+    yaw = rng.uniform(-0.4, 0.4, n)
+    ext = rng.uniform(*cfg.foliage_extinction_per_m, n)
+    cen, ax = _fit_crown(cen, ax, yaw, width, None, height, base)
+    trunk_h = float(np.min(cen[:, 2])) + 0.2
+    return TreeModel(
+        cen,
+        ax,
+        yaw,
+        ext,
+        no_clip(n),
+        np.array([[0.0, 0.0, -0.2]]),
+        np.array([trunk_r]),
+        np.array([trunk_h + 0.2]),
+        np.array([Surface.TRUNK.value], np.uint8),
+        float(trunk_r),
+    )
+
+
 def _weeds(
     rng: np.random.Generator, cfg: OrchardConfig, terrain: Terrain, bend: Bend, u_rng, v_rng
 ) -> Primitives:
@@ -545,45 +608,28 @@ def _vigour(rng: np.random.Generator, cfg: OrchardConfig, u: NDArray, line: NDAr
     return out
 
 
-def build_orchard(orchard_seed: int, cfg: OrchardConfig, guarantee_kinds: bool = False) -> Orchard:
-    """Draw an orchard from ``orchard_seed``: stable trees and ids for all its surveys.
+def _simple_models(
+    rng: np.random.Generator, cfg: OrchardConfig, kind: NDArray, tree_spacing: float
+) -> list[TreeModel | None]:
+    """``simple`` trees, one per position (None where the tree is missing)."""
+    width_mean = cfg.width_over_spacing * tree_spacing
+    return [
+        None if k == 2 else simple_tree(rng, cfg, small=bool(k == 1), width_mean_m=width_mean)
+        for k in kind
+    ]
 
-    ``guarantee_kinds`` makes sure at least one missing and one small tree sit in each of the
-    inner lines (used by ``--small`` so tests always see a gap and a replant). The line every
-    later-day survey scans (:func:`changes_line`) keeps ``cfg.replant_gaps`` gaps at inner
-    positions, where :func:`draw_changes` plants.
-    """
-    rng = np.random.default_rng([orchard_seed, 0x0C4A])
-    line_spacing = rng.uniform(*cfg.line_spacing_m)
-    tree_spacing = rng.uniform(*cfg.tree_spacing_m)
-    line_v = np.arange(cfg.n_lines) * line_spacing + rng.normal(0, 0.1, cfg.n_lines)
-    line_v -= line_v[0]
-    terrain = _terrain(rng, cfg)
-    n = cfg.n_lines * cfg.n_positions
-    line = np.repeat(np.arange(cfg.n_lines), cfg.n_positions).astype(np.int32)
-    index = np.tile(np.arange(cfg.n_positions), cfg.n_lines).astype(np.int32)
-    start = rng.normal(0, 0.6, cfg.n_lines)
-    arc = index * tree_spacing + start[line] + rng.normal(0, cfg.along_jitter_m, n)
-    v = line_v[line] + rng.normal(0, cfg.across_jitter_m, n)
-    bend = Bend(0.0 if cfg.curve_radius_m is None else 1.0 / cfg.curve_radius_m)
-    u = bend.u_of_arc(arc, line_v[line])
-    draw = rng.uniform(size=n)
-    kind = np.where(
-        draw < cfg.missing_fraction,
-        2,
-        np.where(draw < cfg.missing_fraction + cfg.small_fraction, 1, 0),
-    )
-    if guarantee_kinds:
-        for ln in range(1, cfg.n_lines - 1):
-            sel = np.flatnonzero(line == ln)
-            inner = sel[2:-2]
-            gap = (len(inner) // 2 + 3 * (ln - 1)) % len(inner)
-            if not np.any(kind[sel] == 2):
-                kind[inner[gap]] = 2
-            if not np.any(kind[sel] == 1):
-                kind[inner[(gap + 2) % len(inner)]] = 1
-    kind = kind.astype(np.int8)
-    _reserve_gaps(kind, line, index, changes_line(cfg.n_lines), cfg.replant_gaps, orchard_seed)
+
+def _individual_models(
+    rng: np.random.Generator,
+    cfg: OrchardConfig,
+    kind: NDArray,
+    line: NDArray,
+    index: NDArray,
+    arc: NDArray,
+    tree_spacing: float,
+) -> list[TreeModel | None]:
+    """``individual`` trees, one per position (None where the tree is missing)."""
+    n = len(kind)
     vig = _vigour(rng, cfg, arc, line)
     a, b = np.sqrt(cfg.vigour_fraction), np.sqrt(1.0 - cfg.vigour_fraction)
     z_h = a * vig + b * rng.normal(size=n)
@@ -617,6 +663,52 @@ def build_orchard(orchard_seed: int, cfg: OrchardConfig, guarantee_kinds: bool =
             hedge = float(hedge_m[line[i]]) if hedged[line[i]] else None
             habit = cfg.upright_tilt_deg if upright[i] else cfg.leader_tilt_deg
             models.append(normal_tree(rng, cfg, float(heights[i]), float(widths[i]), hedge, habit))
+    return models
+
+
+def build_orchard(orchard_seed: int, cfg: OrchardConfig, guarantee_kinds: bool = False) -> Orchard:
+    """Draw an orchard from ``orchard_seed``: stable trees and ids for all its surveys.
+
+    ``guarantee_kinds`` makes sure at least one missing and one small tree sit in each of the
+    inner lines (used by ``--small`` so tests always see a gap and a replant). With
+    ``individual`` trees the line every later-day survey scans (:func:`changes_line`) keeps
+    ``cfg.replant_gaps`` gaps at inner positions, where :func:`draw_changes` plants.
+    """
+    rng = np.random.default_rng([orchard_seed, 0x0C4A])
+    line_spacing = rng.uniform(*cfg.line_spacing_m)
+    tree_spacing = rng.uniform(*cfg.tree_spacing_m)
+    line_v = np.arange(cfg.n_lines) * line_spacing + rng.normal(0, 0.1, cfg.n_lines)
+    line_v -= line_v[0]
+    terrain = _terrain(rng, cfg)
+    n = cfg.n_lines * cfg.n_positions
+    line = np.repeat(np.arange(cfg.n_lines), cfg.n_positions).astype(np.int32)
+    index = np.tile(np.arange(cfg.n_positions), cfg.n_lines).astype(np.int32)
+    start = rng.normal(0, 0.6, cfg.n_lines)
+    arc = index * tree_spacing + start[line] + rng.normal(0, cfg.along_jitter_m, n)
+    v = line_v[line] + rng.normal(0, cfg.across_jitter_m, n)
+    bend = Bend(0.0 if cfg.curve_radius_m is None else 1.0 / cfg.curve_radius_m)
+    u = bend.u_of_arc(arc, line_v[line])
+    draw = rng.uniform(size=n)
+    kind = np.where(
+        draw < cfg.missing_fraction,
+        2,
+        np.where(draw < cfg.missing_fraction + cfg.small_fraction, 1, 0),
+    )
+    if guarantee_kinds:
+        for ln in range(1, cfg.n_lines - 1):
+            sel = np.flatnonzero(line == ln)
+            inner = sel[2:-2]
+            gap = (len(inner) // 2 + 3 * (ln - 1)) % len(inner)
+            if not np.any(kind[sel] == 2):
+                kind[inner[gap]] = 2
+            if not np.any(kind[sel] == 1):
+                kind[inner[(gap + 2) % len(inner)]] = 1
+    kind = kind.astype(np.int8)
+    if cfg.tree_model is TreeModelName.SIMPLE:
+        models = _simple_models(rng, cfg, kind, tree_spacing)
+    else:
+        _reserve_gaps(kind, line, index, changes_line(cfg.n_lines), cfg.replant_gaps, orchard_seed)
+        models = _individual_models(rng, cfg, kind, line, index, arc, tree_spacing)
     u_rng = (float(u.min()) - 6.0, float(u.max()) + 6.0)
     v_rng = (float(line_v[0]) - 4.0, float(line_v[-1]) + 4.0)
     weeds = _weeds(rng, cfg, terrain, bend, u_rng, v_rng)
@@ -687,6 +779,18 @@ def _assemble(
                    extra=extra)  # fmt: skip
 
 
+def _simple_day(m: TreeModel, g: float, rng: np.random.Generator) -> TreeModel:
+    """:func:`day_changes` of a ``simple`` tree, with the draws in the order they always were."""
+    c = len(m.yaw)
+    cen = m.cen * g + rng.normal(0, 0.04, (c, 3))
+    ax = m.ax * g * rng.normal(1.0, 0.03, (c, 3))
+    if rng.uniform() < 0.17:
+        k = int(rng.integers(c))
+        ax[k] *= rng.uniform(0.6, 0.85)
+    yaw = m.yaw + rng.normal(0, 0.03, c)
+    return replace(m, cen=cen, ax=ax, yaw=yaw)
+
+
 def day_changes(orch: Orchard, rng: np.random.Generator) -> Orchard:
     """The same orchard seen on another day: growth, pruning, clump jitter, regrown weeds.
 
@@ -699,6 +803,9 @@ def day_changes(orch: Orchard, rng: np.random.Generator) -> Orchard:
             new.append(None)
             continue
         g = rng.normal(1.02, 0.01)
+        if orch.config.tree_model is TreeModelName.SIMPLE:
+            new.append(_simple_day(m, g, rng))
+            continue
         grown = m.scaled(g, rng, 0.04, 0.03)
         if rng.uniform() < 0.17:
             ax = grown.ax.copy()
@@ -810,6 +917,8 @@ def draw_changes(orch: Orchard, k: int, orchard_seed: int) -> Changes:
 def young_tree(cfg: OrchardConfig, tree_id: int) -> TreeModel:
     """The young tree planted at position ``tree_id``: the same one on every later day."""
     rng = np.random.default_rng([int(tree_id), 0x9EED])
+    if cfg.tree_model is TreeModelName.SIMPLE:
+        return simple_tree(rng, cfg, small=True, width_mean_m=0.0)  # a small one: no width mean
     return small_tree(rng, cfg, height=(1.0, 2.0), width=(0.6, 1.4))
 
 
