@@ -69,7 +69,9 @@ def test_config_show_prints_defaults_and_a_maps_config(orchard: dict[str, Path])
     res = runner.invoke(app, ["config", "show", "--format", "json"])
     assert res.exit_code == 0, res.output
     assert json.loads(res.output) == TreelocConfig().model_dump(mode="json")
-    res = runner.invoke(app, ["config", "show", "--map", str(orchard["gpkg"]), "--set", "slices.max_fill_m=2"])
+    res = runner.invoke(
+        app, ["config", "show", "--map", str(orchard["gpkg"]), "--set", "slices.max_fill_m=2"]
+    )
     assert res.exit_code == 0, res.output
     assert "max_fill_m: 2" in res.output
     res = runner.invoke(app, ["config", "show", "--set", "slices.slice_width_m=0"])
@@ -78,7 +80,16 @@ def test_config_show_prints_defaults_and_a_maps_config(orchard: dict[str, Path])
 
 def test_a_bad_config_fails_before_reading_the_survey(tmp_path: Path) -> None:
     # the survey does not even exist: the config error must come first
-    res = runner.invoke(app, ["map", str(tmp_path / "nosurvey"), "-o", str(tmp_path / "m.gpkg"),
-                              "--set", "slices.voxel_edge_m=0"])  # fmt: skip
+    res = runner.invoke(
+        app,
+        [
+            "map",
+            str(tmp_path / "nosurvey"),
+            "-o",
+            str(tmp_path / "m.gpkg"),
+            "--set",
+            "slices.voxel_edge_m=0",
+        ],
+    )
     assert res.exit_code == 2 and "voxel_edge_m" in res.output
     assert SliceConfig().voxel_edge_m == 0.2

@@ -82,8 +82,11 @@ def test_every_hit_lies_on_its_surface(scenario, trees):
     assert g.sum() > 1000
     np.testing.assert_allclose(p[g, 2], orch.terrain.height(p[g, 0], p[g, 1]), atol=2e-3)
     # canopy: inside a (pruned) clump of the labelled tree; trunk and branches: on its wood
-    for code, kind in ((Surface.CANOPY, POROUS_ELLIPSOID), (Surface.TRUNK, SOLID_CYLINDER),
-                       (Surface.BRANCH, SOLID_CYLINDER)):  # fmt: skip
+    for code, kind in (
+        (Surface.CANOPY, POROUS_ELLIPSOID),
+        (Surface.TRUNK, SOLID_CYLINDER),
+        (Surface.BRANCH, SOLID_CYLINDER),
+    ):
         sel = np.flatnonzero(surf == code)
         if code == Surface.BRANCH and not individual:
             assert len(sel) == 0  # simple trees: a trunk, no branches

@@ -341,8 +341,14 @@ def normal_tree(
         if rng.uniform() < cfg.forked_leader_fraction:
             spread = rng.uniform(0.25, 0.6)
             tips.append((az[i] - spread, tilt[i] * rng.uniform(0.8, 1.2), length[i], i))
-            tips.append((az[i] + spread, tilt[i] * rng.uniform(0.8, 1.2),
-                         length[i] * rng.uniform(0.8, 1.0), i))  # fmt: skip
+            tips.append(
+                (
+                    az[i] + spread,
+                    tilt[i] * rng.uniform(0.8, 1.2),
+                    length[i] * rng.uniform(0.8, 1.0),
+                    i,
+                )
+            )
         else:
             tips.append((az[i], tilt[i], length[i], i))
     cen_l, ax_l, group = [], [], []
@@ -411,10 +417,16 @@ def normal_tree(
         # water sprouts: thin vertical shoots standing above the crown
         tops = cen[:, 2] + ax[:, 2]
         pick = rng.choice(np.flatnonzero(tops >= np.median(tops)), n_sprout)
-        top = cen[pick] + np.column_stack([rng.uniform(-0.5, 0.5, (n_sprout, 2)) * ax[pick, :2],
-                                            ax[pick, 2]])  # fmt: skip
-        sp_ax = np.column_stack([rng.uniform(0.1, 0.2, n_sprout), rng.uniform(0.1, 0.2, n_sprout),
-                                 rng.uniform(0.3, 0.7, n_sprout)])  # fmt: skip
+        top = cen[pick] + np.column_stack(
+            [rng.uniform(-0.5, 0.5, (n_sprout, 2)) * ax[pick, :2], ax[pick, 2]]
+        )
+        sp_ax = np.column_stack(
+            [
+                rng.uniform(0.1, 0.2, n_sprout),
+                rng.uniform(0.1, 0.2, n_sprout),
+                rng.uniform(0.3, 0.7, n_sprout),
+            ]
+        )
         cen = np.vstack([cen, top + np.column_stack([np.zeros((n_sprout, 2)), 0.4 * sp_ax[:, 2]])])
         ax = np.vstack([ax, sp_ax])
         yaw = np.concatenate([yaw, np.zeros(n_sprout)])
@@ -422,9 +434,11 @@ def normal_tree(
         clip = np.concatenate([clip, no_clip(n_sprout)])  # they grow back through the cuts
     if rng.uniform() < cfg.low_canopy_fraction:
         k = int(rng.integers(1, 3))
-        a = rng.uniform(0, 2 * np.pi, k)
-        r = rng.uniform(0.2, 1.0, k)
-        low = np.column_stack([r * np.cos(a), r * np.sin(a), rng.uniform(0.3, 0.8, k)])
+        az_low = rng.uniform(0, 2 * np.pi, k)
+        r_low = rng.uniform(0.2, 1.0, k)
+        low = np.column_stack(
+            [r_low * np.cos(az_low), r_low * np.sin(az_low), rng.uniform(0.3, 0.8, k)]
+        )
         low_ax = np.column_stack(
             [rng.uniform(0.35, 0.7, k), rng.uniform(0.35, 0.7, k), rng.uniform(0.2, 0.35, k)]
         )
@@ -442,20 +456,30 @@ def normal_tree(
     radius = [np.full(3, trunk_r)]
     heights = [seg_h]
     for a, t, r, _i in tips[:: 2 if len(tips) > 5 else 1]:
-        length = 0.35 * crown_h * r
-        zs = fork + np.array([0.0, 0.5]) * length * np.cos(t)
-        reach = (zs + 0.25 * length * np.cos(t) - fork) * np.tan(t)
+        wood_len = 0.35 * crown_h * r
+        zs = fork + np.array([0.0, 0.5]) * wood_len * np.cos(t)
+        reach = (zs + 0.25 * wood_len * np.cos(t) - fork) * np.tan(t)
         xy = reach[:, None] * np.array([np.cos(a), np.sin(a)])[None, :]
-        xy += _lean_offset(zs + 0.25 * length, fork, lean, cfg.trunk_lean_fraction)
+        xy += _lean_offset(zs + 0.25 * wood_len, fork, lean, cfg.trunk_lean_fraction)
         base.append(np.column_stack([xy, zs]))
         radius.append(np.full(2, trunk_r * rng.uniform(0.4, 0.6)))
-        heights.append(np.full(2, 0.5 * length * np.cos(t)))
+        heights.append(np.full(2, 0.5 * wood_len * np.cos(t)))
     wood_base = np.concatenate(base)
     n_wood = len(wood_base)
     surf = np.full(n_wood, Surface.BRANCH.value, np.uint8)
     surf[:3] = Surface.TRUNK.value
-    return TreeModel(cen, ax, yaw, ext, clip, wood_base, np.concatenate(radius),
-                     np.concatenate(heights), surf, float(trunk_r))  # fmt: skip
+    return TreeModel(
+        cen,
+        ax,
+        yaw,
+        ext,
+        clip,
+        wood_base,
+        np.concatenate(radius),
+        np.concatenate(heights),
+        surf,
+        float(trunk_r),
+    )
 
 
 def small_tree(
@@ -473,13 +497,19 @@ def small_tree(
     depth = w * rng.uniform(*cfg.depth_over_width)
     crown_h = h - base
     ax = np.column_stack(
-        [rng.uniform(0.3, 0.45, n) * w, rng.uniform(0.3, 0.45, n) * depth,
-         rng.uniform(0.3, 0.45, n) * crown_h]
-    )  # fmt: skip
+        [
+            rng.uniform(0.3, 0.45, n) * w,
+            rng.uniform(0.3, 0.45, n) * depth,
+            rng.uniform(0.3, 0.45, n) * crown_h,
+        ]
+    )
     cen = np.column_stack(
-        [rng.uniform(-0.5, 0.5, n) * (w - 2 * ax[:, 0]), rng.uniform(-0.5, 0.5, n) * (depth - 2 * ax[:, 1]),
-         base + ax[:, 2] + rng.uniform(0, 1, n) * np.maximum(crown_h - 2 * ax[:, 2], 0.0)]
-    )  # fmt: skip
+        [
+            rng.uniform(-0.5, 0.5, n) * (w - 2 * ax[:, 0]),
+            rng.uniform(-0.5, 0.5, n) * (depth - 2 * ax[:, 1]),
+            base + ax[:, 2] + rng.uniform(0, 1, n) * np.maximum(crown_h - 2 * ax[:, 2], 0.0),
+        ]
+    )
     yaw = rng.uniform(-0.4, 0.4, n)
     cen, ax = _fit_crown(cen, ax, yaw, w, depth, h, base)
     lean = np.tan(abs(np.deg2rad(rng.normal(0.0, cfg.lean_sd_deg)))) * np.array([1.0, 0.0])
@@ -489,9 +519,17 @@ def small_tree(
     ext = rng.uniform(*cfg.foliage_extinction_per_m, n) * density
     stem_h = float(np.min(cen[:, 2])) + 0.2
     return TreeModel(
-        cen, ax, yaw, ext, no_clip(n), np.array([[0.0, 0.0, -0.2]]), np.array([trunk_r]),
-        np.array([stem_h + 0.2]), np.array([Surface.TRUNK.value], np.uint8), float(trunk_r),
-    )  # fmt: skip
+        cen,
+        ax,
+        yaw,
+        ext,
+        no_clip(n),
+        np.array([[0.0, 0.0, -0.2]]),
+        np.array([trunk_r]),
+        np.array([stem_h + 0.2]),
+        np.array([Surface.TRUNK.value], np.uint8),
+        float(trunk_r),
+    )
 
 
 def simple_tree(
@@ -560,7 +598,9 @@ def _weeds(
 ) -> Primitives:
     area = (u_rng[1] - u_rng[0]) * (v_rng[1] - v_rng[0])
     n = int(rng.poisson(cfg.weeds_per_m2 * area))
-    xy = bend.to_site(np.column_stack([rng.uniform(*u_rng, n), rng.uniform(*v_rng, n)]))
+    xy = bend.to_site(
+        np.column_stack([rng.uniform(u_rng[0], u_rng[1], n), rng.uniform(v_rng[0], v_rng[1], n)])
+    )
     axes = np.column_stack(
         [rng.uniform(0.15, 0.6, n), rng.uniform(0.15, 0.6, n), rng.uniform(0.08, 0.3, n)]
     )
@@ -591,10 +631,9 @@ def _clutter(rng: np.random.Generator, terrain: Terrain, bend: Bend, line_v, u_r
         cv.append(rng.uniform(line_v[0] - 5, line_v[-1] + 5))
         r.append(rng.uniform(0.3, 0.8))
         h.append(rng.uniform(0.8, 1.8))
-    cu, cv, r, h = map(np.asarray, (cu, cv, r, h))
-    xy = bend.to_site(np.column_stack([cu, cv]))
+    xy = bend.to_site(np.column_stack([np.asarray(cu), np.asarray(cv)]))
     center = np.column_stack([xy, terrain.height(xy[:, 0], xy[:, 1]) - 0.2])
-    return _solid(center, r, h + 0.2, -1, Surface.CLUTTER.value)
+    return _solid(center, np.asarray(r), np.asarray(h) + 0.2, -1, Surface.CLUTTER.value)
 
 
 def _vigour(rng: np.random.Generator, cfg: OrchardConfig, u: NDArray, line: NDArray) -> NDArray:
@@ -721,10 +760,26 @@ def build_orchard(orchard_seed: int, cfg: OrchardConfig, guarantee_kinds: bool =
     xy = bend.to_site(np.column_stack([u, v]))
     gz = terrain.height(xy[:, 0], xy[:, 1])
     zeros = [np.zeros(n) for _ in range(6)]
-    trees = Trees(tree_id, line, index, u, v, xy[:, 0], xy[:, 1], gz, kind, *zeros[:4],
-                  zeros[4], zeros[5])  # fmt: skip
-    orch = Orchard(cfg, trees, terrain, clutter, line_v, u_rng, float(bearing), geo, (), clutter,
-                   bend)  # fmt: skip
+    trees = Trees(
+        tree_id,
+        line,
+        index,
+        u,
+        v,
+        xy[:, 0],
+        xy[:, 1],
+        gz,
+        kind,
+        zeros[0],
+        zeros[1],
+        zeros[2],
+        zeros[3],
+        zeros[4],
+        zeros[5],
+    )
+    orch = Orchard(
+        cfg, trees, terrain, clutter, line_v, u_rng, float(bearing), geo, (), clutter, bend
+    )
     return _assemble(orch, models, weeds, clutter)
 
 
@@ -763,8 +818,9 @@ def _assemble(
                 clip,
             )
         )
-        parts.append(_solid(m.wood_base @ rot.T + base, m.wood_r, m.wood_h, t.tree_id[i],
-                            m.wood_surface))  # fmt: skip
+        parts.append(
+            _solid(m.wood_base @ rot.T + base, m.wood_r, m.wood_h, t.tree_id[i], m.wood_surface)
+        )
         lo, hi, lo_y, hi_y, top = m.crown_extent()
         size["height"][i] = top
         size["width"][i] = hi - lo
@@ -772,11 +828,19 @@ def _assemble(
         size["trunk_r"][i] = m.trunk_r
         size["lo"][i] = lo
         size["hi"][i] = hi
-    trees = replace(t, height=size["height"], width=size["width"], depth=size["depth"],
-                    trunk_radius=size["trunk_r"], crown_lo=size["lo"], crown_hi=size["hi"])  # fmt: skip
+    trees = replace(
+        t,
+        height=size["height"],
+        width=size["width"],
+        depth=size["depth"],
+        trunk_radius=size["trunk_r"],
+        crown_lo=size["lo"],
+        crown_hi=size["hi"],
+    )
     prims = Primitives.concat(parts + [weeds, clutter] + ([extra] if extra is not None else []))
-    return replace(orch, trees=trees, primitives=prims, models=tuple(models), clutter=clutter,
-                   extra=extra)  # fmt: skip
+    return replace(
+        orch, trees=trees, primitives=prims, models=tuple(models), clutter=clutter, extra=extra
+    )
 
 
 def _simple_day(m: TreeModel, g: float, rng: np.random.Generator) -> TreeModel:
@@ -928,8 +992,7 @@ def _stump(orch: Orchard, i: int) -> Primitives:
     rng = np.random.default_rng([int(t.tree_id[i]), 0x57A3])
     r = t.trunk_radius[i] if t.trunk_radius[i] > 0 else 0.1
     foot = np.array([[t.x[i], t.y[i], t.ground_z[i] - 0.2]])
-    return _solid(foot, np.array([r]), np.array([rng.uniform(0.4, 0.8)]), -1,
-                  Surface.CLUTTER.value)  # fmt: skip
+    return _solid(foot, np.array([r]), np.array([rng.uniform(0.4, 0.8)]), -1, Surface.CLUTTER.value)
 
 
 def edit_trees(orch: Orchard, changes: Changes) -> Orchard:
@@ -938,8 +1001,9 @@ def edit_trees(orch: Orchard, changes: Changes) -> Orchard:
     models = list(orch.models)
     kind = orch.trees.kind.copy()
     extra = [orch.extra] if orch.extra is not None else []
-    for i, stump in zip(changes.removed, changes.stump or (False,) * len(changes.removed),
-                        strict=True):  # fmt: skip
+    for i, stump in zip(
+        changes.removed, changes.stump or (False,) * len(changes.removed), strict=True
+    ):
         if stump:
             extra.append(_stump(orch, i))
         models[i] = None
@@ -950,5 +1014,4 @@ def edit_trees(orch: Orchard, changes: Changes) -> Orchard:
     weeds = orch.primitives.select(orch.primitives.surface == Surface.WEED.value)
     base = replace(orch, trees=replace(orch.trees, kind=kind))
     assert orch.clutter is not None
-    return _assemble(base, models, weeds, orch.clutter,
-                     Primitives.concat(extra) if extra else None)  # fmt: skip
+    return _assemble(base, models, weeds, orch.clutter, Primitives.concat(extra) if extra else None)
