@@ -13,8 +13,20 @@ from treeloc.simulate.orchard import POROUS_ELLIPSOID, SOLID_CYLINDER
 
 
 @cache
-def sim_of(scenario: str, seed: int = 0, orchard_seed: int = 0, noise: float = 0.02):
-    return simulate(scenario, orchard_seed=orchard_seed, seed=seed, small=True, range_noise_m=noise)
+def sim_of(
+    scenario: str, seed: int = 0, orchard_seed: int = 0, noise: float = 0.02, trees: str = "simple"
+):
+    from treeloc.simulate.config import default_orchard_config
+
+    cfg = default_orchard_config(Scenario(scenario), True, trees)
+    return simulate(
+        scenario,
+        orchard_seed=orchard_seed,
+        seed=seed,
+        small=True,
+        range_noise_m=noise,
+        orchard_config=cfg,
+    )
 
 
 def site_points(sim):
@@ -23,19 +35,42 @@ def site_points(sim):
     return sim.truth.site.invert(orch)
 
 
-def inside_ellipsoids(p, center, axes, yaw):
-    """(n,) max over primitives of 'inside' (<= 1 means inside), brute force."""
+def inside_ellipsoids(p, center, axes, yaw, clip=None):
+    """(n,) min over primitives of 'inside' (<= 1 means inside), brute force; with ``clip``
+    (K, C, 4), a primitive counts only where the point is in all its half-spaces."""
     c, s = np.cos(yaw), np.sin(yaw)
     d = p[:, None, :] - center[None, :, :]
     lx = (c * d[..., 0] + s * d[..., 1]) / axes[:, 0]
     ly = (-s * d[..., 0] + c * d[..., 1]) / axes[:, 1]
     lz = d[..., 2] / axes[:, 2]
-    return np.min(lx**2 + ly**2 + lz**2, axis=1)
+    q = lx**2 + ly**2 + lz**2
+    if clip is not None:
+        side = np.einsum("nd,kcd->nkc", p, clip[:, :, :3]) - clip[None, :, :, 3]
+        q = np.where(np.all(side <= 1e-6, axis=2), q, np.inf)
+    return np.min(q, axis=1)
+
+
+def on_cylinders(p, center, axes):
+    """(n,) whether each point lies on the side or a cap of one of the vertical cylinders."""
+    r = np.hypot(p[:, None, 0] - center[None, :, 0], p[:, None, 1] - center[None, :, 1])
+    z0 = center[None, :, 2]
+    z1 = z0 + axes[None, :, 2]
+    side = (
+        (np.abs(r - axes[None, :, 0]) < 1e-6)
+        & (p[:, None, 2] >= z0 - 1e-6)
+        & (p[:, None, 2] <= z1 + 1e-6)
+    )
+    cap = ((np.abs(p[:, None, 2] - z1) < 1e-6) | (np.abs(p[:, None, 2] - z0) < 1e-6)) & (
+        r <= axes[None, :, 0] + 1e-6
+    )
+    return np.any(side | cap, axis=1)
 
 
 @pytest.mark.parametrize("scenario", ["map", "repeat"])
-def test_every_hit_lies_on_its_surface(scenario):
-    sim = sim_of(scenario, noise=0.0)
+@pytest.mark.parametrize("trees", ["simple", "individual"])
+def test_every_hit_lies_on_its_surface(scenario, trees):
+    sim = sim_of(scenario, noise=0.0, trees=trees)
+    individual = trees == "individual"
     p = site_points(sim)
     surf = sim.truth.point_surface
     tid = sim.truth.point_tree_id
@@ -46,23 +81,28 @@ def test_every_hit_lies_on_its_surface(scenario):
     g = surf == Surface.GROUND
     assert g.sum() > 1000
     np.testing.assert_allclose(p[g, 2], orch.terrain.height(p[g, 0], p[g, 1]), atol=2e-3)
-    # canopy: inside a clump of the labelled tree; trunk: on the labelled tree's trunk
-    for code, kind in ((Surface.CANOPY, POROUS_ELLIPSOID), (Surface.TRUNK, SOLID_CYLINDER)):
+    # canopy: inside a (pruned) clump of the labelled tree; trunk and branches: on its wood
+    for code, kind in (
+        (Surface.CANOPY, POROUS_ELLIPSOID),
+        (Surface.TRUNK, SOLID_CYLINDER),
+        (Surface.BRANCH, SOLID_CYLINDER),
+    ):
         sel = np.flatnonzero(surf == code)
-        assert len(sel) > 100
+        if code == Surface.BRANCH and not individual:
+            assert len(sel) == 0  # simple trees: a trunk, no branches
+            continue
+        assert len(sel) > (100 if code != Surface.BRANCH else 5), code
         for t in np.unique(tid[sel]):
             pts = p[sel[tid[sel] == t]]
-            m = (prim.tree == t) & (prim.kind == kind)
+            m = (prim.tree == t) & (prim.kind == kind) & (prim.surface == code)
             if kind == POROUS_ELLIPSOID:
-                q = inside_ellipsoids(pts, prim.center[m], prim.axes[m], prim.yaw[m])
+                q = inside_ellipsoids(pts, prim.center[m], prim.axes[m], prim.yaw[m], prim.clip[m])
                 assert np.all(q <= 1 + 1e-6), (t, q.max())
             else:
-                (k,) = np.flatnonzero(m)
-                r = np.hypot(pts[:, 0] - prim.center[k, 0], pts[:, 1] - prim.center[k, 1])
-                top = prim.center[k, 2] + prim.axes[k, 2]
-                on_side = np.abs(r - prim.axes[k, 0]) < 1e-6
-                on_cap = (np.abs(pts[:, 2] - top) < 1e-6) & (r <= prim.axes[k, 0] + 1e-6)
-                assert np.all(on_side | on_cap)
+                assert np.all(on_cylinders(pts, prim.center[m], prim.axes[m])), (t, code)
+    # pruning cuts are real: some canopy hits lie where an uncut clump would reach farther
+    cut = np.any(np.any(prim.clip[:, :, :3] != 0, axis=2), axis=1)
+    assert cut.sum() > 10 if individual else cut.sum() == 0
     # weeds: inside some weed patch, and never labelled with a tree
     w = surf == Surface.WEED
     assert w.sum() > 50 and np.all(tid[w] == -1)
@@ -132,7 +172,9 @@ def test_rays_through_a_gap_reach_farther_lines_or_ground_beyond():
             if orch.trees.kind[k] == 0 and abs(orch.trees.u[k] - su.mean()) < 1.5:
                 far_trees.append(np.sum(far & (tl[pts] == next_line)))
     assert beyond_gap and far_trees, "the small orchard has no missing tree on a scanned line"
-    assert min(far_trees) > 20, far_trees  # the next line's trees are seen through every gap
+    # the next line's trees are seen through every gap (neighbours leaning into a gap close
+    # part of it, so not always by many points)
+    assert min(far_trees) > 10 and np.median(far_trees) > 20, far_trees
     assert np.mean(beyond_gap) > 0.15
     assert np.mean(beyond_gap) > 2.5 * np.mean(beyond_tree)
     assert np.mean(beyond_tree) > 0.0  # porous crowns: some rays get through trees too
@@ -176,12 +218,18 @@ def test_repeat_truth_maps_onto_the_map_frame():
     mxy = np.column_stack([tm["x"], tm["y"]])[seen]
     np.testing.assert_allclose(back, mxy, atol=1e-6)
     assert np.min(np.linalg.norm(xy - mxy, axis=1)) > 5.0  # the odometry frame is unrelated
-    # trunk points of the repeat, mapped through the frame, hit the map's trunks
+    # trunk points of the repeat, mapped through the frame, hit the map's trunks (a leaning
+    # trunk is stacked segments: the nearest segment axis of the tree)
     trunk = r.truth.point_surface == Surface.TRUNK
-    pts = r.to_orchard_frame(r.survey.xyz[trunk, :2], r.survey.gps_time[trunk])
+    pts = r.to_orchard_frame(r.survey.xyz[trunk], r.survey.gps_time[trunk])
+    site = m.truth.site.invert(pts)
     ids = r.truth.point_tree_id[trunk]
-    d = np.hypot(pts[:, 0] - tm["x"][ids], pts[:, 1] - tm["y"][ids])
-    assert np.all(d < tm["trunk_radius"][ids] + 5 * 0.02 + 0.01)
+    prim = m.truth.orchard.primitives
+    seg = np.flatnonzero(prim.surface == Surface.TRUNK)
+    same = prim.tree[seg][None, :] == ids[:, None]
+    d = np.hypot(site[:, None, 0] - prim.center[seg, 0], site[:, None, 1] - prim.center[seg, 1])
+    d = np.where(same, d - prim.axes[seg, 0], np.inf).min(axis=1)
+    assert np.all(d < 5 * 0.02 + 0.01)  # on a segment's side or cap, up to the range noise
 
 
 def test_repeat_changes_trees_a_little():
@@ -300,7 +348,7 @@ def test_scenarios_small_sizes_and_kinds(scenario):
     assert len(sim.truth.point_tree_id) == n == len(sim.truth.point_surface)
     assert np.all(np.diff(sim.survey.trajectory.time) > 0)
     assert np.all(np.diff(sim.survey.gps_time) >= 0)
-    assert set(np.unique(sim.truth.point_surface)) <= {0, 1, 2, 3, 4}
+    assert set(np.unique(sim.truth.point_surface)) <= {0, 1, 2, 3, 4, 5}
     hz = 1 / np.median(np.diff(sim.survey.trajectory.time))
     assert 49.99 <= hz <= 100.01
 
@@ -325,16 +373,26 @@ def test_widths_touch_and_heights_in_range(orchard_seed):
     from treeloc.simulate.config import OrchardConfig
     from treeloc.simulate.orchard import build_orchard
 
-    orch = build_orchard(orchard_seed, OrchardConfig())
+    cfg = OrchardConfig(tree_model="individual", width_over_spacing=1.02)
+    orch = build_orchard(orchard_seed, cfg)
     t = orch.trees
     normal = t.kind == 0
-    assert 3.5 - 1e-6 <= t.width[normal].min() and t.width[normal].max() <= 6.5 + 1e-6
-    assert 3.5 - 1e-9 <= t.height[normal].min() and t.height[normal].max() <= 7.5 + 1e-9
+    # grown trees: mostly within the configured ranges; younger trees and cuts below them
+    h, w = t.height[normal], t.width[normal]
+    assert np.mean((h >= cfg.height_m[0]) & (h <= cfg.height_m[1])) > 0.85
+    assert np.mean((w >= cfg.width_m[0]) & (w <= cfg.width_m[1] + 0.3)) > 0.85
+    assert 0.6 * cfg.height_m[0] <= h.min() and h.max() <= cfg.height_m[1] + 1.0  # sprouts
+    assert abs(np.median(h) - cfg.height_mean_m) < 0.5
+    # crowns lean and are lopsided: the crown's middle is off the trunk, by up to metres
+    mid = 0.5 * (t.crown_lo + t.crown_hi)[normal]
+    assert np.std(mid) > 0.1 and np.max(np.abs(mid)) > 0.8
+    np.testing.assert_allclose((t.crown_hi - t.crown_lo)[normal], w)
     # neighbours on a line often touch: crown extents overlap
     order = np.lexsort((t.index, t.line))
-    u, w, ln, k = t.u[order], t.width[order], t.line[order], t.kind[order]
+    u, lo, hi = t.u[order], t.crown_lo[order], t.crown_hi[order]
+    ln, k = t.line[order], t.kind[order]
     both = (ln[1:] == ln[:-1]) & (k[1:] == 0) & (k[:-1] == 0)
-    overlap = (u[:-1] + w[:-1] / 2) > (u[1:] - w[1:] / 2)
+    overlap = (u[:-1] + hi[:-1]) > (u[1:] + lo[1:])
     assert np.mean(overlap[both]) > 0.3
 
 
@@ -359,6 +417,10 @@ def test_cli_bad_arguments_one_line_nonzero(tmp_path):
     for args in (
         ["simulate", str(tmp_path / "o"), "--rate-hz", "80"],
         ["simulate", str(tmp_path / "o"), "--angular-resolution-deg", "0.25"],
+        ["simulate", str(tmp_path / "o"), "--trees", "fancy"],
+        ["simulate", str(tmp_path / "o"), "--curve-radius-m", "20"],
+        ["simulate", str(tmp_path / "o"), "--terrain", "steep"],
+        ["simulate", str(tmp_path / "o"), "--changes", "-1"],
     ):
         res = run(args)
         assert isinstance(res, TreelocError)
@@ -399,7 +461,7 @@ def test_candidate_culling_misses_no_hit():
     pos = tr.scan_site_xyz[pick]
     dirs, _ = ray_directions(sim.sensor)
     bc, br = prim.bounding_spheres()
-    args = (prim.center, prim.axes, prim.yaw, prim.kind, prim.extinction)
+    args = (prim.center, prim.axes, prim.yaw, prim.kind, prim.extinction, prim.clip)
     tail = (orch.terrain.params, orch.terrain.lipschitz, 30.0, 0.0, 11)
     cell = max(4.0, float(br.max()) + 1.5)
     g = build_grid(bc, cell)
@@ -509,3 +571,23 @@ def test_dense_orchard_is_harder():
     assert np.hypot(*dense.terrain.params[1:3]) >= 0.04 > np.hypot(*normal.terrain.params[1:3])
     # the map orchard holds ~3 % missing and ~4 % small trees
     assert 0.01 < np.mean(n.kind == 2) < 0.06 and 0.015 < np.mean(n.kind == 1) < 0.07
+
+
+def test_simple_trees_by_default_individual_trees_on_request():
+    from treeloc.simulate.config import default_orchard_config
+    from treeloc.simulate.orchard import NO_CLIP, build_orchard
+
+    simple = build_orchard(0, default_orchard_config(Scenario.MAP, small=True))
+    assert simple.config.tree_model == "simple"
+    grown = [m for m, k in zip(simple.models, simple.trees.kind, strict=True) if k == 0]
+    # one trunk, no cuts, the crown centred on it with exactly the drawn width
+    assert all(len(m.wood_r) == 1 and np.all(m.clip == NO_CLIP) for m in grown)
+    t = simple.trees
+    np.testing.assert_allclose(0.5 * (t.crown_lo + t.crown_hi)[t.kind == 0], 0.0, atol=1e-9)
+    ind = build_orchard(0, default_orchard_config(Scenario.MAP, small=True, trees="individual"))
+    grown = [m for m, k in zip(ind.models, ind.trees.kind, strict=True) if k == 0]
+    assert all(len(m.wood_r) > 3 for m in grown)  # a trunk and scaffold leaders
+    assert any(np.any(m.clip != NO_CLIP) for m in grown)  # pruning cuts
+    # the same positions, kinds aside from the gaps kept for later plantings
+    np.testing.assert_array_equal(ind.trees.u, simple.trees.u)
+    assert np.all((ind.trees.kind == simple.trees.kind) | (ind.trees.kind == 2))

@@ -50,29 +50,12 @@ MATCH_RADIUS_M = 1.2
 
 
 def _edit_orchard(orch, gone: Sequence[int], planted: Sequence[int]):  # type: ignore[no-untyped-def]
-    """The orchard with trees ``gone`` removed and small trees planted at positions ``planted``."""
-    from treeloc.simulate.config import Surface
-    from treeloc.simulate.orchard import _assemble, _tree_clumps, _TreeModel
+    """The orchard with trees ``gone`` removed and small trees planted at positions ``planted``
+    (the simulator's :func:`~treeloc.simulate.orchard.edit_trees`: the same young tree on every
+    day it stands)."""
+    from treeloc.simulate.orchard import Changes, edit_trees
 
-    models = list(orch.models)
-    kind = orch.trees.kind.copy()
-    for i in gone:
-        models[i] = None
-        kind[i] = 2
-    spacing = float(
-        np.median(np.diff(np.sort(orch.trees.u[orch.trees.line == orch.trees.line[0]])))
-    )
-    for i in planted:
-        # the same young tree on every day it stands (seeded by its position)
-        rng = np.random.default_rng([int(i), 0x9EED])
-        cen, ax, yaw, ext, _w, _h, _d, trunk_r = _tree_clumps(
-            rng, orch.config, small=True, width_mean_m=orch.config.width_over_spacing * spacing
-        )
-        models[i] = _TreeModel(cen, ax, yaw, ext, trunk_r, float(np.min(cen[:, 2])) + 0.2)
-        kind[i] = 1
-    weeds = orch.primitives.select(orch.primitives.surface == Surface.WEED.value)
-    base = dataclasses.replace(orch, trees=dataclasses.replace(orch.trees, kind=kind))
-    return _assemble(base, models, weeds, orch.clutter)
+    return edit_trees(orch, Changes(tuple(gone), (False,) * len(gone), tuple(planted)))
 
 
 @contextmanager

@@ -22,6 +22,7 @@ class ScenarioChoice(StrEnum):
     kidnap = "kidnap"
     dense = "dense"
     stopreverse = "stopreverse"
+    crowded = "crowded"
 
 
 #: largest range noise the command accepts (m); beyond it the points no longer show trees
@@ -48,7 +49,8 @@ _SCENARIO_HELP = (
     "line on another day, odometry frame with drift (paper d2-d4); reverse: one side driven in "
     "reverse gear; kidnap: starts mid-row and continues into another row; dense: a harder "
     "orchard (wider crowns, more gaps and replants, steeper slope); stopreverse: both sides of "
-    "one line, then a 2 s stop and back along the last side in reverse gear."
+    "one line, then a 2 s stop and back along the last side in reverse gear; crowded: nearly all "
+    "neighbouring crowns touch (~89 %), ~8 % small trees between them."
 )
 
 
@@ -60,7 +62,9 @@ def simulate_cmd(
     scenario: Annotated[
         str,
         typer.Option(
-            "--scenario", metavar="map|repeat|reverse|kidnap|dense|stopreverse", help=_SCENARIO_HELP
+            "--scenario",
+            metavar="map|repeat|reverse|kidnap|dense|stopreverse|crowded",
+            help=_SCENARIO_HELP,
         ),
     ] = ScenarioChoice.map.value,
     seed: Annotated[
@@ -105,6 +109,40 @@ def simulate_cmd(
             "--sensor-side", metavar="right|left", help="Side of the vehicle the LiDAR looks to."
         ),
     ] = "right",
+    changes: Annotated[
+        int,
+        typer.Option(
+            "--changes",
+            metavar="K",
+            help="A later day: K grown trees removed (gaps or dead stumps) and K young trees "
+            "planted in gaps since the map day, the same for every scenario of the orchard seed "
+            "(on the line the repeat survey scans); truth/changes.csv says which.",
+        ),
+    ] = 0,
+    curve_radius_m: Annotated[
+        float | None,
+        typer.Option(
+            "--curve-radius-m",
+            help="Bend the lines into arcs of this radius (m, at least 50; negative bends the "
+            "other way). Default: straight lines.",
+        ),
+    ] = None,
+    terrain: Annotated[
+        str,
+        typer.Option(
+            "--terrain", metavar="gentle|rolling", help="gentle slope, or rolling hills of 1-2 m."
+        ),
+    ] = "gentle",
+    trees: Annotated[
+        str,
+        typer.Option(
+            "--trees",
+            metavar="simple|individual",
+            help="simple: crowns of a few foliage clumps (the README's numbers); individual: "
+            "every tree its own (leaders, sub-crowns, lean, forks, dead limbs, cuts, hedging, "
+            "low branches), as varied as real trees.",
+        ),
+    ] = "simple",
     overwrite: Annotated[
         bool,
         typer.Option(
@@ -150,20 +188,44 @@ def simulate_cmd(
         raise InputError(
             "--range-noise-m", f"must be from 0 to {MAX_RANGE_NOISE_M:g} m, not {range_noise_m:g}"
         )
+    if changes < 0:
+        raise InputError("--changes", f"must be a count of trees, 0 or more, not {changes}")
+    if curve_radius_m is not None and not (
+        math.isfinite(curve_radius_m) and abs(curve_radius_m) >= 50.0
+    ):
+        raise InputError(
+            "--curve-radius-m", f"must be at least 50 m in magnitude, not {curve_radius_m:g}"
+        )
+    if terrain not in ("gentle", "rolling"):
+        raise InputError("--terrain", f"must be gentle or rolling, not {terrain!r}")
+    if trees not in ("simple", "individual"):
+        raise InputError("--trees", f"must be simple or individual, not {trees!r}")
     check_output_dir(outdir, overwrite)  # before the simulation, not after it
 
     from treeloc.simulate import Scenario, simulate, summary, write_survey
+    from treeloc.simulate.config import ROLLING_TERRAIN, default_orchard_config
 
-    sim = simulate(
-        Scenario(scenario),
-        orchard_seed=orchard_seed,
-        seed=seed,
-        small=small,
-        rate_hz=rate_hz,
-        angular_resolution_deg=angular_resolution_deg,
-        range_noise_m=range_noise_m,
-        sensor_side=1 if sensor_side == "right" else -1,
+    ocfg = default_orchard_config(Scenario(scenario), small, trees).model_copy(
+        update={
+            "curve_radius_m": curve_radius_m,
+            **(ROLLING_TERRAIN if terrain == "rolling" else {}),
+        }
     )
+    try:
+        sim = simulate(
+            Scenario(scenario),
+            orchard_seed=orchard_seed,
+            seed=seed,
+            small=small,
+            rate_hz=rate_hz,
+            angular_resolution_deg=angular_resolution_deg,
+            range_noise_m=range_noise_m,
+            sensor_side=1 if sensor_side == "right" else -1,
+            orchard_config=ocfg,
+            changes=changes,
+        )
+    except ValueError as exc:  # too many changes for the orchard
+        raise InputError("--changes", str(exc)) from None
     write_survey(outdir, sim, overwrite=overwrite, format=format, bag_storage=bag_storage)
     if not (quiet or _cli_log.state.quiet):
         typer.echo(summary(sim))

@@ -43,7 +43,15 @@ from treeloc.simulate.config import (
     default_rate_hz,
 )
 from treeloc.simulate.frames import FrameTransform, SiteToOrchard
-from treeloc.simulate.orchard import KIND_NAMES, Orchard, build_orchard, day_changes
+from treeloc.simulate.orchard import (
+    KIND_NAMES,
+    Changes,
+    Orchard,
+    build_orchard,
+    day_changes,
+    draw_changes,
+    edit_trees,
+)
 from treeloc.simulate.raycast import GROUND_HIT, build_grid, cast_scans, hit_points
 from treeloc.simulate.route import PassPlan, build_path, drive, poses_at
 from treeloc.survey import Survey, Trajectory
@@ -62,6 +70,8 @@ class Truth:
     point_tree_id : (N,) int32 tree id per point, -1 not a tree. point_surface : (N,) uint8.
     frame : survey frame <-> orchard frame. site : site frame -> orchard frame.
     orchard : the scene as simulated for this survey (site frame, with this day's changes).
+    changes : columns of ``truth/changes.csv`` (trees removed and planted since the map day,
+        see :func:`simulate`), or None when the survey has no changes.
     scan_time, scan_speed, scan_site_xyz, scan_pass_id : per scan (S,): start time, vehicle
         speed (m/s), sensor position (site frame), row pass (-1 in turns).
     """
@@ -80,6 +90,7 @@ class Truth:
     scan_pass_id: NDArray[np.int32] = field(
         repr=False, default_factory=lambda: np.zeros(0, np.int32)
     )
+    changes: dict[str, NDArray] | None = None
 
 
 @dataclass(frozen=True)
@@ -95,6 +106,7 @@ class Simulation:
     small: bool
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     orchard_config: OrchardConfig = field(default_factory=OrchardConfig)
+    changes: int = 0
 
     def to_orchard_frame(
         self, xy: NDArray[np.float64], time: NDArray[np.float64]
@@ -136,7 +148,7 @@ def _plan_right(scenario: Scenario, orch: Orchard, headland_m: float) -> list[Pa
     def fwd(a: int, h: int) -> PassPlan:
         return PassPlan(a, h, Gear.FORWARD, u0 if h > 0 else u1, u1 if h > 0 else u0)
 
-    if scenario in (Scenario.MAP, Scenario.DENSE):
+    if scenario in (Scenario.MAP, Scenario.DENSE, Scenario.CROWDED):
         m = len(alleys)
         first = [(alleys[j], 1 if j % 2 == 0 else -1) for j in range(m)]
         order = list(range(m)) if m % 2 == 1 else list(range(1, m)) + [0]
@@ -196,6 +208,7 @@ def simulate(
     vehicle: VehicleConfig | None = None,
     sensor_side: int = 1,
     plans: list[PassPlan] | None = None,
+    changes: int = 0,
 ) -> Simulation:
     """Simulate one survey of the orchard drawn from ``orchard_seed``.
 
@@ -212,6 +225,10 @@ def simulate(
     sensor_side : +1 the LiDAR looks to the vehicle's right, -1 to its left.
     plans : a route of one's own instead of the scenario's (the scenario still chooses the
         frame and the day's changes); their ``sensor_side`` is set to ``sensor_side``.
+    changes : trees removed and young trees planted since the map day, ``changes`` of each
+        (:func:`~treeloc.simulate.orchard.draw_changes`: drawn from the orchard seed alone,
+        nested, on the line every later-day scenario scans first). The survey is then of a
+        later day whatever the scenario; ``truth.changes`` says what changed.
 
     Returns
     -------
@@ -234,8 +251,12 @@ def simulate(
         Scenario.KIDNAP,
         Scenario.STOPREVERSE,
     )
-    orch = day_changes(base, rng) if odometry else base
-    site = SiteToOrchard(orch.bearing_rad, tuple(float(x) for x in orch.geo_offset))
+    changed = draw_changes(base, int(changes), orchard_seed) if changes else None
+    if changed is not None:
+        base = edit_trees(base, changed)
+    orch = day_changes(base, rng) if odometry or changed is not None else base
+    g = orch.geo_offset
+    site = SiteToOrchard(orch.bearing_rad, (float(g[0]), float(g[1]), float(g[2])))
 
     # --- route, motion, scan poses (site frame)
     side = 1 if sensor_side > 0 else -1
@@ -279,6 +300,7 @@ def simulate(
             prim.yaw,
             prim.kind,
             prim.extinction,
+            prim.clip,
             bc,
             br,
             start,
@@ -330,6 +352,7 @@ def simulate(
     )
     passes, observations, t_seen = _pass_tables(plans, motion, orch, frame, site)
     trees = _tree_table(orch, frame, site, t_seen, t0)
+    table = _changes_table(changed, trees) if changed is not None else None
     truth = Truth(
         trees,
         passes,
@@ -343,8 +366,11 @@ def simulate(
         scans.speed,
         scans.xyz,
         scans.pass_id,
+        table,
     )
-    return Simulation(scenario, orchard_seed, seed, survey, truth, sensor, small, vehicle, ocfg)
+    return Simulation(
+        scenario, orchard_seed, seed, survey, truth, sensor, small, vehicle, ocfg, int(changes)
+    )
 
 
 def _pass_tables(plans, motion, orch: Orchard, frame: FrameTransform, site: SiteToOrchard):
@@ -374,8 +400,9 @@ def _pass_tables(plans, motion, orch: Orchard, frame: FrameTransform, site: Site
     for i, p in enumerate(plans):
         sel = motion.pass_id == i
         ts = motion.t[sel]
-        us = motion.xy[sel, 0]
-        ends = np.array([[us[0], motion.xy[sel, 1][0], 0.0], [us[-1], motion.xy[sel, 1][-1], 0.0]])
+        us = orch.bend.to_row(motion.xy[sel])[:, 0]
+        xy = motion.xy[sel]
+        ends = np.array([[xy[0, 0], xy[0, 1], 0.0], [xy[-1, 0], xy[-1, 1], 0.0]])
         e = frame.from_orchard(site.apply(ends)[:, :2], np.array([ts[0], ts[-1]]))
         on_line = np.flatnonzero(tr.line == p.line)
         # time the scan plane crosses each trunk (u is monotonic along a pass)
@@ -394,7 +421,7 @@ def _pass_tables(plans, motion, orch: Orchard, frame: FrameTransform, site: Site
             obs["kind"].append(KIND_NAMES[int(tr.kind[ti])])
             if np.isnan(t_seen[ti]):
                 t_seen[ti] = tim
-        for k, v in (
+        for col, val in (
             ("pass_id", i),
             ("t_start", float(ts[0])),
             ("t_end", float(ts[-1])),
@@ -409,7 +436,7 @@ def _pass_tables(plans, motion, orch: Orchard, frame: FrameTransform, site: Site
             ("y1", e[1, 1]),
             ("n_trees", int(np.sum(tr.kind[within] != 2))),
         ):
-            cols[k].append(v)
+            cols[col].append(val)
     return (
         {k: np.asarray(v) for k, v in cols.items()},
         {k: np.asarray(v) for k, v in obs.items()},
@@ -419,7 +446,7 @@ def _pass_tables(plans, motion, orch: Orchard, frame: FrameTransform, site: Site
 
 def _tree_table(orch: Orchard, frame: FrameTransform, site: SiteToOrchard, t_seen, t0: float):
     tr = orch.trees
-    base = np.column_stack([tr.u, tr.v, tr.ground_z])
+    base = np.column_stack([tr.x, tr.y, tr.ground_z])
     o = site.apply(base)
     seen = ~np.isnan(t_seen)
     t = np.where(seen, t_seen, t0)
@@ -441,4 +468,26 @@ def _tree_table(orch: Orchard, frame: FrameTransform, site: SiteToOrchard, t_see
         "orchard_y": o[:, 1],
         "orchard_z": o[:, 2],
         "trunk_radius": tr.trunk_radius,
+        "crown_lo": tr.crown_lo,
+        "crown_hi": tr.crown_hi,
+    }
+
+
+def _changes_table(changes: Changes, trees: dict[str, NDArray]) -> dict[str, NDArray]:
+    """``truth/changes.csv``: one row per removed or planted tree, in the orchard (map) frame
+    and in this survey's frame (at the time the survey passes it, as ``trees.csv``)."""
+    ids = np.array(changes.removed + changes.planted, dtype=np.int64)
+    n_rem = len(changes.removed)
+    remains = ["stump" if st else "gap" for st in changes.stump] + [""] * len(changes.planted)
+    return {
+        "tree_id": ids,
+        "change": np.array(["removed"] * n_rem + ["planted"] * len(changes.planted)),
+        "remains": np.array(remains, dtype=object),
+        "line": np.asarray(trees["line"])[ids],
+        "index": np.asarray(trees["index"])[ids],
+        "orchard_x": np.asarray(trees["orchard_x"])[ids],
+        "orchard_y": np.asarray(trees["orchard_y"])[ids],
+        "x": np.asarray(trees["x"])[ids],
+        "y": np.asarray(trees["y"])[ids],
+        "seen": np.asarray(trees["seen"])[ids],
     }

@@ -33,6 +33,8 @@ TREE_COLUMNS = (
     "orchard_y",
     "orchard_z",
     "trunk_radius",
+    "crown_lo",
+    "crown_hi",
 )
 PASS_COLUMNS = (
     "pass_id",
@@ -50,6 +52,18 @@ PASS_COLUMNS = (
     "n_trees",
 )
 OBSERVATION_COLUMNS = ("pass_id", "order", "tree_id", "line", "index", "time", "kind")
+CHANGE_COLUMNS = (
+    "tree_id",
+    "change",
+    "remains",
+    "line",
+    "index",
+    "orchard_x",
+    "orchard_y",
+    "x",
+    "y",
+    "seen",
+)
 
 
 def _fmt(v: object) -> str:
@@ -107,7 +121,11 @@ def write_survey(
     ``rosbag1``: ``survey.bag`` (see :mod:`treeloc.simulate.rosbag` for the bags' topics).
     Always: ``truth/trees.csv``, ``truth/passes.csv``, ``truth/observations.csv``,
     ``truth/labels.npz`` (``tree_id`` int32, ``surface`` uint8 per simulated point, in time
-    order), ``truth/frame.json`` and ``truth/meta.json`` (scenario, seeds, resolved settings).
+    order), ``truth/frame.json`` and ``truth/meta.json`` (scenario, seeds, resolved settings);
+    with changes (``simulate(changes=K)``) also ``truth/changes.csv`` (:data:`CHANGE_COLUMNS`:
+    tree id, ``removed`` or ``planted``, what a removed tree left (``gap`` / ``stump``), line,
+    index, position in the orchard (map) frame and in the survey's frame, whether the survey
+    passes it).
 
     The folder is built beside ``outdir`` under a hidden name and renamed into place when
     complete (:func:`treeloc.io.atomic.atomic_dir`): a kill leaves the previous folder or none.
@@ -130,6 +148,8 @@ def _write_truth(truth_dir: Path, sim: Simulation, format: str) -> None:
     write_bytes(truth_dir / "trees.csv", table_csv(t.trees, TREE_COLUMNS))
     write_bytes(truth_dir / "passes.csv", table_csv(t.passes, PASS_COLUMNS))
     write_bytes(truth_dir / "observations.csv", table_csv(t.observations, OBSERVATION_COLUMNS))
+    if t.changes is not None:
+        write_bytes(truth_dir / "changes.csv", table_csv(t.changes, CHANGE_COLUMNS))
     buf = io.BytesIO()
     np.savez_compressed(
         buf, tree_id=t.point_tree_id.astype(np.int32), surface=t.point_surface.astype(np.uint8)
@@ -172,6 +192,7 @@ def meta_json(sim: Simulation, format: str = "laz") -> str:
             "orchard_seed": sim.orchard_seed,
             "seed": sim.seed,
             "small": sim.small,
+            "changes": sim.changes,
             "sensor": sim.sensor.model_dump(),
             "vehicle": sim.vehicle.model_dump(),
             "orchard": sim.orchard_config.model_dump(),
