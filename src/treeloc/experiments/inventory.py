@@ -23,10 +23,11 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 from unittest import mock
 
 import numpy as np
@@ -35,6 +36,10 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from treeloc.experiments.truth import read_truth_csv
+
+if TYPE_CHECKING:
+    from treeloc.app import UpdateSummary
+    from treeloc.simulate.orchard import Orchard
 
 __all__ = [
     "InventoryResult",
@@ -49,7 +54,7 @@ __all__ = [
 MATCH_RADIUS_M = 1.2
 
 
-def _edit_orchard(orch, gone: Sequence[int], planted: Sequence[int]):  # type: ignore[no-untyped-def]
+def _edit_orchard(orch: Orchard, gone: Sequence[int], planted: Sequence[int]) -> Orchard:
     """The orchard with trees ``gone`` removed and small trees planted at positions ``planted``
     (the simulator's :func:`~treeloc.simulate.orchard.edit_trees`: the same young tree on every
     day it stands)."""
@@ -66,10 +71,10 @@ def _changed_orchard(
 
     build, day = scenarios.build_orchard, scenarios.day_changes
 
-    def built(*args, **kwargs):  # type: ignore[no-untyped-def]
+    def built(*args: Any, **kwargs: Any) -> Orchard:
         return _edit_orchard(build(*args, **kwargs), gaps, [])
 
-    def changed(orch, rng):  # type: ignore[no-untyped-def]
+    def changed(orch: Orchard, rng: np.random.Generator) -> Orchard:
         return _edit_orchard(day(orch, rng), removed, planted)
 
     with (
@@ -259,8 +264,13 @@ def _schedule(
 
 
 def run_inventory(
-    out: Path, seeds: int = 1, small: bool = False, n_days: int = 3, k: int = 3, say=print
-) -> InventoryResult:  # type: ignore[no-untyped-def]
+    out: Path,
+    seeds: int = 1,
+    small: bool = False,
+    n_days: int = 3,
+    k: int = 3,
+    say: Callable[[str], None] = print,
+) -> InventoryResult:
     """Map each orchard, then ``n_days`` repeat surveys with ``k`` removals and ``k`` plantings
     each (module docstring); the files stay under ``out``."""
     from treeloc.app import run_map, run_update
@@ -333,9 +343,9 @@ def _score(
     txy: NDArray[np.float64],
     removed: list[int],
     planted: list[int],
-    summary,
+    summary: UpdateSummary,
     survey: Path,
-) -> SurveyScore:  # type: ignore[no-untyped-def]
+) -> SurveyScore:
     def right(status: str, ids: list[int]) -> tuple[int, int]:
         if not ch:
             return 0, 0
