@@ -115,22 +115,58 @@ class RowConfig(BaseModel):
         None, gt=0, description="lateral offset of the scanned line; None: estimate from the data"
     )
     trunk_band_m: tuple[float, float] = Field(
-        (0.5, 1.3),
-        description="heights whose hits locate the trunk line (above weeds, below crowns)",
+        (0.15, 1.3),
+        description="heights (m) whose hits locate the trunk line: trunks rise through all of "
+        "it from the ground, low canopy fills only part of it",
     )
     canopy_band_m: tuple[float, float] = Field(
-        (1.5, 4.0), description="fallback heights for the line offset where few trunk hits exist"
+        (1.5, 4.0), description="fallback heights for the line offset where no trunk line is seen"
     )
     line_search_max_m: float = Field(
         15.0, gt=0, description="farthest lateral offset searched for the line"
     )
+    line_bin_m: float = Field(0.1, gt=0, description="lateral step of the line search (m)")
+    trunk_column_width_m: float = Field(
+        0.2,
+        gt=0,
+        description="lateral width (m) of a column tested for a trunk (a trunk plus its lean "
+        "over the band)",
+    )
+    trunk_column_length_m: float = Field(
+        0.2, gt=0, description="along-row length (m) of a column tested for a trunk"
+    )
+    trunk_min_extent_m: float = Field(
+        0.6,
+        gt=0,
+        description="a column holds a trunk if its hits rise without a gap over this height (m)",
+    )
+    trunk_max_gap_m: float = Field(
+        0.15, gt=0, description="largest vertical gap (m) between successive hits on one trunk"
+    )
+    trunk_max_gap_per_m: float = Field(
+        0.03,
+        ge=0,
+        description="the allowed gap grows by this (m per m of lateral range): beams spread",
+    )
+    trunk_max_width_m: float = Field(
+        0.6,
+        gt=0,
+        description="along-row runs of trunk columns longer than this (m) are not a trunk "
+        "(a skirt of branches, a hedge, a wall, an obstacle)",
+    )
     line_peak_fraction: float = Field(
-        0.4,
+        0.5,
         gt=0,
         le=1,
-        description="nearest lateral peak holding this fraction of the strongest is the line",
+        description="the nearest lateral peak of the trunk count holding this fraction of the "
+        "strongest is the line (the next line, seen through gaps, is farther)",
     )
-    line_min_hits: int = Field(50, ge=1, description="hits a height band needs to locate the line")
+    line_min_trunks: int = Field(
+        3, ge=1, description="fewer trunks at the best lateral: the canopy band stands in"
+    )
+    line_min_hits: int = Field(
+        50, ge=1, description="hits the canopy band needs to locate the line"
+    )
     default_line_offset_m: float = Field(3.5, gt=0, description="line offset when nothing is seen")
 
 

@@ -130,7 +130,7 @@ def process_pass(
     # Height above a ground model of the pass, not raw z (terrain slopes and undulates).
     height, _ground = height_above_ground(s, lateral, xyz[:, 2], cfg.ground)
     # Keep the scanned line: a lateral band on the sensor side, estimated from the data.
-    offset = cfg.rows.line_offset_m or estimate_line_offset(lateral, height, cfg.rows)
+    offset = cfg.rows.line_offset_m or estimate_line_offset(s, lateral, height, cfg.rows)
     band = (lateral > cfg.rows.band_near_m) & (lateral < cfg.rows.band_far_factor * offset)
     band &= (s >= 0.0) & (s <= row.length_m)
     # 2. Slices of 0.2 m: max height, occupied-voxel volume, difference of moving averages.

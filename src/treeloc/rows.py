@@ -458,27 +458,96 @@ def row_coordinates(
     )
 
 
-def estimate_line_offset(
-    lateral: NDArray[np.float64], height: NDArray[np.float64], cfg: RowConfig | None = None
-) -> float:
-    """Lateral offset of the scanned line of trees: the trunk line, from the data.
+def trunk_counts(
+    s: NDArray[np.float64],
+    lateral: NDArray[np.float64],
+    height: NDArray[np.float64],
+    cfg: RowConfig | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """How many trunks stand at each lateral offset: ``(centres, counts)``.
 
-    Trunks are solid and sit on the line, so hits 0.5-1.3 m above ground (above the weeds,
-    mostly below the crowns) cluster there. Of the peaks of their lateral histogram on the
-    sensor side, the nearest one holding at least 40% of the strongest is taken (the next line's
-    trunks, seen through gaps, are farther and weaker). Where a pass holds few such hits, canopy
-    hits (1.5-4 m) stand in.
+    A trunk is narrow, vertical and continuous from the ground: in a column of the pass (a
+    short stretch along the row by a narrow lateral window) it leaves hits that rise without a
+    gap through the trunk band. Low branches, sprouts and weeds leave hits scattered in height
+    and in lateral. The trunk columns at one lateral offset are grouped along the row; a run
+    no longer than a trunk is wide counts as one trunk, longer runs (a skirt of branches, a
+    hedge, a wall) do not count. The allowed gap between successive hits grows with the range,
+    as the beams spread.
     """
     cfg = cfg or RowConfig()
     near, far = 0.5, cfg.line_search_max_m
+    step = cfg.line_bin_m
+    n_bins = max(int(np.ceil((far - near) / step)), 1)
+    centres = near + step * np.arange(n_bins)
+    lo, hi = cfg.trunk_band_m
+    m = (lateral > near) & (lateral < far) & (height >= lo) & (height < hi)
+    if not np.any(m):
+        return centres, np.zeros(n_bins)
+    widen = max(int(round(cfg.trunk_column_width_m / step)), 1)
+    lat_bin = np.floor((lateral[m] - near) / step).astype(np.int64)
+    s_bin = np.floor((s[m] - s[m].min()) / cfg.trunk_column_length_m).astype(np.int64)
+    n_s = int(s_bin.max()) + 1
+    # Each hit belongs to the ``widen`` columns whose window covers it: column c covers the
+    # bins c - widen // 2 ... c + (widen - 1) // 2 and is centred on ``centres[c]``.
+    shifts = np.arange(widen) - (widen - 1) // 2
+    col_lat = (lat_bin[None, :] + shifts[:, None]).ravel()
+    hh = np.tile(height[m], widen)
+    col_s = np.tile(s_bin, widen)
+    ok = (col_lat >= 0) & (col_lat < n_bins)
+    col_lat, col_s, hh = col_lat[ok], col_s[ok], hh[ok]
+    col = col_lat * n_s + col_s
+    order = np.lexsort((hh, col))
+    col, hh, col_lat = col[order], hh[order], col_lat[order]
+    max_gap = np.maximum(cfg.trunk_max_gap_m, cfg.trunk_max_gap_per_m * centres[col_lat])
+    start = np.ones(col.size, dtype=bool)
+    start[1:] = (col[1:] != col[:-1]) | (np.diff(hh) > max_gap[1:])
+    first = np.flatnonzero(start)
+    last = np.r_[first[1:], col.size] - 1
+    rising = hh[last] - hh[first] >= cfg.trunk_min_extent_m
+    trunk = np.zeros((n_bins, n_s), dtype=bool)
+    trunk.flat[np.unique(col[first[rising]])] = True
+    # A column missed between two trunk columns (a hit lost) does not split a trunk.
+    trunk[:, 1:-1] |= trunk[:, :-2] & trunk[:, 2:]
+    edges = np.diff(np.pad(trunk, ((0, 0), (1, 1))).astype(np.int8), axis=1)
+    run_lat, run_start = np.nonzero(edges == 1)
+    _, run_stop = np.nonzero(edges == -1)
+    narrow = (run_stop - run_start) * cfg.trunk_column_length_m <= cfg.trunk_max_width_m
+    return centres, np.bincount(run_lat[narrow], minlength=n_bins).astype(np.float64)
+
+
+def estimate_line_offset(
+    s: NDArray[np.float64],
+    lateral: NDArray[np.float64],
+    height: NDArray[np.float64],
+    cfg: RowConfig | None = None,
+) -> float:
+    """Lateral offset of the scanned line of trees: the trunk line, from the data.
+
+    Trees are planted on a line, so their trunks share one lateral offset: the trunk count of
+    :func:`trunk_counts` peaks there, while low canopy, whose near face wanders from tree to
+    tree, neither rises like a trunk nor stays at one offset. Of the peaks holding at least
+    ``line_peak_fraction`` of the strongest, the nearest is taken: the next line's trunks, seen
+    through gaps, are farther. Where no trunk line is seen, the peak of the canopy hits
+    (1.5-4 m) stands in.
+    """
+    cfg = cfg or RowConfig()
+    centres, counts = trunk_counts(s, lateral, height, cfg)
+    near, far = 0.5, cfg.line_search_max_m
+    if counts.max() >= cfg.line_min_trunks:
+        return float(centres[_nearest_strong_peak(counts, cfg.line_peak_fraction)])
     sel = (lateral > near) & (lateral < far)
-    for lo, hi in (cfg.trunk_band_m, cfg.canopy_band_m):
-        m = sel & (height > lo) & (height < hi)
-        if np.count_nonzero(m) >= cfg.line_min_hits:
-            hist, edges = np.histogram(lateral[m], bins=np.arange(near, far + 1e-9, 0.1))
-            hist = uniform_filter1d(hist.astype(np.float64), 5)
-            is_peak = (hist >= np.roll(hist, 1)) & (hist >= np.roll(hist, -1))
-            is_peak &= hist >= cfg.line_peak_fraction * hist.max()
-            peak = int(np.flatnonzero(is_peak)[0])
-            return float(0.5 * (edges[peak] + edges[peak + 1]))
+    lo, hi = cfg.canopy_band_m
+    m = sel & (height > lo) & (height < hi)
+    if np.count_nonzero(m) >= cfg.line_min_hits:
+        hist, edges = np.histogram(lateral[m], bins=np.arange(near, far + 1e-9, cfg.line_bin_m))
+        peak = _nearest_strong_peak(hist.astype(np.float64), cfg.line_peak_fraction)
+        return float(0.5 * (edges[peak] + edges[peak + 1]))
     return float(np.median(lateral[sel])) if np.any(sel) else cfg.default_line_offset_m
+
+
+def _nearest_strong_peak(values: NDArray[np.float64], fraction: float) -> int:
+    """Index of the nearest local maximum (3-bin smoothed) holding ``fraction`` of the top."""
+    smooth = uniform_filter1d(values, 3)
+    is_peak = (smooth >= np.roll(smooth, 1)) & (smooth >= np.roll(smooth, -1))
+    is_peak &= smooth >= fraction * smooth.max()
+    return int(np.flatnonzero(is_peak)[0])
