@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from treeloc.config import RowConfig
-from treeloc.rows import estimate_line_offset, trunk_counts
+from treeloc.rows import estimate_line_offset, on_trunk_columns, trunk_counts
 
 LINE_M = 3.6  # lateral offset of the scanned line
 SPACING_M = 4.0  # trees along the row
@@ -93,3 +93,14 @@ def test_without_any_trunk_the_canopy_stands_in() -> None:
     lateral = 3.0 + rng.exponential(0.2, m)
     height = rng.uniform(1.6, 3.5, m)  # a hedge of crowns above, nothing below
     assert abs(estimate_line_offset(s, lateral, height) - 3.1) < 0.3
+
+
+def test_hits_on_trunk_columns_are_the_trunks_not_the_skirt() -> None:
+    rng = np.random.default_rng(6)
+    trunks = np.concatenate(_trunks(rng, LINE_M, 10, 1.3, 0.06))
+    skirt = np.concatenate(_skirt(rng, 10))
+    s, lateral, height = np.concatenate([trunks, skirt]).T
+    flag = on_trunk_columns(s, lateral, height)
+    in_band = trunks[:, 2] >= RowConfig().trunk_band_m[0]
+    assert flag[: len(trunks)][in_band].mean() > 0.9
+    assert flag[len(trunks) :].mean() < 0.2

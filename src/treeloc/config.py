@@ -393,6 +393,10 @@ class TreeConfig(BaseModel):
         Hits farther than this from the scanned line (m) are not trunk hits.
     trunk_min_hits : int
         Fewer trunk hits: the trunk is put at the segment's centre.
+    trunk_rising_only : bool
+        Locate a trunk only from hits on columns that rise like a trunk (``RowConfig``'s
+        ``trunk_min_extent_m``: low branches in front of it do not), where there are
+        ``trunk_min_hits`` such hits; else from all the trunk band's hits near the line.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -400,6 +404,7 @@ class TreeConfig(BaseModel):
     trunk_band_m: tuple[float, float] = Field((0.15, 0.9))
     trunk_lateral_m: float = Field(1.0, gt=0)
     trunk_min_hits: int = Field(3, ge=1)
+    trunk_rising_only: bool = Field(True)
 
 
 class DifferenceScale(StrEnum):

@@ -18,6 +18,7 @@ from treeloc.rows import (
     RowPass,
     estimate_line_offset,
     find_row_passes,
+    on_trunk_columns,
     pass_point_indices,
     row_coordinates,
 )
@@ -56,6 +57,8 @@ class PassResult:
     point_index : (n,) indices (into the survey) of the points kept in the pass's band.
     point_s, point_lateral, point_height : (n,) their row coordinates and height above ground.
     point_slice : (n,) slice of each kept point (-1 outside the pass).
+    point_trunk : (n,) whether each kept point lies on a column that rises like a trunk
+        (:func:`treeloc.rows.on_trunk_columns`).
     """
 
     row: RowPass
@@ -67,6 +70,7 @@ class PassResult:
     point_lateral: NDArray[np.float64]
     point_height: NDArray[np.float64]
     point_slice: NDArray[np.int64]
+    point_trunk: NDArray[np.bool_]
 
 
 @dataclass(frozen=True)
@@ -151,6 +155,7 @@ def process_pass(
         point_lateral=lateral[band],
         point_height=height[band],
         point_slice=np.asarray(slice_of(kept_s, features), dtype=np.int64),
+        point_trunk=on_trunk_columns(kept_s, lateral[band], height[band], cfg.rows),
     )
 
 
@@ -176,6 +181,10 @@ def pass_trees(
         centre = f.s0_m + 0.5 * (starts[i] + stops[i]) * f.slice_width_m
         trunk = (h > cfg.trunk_band_m[0]) & (h < cfg.trunk_band_m[1])
         trunk &= np.abs(p.point_lateral[sel] - p.line_offset_m) < cfg.trunk_lateral_m
+        # Low branches in front of the trunk do not rise like it: keep the hits that do.
+        rising = trunk & p.point_trunk[sel]
+        if cfg.trunk_rising_only and np.count_nonzero(rising) >= cfg.trunk_min_hits:
+            trunk = rising
         if np.count_nonzero(trunk) >= cfg.trunk_min_hits:
             s_trunk[i] = float(np.median(p.point_s[sel][trunk]))
             l_trunk[i] = float(np.median(p.point_lateral[sel][trunk]))

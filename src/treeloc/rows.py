@@ -458,6 +458,76 @@ def row_coordinates(
     )
 
 
+def _rising_runs(
+    s: NDArray[np.float64],
+    lateral: NDArray[np.float64],
+    height: NDArray[np.float64],
+    cfg: RowConfig,
+) -> (
+    tuple[
+        NDArray[np.int64],
+        NDArray[np.int64],
+        NDArray[np.int64],
+        NDArray[np.int64],
+        NDArray[np.bool_],
+        int,
+    ]
+    | None
+):
+    """The trunk band's hits, column by column, split into runs without a vertical gap.
+
+    Returns ``(col_lat, col_s, hit, run, rising, n_s)``: per run its column (lateral window
+    index, centred on ``0.5 + line_bin_m * col_lat``, and along-row index) and whether it rises
+    over ``trunk_min_extent_m``; per copy of a hit (a hit lies in several overlapping lateral
+    windows) its index in the input (``hit``) and its run (``run``). None without any hit.
+    """
+    near, far = 0.5, cfg.line_search_max_m
+    step = cfg.line_bin_m
+    lo, hi = cfg.trunk_band_m
+    m = np.flatnonzero((lateral > near) & (lateral < far) & (height >= lo) & (height < hi))
+    if m.size == 0:
+        return None
+    widen = max(int(round(cfg.trunk_column_width_m / step)), 1)
+    lat_bin = np.floor((lateral[m] - near) / step).astype(np.int64)
+    s_bin = np.floor((s[m] - s[m].min()) / cfg.trunk_column_length_m).astype(np.int64)
+    n_s = int(s_bin.max()) + 1
+    # Each hit belongs to the ``widen`` columns whose window covers it: column c covers the
+    # bins c - widen // 2 ... c + (widen - 1) // 2 and is centred on bin c.
+    shifts = np.arange(widen) - (widen - 1) // 2
+    col_lat = (lat_bin[None, :] + shifts[:, None]).ravel()
+    hh = np.tile(height[m], widen)
+    col_s = np.tile(s_bin, widen)
+    hit = np.tile(m, widen)
+    col = col_lat * n_s + col_s
+    order = np.lexsort((hh, col))
+    col, hh, col_lat, col_s, hit = col[order], hh[order], col_lat[order], col_s[order], hit[order]
+    centre = near + step * col_lat
+    max_gap = np.maximum(cfg.trunk_max_gap_m, cfg.trunk_max_gap_per_m * centre)
+    start = np.ones(col.size, dtype=bool)
+    start[1:] = (col[1:] != col[:-1]) | (np.diff(hh) > max_gap[1:])
+    first = np.flatnonzero(start)
+    last = np.r_[first[1:], col.size] - 1
+    rising = hh[last] - hh[first] >= cfg.trunk_min_extent_m
+    run = np.cumsum(start) - 1
+    return col_lat[first], col_s[first], hit, run, rising, n_s
+
+
+def on_trunk_columns(
+    s: NDArray[np.float64],
+    lateral: NDArray[np.float64],
+    height: NDArray[np.float64],
+    cfg: RowConfig | None = None,
+) -> NDArray[np.bool_]:
+    """Per hit: does it lie on a column whose hits rise like a trunk's? (See trunk_counts.)"""
+    cfg = cfg or RowConfig()
+    out = np.zeros(np.shape(s), dtype=bool)
+    runs = _rising_runs(s, lateral, height, cfg)
+    if runs is not None:
+        _lat, _s, hit, run, rising, _n = runs
+        out[hit[rising[run]]] = True
+    return out
+
+
 def trunk_counts(
     s: NDArray[np.float64],
     lateral: NDArray[np.float64],
@@ -476,36 +546,16 @@ def trunk_counts(
     """
     cfg = cfg or RowConfig()
     near, far = 0.5, cfg.line_search_max_m
-    step = cfg.line_bin_m
-    n_bins = max(int(np.ceil((far - near) / step)), 1)
-    centres = near + step * np.arange(n_bins)
-    lo, hi = cfg.trunk_band_m
-    m = (lateral > near) & (lateral < far) & (height >= lo) & (height < hi)
-    if not np.any(m):
+    n_bins = max(int(np.ceil((far - near) / cfg.line_bin_m)), 1)
+    centres = near + cfg.line_bin_m * np.arange(n_bins)
+    runs = _rising_runs(s, lateral, height, cfg)
+    if runs is None:
         return centres, np.zeros(n_bins)
-    widen = max(int(round(cfg.trunk_column_width_m / step)), 1)
-    lat_bin = np.floor((lateral[m] - near) / step).astype(np.int64)
-    s_bin = np.floor((s[m] - s[m].min()) / cfg.trunk_column_length_m).astype(np.int64)
-    n_s = int(s_bin.max()) + 1
-    # Each hit belongs to the ``widen`` columns whose window covers it: column c covers the
-    # bins c - widen // 2 ... c + (widen - 1) // 2 and is centred on ``centres[c]``.
-    shifts = np.arange(widen) - (widen - 1) // 2
-    col_lat = (lat_bin[None, :] + shifts[:, None]).ravel()
-    hh = np.tile(height[m], widen)
-    col_s = np.tile(s_bin, widen)
+    col_lat, col_s, _hit, _run, rising, n_s = runs
+    col_lat, col_s = col_lat[rising], col_s[rising]
     ok = (col_lat >= 0) & (col_lat < n_bins)
-    col_lat, col_s, hh = col_lat[ok], col_s[ok], hh[ok]
-    col = col_lat * n_s + col_s
-    order = np.lexsort((hh, col))
-    col, hh, col_lat = col[order], hh[order], col_lat[order]
-    max_gap = np.maximum(cfg.trunk_max_gap_m, cfg.trunk_max_gap_per_m * centres[col_lat])
-    start = np.ones(col.size, dtype=bool)
-    start[1:] = (col[1:] != col[:-1]) | (np.diff(hh) > max_gap[1:])
-    first = np.flatnonzero(start)
-    last = np.r_[first[1:], col.size] - 1
-    rising = hh[last] - hh[first] >= cfg.trunk_min_extent_m
     trunk = np.zeros((n_bins, n_s), dtype=bool)
-    trunk.flat[np.unique(col[first[rising]])] = True
+    trunk[col_lat[ok], col_s[ok]] = True
     # A column missed between two trunk columns (a hit lost) does not split a trunk.
     trunk[:, 1:-1] |= trunk[:, :-2] & trunk[:, 2:]
     edges = np.diff(np.pad(trunk, ((0, 0), (1, 1))).astype(np.int8), axis=1)
