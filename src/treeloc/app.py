@@ -70,17 +70,19 @@ def run_map(
     """``treeloc map``: survey -> GeoPackage map."""
     from treeloc.io.mapfile import write_map
     from treeloc.io.provenance import run_record
-    from treeloc.io.survey import load_survey
-    from treeloc.pipeline import map_survey
+    from treeloc.io.stream import open_stream
+    from treeloc.io.survey import as_source
+    from treeloc.pipeline import map_survey_stream
     from treeloc.treemap import TreeMap
 
     check_output(output, overwrite)  # fail before the long work, not after it
     crs = check_crs(crs)
     cfg = load_config(config, overrides)
     t0 = time.perf_counter()
-    s = load_survey(survey, trajectory, sensor_side=sensor_side)
-    t_read = time.perf_counter() - t0
-    result = map_survey(s, cfg, progress)
+    # Streamed: each row pass is mapped once its points are read (memory bounded by a pass).
+    result = map_survey_stream(open_stream(as_source(survey, trajectory, sensor_side)), cfg, progress)
+    s = result.survey
+    t_read = result.timings["read"]
     provenance = run_record(
         "map",
         inputs=s.sources,
@@ -92,8 +94,8 @@ def run_map(
     tree_map = TreeMap.from_survey_trees(result, provenance, crs=crs)
     write_map(output, tree_map, overwrite=overwrite)
     return MapSummary(
-        output, len(result.trees), int(result.trees.small.sum()), len(result.passes), len(s),
-        time.perf_counter() - t0, t_read,
+        output, len(result.trees), int(result.trees.small.sum()), len(result.passes),
+        result.n_points, time.perf_counter() - t0, t_read,
     )  # fmt: skip
 
 

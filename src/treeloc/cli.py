@@ -49,13 +49,17 @@ def _root(
 
 
 def _progress(quiet: bool):  # type: ignore[no-untyped-def]
-    """A ``progress(iterable, label, total)`` wrapper showing a rich bar, or nothing."""
+    """A ``progress(iterable, label, total)`` wrapper showing a rich bar on stderr when it is a
+    terminal, or nothing."""
     if quiet:
         return None
     from rich.progress import track
 
     def wrap(it, label, total):  # type: ignore[no-untyped-def]
-        return track(it, description=label, total=total, transient=True, console=_console())
+        console = _console()
+        if not console.is_terminal:
+            return it
+        return track(it, description=label, total=total, transient=True, console=console)
 
     return wrap
 

@@ -1,12 +1,17 @@
 """The composer: survey -> row passes -> slices -> segmentation -> trees (paper 3.1-3.2).
 
 Every stage is a function of arrays; files are read and written by :mod:`treeloc.io` only.
+:func:`map_survey` maps a survey held in memory; :func:`map_survey_stream` maps one read in
+chunks (a :class:`PointStream`), processing each row pass as soon as its points are complete, so
+that memory grows with the longest pass rather than with the survey. Both give the same trees.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,13 +34,15 @@ from treeloc.slices import (
     difference_of_moving_averages,
     slice_of,
 )
-from treeloc.survey import Survey
+from treeloc.survey import Survey, Trajectory
 from treeloc.treemap import TreeTable
 
-Progress = Callable[[Iterable[int], str, int], Iterable[int]]
+#: ``progress(iterable, label, total)`` -> the iterable, wrapped in a progress bar (total may
+#: be None: unknown)
+Progress = Callable[[Iterable[Any], str, int | None], Iterable[Any]]
 
 
-def _no_progress(it: Iterable[int], _label: str, _total: int) -> Iterable[int]:
+def _no_progress(it: Iterable[Any], _label: str, _total: int | None) -> Iterable[Any]:
     return it
 
 
@@ -67,13 +74,26 @@ class PassResult:
 
 @dataclass(frozen=True)
 class SurveyTrees:
-    """The mapping pipeline's result for one survey."""
+    """The mapping pipeline's result for one survey.
+
+    Attributes
+    ----------
+    survey : the survey; from :func:`map_survey_stream` its trajectory, origin, sensor side and
+        sources, with no points (they were never all held).
+    passes : the processed row passes; from :func:`map_survey_stream` without their per-point
+        arrays (``point_*`` empty).
+    trees : the trees, ids in (pass, index) order.
+    config : the settings used.
+    timings : seconds per stage.
+    n_points : points read.
+    """
 
     survey: Survey
     passes: list[PassResult]
     trees: TreeTable
     config: TreelocConfig
     timings: dict[str, float] = field(default_factory=dict)
+    n_points: int = 0
 
 
 def fill_unobserved_slices(f: SliceFeatures, cfg: SliceConfig) -> SliceFeatures:
@@ -214,8 +234,6 @@ def map_survey(survey: Survey, cfg: TreelocConfig | None = None, progress: Progr
     cfg : settings; paper defaults if None.
     progress : optional wrapper ``progress(iterable, label, total)`` for a progress bar.
     """
-    import time
-
     cfg = cfg or TreelocConfig()
     progress = progress or _no_progress
     timings: dict[str, float] = {}
@@ -238,4 +256,248 @@ def map_survey(survey: Survey, cfg: TreelocConfig | None = None, progress: Progr
     per_pass = [pass_trees(p, survey, survey.sensor_side, cfg.trees) for p in passes]
     trees = build_tree_table(per_pass, [p.row.row_id for p in passes])
     timings["trees"] = time.perf_counter() - t1
-    return SurveyTrees(survey=survey, passes=passes, trees=trees, config=cfg, timings=timings)
+    return SurveyTrees(survey, passes, trees, cfg, timings, len(survey))
+
+
+# --------------------------------------------------------------------------- streaming
+
+
+class PointStream(Protocol):
+    """A survey whose points are read in chunks (e.g. :func:`treeloc.io.stream.open_stream`).
+
+    The trajectory is known before any point is read. ``chunks()`` reads the points from the
+    start each time it is called and yields ``(xyz (n, 3), gps_time (n,))`` float64 chunks,
+    ``xyz`` relative to ``origin``, in time order or nearly so (see :func:`map_survey_stream`).
+    ``sensor_side`` may be None until the chunks read so far decide it (a bag's mounting); it is
+    an int once ``chunks()`` is exhausted. ``n_chunks`` is the number of chunks, or None.
+    """
+
+    @property
+    def trajectory(self) -> Trajectory: ...
+
+    @property
+    def origin(self) -> NDArray[np.float64]: ...
+
+    @property
+    def sources(self) -> tuple[str, ...]: ...
+
+    @property
+    def sensor_side(self) -> int | None: ...
+
+    @property
+    def n_chunks(self) -> int | None: ...
+
+    def chunks(self) -> Iterator[tuple[NDArray[np.float64], NDArray[np.float64]]]: ...
+
+
+@dataclass(frozen=True)
+class ArrayStream:
+    """A survey held in memory as a :class:`PointStream` of ``chunk_points`` points a chunk."""
+
+    survey: Survey
+    chunk_points: int = 1 << 20
+
+    @property
+    def trajectory(self) -> Trajectory:
+        return self.survey.trajectory
+
+    @property
+    def origin(self) -> NDArray[np.float64]:
+        return self.survey.origin
+
+    @property
+    def sources(self) -> tuple[str, ...]:
+        return self.survey.sources
+
+    @property
+    def sensor_side(self) -> int:
+        return self.survey.sensor_side
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-len(self.survey) // self.chunk_points)
+
+    def chunks(self) -> Iterator[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+        for a in range(0, len(self.survey), self.chunk_points):
+            b = a + self.chunk_points
+            yield self.survey.xyz[a:b], self.survey.gps_time[a:b]
+
+
+class _LatePoint(Exception):
+    """A point arrived for a row pass already processed: the stream is not in time order."""
+
+
+def _timed(it: Iterable[Any], timings: dict[str, float], key: str) -> Iterator[Any]:
+    """``it``, adding the seconds spent waiting for its items to ``timings[key]``."""
+    source = iter(it)
+    while True:
+        t0 = time.perf_counter()
+        try:
+            item = next(source)
+        except StopIteration:
+            timings[key] += time.perf_counter() - t0
+            return
+        timings[key] += time.perf_counter() - t0
+        yield item
+
+
+def _without_points(p: PassResult) -> PassResult:
+    """The pass without its per-point arrays (what the map needs: features, segmentation)."""
+    empty_i, empty_f = np.empty(0, np.int64), np.empty(0, np.float64)
+    return replace(
+        p, point_index=empty_i, point_s=empty_f, point_lateral=empty_f, point_height=empty_f,
+        point_slice=empty_i,
+    )  # fmt: skip
+
+
+#: a chunk split into more runs of one pass than this is grouped by sorting instead
+_MAX_RUNS = 64
+
+
+def _split_by_pass(
+    which: NDArray[np.int64],
+) -> Iterator[tuple[int, NDArray[np.int64] | slice]]:
+    """(pass, indices or slice) of each group of a chunk's points in a pass, in file order
+    within each group; points of no pass (-1) are left out."""
+    edges = np.flatnonzero(np.diff(which)) + 1
+    if edges.size < _MAX_RUNS:  # a chunk in time order: a few runs
+        bounds = [0, *edges.tolist(), which.shape[0]]
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            if which[a] >= 0:
+                yield int(which[a]), slice(a, b)
+        return
+    order = np.argsort(which, kind="stable")
+    ks, starts = np.unique(which[order], return_index=True)
+    stops = [*starts[1:].tolist(), which.shape[0]]
+    for k, a, b in zip(ks.tolist(), starts.tolist(), stops, strict=True):
+        if k >= 0:
+            yield k, order[a:b]
+
+
+def map_survey_stream(
+    points: PointStream, cfg: TreelocConfig | None = None, progress: Progress | None = None
+) -> SurveyTrees:
+    """Survey -> trees, reading the points in chunks (paper 3.1-3.2; same trees as
+    :func:`map_survey` on the whole survey).
+
+    Row passes come from the trajectory alone, so they are found first; then each chunk's
+    points are assigned to passes by time (points of turns and stops are dropped at once) and
+    a pass is processed -- row coordinates, ground, slices, segmentation, trees -- as soon as a
+    chunk starts after its end. Peak memory is then about one chunk plus the points of the
+    passes not yet complete, not the survey's. Points out of time order within a pass are
+    sorted (stably, as :func:`treeloc.io.survey.load_survey` sorts); a point that arrives for a
+    pass already processed means the stream is not in time order, and the survey is read
+    again with every pass kept until the end (memory then grows with the survey's pass points).
+
+    Parameters
+    ----------
+    points : the survey's trajectory and its points in chunks.
+    cfg : settings; paper defaults if None.
+    progress : optional wrapper ``progress(iterable, label, total)`` for a progress bar over
+        the chunks read.
+
+    Returns
+    -------
+    SurveyTrees : trees and passes as :func:`map_survey` gives them; the passes without their
+        per-point arrays and the survey without its points (see :class:`SurveyTrees`).
+    """
+    cfg = cfg or TreelocConfig()
+    timings = {"rows": 0.0, "read": 0.0, "passes": 0.0, "trees": 0.0}
+    t0 = time.perf_counter()
+    # 3.1 Rows: passes of near-constant heading, from the trajectory alone.
+    rows = find_row_passes(points.trajectory, cfg.rows)
+    timings["rows"] = time.perf_counter() - t0
+    try:
+        done, n_points = _stream_passes(points, rows, cfg, progress, timings, in_order=True)
+    except _LatePoint:
+        timings.update(read=0.0, passes=0.0)
+        done, n_points = _stream_passes(points, rows, cfg, progress, timings, in_order=False)
+    side = points.sensor_side
+    if side is None:
+        raise ValueError("the point stream never decided the sensor side")
+    t1 = time.perf_counter()
+    # 3.2 Characterisation: the passes' trees, with ids in (pass, index) order.
+    trees = build_tree_table([d for _, d in done], [p.row.row_id for p, _ in done])
+    timings["trees"] += time.perf_counter() - t1
+    survey = Survey(
+        xyz=np.zeros((0, 3)),
+        gps_time=np.zeros(0),
+        trajectory=points.trajectory,
+        origin=np.asarray(points.origin, dtype=np.float64),
+        sensor_side=side,
+        sources=tuple(points.sources),
+    )
+    return SurveyTrees(survey, [p for p, _ in done], trees, cfg, timings, n_points)
+
+
+TreeColumns = dict[str, NDArray[np.generic] | list[NDArray[np.float64]]]
+
+
+def _stream_passes(
+    points: PointStream,
+    rows: list[RowPass],
+    cfg: TreelocConfig,
+    progress: Progress | None,
+    timings: dict[str, float],
+    in_order: bool,
+) -> tuple[list[tuple[PassResult, TreeColumns]], int]:
+    """Read the stream once, processing each pass when complete (``in_order``) or at the end.
+
+    Returns the processed passes (without point arrays) with their trees, in pass order, and
+    the number of points read.
+    """
+    progress = progress or _no_progress
+    buffers: list[list[tuple[NDArray[np.float64], NDArray[np.float64]]]] = [[] for _ in rows]
+    processed = np.zeros(len(rows), dtype=bool)
+    ends = np.array([r.t_end for r in rows])
+    done: list[tuple[PassResult, TreeColumns]] = []
+    complete = 0  # passes [0, complete) have all their points (in time order) ...
+    first_open = 0  # ... and [0, first_open) are processed
+    n_points = 0
+
+    def process(k: int, side: int) -> None:
+        t_start = time.perf_counter()
+        processed[k] = True
+        parts, buffers[k] = buffers[k], []
+        if not parts:
+            return
+        xyz = np.concatenate([x for x, _ in parts])
+        t = np.concatenate([tt for _, tt in parts])
+        del parts
+        if not bool(np.all(t[1:] >= t[:-1])):
+            order = np.argsort(t, kind="stable")
+            xyz, t = xyz[order], t[order]
+        # The pass's points as a survey of their own: the same stages, on the same numbers,
+        # as map_survey runs on its slice of the whole survey.
+        one = Survey(xyz, t, points.trajectory, points.origin, side)
+        p = process_pass(one, rows[k], np.arange(t.shape[0], dtype=np.int64), cfg)
+        done.append((_without_points(p), pass_trees(p, one, side, cfg.trees)))
+        timings["passes"] += time.perf_counter() - t_start
+
+    def process_complete() -> None:
+        nonlocal first_open
+        side = points.sensor_side
+        if side is None:
+            return  # wait: the side decides every pass's lateral band
+        for k in range(first_open, complete):
+            process(k, side)
+        first_open = max(first_open, complete)
+
+    chunks = _timed(points.chunks(), timings, "read")
+    for xyz, t in progress(chunks, "reading points", points.n_chunks):
+        n = t.shape[0]
+        n_points += n
+        if n == 0 or not rows:
+            continue
+        which = pass_points(t, rows)
+        if in_order and processed[which[which >= 0]].any():
+            raise _LatePoint
+        for k, sel in _split_by_pass(which):
+            buffers[k].append((xyz[sel].copy(), t[sel].copy()))
+        if in_order:
+            # A pass is complete once a chunk starts after its end.
+            complete = max(complete, int(np.searchsorted(ends, float(t.min()), side="left")))
+            process_complete()
+    complete = len(rows)
+    process_complete()
+    return done, n_points

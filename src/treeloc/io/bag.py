@@ -27,6 +27,7 @@ so memory is bounded by the output points, never by the bag's size.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
@@ -53,6 +54,8 @@ CLOUD_TIME_FIELDS = ("t", "time", "timestamp")
 OFFSET_LIMIT_S = 1e6
 #: returns gathered before a chunk is placed (bounds the working memory of the reader)
 CHUNK_RETURNS = 1 << 18
+#: PointCloud2 bags: the sensor side is the median of this many placed chunks' lateral medians
+SIDE_VOTES = 64
 #: a transform on ``/tf`` that moves less than this (m, rad) over the bag counts as static
 STATIC_TOLERANCE = 1e-6
 #: PointField datatypes (sensor_msgs/msg/PointField)
@@ -655,7 +658,7 @@ class _Placer:
         from treeloc.io.placement import place_points
 
         rot, trans = self._mount(frame)
-        if len(self.side_votes) < 64 and len(t):
+        if len(self.side_votes) < SIDE_VOTES and len(t):
             self.side_votes.append(float(np.median(local @ rot[1] + trans[1])))
         xyz, tt, outside = place_points(
             np.ascontiguousarray(local),
@@ -772,15 +775,75 @@ def read_bag(
     ------
     InputError : one line naming the bag: no scans, no poses, no mounting, no overlap in time.
     """
+    chunks = iter_bag(path, scan_topic, odom_topic, extrinsic)
+    start = next(chunks)
+    assert isinstance(start, BagStart)
+    out = _Gather()
+    for c in chunks:
+        assert isinstance(c, BagChunk)
+        out.add(c.xyz, c.time)
+    xyz, t = out.result()
+    r = start.report
+    return BagSurvey(xyz, t, start.trajectory, start.origin, r.sensor_side, r)
+
+
+@dataclass(frozen=True)
+class BagStart:
+    """What :func:`iter_bag` yields first: the poses, before any scan is read.
+
+    Attributes
+    ----------
+    trajectory : the body's poses, relative to ``origin``.
+    origin : (3,) float64, the first pose's position rounded to the metre.
+    report : what was found; complete (``sensor_side`` included) once the iterator is exhausted.
+    """
+
+    trajectory: Trajectory
+    origin: NDArray[np.float64]
+    report: BagReport
+
+
+@dataclass(frozen=True)
+class BagChunk:
+    """Placed returns of a few scans, as :func:`iter_bag` yields them after :class:`BagStart`.
+
+    Attributes
+    ----------
+    xyz : (n, 3) float64 m, relative to the origin. time : (n,) float64 s.
+    sensor_side : +1 / -1 once the scans read so far decide it (it never changes after), else
+        None; the final side is ``report.sensor_side`` once the iterator is exhausted.
+    """
+
+    xyz: NDArray[np.float64]
+    time: NDArray[np.float64]
+    sensor_side: int | None
+
+
+def iter_bag(
+    path: str | Path,
+    scan_topic: str | None = None,
+    odom_topic: str | None = None,
+    extrinsic: tuple[float, ...] | None = None,
+) -> Iterator[BagStart | BagChunk]:
+    """Read a bag as :func:`read_bag` does, streaming: one :class:`BagStart` (the poses), then
+    a :class:`BagChunk` per placed chunk of returns, in the order read (scans in message order,
+    each chunk at most a few :data:`CHUNK_RETURNS`). The bag stays open until the iterator is
+    exhausted or closed. Errors as :func:`read_bag` (a bag with no placeable return raises at
+    the end)."""
     path = Path(path)
     reader = open_bag(path)
     try:
-        return _read(path, reader, scan_topic, odom_topic, extrinsic)
+        yield from _read(path, reader, scan_topic, odom_topic, extrinsic)
     finally:
         reader.close()
 
 
-def _read(path: Path, reader, scan_topic, odom_topic, extrinsic) -> BagSurvey:  # type: ignore[no-untyped-def]
+def _side(lateral: float) -> int:
+    """The sensor side from where the scanner looks in the body frame (+y is left)."""
+    return -1 if lateral > 0 else 1
+
+
+def _read(path: Path, reader, scan_topic, odom_topic, extrinsic) -> Iterator[BagStart | BagChunk]:  # type: ignore[no-untyped-def]
     topics = reader.topics
     report = BagReport(path, _storage(path, reader))
     report.topics = [(n, str(i.msgtype), int(i.msgcount)) for n, i in sorted(topics.items())]
@@ -876,7 +939,13 @@ def _read(path: Path, reader, scan_topic, odom_topic, extrinsic) -> BagSurvey:  
         return m
 
     # --- stream the scans
+    from treeloc.io.trajectory import rpy_from_quaternions
+
     origin = np.round(track.xyz[0])
+    traj = Trajectory(
+        time=track.time.copy(), xyz=track.xyz - origin, rpy=rpy_from_quaternions(track.quat)
+    )
+    yield BagStart(traj, origin, report)
     out = _Gather()
     placer = _Placer(track, mounting, origin, out, report)
     laser = report.scan_type == LASER_SCAN
@@ -944,7 +1013,20 @@ def _read(path: Path, reader, scan_topic, odom_topic, extrinsic) -> BagSurvey:  
         if pending_n >= CHUNK_RETURNS:
             flush()
 
+    def decided_side() -> int | None:
+        if laser:
+            return _side(side_laser[0]) if side_laser else None
+        votes = placer.side_votes
+        return _side(float(np.median(votes))) if len(votes) >= SIDE_VOTES else None
+
+    def placed() -> BagChunk:
+        xyz, t = out.result()
+        report.n_points += int(t.size)
+        return BagChunk(xyz, t, decided_side())
+
     for con, t_ns, raw in messages(reader, conns([scan])):
+        if out.time:
+            yield placed()
         if laser:
             raws.append(raw)
             stamps_ns.append(t_ns)
@@ -979,11 +1061,11 @@ def _read(path: Path, reader, scan_topic, odom_topic, extrinsic) -> BagSurvey:  
     if raws:
         decode_scans()
     flush()
+    if out.time:
+        yield placed()
     report.scan_frames = sorted(mounting)
     report.scan_span = (float(t_first), float(t_last))
-    xyz, t = out.result()
-    report.n_points = int(t.size)
-    if t.size == 0:
+    if report.n_points == 0:
         if report.n_beams == report.n_no_return:
             raise InputError(path, f"no returns: every beam on {scan} is inf, NaN or out of range")
         raise InputError(
@@ -995,17 +1077,10 @@ def _read(path: Path, reader, scan_topic, odom_topic, extrinsic) -> BagSurvey:  
     # --- the sensor's side: where the scanner looks in the body frame
     votes = side_laser if laser else placer.side_votes
     lateral = float(np.median(votes)) if votes else 0.0
-    side = -1 if lateral > 0 else 1
+    side = _side(lateral)
     report.sensor_side = side
     report.sensor_side_basis = (
         "middle beam of the scan in the body frame"
         if laser
         else "median lateral position of the returns in the body frame"
     ) + (f", y = {lateral:+.2f}" if laser else f", {lateral:+.2f} m")
-
-    from treeloc.io.trajectory import rpy_from_quaternions
-
-    traj = Trajectory(
-        time=track.time.copy(), xyz=track.xyz - origin, rpy=rpy_from_quaternions(track.quat)
-    )
-    return BagSurvey(xyz, t, traj, origin, side, report)

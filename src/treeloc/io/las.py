@@ -6,6 +6,7 @@ LAS stores scaled integers, so ``X * scale + (offset - origin)`` is exact to the
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,46 @@ def _time_extra_dim(las) -> str | None:  # type: ignore[no-untyped-def]
     """The name of an extra dimension holding per-point time, if any."""
     names = {n.lower(): n for n in las.point_format.extra_dimension_names}
     return next((names[n] for n in EXTRA_TIME_NAMES if n in names), None)
+
+
+#: points per chunk of :class:`LasChunks` (bounds the reader's working memory: ~100 MB)
+CHUNK_POINTS = 1 << 21
+
+
+def _open_error(path: Path, exc: Exception) -> InputError:
+    return InputError(path, f"not a readable LAS/LAZ file ({type(exc).__name__}: {exc})")
+
+
+def _time_name(path: Path, las) -> str:  # type: ignore[no-untyped-def]
+    """The point field holding GPS time (InputError when there is none); ``las`` is a
+    ``LasData`` or a ``LasHeader``."""
+    fmt = las.point_format.id
+    time_name = "gps_time" if fmt in GPS_TIME_FORMATS else _time_extra_dim(las)
+    if time_name is None:
+        raise InputError(
+            path,
+            f"LAS point format {fmt} has no GPS time (need one of {GPS_TIME_FORMATS}, "
+            f"or an extra dimension {' / '.join(EXTRA_TIME_NAMES)})",
+        )
+    return time_name
+
+
+def _coordinates(
+    points, scales: NDArray[np.float64], offsets: NDArray[np.float64], origin: NDArray[np.float64]
+) -> NDArray[np.float64]:  # type: ignore[no-untyped-def]
+    """(n, 3) float64 metres relative to ``origin`` from LAS scaled integers (exact to the scale)."""
+    xyz = np.empty((len(points), 3), dtype=np.float64)
+    for k, name in enumerate(("X", "Y", "Z")):
+        raw = np.asarray(points[name], dtype=np.float64)
+        xyz[:, k] = raw * scales[k] + (offsets[k] - origin[k])
+    return xyz
+
+
+def _times(path: Path, points, name: str) -> NDArray[np.float64]:  # type: ignore[no-untyped-def]
+    gps_time = np.asarray(points[name], dtype=np.float64)
+    if not np.all(np.isfinite(gps_time)):
+        raise InputError(path, "GPS time holds NaN or inf")
+    return gps_time
 
 
 def read_points(
@@ -50,33 +91,91 @@ def read_points(
     try:
         las = laspy.read(path)
     except Exception as exc:  # laspy raises many types for a corrupt file
-        raise InputError(
-            path, f"not a readable LAS/LAZ file ({type(exc).__name__}: {exc})"
-        ) from None
-    fmt = las.header.point_format.id
-    time_name = "gps_time" if fmt in GPS_TIME_FORMATS else _time_extra_dim(las)
-    if time_name is None:
-        raise InputError(
-            path,
-            f"LAS point format {fmt} has no GPS time (need one of {GPS_TIME_FORMATS}, "
-            f"or an extra dimension {' / '.join(EXTRA_TIME_NAMES)})",
-        )
-    n = len(las.points)
-    if n == 0:
+        raise _open_error(path, exc) from None
+    time_name = _time_name(path, las)
+    if len(las.points) == 0:
         raise InputError(path, "holds no points")
     scales = np.asarray(las.header.scales, dtype=np.float64)
     offsets = np.asarray(las.header.offsets, dtype=np.float64)
-    if origin is None:
-        origin = offsets.copy()
-    origin = np.asarray(origin, dtype=np.float64)
-    xyz = np.empty((n, 3), dtype=np.float64)
-    for k, name in enumerate(("X", "Y", "Z")):
-        raw = np.asarray(las.points[name], dtype=np.float64)
-        xyz[:, k] = raw * scales[k] + (offsets[k] - origin[k])
-    gps_time = np.asarray(las.points[time_name], dtype=np.float64)
-    if not np.all(np.isfinite(gps_time)):
-        raise InputError(path, "GPS time holds NaN or inf")
-    return xyz, gps_time, origin
+    origin = offsets.copy() if origin is None else np.asarray(origin, dtype=np.float64)
+    xyz = _coordinates(las.points, scales, offsets, origin)
+    return xyz, _times(path, las.points, time_name), origin
+
+
+class LasChunks:
+    """A LAS/LAZ file read in chunks of points: the same numbers as :func:`read_points`, in
+    file order, with at most ``chunk_points`` points decoded at a time.
+
+    The header is read and checked on construction (InputError as :func:`read_points`); each
+    iteration opens the file again and yields ``(xyz (n, 3), gps_time (n,))`` float64 chunks,
+    ``xyz`` relative to ``origin``. LAZ is decoded by lazrs (in parallel over the file's LAZ
+    chunks where the parallel backend is installed); in the layered point formats (6-10) only
+    the coordinates and the time are decompressed.
+
+    Parameters
+    ----------
+    path : the file.
+    origin : (3,) offset to subtract; default: the file's own LAS offset.
+    chunk_points : points per chunk.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        origin: NDArray[np.float64] | None = None,
+        chunk_points: int = CHUNK_POINTS,
+    ) -> None:
+        import laspy
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise InputError(self.path, "no such file")
+        try:
+            with laspy.open(self.path) as reader:
+                header = reader.header
+                self.n_points = int(header.point_count)
+                fmt = header.point_format
+                extra = fmt.extra_dimension_names
+        except Exception as exc:  # laspy raises many types for a corrupt file
+            raise _open_error(self.path, exc) from None
+        self.time_name = _time_name(self.path, header)
+        if self.n_points == 0:
+            raise InputError(self.path, "holds no points")
+        self.scales = np.asarray(header.scales, dtype=np.float64)
+        self.offsets = np.asarray(header.offsets, dtype=np.float64)
+        self.origin = (
+            self.offsets.copy() if origin is None else np.asarray(origin, dtype=np.float64)
+        )
+        self.chunk_points = int(chunk_points)
+        sel = laspy.DecompressionSelection
+        self._selection = sel.XY_RETURNS_CHANNEL | sel.Z | sel.GPS_TIME
+        if self.time_name in extra:
+            self._selection |= sel.ALL_EXTRA_BYTES
+
+    def __len__(self) -> int:
+        """Number of chunks."""
+        return -(-self.n_points // self.chunk_points)
+
+    def __iter__(self) -> Iterator[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+        import laspy
+
+        try:
+            reader = laspy.open(self.path, decompression_selection=self._selection)
+        except Exception as exc:
+            raise _open_error(self.path, exc) from None
+        with reader:
+            chunks = reader.chunk_iterator(self.chunk_points)
+            while True:
+                try:
+                    points = next(chunks)
+                except StopIteration:
+                    return
+                except Exception as exc:  # a truncated or corrupt chunk
+                    raise _open_error(self.path, exc) from None
+                if len(points) == 0:
+                    return
+                xyz = _coordinates(points, self.scales, self.offsets, self.origin)
+                yield xyz, _times(self.path, points, self.time_name)
 
 
 def write_points(

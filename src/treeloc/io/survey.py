@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from treeloc.errors import InputError
-from treeloc.survey import Survey
+from treeloc.survey import Survey, Trajectory
 
 #: points may stamp up to this far outside the trajectory's span (one scan at 10 Hz)
 TIME_TOLERANCE_S = 0.1
@@ -185,6 +185,22 @@ def load_survey(
     Survey : float64 coordinates relative to ``origin`` (the first trajectory position rounded
         to the metre), points in time order.
     """
+    return load_source(
+        as_source(survey, trajectory, sensor_side, scan_topic=scan_topic, odom_topic=odom_topic,
+                  extrinsic=extrinsic)
+    )  # fmt: skip
+
+
+def as_source(
+    survey: str | Path | SurveySource,
+    trajectory: str | Path | None = None,
+    sensor_side: int | None = None,
+    *,
+    scan_topic: str | None = None,
+    odom_topic: str | None = None,
+    extrinsic: tuple[float, float, float, float, float, float] | None = None,
+) -> SurveySource:
+    """The :class:`SurveySource` of :func:`load_survey`'s arguments."""
     if isinstance(survey, SurveySource):
         src = survey
         if trajectory is not None and src.trajectory is None:
@@ -200,7 +216,7 @@ def load_survey(
             extrinsic,
             sensor_side,
         )
-    return load_source(src)
+    return src
 
 
 def _check_bag_options(src: SurveySource, form: SurveyForm) -> None:
@@ -254,22 +270,13 @@ def load_bag_survey(src: SurveySource):  # type: ignore[no-untyped-def]
 
 def _load_points(src: SurveySource) -> Survey:
     from treeloc.io.clouds import read_point_file
-    from treeloc.io.trajectory import read_trajectory
 
     points_path, traj_path = resolve_survey(src.path, src.trajectory)
-    traj0 = read_trajectory(traj_path, origin=np.zeros(3))
-    origin = np.round(traj0.xyz[0])
-    traj = replace(traj0, xyz=traj0.xyz - origin)
+    traj, origin = survey_trajectory(traj_path)
     xyz, gps_time, _ = read_point_file(points_path, origin=origin)
-    t0, t1 = traj.time[0] - TIME_TOLERANCE_S, traj.time[-1] + TIME_TOLERANCE_S
-    outside = (gps_time < t0) | (gps_time > t1)
-    if outside.any():
-        n = int(outside.sum())
-        raise InputError(
-            points_path,
-            f"{n} of {len(gps_time)} points have GPS times outside the trajectory's span "
-            f"[{traj.time[0]:.3f}, {traj.time[-1]:.3f}] s (from {traj_path.name})",
-        )
+    outside = int(np.count_nonzero(outside_trajectory(gps_time, traj)))
+    if outside:
+        raise outside_error(points_path, outside, len(gps_time), traj, traj_path)
     xyz, gps_time, _ = in_time_order(xyz, gps_time)
     return Survey(
         xyz=xyz,
@@ -278,4 +285,31 @@ def _load_points(src: SurveySource) -> Survey:
         origin=origin,
         sensor_side=1 if src.sensor_side is None else src.sensor_side,
         sources=(str(points_path), str(traj_path)),
+    )
+
+
+def survey_trajectory(traj_path: Path) -> tuple[Trajectory, NDArray[np.float64]]:
+    """A points file's trajectory relative to the survey origin (its first position rounded to
+    the metre), and that origin."""
+    from treeloc.io.trajectory import read_trajectory
+
+    traj0 = read_trajectory(traj_path, origin=np.zeros(3))
+    origin = np.round(traj0.xyz[0])
+    return replace(traj0, xyz=traj0.xyz - origin), origin
+
+
+def outside_trajectory(gps_time: NDArray[np.float64], traj: Trajectory) -> NDArray[np.bool_]:
+    """Which points lie outside the trajectory's span (by more than :data:`TIME_TOLERANCE_S`)."""
+    t0, t1 = traj.time[0] - TIME_TOLERANCE_S, traj.time[-1] + TIME_TOLERANCE_S
+    return (gps_time < t0) | (gps_time > t1)  # type: ignore[no-any-return]
+
+
+def outside_error(
+    points_path: Path, n_outside: int, n_points: int, traj: Trajectory, traj_path: Path
+) -> InputError:
+    """The one-line error of a points file with points outside the trajectory's span."""
+    return InputError(
+        points_path,
+        f"{n_outside} of {n_points} points have GPS times outside the trajectory's span "
+        f"[{traj.time[0]:.3f}, {traj.time[-1]:.3f}] s (from {traj_path.name})",
     )

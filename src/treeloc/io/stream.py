@@ -1,0 +1,152 @@
+"""Surveys read in chunks (a :class:`treeloc.pipeline.PointStream` for every survey form).
+
+:func:`open_stream` reads and checks what a survey needs before its points: the trajectory (a
+points file's ``trajectory.csv``, a bag's poses), the origin, the sensor side where it is given.
+The points then come chunk by chunk from ``chunks()``, each time from the start of the file:
+
+* LAS/LAZ: :class:`treeloc.io.las.LasChunks` (``laspy``'s chunk iterator; lazrs decodes each
+  chunk in parallel where it can), so at most :data:`treeloc.io.las.CHUNK_POINTS` points are
+  decoded at a time;
+* ROS bags: :func:`treeloc.io.bag.iter_bag`, scans placed a few at a time; the sensor side
+  (from the mounting) is known once the first scans are placed;
+* PLY and PCD: read whole (their readers have no chunked form) and handed on in chunks.
+
+The checks are those of :func:`treeloc.io.survey.load_survey`, with the same one-line errors:
+points outside the trajectory's span are counted over the whole file and reported at its end
+(no chunk is handed on after the first such point).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+from numpy.typing import NDArray
+
+from treeloc.errors import InputError
+from treeloc.io.survey import (
+    SurveyForm,
+    SurveySource,
+    _check_bag_options,
+    bag_path,
+    outside_error,
+    outside_trajectory,
+    resolve_survey,
+    survey_form,
+    survey_trajectory,
+)
+from treeloc.survey import Trajectory
+
+Chunk = tuple[NDArray[np.float64], NDArray[np.float64]]
+
+
+class FileStream:
+    """A points file (LAS/LAZ, PLY, PCD) and its trajectory, as a point stream.
+
+    Attributes
+    ----------
+    trajectory : relative to ``origin``. origin : (3,) the first position rounded to the metre.
+    sensor_side : +1 right (default), -1 left. sources : the two files.
+    n_chunks : chunks of a LAS/LAZ file, None for the others.
+    """
+
+    def __init__(self, src: SurveySource, chunk_points: int | None = None) -> None:
+        from treeloc.io.las import CHUNK_POINTS, LasChunks
+
+        self.points_path, self.traj_path = resolve_survey(src.path, src.trajectory)
+        self.trajectory, self.origin = survey_trajectory(self.traj_path)
+        self.sensor_side = 1 if src.sensor_side is None else src.sensor_side
+        self.sources = (str(self.points_path), str(self.traj_path))
+        self.chunk_points = chunk_points or CHUNK_POINTS
+        self._las: LasChunks | None = None
+        self.n_chunks: int | None = None
+        if self.points_path.suffix.lower() in (".las", ".laz"):
+            self._las = LasChunks(self.points_path, self.origin, self.chunk_points)
+            self.n_chunks = len(self._las)
+
+    def _raw(self) -> Iterator[Chunk]:
+        if self._las is not None:
+            yield from self._las
+            return
+        from treeloc.io.clouds import read_point_file
+
+        xyz, t, _ = read_point_file(self.points_path, origin=self.origin)
+        for a in range(0, t.shape[0], self.chunk_points):
+            yield xyz[a : a + self.chunk_points], t[a : a + self.chunk_points]
+
+    def chunks(self) -> Iterator[Chunk]:
+        """The points, ``(xyz (n, 3), gps_time (n,))`` float64 chunks in file order."""
+        n_points = n_outside = 0
+        for xyz, t in self._raw():
+            n_points += t.shape[0]
+            outside = int(np.count_nonzero(outside_trajectory(t, self.trajectory)))
+            n_outside += outside
+            if not n_outside:
+                yield xyz, t
+        if n_outside:
+            raise outside_error(
+                self.points_path, n_outside, n_points, self.trajectory, self.traj_path
+            )
+
+
+class BagStream:
+    """A ROS 1 or ROS 2 bag as a point stream (its poses are read on construction).
+
+    Attributes
+    ----------
+    trajectory : the body's poses relative to ``origin``. origin : (3,).
+    sensor_side : ``--sensor-side`` if given, else the mounting's once the first scans are
+        placed (None before). sources : the bag's files. report : what was found
+        (:class:`treeloc.io.bag.BagReport`), complete after ``chunks()``. n_chunks : None.
+    """
+
+    n_chunks = None
+
+    def __init__(self, src: SurveySource) -> None:
+        from treeloc.io.bag import bag_files
+
+        if src.trajectory is not None:
+            raise InputError(src.path, "a ROS bag holds its own poses; drop -t")
+        self.path = bag_path(src.path)
+        self._options = (src.scan_topic, src.odom_topic, src.extrinsic)
+        self._given_side = src.sensor_side
+        self.sensor_side: int | None = src.sensor_side
+        self.sources = tuple(str(p) for p in bag_files(self.path))
+        self._open = self._start()
+
+    def _start(self) -> Iterator[object]:
+        from treeloc.io.bag import BagStart, iter_bag
+
+        it = iter_bag(self.path, *self._options)
+        start = next(it)
+        assert isinstance(start, BagStart)
+        self.trajectory: Trajectory = start.trajectory
+        self.origin: NDArray[np.float64] = start.origin
+        self.report = start.report
+        return it
+
+    def chunks(self) -> Iterator[Chunk]:
+        """The placed returns, ``(xyz (n, 3), time (n,))`` float64 chunks in the order read."""
+        from treeloc.io.bag import BagChunk
+
+        it, self._open = (self._open or self._start()), None
+        for c in it:
+            assert isinstance(c, BagChunk)
+            if self.sensor_side is None and c.sensor_side is not None:
+                self.sensor_side = c.sensor_side
+            yield c.xyz, c.time
+        if self._given_side is None:
+            self.sensor_side = self.report.sensor_side
+
+
+def open_stream(src: SurveySource, chunk_points: int | None = None) -> FileStream | BagStream:
+    """The survey ``src`` names as a point stream (InputError as :func:`load_survey`).
+
+    ``chunk_points`` sets the chunk size of points files (default
+    :data:`treeloc.io.las.CHUNK_POINTS`); a bag's chunks are its reader's.
+    """
+    form = survey_form(src.path, src.trajectory)
+    _check_bag_options(src, form)
+    if form in (SurveyForm.ROS1_BAG, SurveyForm.ROS2_BAG):
+        return BagStream(src)
+    return FileStream(src, chunk_points)
