@@ -86,6 +86,18 @@ class RowConfig(BaseModel):
         0.35, gt=0, description="a pass's heading stays this close to its median"
     )
     min_speed_m_s: float = Field(0.05, ge=0, description="slower than this counts as standing")
+    stop_min_s: float = Field(
+        1.0,
+        gt=0,
+        description="standing this long is a stop: its points are dropped and the pass is split "
+        "there unless the motion goes on the same way",
+    )
+    join_max_lateral_m: float = Field(
+        1.0,
+        gt=0,
+        description="straight stretches either side of a stop or a wobble are one pass only if "
+        "the path goes on within this distance sideways (else it changed alley mid-row)",
+    )
     min_row_length_m: float = Field(8.0, gt=0, description="shorter straight stretches are dropped")
     path_smoothing_m: float = Field(4.0, gt=0, description="window of the path smoother")
     path_step_m: float = Field(0.25, gt=0, description="spacing of the resampled path")
