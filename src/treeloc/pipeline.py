@@ -110,7 +110,9 @@ def fill_unobserved_slices(f: SliceFeatures, cfg: SliceConfig) -> SliceFeatures:
         return f
     t = np.arange(seen.size)
     unseen_run = np.zeros(seen.size, dtype=np.int64)
-    edges = np.flatnonzero(np.diff(np.concatenate([[1], (~seen).astype(np.int8), [1]]).astype(np.int8)) != 0)
+    edges = np.flatnonzero(
+        np.diff(np.concatenate([[1], (~seen).astype(np.int8), [1]]).astype(np.int8)) != 0
+    )
     for a, b in zip(edges[0::2], edges[1::2], strict=False):
         unseen_run[a:b] = b - a
     fill = ~seen & (unseen_run * f.slice_width_m <= cfg.max_fill_m)
@@ -122,10 +124,19 @@ def fill_unobserved_slices(f: SliceFeatures, cfg: SliceConfig) -> SliceFeatures:
     height[fill] = np.interp(t[fill], t[seen], f.height[seen])
     volume[fill] = np.interp(t[fill], t[seen], f.volume[seen])
     dma = difference_of_moving_averages(volume, seen | fill, cfg)
-    return SliceFeatures(s0_m=f.s0_m, slice_width_m=f.slice_width_m, height=height, volume=volume, dma=dma, n_points=f.n_points)
+    return SliceFeatures(
+        s0_m=f.s0_m,
+        slice_width_m=f.slice_width_m,
+        height=height,
+        volume=volume,
+        dma=dma,
+        n_points=f.n_points,
+    )
 
 
-def process_pass(survey: Survey, row: RowPass, idx: NDArray[np.int64], cfg: TreelocConfig) -> PassResult:
+def process_pass(
+    survey: Survey, row: RowPass, idx: NDArray[np.int64], cfg: TreelocConfig
+) -> PassResult:
     """Stages 1-3 for one pass: row coordinates, ground, band, slices, segmentation."""
     contiguous = idx.size > 0 and int(idx[-1]) - int(idx[0]) + 1 == idx.size
     xyz = survey.xyz[idx[0] : idx[-1] + 1] if contiguous else survey.xyz[idx]  # a view if it can
@@ -140,7 +151,9 @@ def process_pass(survey: Survey, row: RowPass, idx: NDArray[np.int64], cfg: Tree
     band = (lateral > cfg.rows.band_near_m) & (lateral < cfg.rows.band_far_factor * offset)
     band &= (s >= 0.0) & (s <= row.length_m)
     # 2. Slices of 0.2 m: max height, occupied-voxel volume, difference of moving averages.
-    features = compute_slices(s[band], lateral[band], height[band], cfg.slices, s_range=(0.0, row.length_m))
+    features = compute_slices(
+        s[band], lateral[band], height[band], cfg.slices, s_range=(0.0, row.length_m)
+    )
     features = fill_unobserved_slices(features, cfg.slices)
     # 3. Explicit-duration HSMM segmentation into tree / gap / boundary / small tree.
     segmentation = segment_row(features, cfg.segmentation)
@@ -207,16 +220,49 @@ def pass_trees(
     }
 
 
-def build_tree_table(per_pass: list[dict[str, NDArray[np.generic] | list[NDArray[np.float64]]]], rows: list[int]) -> TreeTable:
+def build_tree_table(
+    per_pass: list[dict[str, NDArray[np.generic] | list[NDArray[np.float64]]]], rows: list[int]
+) -> TreeTable:
     """Concatenate the passes' trees into one table with ids in (row, index) order."""
-    cols = ("x", "y", "s_m", "width", "height", "volume", "n_points", "small", "time", "slice_start", "slice_stop")
-    dtypes = {"n_points": np.int64, "small": np.bool_, "slice_start": np.int64, "slice_stop": np.int64}
+    cols = (
+        "x",
+        "y",
+        "s_m",
+        "width",
+        "height",
+        "volume",
+        "n_points",
+        "small",
+        "time",
+        "slice_start",
+        "slice_stop",
+    )
+    dtypes = {
+        "n_points": np.int64,
+        "small": np.bool_,
+        "slice_start": np.int64,
+        "slice_stop": np.int64,
+    }
     out: dict[str, NDArray[np.generic]] = {}
     for c in cols:
         parts = [np.asarray(d[c]) for d in per_pass]
-        out[c] = np.concatenate(parts).astype(dtypes.get(c, np.float64)) if parts else np.empty(0, dtypes.get(c, np.float64))
-    row_id = np.concatenate([np.full(len(d["x"]), r, dtype=np.int64) for d, r in zip(per_pass, rows, strict=True)]) if per_pass else np.empty(0, np.int64)
-    index = np.concatenate([np.arange(len(d["x"]), dtype=np.int64) for d in per_pass]) if per_pass else np.empty(0, np.int64)
+        out[c] = (
+            np.concatenate(parts).astype(dtypes.get(c, np.float64))
+            if parts
+            else np.empty(0, dtypes.get(c, np.float64))
+        )
+    row_id = (
+        np.concatenate(
+            [np.full(len(d["x"]), r, dtype=np.int64) for d, r in zip(per_pass, rows, strict=True)]
+        )
+        if per_pass
+        else np.empty(0, np.int64)
+    )
+    index = (
+        np.concatenate([np.arange(len(d["x"]), dtype=np.int64) for d in per_pass])
+        if per_pass
+        else np.empty(0, np.int64)
+    )
     heights: list[NDArray[np.float64]] = [h for d in per_pass for h in d["heights"]]  # type: ignore[union-attr]
     volumes: list[NDArray[np.float64]] = [v for d in per_pass for v in d["volumes"]]  # type: ignore[union-attr]
     return TreeTable(
@@ -229,7 +275,9 @@ def build_tree_table(per_pass: list[dict[str, NDArray[np.generic] | list[NDArray
     )
 
 
-def map_survey(survey: Survey, cfg: TreelocConfig | None = None, progress: Progress | None = None) -> SurveyTrees:
+def map_survey(
+    survey: Survey, cfg: TreelocConfig | None = None, progress: Progress | None = None
+) -> SurveyTrees:
     """Survey -> trees: the whole mapping pipeline (paper 3.1-3.2).
 
     Parameters
