@@ -15,7 +15,6 @@ angles of ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (:func:`rpy_from_quaternions`).
 
 from __future__ import annotations
 
-import io
 import re
 from pathlib import Path
 
@@ -91,14 +90,14 @@ def _delimiter(header: str) -> str:
 
 
 def _loadtxt(
-    path: Path, body: str, delimiter: str | None, comments: str | None
+    path: Path, body: list[str], delimiter: str | None, comments: str | None
 ) -> NDArray[np.float64]:
-    if not body.strip():
+    if not any(line.strip() for line in body):
         return np.empty((0, 0))
     try:
-        return np.loadtxt(
-            io.StringIO(body), delimiter=delimiter, comments=comments, ndmin=2, dtype=np.float64
-        )
+        # The lines as they are: joining them into one text for a StringIO (4 bytes a character)
+        # would hold several copies of a long trajectory at once.
+        return np.loadtxt(body, delimiter=delimiter, comments=comments, ndmin=2, dtype=np.float64)
     except ValueError as exc:
         msg = str(exc).splitlines()[0]
         changed = re.search(r"columns changed from (\d+) to (\d+) at row (\d+)", msg)
@@ -156,7 +155,7 @@ def read_trajectory(path: str | Path, origin: NDArray[np.float64] | None = None)
                 f"(time,x,y,...) nor a TUM file (timestamp tx ty tz qx qy qz qw)",
             )
         delim = "," if "," in lines[first] else None
-        data = _loadtxt(path, "\n".join(lines[first:]), delim, "#")
+        data = _loadtxt(path, lines[first:], delim, "#")
         if data.shape[1] != TUM_FIELDS:
             raise InputError(path, f"TUM rows need {TUM_FIELDS} numbers, some have {data.shape[1]}")
         t, xyz, quat = data[:, 0], data[:, 1:4], data[:, 4:8]
@@ -181,7 +180,7 @@ def _read_csv(path: Path, lines: list[str], first: int, origin: NDArray[np.float
             f"missing column(s) {', '.join(missing)} (need time,x,y and yaw, or time,x,y and "
             f"qx,qy,qz,qw; header: {','.join(header)})",
         )
-    data = _loadtxt(path, "\n".join(lines[first + 1 :]), delim, None)
+    data = _loadtxt(path, lines[first + 1 :], delim, None)
     if data.size == 0:
         raise InputError(path, "needs at least two poses")
     if data.shape[1] != len(header):
