@@ -26,7 +26,7 @@ from pathlib import Path
 
 #: stages of the profile: (label, module file suffix, function name); cumulative seconds
 STAGES = (
-    ("read LAZ (laspy + lazrs)", "io/las.py", "read_points"),
+    ("read LAZ (laspy + lazrs)", "io/las.py", "read_points|__iter__"),
     ("read trajectory CSV", "io/trajectory.py", "read_trajectory"),
     ("rows: find passes", "treeloc/rows.py", "find_row_passes"),
     ("rows: points of each pass", "treeloc/rows.py", "pass_point_indices|pass_points"),

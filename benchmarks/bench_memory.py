@@ -8,8 +8,11 @@ LAZ is written chunk by chunk with ``laspy`` (never more than one copy's coordin
 and the trajectory CSV beside it. Each size is then mapped by ``treeloc map`` in a fresh
 process under ``/usr/bin/time -v`` (peak RSS = its "Maximum resident set size"; wall clock).
 Every copy is the same survey, so the map of ``k`` copies must hold ``k`` times the trees and
-row passes of one (checked and printed). With ``--in-memory`` the smallest sizes are also mapped
-the old way (``map_survey(load_survey(...))``, the whole survey in memory) for comparison.
+row passes of one (checked and printed). The poses (the trajectory, read first, and the row
+passes found on it) grow with the survey's duration, not its points: a fresh process that only
+imports what ``treeloc map`` imports, reads the trajectory and finds the passes gives that share
+("poses GB"). With ``--in-memory`` the two smallest sizes are also mapped the old way
+(``map_survey(load_survey(...))``, the whole survey in memory) for comparison.
 
 Run: ``NUMBA_CACHE_DIR=/tmp/numba_cache python benchmarks/bench_memory.py [--sizes 10,30,100]
 [--work DIR] [--in-memory]``; sizes in millions of points (rounded up to whole copies).
@@ -40,6 +43,16 @@ from treeloc.io.survey import load_survey
 from treeloc.pipeline import map_survey
 r = map_survey(load_survey(sys.argv[1]))
 print(len(r.trees), len(r.passes), r.n_points, time.perf_counter() - t0)
+"""
+
+POSES_ONLY = """
+import sys
+from treeloc.config import TreelocConfig
+from treeloc.io.stream import open_stream
+from treeloc.rows import find_row_passes
+import treeloc.app, treeloc.io.mapfile, treeloc.pipeline, treeloc._rows_kernels, scipy.spatial
+stream = open_stream(sys.argv[1])
+print(len(stream.trajectory), len(find_row_passes(stream.trajectory, TreelocConfig().rows)))
 """
 
 
@@ -171,14 +184,19 @@ def main() -> None:
             rss, wall, out = timed_run([*cmd, "--overwrite"], work / "time.log")
             found = re.search(r"(\d+) trees \((\d+) small\) in (\d+) row passes", out)
             trees, passes = (int(found.group(1)), int(found.group(3))) if found else (-1, -1)
-            rows.append((copies, n, size_gb, rss, wall, trees, passes, _load()))
+            rows.append((copies, n, size_gb, rss, wall, trees, passes, 0.0, _load()))
             print(
                 f"  {copies:3d} copies {n / 1e6:7.1f} M points ({size_gb:.2f} GB LAZ): peak RSS "
                 f"{rss:5.2f} GB, wall {wall:7.1f} s ({n / wall / 1e6:.2f} M points/s), "
                 f"{trees} trees in {passes} passes; load {rows[-1][-1]}",
                 flush=True,
             )
-            if args.in_memory and copies in ([1, *copies_list][:2]):
+            poses_rss, _, _ = timed_run(
+                [sys.executable, "-c", POSES_ONLY, str(folder)], work / "time.log"
+            )
+            rows[-1] = (*rows[-1][:-1], poses_rss, rows[-1][-1])
+            print(f"      poses only (trajectory + row passes): peak RSS {poses_rss:5.2f} GB")
+            if args.in_memory and copies in sorted({1, *copies_list})[:2]:
                 rss_m, wall_m, out_m = timed_run(
                     [sys.executable, "-c", IN_MEMORY, str(folder)], work / "time.log"
                 )
@@ -189,18 +207,25 @@ def main() -> None:
                 )
     one = rows[0]
     print(f"\nmachine: {_machine()}")
-    print("copies  M points  LAZ GB  peak RSS GB  wall s  trees (= copies x one?)  passes")
-    for copies, n, size_gb, rss, wall, trees, passes, _ in rows:
+    print(
+        "copies  M points  LAZ GB  peak RSS GB  poses GB  wall s  trees (= copies x one?)  passes"
+    )
+    for copies, n, size_gb, rss, wall, trees, passes, poses, _ in rows:
         same = trees == copies * one[5] and passes == copies * one[6]
         print(
-            f"{copies:6d}  {n / 1e6:8.1f}  {size_gb:6.2f}  {rss:11.2f}  {wall:6.0f}  "
+            f"{copies:6d}  {n / 1e6:8.1f}  {size_gb:6.2f}  {rss:11.2f}  {poses:8.2f}  {wall:6.0f}  "
             f"{trees:6d} ({'yes' if same else 'NO'})          {passes}"
         )
     if len(rows) > 1:
         n = np.array([r[1] for r in rows]) / 1e6
         rss = np.array([r[3] for r in rows]) * 1e3
+        poses = np.array([r[7] for r in rows]) * 1e3
         slope = float(np.polyfit(n, rss, 1)[0])
-        print(f"peak RSS slope: {slope:+.2f} MB per million points (flat: ~0)")
+        rest = float(np.polyfit(n, rss - poses, 1)[0])
+        print(
+            f"peak RSS slope: {slope:+.2f} MB per million points; peak RSS minus the poses' "
+            f"{rest:+.2f} MB per million points (flat: ~0)"
+        )
     big = rows[-1]
     verdict = "met" if big[1] >= 100e6 and big[3] < 3.0 else "see sizes"
     print(

@@ -69,7 +69,7 @@ def in_memory(laz: Path) -> SurveyTrees:
 def test_laz_stream_maps_the_same_trees(
     laz: Path, in_memory: SurveyTrees, chunk_points: int
 ) -> None:
-    stream = open_stream(SurveySource(laz), chunk_points=chunk_points)
+    stream = open_stream(laz, chunk_points=chunk_points)
     assert isinstance(stream, FileStream) and stream.n_chunks == -(
         -in_memory.n_points // chunk_points
     )

@@ -7,6 +7,7 @@ The public API, loaded lazily (``import treeloc as tl`` costs no numba import)::
 
     tl.load_survey(path)                 # a survey from files            (treeloc.io.survey)
     tl.map_survey(survey, cfg)           # survey -> trees                (treeloc.pipeline)
+    tl.map_survey_stream(tl.open_stream(path), cfg)  # the same, read in chunks (memory: a pass)
     tl.TreeMap.from_survey_trees(result) # trees -> a map                 (treeloc.treemap)
     tl.read_map(path), tl.write_map(path, tree_map)                     # (treeloc.io.mapfile)
     tl.localise_trees(tree_map, query)   # match a query's trees to a map (treeloc.localise)
@@ -24,6 +25,8 @@ __version__ = "0.2.0.dev0"
 _EXPORTS = {
     "load_survey": "treeloc.io.survey",
     "map_survey": "treeloc.pipeline",
+    "map_survey_stream": "treeloc.pipeline",
+    "open_stream": "treeloc.io.stream",
     "SurveyTrees": "treeloc.pipeline",
     "TreeMap": "treeloc.treemap",
     "TreeTable": "treeloc.treemap",
@@ -61,6 +64,8 @@ __all__ = [
     "localise",
     "localise_trees",
     "map_survey",
+    "map_survey_stream",
+    "open_stream",
     "read_map",
     "self_calibrate",
     "write_map",
@@ -70,10 +75,11 @@ if TYPE_CHECKING:
     from treeloc.calibration import self_calibrate
     from treeloc.config import Direction, Mode, MotionModel, TreelocConfig, load_config
     from treeloc.io.mapfile import read_map, write_map
+    from treeloc.io.stream import open_stream
     from treeloc.io.survey import load_survey
     from treeloc.likelihood import MatchLikelihood
     from treeloc.localise import Matches, OnlineLocaliser, localise, localise_trees
-    from treeloc.pipeline import SurveyTrees, map_survey
+    from treeloc.pipeline import SurveyTrees, map_survey, map_survey_stream
     from treeloc.signatures import Signatures
     from treeloc.treemap import TreeMap, TreeTable
 

@@ -71,7 +71,6 @@ def run_map(
     from treeloc.io.mapfile import write_map
     from treeloc.io.provenance import run_record
     from treeloc.io.stream import open_stream
-    from treeloc.io.survey import as_source
     from treeloc.pipeline import map_survey_stream
     from treeloc.treemap import TreeMap
 
@@ -80,7 +79,7 @@ def run_map(
     cfg = load_config(config, overrides)
     t0 = time.perf_counter()
     # Streamed: each row pass is mapped once its points are read (memory bounded by a pass).
-    result = map_survey_stream(open_stream(as_source(survey, trajectory, sensor_side)), cfg, progress)
+    result = map_survey_stream(open_stream(survey, trajectory, sensor_side), cfg, progress)
     s = result.survey
     t_read = result.timings["read"]
     provenance = run_record(

@@ -19,6 +19,7 @@ points outside the trajectory's span are counted over the whole file and reporte
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,6 +29,7 @@ from treeloc.io.survey import (
     SurveyForm,
     SurveySource,
     _check_bag_options,
+    as_source,
     bag_path,
     outside_error,
     outside_trajectory,
@@ -139,12 +141,27 @@ class BagStream:
             self.sensor_side = self.report.sensor_side
 
 
-def open_stream(src: SurveySource, chunk_points: int | None = None) -> FileStream | BagStream:
-    """The survey ``src`` names as a point stream (InputError as :func:`load_survey`).
+def open_stream(
+    survey: str | Path | SurveySource,
+    trajectory: str | Path | None = None,
+    sensor_side: int | None = None,
+    *,
+    chunk_points: int | None = None,
+) -> FileStream | BagStream:
+    """A survey in any form as a point stream, for :func:`treeloc.pipeline.map_survey_stream`.
 
-    ``chunk_points`` sets the chunk size of points files (default
-    :data:`treeloc.io.las.CHUNK_POINTS`); a bag's chunks are its reader's.
+    Parameters
+    ----------
+    survey, trajectory, sensor_side : as :func:`treeloc.io.survey.load_survey` takes them.
+    chunk_points : points per chunk of a points file (default
+        :data:`treeloc.io.las.CHUNK_POINTS`); a bag's chunks are its reader's.
+
+    Raises
+    ------
+    InputError : as :func:`treeloc.io.survey.load_survey` (the trajectory, the header, the bag's
+        poses here; the points' problems while the chunks are read).
     """
+    src = as_source(survey, trajectory, sensor_side)
     form = survey_form(src.path, src.trajectory)
     _check_bag_options(src, form)
     if form in (SurveyForm.ROS1_BAG, SurveyForm.ROS2_BAG):
