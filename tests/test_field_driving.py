@@ -21,14 +21,16 @@ from treeloc.simulate import OrchardConfig, Scenario, simulate, write_survey
 from treeloc.simulate.frames import FrameTransform
 
 runner = CliRunner()
-# A small orchard whose rows are long enough (20 positions) for the two sides of a line to be
-# told apart without the gear: on 10-position rows a side read forwards and the other side read
-# backwards are near twins, and "direction unknown" is a coin toss there.
+# A small orchard whose rows are long enough for the two sides of a line to be told apart
+# without the gear: on very short rows one side read forwards and the other side read backwards
+# are near twins, and with the direction unknown the localiser cannot choose between them.
+# Scan rate: at the --small default (6 Hz) the segmentation itself degrades.
 ORCHARD = OrchardConfig(n_lines=4, n_positions=20)
 ORCHARD_SEED = 4
 RATE_HZ = 10.0
-#: a detection is of the truth tree whose trunk is nearest, within this (trunk estimates of
-#: this orchard are off by up to 2.1 m where the lowest canopy hides the trunk)
+#: a detection is of the truth tree whose trunk is nearest, within this: less than half a tree
+#: spacing, and tolerant of the trunk estimate where the lowest canopy hides the trunk (the
+#: trunk estimate is not what these tests are about)
 TRUTH_RADIUS_M = 2.5
 
 
@@ -64,7 +66,8 @@ def _map_trees(gpkg: Path, tmp: Path) -> dict[str, np.ndarray]:
     of its row pass (ROWS.csv): a time inside the pass that saw it."""
     trees_csv, rows_csv = tmp / f"{gpkg.stem}-trees.csv", tmp / f"{gpkg.stem}-rows.csv"
     res = runner.invoke(
-        app, ["export", str(gpkg), "--trees", str(trees_csv), "--rows", str(rows_csv)]
+        app,
+        ["export", str(gpkg), "--trees", str(trees_csv), "--rows", str(rows_csv), "--overwrite"],
     )
     assert res.exit_code == 0, res.output
     trees, rows = _matches(trees_csv), _matches(rows_csv)
@@ -237,11 +240,15 @@ def test_lidar_on_the_left_maps_with_the_same_recall(
     assert sorted(zip(pl["line"], pl["side"], strict=True)) == sorted(
         zip(pr["line"], pr["side"], strict=True)
     )
-    # mapped as if the LiDAR looked right, the band holds no line of trees
+    # mapped as if the LiDAR looked right, the band holds no line of trees (and a map without
+    # trees is refused, saying which side to try)
     res = runner.invoke(app, ["map", str(left), "-o", str(tmp_path / "wrong.gpkg"), "--quiet"])
-    assert res.exit_code == 0, res.output
-    n_wrong = len(_map_trees(tmp_path / "wrong.gpkg", tmp_path)["x"])
-    assert n_wrong < 0.2 * len(_map_trees(tmp_path / "left.gpkg", tmp_path)["x"])
+    if res.exit_code == 2:
+        assert "--sensor-side left" in res.output and not (tmp_path / "wrong.gpkg").exists()
+    else:
+        assert res.exit_code == 0, res.output
+        n_wrong = len(_map_trees(tmp_path / "wrong.gpkg", tmp_path)["x"])
+        assert n_wrong < 0.2 * len(_map_trees(tmp_path / "left.gpkg", tmp_path)["x"])
 
 
 def test_simulate_cli_sensor_side(tmp_path: Path) -> None:

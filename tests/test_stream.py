@@ -248,6 +248,14 @@ def _bad_laz(folder: Path, what: str) -> Path:
         xyz, t, origin = read_points(bad)
         t[-1] += 1000.0
         write_points(bad, xyz, t, origin)
+    elif what == "far":  # the last point lies 5 km off the route (a header or frame error)
+        xyz, t, origin = read_points(bad)
+        xyz[-1, 0] += 5000.0
+        write_points(bad, xyz, t, origin)
+    elif what == "nan_time":
+        xyz, t, origin = read_points(bad)
+        t[-1] = np.nan
+        write_points(bad, xyz, t, origin)
     elif what == "not_las":
         bad.write_bytes(b"this is not a point cloud")
     elif what == "truncated":
@@ -262,31 +270,34 @@ def _bad_laz(folder: Path, what: str) -> Path:
     ("what", "needle"),
     [
         ("outside", "outside the trajectory's span"),
-        ("not_las", "not a readable LAS/LAZ"),
-        ("truncated", "not a readable LAS/LAZ"),
+        ("far", "from the trajectory in trajectory.csv"),
+        ("nan_time", "GPS time holds NaN or inf"),
+        ("not_las", "not a LAS/LAZ file"),
+        ("truncated", "truncated or incomplete file"),
         ("no_points", "holds no points"),
     ],
 )
 def test_cli_map_bad_points_is_one_line_and_writes_nothing(
-    laz: Path, tmp_path: Path, what: str, needle: str
+    laz: Path, tmp_path: Path, what: str, needle: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     import shutil
 
+    from treeloc.io import las
+
+    monkeypatch.setattr(las, "CHUNK_POINTS", 5000)  # many chunks: the problem is in the last
     folder = tmp_path / "s"
     shutil.copytree(laz, folder)
     bad = _bad_laz(folder, what)
-    if what == "outside":  # the in-memory reader says the same
-        with pytest.raises(InputError) as info:
-            load_survey(folder)
-        in_memory_message = str(info.value)
+    with pytest.raises(InputError) as info:  # the in-memory reader says the same
+        load_survey(folder)
+    in_memory_message = str(info.value)
     out = tmp_path / "m.gpkg"
     res = CliRunner().invoke(app, ["map", str(folder), "-o", str(out), "--quiet"])
     assert res.exit_code == 2, res.output
     line = res.output.strip()
     assert line.startswith("treeloc: error:") and needle in line and str(bad) in line
     assert "\n" not in line and not out.exists() and list(tmp_path.glob("m.gpkg*")) == []
-    if what == "outside":
-        assert line == f"treeloc: error: {in_memory_message}"
+    assert line == f"treeloc: error: {in_memory_message}"
 
 
 def test_cli_map_is_the_streamed_map(laz: Path, in_memory: SurveyTrees, tmp_path: Path) -> None:

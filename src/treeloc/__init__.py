@@ -12,7 +12,11 @@ The public API, loaded lazily (``import treeloc as tl`` costs no numba import)::
     tl.read_map(path), tl.write_map(path, tree_map)                     # (treeloc.io.mapfile)
     tl.localise_trees(tree_map, query)   # match a query's trees to a map (treeloc.localise)
     tl.OnlineLocaliser(...)              # one observation at a time      (treeloc.localise)
+    tl.survey_turns(query)               # the turn into each new row pass (treeloc.localise)
     tl.load_config(path)                 # settings                       (treeloc.config)
+    tl.associate_plants(trees, rows)     # per-side trees -> plants       (treeloc.plants)
+    tl.update_inventory(map, query, m, id) # history, missing, new trees  (treeloc.inventory)
+    tl.read_history(path, plant_id)      # one plant's observations       (treeloc.io.mapfile)
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ _EXPORTS = {
     "localise": "treeloc.localise",
     "Matches": "treeloc.localise",
     "OnlineLocaliser": "treeloc.localise",
+    "survey_turns": "treeloc.localise",
     "load_config": "treeloc.config",
     "TreelocConfig": "treeloc.config",
     "Mode": "treeloc.config",
@@ -44,6 +49,12 @@ _EXPORTS = {
     "Signatures": "treeloc.signatures",
     "MatchLikelihood": "treeloc.likelihood",
     "self_calibrate": "treeloc.calibration",
+    "platform_poses": "treeloc.pose",
+    "Poses": "treeloc.pose",
+    "associate_plants": "treeloc.plants",
+    "PlantTable": "treeloc.plants",
+    "update_inventory": "treeloc.inventory",
+    "read_history": "treeloc.io.mapfile",
 }
 
 __all__ = [
@@ -53,12 +64,15 @@ __all__ = [
     "Mode",
     "MotionModel",
     "OnlineLocaliser",
+    "Poses",
+    "PlantTable",
     "Signatures",
     "SurveyTrees",
     "TreeMap",
     "TreeTable",
     "TreelocConfig",
     "__version__",
+    "associate_plants",
     "load_config",
     "load_survey",
     "localise",
@@ -66,20 +80,27 @@ __all__ = [
     "map_survey",
     "map_survey_stream",
     "open_stream",
+    "platform_poses",
+    "read_history",
     "read_map",
     "self_calibrate",
+    "survey_turns",
+    "update_inventory",
     "write_map",
 ]
 
 if TYPE_CHECKING:
     from treeloc.calibration import self_calibrate
     from treeloc.config import Direction, Mode, MotionModel, TreelocConfig, load_config
-    from treeloc.io.mapfile import read_map, write_map
+    from treeloc.inventory import update_inventory
+    from treeloc.io.mapfile import read_history, read_map, write_map
     from treeloc.io.stream import open_stream
     from treeloc.io.survey import load_survey
     from treeloc.likelihood import MatchLikelihood
-    from treeloc.localise import Matches, OnlineLocaliser, localise, localise_trees
+    from treeloc.localise import Matches, OnlineLocaliser, localise, localise_trees, survey_turns
     from treeloc.pipeline import SurveyTrees, map_survey, map_survey_stream
+    from treeloc.plants import PlantTable, associate_plants
+    from treeloc.pose import Poses, platform_poses
     from treeloc.signatures import Signatures
     from treeloc.treemap import TreeMap, TreeTable
 

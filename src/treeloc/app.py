@@ -13,9 +13,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from treeloc.config import Direction, DirectionModel, Mode, MotionModel, TreelocConfig, load_config
+from treeloc.config import (
+    Direction,
+    DirectionModel,
+    Mode,
+    MotionModel,
+    Transitions,
+    TreelocConfig,
+    load_config,
+)
 from treeloc.errors import InputError
-from treeloc.io.atomic import atomic_paths, check_output, run_json_path
+from treeloc.io.atomic import atomic_paths, check_output, run_json_path, with_run_json, write_all
 
 #: a ``progress(iterable, label, total)`` wrapper (a progress bar), or None
 Progress = Any
@@ -52,6 +60,7 @@ class MapSummary:
             f"passes from {self.n_points:,} points; {self.seconds:.1f} s (read {self.read_seconds:.1f} s)"
         )
 
+
 if TYPE_CHECKING:
     from treeloc.io.survey import SurveySource
 
@@ -71,6 +80,7 @@ def run_map(
     from treeloc.io.mapfile import write_map
     from treeloc.io.provenance import run_record
     from treeloc.io.stream import open_stream
+    from treeloc.io.validate import no_trees_error
     from treeloc.pipeline import map_survey_stream
     from treeloc.treemap import TreeMap
 
@@ -82,6 +92,8 @@ def run_map(
     result = map_survey_stream(open_stream(survey, trajectory, sensor_side), cfg, progress)
     s = result.survey
     t_read = result.timings["read"]
+    if len(result.trees) == 0:
+        raise no_trees_error(s, result, cfg, "map")  # an empty map is never a success
     provenance = run_record(
         "map",
         inputs=s.sources,
@@ -90,12 +102,30 @@ def run_map(
         likelihood_source="default",
     )
     provenance.pop("command")
-    tree_map = TreeMap.from_survey_trees(result, provenance, crs=crs)
+    survey_row = _survey_info(provenance["inputs"])
+    tree_map = TreeMap.from_survey_trees(result, provenance, crs=crs, survey=survey_row)
     write_map(output, tree_map, overwrite=overwrite)
     return MapSummary(
         output, len(result.trees), int(result.trees.small.sum()), len(result.passes),
         result.n_points, time.perf_counter() - t0, t_read,
     )  # fmt: skip
+
+
+def _utc_now() -> str:
+    """Now, as the GeoPackage DATETIME ``YYYY-MM-DDTHH:MM:SS.sssZ``."""
+    t = time.time()
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t)) + f".{int(t % 1 * 1000):03d}Z"
+
+
+def _survey_info(inputs: list[dict[str, Any]]) -> dict[str, Any]:
+    """A survey's identity for the map's surveys table: when, the checksums of its files."""
+    from treeloc.io.mapfile import survey_fingerprint
+
+    return {
+        "recorded_utc": _utc_now(),
+        "fingerprint": survey_fingerprint(inputs),
+        "inputs": json.dumps(inputs),
+    }
 
 
 def query_config(tree_map: Any, config: Path | None, overrides: list[str] | None) -> TreelocConfig:
@@ -120,13 +150,20 @@ class LocaliseSummary:
     direction: Direction
     n_confident: int
     seconds: float
+    poses: Path | None = None
+    n_poses: int = 0
+    median_std_m: float = float("nan")
 
     def __str__(self) -> str:
-        return (
+        text = (
             f"{self.output}: {self.n_trees} trees in {self.n_passes} passes matched to "
             f"{self.n_map_trees} map trees ({self.mode.value}, direction {self.direction.value}); "
             f"{self.n_confident} with probability > 0.9; {self.seconds:.1f} s"
         )
+        if self.poses is not None:
+            text += (f"\n{self.poses}: {self.n_poses} poses in the map's frame "
+                     f"(median std_m {self.median_std_m:.2f} m)")  # fmt: skip
+        return text
 
 
 def run_localise(
@@ -143,26 +180,47 @@ def run_localise(
     progress: Progress = None,
     model: MotionModel = MotionModel.MIRRORED,
     overrides: list[str] | None = None,
+    poses: Path | None = None,
+    transitions: Transitions | None = None,
 ) -> LocaliseSummary:
-    """``treeloc localise``: segment the query survey, match its trees to the map, write MATCHES.csv."""
+    """``treeloc localise``: segment the query survey, match its trees to the map, write MATCHES.csv.
+
+    With ``poses``, also the vehicle's poses in the map's frame (POSES.csv, :mod:`treeloc.pose`),
+    written together with MATCHES.csv: all outputs or none.
+    """
     import numpy as np
 
-    from treeloc.io.export import MATCHES_COLUMNS, write_csv
+    from treeloc.io.export import MATCHES_COLUMNS, csv_text
     from treeloc.io.mapfile import read_map
     from treeloc.io.provenance import run_record
     from treeloc.io.survey import load_survey
+    from treeloc.io.validate import no_trees_error
     from treeloc.localise import localise_trees
     from treeloc.pipeline import map_survey
 
     mode, direction, model = Mode(mode), Direction(direction), MotionModel(model)
-    outputs = [output, run_json_path(output)]
-    for o in outputs:
-        check_output(o, overwrite)
+    outputs = with_run_json(output, overwrite)  # checked; `-o -` (stdout): no run.json
+    if poses is not None:
+        pose_outputs = with_run_json(poses, overwrite)
+        if {Path(o).resolve() for o in pose_outputs} & {Path(o).resolve() for o in outputs}:
+            raise InputError(poses, "--poses must differ from -o")
+        outputs = outputs + pose_outputs
     t0 = time.perf_counter()
     tree_map = read_map(map_path)
+    if tree_map.n_trees == 0:
+        raise InputError(map_path, "the map holds no trees")
     cfg = query_config(tree_map, config, overrides)
+    if start_row is not None:
+        from treeloc.localise import _start_row_prior
+
+        _start_row_prior(tree_map, start_row)  # an unknown row fails before the survey is read
     s = load_survey(survey, trajectory, sensor_side=sensor_side)
     result = map_survey(s, cfg, progress)
+    if transitions is not None:  # --transitions wins over the config
+        loc_cfg = cfg.localisation.model_copy(update={"transitions": Transitions(transitions)})
+        cfg = cfg.model_copy(update={"localisation": loc_cfg})
+    if len(result.trees) == 0:
+        raise no_trees_error(s, result, cfg, "localisation")
     matches = localise_trees(tree_map, result, mode, direction, model, start_row, cfg.localisation)
     t = result.trees
     mt = tree_map.trees
@@ -174,6 +232,7 @@ def run_localise(
         "y": t.y + s.origin[1],
         "width": t.width,
         "tree_id": mt.tree_id[matches.tree],
+        "plant_id": mt.plant_id[matches.tree],
         "probability": matches.probability,
         "map_row_id": mt.row_id[matches.tree],
         "map_index": mt.index[matches.tree],
@@ -185,14 +244,25 @@ def run_localise(
         mode=mode.value,
         direction=direction.value,
         model=model.value,
+        transitions=cfg.localisation.transitions.value,
         start_row=start_row,
     )
-    with atomic_paths(outputs, overwrite) as (tmp_csv, tmp_run):
-        write_csv(tmp_csv, MATCHES_COLUMNS, columns, overwrite=True)
-        tmp_run.write_text(json.dumps(record, indent=1))
+    estimate = None
+    contents = [csv_text(MATCHES_COLUMNS, columns), json.dumps(record, indent=1)]
+    contents = contents[: 2 if run_json_path(output) in outputs else 1]
+    if poses is not None:
+        from treeloc.pose import POSES_COLUMNS, platform_poses
+
+        estimate = platform_poses(tree_map, result, matches, cfg.pose)
+        contents.append(csv_text(POSES_COLUMNS, estimate.poses.columns()))
+        if run_json_path(poses) in outputs:
+            contents.append(json.dumps({**record, "matches": str(output)}, indent=1))
+    write_all(list(zip(outputs, contents, strict=True)), overwrite)
+    n_poses = 0 if estimate is None else len(estimate.poses)
+    std = float(np.median(estimate.poses.std_m)) if estimate is not None and n_poses else np.nan
     return LocaliseSummary(
         output, len(t), len(result.passes), tree_map.n_trees, mode, direction,
-        int((matches.probability > 0.9).sum()), time.perf_counter() - t0,
+        int((matches.probability > 0.9).sum()), time.perf_counter() - t0, poses, n_poses, std,
     )  # fmt: skip
 
 
@@ -217,6 +287,7 @@ def run_calibrate(
     from treeloc.likelihood import calibrate
     from treeloc.pipeline import map_survey
 
+    check_output(map_path, overwrite=True)  # replaced in place: a writable regular file
     tree_map = read_map(map_path)
     cfg = query_config(tree_map, config, overrides)
     sigs, row_starts = tree_map.height_signature, tree_map.row_starts
@@ -240,7 +311,9 @@ def run_calibrate(
                 )  # fmt: skip
                 methods.add(f"HMM smoother, p >= {cfg.self_calibration.smoother_min_probability}")
             except ValueError as exc:
-                raise InputError(getattr(sv, "path", sv), f"cannot self-calibrate ({exc})") from None
+                raise InputError(
+                    getattr(sv, "path", sv), f"cannot self-calibrate ({exc})"
+                ) from None
         same.append(sc.same_diffs)
     lik = calibrate(np.concatenate(same), cfg=cfg.calibration)
     pairs = sum(int(x.size) for x in same)
@@ -279,6 +352,136 @@ def config_text(map_path: Path | None = None, fmt: str = "yaml", config: Path | 
     return str(yaml.safe_dump(data, sort_keys=False, default_flow_style=False))
 
 
+@dataclass(frozen=True)
+class UpdateSummary:
+    """What ``treeloc update`` did."""
+
+    map_path: Path
+    survey_id: int
+    n_observed: int
+    n_recorded: int
+    n_missing: int
+    n_new: int
+    n_localised_passes: int
+    n_passes: int
+    forced: bool
+    seconds: float
+
+    @property
+    def n_trees(self) -> int:
+        """Trees the survey observed (``batch update``'s count)."""
+        return self.n_observed
+
+    def __str__(self) -> str:
+        again = " (recorded again, --force)" if self.forced else ""
+        return (
+            f"{self.map_path}: survey {self.survey_id}{again}: {self.n_observed} trees observed in "
+            f"{self.n_passes} passes ({self.n_localised_passes} tied to the map), {self.n_recorded} "
+            f"recorded in the history; {self.n_missing} plants missing, {self.n_new} new; "
+            f"{self.seconds:.1f} s"
+        )
+
+
+def run_update(
+    map_path: Path,
+    survey: Any,
+    changes: Path | None = None,
+    trajectory: Path | None = None,
+    force: bool = False,
+    config: Path | None = None,
+    sensor_side: int | None = None,
+    overwrite: bool = False,
+    progress: Progress = None,
+    overrides: list[str] | None = None,
+) -> UpdateSummary:
+    """``treeloc update``: localise a survey against the map (offline, mirrored model, gear
+    known), record its observations in the map's history and the changes it saw; the map is
+    replaced atomically (copy, change, rename), CHANGES.csv (and its run.json) written with it.
+    """
+    import numpy as np
+
+    from treeloc.inventory import CHANGE_COLUMNS, update_inventory
+    from treeloc.io.export import write_csv
+    from treeloc.io.mapfile import apply_update, read_map
+    from treeloc.io.provenance import run_record
+    from treeloc.io.survey import load_survey
+    from treeloc.localise import localise_trees
+    from treeloc.pipeline import map_survey
+
+    to_stdout = changes is not None and str(changes) == "-"
+    outputs = [] if changes is None or to_stdout else [changes, run_json_path(changes)]
+    for o in outputs:
+        check_output(o, overwrite)
+    t0 = time.perf_counter()
+    tree_map = read_map(map_path, history=False)
+    if tree_map.n_trees == 0:
+        raise InputError(map_path, "the map holds no trees")
+    cfg = query_config(tree_map, config, overrides)
+    s = load_survey(survey, trajectory, sensor_side=sensor_side)
+    record = run_record(
+        "update", config=cfg.model_dump(mode="json"), inputs=[*s.sources, map_path], force=force
+    )
+    info = _survey_info(run_record("update", inputs=s.sources)["inputs"])
+    known = tree_map.surveys.fingerprint
+    again = np.flatnonzero((known == info["fingerprint"]) & (known != ""))
+    if again.size and not force:
+        sid = int(tree_map.surveys.survey_id[again[0]])
+        raise InputError(
+            Path(getattr(survey, "path", survey)),
+            f"already recorded in {map_path} as survey {sid} (same file checksums); --force records it again",
+        )
+    result = map_survey(s, cfg, progress)
+    matches = localise_trees(
+        tree_map,
+        result,
+        Mode.OFFLINE,
+        Direction.KNOWN,
+        MotionModel.MIRRORED,
+        None,
+        cfg.localisation,
+    )
+    survey_id = int(tree_map.surveys.survey_id.max(initial=-1)) + 1
+    upd = update_inventory(tree_map, result, matches, survey_id, cfg.inventory)
+    row = {
+        **info, "survey_id": survey_id, "kind": "update", "n_observed": upd.n_observed,
+        "n_recorded": len(upd.history), "n_new": upd.n_new, "n_missing": upd.n_missing,
+        "forced": bool(again.size), "time_start": upd.time_start, "time_end": upd.time_end,
+    }  # fmt: skip
+    record["survey_id"] = survey_id
+    c = upd.changes
+    if not outputs:
+        apply_update(map_path, upd, row)
+        if to_stdout:  # the map first: CHANGES on stdout are of a recorded update
+            write_csv("-", CHANGE_COLUMNS, {k: c.column(k) for k in CHANGE_COLUMNS})
+    else:
+        with atomic_paths(outputs, overwrite) as (tmp_csv, tmp_run):
+            write_csv(
+                tmp_csv, CHANGE_COLUMNS, {k: c.column(k) for k in CHANGE_COLUMNS}, overwrite=True
+            )
+            tmp_run.write_text(json.dumps(record, indent=1))
+            apply_update(map_path, upd, row)
+    return UpdateSummary(
+        map_path, survey_id, upd.n_observed, len(upd.history), upd.n_missing, upd.n_new,
+        upd.n_localised_passes, upd.n_passes, bool(again.size), time.perf_counter() - t0,
+    )  # fmt: skip
+
+
+def run_history(
+    map_path: Path, output: Path, plant: int | None = None, overwrite: bool = False
+) -> str:
+    """``treeloc history``: the map's history (or one plant's) as HISTORY.csv (``-``: stdout)."""
+    from treeloc.io.export import STDOUT, export_history
+    from treeloc.io.mapfile import read_history
+
+    to_stdout = str(output) == STDOUT
+    if not to_stdout:
+        check_output(output, overwrite)
+    h = read_history(map_path, plant)
+    export_history(output, h, overwrite=overwrite)
+    what = f"plant {plant}" if plant is not None else f"{len(set(h.plant_id.tolist()))} plants"
+    return f"{'stdout' if to_stdout else output}: {len(h)} observations of {what} in {len(set(h.survey_id.tolist()))} surveys"
+
+
 def run_report(
     map_path: Path,
     output: Path,
@@ -303,10 +506,10 @@ def run_report(
 
         s = load_survey(survey)
         result = map_survey(s, tree_map.config, progress)
-    history = None
-    read_history = getattr(__import__("treeloc.io.mapfile", fromlist=["read_history"]), "read_history", None)
-    if read_history is not None:
-        history = read_history(map_path)
+    from treeloc.io.mapfile import read_history
+
+    h = read_history(map_path)
+    history = {c: h.column(c) for c in ("plant_id", "survey_id", "height")}
     page = build_report(tree_map, m, result, history, title=f"treeloc report: {map_path.name}")
     write_text(output, page, overwrite=overwrite)
     return f"{output}: report of {map_path} ({len(page) / 1e6:.1f} MB)"
@@ -335,7 +538,9 @@ def run_plot(what: str, source: Path, output: Path, row: int | None = None,
         result = map_survey(load_survey(source, trajectory), cfg)
         passes = {p.row.row_id: p for p in result.passes}
         if row not in passes:
-            raise InputError("--row", f"the survey has no row pass {row} (passes: {', '.join(map(str, passes))})")
+            raise InputError(
+                "--row", f"the survey has no row pass {row} (passes: {', '.join(map(str, passes))})"
+            )
         fig = viz.points_figure(passes[row])
     elif what == "matches":
         if map_path is None:

@@ -13,7 +13,7 @@ from typing import Annotated
 import typer
 
 from treeloc import __version__
-from treeloc.config import Direction, Mode, MotionModel
+from treeloc.config import Direction, Mode, MotionModel, Transitions
 from treeloc.errors import TreelocError
 
 app = typer.Typer(
@@ -44,6 +44,7 @@ def _version(value: bool) -> None:
 @app.callback()
 def _root(
     version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")] = False,
+    debug: Annotated[bool, typer.Option("--debug", help="Show the full traceback of an internal error (also: TREELOC_DEBUG=1).")] = False,
 ) -> None:
     """Tree recognition and GPS-free localisation in orchards from 2D LiDAR."""
 
@@ -121,21 +122,31 @@ def map_cmd(
 @app.command("export")
 def export_cmd(
     map_path: Annotated[Path, typer.Argument(metavar="MAP.gpkg", help="A map written by `treeloc map`.")],
-    trees: Annotated[Path | None, typer.Option("--trees", help="Write the trees as CSV here.")] = None,
-    rows: Annotated[Path | None, typer.Option("--rows", help="Write the row passes as CSV here.")] = None,
+    trees: Annotated[Path | None, typer.Option("--trees", help="Write the per-side trees as CSV here (- for stdout).")] = None,
+    rows: Annotated[Path | None, typer.Option("--rows", help="Write the row passes as CSV here (- for stdout).")] = None,
+    plants: Annotated[Path | None, typer.Option("--plants", help="Write the plants (one per physical tree) as CSV here (- for stdout).")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing CSVs.")] = False,
 ) -> None:
-    """Export a map's trees and row passes as CSV (contract columns)."""
-    if trees is None and rows is None:
-        _fail("nothing to export: give --trees and/or --rows")
+    """Export a map's trees, row passes and plants as CSV (contract columns); all outputs or none.
+
+    Example: treeloc export map.gpkg --plants plants.csv --trees trees.csv --rows rows.csv
+    """
+    if trees is None and rows is None and plants is None:
+        _fail("nothing to export: give --trees, --rows and/or --plants")
     try:
-        from treeloc.io.export import export_rows, export_trees
+        from treeloc.io.atomic import check_output, write_all
+        from treeloc.io.export import plants_csv, rows_csv, trees_csv
         from treeloc.io.mapfile import read_map
 
-        m = read_map(map_path)
-        if trees is not None:
-            export_trees(trees, m)
-        if rows is not None:
-            export_rows(rows, m)
+        wanted = [
+            (p, f)
+            for p, f in ((trees, trees_csv), (rows, rows_csv), (plants, plants_csv))
+            if p is not None
+        ]
+        for p, _ in wanted:
+            check_output(p, overwrite, stream=True)  # every output, before reading the map
+        m = read_map(map_path, history=False)
+        write_all([(p, f(m)) for p, f in wanted], overwrite)
     except TreelocError as exc:
         _fail(str(exc))
 
@@ -150,6 +161,7 @@ def localise_cmd(
     direction: Annotated[Direction, typer.Option("--direction", help="known: the gear (forward/reverse) is read from the trajectory; unknown: either way along a row.")] = Direction.KNOWN,
     start_row: Annotated[int | None, typer.Option("--start-row", help="Map row the vehicle starts in (default: anywhere, kidnapped).")] = None,
     model: Annotated[MotionModel, typer.Option("--model", help="mirrored: direction of travel is part of the state, reverse gear sees mirrored signatures (ours); paper: the paper's directed/undirected models.")] = MotionModel.MIRRORED,
+    transitions: Annotated[Transitions | None, typer.Option("--transitions", help="turn: where the vehicle enters the next row is weighted by the turn's odometry against the map (ours); paper: spread evenly over every row entry. Default: turn (the config's localisation.transitions).")] = None,
     config: ConfigOpt = None,
     overrides: SetOpt = None,
     sensor_side: SideOpt = None,
@@ -158,6 +170,7 @@ def localise_cmd(
     extrinsic: ExtrinsicOpt = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output.")] = False,
     quiet: QuietOpt = False,
+    poses: Annotated[Path | None, typer.Option("--poses", help="Also write POSES.csv: the vehicle's pose in the map's frame at the trajectory's times (time,x,y,yaw,std_m,...), filtered (online) or smoothed (offline).")] = None,
 ) -> None:
     """Localise a survey's trees against a map by their height signatures (HMM over map trees)."""
     try:
@@ -166,12 +179,83 @@ def localise_cmd(
         src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
         summary = run_localise(
             src, map_path, output, None, mode, direction, start_row, config,
-            None, overwrite, _progress(quiet), model, overrides,
+            None, overwrite, _progress(quiet), model, overrides, poses, transitions,
         )
     except TreelocError as exc:
         _fail(str(exc))
     if not quiet:
-        typer.echo(summary)
+        typer.echo(summary, err=str(output) == "-")  # with -o -, stdout holds the CSV only
+
+
+@app.command("update")
+def update_cmd(
+    map_path: Annotated[
+        Path, typer.Argument(metavar="MAP.gpkg", help="The map to update (replaced atomically).")
+    ],
+    survey: SurveyArg,
+    changes: Annotated[
+        Path | None,
+        typer.Option(
+            "--changes", help="Write the changes seen (missing and new plants) as CSV here."
+        ),
+    ] = None,
+    trajectory: TrajOpt = None,
+    force: Annotated[
+        bool,
+        typer.Option(
+            "--force", help="Record a survey the map already holds (same file checksums) again."
+        ),
+    ] = False,
+    config: ConfigOpt = None,
+    overrides: SetOpt = None,
+    sensor_side: SideOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    extrinsic: ExtrinsicOpt = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an existing CHANGES.csv.")
+    ] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Localise a survey against the map, record its observations in the history, mark missing plants and add new trees."""
+    try:
+        from treeloc.app import run_update
+
+        src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
+        summary = run_update(
+            map_path, src, changes, None, force, config, None, overwrite, _progress(quiet), overrides
+        )
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(summary, err=changes is not None and str(changes) == "-")
+
+
+@app.command("history")
+def history_cmd(
+    map_path: Annotated[
+        Path, typer.Argument(metavar="MAP.gpkg", help="A map written by `treeloc map`.")
+    ],
+    output: Annotated[
+        Path, typer.Option("-o", "--output", help="HISTORY.csv to write (- for standard output).")
+    ],
+    plant: Annotated[
+        int | None, typer.Option("--plant", help="Only this plant's observations.")
+    ] = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an existing output.")
+    ] = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Write the map's history: one row per observation of a tree, per survey."""
+    try:
+        from treeloc.app import run_history
+
+        summary = run_history(map_path, output, plant, overwrite)
+    except TreelocError as exc:
+        _fail(str(exc))
+    if not quiet:
+        typer.echo(summary, err=str(output) == "-")
 
 
 @app.command("convert")
@@ -403,7 +487,7 @@ def plot_matches_cmd(
 
 @app.command("experiment")
 def experiment_cmd(
-    name: Annotated[str, typer.Argument(help="table1, fig4, fig5, table2, fig11, fig12, reverse, calibration, localisation, or all.")],
+    name: Annotated[str, typer.Argument(help="table1, fig4, fig5, table2, fig11, fig12, reverse, calibration, localisation, inventory, or all.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder for plots and CSVs.")] = Path("experiments-out"),
     seeds: Annotated[int, typer.Option("--seeds", min=1, help="Orchard seeds to run over.")] = 3,
     small: Annotated[bool, typer.Option("--small", help="Tiny orchards (a quick check, not the paper's numbers).")] = False,
@@ -438,10 +522,16 @@ from treeloc.simulate.cli import simulate_cmd  # noqa: E402  (light: typer and e
 app.command("simulate")(simulate_cmd)
 
 
-def main() -> None:
-    """Console entry point."""
-    try:
-        app()
-    except TreelocError as exc:  # a stage raised outside a command's own handler
-        typer.echo(f"treeloc: error: {exc}", err=True)
-        sys.exit(2)
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point: run a command; return its exit status.
+
+    Every failure is one line on stderr: bad input and usage errors exit 2, Ctrl-C 130
+    (SIGTERM 143), anything unexpected 1 (``--debug`` or ``TREELOC_DEBUG=1`` re-raises it with
+    its traceback).
+    """
+    from treeloc import _cli_errors as ce
+
+    args = sys.argv[1:] if argv is None else list(argv)
+    with ce.guard(args) as status:
+        status.code = app(args=args, prog_name="treeloc", standalone_mode=False) or 0
+    return status.code

@@ -27,18 +27,21 @@ __all__ = [
     "DirectionModel",
     "Family",
     "GroundConfig",
+    "InventoryConfig",
     "Likelihood",
     "LocaliserConfig",
     "Mode",
     "Model",
     "MotionModel",
     "NoiseModel",
+    "PoseConfig",
     "RowConfig",
     "SegmentationConfig",
     "SelfCalibrationConfig",
     "SliceConfig",
     "TreeConfig",
     "TreelocConfig",
+    "Transitions",
     "load_config",
     "parse_override",
 ]
@@ -422,6 +425,16 @@ class DirectionModel(StrEnum):
     MIRRORED = "mirrored"
 
 
+class Transitions(StrEnum):
+    """How the map HMM moves the vehicle from one row pass to the next (``--transitions``)."""
+
+    TURN = "turn"
+    """Ours: the turn's odometry (relative motion in the query's own frame) weights where it
+    enters, compared with the map's tree positions; a floor on every row entry."""
+    PAPER = "paper"
+    """The paper's: the row-end mass spread evenly over every row entry of the map."""
+
+
 class LocaliserConfig(BaseModel):
     """Map HMM parameters (paper 3.3).
 
@@ -440,7 +453,22 @@ class LocaliserConfig(BaseModel):
         Emission floor (on top of the match likelihood's own floor).
     direction : DirectionModel
     prune_mass : float
-        Online only: predicted mass that may be dropped per step (0 = exact filter).
+        Online only: bound on each step's total-variation error from pruning (0 = exact
+        filter): states whose predicted mass could hold at most this share of the posterior
+        are not evaluated (:mod:`treeloc.hmm`).
+    transitions : Transitions
+        TURN (ours) or PAPER (uniform row-end spread).
+    turn_floor : float
+        TURN: share of the mass at a turn spread evenly over every row entry, whatever the
+        odometry says (wrong odometry or a kidnapped start cannot lock the filter out).
+    turn_along_sigma_m, turn_lateral_sigma_m : float
+        TURN: 1-sigma disagreement, along and across the last pass's heading, between the
+        turn's odometry (from the last tree of a pass to the first of the next) and the map's
+        tree positions.
+    turn_heading_sigma_deg : float
+        TURN: 1-sigma disagreement of the heading change.
+    turn_cutoff_sigma : float
+        TURN: map trees beyond this many sigmas get no odometry weight (only the floor).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -453,7 +481,27 @@ class LocaliserConfig(BaseModel):
     p_turn: float = Field(0.01, ge=0.0, le=1.0)
     likelihood_floor: float = Field(1e-3, gt=0.0, le=1.0)
     direction: DirectionModel = DirectionModel.DIRECTED
-    prune_mass: float = Field(1e-10, ge=0.0, lt=1.0)
+    prune_mass: float = Field(
+        1e-6, ge=0.0, lt=1.0, description="online: bound on a step's pruning error (0: exact)"
+    )
+    transitions: Transitions = Field(
+        Transitions.TURN, description="turn: odometry-weighted row entries; paper: even spread"
+    )
+    turn_floor: float = Field(
+        1e-5, gt=0.0, le=1.0, description="share of a turn's mass spread evenly over every entry"
+    )
+    turn_along_sigma_m: float = Field(
+        1.5, gt=0.0, description="odometry vs map disagreement along the last heading (1 sigma)"
+    )
+    turn_lateral_sigma_m: float = Field(
+        1.0, gt=0.0, description="odometry vs map disagreement across the last heading (1 sigma)"
+    )
+    turn_heading_sigma_deg: float = Field(
+        15.0, gt=0.0, description="odometry vs map disagreement of the heading change (1 sigma)"
+    )
+    turn_cutoff_sigma: float = Field(
+        4.0, gt=0.0, description="map trees beyond this many sigmas get only the floor"
+    )
 
 
 class SelfCalibrationConfig(BaseModel):
@@ -481,6 +529,167 @@ class SelfCalibrationConfig(BaseModel):
     smoother_iterations: int = Field(2, ge=1)
 
 
+class PoseConfig(BaseModel):
+    """Platform pose in the map's frame from matched trees (ours; :mod:`treeloc.pose`).
+
+    The query->map transform is a similarity that drifts slowly along the survey: a random walk
+    per metre travelled (and per radian turned) between keyframes, corrected by matched trees.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    keyframe_spacing_m: float = Field(
+        0.5, gt=0, description="distance travelled between keyframes of the drifting transform"
+    )
+    keyframe_turn_rad: float = Field(
+        0.05, gt=0, description="heading change between keyframes (turning on the spot)"
+    )
+    tree_along_sigma_m: float = Field(
+        0.22, gt=0, description="1-sigma along-row disagreement of a matched trunk pair"
+    )
+    tree_lateral_sigma_m: float = Field(
+        0.05, gt=0, description="1-sigma across-row disagreement of a matched trunk pair"
+    )
+    estimate_tree_noise: bool = Field(
+        True,
+        description="offline: rescale the trunk noise to the survey's own residuals (robust)",
+    )
+    odometry_along_sigma_m_per_sqrt_m: float = Field(
+        0.02, gt=0, description="random walk of the position along the travel, per metre travelled"
+    )
+    odometry_across_sigma_m_per_sqrt_m: float = Field(
+        0.005,
+        gt=0,
+        description="random walk of the position across the travel, per metre travelled",
+    )
+    odometry_heading_sigma_rad_per_sqrt_m: float = Field(
+        5e-4, gt=0, description="random walk of the transform's rotation per metre travelled"
+    )
+    odometry_turn_sigma_rad_per_sqrt_rad: float = Field(
+        0.01, ge=0, description="random walk of the transform's rotation per radian turned"
+    )
+    odometry_scale_sigma_per_sqrt_m: float = Field(
+        1e-4, ge=0, description="random walk of the log odometry scale per metre travelled"
+    )
+    odometry_turn_scale_sigma_per_sqrt_rad: float = Field(
+        0.003, ge=0, description="random walk of the log odometry scale per radian turned"
+    )
+    scale_prior_sigma: float = Field(
+        0.01, gt=0, description="prior 1-sigma of the log odometry scale (its relative error)"
+    )
+    min_probability: float = Field(
+        0.5, ge=0, le=1, description="matches less probable than this are not used"
+    )
+    confident_probability: float = Field(
+        0.9, ge=0, le=1, description="the localiser is confident in a match this probable"
+    )
+    init_min_trees: int = Field(
+        1,
+        ge=1,
+        description="confident matches needed before the first pose (kidnapped start); with "
+        "one, the heading comes from the map row's direction",
+    )
+    init_heading_window_m: float = Field(
+        5.0, gt=0, description="a one-match first pose takes the mean heading over this distance"
+    )
+    init_heading_sigma_rad: float = Field(
+        0.02, gt=0, description="1-sigma of that heading against the map row's direction"
+    )
+    init_min_span_m: float = Field(
+        3.0, gt=0, description="the first pose's matches span at least this far"
+    )
+    init_window_m: float = Field(
+        25.0, gt=0, description="the first pose uses confident matches this recent (travelled)"
+    )
+    gate_sigma: float = Field(
+        4.0,
+        gt=0,
+        description="online: a match whose innovation exceeds this (Mahalanobis) is rejected",
+    )
+    robust_sigma: float = Field(
+        2.0,
+        gt=0,
+        description="scale of the robust loss on whitened residuals (Cauchy offline, Huber online)",
+    )
+    outlier_sigma: float = Field(
+        8.0, gt=0, description="offline: matches with a whitened residual beyond this are left out"
+    )
+    reinit_after: int = Field(
+        3, ge=1, description="online: consecutive rejected confident matches that restart the pose"
+    )
+    max_std_m: float = Field(
+        3.0, gt=0, description="poses less certain than this (std_m) are not reported"
+    )
+
+
+class InventoryConfig(BaseModel):
+    """Plants (one per physical tree) and their inventory across surveys (ours).
+
+    Attributes
+    ----------
+    plant_reach_m : float
+        Two per-side trees (of two passes) are one plant when their trunk estimates are at most
+        this far apart; an observed tree farther than this from every plant may be a new tree.
+    parallel_tolerance_rad : float
+        Passes whose headings differ by more than this (modulo pi) never see the same line.
+    line_min_overlap : float
+        Two passes see the same line when at least this fraction of the shorter one's trees has a
+        trunk within ``plant_reach_m`` of a trunk of the other.
+    match_min_probability : float
+        Matches of a survey at least this probable are used to align it to the map and are
+        recorded in the history (when their trunk maps within ``plant_reach_m`` of the tree).
+    pass_min_matches : int
+        A query pass is localised (aligned, searched for changes) with at least this many
+        such matches.
+    align_window_m : float
+        Scale of the along-pass window (Gaussian sigma) of the local query-to-map fits: the
+        odometry frame of a query drifts, so each stretch is aligned by its own neighbours.
+    empty_height_m : tuple of float
+        Slice evidence at a plant's expected position: a max slice height below the first
+        value is empty (nothing there), above the second is a tree; linear in between.
+    empty_window_m : float
+        Half-width of the window around the expected trunk position searched for a tree.
+    change_min_probability : float
+        A plant is reported missing (or an observation new) when at least this probable.
+    reappear_min_likelihood, reappear_min_height_ratio : float
+        An observation at a ``missing`` plant is that plant again only if its signature matches
+        it (match likelihood at least this) and it is nearly as tall (at least this fraction
+        of its height); otherwise it is a new tree (a replant where a tree was removed).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    plant_reach_m: float = Field(1.5, gt=0, description="max trunk distance of one plant's sides")
+    parallel_tolerance_rad: float = Field(
+        0.35, gt=0, lt=1.5708, description="max heading difference (mod pi) of passes of one line"
+    )
+    line_min_overlap: float = Field(
+        0.3, gt=0, le=1, description="fraction of coinciding trunks for two passes to share a line"
+    )
+    match_min_probability: float = Field(
+        0.5, ge=0, le=1, description="matches used for alignment and recorded in the history"
+    )
+    pass_min_matches: int = Field(3, ge=2, description="matches a query pass needs to be aligned")
+    align_window_m: float = Field(
+        25.0, gt=0, description="along-pass sigma of the local query-to-map fits"
+    )
+    empty_height_m: tuple[float, float] = Field(
+        (0.6, 1.1), description="slice heights: below = nothing there, above = a tree"
+    )
+    empty_window_m: float = Field(
+        0.6, gt=0, description="half-width of the window searched at an expected trunk"
+    )
+    change_min_probability: float = Field(
+        0.5, gt=0, le=1, description="probability above which a change is reported"
+    )
+    reappear_min_likelihood: float = Field(
+        0.05, ge=0, le=1, description="match likelihood for a missing plant to be seen again"
+    )
+    reappear_min_height_ratio: float = Field(
+        0.75, ge=0, description="height fraction for a missing plant to be seen again"
+    )
+
+
 class TreelocConfig(BaseModel):
     """The whole pipeline's settings, paper defaults.
 
@@ -498,6 +707,8 @@ class TreelocConfig(BaseModel):
     localisation: LocaliserConfig = Field(default_factory=LocaliserConfig)
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     self_calibration: SelfCalibrationConfig = Field(default_factory=SelfCalibrationConfig)
+    pose: PoseConfig = Field(default_factory=PoseConfig)
+    inventory: InventoryConfig = Field(default_factory=InventoryConfig)
 
     @model_validator(mode="before")
     @classmethod
@@ -535,6 +746,9 @@ class TreelocConfig(BaseModel):
         lo, hi = self.trees.trunk_band_m
         if not 0 <= lo < hi:
             raise ValueError("trees.trunk_band_m must be (low, high) with 0 <= low < high")
+        lo, hi = self.inventory.empty_height_m
+        if not 0 <= lo < hi:
+            raise ValueError("inventory.empty_height_m must be (low, high) with 0 <= low < high")
         return self
 
     def to_json(self) -> str:

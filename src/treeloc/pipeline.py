@@ -60,6 +60,8 @@ class PassResult:
     point_index : (n,) indices (into the survey) of the points kept in the pass's band.
     point_s, point_lateral, point_height : (n,) their row coordinates and height above ground.
     point_slice : (n,) slice of each kept point (-1 outside the pass).
+    n_band_points : n, the points kept in the band (also when the per-point arrays are dropped,
+        as :func:`map_survey_stream` drops them).
     """
 
     row: RowPass
@@ -71,6 +73,11 @@ class PassResult:
     point_lateral: NDArray[np.float64]
     point_height: NDArray[np.float64]
     point_slice: NDArray[np.int64]
+    n_band_points: int = -1
+
+    def __post_init__(self) -> None:
+        if self.n_band_points < 0:
+            object.__setattr__(self, "n_band_points", int(self.point_index.size))
 
 
 @dataclass(frozen=True)

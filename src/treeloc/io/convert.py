@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from treeloc.errors import InputError, OutputExistsError
-from treeloc.io.atomic import atomic_path
+from treeloc.io.atomic import atomic_paths
 from treeloc.io.survey import (
     SurveyForm,
     SurveySource,
@@ -46,10 +46,7 @@ def convert_survey(src: SurveySource, outdir: str | Path, overwrite: bool = Fals
     out.mkdir(exist_ok=True)
     try:
         # both written to temporary names, renamed into place only when both are complete
-        with (
-            atomic_path(targets[0], overwrite) as tmp_points,
-            atomic_path(targets[1], overwrite) as tmp_traj,
-        ):
+        with atomic_paths(list(targets), overwrite) as (tmp_points, tmp_traj):
             write_points(tmp_points, survey.xyz, survey.gps_time, survey.origin)
             write_trajectory(tmp_traj, survey.trajectory, survey.origin)
     except BaseException:

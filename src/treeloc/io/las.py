@@ -14,6 +14,15 @@ from numpy.typing import NDArray
 
 from treeloc.errors import InputError
 from treeloc.io.atomic import atomic_path
+from treeloc.io.validate import (
+    MAX_COORDINATE_M,
+    check_las_file,
+    check_las_header,
+    check_point_bounds,
+    check_points,
+    las_decode_error,
+    read_las,
+)
 
 #: LAS point formats that carry GPS time (4, 5, 9, 10 add wave packets, ignored here)
 GPS_TIME_FORMATS = (1, 3, 4, 5, 6, 7, 8, 9, 10)
@@ -29,10 +38,6 @@ def _time_extra_dim(las) -> str | None:  # type: ignore[no-untyped-def]
 
 #: points per chunk of :class:`LasChunks` (bounds the reader's working memory: ~100 MB)
 CHUNK_POINTS = 1 << 21
-
-
-def _open_error(path: Path, exc: Exception) -> InputError:
-    return InputError(path, f"not a readable LAS/LAZ file ({type(exc).__name__}: {exc})")
 
 
 def _time_name(path: Path, las) -> str:  # type: ignore[no-untyped-def]
@@ -83,22 +88,16 @@ def read_points(
     gps_time : (N,) float64.
     origin : (3,) float64.
     """
-    import laspy
-
     path = Path(path)
     if not path.is_file():
-        raise InputError(path, "no such file")
-    try:
-        las = laspy.read(path)
-    except Exception as exc:  # laspy raises many types for a corrupt file
-        raise _open_error(path, exc) from None
+        raise InputError(path, "is a folder, not a file" if path.is_dir() else "no such file")
+    las = read_las(path)  # every way a LAS/LAZ file can be bad: one line, naming it
     time_name = _time_name(path, las)
-    if len(las.points) == 0:
-        raise InputError(path, "holds no points")
     scales = np.asarray(las.header.scales, dtype=np.float64)
     offsets = np.asarray(las.header.offsets, dtype=np.float64)
     origin = offsets.copy() if origin is None else np.asarray(origin, dtype=np.float64)
     xyz = _coordinates(las.points, scales, offsets, origin)
+    check_points(path, xyz, origin)
     return xyz, _times(path, las.points, time_name), origin
 
 
@@ -106,11 +105,15 @@ class LasChunks:
     """A LAS/LAZ file read in chunks of points: the same numbers as :func:`read_points`, in
     file order, with at most ``chunk_points`` points decoded at a time.
 
-    The header is read and checked on construction (InputError as :func:`read_points`); each
-    iteration opens the file again and yields ``(xyz (n, 3), gps_time (n,))`` float64 chunks,
-    ``xyz`` relative to ``origin``. LAZ is decoded by lazrs (in parallel over the file's LAZ
-    chunks where the parallel backend is installed); in the layered point formats (6-10) only
-    the coordinates and the time are decompressed.
+    The header is read and checked on construction (the InputErrors of :func:`read_points`
+    that need no point); each iteration opens the file again and yields ``(xyz (n, 3),
+    gps_time (n,))`` float64 chunks, ``xyz`` relative to ``origin``. The checks of the points
+    themselves (:func:`treeloc.io.validate.check_points`, finite times, a file that does not end
+    early) are made over the whole file: once a chunk fails one, no further chunk is yielded,
+    the rest is read, and the InputError is raised at the end (the one :func:`read_points`
+    raises). LAZ is decoded by lazrs (in parallel over the file's LAZ chunks where the parallel
+    backend is installed); in the layered point formats (6-10) only the coordinates and the
+    time are decompressed.
 
     Parameters
     ----------
@@ -129,27 +132,25 @@ class LasChunks:
 
         self.path = Path(path)
         if not self.path.is_file():
-            raise InputError(self.path, "no such file")
-        try:
-            with laspy.open(self.path) as reader:
-                header = reader.header
-                self.n_points = int(header.point_count)
-                fmt = header.point_format
-                extra = fmt.extra_dimension_names
-        except Exception as exc:  # laspy raises many types for a corrupt file
-            raise _open_error(self.path, exc) from None
+            raise InputError(
+                self.path, "is a folder, not a file" if self.path.is_dir() else "no such file"
+            )
+        header = check_las_file(self.path)
+        self._header = header
+        self.n_points = int(header.point_count)
         self.time_name = _time_name(self.path, header)
         if self.n_points == 0:
             raise InputError(self.path, "holds no points")
         self.scales = np.asarray(header.scales, dtype=np.float64)
         self.offsets = np.asarray(header.offsets, dtype=np.float64)
+        check_las_header(self.path, self.scales, self.offsets)
         self.origin = (
             self.offsets.copy() if origin is None else np.asarray(origin, dtype=np.float64)
         )
         self.chunk_points = int(chunk_points)
         sel = laspy.DecompressionSelection
         self._selection = sel.XY_RETURNS_CHANNEL | sel.Z | sel.GPS_TIME
-        if self.time_name in extra:
+        if self.time_name in header.point_format.extra_dimension_names:
             self._selection |= sel.ALL_EXTRA_BYTES
 
     def __len__(self) -> int:
@@ -161,21 +162,45 @@ class LasChunks:
 
         try:
             reader = laspy.open(self.path, decompression_selection=self._selection)
-        except Exception as exc:
-            raise _open_error(self.path, exc) from None
+        except Exception as exc:  # noqa: BLE001  (checked on construction; changed since?)
+            raise las_decode_error(self.path, self._header, exc) from None
+        lo = np.full(3, np.inf)
+        hi = np.full(3, -np.inf)
+        n_read = 0
+        finite = True  # coordinates so far
+        bad_time = False
         with reader:
             chunks = reader.chunk_iterator(self.chunk_points)
-            while True:
+            while n_read < self.n_points:
                 try:
                     points = next(chunks)
                 except StopIteration:
-                    return
-                except Exception as exc:  # a truncated or corrupt chunk
-                    raise _open_error(self.path, exc) from None
+                    break
+                except Exception as exc:  # noqa: BLE001  (a truncated or corrupt chunk)
+                    raise las_decode_error(self.path, self._header, exc) from None
                 if len(points) == 0:
-                    return
+                    break
+                n_read += len(points)
                 xyz = _coordinates(points, self.scales, self.offsets, self.origin)
-                yield xyz, _times(self.path, points, self.time_name)
+                finite = finite and bool(np.all(np.isfinite(xyz)))
+                lo = np.fmin(lo, xyz.min(axis=0) + self.origin)
+                hi = np.fmax(hi, xyz.max(axis=0) + self.origin)
+                gps_time = np.asarray(points[self.time_name], dtype=np.float64)
+                bad_time = bad_time or not bool(np.all(np.isfinite(gps_time)))
+                if finite and not bad_time and _plausible(lo, hi):
+                    yield xyz, gps_time
+        if n_read < self.n_points:
+            raise las_decode_error(self.path, self._header, None)
+        # The errors of read_points, in its order.
+        check_point_bounds(self.path, lo if finite else np.full(3, np.nan), hi, n_read)
+        if bad_time:
+            raise InputError(self.path, "GPS time holds NaN or inf")
+
+
+def _plausible(lo: NDArray[np.float64], hi: NDArray[np.float64]) -> bool:
+    """Finite bounds that :func:`treeloc.io.validate.check_point_bounds` can pass (spread
+    aside: points all at one spot are harmless to process until the end says so)."""
+    return max(float(np.abs(lo).max()), float(np.abs(hi).max())) <= MAX_COORDINATE_M
 
 
 def write_points(

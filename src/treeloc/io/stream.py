@@ -12,8 +12,9 @@ The points then come chunk by chunk from ``chunks()``, each time from the start 
 * PLY and PCD: read whole (their readers have no chunked form) and handed on in chunks.
 
 The checks are those of :func:`treeloc.io.survey.load_survey`, with the same one-line errors:
-points outside the trajectory's span are counted over the whole file and reported at its end
-(no chunk is handed on after the first such point).
+those of the points (coordinates, distance from the trajectory, times outside its span) are
+counted over the whole file and reported at its end (no chunk is handed on after the first
+point that fails one).
 """
 
 from __future__ import annotations
@@ -36,6 +37,12 @@ from treeloc.io.survey import (
     resolve_survey,
     survey_form,
     survey_trajectory,
+)
+from treeloc.io.validate import (
+    check_points,
+    check_trajectory,
+    count_far_from_trajectory,
+    far_from_trajectory_error,
 )
 from treeloc.survey import Trajectory
 
@@ -73,18 +80,26 @@ class FileStream:
         from treeloc.io.clouds import read_point_file
 
         xyz, t, _ = read_point_file(self.points_path, origin=self.origin)
+        check_points(self.points_path, xyz, self.origin)
         for a in range(0, t.shape[0], self.chunk_points):
             yield xyz[a : a + self.chunk_points], t[a : a + self.chunk_points]
 
     def chunks(self) -> Iterator[Chunk]:
-        """The points, ``(xyz (n, 3), gps_time (n,))`` float64 chunks in file order."""
-        n_points = n_outside = 0
+        """The points, ``(xyz (n, 3), gps_time (n,))`` float64 chunks in file order.
+
+        The checks of :func:`treeloc.io.survey.load_survey` are made over the whole file: once
+        a chunk fails one, no further chunk is handed on and its InputError (counting over
+        the whole file, in ``load_survey``'s order) is raised at the end.
+        """
+        n_points = n_far = n_outside = 0
         for xyz, t in self._raw():
             n_points += t.shape[0]
-            outside = int(np.count_nonzero(outside_trajectory(t, self.trajectory)))
-            n_outside += outside
-            if not n_outside:
+            n_far += count_far_from_trajectory(xyz, self.trajectory)
+            n_outside += int(np.count_nonzero(outside_trajectory(t, self.trajectory)))
+            if not (n_far or n_outside):
                 yield xyz, t
+        if n_far:
+            raise far_from_trajectory_error(self.points_path, n_far, n_points, self.traj_path)
         if n_outside:
             raise outside_error(
                 self.points_path, n_outside, n_points, self.trajectory, self.traj_path
@@ -122,6 +137,7 @@ class BagStream:
         it = iter_bag(self.path, *self._options)
         start = next(it)
         assert isinstance(start, BagStart)
+        check_trajectory(self.path, start.trajectory)
         self.trajectory: Trajectory = start.trajectory
         self.origin: NDArray[np.float64] = start.origin
         self.report = start.report
@@ -132,11 +148,17 @@ class BagStream:
         from treeloc.io.bag import BagChunk
 
         it, self._open = (self._open or self._start()), None
+        n_points = n_far = 0
         for c in it:
             assert isinstance(c, BagChunk)
             if self.sensor_side is None and c.sensor_side is not None:
                 self.sensor_side = c.sensor_side
-            yield c.xyz, c.time
+            n_points += c.time.shape[0]
+            n_far += count_far_from_trajectory(c.xyz, self.trajectory)
+            if not n_far:
+                yield c.xyz, c.time
+        if n_far:
+            raise far_from_trajectory_error(self.path, n_far, n_points, self.path)
         if self._given_side is None:
             self.sensor_side = self.report.sensor_side
 

@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from treeloc.errors import InputError
+from treeloc.io.validate import check_points, check_points_near_trajectory, check_trajectory
 from treeloc.survey import Survey, Trajectory
 
 #: points may stamp up to this far outside the trajectory's span (one scan at 10 Hz)
@@ -256,6 +257,8 @@ def load_bag_survey(src: SurveySource):  # type: ignore[no-untyped-def]
         raise InputError(src.path, "a ROS bag holds its own poses; drop -t")
     path = bag_path(src.path)
     b = read_bag(path, src.scan_topic, src.odom_topic, src.extrinsic)
+    check_trajectory(path, b.trajectory)
+    check_points_near_trajectory(path, b.xyz, b.trajectory, path)
     xyz, t, _ = in_time_order(b.xyz, b.time)
     survey = Survey(
         xyz=xyz,
@@ -274,6 +277,8 @@ def _load_points(src: SurveySource) -> Survey:
     points_path, traj_path = resolve_survey(src.path, src.trajectory)
     traj, origin = survey_trajectory(traj_path)
     xyz, gps_time, _ = read_point_file(points_path, origin=origin)
+    check_points(points_path, xyz, origin)
+    check_points_near_trajectory(points_path, xyz, traj, traj_path)
     outside = int(np.count_nonzero(outside_trajectory(gps_time, traj)))
     if outside:
         raise outside_error(points_path, outside, len(gps_time), traj, traj_path)
@@ -290,12 +295,14 @@ def _load_points(src: SurveySource) -> Survey:
 
 def survey_trajectory(traj_path: Path) -> tuple[Trajectory, NDArray[np.float64]]:
     """A points file's trajectory relative to the survey origin (its first position rounded to
-    the metre), and that origin."""
+    the metre), and that origin; checked (:func:`treeloc.io.validate.check_trajectory`)."""
     from treeloc.io.trajectory import read_trajectory
 
     traj0 = read_trajectory(traj_path, origin=np.zeros(3))
     origin = np.round(traj0.xyz[0])
-    return replace(traj0, xyz=traj0.xyz - origin), origin
+    traj = replace(traj0, xyz=traj0.xyz - origin)
+    check_trajectory(traj_path, traj)
+    return traj, origin
 
 
 def outside_trajectory(gps_time: NDArray[np.float64], traj: Trajectory) -> NDArray[np.bool_]:

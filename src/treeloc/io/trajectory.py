@@ -16,6 +16,7 @@ angles of ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (:func:`rpy_from_quaternions`).
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ from numpy.typing import NDArray
 
 from treeloc.errors import InputError
 from treeloc.io.atomic import atomic_path
+from treeloc.io.validate import num, number_table_error
 from treeloc.survey import Trajectory
 
 #: the columns :func:`write_trajectory` writes (the contract's Euler CSV)
@@ -90,21 +92,32 @@ def _delimiter(header: str) -> str:
 
 
 def _loadtxt(
-    path: Path, body: list[str], delimiter: str | None, comments: str | None
+    path: Path,
+    body: list[str],
+    delimiter: str | None,
+    comments: str | None,
+    skip_lines: int = 0,
+    n_fields: int | None = None,
+    fields_of: str = "the header",
 ) -> NDArray[np.float64]:
+    """The numbers of the lines ``body`` (the file from line ``skip_lines + 1`` on), as an array.
+
+    The lines are read as they are: joining them into one text for a StringIO (4 bytes a
+    character) would hold several copies of a long trajectory at once.
+    """
     if not any(line.strip() for line in body):
         return np.empty((0, 0))
     try:
-        # The lines as they are: joining them into one text for a StringIO (4 bytes a character)
-        # would hold several copies of a long trajectory at once.
-        return np.loadtxt(body, delimiter=delimiter, comments=comments, ndmin=2, dtype=np.float64)
-    except ValueError as exc:
-        msg = str(exc).splitlines()[0]
-        changed = re.search(r"columns changed from (\d+) to (\d+) at row (\d+)", msg)
-        if changed:
-            a, b, row = changed.groups()
-            raise InputError(path, f"rows have {a} fields, data row {row} has {b}") from None
-        raise InputError(path, f"unreadable number ({msg})") from None
+        with warnings.catch_warnings():  # comments alone are "no poses", said by the caller
+            warnings.simplefilter("ignore", UserWarning)
+            return np.loadtxt(
+                body, delimiter=delimiter, comments=comments, ndmin=2, dtype=np.float64
+            )
+    except ValueError:  # numpy's wording is about its own arguments: find the line instead
+        if n_fields is None:
+            first = next(line for line in body if line.strip())
+            n_fields = len(first.strip().split(delimiter))
+        raise number_table_error(path, n_fields, skip_lines, delimiter, fields_of) from None
 
 
 def trajectory_form(path: str | Path) -> str:
@@ -140,7 +153,7 @@ def read_trajectory(path: str | Path, origin: NDArray[np.float64] | None = None)
     """
     path = Path(path)
     if not path.is_file():
-        raise InputError(path, "no such file")
+        raise InputError(path, "is a folder, not a file" if path.is_dir() else "no such file")
     origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
     lines = _text(path).split("\n")
     first = _first_data_line(lines)
@@ -155,7 +168,7 @@ def read_trajectory(path: str | Path, origin: NDArray[np.float64] | None = None)
                 f"(time,x,y,...) nor a TUM file (timestamp tx ty tz qx qy qz qw)",
             )
         delim = "," if "," in lines[first] else None
-        data = _loadtxt(path, lines[first:], delim, "#")
+        data = _loadtxt(path, lines[first:], delim, "#", first, TUM_FIELDS, "a TUM line")
         if data.shape[1] != TUM_FIELDS:
             raise InputError(path, f"TUM rows need {TUM_FIELDS} numbers, some have {data.shape[1]}")
         t, xyz, quat = data[:, 0], data[:, 1:4], data[:, 4:8]
@@ -180,7 +193,7 @@ def _read_csv(path: Path, lines: list[str], first: int, origin: NDArray[np.float
             f"missing column(s) {', '.join(missing)} (need time,x,y and yaw, or time,x,y and "
             f"qx,qy,qz,qw; header: {','.join(header)})",
         )
-    data = _loadtxt(path, lines[first + 1 :], delim, None)
+    data = _loadtxt(path, lines[first + 1 :], delim, None, first + 1, len(header))
     if data.size == 0:
         raise InputError(path, "needs at least two poses")
     if data.shape[1] != len(header):
@@ -213,14 +226,15 @@ def _build(
         raise InputError(path, "holds NaN or inf")
     dt = np.diff(t)
     if np.any(dt == 0):
-        raise InputError(path, f"duplicated time {t[1:][dt == 0][0]!r}")
+        i = int(np.argmax(dt == 0))
+        raise InputError(path, f"duplicated time {num(t[i + 1])} (at pose {i + 2})")
     if np.any(dt < 0):
         raise InputError(path, f"time is not increasing (at pose {int(np.argmax(dt < 0)) + 2})")
     if quat is not None:
         norm = np.linalg.norm(quat, axis=1)
         if np.any(norm < 1e-9):
             k = int(np.argmax(norm < 1e-9))
-            raise InputError(path, f"quaternion of pose {k + 1} (time {t[k]!r}) is zero")
+            raise InputError(path, f"quaternion of pose {k + 1} (time {num(t[k])}) is zero")
         rpy = rpy_from_quaternions(quat / norm[:, None])
     assert rpy is not None
     return Trajectory(

@@ -260,10 +260,15 @@ def write_rosbag1(path: str | Path, sim: Simulation, overwrite: bool = True) -> 
 
 
 def write_rosbag2(
-    path: str | Path, sim: Simulation, storage: str = "mcap", overwrite: bool = True
+    path: str | Path,
+    sim: Simulation,
+    storage: str = "mcap",
+    overwrite: bool = True,
+    name: str | None = None,
 ) -> Path:
     """Write ``sim`` as a ROS 2 bag into the folder ``path`` (``metadata.yaml`` and one ``.mcap``
-    or ``.db3`` file named after the folder; other files in the folder are left alone).
+    or ``.db3`` file named after the folder, or ``name`` when the folder is a temporary one to be
+    renamed; other files in the folder are left alone).
 
     The bag is written in a hidden folder beside, then each file is renamed into place, the
     ``metadata.yaml`` last, so a failed write never leaves something that looks like a bag.
@@ -276,7 +281,7 @@ def write_rosbag2(
     path.mkdir(parents=True, exist_ok=True)
     plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
     with tempfile.TemporaryDirectory(prefix=".bag-part-", dir=path) as work:
-        inner = Path(work) / path.resolve().name
+        inner = Path(work) / (name or path.resolve().name)
         with Writer(inner, version=9, storage_plugin=plugin) as writer:
             _write_all(writer, _Messages(ros1=False), sim)
         files = sorted(inner.iterdir(), key=lambda p: p.name == "metadata.yaml")
