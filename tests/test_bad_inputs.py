@@ -1194,8 +1194,9 @@ def ctrl_c_before_rename(e: Env) -> Expect:
 def ctrl_c_during_pipeline(e: Env) -> Expect:
     import treeloc.pipeline
 
+    # process_pass: mid-pipeline in both map_survey and map_survey_stream (treeloc map).
     e.monkeypatch.setattr(
-        treeloc.pipeline, "map_survey", lambda *a, **k: signal.raise_signal(signal.SIGINT)
+        treeloc.pipeline, "process_pass", lambda *a, **k: signal.raise_signal(signal.SIGINT)
     )
     return Expect(
         _map(e),
@@ -1283,6 +1284,7 @@ def test_bad_input(
     env = Env(tmp_path, orchard, monkeypatch)
     exp = CASES[name](env)
     if exp.before_work:
+        import treeloc.io.stream
         import treeloc.io.survey
         import treeloc.simulate
 
@@ -1290,6 +1292,7 @@ def test_bad_input(
             raise AssertionError("work started before the outputs were checked")
 
         monkeypatch.setattr(treeloc.io.survey, "load_survey", no_work)
+        monkeypatch.setattr(treeloc.io.stream, "open_stream", no_work)  # treeloc map
         monkeypatch.setattr(treeloc.simulate, "simulate", no_work)
     before = _snapshot(tmp_path), _snapshot(orchard["root"], full=False)
     capsys.readouterr()
