@@ -194,7 +194,7 @@ def main() -> None:
             poses_rss, _, _ = timed_run(
                 [sys.executable, "-c", POSES_ONLY, str(folder)], work / "time.log"
             )
-            rows[-1] = (*rows[-1][:-1], poses_rss, rows[-1][-1])
+            rows[-1] = (*rows[-1][:7], poses_rss, rows[-1][-1])  # the poses' share in place
             print(f"      poses only (trajectory + row passes): peak RSS {poses_rss:5.2f} GB")
             if args.in_memory and copies in sorted({1, *copies_list})[:2]:
                 rss_m, wall_m, out_m = timed_run(
