@@ -21,6 +21,7 @@ from treeloc.io.validate import (
     check_point_bounds,
     check_points,
     las_decode_error,
+    point_bounds,
     read_las,
 )
 
@@ -182,9 +183,10 @@ class LasChunks:
                     break
                 n_read += len(points)
                 xyz = _coordinates(points, self.scales, self.offsets, self.origin)
-                finite = finite and bool(np.all(np.isfinite(xyz)))
-                lo = np.fmin(lo, xyz.min(axis=0) + self.origin)
-                hi = np.fmax(hi, xyz.max(axis=0) + self.origin)
+                c_lo, c_hi = point_bounds(xyz)  # NaN if a coordinate is
+                finite = finite and bool(np.all(np.isfinite(c_lo) & np.isfinite(c_hi)))
+                lo = np.fmin(lo, c_lo + self.origin)
+                hi = np.fmax(hi, c_hi + self.origin)
                 gps_time = np.asarray(points[self.time_name], dtype=np.float64)
                 bad_time = bad_time or not bool(np.all(np.isfinite(gps_time)))
                 if finite and not bad_time and _plausible(lo, hi):

@@ -148,7 +148,16 @@ def check_points(path: Path, xyz: NDArray[np.float64], origin: NDArray[np.float6
     xyz : (N, 3) metres relative to ``origin``.
     origin : (3,) the offset removed.
     """
-    check_point_bounds(path, xyz.min(axis=0) + origin, xyz.max(axis=0) + origin, xyz.shape[0])
+    lo, hi = point_bounds(xyz)
+    check_point_bounds(path, lo + origin, hi + origin, xyz.shape[0])
+
+
+def point_bounds(xyz: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per-axis (min, max) of (N, D) points, NaN where an axis holds one; column by column
+    (``min(axis=0)`` of a C-ordered (N, 3) array is several times slower)."""
+    lo = np.array([xyz[:, k].min() for k in range(xyz.shape[1])], dtype=np.float64)
+    hi = np.array([xyz[:, k].max() for k in range(xyz.shape[1])], dtype=np.float64)
+    return lo, hi
 
 
 def check_point_bounds(
@@ -181,6 +190,11 @@ def count_far_from_trajectory(xyz: NDArray[np.float64], traj: Trajectory) -> int
     """How many points lie beyond :func:`check_points_near_trajectory`'s reach."""
     lo = traj.xyz[:, :2].min(axis=0) - MAX_POINT_DISTANCE_M
     hi = traj.xyz[:, :2].max(axis=0) + MAX_POINT_DISTANCE_M
+    if xyz.shape[0] == 0:
+        return 0
+    p_lo, p_hi = point_bounds(xyz[:, :2])
+    if bool(np.all(p_lo >= lo) and np.all(p_hi <= hi)):
+        return 0  # the usual case, without a test of every point
     return int(np.count_nonzero(np.any((xyz[:, :2] < lo) | (xyz[:, :2] > hi), axis=1)))
 
 
