@@ -24,7 +24,10 @@ def orchard(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("orchard")
     out = {}
     for scenario, seed in (("map", 0), ("repeat", 1), ("reverse", 2)):
-        out[scenario] = write_survey(root / scenario, simulate(Scenario(scenario), orchard_seed=3, seed=seed, small=True, rate_hz=15.0))
+        out[scenario] = write_survey(
+            root / scenario,
+            simulate(Scenario(scenario), orchard_seed=3, seed=seed, small=True, rate_hz=15.0),
+        )
     res = CliRunner().invoke(app, ["map", str(out["map"]), "-o", str(root / "map.gpkg"), "--quiet"])
     assert res.exit_code == 0, res.output
     out["gpkg"] = root / "map.gpkg"
@@ -32,14 +35,30 @@ def orchard(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return out
 
 
-
 #: modules the fork server imports once, so each forked command costs only its own work
-_PRELOAD = ["treeloc.cli", "treeloc.app", "treeloc.pipeline", "treeloc.calibration",
-            "treeloc.io.survey", "treeloc.io.mapfile", "treeloc.io.export", "treeloc.simulate",
-            "laspy", "pyogrio", "shapely", "pyproj"]  # fmt: skip
+_PRELOAD = [
+    "treeloc.cli",
+    "treeloc.app",
+    "treeloc.pipeline",
+    "treeloc.calibration",
+    "treeloc.io.survey",
+    "treeloc.io.mapfile",
+    "treeloc.io.export",
+    "treeloc.simulate",
+    "laspy",
+    "pyogrio",
+    "shapely",
+    "pyproj",
+]
 
 
-def _forked_child(argv: list[str], kill_at: str | None, env: dict[str, str], likelihood: bytes | None, no_exchange: bool) -> None:  # fmt: skip
+def _forked_child(
+    argv: list[str],
+    kill_at: str | None,
+    env: dict[str, str],
+    likelihood: bytes | None,
+    no_exchange: bool,
+) -> None:
     """Body of a forked command: set the kill point, run ``treeloc.cli.main``, exit with it."""
     code = 99
     try:
@@ -87,9 +106,16 @@ def forked() -> object:
     ctx.set_forkserver_preload(_PRELOAD)
     likelihood = pickle.dumps(default_match_likelihood())
 
-    def run(argv: list[str], kill_at: str | None = None, no_exchange: bool = False, timeout_s: float = 300.0) -> int:  # fmt: skip
+    def run(
+        argv: list[str],
+        kill_at: str | None = None,
+        no_exchange: bool = False,
+        timeout_s: float = 300.0,
+    ) -> int:
         env = {k: v for k, v in os.environ.items() if k.startswith(("NUMBA_", "TREELOC_"))}
-        proc = ctx.Process(target=_forked_child, args=(list(argv), kill_at, env, likelihood, no_exchange))
+        proc = ctx.Process(
+            target=_forked_child, args=(list(argv), kill_at, env, likelihood, no_exchange)
+        )
         proc.start()
         proc.join(timeout_s)
         if proc.is_alive():

@@ -35,8 +35,14 @@ class Synthetic:
     ready: np.ndarray
 
 
-def synthetic(seed: int, row_m: float = 60.0, spacing_m: float = 5.0, lateral_m: float = 2.5,
-              along_sigma: float = 0.2, lateral_sigma: float = 0.03) -> Synthetic:  # fmt: skip
+def synthetic(
+    seed: int,
+    row_m: float = 60.0,
+    spacing_m: float = 5.0,
+    lateral_m: float = 2.5,
+    along_sigma: float = 0.2,
+    lateral_sigma: float = 0.03,
+) -> Synthetic:
     """Drive +x along y=0 (trees at y=-lateral, on the right), U-turn of radius 3 m, drive -x
     along y=6 (trees at y=6+lateral, on the right); 10 Hz. The query frame is the map frame
     under a slowly drifting similarity (rotation, scale, translation) with a random offset."""
@@ -59,8 +65,9 @@ def synthetic(seed: int, row_m: float = 60.0, spacing_m: float = 5.0, lateral_m:
     trees1 = np.column_stack([tx, np.full(tx.size, -lateral_m)])
     trees2 = np.column_stack([tx[::-1], np.full(tx.size, 2 * radius + lateral_m)])
     trees = np.vstack([trees1, trees2])
-    t_seen = np.concatenate([np.interp(tx, x1, t[:n_row]), np.interp(tx[::-1], x1[::-1],
-                                                                     t[-n_row:][::-1])])  # fmt: skip
+    t_seen = np.concatenate(
+        [np.interp(tx, x1, t[:n_row]), np.interp(tx[::-1], x1[::-1], t[-n_row:][::-1])]
+    )
     along = np.concatenate([np.zeros(tx.size), np.full(tx.size, np.pi)])
     side = -np.ones(trees.shape[0])  # on the right of the direction of travel
     # the drifting query frame: query = s(t) R(th(t)) (map - c) + d(t)
@@ -81,22 +88,40 @@ def synthetic(seed: int, row_m: float = 60.0, spacing_m: float = 5.0, lateral_m:
     q_xy = to_query(xy, t)
     q_yaw = yaw + th0 + omega * (t - t[0])
     rot = np.where(along == 0, 0.0, np.pi)
-    noise = np.column_stack([rng.normal(0, along_sigma, trees.shape[0]),
-                             rng.normal(0, lateral_sigma, trees.shape[0])])  # fmt: skip
+    noise = np.column_stack(
+        [rng.normal(0, along_sigma, trees.shape[0]), rng.normal(0, lateral_sigma, trees.shape[0])]
+    )
     c, s = np.cos(rot), np.sin(rot)
     noise = np.column_stack([c * noise[:, 0] - s * noise[:, 1], s * noise[:, 0] + c * noise[:, 1]])
     tree_q = to_query(trees + noise / np.sqrt(2), t_seen)
     tree_map = trees - noise / np.sqrt(2)
-    return Synthetic(t, q_xy, q_yaw, xy, yaw, in_row, tree_q, tree_map, along, side, t_seen,
-                     t_seen + 1.5)  # fmt: skip
+    return Synthetic(
+        t, q_xy, q_yaw, xy, yaw, in_row, tree_q, tree_map, along, side, t_seen, t_seen + 1.5
+    )
 
 
-def _run(sy: Synthetic, mode: Mode, prob: np.ndarray | None = None, cfg: PoseConfig | None = None,
-         map_xy: np.ndarray | None = None):  # type: ignore[no-untyped-def]  # fmt: skip
+def _run(
+    sy: Synthetic,
+    mode: Mode,
+    prob: np.ndarray | None = None,
+    cfg: PoseConfig | None = None,
+    map_xy: np.ndarray | None = None,
+):  # type: ignore[no-untyped-def]
     p = np.full(sy.tree_q.shape[0], 0.99) if prob is None else prob
-    est = estimate_poses(sy.time, sy.query_xy, sy.query_yaw, sy.tree_q,
-                         sy.tree_map if map_xy is None else map_xy, sy.along, sy.side, p,
-                         sy.tree_time, mode, ready_time=sy.ready, cfg=cfg)  # fmt: skip
+    est = estimate_poses(
+        sy.time,
+        sy.query_xy,
+        sy.query_yaw,
+        sy.tree_q,
+        sy.tree_map if map_xy is None else map_xy,
+        sy.along,
+        sy.side,
+        p,
+        sy.tree_time,
+        mode,
+        ready_time=sy.ready,
+        cfg=cfg,
+    )
     idx = np.searchsorted(sy.time, est.poses.time)
     err = np.hypot(est.poses.x - sy.true_xy[idx, 0], est.poses.y - sy.true_xy[idx, 1])
     return est, idx, err
@@ -136,6 +161,68 @@ def test_std_m_is_calibrated_on_synthetic_surveys() -> None:
         assert 0.5 <= frac <= 0.85, (mode, frac)
 
 
+def test_online_std_m_stays_honest_with_trunk_outliers() -> None:
+    """About a fifth of the trunk pairs 0.7-1.5 m off along the row (a trunk hidden by the lowest
+    canopy, a merged pair), as simulated and real surveys have them: online, an outlier early in
+    a row must neither bias the pose for the rest of it while std_m stays small, nor get the
+    next good trees rejected. Pooled over seeds, the errors within 1 std_m stay in the band."""
+    within, med = [], []
+    for seed in range(12):
+        sy = synthetic(seed)
+        rng = np.random.default_rng(100 + seed)
+        n = sy.tree_q.shape[0]
+        bad = rng.random(n) < 0.15
+        bad[[2, 4, n // 2 + 2, n // 2 + 4]] = True  # early in each row, where it hurts most
+        off = rng.uniform(0.7, 1.5, bad.sum()) * rng.choice([-1.0, 1.0], bad.sum())
+        map_xy = sy.tree_map.copy()
+        map_xy[bad] += off[:, None] * np.column_stack(
+            [np.cos(sy.along[bad]), np.sin(sy.along[bad])]
+        )
+        est, idx, err = _run(sy, Mode.ONLINE, map_xy=map_xy)
+        within.append(err <= est.poses.std_m)
+        med.append(np.median(err[sy.in_row[idx]]))
+    frac = float(np.concatenate(within).mean())
+    print("online within 1 std_m", frac, "median error", np.median(med))
+    # (a Huber update with a hard gate: 54%, the outliers pulling the pose while std_m shrank)
+    assert 0.6 <= frac <= 0.85
+    assert np.median(med) < 0.25
+
+
+def test_mixture_update_is_continuous_and_widens_when_in_doubt() -> None:
+    """The online update weighs a match by its inlier responsibility: the state moves
+    continuously (no jump where a hard threshold would be) and hardly at all for a gross outlier,
+    and an innovation of doubtful nature leaves the pose less certain than a clean one."""
+    from treeloc.pose import _inlier_responsibility, _mixture_update
+
+    cfg = PoseConfig()
+    x = np.array([0.0, 0.0, 0.1, 0.0])
+    P = np.diag([0.04, 0.04, 1e-4, 1e-4])
+    h = np.hstack([np.eye(2), np.zeros((2, 2))])
+    r = np.diag([0.2**2, 0.05**2])
+    s_sd = np.sqrt(P[0, 0] + r[0, 0])
+    ds = np.linspace(0.0, 6.0, 601)
+    moved, var = [], []
+    for d in ds:
+        nu = np.array([d * s_sd, 0.0])
+        beta = _inlier_responsibility(nu, h @ P @ h.T, r, 0.99, cfg)
+        xn, pn = _mixture_update(x, P, h, nu, r, beta)
+        moved.append(xn[0] - x[0])
+        var.append(pn[0, 0])
+    moved_a = np.array(moved)
+    assert np.abs(np.diff(moved_a)).max() < 0.01  # 1 cm per 0.01 sigma: no knife edge
+    assert moved_a[ds <= 1.0][-1] > 0.9 * ds[ds <= 1.0][-1] * s_sd * P[0, 0] / s_sd**2
+    assert moved_a[-1] < 0.01 * ds[-1] * s_sd  # a gross outlier barely moves it
+    var_a = np.array(var)
+    clean = var_a[0]
+    assert var_a.max() > 1.5 * clean  # in doubt (about 3-4 sigma): wider than a clean update
+    assert var_a[-1] == pytest.approx(P[0, 0], rel=0.05)  # an outlier: nearly the prior
+    # a less probable match is believed less
+    nu = np.array([2.0 * s_sd, 0.0])
+    assert _inlier_responsibility(nu, h @ P @ h.T, r, 0.6, cfg) < _inlier_responsibility(
+        nu, h @ P @ h.T, r, 0.99, cfg
+    )
+
+
 def test_online_poses_use_only_the_past() -> None:
     """Cutting the survey at time T (trajectory and matches usable after T) leaves every online
     pose before T unchanged; offline poses before T do change (they are smoothed)."""
@@ -144,16 +231,28 @@ def test_online_poses_use_only_the_past() -> None:
     cut = sy.time[0] + 0.3 * (sy.time[-1] - sy.time[0])  # within the first row
     keep_t = sy.time <= cut
     keep_j = sy.ready <= cut
-    part = Synthetic(sy.time[keep_t], sy.query_xy[keep_t], sy.query_yaw[keep_t], sy.true_xy[keep_t],
-                     sy.true_yaw[keep_t], sy.in_row[keep_t], sy.tree_q[keep_j], sy.tree_map[keep_j],
-                     sy.along[keep_j], sy.side[keep_j], sy.tree_time[keep_j], sy.ready[keep_j])  # fmt: skip
+    part = Synthetic(
+        sy.time[keep_t],
+        sy.query_xy[keep_t],
+        sy.query_yaw[keep_t],
+        sy.true_xy[keep_t],
+        sy.true_yaw[keep_t],
+        sy.in_row[keep_t],
+        sy.tree_q[keep_j],
+        sy.tree_map[keep_j],
+        sy.along[keep_j],
+        sy.side[keep_j],
+        sy.tree_time[keep_j],
+        sy.ready[keep_j],
+    )
     early, _i, _e = _run(part, Mode.ONLINE)
     before = full.poses.time <= cut - 2.0  # the cut itself is a keyframe of the shorter survey
     n = int(before.sum())
     assert n > 100
     for c in POSES_COLUMNS:
-        np.testing.assert_allclose(early.poses.columns()[c][:n], full.poses.columns()[c][:n],
-                                   rtol=0, atol=1e-8, err_msg=c)  # fmt: skip
+        np.testing.assert_allclose(
+            early.poses.columns()[c][:n], full.poses.columns()[c][:n], rtol=0, atol=1e-8, err_msg=c
+        )
     off_full, _i, _e = _run(sy, Mode.OFFLINE)
     off_part, _i, _e = _run(part, Mode.OFFLINE)
     last = (off_part.poses.time > cut - 5.0) & (off_part.poses.time <= cut - 1.0)
@@ -228,8 +327,9 @@ def test_block_tridiagonal_marginals_match_the_dense_inverse() -> None:
     got = block_tridiagonal_marginals(info, b)
     dense = np.linalg.inv(info.toarray())
     for i in range(k):
-        np.testing.assert_allclose(got[i], dense[i * b : (i + 1) * b, i * b : (i + 1) * b],
-                                   rtol=1e-8, atol=1e-10)  # fmt: skip
+        np.testing.assert_allclose(
+            got[i], dense[i * b : (i + 1) * b, i * b : (i + 1) * b], rtol=1e-8, atol=1e-10
+        )
 
 
 def test_drifting_similarity_interpolates_its_keyframes() -> None:
@@ -265,9 +365,11 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
 
 
-@pytest.mark.parametrize("mode", ["offline", "online"])
+@pytest.mark.parametrize(
+    ("mode", "transitions"), [("offline", None), ("online", None), ("online", "paper")]
+)
 def test_localise_writes_poses_against_truth(
-    orchard: dict[str, Path], tmp_path: Path, mode: str
+    orchard: dict[str, Path], tmp_path: Path, mode: str, transitions: str | None
 ) -> None:
     from typer.testing import CliRunner
 
@@ -276,12 +378,26 @@ def test_localise_writes_poses_against_truth(
 
     survey = orchard["repeat"]
     out, poses = tmp_path / "m.csv", tmp_path / "p.csv"
-    # Known gap (closing note): with the turn-aware transitions (the default) the online poses of
-    # this small survey are over-confident (37% of errors within std_m); the pose estimate was
-    # calibrated against the paper's transitions, which this test keeps until it is re-tuned.
-    res = CliRunner().invoke(app, ["localise", str(survey), "-m", str(orchard["gpkg"]), "-o", str(out),
-                                   "--mode", mode, "--poses", str(poses), "--quiet",
-                                   "--transitions", "paper"])  # fmt: skip
+    # the default (turn-aware) transitions, and the paper's: online, the pose must stay honest
+    # whichever way the localiser's posteriors come out
+    extra = [] if transitions is None else ["--transitions", transitions]
+    res = CliRunner().invoke(
+        app,
+        [
+            "localise",
+            str(survey),
+            "-m",
+            str(orchard["gpkg"]),
+            "-o",
+            str(out),
+            "--mode",
+            mode,
+            "--poses",
+            str(poses),
+            "--quiet",
+            *extra,
+        ],
+    )
     assert res.exit_code == 0, res.output
     for f in (
         out,
@@ -309,8 +425,17 @@ def test_localise_writes_poses_against_truth(
     for a, b in zip(passes["t_start"], passes["t_end"], strict=True):
         in_row |= (traj["time"] >= a) & (traj["time"] <= b)
     row = in_row[i]
-    print(mode, "median", np.median(err[row]), "p95", np.percentile(err[row], 95),
-          "within", np.mean(err <= p["std_m"]), "coverage", row.sum() / in_row.sum())  # fmt: skip
+    print(
+        mode,
+        "median",
+        np.median(err[row]),
+        "p95",
+        np.percentile(err[row], 95),
+        "within",
+        np.mean(err <= p["std_m"]),
+        "coverage",
+        row.sum() / in_row.sum(),
+    )
     if mode == "offline":
         assert row.sum() > 0.95 * in_row.sum()
         assert np.median(err[row]) < 0.2 and np.percentile(err[row], 95) < 0.6
@@ -323,7 +448,12 @@ def test_localise_writes_poses_against_truth(
     else:  # a small survey: the localiser becomes confident a few trees in
         assert row.sum() > 0.5 * in_row.sum()
         assert np.median(err[row]) < 0.35 and np.percentile(err[row], 95) < 1.0
-        assert np.mean(err <= p["std_m"]) >= 0.5
+        # honest std_m online too: most errors within 1 std_m, nearly all within 3, and it is not
+        # vacuous. (Before the mixture update an along-row trunk outlier early in the first pass
+        # biased the filter while std_m stayed small: 37% within 1 std_m here.)
+        assert np.mean(err <= p["std_m"]) >= 0.6
+        assert np.mean(err <= 3 * p["std_m"]) >= 0.97
+        assert np.median(p["std_m"]) < 0.4
 
 
 def _read_csv_text(path: Path) -> dict[str, np.ndarray]:
@@ -346,12 +476,36 @@ def test_poses_all_or_nothing(orchard: dict[str, Path], tmp_path: Path) -> None:
 
     out, poses = tmp_path / "m.csv", tmp_path / "p.csv"
     poses.write_text("keep\n")
-    res = CliRunner().invoke(app, ["localise", str(orchard["repeat"]), "-m", str(orchard["gpkg"]),
-                                   "-o", str(out), "--poses", str(poses), "--quiet"])  # fmt: skip
+    res = CliRunner().invoke(
+        app,
+        [
+            "localise",
+            str(orchard["repeat"]),
+            "-m",
+            str(orchard["gpkg"]),
+            "-o",
+            str(out),
+            "--poses",
+            str(poses),
+            "--quiet",
+        ],
+    )
     assert res.exit_code == 2
     assert not out.exists() and poses.read_text() == "keep\n"
-    res = CliRunner().invoke(app, ["localise", str(orchard["repeat"]), "-m", str(orchard["gpkg"]),
-                                   "-o", str(out), "--poses", str(out), "--quiet"])  # fmt: skip
+    res = CliRunner().invoke(
+        app,
+        [
+            "localise",
+            str(orchard["repeat"]),
+            "-m",
+            str(orchard["gpkg"]),
+            "-o",
+            str(out),
+            "--poses",
+            str(out),
+            "--quiet",
+        ],
+    )
     assert res.exit_code == 2 and not out.exists()
 
 
@@ -366,8 +520,23 @@ def test_experiment_pools_runs_and_plots(tmp_path: Path) -> None:
     ) -> PoseRun:
         t = np.arange(err.size, dtype=np.float64)
         xy = np.column_stack([t, np.zeros_like(t)])
-        return PoseRun("repeat", 0, 1, mode, t, xy + err[:, None] * [0.0, 1.0], xy, err,
-                       np.zeros_like(t), std, in_row, in_row.sum() / n_in_row, n_in_row, 0, xy)  # fmt: skip
+        return PoseRun(
+            "repeat",
+            0,
+            1,
+            mode,
+            t,
+            xy + err[:, None] * [0.0, 1.0],
+            xy,
+            err,
+            np.zeros_like(t),
+            std,
+            in_row,
+            in_row.sum() / n_in_row,
+            n_in_row,
+            0,
+            xy,
+        )
 
     a = run(
         Mode.OFFLINE,

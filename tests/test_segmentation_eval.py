@@ -14,7 +14,14 @@ def _row() -> np.ndarray:
 
 def test_perfect_segmentation() -> None:
     c = evaluate_pass(_row(), np.array([5, 15, 31]), np.array([15, 25, 39]))
-    assert (c.true_positives, c.false_positives, c.false_negatives, c.merges, c.splits, c.boundary_errors) == (3, 0, 0, 0, 0, 0)
+    assert (
+        c.true_positives,
+        c.false_positives,
+        c.false_negatives,
+        c.merges,
+        c.splits,
+        c.boundary_errors,
+    ) == (3, 0, 0, 0, 0, 0)
     assert c.touching_pairs == 1
 
 
@@ -48,8 +55,11 @@ def test_majority_label_equals_brute_force() -> None:
     from treeloc.experiments.truth import majority_label
 
     @settings(max_examples=60, deadline=None)
-    @given(st.lists(st.tuples(st.integers(-1, 5), st.integers(-1, 4)), max_size=60),
-           st.integers(1, 3), st.booleans())  # fmt: skip
+    @given(
+        st.lists(st.tuples(st.integers(-1, 5), st.integers(-1, 4)), max_size=60),
+        st.integers(1, 3),
+        st.booleans(),
+    )
     def check(points, min_points, of_total):
         g = np.array([p[0] for p in points], dtype=np.int64)
         lab = np.array([p[1] for p in points], dtype=np.int64)

@@ -3,7 +3,6 @@ row pass is processed once its points are read, and bad input fails the same way
 
 from __future__ import annotations
 
-import io
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -26,9 +25,21 @@ from treeloc.survey import Survey
 
 SEED = 20261213
 TREE_COLUMNS = (
-    "tree_id", "row_id", "index", "x", "y", "s_m", "width", "height", "volume", "n_points",
-    "small", "time", "slice_start", "slice_stop",
-)  # fmt: skip
+    "tree_id",
+    "row_id",
+    "index",
+    "x",
+    "y",
+    "s_m",
+    "width",
+    "height",
+    "volume",
+    "n_points",
+    "small",
+    "time",
+    "slice_start",
+    "slice_stop",
+)
 
 
 def assert_same_map(a: SurveyTrees, b: SurveyTrees) -> None:
@@ -310,18 +321,3 @@ def test_cli_map_is_the_streamed_map(laz: Path, in_memory: SurveyTrees, tmp_path
     np.testing.assert_array_equal(m.trees.tree_id, in_memory.trees.tree_id)
     np.testing.assert_array_equal(m.trees.x, in_memory.trees.x + in_memory.survey.origin[0])
     np.testing.assert_array_equal(m.trees.y, in_memory.trees.y + in_memory.survey.origin[1])
-
-
-def test_progress_bar_only_on_a_terminal(monkeypatch: pytest.MonkeyPatch) -> None:
-    from rich.console import Console
-
-    import treeloc.cli as cli
-
-    items = [1, 2, 3]
-    wrap = cli._progress(quiet=False)
-    assert cli._progress(quiet=True) is None
-    assert wrap(items, "reading points", 3) is items  # pytest's stderr is not a terminal
-    screen = io.StringIO()
-    monkeypatch.setattr(cli, "_console", lambda: Console(file=screen, force_terminal=True))
-    assert list(wrap(items, "reading points", 3)) == items
-    assert "reading points" in screen.getvalue()

@@ -7,9 +7,13 @@ CLI formats.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import logging
+import math
 import time
 from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -27,6 +31,57 @@ from treeloc.io.atomic import atomic_paths, check_output, run_json_path, with_ru
 
 #: a ``progress(iterable, label, total)`` wrapper (a progress bar), or None
 Progress = Any
+
+log = logging.getLogger(__name__)
+
+
+def _plain(value: Any) -> Any:
+    """A summary's value as JSON: paths and enums as strings, NaN as null, tuples as lists."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return summary_dict(value)
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, Enum):
+        return _plain(value.value)
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "item") and not isinstance(value, str):  # a numpy scalar
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def summary_dict(summary: Any) -> dict[str, Any]:
+    """A command's summary (a result dataclass, or a dict) as a JSON-ready dict: its fields,
+    plus the properties it lists in ``JSON_EXTRA``. The keys are documented in docs/formats.md
+    ("--json summaries") and only ever grow."""
+    if dataclasses.is_dataclass(summary) and not isinstance(summary, type):
+        d = {f.name: getattr(summary, f.name) for f in dataclasses.fields(summary)}
+        d.update({k: getattr(summary, k) for k in getattr(summary, "JSON_EXTRA", ())})
+    else:
+        d = dict(summary)
+    out: dict[str, Any] = _plain(d)
+    return out
+
+
+def _log_survey(s: Any, seconds: float, n_points: int | None = None) -> None:
+    """INFO: what was read (``n_points``: of a survey streamed, not held); DEBUG: where from
+    and where it sits."""
+    log.info(
+        "read %s points and %s poses in %.1f s",
+        f"{len(s) if n_points is None else n_points:,}",
+        f"{len(s.trajectory):,}",
+        seconds,
+    )
+    log.debug(
+        "survey origin %s, sensor side %s, inputs %s",
+        s.origin.tolist(),
+        "right" if s.sensor_side > 0 else "left",
+        ", ".join(str(x.get("path", x)) if isinstance(x, dict) else str(x) for x in s.sources),
+    )
 
 
 def check_crs(crs: str | None) -> str | None:
@@ -57,12 +112,18 @@ class MapSummary:
     def __str__(self) -> str:
         return (
             f"{self.output}: {self.n_trees} trees ({self.n_small} small) in {self.n_passes} row "
-            f"passes from {self.n_points:,} points; {self.seconds:.1f} s (read {self.read_seconds:.1f} s)"
+            f"passes from {self.n_points:,} points; {self.seconds:.1f} s (read "
+            f"{self.read_seconds:.1f} s)"
         )
 
 
 if TYPE_CHECKING:
     from treeloc.io.survey import SurveySource
+
+
+def _survey_path(survey: Path | SurveySource) -> Path:
+    """The path a survey argument names (a bare path, or a :class:`SurveySource`'s)."""
+    return Path(survey) if isinstance(survey, (str, Path)) else Path(survey.path)
 
 
 def run_map(
@@ -88,10 +149,12 @@ def run_map(
     crs = check_crs(crs)
     cfg = load_config(config, overrides)
     t0 = time.perf_counter()
+    log.info("reading survey %s", getattr(survey, "path", survey))
     # Streamed: each row pass is mapped once its points are read (memory bounded by a pass).
     result = map_survey_stream(open_stream(survey, trajectory, sensor_side), cfg, progress)
     s = result.survey
     t_read = result.timings["read"]
+    _log_survey(s, t_read, result.n_points)
     if len(result.trees) == 0:
         raise no_trees_error(s, result, cfg, "map")  # an empty map is never a success
     provenance = run_record(
@@ -104,11 +167,17 @@ def run_map(
     provenance.pop("command")
     survey_row = _survey_info(provenance["inputs"])
     tree_map = TreeMap.from_survey_trees(result, provenance, crs=crs, survey=survey_row)
+    log.info("writing %s: %d trees, %d plants", output, tree_map.n_trees, tree_map.n_plants)
     write_map(output, tree_map, overwrite=overwrite)
     return MapSummary(
-        output, len(result.trees), int(result.trees.small.sum()), len(result.passes),
-        result.n_points, time.perf_counter() - t0, t_read,
-    )  # fmt: skip
+        output,
+        len(result.trees),
+        int(result.trees.small.sum()),
+        len(result.passes),
+        result.n_points,
+        time.perf_counter() - t0,
+        t_read,
+    )
 
 
 def _utc_now() -> str:
@@ -161,8 +230,10 @@ class LocaliseSummary:
             f"{self.n_confident} with probability > 0.9; {self.seconds:.1f} s"
         )
         if self.poses is not None:
-            text += (f"\n{self.poses}: {self.n_poses} poses in the map's frame "
-                     f"(median std_m {self.median_std_m:.2f} m)")  # fmt: skip
+            text += (
+                f"\n{self.poses}: {self.n_poses} poses in the map's frame "
+                f"(median std_m {self.median_std_m:.2f} m)"
+            )
         return text
 
 
@@ -183,7 +254,8 @@ def run_localise(
     poses: Path | None = None,
     transitions: Transitions | None = None,
 ) -> LocaliseSummary:
-    """``treeloc localise``: segment the query survey, match its trees to the map, write MATCHES.csv.
+    """``treeloc localise``: segment the query survey, match its trees to the map, write
+    MATCHES.csv.
 
     With ``poses``, also the vehicle's poses in the map's frame (POSES.csv, :mod:`treeloc.pose`),
     written together with MATCHES.csv: all outputs or none.
@@ -206,22 +278,42 @@ def run_localise(
             raise InputError(poses, "--poses must differ from -o")
         outputs = outputs + pose_outputs
     t0 = time.perf_counter()
+    log.info("reading the map %s", map_path)
     tree_map = read_map(map_path)
     if tree_map.n_trees == 0:
         raise InputError(map_path, "the map holds no trees")
+    log.debug("map: %d trees, %d plants", tree_map.n_trees, tree_map.n_plants)
     cfg = query_config(tree_map, config, overrides)
     if start_row is not None:
         from treeloc.localise import _start_row_prior
 
         _start_row_prior(tree_map, start_row)  # an unknown row fails before the survey is read
+    log.info("reading survey %s", getattr(survey, "path", survey))
+    t_read = time.perf_counter()
     s = load_survey(survey, trajectory, sensor_side=sensor_side)
+    _log_survey(s, time.perf_counter() - t_read)
     result = map_survey(s, cfg, progress)
     if transitions is not None:  # --transitions wins over the config
         loc_cfg = cfg.localisation.model_copy(update={"transitions": Transitions(transitions)})
         cfg = cfg.model_copy(update={"localisation": loc_cfg})
     if len(result.trees) == 0:
         raise no_trees_error(s, result, cfg, "localisation")
+    log.info(
+        "localising %d trees against %d map trees (%s, direction %s, model %s, transitions %s)",
+        len(result.trees),
+        tree_map.n_trees,
+        mode.value,
+        direction.value,
+        model.value,
+        cfg.localisation.transitions.value,
+    )
     matches = localise_trees(tree_map, result, mode, direction, model, start_row, cfg.localisation)
+    log.debug(
+        "matches: median probability %.3f, %d of %d above 0.9",
+        float(np.median(matches.probability)),
+        int((matches.probability > 0.9).sum()),
+        len(matches.probability),
+    )
     t = result.trees
     mt = tree_map.trees
     columns = {
@@ -253,17 +345,28 @@ def run_localise(
     if poses is not None:
         from treeloc.pose import POSES_COLUMNS, platform_poses
 
+        log.info("estimating the vehicle's poses in the map's frame")
         estimate = platform_poses(tree_map, result, matches, cfg.pose)
         contents.append(csv_text(POSES_COLUMNS, estimate.poses.columns()))
         if run_json_path(poses) in outputs:
             contents.append(json.dumps({**record, "matches": str(output)}, indent=1))
+    log.info("writing %s", ", ".join(str(o) for o in outputs) or "stdout")
     write_all(list(zip(outputs, contents, strict=True)), overwrite)
     n_poses = 0 if estimate is None else len(estimate.poses)
     std = float(np.median(estimate.poses.std_m)) if estimate is not None and n_poses else np.nan
     return LocaliseSummary(
-        output, len(t), len(result.passes), tree_map.n_trees, mode, direction,
-        int((matches.probability > 0.9).sum()), time.perf_counter() - t0, poses, n_poses, std,
-    )  # fmt: skip
+        output,
+        len(t),
+        len(result.passes),
+        tree_map.n_trees,
+        mode,
+        direction,
+        int((matches.probability > 0.9).sum()),
+        time.perf_counter() - t0,
+        poses,
+        n_poses,
+        std,
+    )
 
 
 def run_calibrate(
@@ -294,26 +397,31 @@ def run_calibrate(
     same = []
     methods: set[str] = set()
     for sv in surveys:
+        log.info("reading survey %s", getattr(sv, "path", sv))
         result = map_survey(load_survey(sv), cfg, progress)
         obs = result.trees.height_signature
-        args = (obs, sigs, row_starts)
-        kw = {"cfg": cfg.calibration, "settings": cfg.self_calibration}
         try:
-            sc = self_calibrate(*args, **kw)  # type: ignore[arg-type]
+            sc = self_calibrate(
+                obs, sigs, row_starts, cfg=cfg.calibration, settings=cfg.self_calibration
+            )
             methods.add(f"sequence matching, length {cfg.self_calibration.sequence_length}")
         except ValueError:
             # Rows too short for unambiguous sequences: confident smoother matches.
             try:
                 sc = self_calibrate(
-                    *args, method=SelfCalibrationMethod.HMM_SMOOTHER,
-                    localiser_cfg=cfg.localisation.model_copy(update={"direction": DirectionModel.MIRRORED}),
-                    **kw,  # type: ignore[arg-type]
-                )  # fmt: skip
+                    obs,
+                    sigs,
+                    row_starts,
+                    method=SelfCalibrationMethod.HMM_SMOOTHER,
+                    localiser_cfg=cfg.localisation.model_copy(
+                        update={"direction": DirectionModel.MIRRORED}
+                    ),
+                    cfg=cfg.calibration,
+                    settings=cfg.self_calibration,
+                )
                 methods.add(f"HMM smoother, p >= {cfg.self_calibration.smoother_min_probability}")
             except ValueError as exc:
-                raise InputError(
-                    getattr(sv, "path", sv), f"cannot self-calibrate ({exc})"
-                ) from None
+                raise InputError(_survey_path(sv), f"cannot self-calibrate ({exc})") from None
         same.append(sc.same_diffs)
     lik = calibrate(np.concatenate(same), cfg=cfg.calibration)
     pairs = sum(int(x.size) for x in same)
@@ -324,7 +432,7 @@ def run_calibrate(
             "likelihood_source": f"self-calibrated ({'; '.join(sorted(methods))})",
             "calibration_inputs": [
                 {"path": str(p), "sha256": file_checksum(p) if p.is_file() else None}
-                for p in (Path(getattr(sv, "path", sv)) for sv in surveys)
+                for p in (_survey_path(sv) for sv in surveys)
             ],
         },
     )
@@ -334,8 +442,12 @@ def run_calibrate(
     )
 
 
-def config_text(map_path: Path | None = None, fmt: str = "yaml", config: Path | None = None,
-                overrides: list[str] | None = None) -> str:  # fmt: skip
+def config_text(
+    map_path: Path | None = None,
+    fmt: str = "yaml",
+    config: Path | None = None,
+    overrides: list[str] | None = None,
+) -> str:
     """``treeloc config show``: the defaults, or a map's stored config, as YAML or JSON."""
     if map_path is not None:
         from treeloc.io.mapfile import read_map
@@ -376,7 +488,8 @@ class UpdateSummary:
         again = " (recorded again, --force)" if self.forced else ""
         return (
             f"{self.map_path}: survey {self.survey_id}{again}: {self.n_observed} trees observed in "
-            f"{self.n_passes} passes ({self.n_localised_passes} tied to the map), {self.n_recorded} "
+            f"{self.n_passes} passes ({self.n_localised_passes} tied to the map), "
+            f"{self.n_recorded} "
             f"recorded in the history; {self.n_missing} plants missing, {self.n_new} new; "
             f"{self.seconds:.1f} s"
         )
@@ -413,11 +526,15 @@ def run_update(
     for o in outputs:
         check_output(o, overwrite)
     t0 = time.perf_counter()
+    log.info("reading the map %s", map_path)
     tree_map = read_map(map_path, history=False)
     if tree_map.n_trees == 0:
         raise InputError(map_path, "the map holds no trees")
     cfg = query_config(tree_map, config, overrides)
+    log.info("reading survey %s", getattr(survey, "path", survey))
+    t_read = time.perf_counter()
     s = load_survey(survey, trajectory, sensor_side=sensor_side)
+    _log_survey(s, time.perf_counter() - t_read)
     record = run_record(
         "update", config=cfg.model_dump(mode="json"), inputs=[*s.sources, map_path], force=force
     )
@@ -427,10 +544,12 @@ def run_update(
     if again.size and not force:
         sid = int(tree_map.surveys.survey_id[again[0]])
         raise InputError(
-            Path(getattr(survey, "path", survey)),
-            f"already recorded in {map_path} as survey {sid} (same file checksums); --force records it again",
+            _survey_path(survey),
+            f"already recorded in {map_path} as survey {sid} (same file checksums); --force "
+            "records it again",
         )
     result = map_survey(s, cfg, progress)
+    log.info("localising %d trees against %d map trees", len(result.trees), tree_map.n_trees)
     matches = localise_trees(
         tree_map,
         result,
@@ -442,11 +561,26 @@ def run_update(
     )
     survey_id = int(tree_map.surveys.survey_id.max(initial=-1)) + 1
     upd = update_inventory(tree_map, result, matches, survey_id, cfg.inventory)
+    log.info(
+        "survey %d: %d observations recorded, %d plants missing, %d new; writing %s",
+        survey_id,
+        len(upd.history),
+        upd.n_missing,
+        upd.n_new,
+        map_path,
+    )
     row = {
-        **info, "survey_id": survey_id, "kind": "update", "n_observed": upd.n_observed,
-        "n_recorded": len(upd.history), "n_new": upd.n_new, "n_missing": upd.n_missing,
-        "forced": bool(again.size), "time_start": upd.time_start, "time_end": upd.time_end,
-    }  # fmt: skip
+        **info,
+        "survey_id": survey_id,
+        "kind": "update",
+        "n_observed": upd.n_observed,
+        "n_recorded": len(upd.history),
+        "n_new": upd.n_new,
+        "n_missing": upd.n_missing,
+        "forced": bool(again.size),
+        "time_start": upd.time_start,
+        "time_end": upd.time_end,
+    }
     record["survey_id"] = survey_id
     c = upd.changes
     if not outputs:
@@ -461,14 +595,38 @@ def run_update(
             tmp_run.write_text(json.dumps(record, indent=1))
             apply_update(map_path, upd, row)
     return UpdateSummary(
-        map_path, survey_id, upd.n_observed, len(upd.history), upd.n_missing, upd.n_new,
-        upd.n_localised_passes, upd.n_passes, bool(again.size), time.perf_counter() - t0,
-    )  # fmt: skip
+        map_path,
+        survey_id,
+        upd.n_observed,
+        len(upd.history),
+        upd.n_missing,
+        upd.n_new,
+        upd.n_localised_passes,
+        upd.n_passes,
+        bool(again.size),
+        time.perf_counter() - t0,
+    )
+
+
+@dataclass(frozen=True)
+class HistorySummary:
+    """What ``treeloc history`` wrote."""
+
+    output: Path | None  # None: stdout
+    n_observations: int
+    n_plants: int
+    n_surveys: int
+    plant: int | None = None
+
+    def __str__(self) -> str:
+        what = f"plant {self.plant}" if self.plant is not None else f"{self.n_plants} plants"
+        where = "stdout" if self.output is None else self.output
+        return f"{where}: {self.n_observations} observations of {what} in {self.n_surveys} surveys"
 
 
 def run_history(
     map_path: Path, output: Path, plant: int | None = None, overwrite: bool = False
-) -> str:
+) -> HistorySummary:
     """``treeloc history``: the map's history (or one plant's) as HISTORY.csv (``-``: stdout)."""
     from treeloc.io.export import STDOUT, export_history
     from treeloc.io.mapfile import read_history
@@ -476,10 +634,16 @@ def run_history(
     to_stdout = str(output) == STDOUT
     if not to_stdout:
         check_output(output, overwrite)
+    log.info("reading the history of %s", map_path)
     h = read_history(map_path, plant)
     export_history(output, h, overwrite=overwrite)
-    what = f"plant {plant}" if plant is not None else f"{len(set(h.plant_id.tolist()))} plants"
-    return f"{'stdout' if to_stdout else output}: {len(h)} observations of {what} in {len(set(h.survey_id.tolist()))} surveys"
+    return HistorySummary(
+        None if to_stdout else output,
+        len(h),
+        len(set(h.plant_id.tolist())),
+        len(set(h.survey_id.tolist())),
+        plant,
+    )
 
 
 def run_report(
@@ -515,9 +679,15 @@ def run_report(
     return f"{output}: report of {map_path} ({len(page) / 1e6:.1f} MB)"
 
 
-def run_plot(what: str, source: Path, output: Path, row: int | None = None,
-             map_path: Path | None = None, overwrite: bool = True,
-             trajectory: Path | None = None) -> str:  # fmt: skip
+def run_plot(
+    what: str,
+    source: Path,
+    output: Path,
+    row: int | None = None,
+    map_path: Path | None = None,
+    overwrite: bool = True,
+    trajectory: Path | None = None,
+) -> str:
     """``treeloc plot row|points|matches``: one figure of a user's own data (PNG or SVG)."""
     from treeloc import viz
     from treeloc.io.mapfile import read_map

@@ -1,4 +1,5 @@
-"""Every tunable number of treeloc, one typed, frozen model per stage, nested in :class:`TreelocConfig`.
+"""Every tunable number of treeloc, one typed, frozen model per stage, nested in
+:class:`TreelocConfig`.
 
 This module is a leaf: it imports nothing of the pipeline (loading or printing a config costs no
 numba import). Units are in the field names (``slice_width_m``, ``gap_min_m``); every field has
@@ -458,6 +459,10 @@ class LocaliserConfig(BaseModel):
         are not evaluated (:mod:`treeloc.hmm`).
     transitions : Transitions
         TURN (ours) or PAPER (uniform row-end spread).
+    start_row_trust : float
+        With a start row given: the prior probability that the vehicle starts in it; the rest is
+        spread over every map tree, so a wrong start row cannot lock the filter out of the right
+        one (in-pass steps never leave a row).
     turn_floor : float
         TURN: share of the mass at a turn spread evenly over every row entry, whatever the
         odometry says (wrong odometry or a kidnapped start cannot lock the filter out).
@@ -486,6 +491,9 @@ class LocaliserConfig(BaseModel):
     )
     transitions: Transitions = Field(
         Transitions.TURN, description="turn: odometry-weighted row entries; paper: even spread"
+    )
+    start_row_trust: float = Field(
+        0.999, gt=0.0, le=1.0, description="prior probability that a given start row is right"
     )
     turn_floor: float = Field(
         1e-5, gt=0.0, le=1.0, description="share of a turn's mass spread evenly over every entry"
@@ -609,10 +617,21 @@ class PoseConfig(BaseModel):
     robust_sigma: float = Field(
         2.0,
         gt=0,
-        description="scale of the robust loss on whitened residuals (Cauchy offline, Huber online)",
+        description="scale of the robust loss on whitened residuals (Cauchy offline, Huber fits)",
     )
     outlier_sigma: float = Field(
         8.0, gt=0, description="offline: matches with a whitened residual beyond this are left out"
+    )
+    trunk_outlier_probability: float = Field(
+        0.1,
+        ge=0,
+        lt=1,
+        description="online: prior share of right matches whose trunk pair is an outlier",
+    )
+    trunk_outlier_scale: float = Field(
+        5.0,
+        gt=1,
+        description="online: an outlier trunk pair disagrees this many times the trunk noise",
     )
     reinit_after: int = Field(
         3, ge=1, description="online: consecutive rejected confident matches that restart the pose"

@@ -8,6 +8,7 @@ that memory grows with the longest pass rather than with the survey. Both give t
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
@@ -45,6 +46,9 @@ Progress = Callable[[Iterable[Any], str, int | None], Iterable[Any]]
 
 def _no_progress(it: Iterable[Any], _label: str, _total: int | None) -> Iterable[Any]:
     return it
+
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -305,18 +309,39 @@ def map_survey(
     rows = find_row_passes(survey.trajectory, cfg.rows)
     indices = pass_point_indices(survey.gps_time, rows)
     timings["rows"] = time.perf_counter() - t0
+    log.info("segmenting %d row passes", len(rows))
     passes: list[PassResult] = []
     for k in progress(range(len(rows)), "row passes", len(rows)):
         idx = indices[k]
         if idx.size == 0:
+            log.debug("pass %d: no points, skipped", rows[k].row_id)
             continue
         passes.append(process_pass(survey, rows[k], idx, cfg))
+        seg = passes[-1].segmentation
+        log.debug(
+            "pass %d: %.1f m, gear %+d, %d points, %d slices, %d segments",
+            rows[k].row_id,
+            float(rows[k].path_s[-1]) if rows[k].path_s.size else 0.0,
+            rows[k].gear,
+            idx.size,
+            seg.states.size,
+            seg.start.size,
+        )
     timings["passes"] = time.perf_counter() - t0 - timings["rows"]
     t1 = time.perf_counter()
     # 3.2 Characterisation: one tree per tree/small segment, with its height signature.
     per_pass = [pass_trees(p, survey, survey.sensor_side, cfg.trees) for p in passes]
     trees = build_tree_table(per_pass, [p.row.row_id for p in passes])
     timings["trees"] = time.perf_counter() - t1
+    log.info(
+        "%d trees (%d small) in %d passes; rows %.1f s, passes %.1f s, trees %.1f s",
+        len(trees),
+        int(trees.small.sum()),
+        len(passes),
+        timings["rows"],
+        timings["passes"],
+        timings["trees"],
+    )
     return SurveyTrees(survey, passes, trees, cfg, timings, len(survey))
 
 
@@ -406,9 +431,13 @@ def _without_points(p: PassResult) -> PassResult:
     """The pass without its per-point arrays (what the map needs: features, segmentation)."""
     empty_i, empty_f = np.empty(0, np.int64), np.empty(0, np.float64)
     return replace(
-        p, point_index=empty_i, point_s=empty_f, point_lateral=empty_f, point_height=empty_f,
+        p,
+        point_index=empty_i,
+        point_s=empty_f,
+        point_lateral=empty_f,
+        point_height=empty_f,
         point_slice=empty_i,
-    )  # fmt: skip
+    )
 
 
 #: a chunk split into more runs of one pass than this is grouped by sorting instead
@@ -488,6 +517,15 @@ def map_survey_stream(
         sensor_side=side,
         sources=tuple(points.sources),
     )
+    log.info(
+        "%d trees (%d small) in %d passes; rows %.1f s, passes %.1f s, trees %.1f s",
+        len(trees),
+        int(trees.small.sum()),
+        len(done),
+        timings["rows"],
+        timings["passes"],
+        timings["trees"],
+    )
     return SurveyTrees(survey, [p for p, _ in done], trees, cfg, timings, n_points)
 
 
@@ -533,6 +571,15 @@ def _stream_passes(
         one = Survey(xyz, t, points.trajectory, points.origin, side)
         p = process_pass(one, rows[k], np.arange(t.shape[0], dtype=np.int64), cfg)
         done.append((_without_points(p), pass_trees(p, one, side, cfg.trees)))
+        log.debug(
+            "pass %d: %.1f m, gear %+d, %d points, %d slices, %d segments",
+            rows[k].row_id,
+            float(rows[k].path_s[-1]) if rows[k].path_s.size else 0.0,
+            rows[k].gear,
+            t.shape[0],
+            p.segmentation.states.size,
+            p.segmentation.start.size,
+        )
         timings["passes"] += time.perf_counter() - t_start
 
     def process_complete() -> None:

@@ -58,7 +58,7 @@ def _time_name(path: Path, las) -> str:  # type: ignore[no-untyped-def]
 def _coordinates(
     points, scales: NDArray[np.float64], offsets: NDArray[np.float64], origin: NDArray[np.float64]
 ) -> NDArray[np.float64]:  # type: ignore[no-untyped-def]
-    """(n, 3) float64 metres relative to ``origin`` from LAS scaled integers (exact to the scale)."""
+    """(n, 3) float64 metres relative to ``origin`` from LAS scaled integers (exact to scale)."""
     xyz = np.empty((len(points), 3), dtype=np.float64)
     for k, name in enumerate(("X", "Y", "Z")):
         raw = np.asarray(points[name], dtype=np.float64)

@@ -129,7 +129,7 @@ class BagStream:
         self._given_side = src.sensor_side
         self.sensor_side: int | None = src.sensor_side
         self.sources = tuple(str(p) for p in bag_files(self.path))
-        self._open = self._start()
+        self._open: Iterator[object] | None = self._start()
 
     def _start(self) -> Iterator[object]:
         from treeloc.io.bag import BagStart, iter_bag

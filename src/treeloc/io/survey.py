@@ -187,9 +187,15 @@ def load_survey(
         to the metre), points in time order.
     """
     return load_source(
-        as_source(survey, trajectory, sensor_side, scan_topic=scan_topic, odom_topic=odom_topic,
-                  extrinsic=extrinsic)
-    )  # fmt: skip
+        as_source(
+            survey,
+            trajectory,
+            sensor_side,
+            scan_topic=scan_topic,
+            odom_topic=odom_topic,
+            extrinsic=extrinsic,
+        )
+    )
 
 
 def as_source(
