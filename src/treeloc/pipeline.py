@@ -24,7 +24,6 @@ from treeloc.rows import (
     estimate_line_offset,
     find_row_passes,
     pass_point_indices,
-    pass_points,
     row_coordinates,
 )
 from treeloc.segment import Segmentation, segment_row
@@ -440,28 +439,11 @@ def _without_points(p: PassResult) -> PassResult:
     )
 
 
-#: a chunk split into more runs of one pass than this is grouped by sorting instead
-_MAX_RUNS = 64
-
-
-def _split_by_pass(
-    which: NDArray[np.int64],
-) -> Iterator[tuple[int, NDArray[np.int64] | slice]]:
-    """(pass, indices or slice) of each group of a chunk's points in a pass, in file order
-    within each group; points of no pass (-1) are left out."""
-    edges = np.flatnonzero(np.diff(which)) + 1
-    if edges.size < _MAX_RUNS:  # a chunk in time order: a few runs
-        bounds = [0, *edges.tolist(), which.shape[0]]
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-            if which[a] >= 0:
-                yield int(which[a]), slice(a, b)
-        return
-    order = np.argsort(which, kind="stable")
-    ks, starts = np.unique(which[order], return_index=True)
-    stops = [*starts[1:].tolist(), which.shape[0]]
-    for k, a, b in zip(ks.tolist(), starts.tolist(), stops, strict=True):
-        if k >= 0:
-            yield k, order[a:b]
+def _as_slice(idx: NDArray[np.int64]) -> NDArray[np.int64] | slice:
+    """``idx`` as a slice when it is a run of consecutive indices (a copy by slice is faster)."""
+    if idx.size and int(idx[-1]) - int(idx[0]) + 1 == idx.size:
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
 
 
 def map_survey_stream(
@@ -597,10 +579,12 @@ def _stream_passes(
         n_points += n
         if n == 0 or not rows:
             continue
-        which = pass_points(t, rows)
-        if in_order and processed[which[which >= 0]].any():
+        # The chunk's points of each pass, as map_survey cuts them (a binary search on the
+        # times of a chunk in time order: no per-point pass array).
+        groups = [(k, _as_slice(i)) for k, i in enumerate(pass_point_indices(t, rows)) if i.size]
+        if in_order and any(processed[k] for k, _ in groups):
             raise _LatePoint
-        for k, sel in _split_by_pass(which):
+        for k, sel in groups:
             buffers[k].append((xyz[sel].copy(), t[sel].copy()))
         if in_order:
             # A pass is complete once a chunk starts after its end.
