@@ -47,7 +47,7 @@ from treeloc.alignment import AlongTrackSimilarity, fit_along_track
 from treeloc.config import InventoryConfig
 from treeloc.plants import PlantStatus, PlantTable, side_tree_extents
 from treeloc.signatures import Signatures
-from treeloc.treemap import HistoryTable, TreeMap, TreeTable
+from treeloc.treemap import TREE_COLUMNS, HistoryTable, TreeMap, TreeTable
 
 if TYPE_CHECKING:
     from treeloc.localise import Matches
@@ -552,24 +552,7 @@ def update_inventory(
         index[new] = pos_of[old.size :]
     new_trees = TreeTable.from_columns(
         {
-            **{
-                c: new_trees.column(c)
-                for c in (
-                    "tree_id",
-                    "row_id",
-                    "x",
-                    "y",
-                    "width",
-                    "height",
-                    "volume",
-                    "n_points",
-                    "small",
-                    "time",
-                    "s_m",
-                    "slice_start",
-                    "slice_stop",
-                )
-            },
+            **{c: new_trees.column(c) for c in TREE_COLUMNS if c != "index"},
             "index": index,
             "plant_id": new_trees.plant_id,
         },
@@ -749,23 +732,7 @@ def _insertion_keys(
 def _new_tree_table(
     rows: list[dict[str, object]], h: list[NDArray[np.float64]], v: list[NDArray[np.float64]]
 ) -> TreeTable:
-    cols = (
-        "tree_id",
-        "row_id",
-        "index",
-        "x",
-        "y",
-        "width",
-        "height",
-        "volume",
-        "n_points",
-        "small",
-        "time",
-        "s_m",
-        "slice_start",
-        "slice_stop",
-    )
-    data = {c: np.array([r[c] for r in rows]) if rows else np.empty(0) for c in cols}
+    data = {c: np.array([r[c] for r in rows]) if rows else np.empty(0) for c in TREE_COLUMNS}
     plant = (
         np.array([r["plant_id"] for r in rows], dtype=np.int64) if rows else np.empty(0, np.int64)
     )
