@@ -517,19 +517,7 @@ def small_tree(
     cen[:, :2] += _lean_offset(cen[:, 2], base, lean, 1.0)
     density = float(np.exp(rng.normal(0.0, cfg.density_sd)))
     ext = rng.uniform(*cfg.foliage_extinction_per_m, n) * density
-    stem_h = float(np.min(cen[:, 2])) + 0.2
-    return TreeModel(
-        cen,
-        ax,
-        yaw,
-        ext,
-        no_clip(n),
-        np.array([[0.0, 0.0, -0.2]]),
-        np.array([trunk_r]),
-        np.array([stem_h + 0.2]),
-        np.array([Surface.TRUNK.value], np.uint8),
-        float(trunk_r),
-    )
+    return _on_one_trunk(cen, ax, yaw, ext, float(trunk_r))
 
 
 def simple_tree(
@@ -578,18 +566,25 @@ def simple_tree(
     yaw = rng.uniform(-0.4, 0.4, n)
     ext = rng.uniform(*cfg.foliage_extinction_per_m, n)
     cen, ax = _fit_crown(cen, ax, yaw, width, None, height, base)
-    trunk_h = float(np.min(cen[:, 2])) + 0.2
+    return _on_one_trunk(cen, ax, yaw, ext, float(trunk_r))
+
+
+def _on_one_trunk(
+    cen: np.ndarray, ax: np.ndarray, yaw: np.ndarray, ext: np.ndarray, trunk_r: float
+) -> TreeModel:
+    """Foliage clumps on one trunk from 0.2 m below ground to 0.4 m above the lowest clump."""
+    top = (float(np.min(cen[:, 2])) + 0.2) + 0.2  # as the trees were drawn before: same bits
     return TreeModel(
         cen,
         ax,
         yaw,
         ext,
-        no_clip(n),
+        no_clip(cen.shape[0]),
         np.array([[0.0, 0.0, -0.2]]),
         np.array([trunk_r]),
-        np.array([trunk_h + 0.2]),
+        np.array([top]),
         np.array([Surface.TRUNK.value], np.uint8),
-        float(trunk_r),
+        trunk_r,
     )
 
 
