@@ -67,11 +67,12 @@ def summary_dict(summary: Any) -> dict[str, Any]:
     return out
 
 
-def _log_survey(s: Any, seconds: float) -> None:
-    """INFO: what was read; DEBUG: where from and where it sits."""
+def _log_survey(s: Any, seconds: float, n_points: int | None = None) -> None:
+    """INFO: what was read (``n_points``: of a survey streamed, not held); DEBUG: where from
+    and where it sits."""
     log.info(
         "read %s points and %s poses in %.1f s",
-        f"{len(s):,}",
+        f"{len(s) if n_points is None else n_points:,}",
         f"{len(s.trajectory):,}",
         seconds,
     )
@@ -139,9 +140,9 @@ def run_map(
     """``treeloc map``: survey -> GeoPackage map."""
     from treeloc.io.mapfile import write_map
     from treeloc.io.provenance import run_record
-    from treeloc.io.survey import load_survey
+    from treeloc.io.stream import open_stream
     from treeloc.io.validate import no_trees_error
-    from treeloc.pipeline import map_survey
+    from treeloc.pipeline import map_survey_stream
     from treeloc.treemap import TreeMap
 
     check_output(output, overwrite)  # fail before the long work, not after it
@@ -149,10 +150,11 @@ def run_map(
     cfg = load_config(config, overrides)
     t0 = time.perf_counter()
     log.info("reading survey %s", getattr(survey, "path", survey))
-    s = load_survey(survey, trajectory, sensor_side=sensor_side)
-    t_read = time.perf_counter() - t0
-    _log_survey(s, t_read)
-    result = map_survey(s, cfg, progress)
+    # Streamed: each row pass is mapped once its points are read (memory bounded by a pass).
+    result = map_survey_stream(open_stream(survey, trajectory, sensor_side), cfg, progress)
+    s = result.survey
+    t_read = result.timings["read"]
+    _log_survey(s, t_read, result.n_points)
     if len(result.trees) == 0:
         raise no_trees_error(s, result, cfg, "map")  # an empty map is never a success
     provenance = run_record(
@@ -172,7 +174,7 @@ def run_map(
         len(result.trees),
         int(result.trees.small.sum()),
         len(result.passes),
-        len(s),
+        result.n_points,
         time.perf_counter() - t0,
         t_read,
     )

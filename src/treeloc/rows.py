@@ -547,7 +547,7 @@ def trunk_counts(
     cfg = cfg or RowConfig()
     near, far = 0.5, cfg.line_search_max_m
     n_bins = max(int(np.ceil((far - near) / cfg.line_bin_m)), 1)
-    centres = near + cfg.line_bin_m * np.arange(n_bins)
+    centres = near + cfg.line_bin_m * np.arange(n_bins, dtype=np.float64)
     runs = _rising_runs(s, lateral, height, cfg)
     if runs is None:
         return centres, np.zeros(n_bins)

@@ -6,6 +6,7 @@ LAS stores scaled integers, so ``X * scale + (offset - origin)`` is exact to the
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,16 @@ from numpy.typing import NDArray
 
 from treeloc.errors import InputError
 from treeloc.io.atomic import atomic_path
-from treeloc.io.validate import check_points, read_las
+from treeloc.io.validate import (
+    MAX_COORDINATE_M,
+    check_las_file,
+    check_las_header,
+    check_point_bounds,
+    check_points,
+    las_decode_error,
+    point_bounds,
+    read_las,
+)
 
 #: LAS point formats that carry GPS time (4, 5, 9, 10 add wave packets, ignored here)
 GPS_TIME_FORMATS = (1, 3, 4, 5, 6, 7, 8, 9, 10)
@@ -25,6 +35,42 @@ def _time_extra_dim(las) -> str | None:  # type: ignore[no-untyped-def]
     """The name of an extra dimension holding per-point time, if any."""
     names = {n.lower(): n for n in las.point_format.extra_dimension_names}
     return next((names[n] for n in EXTRA_TIME_NAMES if n in names), None)
+
+
+#: points per chunk of :class:`LasChunks` (bounds the reader's working memory: ~100 MB)
+CHUNK_POINTS = 1 << 21
+
+
+def _time_name(path: Path, las) -> str:  # type: ignore[no-untyped-def]
+    """The point field holding GPS time (InputError when there is none); ``las`` is a
+    ``LasData`` or a ``LasHeader``."""
+    fmt = las.point_format.id
+    time_name = "gps_time" if fmt in GPS_TIME_FORMATS else _time_extra_dim(las)
+    if time_name is None:
+        raise InputError(
+            path,
+            f"LAS point format {fmt} has no GPS time (need one of {GPS_TIME_FORMATS}, "
+            f"or an extra dimension {' / '.join(EXTRA_TIME_NAMES)})",
+        )
+    return time_name
+
+
+def _coordinates(
+    points, scales: NDArray[np.float64], offsets: NDArray[np.float64], origin: NDArray[np.float64]
+) -> NDArray[np.float64]:  # type: ignore[no-untyped-def]
+    """(n, 3) float64 metres relative to ``origin`` from LAS scaled integers (exact to scale)."""
+    xyz = np.empty((len(points), 3), dtype=np.float64)
+    for k, name in enumerate(("X", "Y", "Z")):
+        raw = np.asarray(points[name], dtype=np.float64)
+        xyz[:, k] = raw * scales[k] + (offsets[k] - origin[k])
+    return xyz
+
+
+def _times(path: Path, points, name: str) -> NDArray[np.float64]:  # type: ignore[no-untyped-def]
+    gps_time = np.asarray(points[name], dtype=np.float64)
+    if not np.all(np.isfinite(gps_time)):
+        raise InputError(path, "GPS time holds NaN or inf")
+    return gps_time
 
 
 def read_points(
@@ -47,29 +93,116 @@ def read_points(
     if not path.is_file():
         raise InputError(path, "is a folder, not a file" if path.is_dir() else "no such file")
     las = read_las(path)  # every way a LAS/LAZ file can be bad: one line, naming it
-    fmt = las.header.point_format.id
-    time_name = "gps_time" if fmt in GPS_TIME_FORMATS else _time_extra_dim(las)
-    if time_name is None:
-        raise InputError(
-            path,
-            f"LAS point format {fmt} has no GPS time (need one of {GPS_TIME_FORMATS}, "
-            f"or an extra dimension {' / '.join(EXTRA_TIME_NAMES)})",
-        )
-    n = len(las.points)
+    time_name = _time_name(path, las)
     scales = np.asarray(las.header.scales, dtype=np.float64)
     offsets = np.asarray(las.header.offsets, dtype=np.float64)
-    if origin is None:
-        origin = offsets.copy()
-    origin = np.asarray(origin, dtype=np.float64)
-    xyz = np.empty((n, 3), dtype=np.float64)
-    for k, name in enumerate(("X", "Y", "Z")):
-        raw = np.asarray(las.points[name], dtype=np.float64)
-        xyz[:, k] = raw * scales[k] + (offsets[k] - origin[k])
+    origin = offsets.copy() if origin is None else np.asarray(origin, dtype=np.float64)
+    xyz = _coordinates(las.points, scales, offsets, origin)
     check_points(path, xyz, origin)
-    gps_time = np.asarray(las.points[time_name], dtype=np.float64)
-    if not np.all(np.isfinite(gps_time)):
-        raise InputError(path, "GPS time holds NaN or inf")
-    return xyz, gps_time, origin
+    return xyz, _times(path, las.points, time_name), origin
+
+
+class LasChunks:
+    """A LAS/LAZ file read in chunks of points: the same numbers as :func:`read_points`, in
+    file order, with at most ``chunk_points`` points decoded at a time.
+
+    The header is read and checked on construction (the InputErrors of :func:`read_points`
+    that need no point); each iteration opens the file again and yields ``(xyz (n, 3),
+    gps_time (n,))`` float64 chunks, ``xyz`` relative to ``origin``. The checks of the points
+    themselves (:func:`treeloc.io.validate.check_points`, finite times, a file that does not end
+    early) are made over the whole file: once a chunk fails one, no further chunk is yielded,
+    the rest is read, and the InputError is raised at the end (the one :func:`read_points`
+    raises). LAZ is decoded by lazrs (in parallel over the file's LAZ chunks where the parallel
+    backend is installed); in the layered point formats (6-10) only the coordinates and the
+    time are decompressed.
+
+    Parameters
+    ----------
+    path : the file.
+    origin : (3,) offset to subtract; default: the file's own LAS offset.
+    chunk_points : points per chunk.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        origin: NDArray[np.float64] | None = None,
+        chunk_points: int = CHUNK_POINTS,
+    ) -> None:
+        import laspy
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise InputError(
+                self.path, "is a folder, not a file" if self.path.is_dir() else "no such file"
+            )
+        header = check_las_file(self.path)
+        self._header = header
+        self.n_points = int(header.point_count)
+        self.time_name = _time_name(self.path, header)
+        if self.n_points == 0:
+            raise InputError(self.path, "holds no points")
+        self.scales = np.asarray(header.scales, dtype=np.float64)
+        self.offsets = np.asarray(header.offsets, dtype=np.float64)
+        check_las_header(self.path, self.scales, self.offsets)
+        self.origin = (
+            self.offsets.copy() if origin is None else np.asarray(origin, dtype=np.float64)
+        )
+        self.chunk_points = int(chunk_points)
+        sel = laspy.DecompressionSelection
+        self._selection = sel.XY_RETURNS_CHANNEL | sel.Z | sel.GPS_TIME
+        if self.time_name in header.point_format.extra_dimension_names:
+            self._selection |= sel.ALL_EXTRA_BYTES
+
+    def __len__(self) -> int:
+        """Number of chunks."""
+        return -(-self.n_points // self.chunk_points)
+
+    def __iter__(self) -> Iterator[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+        import laspy
+
+        try:
+            reader = laspy.open(self.path, decompression_selection=self._selection)
+        except Exception as exc:  # noqa: BLE001  (checked on construction; changed since?)
+            raise las_decode_error(self.path, self._header, exc) from None
+        lo = np.full(3, np.inf)
+        hi = np.full(3, -np.inf)
+        n_read = 0
+        finite = True  # coordinates so far
+        bad_time = False
+        with reader:
+            chunks = reader.chunk_iterator(self.chunk_points)
+            while n_read < self.n_points:
+                try:
+                    points = next(chunks)
+                except StopIteration:
+                    break
+                except Exception as exc:  # noqa: BLE001  (a truncated or corrupt chunk)
+                    raise las_decode_error(self.path, self._header, exc) from None
+                if len(points) == 0:
+                    break
+                n_read += len(points)
+                xyz = _coordinates(points, self.scales, self.offsets, self.origin)
+                c_lo, c_hi = point_bounds(xyz)  # NaN if a coordinate is
+                finite = finite and bool(np.all(np.isfinite(c_lo) & np.isfinite(c_hi)))
+                lo = np.fmin(lo, c_lo + self.origin)
+                hi = np.fmax(hi, c_hi + self.origin)
+                gps_time = np.asarray(points[self.time_name], dtype=np.float64)
+                bad_time = bad_time or not bool(np.all(np.isfinite(gps_time)))
+                if finite and not bad_time and _plausible(lo, hi):
+                    yield xyz, gps_time
+        if n_read < self.n_points:
+            raise las_decode_error(self.path, self._header, None)
+        # The errors of read_points, in its order.
+        check_point_bounds(self.path, lo if finite else np.full(3, np.nan), hi, n_read)
+        if bad_time:
+            raise InputError(self.path, "GPS time holds NaN or inf")
+
+
+def _plausible(lo: NDArray[np.float64], hi: NDArray[np.float64]) -> bool:
+    """Finite bounds that :func:`treeloc.io.validate.check_point_bounds` can pass (spread
+    aside: points all at one spot are harmless to process until the end says so)."""
+    return max(float(np.abs(lo).max()), float(np.abs(hi).max())) <= MAX_COORDINATE_M
 
 
 def write_points(

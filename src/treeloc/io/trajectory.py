@@ -15,7 +15,6 @@ angles of ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (:func:`rpy_from_quaternions`).
 
 from __future__ import annotations
 
-import io
 import re
 import warnings
 from pathlib import Path
@@ -94,25 +93,30 @@ def _delimiter(header: str) -> str:
 
 def _loadtxt(
     path: Path,
-    body: str,
+    body: list[str],
     delimiter: str | None,
     comments: str | None,
     skip_lines: int = 0,
     n_fields: int | None = None,
     fields_of: str = "the header",
 ) -> NDArray[np.float64]:
-    """The numbers of ``body`` (the file from line ``skip_lines + 1`` on), as an array."""
-    if not body.strip():
+    """The numbers of the lines ``body`` (the file from line ``skip_lines + 1`` on), as an array.
+
+    The lines are read as they are: joining them into one text for a StringIO (4 bytes a
+    character) would hold several copies of a long trajectory at once.
+    """
+    if not any(line.strip() for line in body):
         return np.empty((0, 0))
     try:
         with warnings.catch_warnings():  # comments alone are "no poses", said by the caller
             warnings.simplefilter("ignore", UserWarning)
             return np.loadtxt(
-                io.StringIO(body), delimiter=delimiter, comments=comments, ndmin=2, dtype=np.float64
+                body, delimiter=delimiter, comments=comments, ndmin=2, dtype=np.float64
             )
     except ValueError:  # numpy's wording is about its own arguments: find the line instead
         if n_fields is None:
-            n_fields = len(body.strip().split("\n")[0].split(delimiter))
+            first = next(line for line in body if line.strip())
+            n_fields = len(first.strip().split(delimiter))
         raise number_table_error(path, n_fields, skip_lines, delimiter, fields_of) from None
 
 
@@ -165,7 +169,7 @@ def read_trajectory(path: str | Path, origin: NDArray[np.float64] | None = None)
                 f"(time,x,y,...) nor a TUM file (timestamp tx ty tz qx qy qz qw)",
             )
         delim = "," if "," in lines[first] else None
-        data = _loadtxt(path, "\n".join(lines[first:]), delim, "#", first, TUM_FIELDS, "a TUM line")
+        data = _loadtxt(path, lines[first:], delim, "#", first, TUM_FIELDS, "a TUM line")
         if data.shape[1] != TUM_FIELDS:
             raise InputError(path, f"TUM rows need {TUM_FIELDS} numbers, some have {data.shape[1]}")
         t, xyz, quat = data[:, 0], data[:, 1:4], data[:, 4:8]
@@ -190,7 +194,7 @@ def _read_csv(path: Path, lines: list[str], first: int, origin: NDArray[np.float
             f"missing column(s) {', '.join(missing)} (need time,x,y and yaw, or time,x,y and "
             f"qx,qy,qz,qw; header: {','.join(header)})",
         )
-    data = _loadtxt(path, "\n".join(lines[first + 1 :]), delim, None, first + 1, len(header))
+    data = _loadtxt(path, lines[first + 1 :], delim, None, first + 1, len(header))
     if data.size == 0:
         raise InputError(path, "needs at least two poses")
     if data.shape[1] != len(header):

@@ -71,6 +71,24 @@ def read_las(path: Path) -> Any:
     """
     import laspy
 
+    header = check_las_file(path)
+    try:
+        las = laspy.read(path)
+    except Exception as exc:  # noqa: BLE001  (lazrs/laspy errors have no common base)
+        raise las_decode_error(path, header, exc) from None
+    if len(las.points) == 0:
+        raise InputError(path, "holds no points")
+    check_las_header(
+        path, np.asarray(header.scales, np.float64), np.asarray(header.offsets, np.float64)
+    )
+    return las
+
+
+def check_las_file(path: Path) -> Any:
+    """The checks of :func:`read_las` that need no point decoded: the signature, a complete
+    header that parses, a file not shorter than its header says. Returns the ``LasHeader``."""
+    import laspy
+
     try:
         with path.open("rb") as fh:
             head = fh.read(_LAS_MIN_HEADER_BYTES)
@@ -98,32 +116,27 @@ def read_las(path: Path) -> Any:
     except Exception as exc:  # laspy raises many types for a damaged header
         raise InputError(path, f"damaged LAS header ({_short(exc)})") from None
     n_promised = int(header.point_count)
-    fmt = header.point_format
-    compressed = bool(header.are_points_compressed)
-    if not compressed:
-        expected = offset_to_points + n_promised * fmt.size
+    if not header.are_points_compressed:
+        expected = offset_to_points + n_promised * header.point_format.size
         if size < expected:
             raise InputError(
                 path,
                 f"truncated or incomplete file ({size} bytes; its header promises {n_promised} "
                 f"points, {expected} bytes)",
             )
-    try:
-        las = laspy.read(path)
-    except Exception as exc:  # noqa: BLE001  (lazrs/laspy errors have no common base)
-        if compressed:
-            raise InputError(
-                path,
-                f"truncated or incomplete file (its header promises {n_promised} points; the "
-                "compressed point data ends early or is damaged)",
-            ) from None
-        raise InputError(path, f"not a readable LAS/LAZ file ({_short(exc)})") from None
-    if len(las.points) == 0:
-        raise InputError(path, "holds no points")
-    check_las_header(
-        path, np.asarray(header.scales, np.float64), np.asarray(header.offsets, np.float64)
-    )
-    return las
+    return header
+
+
+def las_decode_error(path: Path, header: Any, exc: BaseException | None) -> InputError:
+    """The one-line error of point data that does not decode (or ends early: ``exc`` None)."""
+    if header.are_points_compressed or exc is None:
+        what = "compressed point data" if header.are_points_compressed else "point data"
+        return InputError(
+            path,
+            f"truncated or incomplete file (its header promises {int(header.point_count)} "
+            f"points; the {what} ends early or is damaged)",
+        )
+    return InputError(path, f"not a readable LAS/LAZ file ({_short(exc)})")
 
 
 def _short(exc: BaseException) -> str:
@@ -162,7 +175,23 @@ def check_points(path: Path, xyz: NDArray[np.float64], origin: NDArray[np.float6
     xyz : (N, 3) metres relative to ``origin``.
     origin : (3,) the offset removed.
     """
-    lo, hi = xyz.min(axis=0) + origin, xyz.max(axis=0) + origin
+    lo, hi = point_bounds(xyz)
+    check_point_bounds(path, lo + origin, hi + origin, xyz.shape[0])
+
+
+def point_bounds(xyz: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per-axis (min, max) of (N, D) points, NaN where an axis holds one; column by column
+    (``min(axis=0)`` of a C-ordered (N, 3) array is several times slower)."""
+    lo = np.array([xyz[:, k].min() for k in range(xyz.shape[1])], dtype=np.float64)
+    hi = np.array([xyz[:, k].max() for k in range(xyz.shape[1])], dtype=np.float64)
+    return lo, hi
+
+
+def check_point_bounds(
+    path: Path, lo: NDArray[np.float64], hi: NDArray[np.float64], n_points: int
+) -> None:
+    """:func:`check_points` from the points' bounds alone (``lo``, ``hi``: (3,) absolute
+    per-axis min and max, NaN if any coordinate is), e.g. gathered over a file's chunks."""
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         raise InputError(path, "coordinates hold NaN or inf")
     if max(np.abs(lo).max(), np.abs(hi).max()) > MAX_COORDINATE_M:
@@ -174,7 +203,7 @@ def check_points(path: Path, xyz: NDArray[np.float64], origin: NDArray[np.float6
     if float((hi - lo).max()) < MIN_POINT_SPREAD_M:
         raise InputError(
             path,
-            f"all {xyz.shape[0]} points are at one spot ({_numbers(lo)}): the coordinates are "
+            f"all {n_points} points are at one spot ({_numbers(lo)}): the coordinates are "
             "unset (or a LAS header's scale is 0)",
         )
 
@@ -187,16 +216,32 @@ def check_points_near_trajectory(
     A LiDAR on the vehicle cannot see farther; points beyond are a header error or a
     trajectory in another frame (and would make the ground grid of a row pass enormous).
     """
+    n = count_far_from_trajectory(xyz, traj)
+    if n:
+        raise far_from_trajectory_error(points_path, n, xyz.shape[0], traj_path)
+
+
+def count_far_from_trajectory(xyz: NDArray[np.float64], traj: Trajectory) -> int:
+    """How many points lie beyond :func:`check_points_near_trajectory`'s reach."""
     lo = traj.xyz[:, :2].min(axis=0) - MAX_POINT_DISTANCE_M
     hi = traj.xyz[:, :2].max(axis=0) + MAX_POINT_DISTANCE_M
-    far = np.any((xyz[:, :2] < lo) | (xyz[:, :2] > hi), axis=1)
-    n = int(far.sum())
-    if n:
-        raise InputError(
-            points_path,
-            f"{n} of {xyz.shape[0]} points lie more than {num(MAX_POINT_DISTANCE_M)} m from the "
-            f"trajectory in {traj_path.name}: are both in the same frame?",
-        )
+    if xyz.shape[0] == 0:
+        return 0
+    p_lo, p_hi = point_bounds(xyz[:, :2])
+    if bool(np.all(p_lo >= lo) and np.all(p_hi <= hi)):
+        return 0  # the usual case, without a test of every point
+    return int(np.count_nonzero(np.any((xyz[:, :2] < lo) | (xyz[:, :2] > hi), axis=1)))
+
+
+def far_from_trajectory_error(
+    points_path: Path, n_far: int, n_points: int, traj_path: Path
+) -> InputError:
+    """The one-line error of :func:`check_points_near_trajectory` (``n_far`` of ``n_points``)."""
+    return InputError(
+        points_path,
+        f"{n_far} of {n_points} points lie more than {num(MAX_POINT_DISTANCE_M)} m from the "
+        f"trajectory in {traj_path.name}: are both in the same frame?",
+    )
 
 
 # ---------------------------------------------------------------- trajectories
@@ -318,7 +363,7 @@ def no_trees_error(
             f"{num(rc.min_row_length_m)} m at over {num(rc.min_speed_m_s)} m/s with a steady "
             f"heading (the vehicle travelled {length:.1f} m; is yaw in radians?)",
         )
-    n_band = sum(int(p.point_index.size) for p in result.passes)
+    n_band = sum(int(p.n_band_points) for p in result.passes)
     found = f"{len(result.passes)} row pass(es) found but no trees in them, so no {what}"
     if n_band == 0:  # nothing beside the vehicle where the LiDAR is said to look
         side, other = ("right", "left") if survey.sensor_side > 0 else ("left", "right")
