@@ -397,6 +397,9 @@ class TreeConfig(BaseModel):
         Locate a trunk only from hits on columns that rise like a trunk (``RowConfig``'s
         ``trunk_min_extent_m``: low branches in front of it do not), where there are
         ``trunk_min_hits`` such hits; else from all the trunk band's hits near the line.
+    trunk_split_m : float
+        Such hits farther apart along the row than this (m) belong to different trunks (a
+        segment may hold two); the trunk with most hits is taken.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -405,6 +408,7 @@ class TreeConfig(BaseModel):
     trunk_lateral_m: float = Field(1.0, gt=0)
     trunk_min_hits: int = Field(3, ge=1)
     trunk_rising_only: bool = Field(True)
+    trunk_split_m: float = Field(0.4, gt=0)
 
 
 class DifferenceScale(StrEnum):

@@ -211,8 +211,10 @@ def pass_trees(
         # Low branches in front of the trunk do not rise like it: keep the hits that do.
         rising = trunk & p.point_trunk[sel]
         if cfg.trunk_rising_only and np.count_nonzero(rising) >= cfg.trunk_min_hits:
-            trunk = rising
-        if np.count_nonzero(trunk) >= cfg.trunk_min_hits:
+            s_trunk[i], l_trunk[i] = _largest_trunk(
+                p.point_s[sel][rising], p.point_lateral[sel][rising], cfg.trunk_split_m
+            )
+        elif np.count_nonzero(trunk) >= cfg.trunk_min_hits:
             s_trunk[i] = float(np.median(p.point_s[sel][trunk]))
             l_trunk[i] = float(np.median(p.point_lateral[sel][trunk]))
         else:
@@ -237,6 +239,23 @@ def pass_trees(
         "heights": heights,
         "volumes": volumes,
     }
+
+
+def _largest_trunk(
+    s: NDArray[np.float64], lateral: NDArray[np.float64], split_m: float
+) -> tuple[float, float]:
+    """Mean position of the largest group of trunk hits (groups split by gaps > ``split_m``).
+
+    A segment may hold more than one trunk (crowns that touch): the one with most hits wins.
+    Within it, the mean and not the median: a trunk's hits lie on a few scan lines across it,
+    and the median of such clustered values jumps from one line to the next on a lost hit.
+    """
+    order = np.argsort(s, kind="stable")
+    s, lateral = s[order], lateral[order]
+    group = np.r_[0, np.cumsum(np.diff(s) > split_m)]
+    best = int(np.argmax(np.bincount(group)))
+    keep = group == best
+    return float(s[keep].mean()), float(lateral[keep].mean())
 
 
 def build_tree_table(
