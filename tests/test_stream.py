@@ -22,24 +22,9 @@ from treeloc.io.survey import SurveySource, load_survey
 from treeloc.pipeline import ArrayStream, SurveyTrees, map_survey, map_survey_stream
 from treeloc.simulate import Scenario, simulate, write_survey
 from treeloc.survey import Survey
+from treeloc.treemap import TREE_COLUMNS
 
 SEED = 20261213
-TREE_COLUMNS = (
-    "tree_id",
-    "row_id",
-    "index",
-    "x",
-    "y",
-    "s_m",
-    "width",
-    "height",
-    "volume",
-    "n_points",
-    "small",
-    "time",
-    "slice_start",
-    "slice_stop",
-)
 
 
 def assert_same_map(a: SurveyTrees, b: SurveyTrees) -> None:
