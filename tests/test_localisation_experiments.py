@@ -175,3 +175,18 @@ def test_fig12_all_panels_tiny(lik, tmp_path):
     assert panels == {p.value for p in Panel}
     assert {r["variant"] for r in table} == {v.value for v in DEFAULT_VARIANTS}
     plot_fig12(table, tmp_path / "all.png")
+
+
+def test_reverse_experiment_includes_the_stop_reverse_survey():
+    """`experiment reverse` scores the reverse and the stop-reverse survey of each orchard; the
+    stop-reverse one (forward, stop, back in reverse gear along the same side) is localised
+    with the mirrored model (on these tiny rows without the gear only partly: 68%; full-size
+    orchards 100%, README)."""
+    from treeloc.experiments.localisation_runs import run_reverse
+
+    res = run_reverse(1, small=True)
+    assert [r.split()[2] for r in res.per_rows] == ["reverse", "stoprev"]
+    (_, n_reverse), (ratio, n_stoprev) = res.results["offline mirrored+gear"]
+    assert n_stoprev > n_reverse  # three passes along the side against one
+    assert ratio >= 0.9
+    assert res.results["offline mirrored"][1][0] > res.results["offline undirected"][1][0]

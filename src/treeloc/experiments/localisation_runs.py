@@ -639,14 +639,16 @@ def run_reverse(
     seeds: int, small: bool, cache: Path | None = None, say: Say | None = None
 ) -> VariantsResult:
     """Reverse-gear surveys: MIRRORED with the known gear vs the paper's UNDIRECTED vs MIRRORED
-    without gear, offline and online."""
+    without gear, offline and online; per orchard the ``reverse`` survey (one side of a line in
+    reverse gear) and the ``stopreverse`` one (forward along a side, a stop, back along the
+    same side in reverse gear, the vehicle keeping its heading)."""
     from treeloc.localise import DirectionModel as D
 
     data = []
     for k in range(int(seeds)):
         m = load_rows("map", k, 0, small, cache, say)
-        q = load_rows("reverse", k, 1, small, cache, say)
-        data.append((k, m, [q], ["reverse"]))
+        qs = [load_rows(name, k, 1, small, cache, say) for name in ("reverse", "stopreverse")]
+        data.append((k, m, qs, ["reverse", "stoprev"]))
     variants = {}
     for online in (False, True):
         w = "online" if online else "offline"
@@ -654,7 +656,10 @@ def run_reverse(
         variants[f"{w} undirected"] = (D.UNDIRECTED, False, online)
         variants[f"{w} mirrored"] = (D.MIRRORED, False, online)
     return _run_variants(
-        data, variants, f"Reverse gear: {seeds} orchard(s), one reverse-gear pass each", "reverse"
+        data,
+        variants,
+        f"Reverse gear: {seeds} orchard(s), a reverse and a stop-reverse survey each",
+        "reverse",
     )
 
 
