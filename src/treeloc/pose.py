@@ -97,6 +97,8 @@ _INIT_THETA_SIGMA_RAD = 0.3
 _FLOOR_VAR = 1e-10
 #: fewer matches than this: the configured trunk noise is kept (not rescaled to the residuals)
 _MIN_TREES_FOR_NOISE = 20
+#: bounds of the factor by which a survey's own residuals rescale the configured trunk noise
+_NOISE_FACTOR_RANGE = (0.5, 2.0)
 
 
 @dataclass(frozen=True)
@@ -580,7 +582,8 @@ def _filter(
                     if len(innov) >= _MIN_TREES_FOR_NOISE:
                         # median of a chi-square with 1 dof: 0.455
                         excess = np.median(innov, axis=0) / 0.455 - np.median(explained, axis=0)
-                        factor = np.clip(np.sqrt(np.maximum(excess, 0.25)), 0.5, 2.0)
+                        lo, hi = _NOISE_FACTOR_RANGE
+                        factor = np.clip(np.sqrt(np.maximum(excess, lo * lo)), lo, hi)
                 x, P = _mixture_update(x, P, h, nu, r, beta)
                 used[j] = beta >= 0.5
         if x is not None:
@@ -868,7 +871,7 @@ def _noise_factor(pb: _Problem, x: NDArray, cov: NDArray, trees: NDArray[np.int6
     jt = np.einsum("jab,jbc->jac", w, dh)
     h = np.einsum("jab,jbc,jac->ja", jt, cov[pb.tree_k[trees]], jt)
     scaled = np.abs(r) / np.sqrt(np.clip(1.0 - h, 0.05, 1.0))
-    return np.clip(1.4826 * np.median(scaled, axis=0), 0.5, 2.0)
+    return np.clip(1.4826 * np.median(scaled, axis=0), *_NOISE_FACTOR_RANGE)
 
 
 # --- poses at the trajectory's times -----------------------------------------------------------
