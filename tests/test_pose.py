@@ -266,13 +266,14 @@ def test_online_poses_use_only_the_past() -> None:
 def test_kidnapped_start_no_pose_until_confident() -> None:
     sy = synthetic(seed=4)
     prob = np.full(sy.tree_q.shape[0], 0.99)
-    prob[:4] = [0.2, 0.4, 0.6, 0.85]  # the localiser is not yet sure
+    sure = PoseConfig().confident_probability
+    prob[:4] = [0.2, 0.4, 0.5 * sure, 0.95 * sure]  # the localiser is not yet sure
     est, _idx, err = _run(sy, Mode.ONLINE, prob=prob)
     assert est.poses.time[0] >= sy.ready[4]
     assert est.poses.time[0] <= sy.ready[4] + 1.0
     assert np.median(err) < 0.25
     # no confident match at all: no pose at all (and no NaN rows)
-    none, _i, _e = _run(sy, Mode.ONLINE, prob=np.full(prob.size, 0.6))
+    none, _i, _e = _run(sy, Mode.ONLINE, prob=np.full(prob.size, 0.95 * sure))
     assert len(none.poses) == 0 and none.transform is None
 
 

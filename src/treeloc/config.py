@@ -634,7 +634,7 @@ class PoseConfig(BaseModel):
         0.5, ge=0, le=1, description="matches less probable than this are not used"
     )
     confident_probability: float = Field(
-        0.9, ge=0, le=1, description="the localiser is confident in a match this probable"
+        0.7, ge=0, le=1, description="the localiser is confident in a match this probable"
     )
     init_min_trees: int = Field(
         1,
