@@ -27,7 +27,15 @@ from treeloc.io.mapfile import read_history, write_map
 from treeloc.likelihood import default_match_likelihood
 from treeloc.plants import associate_plants
 from treeloc.signatures import Signatures
-from treeloc.treemap import HISTORY_COLUMNS, RowSlices, RowTable, SurveyTable, TreeMap, TreeTable
+from treeloc.treemap import (
+    HISTORY_COLUMNS,
+    ROW_COLUMNS,
+    RowSlices,
+    RowTable,
+    SurveyTable,
+    TreeMap,
+    TreeTable,
+)
 
 SPACING_M = 5.5
 LINE_GAP_M = 7.0
@@ -49,23 +57,7 @@ def synthetic_map(n_plants: int, seed: int = 0) -> tuple[TreeTable, RowTable]:
     }
     paths, row_cols = (
         [],
-        {
-            c: []
-            for c in (
-                "row_id",
-                "t_start",
-                "t_end",
-                "heading",
-                "gear",
-                "line_offset_m",
-                "n_trees",
-                "x0",
-                "y0",
-                "x1",
-                "y1",
-                "length_m",
-            )
-        },
+        {c: [] for c in ROW_COLUMNS},
     )
     next_id = 0
     for r in range(2 * n_lines):

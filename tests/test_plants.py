@@ -9,7 +9,7 @@ import pytest
 from treeloc.config import InventoryConfig
 from treeloc.plants import PlantStatus, _greedy_clusters, associate_plants
 from treeloc.signatures import Signatures
-from treeloc.treemap import RowSlices, RowTable, TreeTable
+from treeloc.treemap import ROW_COLUMNS, TREE_COLUMNS, RowSlices, RowTable, TreeTable
 
 SPACING = 5.5
 LINE_GAP = 7.0
@@ -31,43 +31,9 @@ def synthetic(
     rng = np.random.default_rng(seed)
     rot = np.array([[np.cos(bearing), -np.sin(bearing)], [np.sin(bearing), np.cos(bearing)]])
     origin = np.array([6.1e5, 6.1e6])
-    cols: dict[str, list] = {
-        k: []
-        for k in (
-            "tree_id",
-            "row_id",
-            "index",
-            "x",
-            "y",
-            "width",
-            "height",
-            "volume",
-            "n_points",
-            "small",
-            "time",
-            "s_m",
-            "slice_start",
-            "slice_stop",
-        )
-    }
+    cols: dict[str, list] = {k: [] for k in TREE_COLUMNS}
     truth, heights = [], []
-    row_cols: dict[str, list] = {
-        k: []
-        for k in (
-            "row_id",
-            "t_start",
-            "t_end",
-            "heading",
-            "gear",
-            "line_offset_m",
-            "n_trees",
-            "x0",
-            "y0",
-            "x1",
-            "y1",
-            "length_m",
-        )
-    }
+    row_cols: dict[str, list] = {k: [] for k in ROW_COLUMNS}
     paths, slices = [], {}
     u_true = {
         (ln, k): k * SPACING + rng.normal(0, 0.2) for ln in range(n_lines) for k in range(n_pos)

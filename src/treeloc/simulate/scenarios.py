@@ -373,25 +373,26 @@ def simulate(
     )
 
 
+#: columns of ``truth/passes.csv`` (the simulated row passes)
+PASS_COLUMNS = (
+    "pass_id",
+    "t_start",
+    "t_end",
+    "line",
+    "side",
+    "gear",
+    "direction",
+    "alley",
+    "x0",
+    "y0",
+    "x1",
+    "y1",
+    "n_trees",
+)
+
+
 def _pass_tables(plans, motion, orch: Orchard, frame: FrameTransform, site: SiteToOrchard):
-    cols: dict[str, list] = {
-        k: []
-        for k in (
-            "pass_id",
-            "t_start",
-            "t_end",
-            "line",
-            "side",
-            "gear",
-            "direction",
-            "alley",
-            "x0",
-            "y0",
-            "x1",
-            "y1",
-            "n_trees",
-        )
-    }
+    cols: dict[str, list] = {k: [] for k in PASS_COLUMNS}
     obs: dict[str, list] = {
         k: [] for k in ("pass_id", "order", "tree_id", "line", "index", "time", "kind")
     }

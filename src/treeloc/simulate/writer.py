@@ -14,7 +14,7 @@ from treeloc.io.clouds import write_pcd, write_ply
 from treeloc.io.las import write_points
 from treeloc.io.trajectory import write_trajectory
 from treeloc.simulate.rosbag import MOUNT_XYZ, write_rosbag1, write_rosbag2
-from treeloc.simulate.scenarios import Simulation
+from treeloc.simulate.scenarios import PASS_COLUMNS, Simulation
 
 TREE_COLUMNS = (
     "tree_id",
@@ -35,21 +35,6 @@ TREE_COLUMNS = (
     "trunk_radius",
     "crown_lo",
     "crown_hi",
-)
-PASS_COLUMNS = (
-    "pass_id",
-    "t_start",
-    "t_end",
-    "line",
-    "side",
-    "gear",
-    "direction",
-    "alley",
-    "x0",
-    "y0",
-    "x1",
-    "y1",
-    "n_trees",
 )
 OBSERVATION_COLUMNS = ("pass_id", "order", "tree_id", "line", "index", "time", "kind")
 CHANGE_COLUMNS = (
