@@ -292,3 +292,11 @@ def test_progress_bar_only_on_a_terminal(monkeypatch: pytest.MonkeyPatch) -> Non
     _cli_log.configure(quiet=True)
     assert cli._progress() is None
     _cli_log.configure()
+
+
+def test_experiment_help_names_every_experiment() -> None:
+    from treeloc.experiments import ExperimentName
+
+    cmd = typer.main.get_command(app).commands["experiment"]  # type: ignore[attr-defined]
+    name_help = next(p.help for p in cmd.params if p.name == "name") or ""
+    assert all(n.value in name_help for n in ExperimentName), name_help

@@ -931,7 +931,7 @@ def experiment_cmd(
         str,
         typer.Argument(
             help="table1, fig4, fig5, table2, fig11, fig12, reverse, calibration, localisation, "
-            "inventory, or all."
+            "poses, turns, inventory, or all."
         ),
     ],
     output: Annotated[
