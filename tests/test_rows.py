@@ -191,7 +191,9 @@ def _wobbly_pass(
         + 0.3 * np.sin(x / 11.0 + phase[2])
     )
     traj = _trajectory(x, y, np.arctan(np.gradient(y, x)) + rng.normal(0, 0.02, x.size))
-    (row,) = find_row_passes(traj, RowConfig(max_yaw_rate_rad_s=5.0, max_heading_deviation_rad=1.2))
+    # swerves of a few metres' radius: one pass only with the turn tests off
+    loose = RowConfig(max_yaw_rate_rad_s=5.0, max_heading_deviation_rad=1.2, min_bend_radius_m=0.1)
+    (row,) = find_row_passes(traj, loose)
     return traj, row
 
 

@@ -109,8 +109,7 @@ def _project_one(
     dir_y: float,
     cos_min: float,
     sin_max: float,
-    normal_x: float,
-    normal_y: float,
+    side: float,
     n_newton: int,
 ) -> tuple[float, float]:
     """One point of :func:`project_onto_path`, starting from fractional path vertex ``g``."""
@@ -164,7 +163,7 @@ def _project_one(
     over = s - min(max(s, path[0, S]), path[p - 1, S])
     cx += over * tx
     cy += over * ty
-    return s, (qx - cx) * normal_x + (qy - cy) * normal_y
+    return s, side * ((qx - cx) * ty - (qy - cy) * tx) / np.hypot(tx, ty)
 
 
 @nb.njit(cache=True, parallel=True)
@@ -179,8 +178,7 @@ def project_onto_path(
     dir_y: float,
     cos_min: float,
     sin_max: float,
-    normal_x: float,
-    normal_y: float,
+    side: float,
     n_newton: int,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Along-path ``s`` and ``lateral`` of points, started from their scan pose.
@@ -193,7 +191,8 @@ def project_onto_path(
     path : (P, 9) the path's table (:func:`path_table`).
     dir_x, dir_y : unit travel direction of the pass (its chord).
     cos_min, sin_max : bounds on the angle between any path segment and (dir_x, dir_y).
-    normal_x, normal_y : unit vector towards the sensor side.
+    side : +1 if the sensor side is to the right of the travel direction (the tangent), -1 if
+        to its left: ``lateral`` is measured along the local normal turned that way.
     n_newton : tangent refinement steps after the nearest vertex.
 
     Returns
@@ -229,6 +228,6 @@ def project_onto_path(
                     knot_time[r + 1] - knot_time[r]
                 )
             s_out[i], lat_out[i] = _project_one(
-                x[i], y[i], g, path, dir_x, dir_y, cos_min, sin_max, normal_x, normal_y, n_newton
+                x[i], y[i], g, path, dir_x, dir_y, cos_min, sin_max, side, n_newton
             )
     return s_out, lat_out

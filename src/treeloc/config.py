@@ -87,7 +87,19 @@ class RowConfig(BaseModel):
     heading_smoothing_s: float = Field(2.0, gt=0, description="window of the yaw-rate smoother")
     max_yaw_rate_rad_s: float = Field(0.06, gt=0, description="above this the vehicle is turning")
     max_heading_deviation_rad: float = Field(
-        0.35, gt=0, description="a pass's heading stays this close to its median"
+        0.35,
+        gt=0,
+        description="straight stretches either side of a stop or a wobble are one pass only if "
+        "their headings where they meet agree this closely",
+    )
+    min_bend_radius_m: float = Field(
+        30.0,
+        gt=0,
+        description="a pass follows bends of larger radius (a curved row: 150 m and more); where "
+        "the path bends tighter (a headland turn, 2-4 m, driven however slowly) the pass ends",
+    )
+    bend_window_m: float = Field(
+        10.0, gt=0, description="travel (m) over which the heading change of a bend is measured"
     )
     min_speed_m_s: float = Field(0.05, ge=0, description="slower than this counts as standing")
     stop_min_s: float = Field(

@@ -1,9 +1,12 @@
 """Row passes from the vehicle heading; along-row and lateral coordinates (paper 3.1).
 
-A *row pass* is a stretch of near-constant heading between headland turns: one side of one line
-of trees, scanned once, in one gear. Points of turns belong to no pass. Passes are split
+A *row pass* is a stretch between headland turns, straight or following a gentle bend: one side
+of one line of trees, scanned once, in one gear. Points of turns belong to no pass. Passes are
+split
 
-- at headland turns (the yaw rate) and where the heading drifts from where the pass started;
+- at headland turns: where the yaw rate is high, or where the path bends tighter than
+  ``min_bend_radius_m`` over ``bend_window_m`` of travel (a turn driven slowly); a row that bends
+  gently (a radius of 150 m) stays one pass however far its heading turns along it;
 - where the direction of motion relative to the heading flips (a gear change: the vehicle keeps
   its heading, its motion reverses), with or without a stop in between;
 - at the ends of partial rows: where the path leaves its alley sideways (entering or leaving a
@@ -21,7 +24,9 @@ Each pass gets
 
 - ``s``: metres along the pass's smoothed vehicle path, increasing in the direction of travel
   (so a pass driven in reverse gear is seen in mirrored order, as the vehicle sees it);
-- ``lateral``: metres from the smoothed path, positive towards the sensor side.
+- ``lateral``: signed metres from the smoothed path along its local normal, positive towards
+  the sensor side; :meth:`RowPass.to_xy` inverts the mapping with the local tangent, so along a
+  curved row ``s`` is arc length and ``lateral`` the distance across the bend.
 
 Points are projected onto the smoothed path by their own position, not by the sensor pose at
 their time stamp: yaw wobble tilts the scan plane, and projecting by position keeps a trunk at
@@ -66,7 +71,9 @@ class RowPass:
     t_start, t_end : time span, seconds.
     path_s : (P,) float64, arc length of the resampled smoothed path, metres from 0.
     path_xy : (P, 2) float64, the smoothed path (survey frame relative to the survey origin).
-    heading : median yaw of the vehicle over the pass (where it faces), radians.
+    heading : median yaw of the vehicle over the pass (where it faces), radians: its mean
+        heading, for direction of travel and gear; along a bend the local direction is the
+        path's tangent (:meth:`tangent`).
     gear : +1 if it moved forward (along its yaw), -1 in reverse gear.
     stops : (K, 2) float64, [start, end] times of the stops inside the pass, seconds; their
         points belong to no pass.
@@ -89,24 +96,52 @@ class RowPass:
     def length_m(self) -> float:
         return float(self.path_s[-1])
 
-    def sensor_normal(self, sensor_side: int) -> NDArray[np.float64]:
-        """(2,) unit vector from the vehicle towards the sensor side (right of the yaw for +1)."""
-        right = np.array([np.sin(self.heading), -np.cos(self.heading)])
-        return right * sensor_side
+    def sensor_normal(
+        self, sensor_side: int, s: NDArray[np.float64] | None = None
+    ) -> NDArray[np.float64]:
+        """Unit vector from the vehicle towards the sensor side (right of the yaw for +1).
+
+        Without ``s``: (2,), of the pass's mean heading. With ``s`` (K,) metres along the path:
+        (K, 2), the local normal of the path there (the one :func:`row_coordinates` measures
+        ``lateral`` along).
+        """
+        if s is None:
+            right = np.array([np.sin(self.heading), -np.cos(self.heading)])
+            return right * sensor_side
+        t = self.tangent(s)
+        return (sensor_side * self.gear) * np.column_stack([t[:, 1], -t[:, 0]])
+
+    def tangent(self, s: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(K, 2) unit tangent of the smoothed path (direction of travel) at ``s`` (K,) metres,
+        interpolated between the path's vertices; constant beyond its ends."""
+        s = np.asarray(s, dtype=np.float64)
+        tang = _path_tangents(self)
+        t = np.column_stack(
+            [np.interp(s, self.path_s, tang[:, 0]), np.interp(s, self.path_s, tang[:, 1])]
+        )
+        return t / np.linalg.norm(t, axis=1, keepdims=True)
 
     def to_xy(
         self, s: NDArray[np.float64], lateral: NDArray[np.float64], sensor_side: int
     ) -> NDArray[np.float64]:
-        """Map along-row / lateral coordinates back to the survey frame, (K, 2)."""
+        """Map along-row / lateral coordinates back to the survey frame, (K, 2).
+
+        The inverse of :func:`row_coordinates`: the path point at arc length ``s`` (continued
+        along the end tangents beyond the ends), moved ``lateral`` along the local normal.
+        """
         s = np.asarray(s, dtype=np.float64)
         lateral = np.asarray(lateral, dtype=np.float64)
+        tang = self.tangent(s)
         c = np.column_stack(
             [
                 np.interp(s, self.path_s, self.path_xy[:, 0]),
                 np.interp(s, self.path_s, self.path_xy[:, 1]),
             ]
         )
-        return c + lateral[:, None] * self.sensor_normal(sensor_side)[None, :]
+        over = s - np.clip(s, self.path_s[0], self.path_s[-1])
+        c += over[:, None] * tang
+        normal = (sensor_side * self.gear) * np.column_stack([tang[:, 1], -tang[:, 0]])
+        return c + lateral[:, None] * normal
 
 
 def _smooth(values: NDArray[np.float64], window: int) -> NDArray[np.float64]:
@@ -120,7 +155,9 @@ class _Motion:
     """Per trajectory sample (M,): what the pass finder looks at."""
 
     yaw: NDArray[np.float64]  # unwrapped
-    straight: NDArray[np.bool_]  # not turning
+    yaw_smooth: NDArray[np.float64]  # unwrapped, over heading_smoothing_s
+    travelled: NDArray[np.float64]  # metres of path from the first sample
+    straight: NDArray[np.bool_]  # not turning (by the yaw rate)
     gear: NDArray[np.int8]  # +1 / -1 moving along / against the yaw, 0 too slow to tell
     stopped: NDArray[np.bool_]  # inside a stop (>= stop_min_s below min_speed_m_s)
 
@@ -131,7 +168,8 @@ def _motion(traj: Trajectory, cfg: RowConfig) -> _Motion:
     dt = float(np.median(np.diff(t)))
     win = max(1, int(round(cfg.heading_smoothing_s / dt)))
     yaw = np.unwrap(traj.yaw)
-    yaw_rate = np.gradient(_smooth(yaw, win), t)
+    yaw_smooth = _smooth(yaw, win)
+    yaw_rate = np.gradient(yaw_smooth, t)
     vel = np.gradient(xy, t, axis=0)
     smooth_vel = np.column_stack([_smooth(vel[:, 0], win), _smooth(vel[:, 1], win)])
     along = smooth_vel[:, 0] * np.cos(yaw) + smooth_vel[:, 1] * np.sin(yaw)
@@ -144,7 +182,15 @@ def _motion(traj: Trajectory, cfg: RowConfig) -> _Motion:
         if t[b - 1] - t[a] >= cfg.stop_min_s:
             stopped[a:b] = True
     straight = np.abs(yaw_rate) < cfg.max_yaw_rate_rad_s
-    return _Motion(yaw=yaw, straight=straight, gear=gear.astype(np.int8), stopped=stopped)
+    travelled = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    return _Motion(
+        yaw=yaw,
+        yaw_smooth=yaw_smooth,
+        travelled=travelled,
+        straight=straight,
+        gear=gear.astype(np.int8),
+        stopped=stopped,
+    )
 
 
 def find_row_passes(traj: Trajectory, cfg: RowConfig) -> list[RowPass]:
@@ -171,48 +217,48 @@ def find_row_passes(traj: Trajectory, cfg: RowConfig) -> list[RowPass]:
     # A gap in the poses longer than a stop hides what the vehicle did: break there too.
     gaps = np.flatnonzero(np.diff(t) > cfg.stop_min_s) + 1
     pieces = [piece for a, b in pieces for piece in _cut(a, b, gaps)]
+    # A turn driven too slowly for the yaw rate to show still bends tighter than a row does.
+    pieces = [piece for a, b in pieces for piece in _without_bends(a, b, mo, cfg)]
     pieces.sort()
     # Runs broken only by a wobble or a stop are one pass: same gear, the heading on both sides
     # agrees, and the path goes on where it left off (not in the next alley, not backwards).
     runs: list[tuple[int, int]] = []
     for a, b in pieces:
-        if runs and _continues(runs[-1], (a, b), label, yaw, xy, cfg):
+        if runs and _continues(runs[-1], (a, b), label, mo, xy, cfg):
             runs[-1] = (runs[-1][0], b)
         else:
             runs.append((a, b))
     passes: list[RowPass] = []
-    for a, b in runs:
-        for a2, b2 in _split_by_heading(yaw[a:b], cfg.max_heading_deviation_rad):
-            i0, i1 = a + a2, a + b2
-            geared = label[i0:i1][label[i0:i1] != 0]
-            if geared.size == 0:
-                continue  # only the slow or turning stretch between two joined runs
-            moving = ~mo.stopped[i0:i1]
-            seg_xy = xy[i0:i1][moving]
-            if seg_xy.shape[0] < 3:
-                continue
-            step = np.hypot(*np.diff(seg_xy, axis=0).T)
-            if step.sum() < cfg.min_row_length_m:
-                continue
-            heading = float(np.median(yaw[i0:i1]))
-            gear = int(geared[0])
-            path_s, path_xy, knot_index = _smoothed_path(seg_xy, cfg)
-            passes.append(
-                RowPass(
-                    row_id=len(passes),
-                    t_start=float(t[i0]),
-                    t_end=float(t[i1 - 1]),
-                    path_s=path_s,
-                    path_xy=path_xy,
-                    heading=float(np.arctan2(np.sin(heading), np.cos(heading))),
-                    gear=gear,
-                    stops=np.array([(t[i0 + c], t[i0 + d - 1]) for c, d in _runs(~moving)]).reshape(
-                        -1, 2
-                    ),
-                    knot_time=t[i0:i1][moving].copy(),
-                    knot_index=knot_index,
-                )
+    for i0, i1 in runs:
+        geared = label[i0:i1][label[i0:i1] != 0]
+        if geared.size == 0:
+            continue  # only the slow or turning stretch between two joined runs
+        moving = ~mo.stopped[i0:i1]
+        seg_xy = xy[i0:i1][moving]
+        if seg_xy.shape[0] < 3:
+            continue
+        step = np.hypot(*np.diff(seg_xy, axis=0).T)
+        if step.sum() < cfg.min_row_length_m:
+            continue
+        heading = float(np.median(yaw[i0:i1]))
+        gear = int(geared[0])
+        path_s, path_xy, knot_index = _smoothed_path(seg_xy, cfg)
+        passes.append(
+            RowPass(
+                row_id=len(passes),
+                t_start=float(t[i0]),
+                t_end=float(t[i1 - 1]),
+                path_s=path_s,
+                path_xy=path_xy,
+                heading=float(np.arctan2(np.sin(heading), np.cos(heading))),
+                gear=gear,
+                stops=np.array([(t[i0 + c], t[i0 + d - 1]) for c, d in _runs(~moving)]).reshape(
+                    -1, 2
+                ),
+                knot_time=t[i0:i1][moving].copy(),
+                knot_index=knot_index,
             )
+        )
     return passes
 
 
@@ -220,22 +266,51 @@ def _continues(
     prev: tuple[int, int],
     nxt: tuple[int, int],
     label: NDArray[np.int8],
-    yaw: NDArray[np.float64],
+    mo: _Motion,
     xy: NDArray[np.float64],
     cfg: RowConfig,
 ) -> bool:
-    """Whether run ``nxt`` goes on from run ``prev``: one pass, only a wobble or a stop between."""
+    """Whether run ``nxt`` goes on from run ``prev``: one pass, only a wobble or a stop between.
+
+    The headings compared are those where the runs meet (over ``bend_window_m`` of travel at the
+    end of ``prev`` and the start of ``nxt``): along a bend, the runs' median headings differ.
+    """
     (a0, b0), (a1, b1) = prev, nxt
     if label[b0 - 1] != label[a1]:
         return False  # the motion reversed: a gear change
-    heading = float(np.median(yaw[a0:b0]))
-    if abs(float(np.median(yaw[a1:b1])) - heading) >= cfg.max_heading_deviation_rad:
+    s = mo.travelled
+    e0 = int(np.searchsorted(s[a0:b0], s[b0 - 1] - cfg.bend_window_m, side="left"))
+    e1 = int(np.searchsorted(s[a1:b1], s[a1] + cfg.bend_window_m, side="right"))
+    heading = float(np.median(mo.yaw[a0 + min(e0, b0 - a0 - 1) : b0]))
+    if abs(float(np.median(mo.yaw[a1 : a1 + max(e1, 1)])) - heading) >= (
+        cfg.max_heading_deviation_rad
+    ):
         return False
     travel = label[a1] * np.array([np.cos(heading), np.sin(heading)])
     gap = xy[a1] - xy[b0 - 1]
     sideways = abs(float(gap[0] * travel[1] - gap[1] * travel[0]))
     onwards = float(gap @ travel)
     return sideways <= cfg.join_max_lateral_m and onwards >= -cfg.join_max_lateral_m
+
+
+def _without_bends(a: int, b: int, mo: _Motion, cfg: RowConfig) -> list[tuple[int, int]]:
+    """The index range [a, b) less its samples where the path bends like a turn.
+
+    A sample bends like a turn where the (smoothed) heading changes by more than
+    ``bend_window_m / min_bend_radius_m`` over the ``bend_window_m`` of travel centred on it
+    (clipped to the range: near its ends a bend must be tighter to count). Over a window of
+    metres, not seconds, the test holds at any speed; a row bending gently (150 m) changes its
+    heading by a fraction of that, a headland turn (2-4 m) by many times it.
+    """
+    s = mo.travelled[a:b]
+    half = 0.5 * cfg.bend_window_m
+    lo = np.searchsorted(s, s - half, side="left")
+    hi = np.searchsorted(s, s + half, side="right") - 1
+    yaw = mo.yaw_smooth[a:b]
+    bend = np.abs(yaw[hi] - yaw[lo]) > cfg.bend_window_m / cfg.min_bend_radius_m
+    if not bend.any():
+        return [(a, b)]
+    return [(a + c, a + d) for c, d in _runs(~bend)]
 
 
 def _cut(a: int, b: int, at: NDArray[np.int64]) -> list[tuple[int, int]]:
@@ -250,20 +325,6 @@ def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
     padded = np.concatenate([[False], mask, [False]])
     edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
     return list(zip(edges[0::2].tolist(), edges[1::2].tolist(), strict=True))
-
-
-def _split_by_heading(yaw: NDArray[np.float64], tol: float) -> list[tuple[int, int]]:
-    """Split a straight run where its heading drifts more than ``tol`` from where it started."""
-    out: list[tuple[int, int]] = []
-    start = 0
-    ref = float(np.median(yaw[: max(1, min(len(yaw), 100))]))
-    for i in range(len(yaw)):
-        if abs(yaw[i] - ref) > tol:
-            out.append((start, i))
-            start = i
-            ref = float(np.median(yaw[i : i + 100]))
-    out.append((start, len(yaw)))
-    return out
 
 
 def _smoothed_path(
@@ -380,9 +441,10 @@ def _row_coordinates_kdtree(
     over = s - np.clip(s, path_s[0], path_s[-1])
     cx = cx + over * tx
     cy = cy + over * ty
-    n = row.sensor_normal(sensor_side)
-    # Sign of the normal relative to the path tangent: lateral uses the vehicle's sensor side.
-    lateral = (xy[:, 0] - cx) * n[0] + (xy[:, 1] - cy) * n[1]
+    # Along the local normal (the tangent turned towards the sensor side: right of the yaw,
+    # which is the travel direction times the gear), as RowPass.to_xy goes back.
+    sign = float(sensor_side * row.gear)
+    lateral = sign * ((xy[:, 0] - cx) * ty - (xy[:, 1] - cy) * tx) / np.hypot(tx, ty)
     return s, lateral
 
 
@@ -430,7 +492,7 @@ def row_coordinates(
     Returns
     -------
     s : (N,) metres along the path (may lie slightly outside [0, length] at the ends).
-    lateral : (N,) metres, positive towards the sensor side.
+    lateral : (N,) metres along the path's local normal, positive towards the sensor side.
     """
     cone = _path_cone(row) if gps_time is not None and row.knot_time.size >= 2 else None
     if cone is None or xy.shape[0] == 0:
@@ -438,7 +500,6 @@ def row_coordinates(
     from treeloc._rows_kernels import path_table, project_onto_path
 
     d, cos_min, sin_max = cone
-    n = row.sensor_normal(sensor_side)
     xy = np.asarray(xy, dtype=np.float64)
     path = path_table(row.path_s, row.path_xy, _path_tangents(row))
     return project_onto_path(  # type: ignore[no-any-return]
@@ -452,8 +513,7 @@ def row_coordinates(
         float(d[1]),
         cos_min,
         sin_max,
-        float(n[0]),
-        float(n[1]),
+        float(sensor_side * row.gear),
         NEWTON_STEPS,
     )
 
