@@ -1,9 +1,9 @@
 """Curved lines and rolling terrain (issue 14 item 3): one row pass per side, and the trees
 found as on straight lines over a gentle slope.
 
-Rolling terrain holds. Curved lines do not yet: the row passes are cut where the heading has
-drifted 0.35 rad from where the pass began, and a pass maps its along/lateral coordinates with
-one heading (``RowPass.to_xy``); that test is a strict xfail until row passes follow a bend.
+A pass follows a gentle bend (it ends only where the path bends like a turn), and its
+along/lateral coordinates are arc length along the pass's path and distance along its local
+normal (``rows.row_coordinates``, inverted by ``RowPass.to_xy``), so trunks land on the trees.
 """
 
 from __future__ import annotations
@@ -11,7 +11,6 @@ from __future__ import annotations
 from functools import cache
 
 import numpy as np
-import pytest
 from scipy.optimize import linear_sum_assignment
 
 from treeloc.pipeline import map_survey
@@ -65,9 +64,6 @@ def test_rolling_terrain_one_pass_per_side_trees_as_on_a_gentle_slope():
     assert found >= found_flat - 1 and found / n_trees >= 0.95, (found, found_flat, n_trees)
 
 
-@pytest.mark.xfail(
-    strict=True, reason="row passes do not follow a bend yet (issue 14 item 3, not done)"
-)
 def test_curved_lines_on_rolling_terrain_one_pass_per_side_trees_as_on_straight_lines():
     n_sides, n_passes, n_trees, found = _run(150.0, rolling=True)
     _, _, n_flat, found_flat = _run(None, rolling=False)

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from treeloc.rows import (
     RowConfig,
@@ -233,3 +235,76 @@ def test_projection_equals_the_kdtree_one_on_simulated_surveys() -> None:
                 s_ref, lat_ref = _row_coordinates_kdtree(xy, row, side)
                 assert np.abs(s_fast - s_ref).max() < 1e-3
                 assert np.abs(lat_fast - lat_ref).max() < 1e-3
+
+
+# --- curved rows ------------------------------------------------------------------------------
+
+BEND_RADIUS_M = 150.0
+
+
+def _arc_drive(length_m: float, gear: int = 1, v: float = 1.2) -> Trajectory:
+    """Along a circle of radius BEND_RADIUS_M centred on (0, R), bending left from the origin;
+    in reverse gear the vehicle faces against its motion."""
+    a = np.arange(0.0, length_m, v / RATE_HZ) / BEND_RADIUS_M
+    xs, ys = BEND_RADIUS_M * np.sin(a), BEND_RADIUS_M * (1.0 - np.cos(a))
+    return _trajectory(xs, ys, a + (0.0 if gear > 0 else np.pi))
+
+
+@pytest.mark.parametrize("gear", [1, -1])
+def test_a_gently_bending_row_is_one_pass_however_far_its_heading_turns(gear: int) -> None:
+    # 120 m along a 150 m radius: the heading turns 0.8 rad, more than twice the join tolerance
+    (row,) = find_row_passes(_arc_drive(120.0, gear), CFG)
+    assert row.gear == gear and row.length_m == pytest.approx(120.0, abs=0.5)
+    # the mean heading is the one half way (wrapped); the tangent turns with the bend
+    mid = 60.0 / BEND_RADIUS_M + (0.0 if gear > 0 else np.pi)
+    assert abs(np.sin(row.heading - mid)) < 0.01 and np.cos(row.heading - mid) > 0
+    t = row.tangent(np.array([10.0, 110.0]))
+    np.testing.assert_allclose(np.arctan2(t[:, 1], t[:, 0]), [10.0 / 150, 110.0 / 150], atol=0.01)
+
+
+def test_a_headland_u_turn_splits_passes_by_its_bend_even_at_a_low_yaw_rate() -> None:
+    # along y = 0, a half circle of radius 3.5 m, back along y = 7; the yaw-rate test is off,
+    # so only the bend (tighter than min_bend_radius_m) can split
+    v = 1.2
+    a = np.arange(0.0, 40.0, v / RATE_HZ)
+    arc = np.arange(0.0, np.pi, v / 3.5 / RATE_HZ)
+    xs = np.concatenate([a, 40.0 + 3.5 * np.sin(arc), 40.0 - a])
+    ys = np.concatenate([np.zeros_like(a), 3.5 - 3.5 * np.cos(arc), np.full_like(a, 7.0)])
+    yaw = np.concatenate([np.zeros_like(a), arc, np.full_like(a, np.pi)])
+    no_yaw_rate = RowConfig(max_yaw_rate_rad_s=50.0)
+    first, second = find_row_passes(_trajectory(xs, ys, yaw), no_yaw_rate)
+    assert np.all(np.abs(first.path_xy[:, 1]) < 0.3) and first.length_m > 30.0
+    assert np.all(np.abs(second.path_xy[:, 1] - 7.0) < 0.3) and second.length_m > 30.0
+    # the same drive through a bend of the minimal radius (not a turn) is one pass
+    bend = RowConfig(max_yaw_rate_rad_s=50.0, min_bend_radius_m=3.0)
+    assert len(find_row_passes(_trajectory(xs, ys, yaw), bend)) == 1
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    gear=st.sampled_from([1, -1]),
+    side=st.sampled_from([1, -1]),
+    timed=st.booleans(),
+)
+def test_to_xy_inverts_row_coordinates_on_a_curved_pass(
+    seed: int, gear: int, side: int, timed: bool
+) -> None:
+    (row,) = find_row_passes(_arc_drive(100.0, gear), CFG)
+    rng = np.random.default_rng(seed)
+    n = 500
+    # points near the arc (within the reach of a scan), inside and outside the bend
+    ang = rng.uniform(0.0, 100.0, n) / BEND_RADIUS_M
+    r = BEND_RADIUS_M + rng.uniform(-12.0, 12.0, n)
+    xy = np.column_stack([r * np.sin(ang), BEND_RADIUS_M - r * np.cos(ang)])
+    t = 1000.0 + ang * BEND_RADIUS_M / 1.2 if timed else None
+    s, lat = row_coordinates(xy, row, side, t)
+    np.testing.assert_allclose(row.to_xy(s, lat, side), xy, rtol=0, atol=0.01)
+    # s is arc length along the path in the direction of travel, lateral the distance across
+    # the bend: the right of the yaw is the outside of this left bend in forward gear, its
+    # inside in reverse gear (the vehicle faces against its motion)
+    np.testing.assert_allclose(s, ang * BEND_RADIUS_M, rtol=0, atol=0.1)
+    np.testing.assert_allclose(lat, side * gear * (r - BEND_RADIUS_M), rtol=0, atol=0.01)
+    # the local sensor normal is the one lateral is measured along
+    step = row.to_xy(s, lat + 1.0, side) - row.to_xy(s, lat, side)
+    np.testing.assert_allclose(step, row.sensor_normal(side, s), rtol=0, atol=1e-9)

@@ -154,7 +154,8 @@ def _project_one(
         cy = _interp(s, path, Y, seg)
         tx = _interp(s, path, TX, seg)
         ty = _interp(s, path, TY, seg)
-        s = s + (qx - cx) * tx + (qy - cy) * ty
+        over = s - min(max(s, path[0, S]), path[p - 1, S])
+        s = s + (qx - cx - over * tx) * tx + (qy - cy - over * ty) * ty
     seg = _segment(s, path, seg)
     cx = _interp(s, path, X, seg)
     cy = _interp(s, path, Y, seg)

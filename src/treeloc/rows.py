@@ -348,11 +348,18 @@ def _smoothed_path(
     res = np.column_stack([np.interp(s_even, s_raw, xy[:, 0]), np.interp(s_even, s_raw, xy[:, 1])])
     win = max(1, int(round(cfg.path_smoothing_m / cfg.path_step_m)) | 1)
     if win < n:
-        # Smooth the deviation from the chord so the ends are not pulled inwards.
-        chord = res[0] + (s_even / s_even[-1])[:, None] * (res[-1] - res[0])
-        res = chord + np.column_stack(
-            [_smooth(res[:, 0] - chord[:, 0], win), _smooth(res[:, 1] - chord[:, 1], win)]
-        )
+        # Smooth the deviation from the chord so the ends are not pulled inwards. A bend's
+        # sweep away from the chord (a quadratic and a cubic in arc length that vanish at the
+        # ends) is fitted first and only the rest smoothed: padded with its end values beyond
+        # the ends, a bend would flatten into a kink over the last metres.
+        frac = s_even / s_even[-1]
+        chord = res[0] + frac[:, None] * (res[-1] - res[0])
+        dev = res - chord
+        hump = frac * (1.0 - frac)
+        basis = np.column_stack([hump, hump * (2.0 * frac - 1.0)])
+        trend = basis @ np.linalg.lstsq(basis, dev, rcond=None)[0]
+        rest = dev - trend
+        res = chord + trend + np.column_stack([_smooth(rest[:, 0], win), _smooth(rest[:, 1], win)])
     s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(res, axis=0).T))])
     index = s_all / s_all[-1] * (n - 1) if s_all[-1] > 0 else np.zeros_like(s_all)
     return s, res, index
@@ -432,7 +439,9 @@ def _row_coordinates_kdtree(
         cy = np.interp(s, path_s, path_xy[:, 1])
         tx = np.interp(s, path_s, tang[:, 0])
         ty = np.interp(s, path_s, tang[:, 1])
-        s = s + (xy[:, 0] - cx) * tx + (xy[:, 1] - cy) * ty
+        # beyond an end the path goes on along its end tangent (np.interp clamps)
+        over = s - np.clip(s, path_s[0], path_s[-1])
+        s = s + (xy[:, 0] - cx - over * tx) * tx + (xy[:, 1] - cy - over * ty) * ty
     cx = np.interp(s, path_s, path_xy[:, 0])
     cy = np.interp(s, path_s, path_xy[:, 1])
     tx = np.interp(s, path_s, tang[:, 0])
