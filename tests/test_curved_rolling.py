@@ -11,8 +11,9 @@ from __future__ import annotations
 from functools import cache
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
+import pytest
 
+from treeloc.experiments.truth import SideRecall, side_recall
 from treeloc.pipeline import map_survey
 from treeloc.simulate import Scenario, simulate
 from treeloc.simulate.config import ROLLING_TERRAIN, default_orchard_config
@@ -22,51 +23,34 @@ REACH_M = 1.5
 
 
 @cache
-def _run(curve_radius_m: float | None, rolling: bool) -> tuple[int, int, int, int]:
-    """(truth passes, found passes, truth trees, trees found) on one small ``map`` survey."""
+def _run(curve_radius_m: float | None, rolling: bool) -> SideRecall:
+    """Passes and trees found per side of one small ``map`` survey (orchard 0, seed 0)."""
     cfg = default_orchard_config(Scenario.MAP, small=True).model_copy(
         update={"curve_radius_m": curve_radius_m, **(ROLLING_TERRAIN if rolling else {})}
     )
     sim = simulate(Scenario.MAP, orchard_seed=0, seed=0, small=True, orchard_config=cfg)
-    res = map_survey(sim.survey)
-    tr, ps, ob = sim.truth.trees, sim.truth.passes, sim.truth.observations
-    kind = np.asarray(tr["kind"])
-    oxy = np.column_stack([np.asarray(tr["orchard_x"], float), np.asarray(tr["orchard_y"], float)])
-    t0, t1 = np.asarray(ps["t_start"], float), np.asarray(ps["t_end"], float)
-    owner: dict[int, list[int]] = {}
-    for p in res.passes:  # each found pass belongs to the truth pass it overlaps most
-        over = np.minimum(t1, p.row.t_end) - np.maximum(t0, p.row.t_start)
-        if over.max() > 0:
-            owner.setdefault(int(np.argmax(over)), []).append(p.row.row_id)
-    trees = res.trees
-    origin = np.asarray(res.survey.origin, float)[:2]
-    n_truth = found = 0
-    for j in range(len(t0)):
-        sel = np.asarray(ob["pass_id"]) == j
-        ids = np.asarray(ob["tree_id"])[sel].astype(int)
-        time = np.asarray(ob["time"], float)[sel]
-        ids, time = ids[kind[ids] != "missing"], time[kind[ids] != "missing"]
-        xy = sim.truth.frame.from_orchard(oxy[ids], time) - origin
-        det = np.flatnonzero(np.isin(trees.row_id, owner.get(j, [])))
-        d = np.hypot(trees.x[det][:, None] - xy[None, :, 0], trees.y[det][:, None] - xy[None, :, 1])
-        r, c = linear_sum_assignment(np.where(d <= REACH_M, d, 1e6))
-        n_truth += len(ids)
-        found += int(np.sum(d[r, c] <= REACH_M))
-    return len(t0), len(res.passes), n_truth, found
+    return side_recall(sim.truth, map_survey(sim.survey), reach_m=REACH_M)
 
 
 def test_rolling_terrain_one_pass_per_side_trees_as_on_a_gentle_slope():
-    n_sides, n_passes, n_trees, found = _run(None, rolling=True)
-    _, _, n_flat, found_flat = _run(None, rolling=False)
-    assert n_passes == n_sides
-    assert n_trees == n_flat and n_trees >= 40
+    rolling, flat = _run(None, rolling=True), _run(None, rolling=False)
+    assert rolling.n_passes == rolling.n_sides
+    assert rolling.n_trees == flat.n_trees and rolling.n_trees >= 40
     # at most one tree more missed than over the gentle slope of the same orchard
-    assert found >= found_flat - 1 and found / n_trees >= 0.95, (found, found_flat, n_trees)
+    found, n_trees = rolling.n_found, rolling.n_trees
+    assert found >= flat.n_found - 1 and found / n_trees >= 0.95, (found, flat.n_found, n_trees)
 
 
-def test_curved_lines_on_rolling_terrain_one_pass_per_side_trees_as_on_straight_lines():
-    n_sides, n_passes, n_trees, found = _run(150.0, rolling=True)
-    _, _, n_flat, found_flat = _run(None, rolling=False)
-    assert n_passes == n_sides
-    assert n_trees == n_flat
-    assert found >= found_flat - 1, (found, found_flat, n_trees)
+# bending towards the sensor side and away from it
+@pytest.mark.parametrize("radius_m", [150.0, -150.0])
+def test_curved_lines_on_rolling_terrain_one_pass_per_side_trees_as_on_straight_lines(
+    radius_m: float,
+):
+    curved, flat = _run(radius_m, rolling=True), _run(None, rolling=False)
+    assert curved.n_passes == curved.n_sides
+    assert curved.n_trees == flat.n_trees
+    assert curved.n_found >= flat.n_found - 1, (curved.n_found, flat.n_found, curved.n_trees)
+    # the trunks land on the trees as on straight lines (one heading per pass put them up to
+    # a metre along the row from the trunk)
+    assert curved.error_m.mean() <= max(0.2, flat.error_m.mean() + 0.05), curved.error_m.mean()
+    assert np.percentile(curved.error_m, 90) <= 0.5

@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,6 +25,10 @@ from scipy.spatial import cKDTree
 
 from treeloc.segment import State
 from treeloc.slices import SliceFeatures, slice_of
+
+if TYPE_CHECKING:
+    from treeloc.pipeline import SurveyTrees
+    from treeloc.simulate.scenarios import Truth
 
 
 @dataclass(frozen=True)
@@ -236,3 +241,61 @@ def truth_states(slice_tree_id: np.ndarray, small_ids: set[int] | frozenset[int]
         touch = np.flatnonzero(is_tree[1:] & is_tree[:-1] & (ids[1:] != ids[:-1])) + 1
         out[touch] = State.BOUNDARY
     return out
+
+
+@dataclass(frozen=True)
+class SideRecall:
+    """Trees found per row side of a simulated ``map`` survey, against its truth.
+
+    Attributes
+    ----------
+    n_sides, n_passes : truth row passes (sides driven) and row passes found.
+    n_trees : truth trees (not ``missing``) observed by the truth passes, summed over them.
+    n_found : of these, the ones a detection of the pass covering that side lies within reach
+        of (a one-to-one assignment per side).
+    error_m : (n_found,) trunk position error of each found tree, metres.
+    """
+
+    n_sides: int
+    n_passes: int
+    n_trees: int
+    n_found: int
+    error_m: NDArray[np.float64]
+
+
+def side_recall(truth: Truth, result: SurveyTrees, reach_m: float = 1.5) -> SideRecall:
+    """Tree recall and trunk errors per row side of a mapped simulated survey.
+
+    Each found pass belongs to the truth pass it overlaps most in time; each truth pass's
+    trees (at their positions in the survey frame at the time they were passed) are assigned
+    one-to-one to the detections of its passes (Hungarian, within ``reach_m``).
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    tr, ps, ob = truth.trees, truth.passes, truth.observations
+    kind = np.asarray(tr["kind"])
+    oxy = np.column_stack([np.asarray(tr["orchard_x"], float), np.asarray(tr["orchard_y"], float)])
+    t0, t1 = np.asarray(ps["t_start"], float), np.asarray(ps["t_end"], float)
+    owner: dict[int, list[int]] = {}
+    for p in result.passes:
+        over = np.minimum(t1, p.row.t_end) - np.maximum(t0, p.row.t_start)
+        if over.size and over.max() > 0:
+            owner.setdefault(int(np.argmax(over)), []).append(p.row.row_id)
+    trees = result.trees
+    origin = np.asarray(result.survey.origin, float)[:2]
+    n_trees = 0
+    errors: list[NDArray[np.float64]] = []
+    for j in range(len(t0)):
+        sel = np.asarray(ob["pass_id"]) == j
+        ids = np.asarray(ob["tree_id"])[sel].astype(int)
+        time = np.asarray(ob["time"], float)[sel]
+        present = kind[ids] != "missing"
+        ids, time = ids[present], time[present]
+        xy = truth.frame.from_orchard(oxy[ids], time) - origin
+        det = np.flatnonzero(np.isin(trees.row_id, owner.get(j, [])))
+        d = np.hypot(trees.x[det][:, None] - xy[None, :, 0], trees.y[det][:, None] - xy[None, :, 1])
+        r, c = linear_sum_assignment(np.where(d <= reach_m, d, 1e6))
+        n_trees += len(ids)
+        errors.append(d[r, c][d[r, c] <= reach_m])
+    err = np.concatenate(errors) if errors else np.zeros(0)
+    return SideRecall(len(t0), len(result.passes), n_trees, int(err.size), err)
