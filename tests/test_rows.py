@@ -308,3 +308,17 @@ def test_to_xy_inverts_row_coordinates_on_a_curved_pass(
     # the local sensor normal is the one lateral is measured along
     step = row.to_xy(s, lat + 1.0, side) - row.to_xy(s, lat, side)
     np.testing.assert_allclose(step, row.sensor_normal(side, s), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("gear", [1, -1])
+def test_path_yaw_near_is_the_local_heading_along_a_bend(gear: int) -> None:
+    from treeloc.rows import path_yaw_near
+
+    (row,) = find_row_passes(_arc_drive(120.0, gear), CFG)
+    ang = np.array([5.0, 40.0, 80.0, 115.0]) / BEND_RADIUS_M
+    trunks = (BEND_RADIUS_M + 3.5) * np.column_stack([np.sin(ang), -np.cos(ang)])
+    trunks[:, 1] += BEND_RADIUS_M
+    yaw = path_yaw_near(row.path_xy, row.gear, trunks)
+    want = ang + (0.0 if gear > 0 else np.pi)
+    np.testing.assert_allclose(np.sin(yaw - want), 0.0, atol=0.01)
+    assert np.all(np.cos(yaw - want) > 0)

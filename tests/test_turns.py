@@ -428,3 +428,18 @@ def test_turns_experiment_scores(tmp_path):
     assert lines[0] == "survey,variant,obs,correct,scorable,after_turn"
     assert len(lines) == 1 + sum(s.correct.size for s in res.scores)
     assert (tmp_path / "turns.txt").read_text().startswith("Turns:")
+
+
+def test_turn_jump_uses_the_heading_at_each_tree_where_the_map_has_it():
+    # a row's mean heading 0.6 rad off its heading at its end trees (a curved row's): the
+    # predicted entry misses; with the heading at each tree (MapGeometry.tree_yaw) it is found
+    mp, starts, geo, prof, rows = orchard(1)
+    per_tree = np.repeat(geo.row_yaw, np.diff(np.append(starts, geo.trunk_xy.shape[0])))
+    last = starts[3] - 1
+    turn = Turn.between(geo.trunk_xy[last], 0.0, geo.trunk_xy[starts[3]], np.pi)
+    for tree_yaw, finds in ((None, False), (per_tree, True)):
+        bent = MapGeometry(geo.trunk_xy, geo.row_yaw + 0.6, tree_yaw)
+        model = MapModel(mp, starts, LIK, geometry=bent)
+        indptr, targets, w = TurnJump(model, turn).weights(np.array([last]))
+        hit = w[targets % model.n_trees == starts[3]].sum()
+        assert (hit > 0.9 * (1 - model.cfg.turn_floor)) == finds, hit

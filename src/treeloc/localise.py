@@ -164,15 +164,27 @@ def _wrap(a: float | np.ndarray) -> float | np.ndarray:
 def survey_turns(query: SurveyTrees) -> list[Turn | None]:
     """Per observed tree of a query: its :class:`Turn` if it is the first tree of a new row pass.
 
-    See :func:`tree_turns`; the passes' headings come from ``query.passes``.
+    See :func:`tree_turns`; each tree's heading is the vehicle's where its pass's path passes
+    it (:func:`treeloc.rows.path_yaw_near`: along a curved row, the local heading).
     """
+    return tree_turns(query.trees.row_id, query.trees.x, query.trees.y, survey_tree_yaw(query))
+
+
+def survey_tree_yaw(query: SurveyTrees) -> np.ndarray:
+    """(K,) the vehicle's yaw (query frame, radians) where it passed each of a query's trees."""
+    from treeloc.rows import path_yaw_near
+
     trees = query.trees
-    heading = {p.row.row_id: float(p.row.heading) for p in query.passes}
-    return tree_turns(trees.row_id, trees.x, trees.y, heading)
+    yaw = np.zeros(trees.x.shape[0])
+    for p in query.passes:
+        sel = np.flatnonzero(trees.row_id == p.row.row_id)
+        xy = np.column_stack([trees.x[sel], trees.y[sel]])
+        yaw[sel] = path_yaw_near(p.row.path_xy, p.row.gear, xy)
+    return yaw
 
 
 def tree_turns(
-    pass_id: np.ndarray, x: np.ndarray, y: np.ndarray, heading: Mapping[int, float]
+    pass_id: np.ndarray, x: np.ndarray, y: np.ndarray, heading: Mapping[int, float] | np.ndarray
 ) -> list[Turn | None]:
     """Turns of a sequence of observed trees.
 
@@ -182,8 +194,8 @@ def tree_turns(
         Row pass of each observed tree, in observation order.
     x, y : (K,) float
         Trunk positions in the query's own frame (only their differences are used).
-    heading : mapping pass id -> float
-        Heading (yaw) of each pass, radians, in the same frame.
+    heading : mapping pass id -> float, or (K,) float
+        Heading (yaw) of each pass, or of the vehicle at each tree, radians, in the same frame.
 
     Returns
     -------
@@ -194,10 +206,11 @@ def tree_turns(
     rid = np.asarray(pass_id)
     out: list[Turn | None] = [None] * rid.size
     for t in np.flatnonzero(rid[1:] != rid[:-1]) + 1:
-        a, b = int(rid[t - 1]), int(rid[t])
-        out[t] = Turn.between(
-            np.array([x[t - 1], y[t - 1]]), heading[a], np.array([x[t], y[t]]), heading[b]
-        )
+        if isinstance(heading, np.ndarray):
+            h_from, h_to = float(heading[t - 1]), float(heading[t])
+        else:
+            h_from, h_to = heading[int(rid[t - 1])], heading[int(rid[t])]
+        out[t] = Turn.between(np.array([x[t - 1], y[t - 1]]), h_from, np.array([x[t], y[t]]), h_to)
     return out
 
 
@@ -211,10 +224,20 @@ class MapGeometry:
         Trunk position of every map tree (state order), map frame, metres.
     row_yaw : (R,) float64
         Heading (vehicle yaw) of each row of the map HMM (its row pass), radians.
+    tree_yaw : (N,) float64, optional
+        The vehicle's yaw where its pass passed each tree (along a curved row, the local
+        heading); where given it is used instead of the row's.
     """
 
     trunk_xy: np.ndarray
     row_yaw: np.ndarray
+    tree_yaw: np.ndarray | None = None
+
+    def yaw_of(self, tree: np.ndarray, row_of: np.ndarray) -> np.ndarray:
+        """The heading at map trees ``tree`` (any shape), each in row ``row_of[tree]``."""
+        if self.tree_yaw is not None:
+            return self.tree_yaw[tree]  # type: ignore[no-any-return]
+        return self.row_yaw[row_of[tree]]  # type: ignore[no-any-return]
 
     @classmethod
     def from_map(cls, tree_map: TreeMap) -> MapGeometry:
@@ -224,9 +247,25 @@ class MapGeometry:
             zip(tree_map.rows.row_id.tolist(), tree_map.rows.heading.tolist(), strict=True)
         )
         rows = trees.row_id[tree_map.row_starts]
+        tree_yaw = None
+        paths = tree_map.rows.paths
+        if len(paths) == len(tree_map.rows):
+            from treeloc.rows import path_yaw_near
+
+            tree_yaw = np.zeros(len(trees))
+            for r, gear, path in zip(
+                tree_map.rows.row_id.tolist(), tree_map.rows.gear.tolist(), paths, strict=True
+            ):
+                sel = np.flatnonzero(trees.row_id == r)
+                xy = np.column_stack([trees.x[sel], trees.y[sel]])
+                path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+                tree_yaw[sel] = (
+                    path_yaw_near(path, int(gear), xy) if path.shape[0] >= 2 else yaw_of[r]
+                )
         return cls(
             np.column_stack([trees.x, trees.y]).astype(np.float64),
             np.array([yaw_of[int(r)] for r in rows], dtype=np.float64),
+            tree_yaw,
         )
 
 
@@ -273,7 +312,7 @@ class TurnJump:
         cfg = m.cfg
         n = m.n_trees
         tree = states % n
-        yaw = geo.row_yaw[m.transition.row_of[tree]]
+        yaw = geo.yaw_of(tree, m.transition.row_of)
         c, s = np.cos(yaw), np.sin(yaw)
         f, lt = self.turn.forward_m, self.turn.left_m
         pred = geo.trunk_xy[tree] + np.column_stack([c * f - s * lt, s * f + c * lt])
@@ -288,7 +327,7 @@ class TurnJump:
         rel = geo.trunk_xy[j] - pred[:, None, :]
         d_f = (c[:, None] * rel[..., 0] + s[:, None] * rel[..., 1]) / s_f
         d_l = (-s[:, None] * rel[..., 0] + c[:, None] * rel[..., 1]) / s_l
-        d_y = _wrap(geo.row_yaw[m.transition.row_of[j]] - (yaw + self.turn.yaw_change_rad)[:, None])
+        d_y = _wrap(geo.yaw_of(j, m.transition.row_of) - (yaw + self.turn.yaw_change_rad)[:, None])
         q = d_f**2 + d_l**2 + (d_y / s_y) ** 2
         ok &= q <= cut * cut
         g = np.where(ok, np.exp(-0.5 * np.where(ok, q, 0.0)), 0.0)
@@ -396,7 +435,11 @@ class MapModel:
         self.start = self._start(start_row_prior)
         if geometry is not None:
             n_rows = self.transition.row_bounds.size - 1
-            if geometry.trunk_xy.shape != (self.n_trees, 2) or geometry.row_yaw.shape != (n_rows,):
+            if (
+                geometry.trunk_xy.shape != (self.n_trees, 2)
+                or geometry.row_yaw.shape != (n_rows,)
+                or (geometry.tree_yaw is not None and geometry.tree_yaw.shape != (self.n_trees,))
+            ):
                 raise ValueError(
                     f"geometry must hold ({self.n_trees}, 2) trunks and ({n_rows},) row headings"
                 )

@@ -414,6 +414,35 @@ def pass_point_indices(
     return out
 
 
+def path_yaw_near(
+    path_xy: NDArray[np.float64], gear: int, xy: NDArray[np.float64], reach: int = 4
+) -> NDArray[np.float64]:
+    """The vehicle's yaw where a pass's path passes nearest each of some points, radians.
+
+    Parameters
+    ----------
+    path_xy : (P, 2) float64, a pass's smoothed path in scanning order (any frame).
+    gear : the pass's gear: in reverse (-1) the vehicle faces against its travel.
+    xy : (K, 2) float64, points in the same frame (e.g. trunks of the pass).
+    reach : the direction is that of the chord between the path vertices this many either
+        side of the nearest (clamped at the ends).
+
+    Returns
+    -------
+    (K,) float64: along a curved row, the local heading, not the pass's mean.
+    """
+    from scipy.spatial import cKDTree
+
+    path_xy = np.asarray(path_xy, dtype=np.float64)
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    if xy.shape[0] == 0 or path_xy.shape[0] < 2:
+        return np.zeros(xy.shape[0])
+    _, k = cKDTree(path_xy).query(xy)
+    last = path_xy.shape[0] - 1
+    d = path_xy[np.minimum(k + reach, last)] - path_xy[np.maximum(k - reach, 0)]
+    return np.arctan2(d[:, 1], d[:, 0]) + (np.pi if gear < 0 else 0.0)
+
+
 def _path_tangents(row: RowPass) -> NDArray[np.float64]:
     tang = np.gradient(row.path_xy, row.path_s, axis=0)
     tang /= np.linalg.norm(tang, axis=1, keepdims=True)
