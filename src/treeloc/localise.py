@@ -105,6 +105,7 @@ __all__ = [
     "localise_online",
     "localise_trees",
     "motion_weights",
+    "survey_tree_yaw",
     "survey_turns",
     "tree_turns",
 ]

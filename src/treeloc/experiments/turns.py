@@ -96,6 +96,10 @@ class MappedSurvey:
         Heading (yaw) of each pass in the survey's own frame, radians.
     gear : (K,) int64
         Gear of each tree's pass.
+    tree_yaw : (K,) float64, optional
+        The vehicle's yaw where its pass passed each tree
+        (:func:`treeloc.localise.survey_tree_yaw`), as the pipeline's turns use it; None: the
+        pass headings stand in.
     """
 
     rows: list[RowObservation]
@@ -103,6 +107,7 @@ class MappedSurvey:
     trunk_xy: np.ndarray
     heading: dict[int, float]
     gear: np.ndarray
+    tree_yaw: np.ndarray | None = None
 
     @property
     def row_starts(self) -> np.ndarray:
@@ -115,13 +120,14 @@ class MappedSurvey:
         from treeloc.localise import MapGeometry
 
         yaw = np.array([self.heading[int(p)] for p in self.pass_id[self.row_starts]])
-        return MapGeometry(self.trunk_xy, yaw)
+        return MapGeometry(self.trunk_xy, yaw, self.tree_yaw)
 
     def turns(self) -> list[Turn | None]:
         """Per tree: the :class:`~treeloc.localise.Turn` into it, or None (:func:`tree_turns`)."""
         from treeloc.localise import tree_turns
 
-        return tree_turns(self.pass_id, self.trunk_xy[:, 0], self.trunk_xy[:, 1], self.heading)
+        heading = self.heading if self.tree_yaw is None else self.tree_yaw
+        return tree_turns(self.pass_id, self.trunk_xy[:, 0], self.trunk_xy[:, 1], heading)
 
 
 def _cache_key(scenario: str, orchard_seed: int, seed: int, small: bool) -> str:
@@ -143,6 +149,7 @@ def load_mapped(
     """Simulate and map one survey (cached on disk under ``cache`` when given)."""
     from treeloc.config import TreelocConfig
     from treeloc.experiments.localisation_runs import survey_rows
+    from treeloc.localise import survey_tree_yaw
     from treeloc.pipeline import map_survey
     from treeloc.simulate import Scenario, simulate
 
@@ -164,6 +171,7 @@ def load_mapped(
         trunk_xy=np.column_stack([t.x, t.y]).astype(np.float64),
         heading={p.row.row_id: float(p.row.heading) for p in result.passes},
         gear=np.array([gear_of[int(r)] for r in t.row_id], dtype=np.int64),
+        tree_yaw=survey_tree_yaw(result),
     )
     if say is not None:
         say(f"  {scenario} orchard {orchard_seed} seed {seed}: {len(rows)} passes, {len(t)} trees")
