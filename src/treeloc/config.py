@@ -634,7 +634,11 @@ class PoseConfig(BaseModel):
         0.5, ge=0, le=1, description="matches less probable than this are not used"
     )
     confident_probability: float = Field(
-        0.7, ge=0, le=1, description="the localiser is confident in a match this probable"
+        0.5,
+        ge=0,
+        le=1,
+        description="the localiser is confident in a match this probable (0.5: more probable "
+        "than every other tree together)",
     )
     init_min_trees: int = Field(
         1,
