@@ -418,6 +418,10 @@ def test_turns_experiment_scores(tmp_path):
     assert on["after_turn"][1] == 3 * 5  # three turns, five trees each
     assert on["after_turn"][0] == 1.0 and on["overall"][0] >= 0.9
     assert tab["offline turn"]["overall"][0] >= 0.95
+    # trees 6- of each survey: all but the first five observations of each of the two surveys
+    n_obs = sum(int(s.scorable.sum()) for s in res.scores if s.variant == "online turn")
+    first = sum(int(s.scorable[:5].sum()) for s in res.scores if s.variant == "online turn")
+    assert on["after_start"][1] == n_obs - first
     text = res.format()
     assert (
         "first 5 after turn" in text

@@ -15,8 +15,9 @@ kidnapped start (uniform prior over the map), with the mirrored model:
 Correctness is that of the other localisation experiments (truth tree and row side agree,
 :func:`treeloc.experiments.perturb.query_from_rows`). Reported per variant, pooled over all
 surveys: the correct ratio of the first 5 trees after each turn (the first trees of every pass
-but the first), over whole surveys, and at the kidnapped start (the first 5 trees of each
-survey, and trees 6-10).
+but the first), over whole surveys, over whole surveys but their first 5 trees (``trees 6-``:
+a kidnapped start cannot know its tree from one or two observations), and at the kidnapped
+start (the first 5 trees of each survey, and trees 6-10).
 """
 
 from __future__ import annotations
@@ -264,6 +265,7 @@ class TurnsResult:
             out[v] = {
                 "after_turn": _ratio(sc, lambda s: s.after_turn),
                 "overall": _ratio(sc, lambda s: np.ones(s.correct.size, dtype=bool)),
+                "after_start": _ratio(sc, lambda s: s.start >= AFTER_TURN),
                 "start_1_5": _ratio(sc, lambda s: s.start < AFTER_TURN),
                 "start_6_10": _ratio(
                     sc, lambda s: (s.start >= AFTER_TURN) & (s.start < 2 * AFTER_TURN)
@@ -279,8 +281,8 @@ class TurnsResult:
         tab = self.table()
         n_surveys = len({s.survey for s in self.scores})
         head = (
-            f"{'variant':24s} {'first 5 after turn':>19s} {'whole survey':>13s} "
-            f"{'start 1-5':>10s} {'start 6-10':>11s} {'kidnap 6-10':>12s}"
+            f"{'variant':24s} {'first 5 after turn':>19s} {'whole survey':>15s} "
+            f"{'trees 6-':>15s} {'start 1-5':>13s} {'start 6-10':>13s} {'kidnap 6-10':>13s}"
         )
         lines = [
             f"Turns: correct ratio (%) on {n_surveys} query surveys "
@@ -292,17 +294,28 @@ class TurnsResult:
         for v, m in tab.items():
             cells = [
                 f"{_pct(m[k][0])} (n={m[k][1]})"
-                for k in ("after_turn", "overall", "start_1_5", "start_6_10", "kidnap_6_10")
+                for k in (
+                    "after_turn",
+                    "overall",
+                    "after_start",
+                    "start_1_5",
+                    "start_6_10",
+                    "kidnap_6_10",
+                )
             ]
             lines.append(
-                f"{v:24s} {cells[0]:>19s} {cells[1]:>13s} {cells[2]:>10s} {cells[3]:>11s} "
-                f"{cells[4]:>12s}"
+                f"{v:24s} {cells[0]:>19s} {cells[1]:>15s} {cells[2]:>15s} {cells[3]:>13s} "
+                f"{cells[4]:>13s} {cells[5]:>13s}"
             )
         on = tab.get(TurnVariant(Transitions.TURN, Mode.ONLINE, Direction.KNOWN).name)
         if on is not None:
             checks = [
                 ("online turn, first 5 after each turn >= 95%", on["after_turn"][0] >= 0.95),
                 ("online turn, whole surveys >= 98%", on["overall"][0] >= 0.98),
+                (
+                    "online turn, whole surveys after the kidnapped start (trees 6-) >= 98%",
+                    on["after_start"][0] >= 0.98,
+                ),
                 ("online turn, kidnapped start trees 6-10 >= 90%", on["kidnap_6_10"][0] >= 0.90),
             ]
             lines += [f"target: {name}: {'met' if ok else 'NOT met'}" for name, ok in checks]
