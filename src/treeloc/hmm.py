@@ -65,10 +65,15 @@ remainder ``d`` (states and, unless it is put on the entries, the pending spread
 states could have added at most ``d`` to the normaliser: the posterior differs from the exact
 Bayes update of the same prior by at most ``d / c <= eps`` in total variation
 (:attr:`FilterStep.tv_bound`). A well-explained step (c large) drops more, a surprised one
-(c small: wrong odometry, a kidnapped start) keeps more; a pending spread too heavy to drop is
-put on its entries and evaluated. What is left of ``eps`` then trims the posterior's tail
-(dropping posterior mass q moves it by q). Errors of successive steps add up in practice
-(tests).
+(c small: wrong odometry, a kidnapped start) keeps more. A pending spread too heavy to drop
+unseen (a turn's floor) keeps half of the budget: the emissions of its entries are asked for in
+one call (``entry_emission``: the map model reads them from a compact copy of the entry trees'
+signatures, a few ms at 10^6 trees) and its contributions ``share * emission``, now exact, are
+dropped smallest first within the rest of the budget; only the entries that the observation
+does not rule out become states, so the next steps stay small. A surprised step (wrong
+odometry, a kidnapping) keeps every entry the observation fits. What is left of ``eps`` then
+trims the posterior's tail (dropping posterior mass q moves it by q). Errors of successive steps
+add up in practice (tests).
 
 Offline smoothing in O(sqrt(T) S) memory
 ----------------------------------------
@@ -95,6 +100,7 @@ from treeloc._kernels import sized_kernel
 
 __all__ = [
     "BandTransition",
+    "EntryEmission",
     "FilterStep",
     "FilterWorkspace",
     "Jump",
@@ -659,7 +665,9 @@ class FilterStep:
     n_states : int
         S.
     dropped : float
-        Predicted probability mass dropped by pruning at this step (0 for an exact step).
+        What pruning may have taken from this step's normaliser: the predicted mass of states
+        not evaluated (emissions <= 1) plus the exact contributions of evaluated entries of
+        the pending spread that were dropped (0 for an exact step).
     tv_bound : float
         ``dropped / c_t``: bound on the total variation between this posterior and the exact
         Bayes update of the same prior (emissions <= 1; module docstring); <= ``prune_mass``.
@@ -686,6 +694,10 @@ class FilterStep:
 #: ``emission(states)`` -> (M,) likelihoods of the states (M,) int64 only
 Emission = Callable[[np.ndarray | None], np.ndarray]
 
+#: the emissions of a run of entry states: ``entry_emission(a, b)`` -> (b - a,) likelihoods of
+#: ``transition.entries[a:b]`` (what ``emission(entries[a:b])`` gives, from a faster layout)
+EntryEmission = Callable[[int, int], np.ndarray]
+
 
 def _table_emission(values: np.ndarray) -> Emission:
     """An :data:`Emission` over a precomputed (S,) likelihood vector."""
@@ -706,6 +718,7 @@ def filter_step(
     t: int = 0,
     jump: Jump | None = None,
     workspace: FilterWorkspace | None = None,
+    entry_emission: EntryEmission | None = None,
 ) -> FilterStep:
     """One step of the scaled forward algorithm (filtering) [Rabiner 1989]: the only one.
 
@@ -732,6 +745,8 @@ def filter_step(
     t : step number, for error messages.
     jump : Jump, optional; replaces the band for this step (ignored on the first step).
     workspace : FilterWorkspace, optional; scratch for sparse steps (made if needed).
+    entry_emission : EntryEmission, optional; the emissions of ``transition.entries[a:b]``
+        (a fast path for a pending spread that cannot be dropped; default ``emission``).
     """
     n_s = transition.n_states
     lo, hi = allowed if allowed is not None else (0, n_s)
@@ -758,6 +773,7 @@ def filter_step(
     # the even row-end spread is one pending term, on the allowed entries
     share = 0.0
     ent = np.empty(0, dtype=np.int64)
+    ent_a = ent_b = 0
     if pending > 0 and entries is not None:
         share = pending / entries.size
         ent_a, ent_b = (int(x) for x in np.searchsorted(entries, [lo, hi]))
@@ -781,7 +797,11 @@ def filter_step(
         values = pred * emission(None)
         c, dropped = float(values.sum()), 0.0
     else:
-        idx, values, c, dropped = _evaluate(idx, vals, ent, share, emission, eps, n_s)
+        if entry_emission is None:
+            ent_lik: Callable[[], np.ndarray] = lambda: emission(ent)  # noqa: E731
+        else:
+            ent_lik = lambda: entry_emission(ent_a, ent_b)  # noqa: E731
+        idx, values, c, dropped = _evaluate(idx, vals, ent, share, emission, eps, n_s, ent_lik)
     if not c > 0 or not np.isfinite(c):
         raise FloatingPointError(f"step {t}: every state has zero (or non-finite) probability")
     values /= c
@@ -827,16 +847,20 @@ def _evaluate(
     emission: Emission,
     eps: float,
     n_s: int,
+    ent_lik: Callable[[], np.ndarray] | None = None,
 ) -> tuple[np.ndarray | None, np.ndarray, float, float]:
     """Emissions of the predicted states that matter, largest predicted mass first.
 
     ``idx, vals`` (M,): predicted states and masses; ``ent`` (E',) the allowed entries holding
-    ``share`` each of the pending spread (not in ``vals``). With ``eps > 0`` states are
-    evaluated in binary-exponent groups of predicted mass, largest first, until what is left
-    (unevaluated states and the pending spread) is at most ``eps * c``, c the normaliser of the
-    evaluated states (it only grows as more are evaluated): the dropped mass ``d`` then gives
-    ``tv_bound = d / c <= eps``. Returns (states or None for dense, unnormalised posterior
-    values, c, d).
+    ``share`` each of the pending spread (not in ``vals``); ``ent_lik()`` their emissions
+    (default ``emission(ent)``). With ``eps > 0`` states are evaluated in binary-exponent
+    groups of predicted mass, largest first, until what is left (unevaluated states and the
+    pending spread) is at most ``eps * c``, c the normaliser of the evaluated states (it only
+    grows as more are evaluated): the dropped mass ``d`` then gives ``tv_bound = d / c <= eps``.
+    A pending spread too heavy to drop unseen keeps half of the budget: its entries' emissions
+    are asked for (one call) and the smallest contributions ``share * emission`` (exact, not
+    bounded) are dropped within what the budget leaves; only the rest become states. Returns
+    (states or None for dense, unnormalised posterior values, c, d).
     """
     if eps == 0:
         if idx.size <= DENSE_ABOVE * n_s and not ent.size:
@@ -858,7 +882,7 @@ def _evaluate(
         liks.append(np.asarray(emission(idx[first]), dtype=np.float64))
         c = float(np.dot(vals[first], liks[0]))
     drop_pending = p_pend <= 0.5 * eps * c
-    allow = eps * c - (p_pend if drop_pending else 0.0)
+    allow = eps * c - p_pend if drop_pending else 0.5 * eps * c
     k2 = k1
     if bsum.size and (k1 < 0 or rem[k1] > allow):
         k2 = k1 + 1 + int(np.argmax(rem[k1 + 1 :] <= allow))
@@ -874,18 +898,20 @@ def _evaluate(
     dropped = float(rem[k2]) if bsum.size and k2 >= 0 else 0.0
     if drop_pending:
         return kept_idx, values, c, dropped + p_pend
-    # the pending spread holds too much to drop: its entries become states
-    e_u, e_n = np.unique(ent, return_counts=True)
-    srt = np.argsort(kept_idx)
-    pos = np.searchsorted(kept_idx[srt], e_u)
-    hit = pos < kept_idx.size
-    hit[hit] = kept_idx[srt[pos[hit]]] == e_u[hit]
-    at = srt[pos[hit]]
-    values[at] += share * e_n[hit] * kept_lik[at]
-    new = e_u[~hit]
-    new_vals = share * e_n[~hit] * np.asarray(emission(new), dtype=np.float64)
-    c = float(values.sum() + new_vals.sum())
-    return np.concatenate([kept_idx, new]), np.concatenate([values, new_vals]), c, dropped
+    # the pending spread holds too much to drop unseen: its entries' emissions, then the
+    # smallest contributions (exact) are dropped within the rest of the budget
+    lik_e = np.asarray(emission(ent) if ent_lik is None else ent_lik(), dtype=np.float64)
+    contrib = share * lik_e
+    e_order, e_starts, e_sum = _bucket_order(contrib)
+    tail = np.cumsum(e_sum[::-1])  # smallest groups first
+    n_drop = int(np.searchsorted(tail, eps * c - dropped, side="right"))
+    if n_drop:
+        dropped += float(tail[n_drop - 1])
+    keep_e = e_order[: e_starts[e_sum.size - n_drop]]
+    # an entry may be listed twice or be a kept state already: one value per state
+    states, inv = np.unique(np.concatenate([kept_idx, ent[keep_e]]), return_inverse=True)
+    merged = np.bincount(inv, weights=np.concatenate([values, contrib[keep_e]]))
+    return states, merged, float(merged.sum()), dropped
 
 
 def _dense(

@@ -70,6 +70,7 @@ from treeloc.config import (
 from treeloc.errors import InputError
 from treeloc.hmm import (
     BandTransition,
+    EntryEmission,
     FilterStep,
     FilterWorkspace,
     Jump,
@@ -453,16 +454,57 @@ class MapModel:
         return np.tile(p / self.n_blocks, self.n_blocks)
 
     def _emit(self, obs: np.ndarray, trees: np.ndarray | None, out: np.ndarray) -> None:
+        sigs = self.map_sigs
+        self._emit_from(sigs.values, sigs.offsets, self.map_sums, obs, trees, out)
+
+    def _emit_from(
+        self,
+        v: np.ndarray,
+        o: np.ndarray,
+        sums: np.ndarray,
+        obs: np.ndarray,
+        trees: np.ndarray | None,
+        out: np.ndarray,
+    ) -> None:
+        # emissions of the signatures (v, o) (with their sums): all, or the `trees` only
         lik = self.likelihood
         per_slice = lik.scale is DifferenceScale.PER_SLICE
         args = (lik.d, lik.value, self.floor, *lik.index)
-        v, o = self.map_sigs.values, self.map_sigs.offsets
-        sums = self.map_sums
         if trees is None:
             _emission_all.sized(out.size)(obs, v, o, sums, per_slice, *args, out)
         else:
             kernel = _emission_subset.sized(out.size, SUBSET_PARALLEL_MIN)
             kernel(obs, v, o, sums, trees, per_slice, *args, out)
+
+    @cached_property
+    def _entry_table(self) -> tuple[Signatures, np.ndarray, int]:
+        """The entry trees' signatures in entry order (a compact copy read in one sweep), their
+        sums, and the first entry of the reverse block (``len(entries)`` if none)."""
+        ent = self.transition.entries
+        sigs = self.map_sigs.take(ent % self.n_trees)
+        split = int(np.searchsorted(ent, self.n_trees))
+        return sigs, segment_reduce(sigs.values, sigs.offsets, False), split
+
+    def entry_emission(self, obs: np.ndarray, gear: int | None = None) -> EntryEmission:
+        """The emissions of ``transition.entries[a:b]`` for one observed signature (L,): equal to
+        ``emission_subset(obs, entries[a:b], gear)``, read from the compact entry table (the
+        entries of a 10^6-tree map are spread over its whole signature array)."""
+        obs = np.ascontiguousarray(obs, dtype=np.float64)
+        fwd, rev = self._allowed_blocks(gear)
+
+        def emit(a: int, b: int) -> np.ndarray:
+            sigs, sums, split = self._entry_table
+            out = np.zeros(b - a)
+            for allowed, lo, hi, o in (
+                (fwd, a, min(b, split), obs),
+                (rev, max(a, split), b, obs[::-1].copy()),
+            ):
+                if allowed and hi > lo:
+                    off = sigs.offsets[lo : hi + 1]
+                    self._emit_from(sigs.values, off, sums[lo:hi], o, None, out[lo - a : hi - a])
+            return out
+
+        return emit
 
     def allowed_states(self, gear: int | None) -> tuple[int, int] | None:
         """State range ``[lo, hi)`` open under a known gear (None: every state)."""
@@ -615,6 +657,7 @@ class OnlineLocaliser:
             t=self.n_steps,
             jump=jump,
             workspace=self.workspace,
+            entry_emission=m.entry_emission(obs, gear),
         )
         self.last = step
         self.last_support = m.n_states if step.support is None else int(step.support.size)
