@@ -510,3 +510,85 @@ def test_allowed_range_with_pending_spread(always_sparse):
         )
         np.testing.assert_allclose(step_p.alpha, step_e.alpha, atol=1e-13)
         assert step_p.alpha[: allowed[0]].sum() == 0 and step_p.alpha[allowed[1] :].sum() == 0
+
+
+def floor_jump(op: BandTransition, floor: float, ahead: int) -> SparseJump:
+    """A turn-like jump: each source sends ``1 - floor`` to the first tree of the row ``ahead``
+    rows on, the rest (the floor) evenly to the entries."""
+    s = op.n_states
+    row = op.row_of[np.arange(s) % op.n_trees]
+    n_rows = op.row_bounds.size - 1
+    j = np.zeros((s, s))
+    j[np.arange(s), op.row_bounds[(row + ahead) % n_rows]] = 1.0 - floor
+    return SparseJump.from_dense(j)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("wrong", [False, True])
+def test_heavy_floor_is_evaluated_in_one_call_and_pruned_within_bound(kind, wrong, always_sparse):
+    """A floor too heavy to drop unseen (1e-3 against prune_mass 1e-6): the entries' emissions
+    come from ``entry_emission`` in one call, each step stays within its bound of the exact
+    update of the same prior, only the entries the observation fits become states, and a turn
+    whose odometry points two rows too far is recovered through the floor, as by the exact
+    filter."""
+    op, _, _ = random_problem(kind, 21, n_rows=12, t_len=40)
+    band = op.with_clamped_ends()
+    n_s, t_len = op.n_states, 40
+    rng = np.random.default_rng(21)
+    turns = set(range(4, t_len, 6))
+    # the true track: +1 per step in its row (clamped at the end), the next row at a turn
+    track = np.zeros(t_len, dtype=np.int64)
+    for t in range(1, t_len):
+        i = track[t - 1]
+        r = op.row_of[i]
+        if t in turns:
+            track[t] = op.row_bounds[(r + 1) % (op.row_bounds.size - 1)]
+        else:
+            track[t] = min(i + 1, op.row_bounds[r + 1] - 1)
+    lik = np.full((t_len, n_s), 1e-4)
+    lik[:, op.entries] = rng.uniform(1e-6, 1e-3, size=(t_len, op.entries.size))
+    lik[np.arange(t_len), track] = 1.0
+    start = np.zeros(n_s)
+    start[op.row_bounds[:-1]] = 1.0 / (op.row_bounds.size - 1)
+    calls = []
+
+    def entry_emission(a, b, row):
+        calls.append(b - a)
+        return row[op.entries[a:b]]
+
+    ws = FilterWorkspace(n_s)
+    step = exact = None
+    for t in range(t_len):
+        row = lik[t]
+        emis = lambda s, r=row: r if s is None else r[s]  # noqa: E731
+        jump = floor_jump(op, 1e-3, 3 if wrong and t == 10 else 1) if t in turns else None
+        same_prior = filter_step(step, start, band, emis, t=t, jump=jump)
+        exact = filter_step(exact, start, band, emis, t=t, jump=jump)
+        n_calls = len(calls)
+        step = filter_step(
+            step,
+            start,
+            band,
+            emis,
+            prune_mass=1e-6,
+            t=t,
+            jump=jump,
+            workspace=ws,
+            entry_emission=lambda a, b, r=row: entry_emission(a, b, r),
+        )
+        tv = 0.5 * np.abs(step.alpha - same_prior.alpha).sum()
+        assert step.tv_bound <= 1e-6 * (1 + 1e-12)
+        assert tv <= step.tv_bound + 1e-12
+        if t in turns:
+            assert len(calls) == n_calls + 1  # the floor: one call over the entries
+            assert step.support is not None
+            fits = np.isin(op.entries, step.support).sum()
+            if wrong and t == 10:  # surprised: every entry the observation does not rule out
+                assert fits == op.entries.size
+            else:  # the entries the observation rules out are not states
+                assert fits < op.entries.size / 2
+        if t >= 12 or t < 10:
+            assert int(np.argmax(exact.alpha)) == track[t]
+            assert int(np.argmax(step.alpha)) == track[t]
+        assert 0.5 * np.abs(step.alpha - exact.alpha).sum() <= 1e-4
+    assert not ws.acc.any() and not ws.mark.any()

@@ -428,3 +428,68 @@ def test_turns_experiment_scores(tmp_path):
     assert lines[0] == "survey,variant,obs,correct,scorable,after_turn"
     assert len(lines) == 1 + sum(s.correct.size for s in res.scores)
     assert (tmp_path / "turns.txt").read_text().startswith("Turns:")
+
+
+@pytest.mark.parametrize("direction", list(DirectionModel))
+def test_entry_emission_equals_emission_subset(direction):
+    mp, starts, geo, prof, rows = orchard(9)
+    model = MapModel(mp, starts, LIK, LocaliserConfig(direction=direction), geometry=geo)
+    ent = model.transition.entries
+    obs = noisy_copy(prof[7], np.random.default_rng(3))
+    gears = [None, 1, -1] if direction == "mirrored" else [None]
+    for gear in gears:
+        emit = model.entry_emission(obs, gear)
+        for a, b in [(0, ent.size), (0, ent.size // 2), (ent.size // 3, ent.size)]:
+            np.testing.assert_array_equal(emit(a, b), model.emission_subset(obs, ent[a:b], gear))
+
+
+@pytest.mark.parametrize("direction", list(DirectionModel))
+@pytest.mark.parametrize("seed", [8, 13])
+def test_wrong_odometry_pruned_against_exact(direction, seed):
+    """Odometry pointing two alleys away, every direction model (mirrored: gear unknown): each
+    pruned step is within its bound of the exact update of the same prior (turn steps too: the
+    floor's entries evaluated in one call, the smallest dropped), a well-explained turn keeps
+    fewer states than the entries, and the pruned filter ends where the exact one does."""
+    from treeloc.hmm import filter_step
+
+    rng = np.random.default_rng(seed)
+    mp, starts, geo, prof, rows = orchard(4, n_lines=8)
+    obs, states, turns, pass_id = route(geo, starts, prof, [6, 5, 4], rng)
+    first, second = (int(x) + 1 for x in np.flatnonzero(np.diff(pass_id)))
+    good = turns[first]
+    turns[first] = Turn(good.forward_m, good.left_m + 2 * LINE_M, good.yaw_change_rad)
+    exact, fast = (
+        OnlineLocaliser(
+            mp, starts, LIK, LocaliserConfig(direction=direction, prune_mass=p), geometry=geo
+        )
+        for p in (0.0, 1e-6)
+    )
+    m = fast.model
+    n_entries = m.transition.entries.size
+    ok = {0.0: [], 1e-6: []}
+    for k in range(len(obs)):
+        in_pass = k > 0 and turns[k] is None
+        prev = fast.last
+        r = fast.step(obs[k], None, turns[k], in_pass)
+        band, jump = m.step_transition(turns[k], in_pass) if k else (m.transition, None)
+        o = np.asarray(obs[k])
+        same_prior = filter_step(
+            prev,
+            m.start,
+            band,
+            lambda s, o=o: m.emission(o) if s is None else m.emission_subset(o, s),
+            t=k,
+            jump=jump,
+        )
+        assert r.tv_bound <= 1e-6 * (1 + 1e-12)
+        assert 0.5 * np.abs(r.posterior - same_prior.alpha).sum() <= r.tv_bound + 1e-12
+        if k == second:  # a well-explained turn: not every entry becomes a state
+            assert fast.last_support < n_entries
+        ok[1e-6].append(r.best_tree == states[k])
+        ok[0.0].append(exact.step(obs[k], None, turns[k], in_pass).best_tree == states[k])
+    wrong = {p: np.flatnonzero(~np.array(v)).tolist() for p, v in ok.items()}
+    print(f"{direction} seed={seed} turns {first}, {second}: wrong trees {wrong}")
+    assert wrong[1e-6] == wrong[0.0]
+    # recovered through the floor within 4 trees of the wrong turn; the next turn is right
+    assert not [i for i in wrong[1e-6] if first + 4 <= i <= second + 3]
+    assert 0.5 * np.abs(exact.alpha - fast.alpha).sum() < 1e-3

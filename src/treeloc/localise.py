@@ -402,6 +402,7 @@ class MapModel:
                     f"geometry must hold ({self.n_trees}, 2) trunks and ({n_rows},) row headings"
                 )
         self.geometry = geometry
+        _ = self._entry_table  # built with the model, not on the first row end
         if self.uses_turns:
             _ = self.trunk_tree  # built with the model, not on the first turn
 
