@@ -174,13 +174,17 @@ def _warm(map_sigs, lik, geo_args) -> None:
     tiny = Signatures.from_list([map_sigs[i] for i in range(60)])
     starts = np.array([0, 20, 40])
     geo = None
-    turns = [None] * 6
+    # 45 steps over the tiny map's three rows (a turn at each row change): the belief is sparse
+    # by the later turns, so the sparse turn step's kernels load here, not on the measured
+    # map's first turn
+    n_warm = 45
+    turns = [None] * n_warm
     if _has_turns():
         from treeloc.localise import MapGeometry, Turn
 
         trunk, row_yaw = geo_args[0], geo_args[1]
         geo = MapGeometry(trunk[:60], row_yaw[:3])
-        turns[3] = Turn(0.0, ROW_GAP_M, np.pi)
+        turns[3] = turns[23] = turns[43] = Turn(0.0, ROW_GAP_M, np.pi)
     original = kernels.SizedKernel.sized
     try:
         for pick in ("serial", "parallel"):
@@ -191,10 +195,14 @@ def _warm(map_sigs, lik, geo_args) -> None:
                     kw = {"geometry": geo} if geo is not None else {}
                     loc = OnlineLocaliser(tiny, starts, lik, cfg, **kw)
                     gear = 1 if case == "mirrored-known" else None
-                    for t in range(6):
-                        extra = {"turn": turns[t], "in_pass": t != 3} if geo is not None else {}
-                        loc.step(tiny[t + 17], gear, **extra)
-                    kw2 = {"geometry": geo, "turns": turns} if geo is not None else {}
+                    for t in range(n_warm):
+                        extra = (
+                            {"turn": turns[t], "in_pass": turns[t] is None}
+                            if geo is not None
+                            else {}
+                        )
+                        loc.step(tiny[(t + 17) % 60], gear, **extra)
+                    kw2 = {"geometry": geo, "turns": turns[:6]} if geo is not None else {}
                     localise_offline(tiny, starts, tiny.take(list(range(17, 23))), lik, cfg, **kw2)
     finally:
         kernels.SizedKernel.sized = original  # type: ignore[method-assign]
