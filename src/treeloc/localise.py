@@ -43,7 +43,10 @@ only of the predicted states that matter, largest first, and drops the rest once
 at most ``prune_mass`` of the posterior: each step's posterior is within ``prune_mass`` of the
 exact update in total variation (``StepResult.tv_bound``). Once the belief is concentrated a
 step costs O(support): nothing per step touches every state; the pending row-end spread (the
-floor of a turn, the paper's spread) is put on the entries only when it cannot be dropped.
+floor of a turn, the paper's spread) is one term, dropped unseen when it is light enough;
+otherwise the emissions of its entries are read in one sweep of a compact copy of the entry
+trees' signatures (:meth:`MapModel.entry_emission`, O(entries), a few ms at 10^6 trees) and only
+the entries the observation does not rule out become states.
 ``prune_mass = 0`` gives the exact filter. Offline smoothing holds O(sqrt(K) S) floats
 (:func:`treeloc.hmm.smooth`).
 """
