@@ -15,6 +15,7 @@ from treeloc.cli import main
 from treeloc.errors import InputError, OutputExistsError
 from treeloc.io import atomic
 from treeloc.io.atomic import (
+    KILL_ENV,
     atomic_dir,
     atomic_path,
     check_output,
@@ -265,36 +266,14 @@ def test_debug_shows_the_traceback(
 
 
 def test_ctrl_c_in_the_real_command(tmp_path: Path) -> None:
-    """SIGINT to a running ``treeloc simulate`` (in a fresh interpreter): 130, one line, and no
-    temporary folder left (the clean-up runs as the interrupt unwinds)."""
-    import signal
-    import time
-
+    """SIGINT to a running ``treeloc simulate`` (in a fresh interpreter), sent by the process
+    itself once its survey folder is complete beside the target (the named point
+    ``dir_before_swap``): 130, one line, and no temporary folder left (the clean-up runs as
+    the interrupt unwinds)."""
     out = tmp_path / "survey"
-    cmd = [
-        sys.executable,
-        "-m",
-        "treeloc",
-        "simulate",
-        str(out),
-        "--small",
-        "--scenario",
-        "reverse",
-        "--rate-hz",
-        "2",
-    ]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 300
-    while (
-        not any(".part-" in p.name for p in tmp_path.iterdir())
-        and proc.poll() is None
-        and time.monotonic() < deadline
-    ):
-        time.sleep(0.005)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=300)
-    if proc.returncode == 0:
-        pytest.skip("the run finished before the interrupt arrived")
-    assert proc.returncode == 130, err
-    assert err.strip() == "treeloc: interrupted, nothing written"
+    cmd = [sys.executable, "-m", "treeloc", "simulate", str(out), "--small", "--rate-hz", "2"]
+    env = {**os.environ, KILL_ENV: "dir_before_swap=INT"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.strip() == "treeloc: interrupted, nothing written"
     assert list(tmp_path.iterdir()) == []

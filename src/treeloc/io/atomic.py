@@ -21,7 +21,8 @@ the same target removes those whose process is gone (:func:`remove_stale_parts`)
 
 Fault tests use named kill points (:func:`kill_point`): with ``TREELOC_KILL_AT=NAME`` (or
 ``NAME:N`` for its N-th pass, or several separated by commas) in the environment, the process
-SIGKILLs itself when it reaches that point. Other modules add their own points by calling
+SIGKILLs itself when it reaches that point (``NAME=INT``: sends itself SIGINT there instead, a
+Ctrl-C at a known point). Other modules add their own points by calling
 :func:`kill_point` with a new name.
 """
 
@@ -73,19 +74,21 @@ def kill_point(name: str) -> None:
     """SIGKILL this process here if ``TREELOC_KILL_AT`` names this point (fault tests only).
 
     ``TREELOC_KILL_AT`` holds ``NAME`` or ``NAME:N`` (die at the N-th pass of the point,
-    counting from 1), or several such entries separated by commas. Without the variable this
-    is a dictionary look-up and nothing else.
+    counting from 1), or several such entries separated by commas; ``=INT`` after an entry
+    sends SIGINT (an interrupt the process unwinds from) instead of SIGKILL. Without the
+    variable this is a dictionary look-up and nothing else.
     """
     spec = os.environ.get(KILL_ENV)
     if not spec:
         return
     count = _kill_counts[name] = _kill_counts.get(name, 0) + 1
     for entry in spec.split(","):
-        point, _, nth = entry.strip().partition(":")
+        where, _, how = entry.strip().partition("=")
+        point, _, nth = where.partition(":")
         if point == name and (not nth or int(nth) == count):
             sys.stdout.flush()
             sys.stderr.flush()
-            os.kill(os.getpid(), signal.SIGKILL)
+            os.kill(os.getpid(), signal.SIGINT if how == "INT" else signal.SIGKILL)
 
 
 def is_stdout(target: str | Path) -> bool:
@@ -623,6 +626,8 @@ def atomic_dir(
         with _deferred_interrupts():
             if tmp.exists():  # a failed build, or the replaced folder
                 _remove(tmp)
+            # files written inside a folder that never went into place were not outputs
+            committed[:] = [p for p in committed if not Path(p).is_relative_to(tmp)]
 
 
 def _umask() -> int:
