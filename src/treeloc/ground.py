@@ -38,11 +38,22 @@ class GroundModel:
     def height_at(
         self, s: NDArray[np.float64], lateral: NDArray[np.float64]
     ) -> NDArray[np.float64]:
-        """Bilinear ground height at (s, lateral); clamped at the grid's edges. Shape (N,)."""
-        fi = np.clip((s - self.s0) / self.cell_m - 0.5, 0, self.z.shape[0] - 1)
-        fj = np.clip((lateral - self.l0) / self.cell_m - 0.5, 0, self.z.shape[1] - 1)
+        """Bilinear ground height at (s, lateral); clamped at the grid's edges. Shape (N,).
+
+        The numbers of ``scipy.ndimage.map_coordinates(order=1, mode="nearest")`` on the cell
+        coordinates, from a numba kernel (about 5x faster on a pass's points).
+        """
+        from treeloc._ground_kernels import bilinear_grid
+
         return np.asarray(
-            ndimage.map_coordinates(self.z, np.vstack([fi, fj]), order=1, mode="nearest"),
+            bilinear_grid(
+                np.ascontiguousarray(self.z, dtype=np.float64),
+                float(self.s0),
+                float(self.l0),
+                float(self.cell_m),
+                np.ascontiguousarray(s, dtype=np.float64),
+                np.ascontiguousarray(lateral, dtype=np.float64),
+            ),
             dtype=np.float64,
         )
 
@@ -57,18 +68,21 @@ def fit_ground(
     s, lateral, z : (N,) float64 point coordinates, metres.
     cfg : grid settings.
     """
+    from treeloc._ground_kernels import lowest_per_cell
+
     c = cfg.cell_m
     s0, l0 = float(np.floor(s.min())), float(np.floor(lateral.min()))
-    i = ((s - s0) / c).astype(np.int64)
-    j = ((lateral - l0) / c).astype(np.int64)
-    shape = (int(i.max()) + 1, int(j.max()) + 1)
-    flat = i * shape[1] + j
-    low = np.full(shape[0] * shape[1], np.inf)
-    np.minimum.at(low, flat, z)
-    low = low.reshape(shape)
+    low = lowest_per_cell(
+        np.ascontiguousarray(s, dtype=np.float64),
+        np.ascontiguousarray(lateral, dtype=np.float64),
+        np.ascontiguousarray(z, dtype=np.float64),
+        s0,
+        l0,
+        float(c),
+    )
     valid = np.isfinite(low)
     if not valid.any():
-        return GroundModel(s0, l0, c, np.zeros(shape))
+        return GroundModel(s0, l0, c, np.zeros(low.shape))
     for _ in range(2):
         filled = _fill_nearest(low, valid)
         med = ndimage.median_filter(filled, size=cfg.neighbourhood_cells, mode="nearest")
