@@ -571,8 +571,11 @@ def _stream_passes(
         parts, buffers[k] = buffers[k], []
         if not parts:
             return
-        xyz = np.concatenate([x for x, _ in parts])
-        t = np.concatenate([tt for _, tt in parts])
+        if len(parts) == 1:  # already a copy of its own
+            xyz, t = parts[0]
+        else:
+            xyz = np.concatenate([x for x, _ in parts])
+            t = np.concatenate([tt for _, tt in parts])
         del parts
         if not bool(np.all(t[1:] >= t[:-1])):
             order = np.argsort(t, kind="stable")

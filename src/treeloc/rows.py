@@ -255,15 +255,28 @@ def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
 def _split_by_heading(yaw: NDArray[np.float64], tol: float) -> list[tuple[int, int]]:
     """Split a straight run where its heading drifts more than ``tol`` from where it started."""
     out: list[tuple[int, int]] = []
+    yaw = np.asarray(yaw, dtype=np.float64)
+    n = len(yaw)
     start = 0
-    ref = float(np.median(yaw[: max(1, min(len(yaw), 100))]))
-    for i in range(len(yaw)):
-        if abs(yaw[i] - ref) > tol:
-            out.append((start, i))
-            start = i
-            ref = float(np.median(yaw[i : i + 100]))
-    out.append((start, len(yaw)))
+    ref = float(np.median(yaw[: max(1, min(n, 100))]))
+    i = 0  # next sample to test, block by block (a split restarts the test after it)
+    while i < n:
+        block = yaw[i : i + _HEADING_BLOCK]
+        over = np.flatnonzero(np.abs(block - ref) > tol)
+        if over.size == 0:
+            i += block.size
+            continue
+        j = i + int(over[0])
+        out.append((start, j))
+        start = j
+        ref = float(np.median(yaw[j : j + 100]))
+        i = j + 1
+    out.append((start, n))
     return out
+
+
+#: poses tested at a time by :func:`_split_by_heading` (a block is tested against one reference)
+_HEADING_BLOCK = 4096
 
 
 def _smoothed_path(
