@@ -21,7 +21,6 @@ from treeloc.io.validate import (
     check_point_bounds,
     check_points,
     las_decode_error,
-    point_bounds,
     read_las,
 )
 
@@ -165,6 +164,9 @@ class LasChunks:
             reader = laspy.open(self.path, decompression_selection=self._selection)
         except Exception as exc:  # noqa: BLE001  (checked on construction; changed since?)
             raise las_decode_error(self.path, self._header, exc) from None
+        from treeloc.io._las_kernels import scaled_coordinates
+
+        shift = self.offsets - self.origin
         lo = np.full(3, np.inf)
         hi = np.full(3, -np.inf)
         n_read = 0
@@ -182,8 +184,9 @@ class LasChunks:
                 if len(points) == 0:
                     break
                 n_read += len(points)
-                xyz = _coordinates(points, self.scales, self.offsets, self.origin)
-                c_lo, c_hi = point_bounds(xyz)  # NaN if a coordinate is
+                xyz, c_lo, c_hi = scaled_coordinates(
+                    points["X"], points["Y"], points["Z"], self.scales, shift
+                )  # _coordinates and point_bounds in one pass (LAS integers: always finite)
                 finite = finite and bool(np.all(np.isfinite(c_lo) & np.isfinite(c_hi)))
                 lo = np.fmin(lo, c_lo + self.origin)
                 hi = np.fmax(hi, c_hi + self.origin)

@@ -1,0 +1,34 @@
+"""Numba kernel of the LAS/LAZ chunk reader (:class:`treeloc.io.las.LasChunks`).
+
+Imported lazily, so that importing :mod:`treeloc.io.las` (e.g. to write a LAZ) needs no numba.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+
+@nb.njit(cache=True)
+def scaled_coordinates(x_raw, y_raw, z_raw, scales, shift):  # type: ignore[no-untyped-def]
+    """``(xyz (n, 3), lo (3,), hi (3,))``: ``raw * scales[k] + shift[k]`` per axis in float64
+    (the numbers of :func:`treeloc.io.las._coordinates` with ``shift = offsets - origin``) and
+    their per-axis min and max, in one pass over the (strided) LAS integer columns."""
+    n = x_raw.shape[0]
+    xyz = np.empty((n, 3))
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for i in range(n):
+        x = x_raw[i] * scales[0] + shift[0]
+        y = y_raw[i] * scales[1] + shift[1]
+        z = z_raw[i] * scales[2] + shift[2]
+        xyz[i, 0] = x
+        xyz[i, 1] = y
+        xyz[i, 2] = z
+        lo[0] = min(lo[0], x)
+        hi[0] = max(hi[0], x)
+        lo[1] = min(lo[1], y)
+        hi[1] = max(hi[1], y)
+        lo[2] = min(lo[2], z)
+        hi[2] = max(hi[2], z)
+    return xyz, lo, hi
