@@ -231,3 +231,35 @@ def test_projection_equals_the_kdtree_one_on_simulated_surveys() -> None:
                 s_ref, lat_ref = _row_coordinates_kdtree(xy, row, side)
                 assert np.abs(s_fast - s_ref).max() < 1e-3
                 assert np.abs(lat_fast - lat_ref).max() < 1e-3
+
+
+def _split_by_heading_reference(yaw: np.ndarray, tol: float) -> list[tuple[int, int]]:
+    """The pose-by-pose loop that :func:`treeloc.rows._split_by_heading` vectorises."""
+    out, start = [], 0
+    ref = float(np.median(yaw[: max(1, min(len(yaw), 100))]))
+    for i in range(len(yaw)):
+        if abs(yaw[i] - ref) > tol:
+            out.append((start, i))
+            start = i
+            ref = float(np.median(yaw[i : i + 100]))
+    out.append((start, len(yaw)))
+    return out
+
+
+def test_split_by_heading_cuts_where_the_pose_loop_cuts() -> None:
+    from treeloc.rows import _split_by_heading
+
+    rng = np.random.default_rng(11)
+    n_cuts = 0
+    for _ in range(60):
+        n = int(rng.integers(1, 12_000))  # across block boundaries (4096 poses)
+        drift = float(rng.choice([0.0005, 0.005, 0.05]))
+        yaw = np.cumsum(rng.normal(0, drift, n)) + rng.normal(0, 0.01, n)
+        tol = float(rng.choice([0.02, 0.1, 0.3]))
+        want = _split_by_heading_reference(yaw, tol)
+        assert _split_by_heading(yaw, tol) == want
+        n_cuts += len(want) - 1
+    assert n_cuts > 100  # the headings did drift past the tolerance, often
+    # a turn: one cut where the heading leaves the tolerance
+    yaw = np.concatenate([np.zeros(5000), np.full(5000, 1.5)])
+    assert _split_by_heading(yaw, 0.2) == [(0, 5000), (5000, 10000)]
