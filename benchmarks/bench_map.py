@@ -2,7 +2,9 @@
 
 Both are timed in one run, each in a fresh process (wall clock from the parent, so interpreter
 start and imports count, as a user sees them), alternately, ``--repeats`` times, after one
-``treeloc map`` that warms the numba cache; medians are printed with their ratio. A separate
+``treeloc map`` that warms the numba cache; medians are printed with their ratio, and the
+median CPU seconds (user + sys) of each with theirs (on a shared machine the wall clock follows
+the load; the CPU seconds much less). A separate
 profiled run (cProfile, in a fresh process) gives the stage table, and another fresh process
 the import times (loading the config; whether numba got imported).
 
@@ -17,6 +19,7 @@ import cProfile  # noqa: F401  (run as a module in the child)
 import os
 import platform
 import pstats
+import resource
 import statistics
 import subprocess
 import sys
@@ -63,10 +66,20 @@ print(time.perf_counter() - t0, len(las.points))
 """
 
 
-def _wall(cmd: list[str]) -> tuple[float, str]:
+def _run(cmd: list[str]) -> tuple[float, float, str]:
+    """Wall clock, CPU seconds (user + sys of the process and its threads) and stdout of ``cmd``."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-    return time.perf_counter() - t0, out
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu, out
+
+
+def _wall(cmd: list[str]) -> tuple[float, str]:
+    wall, _cpu, out = _run(cmd)
+    return wall, out
 
 
 def _machine() -> str:
@@ -133,27 +146,35 @@ def main() -> None:
         treeloc_map += ["--quiet", "--overwrite"]
         print(f"treeloc {__version__} on {_machine()}; load average before: {_load()}")
         _wall(treeloc_map)  # warm the numba cache
-        read_wall, read_inner, map_wall = [], [], []
+        read_wall, read_inner, map_wall, read_cpu, map_cpu = [], [], [], [], []
         n_points = 0
         for _ in range(args.repeats):
-            w, out = _wall([sys.executable, "-c", LASPY_READ, str(laz)])
+            w, c, out = _run([sys.executable, "-c", LASPY_READ, str(laz)])
             read_wall.append(w)
+            read_cpu.append(c)
             inner, n = out.split()
             read_inner.append(float(inner))
             n_points = int(n)
-            map_wall.append(_wall(treeloc_map)[0])
+            w, c, _ = _run(treeloc_map)
+            map_wall.append(w)
+            map_cpu.append(c)
         imp_cfg, numba_loaded, imp_all = (
             float(x) for x in _wall([sys.executable, "-c", IMPORTS])[1].split()
         )
         stages = stage_table(survey, tmp / "p.gpkg", tmp / "map.prof")
         load_after = _load()
     r, ri, m = (statistics.median(v) for v in (read_wall, read_inner, map_wall))
+    rc, mc = statistics.median(read_cpu), statistics.median(map_cpu)
     print(f"survey: {laz} ({size_mb:.1f} MB, {n_points:,} points)")
     print(f"fresh processes, wall clock, median of {args.repeats}:")
     print(f"  laspy.read            {r:6.2f} s  (process; the read itself {ri:.2f} s)")
     print(f"  treeloc map           {m:6.2f} s  = {n_points / m:,.0f} points/s")
     print(
         f"  ratio map / read      {m / r:6.2f}    (vs the read itself: {m / ri:.2f}; target <= 2)"
+    )
+    print(
+        f"  CPU (user+sys)        read {rc:.2f} s, map {mc:.2f} s, ratio {mc / rc:.2f} "
+        "(less sensitive to the machine's load than the wall clock)"
     )
     print(
         f"imports: treeloc.config {imp_cfg:.2f} s (numba imported: "
