@@ -726,16 +726,18 @@ class OnlineLocaliser:
         )
 
     def _best(self, step: FilterStep) -> tuple[int, float, int]:
+        # a tree's posterior sums its blocks' (and the normalised posterior's sum rounds): it
+        # can come out a few ulps above 1, and a probability is reported within [0, 1]
         m = self.model
         if step.support is None:
             trees = m.tree_posterior(step.values)
             best_tree = int(np.argmax(trees))
-            return best_tree, float(trees[best_tree]), int(np.argmax(step.values))
+            return best_tree, min(float(trees[best_tree]), 1.0), int(np.argmax(step.values))
         best_state = int(step.support[np.argmax(step.values)])
         if m.n_blocks == 1:
-            return best_state, float(step.values.max()), best_state
+            return best_state, min(float(step.values.max()), 1.0), best_state
         tree, p = _best_tree(step.support, step.values, m.n_trees, self._tree_acc)
-        return int(tree), float(p), best_state
+        return int(tree), min(float(p), 1.0), best_state
 
 
 @numba.njit(cache=True)
@@ -923,7 +925,8 @@ def localise_offline(
         return model.emission(observations[t], gears[t])
 
     res = forward_backward_best(model.start, emission, k, band, n_groups=model.n_trees, jumps=jumps)
-    return Matches(res.best, res.probability, res.best_state, model.n_trees, Mode.OFFLINE)
+    prob = np.minimum(res.probability, 1.0)  # sums over blocks can round past 1
+    return Matches(res.best, prob, res.best_state, model.n_trees, Mode.OFFLINE)
 
 
 def localise(
