@@ -497,3 +497,90 @@ def test_wrong_odometry_pruned_against_exact(direction, seed):
     # recovered through the floor within 4 trees of the wrong turn; the next turn is right
     assert not [i for i in wrong[1e-6] if first + 4 <= i <= second + 3]
     assert 0.5 * np.abs(exact.alpha - fast.alpha).sum() < 1e-3
+
+
+# --- in-row odometry (AdvanceJump) ---------------------------------------------------------------
+
+
+def _spaced_row_map(spacing: np.ndarray, n_rows: int = 2):
+    """``n_rows`` rows of identical trees along +x, 10 m apart, trunks spaced by ``spacing``."""
+    x = np.concatenate([[0.0], np.cumsum(spacing)])
+    n_pos = x.size
+    xy = np.concatenate([np.column_stack([x, np.full(n_pos, 10.0 * r)]) for r in range(n_rows)])
+    prof = typical_profiles(1, np.random.default_rng(0))[0]
+    mp = Signatures.from_list([prof] * xy.shape[0])
+    starts = np.arange(n_rows) * n_pos
+    return mp, starts, MapGeometry(xy, np.zeros(n_rows)), prof, x
+
+
+@pytest.mark.parametrize("direction", [DirectionModel.DIRECTED, DirectionModel.MIRRORED])
+def test_advance_jump_is_the_clamped_band_reweighted_by_the_odometry(direction):
+    """Oracle: each source's row of the dense clamped band (unit vectors through the band
+    kernel), each move times the likelihood of the odometry given its map distance."""
+    from treeloc.hmm import JumpStep
+    from treeloc.localise import AdvanceJump
+
+    spacing = np.array([4.0, 6.0, 10.5, 5.0, 4.5, 6.5])
+    mp, starts, geo, _prof, _x = _spaced_row_map(spacing)
+    cfg = LocaliserConfig(direction=direction)
+    model = MapModel(mp, starts, LIK, cfg, geometry=geo)
+    band = model.pass_transition
+    n, s = model.n_trees, model.n_states
+    for advance in (0.3, 5.2, 10.0, 15.8):
+        jump = AdvanceJump(model, advance)
+        op = JumpStep(jump, band.entries, s)
+        for src in range(s):
+            e = np.zeros(s)
+            e[src] = 1.0
+            dense = band.predict(e)  # the clamped band's row of src
+            tgt = np.arange(s) % n
+            dist = np.hypot(*(geo.trunk_xy[tgt] - geo.trunk_xy[src % n]).T)
+            fit = cfg.advance_floor + (1 - cfg.advance_floor) * np.exp(
+                -0.5 * ((advance - dist) / cfg.advance_sigma_m) ** 2
+            )
+            np.testing.assert_allclose(op.predict(e), dense * fit, atol=1e-12)
+            np.testing.assert_allclose(op.backward(e), [row[src] for row in _rows(op, s)])
+
+
+def _rows(op, s):
+    """The dense rows A[i] of a transition operator (its predict of unit vectors)."""
+    return [op.predict(np.eye(s)[i]) for i in range(s)]
+
+
+def test_in_row_odometry_localises_a_row_of_identical_trees_by_its_spacing():
+    """Identical signatures: only the trunk spacing (a gap of a missing tree, uneven planting)
+    tells where the vehicle is. With the odometry between trunks the filter finds the tree;
+    without it (or with the paper's transitions) it cannot."""
+    rng = np.random.default_rng(3)
+    spacing = rng.choice([4.0, 5.0, 6.5, 10.0], size=29)
+    mp, starts, geo, prof, x = _spaced_row_map(spacing, n_rows=3)
+    n_pos = x.size
+    truth = np.arange(8, 20)  # a stretch of row 1 (states n_pos + i)
+    obs = Signatures.from_list([prof] * truth.size)
+    adv = np.concatenate([[np.nan], np.diff(x[truth]) + rng.normal(0, 0.2, truth.size - 1)])
+    turns = [None] * truth.size
+    cfg = LocaliserConfig(direction=DirectionModel.DIRECTED)
+    with_odo = localise_online(mp, starts, obs, LIK, cfg, turns=turns, geometry=geo, advances=adv)
+    without = localise_online(mp, starts, obs, LIK, cfg, turns=turns, geometry=geo)
+    paper = LocaliserConfig(direction=DirectionModel.DIRECTED, transitions=Transitions.PAPER)
+    ignored = localise_online(mp, starts, obs, LIK, paper, turns=turns, geometry=geo, advances=adv)
+    # by the last trees the spacing pattern has singled out row 1's trees (rows 0 and 2 have
+    # the same spacing, so only the position along the rows is known: sum over the rows)
+    along = with_odo.tree[-4:] % n_pos
+    np.testing.assert_array_equal(along, truth[-4:])
+    assert without.probability[-1] < 0.2 and ignored.probability[-1] < 0.2
+    off = localise_offline(mp, starts, obs, LIK, cfg, turns=turns, geometry=geo, advances=adv)
+    np.testing.assert_array_equal(off.tree % n_pos, truth)
+
+
+def test_tree_advances_are_the_along_pass_odometry():
+    from treeloc.localise import tree_advances
+
+    pass_id = np.array([5, 5, 5, 8, 8])
+    yaw = np.deg2rad(30.0)
+    s = np.array([0.0, 4.0, 9.5, 0.0, 3.0])
+    x = np.cos(yaw) * s + 100.0
+    y = np.sin(yaw) * s - 50.0
+    x[3:], y[3:] = -x[3:], -y[3:]  # the second pass drives back (heading + pi)
+    got = tree_advances(pass_id, x, y, {5: yaw, 8: yaw + np.pi})
+    np.testing.assert_allclose(got, [np.nan, 4.0, 5.5, np.nan, 3.0], atol=1e-12)

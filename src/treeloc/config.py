@@ -519,6 +519,13 @@ class LocaliserConfig(BaseModel):
         TURN: 1-sigma disagreement of the heading change.
     turn_cutoff_sigma : float
         TURN: map trees beyond this many sigmas get no odometry weight (only the floor).
+    advance_sigma_m : float
+        TURN, within a row pass: 1-sigma disagreement between the query's odometry from one
+        observed trunk to the next (along the pass) and the map's distance between the two
+        trees of a move (next, skip, stay); 0 turns the in-row odometry off.
+    advance_floor : float
+        TURN, within a row pass: the least weight a move keeps relative to the best-fitting one,
+        whatever the odometry says (a trunk estimate metres off, a split or merged tree).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -554,6 +561,15 @@ class LocaliserConfig(BaseModel):
     )
     turn_cutoff_sigma: float = Field(
         4.0, gt=0.0, description="map trees beyond this many sigmas get only the floor"
+    )
+    advance_sigma_m: float = Field(
+        0.6,
+        ge=0.0,
+        description="in a row: odometry between two trunks vs the map's distance of a move "
+        "(1 sigma; 0: off)",
+    )
+    advance_floor: float = Field(
+        0.05, gt=0.0, le=1.0, description="in a row: least relative weight of a move"
     )
 
 

@@ -508,7 +508,9 @@ class Jump(Protocol):
     """A one-step transition that replaces the band (module docstring, "Jumps").
 
     ``weights(states)`` gives, for each source state, sparse target states with weights summing
-    to at most 1; the rest of the source's mass is spread evenly over the entries.
+    to at most 1; the rest of the source's mass is spread evenly over the entries, unless the
+    jump has ``spreads_rest = False``: then the rest is dropped (a sub-stochastic step whose
+    weights also carry evidence, e.g. an odometry likelihood; the step's normaliser takes it).
     """
 
     def weights(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -589,6 +591,11 @@ class JumpStep:
     entries: np.ndarray
     n_states: int
 
+    @property
+    def spreads_rest(self) -> bool:
+        """Whether the rest of a source's mass goes to the entries (see :class:`Jump`)."""
+        return bool(getattr(self.jump, "spreads_rest", True))
+
     def predict_parts(self, alpha: np.ndarray) -> tuple[np.ndarray, float]:
         """``A^T alpha`` without the even spread over the entries, and the mass of that spread."""
         src = np.flatnonzero(alpha)
@@ -596,6 +603,8 @@ class JumpStep:
         counts = np.diff(indptr)
         a = np.repeat(alpha[src], counts)
         out = np.bincount(targets, weights=w * a, minlength=self.n_states).astype(np.float64)
+        if not self.spreads_rest:
+            return out, 0.0
         kept = np.bincount(np.repeat(np.arange(src.size), counts), weights=w, minlength=src.size)
         pending = float(np.dot(alpha[src], np.clip(1.0 - kept, 0.0, None)))
         return out, pending
@@ -612,6 +621,8 @@ class JumpStep:
         indptr, targets, w = self.jump.weights(np.arange(self.n_states, dtype=np.int64))
         src = np.repeat(np.arange(self.n_states), np.diff(indptr))
         out = np.bincount(src, weights=w * beta[targets], minlength=self.n_states)
+        if not self.spreads_rest:
+            return out
         kept = np.bincount(src, weights=w, minlength=self.n_states)
         mean_entry = float(beta[self.entries].sum()) / self.entries.size
         return out + np.clip(1.0 - kept, 0.0, None) * mean_entry
@@ -947,7 +958,8 @@ def _scatter_predict(
             ws.touched,
         )
     indptr, targets, w = jump.weights(support)
-    return _jump_scatter(prev.values, indptr, targets, w, ws.acc, ws.mark, ws.touched)
+    n_t, pending = _jump_scatter(prev.values, indptr, targets, w, ws.acc, ws.mark, ws.touched)
+    return n_t, (pending if getattr(jump, "spreads_rest", True) else 0.0)
 
 
 @numba.njit(cache=True)

@@ -109,7 +109,10 @@ __all__ = [
     "localise_online",
     "localise_trees",
     "motion_weights",
+    "AdvanceJump",
+    "survey_advances",
     "survey_turns",
+    "tree_advances",
     "tree_turns",
 ]
 
@@ -202,6 +205,42 @@ def tree_turns(
         out[t] = Turn.between(
             np.array([x[t - 1], y[t - 1]]), heading[a], np.array([x[t], y[t]]), heading[b]
         )
+    return out
+
+
+def survey_advances(query: SurveyTrees) -> np.ndarray:
+    """Per observed tree of a query: the odometry along its row pass from the previous tree.
+
+    See :func:`tree_advances`; the passes' headings come from ``query.passes``.
+    """
+    trees = query.trees
+    heading = {p.row.row_id: float(p.row.heading) for p in query.passes}
+    return tree_advances(trees.row_id, trees.x, trees.y, heading)
+
+
+def tree_advances(
+    pass_id: np.ndarray, x: np.ndarray, y: np.ndarray, heading: Mapping[int, float]
+) -> np.ndarray:
+    """In-row odometry of a sequence of observed trees.
+
+    Parameters are those of :func:`tree_turns`.
+
+    Returns
+    -------
+    (K,) float64
+        At each tree on the same pass as the previous tree: the distance from that tree's
+        trunk to this one's along the pass's heading (metres, >= 0; the sign of the travel is
+        the gear's business); NaN at the first tree and at the first tree of each pass.
+    """
+    rid = np.asarray(pass_id)
+    out = np.full(rid.size, np.nan)
+    if rid.size < 2:
+        return out
+    same = np.flatnonzero(rid[1:] == rid[:-1]) + 1
+    yaw = np.array([heading[int(r)] for r in rid[same]], dtype=np.float64)
+    dx = np.asarray(x, dtype=np.float64)[same] - np.asarray(x, dtype=np.float64)[same - 1]
+    dy = np.asarray(y, dtype=np.float64)[same] - np.asarray(y, dtype=np.float64)[same - 1]
+    out[same] = np.abs(np.cos(yaw) * dx + np.sin(yaw) * dy)
     return out
 
 
@@ -309,6 +348,62 @@ class TurnJump:
         indptr = np.zeros(states.size + 1, dtype=np.int64)
         np.cumsum(np.bincount(rows, minlength=states.size), out=indptr[1:])
         return indptr, tgt.astype(np.int64), wt
+
+
+class AdvanceJump:
+    """A step within a row pass whose odometry is known: the clamped band, each move weighted
+    by the likelihood of the odometry given the map's distance between its two trees (a
+    :class:`~treeloc.hmm.Jump` that drops the rest: ``spreads_rest = False``).
+
+    The band's weight of a move from tree i to tree j of the same row (next, a skip, staying on
+    a split tree) is multiplied by ``floor + (1 - floor) exp(-(a - |x_j - x_i|)^2 / 2 sigma^2)``
+    (``a`` the odometry from the last observed trunk, ``x`` the map's trunks): the odometry is
+    an observation of the move, as the signature is of the tree, so a 2-tree skip needs about
+    twice the tree spacing travelled, a map gap of a missing tree is one move of twice the
+    spacing, and a stretch of uneven planting localises even trees that look alike. The floor
+    keeps every move possible (a trunk estimate metres off, a split or merged tree). Moves past
+    a row end stop at its end tree (``clamp_ends``).
+
+    Parameters
+    ----------
+    model : MapModel
+    advance_m : float
+        Odometry along the pass from the previous observed trunk (:func:`tree_advances`).
+    """
+
+    spreads_rest = False
+
+    def __init__(self, model: MapModel, advance_m: float) -> None:
+        if model.geometry is None:
+            raise ValueError("in-row odometry needs the map's geometry")
+        self.model = model
+        self.advance_m = float(advance_m)
+
+    def weights(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """CSR jump weights of ``states`` (M,) (see :meth:`treeloc.hmm.Jump.weights`)."""
+        m = self.model
+        geo = m.geometry
+        assert geo is not None
+        band = m.pass_transition
+        w = band.weights  # (B, B, 2K+1)
+        nb, kk = w.shape[0], (w.shape[2] - 1) // 2
+        n = m.n_trees
+        states = np.asarray(states, dtype=np.int64)
+        block, tree = states // n, states % n
+        r = band.row_of[tree]
+        lo, hi = band.row_bounds[r], band.row_bounds[r + 1] - 1
+        j = np.clip(tree[:, None] + np.arange(-kk, kk + 1)[None, :], lo[:, None], hi[:, None])
+        dist = np.hypot(*(geo.trunk_xy[j] - geo.trunk_xy[tree][:, None, :]).transpose(2, 0, 1))
+        sigma = max(m.cfg.advance_sigma_m, 1e-9)
+        floor = m.cfg.advance_floor
+        fit = floor + (1.0 - floor) * np.exp(-0.5 * ((self.advance_m - dist) / sigma) ** 2)
+        base = w[block]  # (M, B, 2K+1)
+        wt = base * fit[:, None, :]
+        tgt = np.broadcast_to(j[:, None, :] + (np.arange(nb) * n)[None, :, None], wt.shape)
+        keep = base > 0
+        indptr = np.zeros(states.size + 1, dtype=np.int64)
+        np.cumsum(keep.reshape(states.size, -1).sum(axis=1), out=indptr[1:])
+        return indptr, tgt[keep].astype(np.int64), wt[keep]
 
 
 @dataclass(frozen=True)
@@ -428,13 +523,14 @@ class MapModel:
         return self.transition.with_clamped_ends()
 
     def step_transition(
-        self, turn: Turn | None, in_pass: bool
+        self, turn: Turn | None, in_pass: bool, advance_m: float | None = None
     ) -> tuple[BandTransition, Jump | None]:
         """The transition into a step: (band, jump or None).
 
         TURN: a ``turn`` (the step starts a new row pass) gives its :class:`TurnJump`; a step
-        known to stay in its pass (``in_pass``) the clamped band; otherwise, and with PAPER,
-        the band with the paper's even row-end spread.
+        known to stay in its pass (``in_pass``) the clamped band, weighted by the in-row
+        odometry ``advance_m`` when it is known (:class:`AdvanceJump`); otherwise, and with
+        PAPER, the band with the paper's even row-end spread.
         """
         if self.cfg.transitions is not Transitions.TURN:
             return self.transition, None
@@ -442,7 +538,16 @@ class MapModel:
             if self.geometry is None:
                 raise ValueError("turn transitions need the map's geometry (MapGeometry)")
             return self.transition, TurnJump(self, turn)
-        return (self.pass_transition if in_pass else self.transition), None
+        if not in_pass:
+            return self.transition, None
+        if (
+            advance_m is not None
+            and np.isfinite(advance_m)
+            and self.geometry is not None
+            and self.cfg.advance_sigma_m > 0
+        ):
+            return self.pass_transition, AdvanceJump(self, advance_m)
+        return self.pass_transition, None
 
     def _start(self, row_prior: np.ndarray | None) -> np.ndarray:
         bounds = self.transition.row_bounds
@@ -629,6 +734,7 @@ class OnlineLocaliser:
         gear: int | None = None,
         turn: Turn | None = None,
         in_pass: bool = False,
+        advance_m: float | None = None,
     ) -> StepResult:
         """Assimilate one observed signature (L,).
 
@@ -643,11 +749,16 @@ class OnlineLocaliser:
             The tree is on the same row pass as the previous one (TURN: the vehicle stays in
             its row, no row-end spread). Leave False when pass changes are not known: the
             row-end mass is then spread as in the paper.
+        advance_m : float, optional
+            With ``in_pass``: the odometry along the pass from the previous observed trunk
+            (:func:`tree_advances`; TURN weights the moves by it, :class:`AdvanceJump`).
         """
         m = self.model
         obs = np.ascontiguousarray(obs_signature, dtype=np.float64)
         band, jump = (
-            m.step_transition(turn, in_pass) if self.last is not None else (m.transition, None)
+            m.step_transition(turn, in_pass, advance_m)
+            if self.last is not None
+            else (m.transition, None)
         )
         step = filter_step(
             self.last,
@@ -797,6 +908,15 @@ def _turn_list(turns: Sequence[Turn | None] | None, n: int) -> list[Turn | None]
     return out
 
 
+def _advance_list(advances: np.ndarray | None, n: int) -> list[float | None]:
+    if advances is None:
+        return [None] * n
+    a = np.asarray(advances, dtype=np.float64).ravel()
+    if a.size != n:
+        raise ValueError(f"advances has {a.size} entries for {n} observations")
+    return [float(v) if np.isfinite(v) else None for v in a]
+
+
 def localise_online(
     map_sigs: Signatures,
     row_starts: np.ndarray,
@@ -807,6 +927,7 @@ def localise_online(
     start_row_prior: np.ndarray | None = None,
     turns: Sequence[Turn | None] | None = None,
     geometry: MapGeometry | None = None,
+    advances: np.ndarray | None = None,
 ) -> Matches:
     """Online localisation by filtering: the :class:`OnlineLocaliser` run over a sequence.
 
@@ -826,6 +947,9 @@ def localise_online(
         The turn into each observation that starts a new row pass (:func:`survey_turns`).
     geometry : MapGeometry, optional
         Needed with ``turns`` for TURN transitions (otherwise the PAPER spread is used).
+    advances : (K,) float, optional
+        With ``turns``: the odometry along the pass from the previous observed trunk, NaN at
+        pass starts (:func:`survey_advances`; TURN weights the in-row moves by it).
 
     Returns
     -------
@@ -838,8 +962,9 @@ def localise_online(
     state = np.empty(k, dtype=np.int64)
     prob = np.empty(k)
     in_pass = turns is not None and loc.model.uses_turns
+    adv = _advance_list(advances, k)
     for t, (g, turn) in enumerate(zip(_gears(gear, k), _turn_list(turns, k), strict=True)):
-        r = loc.step(observations[t], g, turn if in_pass else None, in_pass)
+        r = loc.step(observations[t], g, turn if in_pass else None, in_pass, adv[t])
         best[t] = r.best_tree
         state[t] = r.best_state
         prob[t] = r.probability
@@ -856,6 +981,7 @@ def localise_offline(
     start_row_prior: np.ndarray | None = None,
     turns: Sequence[Turn | None] | None = None,
     geometry: MapGeometry | None = None,
+    advances: np.ndarray | None = None,
 ) -> Matches:
     """Offline localisation by forward-backward (smoothing), paper 3.3.
 
@@ -870,7 +996,10 @@ def localise_offline(
     k = len(observations)
     gears = _gears(gear, k)
     in_pass = turns is not None and model.uses_turns
-    steps = [model.step_transition(tr, in_pass) for tr in _turn_list(turns, k)]
+    steps = [
+        model.step_transition(tr, in_pass, a)
+        for tr, a in zip(_turn_list(turns, k), _advance_list(advances, k), strict=True)
+    ]
     # one band for every step of the run (clamped when passes are known), jumps at pass changes
     band = model.pass_transition if in_pass else model.transition
     jumps = [j for _b, j in steps]
@@ -893,13 +1022,23 @@ def localise(
     start_row_prior: np.ndarray | None = None,
     turns: Sequence[Turn | None] | None = None,
     geometry: MapGeometry | None = None,
+    advances: np.ndarray | None = None,
 ) -> Matches:
     """Online (filtering) or offline (smoothing) localisation: the one switch between them."""
     run = localise_online if Mode(mode) is Mode.ONLINE else localise_offline
     if len(observations) == 0:
         return Matches.empty(len(map_sigs), Mode(mode))
     return run(
-        map_sigs, row_starts, observations, likelihood, cfg, gear, start_row_prior, turns, geometry
+        map_sigs,
+        row_starts,
+        observations,
+        likelihood,
+        cfg,
+        gear,
+        start_row_prior,
+        turns,
+        geometry,
+        advances,
     )
 
 
@@ -970,9 +1109,10 @@ def localise_trees(
         gear_of_pass = {p.row.row_id: p.row.gear for p in query.passes}
         gear = np.array([gear_of_pass[int(r)] for r in query.trees.row_id], dtype=np.int64)
     prior = _start_row_prior(tree_map, start_row, lcfg.start_row_trust)
-    turns, geometry = None, None
+    turns, geometry, advances = None, None, None
     if lcfg.transitions is Transitions.TURN:
         turns, geometry = survey_turns(query), MapGeometry.from_map(tree_map)
+        advances = survey_advances(query)
     return localise(
         mode,
         tree_map.height_signature,
@@ -984,6 +1124,7 @@ def localise_trees(
         start_row_prior=prior,
         turns=turns,
         geometry=geometry,
+        advances=advances,
     )
 
 

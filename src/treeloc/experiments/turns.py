@@ -124,6 +124,12 @@ class MappedSurvey:
 
         return tree_turns(self.pass_id, self.trunk_xy[:, 0], self.trunk_xy[:, 1], self.heading)
 
+    def advances(self) -> np.ndarray:
+        """Per tree: the odometry along its pass from the previous tree (:func:`tree_advances`)."""
+        from treeloc.localise import tree_advances
+
+        return tree_advances(self.pass_id, self.trunk_xy[:, 0], self.trunk_xy[:, 1], self.heading)
+
 
 def _cache_key(scenario: str, orchard_seed: int, seed: int, small: bool) -> str:
     from treeloc.config import TreelocConfig
@@ -212,7 +218,7 @@ def score_turns(
     out: list[SurveyScore] = []
     for label, q in queries:
         query = query_from_rows(map_survey.rows, q.rows)
-        turns = q.turns()
+        turns, advances = q.turns(), q.advances()
         after, start = _positions(q.pass_id)
         for v in variants:
             cfg = LocaliserConfig(direction=DirectionModel.MIRRORED, transitions=v.transitions)
@@ -227,6 +233,7 @@ def score_turns(
                 gear=gear,
                 turns=turns,
                 geometry=geometry,
+                advances=advances,
             )
             out.append(
                 SurveyScore(label, v.name, query.is_correct(m.tree), query.scorable, after, start)
