@@ -208,6 +208,17 @@ def _warm(map_sigs, lik, geo_args) -> None:
         kernels.SizedKernel.sized = original  # type: ignore[method-assign]
 
 
+def _advances(geo_args) -> list:  # type: ignore[no-untyped-def]
+    """The in-row odometry of the route (None per step with treeloc versions without it)."""
+    try:
+        from treeloc.localise import tree_advances
+    except ImportError:
+        return [None] * len(geo_args[3])
+    _trunk, _row_yaw, row_of, q_xy, heading = geo_args
+    a = tree_advances(row_of, q_xy[:, 0], q_xy[:, 1], heading)
+    return [float(v) if np.isfinite(v) else None for v in a]
+
+
 def main_online(n_trees: int, steps: int, cases: list[str], transitions: list[str]) -> dict:
     from treeloc.localise import OnlineLocaliser
 
@@ -215,12 +226,14 @@ def main_online(n_trees: int, steps: int, cases: list[str], transitions: list[st
     _warm(map_sigs, lik, geo_args)
     has_turns = _has_turns()
     geo, turns = None, [None] * len(obs)
+    advances: list = [None] * len(obs)
     if has_turns:
         from treeloc.localise import MapGeometry, tree_turns
 
         trunk, row_yaw, row_of, q_xy, heading = geo_args
         geo = MapGeometry(trunk, row_yaw)
         turns = tree_turns(row_of, q_xy[:, 0], q_xy[:, 1], heading)
+        advances = _advances(geo_args)
     out: dict = {"n_trees": n_trees, "n_rows": int(row_starts.size), "gen_s": t_gen, "cases": {}}
     for case in cases:
         for tr in transitions:
@@ -242,6 +255,8 @@ def main_online(n_trees: int, steps: int, cases: list[str], transitions: list[st
                 extra = (
                     {"turn": turns[t], "in_pass": t > 0 and turns[t] is None} if has_turns else {}
                 )
+                if advances[t] is not None:
+                    extra["advance_m"] = advances[t]
                 w0, c0 = time.perf_counter(), time.process_time()
                 r = loc.step(s, gear, **extra)
                 cpu.append(time.process_time() - c0)
@@ -284,6 +299,9 @@ def main_offline(n_trees: int, steps: int, case: str, transitions: str) -> dict:
             "geometry": MapGeometry(trunk, row_yaw),
             "turns": tree_turns(row_of, q_xy[:, 0], q_xy[:, 1], heading),
         }
+        adv = _advances(geo_args)
+        if any(a is not None for a in adv):
+            kw["advances"] = np.array([np.nan if a is None else a for a in adv])
     gear = np.ones(len(obs), dtype=np.int64) if case == "mirrored-known" else None
     import gc
 

@@ -514,11 +514,11 @@ def _spaced_row_map(spacing: np.ndarray, n_rows: int = 2):
 
 
 @pytest.mark.parametrize("direction", [DirectionModel.DIRECTED, DirectionModel.MIRRORED])
-def test_advance_jump_is_the_clamped_band_reweighted_by_the_odometry(direction):
-    """Oracle: each source's row of the dense clamped band (unit vectors through the band
-    kernel), each move times the likelihood of the odometry given its map distance."""
-    from treeloc.hmm import JumpStep
-    from treeloc.localise import AdvanceJump
+def test_advance_band_is_the_clamped_band_times_the_odometry_likelihood(direction):
+    """Oracle: each source's row of the dense clamped band (unit vectors through the plain
+    band kernel) times the likelihood of the advance given each move's map distance; the
+    dense, sparse and scatter kernels and the backward one agree with it."""
+    from treeloc.hmm import BandJump, FilterStep, FilterWorkspace, _scatter_predict
 
     spacing = np.array([4.0, 6.0, 10.5, 5.0, 4.5, 6.5])
     mp, starts, geo, _prof, _x = _spaced_row_map(spacing)
@@ -527,8 +527,8 @@ def test_advance_jump_is_the_clamped_band_reweighted_by_the_odometry(direction):
     band = model.pass_transition
     n, s = model.n_trees, model.n_states
     for advance in (0.3, 5.2, 10.0, 15.8):
-        jump = AdvanceJump(model, advance)
-        op = JumpStep(jump, band.entries, s)
+        odo = model.advance_transition(advance)
+        rows = []
         for src in range(s):
             e = np.zeros(s)
             e[src] = 1.0
@@ -538,8 +538,22 @@ def test_advance_jump_is_the_clamped_band_reweighted_by_the_odometry(direction):
             fit = cfg.advance_floor + (1 - cfg.advance_floor) * np.exp(
                 -0.5 * ((advance - dist) / cfg.advance_sigma_m) ** 2
             )
-            np.testing.assert_allclose(op.predict(e), dense * fit, atol=1e-12)
-            np.testing.assert_allclose(op.backward(e), [row[src] for row in _rows(op, s)])
+            want = dense * fit
+            rows.append(want)
+            np.testing.assert_allclose(odo.predict(e), want, atol=1e-12)
+            np.testing.assert_allclose(odo.predict_sparse(e, np.array([src])), want, atol=1e-12)
+            ws = FilterWorkspace(s)
+            n_t, pending = _scatter_predict(
+                FilterStep(np.array([1.0]), np.array([src]), 0.0, s), band, BandJump(odo), ws
+            )
+            got = np.zeros(s)
+            got[ws.touched[:n_t]] = ws.acc[ws.touched[:n_t]]
+            ws.acc[ws.touched[:n_t]] = 0.0
+            np.testing.assert_allclose(got, want, atol=1e-12)
+            assert pending == 0.0
+        a = np.array(rows)
+        beta = np.random.default_rng(1).uniform(size=s)
+        np.testing.assert_allclose(odo.backward(beta), a @ beta, atol=1e-12)
 
 
 def _rows(op, s):

@@ -213,6 +213,13 @@ class BandTransition:
         Moves past a row end stop at the row's end tree (in the target block) instead of being
         spread over the entries: the row-end term of a step known to stay in its row pass
         (module docstring, "Row ends within a pass").
+    move_xy : (N, 2) float64, optional
+        Tree positions; with ``advance_m`` each move i -> j is weighted by the likelihood of an
+        observed advance given the distance ``|xy[j] - xy[i]|`` (:meth:`with_advance`).
+    advance_m, advance_sigma_m, advance_floor : float
+        The observed advance (NaN: none), its 1-sigma and the likelihood's floor: a move's
+        weight is multiplied by ``floor + (1 - floor) exp(-(advance - d)^2 / 2 sigma^2)``; the
+        step is then sub-stochastic (the lost mass is evidence the normaliser takes).
     """
 
     n_trees: int
@@ -222,6 +229,10 @@ class BandTransition:
     entries: np.ndarray
     overhang: np.ndarray
     clamp_ends: bool = False
+    move_xy: np.ndarray | None = None
+    advance_m: float = float("nan")
+    advance_sigma_m: float = 1.0
+    advance_floor: float = 1.0
 
     @property
     def n_blocks(self) -> int:
@@ -284,6 +295,30 @@ class BandTransition:
             return self
         return dataclasses.replace(self, overhang=np.zeros(self.n_states), clamp_ends=True)
 
+    def with_advance(
+        self, move_xy: np.ndarray, advance_m: float, sigma_m: float, floor: float
+    ) -> BandTransition:
+        """The clamped band of one step whose advance is observed (class docstring)."""
+        xy = np.ascontiguousarray(move_xy, dtype=np.float64)
+        if xy.shape != (self.n_trees, 2):
+            raise ValueError(f"move_xy must be ({self.n_trees}, 2)")
+        if not (sigma_m > 0 and 0 < floor <= 1):
+            raise ValueError("advance sigma must be > 0 and its floor in (0, 1]")
+        band = self.with_clamped_ends()
+        return dataclasses.replace(
+            band,
+            move_xy=xy,
+            advance_m=float(advance_m),
+            advance_sigma_m=float(sigma_m),
+            advance_floor=float(floor),
+        )
+
+    def _advance_args(self) -> tuple[np.ndarray, float, float, float]:
+        """(xy, advance, sigma, floor) for the kernels; advance NaN when there is none."""
+        if self.move_xy is None:
+            return _NO_XY, float("nan"), 1.0, 1.0
+        return self.move_xy, self.advance_m, self.advance_sigma_m, self.advance_floor
+
     @classmethod
     def from_motion(
         cls,
@@ -325,7 +360,12 @@ class BandTransition:
         """``A^T alpha`` without the row-end spread, and the mass of that spread (overhang)."""
         alpha = np.ascontiguousarray(alpha, dtype=np.float64)
         out = _predict.sized(self.n_states)(
-            alpha, self.weights, self.row_bounds, self.n_trees, self.clamp_ends
+            alpha,
+            self.weights,
+            self.row_bounds,
+            self.n_trees,
+            self.clamp_ends,
+            *self._advance_args(),
         )
         if self.clamp_ends:
             return out, 0.0
@@ -352,6 +392,7 @@ class BandTransition:
             self.row_of,
             self.n_trees,
             self.clamp_ends,
+            *self._advance_args(),
         )
         mass = float(np.dot(alpha[support], self.overhang[support]))
         _spread(out, self.entries, mass / self.entries.size)
@@ -369,7 +410,22 @@ class BandTransition:
             self.overhang,
             mean_entry,
             self.clamp_ends,
+            *self._advance_args(),
         )
+
+
+#: the kernels' move_xy when a band has none
+_NO_XY = np.zeros((1, 2))
+
+
+@numba.njit(cache=True, inline="always")
+def _fit(xy, i, j, adv, sig, flo):
+    """Likelihood (relative, floor..1) of the advance ``adv`` for a move i -> j (1 if none)."""
+    if adv != adv:  # NaN: no advance observed
+        return 1.0
+    d = np.hypot(xy[j, 0] - xy[i, 0], xy[j, 1] - xy[i, 1])
+    z = (adv - d) / sig
+    return flo + (1.0 - flo) * np.exp(-0.5 * z * z)
 
 
 def _row_bounds(row_starts: np.ndarray, n_trees: int) -> np.ndarray:
@@ -404,13 +460,14 @@ def _overhang(w, bounds, row_of, n):
 
 
 @sized_kernel()
-def _predict(alpha, w, bounds, n, clamp):
+def _predict(alpha, w, bounds, n, clamp, xy, adv, sig, flo):
     # out[b, j] = sum_{b1, k} w[b1, b, k] alpha[b1, j - k], j and j - k in the same row;
     # row by row so the innermost loop is a contiguous axpy. With clamp, moves past a row end
-    # land on the row's end tree.
+    # land on the row's end tree. With an advance (adv not NaN) each move is weighted by _fit.
     nb = w.shape[0]
     kk = (w.shape[2] - 1) // 2
     out = np.zeros(nb * n)
+    odo = adv == adv
     for r in numba.prange(bounds.size - 1):
         lo = bounds[r]
         hi = bounds[r + 1]
@@ -423,23 +480,27 @@ def _predict(alpha, w, bounds, n, clamp):
                         continue
                     k = m - kk
                     ab = b1 * n - k
-                    for j in range(max(lo, lo + k), min(hi, hi + k)):
-                        out[ob + j] += wt * alpha[ab + j]
+                    if odo:
+                        for j in range(max(lo, lo + k), min(hi, hi + k)):
+                            out[ob + j] += wt * _fit(xy, j - k, j, adv, sig, flo) * alpha[ab + j]
+                    else:
+                        for j in range(max(lo, lo + k), min(hi, hi + k)):
+                            out[ob + j] += wt * alpha[ab + j]
                     if clamp and k > 0:
                         acc = 0.0
                         for i in range(max(lo, hi - k), hi):
-                            acc += alpha[b1 * n + i]
+                            acc += alpha[b1 * n + i] * _fit(xy, i, hi - 1, adv, sig, flo)
                         out[ob + hi - 1] += wt * acc
                     elif clamp and k < 0:
                         acc = 0.0
                         for i in range(lo, min(hi, lo - k)):
-                            acc += alpha[b1 * n + i]
+                            acc += alpha[b1 * n + i] * _fit(xy, i, lo, adv, sig, flo)
                         out[ob + lo] += wt * acc
     return out
 
 
 @numba.njit(cache=True)
-def _predict_sparse(alpha, support, w, bounds, row_of, n, clamp):
+def _predict_sparse(alpha, support, w, bounds, row_of, n, clamp, xy, adv, sig, flo):
     # scatter form of _predict from the states in `support` only (alpha is 0 elsewhere)
     nb = w.shape[0]
     kk = (w.shape[2] - 1) // 2
@@ -462,7 +523,7 @@ def _predict_sparse(alpha, support, w, bounds, row_of, n, clamp):
                     if not clamp:
                         continue
                     j = lo if j < lo else hi - 1
-                out[base + j] += wt * a
+                out[base + j] += wt * _fit(xy, i, j, adv, sig, flo) * a
     return out
 
 
@@ -473,7 +534,7 @@ def _spread(out, entries, share):
 
 
 @sized_kernel()
-def _backward(beta, w, bounds, n, overhang, mean_entry, clamp):
+def _backward(beta, w, bounds, n, overhang, mean_entry, clamp, xy, adv, sig, flo):
     # out[b, i] = o[b, i] mean(beta[E]) + sum_{b2, k} w[b, b2, k] beta[b2, i + k] (same row;
     # with clamp, i + k past a row end is the row's end tree)
     nb = w.shape[0]
@@ -492,15 +553,15 @@ def _backward(beta, w, bounds, n, overhang, mean_entry, clamp):
                     k = m - kk
                     bb = b2 * n + k
                     for i in range(max(lo, lo - k), min(hi, hi - k)):
-                        out[ob + i] += wt * beta[bb + i]
+                        out[ob + i] += wt * _fit(xy, i, i + k, adv, sig, flo) * beta[bb + i]
                     if clamp and k > 0:
                         end = beta[b2 * n + hi - 1]
                         for i in range(max(lo, hi - k), hi):
-                            out[ob + i] += wt * end
+                            out[ob + i] += wt * _fit(xy, i, hi - 1, adv, sig, flo) * end
                     elif clamp and k < 0:
                         end = beta[b2 * n + lo]
                         for i in range(lo, min(hi, lo - k)):
-                            out[ob + i] += wt * end
+                            out[ob + i] += wt * _fit(xy, i, lo, adv, sig, flo) * end
     return out
 
 
@@ -628,10 +689,39 @@ class JumpStep:
         return out + np.clip(1.0 - kept, 0.0, None) * mean_entry
 
 
+@dataclass(frozen=True)
+class BandJump:
+    """A step's own band in place of the run's: a :class:`Jump` that is a
+    :class:`BandTransition` (e.g. one whose advance is observed,
+    :meth:`BandTransition.with_advance`); the filter and the smoother use the band itself."""
+
+    band: BandTransition
+    spreads_rest = False
+
+    def weights(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """CSR rows of ``states`` (M,) (see :meth:`Jump.weights`; a slow reference path)."""
+        states = np.asarray(states, dtype=np.int64)
+        indptr = np.zeros(states.size + 1, dtype=np.int64)
+        tgts, ws = [], []
+        for m, s in enumerate(states):
+            e = np.zeros(self.band.n_states)
+            e[s] = 1.0
+            row, _ = self.band.predict_parts(e)
+            nz = np.flatnonzero(row)
+            tgts.append(nz)
+            ws.append(row[nz])
+            indptr[m + 1] = indptr[m] + nz.size
+        cat = (lambda x: np.concatenate(x)) if tgts else (lambda x: np.zeros(0))
+        return indptr, cat(tgts).astype(np.int64), cat(ws).astype(np.float64)
+
+
 def step_operator(transition: TransitionOperator, jump: Jump | None) -> TransitionOperator:
-    """The transition into a step: ``transition``, or the :class:`JumpStep` of ``jump``."""
+    """The transition into a step: ``transition``, the band of a :class:`BandJump`, or the
+    :class:`JumpStep` of ``jump``."""
     if jump is None:
         return transition
+    if isinstance(jump, BandJump):
+        return jump.band
     entries = getattr(transition, "entries", None)
     if entries is None:
         raise ValueError("a jump needs a transition with entry states (BandTransition)")
@@ -943,6 +1033,8 @@ def _scatter_predict(
     """Scatter ``A^T alpha`` of a sparse step into the workspace: (states touched, pending)."""
     support = prev.support
     assert support is not None
+    if isinstance(jump, BandJump):
+        band, jump = jump.band, None
     if jump is None:
         return _band_scatter(
             support,
@@ -953,6 +1045,7 @@ def _scatter_predict(
             band.n_trees,
             band.overhang,
             band.clamp_ends,
+            *band._advance_args(),
             ws.acc,
             ws.mark,
             ws.touched,
@@ -963,7 +1056,9 @@ def _scatter_predict(
 
 
 @numba.njit(cache=True)
-def _band_scatter(support, values, w, bounds, row_of, n, overhang, clamp, acc, mark, touched):
+def _band_scatter(
+    support, values, w, bounds, row_of, n, overhang, clamp, xy, adv, sig, flo, acc, mark, touched
+):
     # scatter form of _predict from the states in `support`; the overhang is returned as one sum
     nb = w.shape[0]
     kk = (w.shape[2] - 1) // 2
@@ -996,7 +1091,7 @@ def _band_scatter(support, values, w, bounds, row_of, n, overhang, clamp, acc, m
                     mark[x] = True
                     touched[n_t] = x
                     n_t += 1
-                acc[x] += wt * a
+                acc[x] += wt * _fit(xy, i, j, adv, sig, flo) * a
     return n_t, pending
 
 

@@ -72,6 +72,7 @@ from treeloc.config import (
 )
 from treeloc.errors import InputError
 from treeloc.hmm import (
+    BandJump,
     BandTransition,
     EntryEmission,
     FilterStep,
@@ -109,7 +110,6 @@ __all__ = [
     "localise_online",
     "localise_trees",
     "motion_weights",
-    "AdvanceJump",
     "survey_advances",
     "survey_turns",
     "tree_advances",
@@ -350,62 +350,6 @@ class TurnJump:
         return indptr, tgt.astype(np.int64), wt
 
 
-class AdvanceJump:
-    """A step within a row pass whose odometry is known: the clamped band, each move weighted
-    by the likelihood of the odometry given the map's distance between its two trees (a
-    :class:`~treeloc.hmm.Jump` that drops the rest: ``spreads_rest = False``).
-
-    The band's weight of a move from tree i to tree j of the same row (next, a skip, staying on
-    a split tree) is multiplied by ``floor + (1 - floor) exp(-(a - |x_j - x_i|)^2 / 2 sigma^2)``
-    (``a`` the odometry from the last observed trunk, ``x`` the map's trunks): the odometry is
-    an observation of the move, as the signature is of the tree, so a 2-tree skip needs about
-    twice the tree spacing travelled, a map gap of a missing tree is one move of twice the
-    spacing, and a stretch of uneven planting localises even trees that look alike. The floor
-    keeps every move possible (a trunk estimate metres off, a split or merged tree). Moves past
-    a row end stop at its end tree (``clamp_ends``).
-
-    Parameters
-    ----------
-    model : MapModel
-    advance_m : float
-        Odometry along the pass from the previous observed trunk (:func:`tree_advances`).
-    """
-
-    spreads_rest = False
-
-    def __init__(self, model: MapModel, advance_m: float) -> None:
-        if model.geometry is None:
-            raise ValueError("in-row odometry needs the map's geometry")
-        self.model = model
-        self.advance_m = float(advance_m)
-
-    def weights(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """CSR jump weights of ``states`` (M,) (see :meth:`treeloc.hmm.Jump.weights`)."""
-        m = self.model
-        geo = m.geometry
-        assert geo is not None
-        band = m.pass_transition
-        w = band.weights  # (B, B, 2K+1)
-        nb, kk = w.shape[0], (w.shape[2] - 1) // 2
-        n = m.n_trees
-        states = np.asarray(states, dtype=np.int64)
-        block, tree = states // n, states % n
-        r = band.row_of[tree]
-        lo, hi = band.row_bounds[r], band.row_bounds[r + 1] - 1
-        j = np.clip(tree[:, None] + np.arange(-kk, kk + 1)[None, :], lo[:, None], hi[:, None])
-        dist = np.hypot(*(geo.trunk_xy[j] - geo.trunk_xy[tree][:, None, :]).transpose(2, 0, 1))
-        sigma = max(m.cfg.advance_sigma_m, 1e-9)
-        floor = m.cfg.advance_floor
-        fit = floor + (1.0 - floor) * np.exp(-0.5 * ((self.advance_m - dist) / sigma) ** 2)
-        base = w[block]  # (M, B, 2K+1)
-        wt = base * fit[:, None, :]
-        tgt = np.broadcast_to(j[:, None, :] + (np.arange(nb) * n)[None, :, None], wt.shape)
-        keep = base > 0
-        indptr = np.zeros(states.size + 1, dtype=np.int64)
-        np.cumsum(keep.reshape(states.size, -1).sum(axis=1), out=indptr[1:])
-        return indptr, tgt[keep].astype(np.int64), wt[keep]
-
-
 @dataclass(frozen=True)
 class StepResult:
     """One online step.
@@ -546,8 +490,25 @@ class MapModel:
             and self.geometry is not None
             and self.cfg.advance_sigma_m > 0
         ):
-            return self.pass_transition, AdvanceJump(self, advance_m)
+            return self.pass_transition, BandJump(self.advance_transition(advance_m))
         return self.pass_transition, None
+
+    def advance_transition(self, advance_m: float) -> BandTransition:
+        """The clamped band of an in-row step whose odometry ``advance_m`` is known.
+
+        Each move from tree i to tree j of the row (next, a skip, staying on a split tree) is
+        weighted by the likelihood of the odometry from the last observed trunk given the map's
+        distance between the two trunks, ``floor + (1 - floor) exp(-(a - d)^2 / 2 sigma^2)``
+        (``advance_sigma_m``, ``advance_floor``): the odometry is an observation of the move as
+        the signature is of the tree, so a 2-tree skip needs about twice the tree spacing
+        travelled, a map gap of a missing tree is one move of twice the spacing, and uneven
+        planting localises even trees that look alike. The floor keeps every move possible (a
+        trunk estimate metres off, a split or merged tree).
+        """
+        assert self.geometry is not None
+        return self.pass_transition.with_advance(
+            self.geometry.trunk_xy, advance_m, self.cfg.advance_sigma_m, self.cfg.advance_floor
+        )
 
     def _start(self, row_prior: np.ndarray | None) -> np.ndarray:
         bounds = self.transition.row_bounds
