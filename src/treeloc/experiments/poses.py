@@ -224,7 +224,10 @@ def _cached(key: tuple[object, ...], cache_dir: Path | None, make: Callable[[], 
 
 def _cfg_key(cfg: TreelocConfig) -> str:
     d = cfg.model_dump(mode="json")
-    d.pop("pose", None)  # the pose settings do not change the mapped surveys
+    # the pose and localiser settings do not change the mapped surveys (evaluate_poses passes
+    # its own)
+    d.pop("pose", None)
+    d.pop("localisation", None)
     return hashlib.sha1(repr(sorted(d.items())).encode()).hexdigest()[:10]
 
 
