@@ -72,6 +72,7 @@ from treeloc.config import (
 )
 from treeloc.errors import InputError
 from treeloc.hmm import (
+    BandJump,
     BandTransition,
     EntryEmission,
     FilterStep,
@@ -109,8 +110,10 @@ __all__ = [
     "localise_online",
     "localise_trees",
     "motion_weights",
+    "survey_advances",
     "survey_tree_yaw",
     "survey_turns",
+    "tree_advances",
     "tree_turns",
 ]
 
@@ -216,6 +219,42 @@ def tree_turns(
         else:
             h_from, h_to = heading[int(rid[t - 1])], heading[int(rid[t])]
         out[t] = Turn.between(np.array([x[t - 1], y[t - 1]]), h_from, np.array([x[t], y[t]]), h_to)
+    return out
+
+
+def survey_advances(query: SurveyTrees) -> np.ndarray:
+    """Per observed tree of a query: the odometry along its row pass from the previous tree.
+
+    See :func:`tree_advances`; the passes' headings come from ``query.passes``.
+    """
+    trees = query.trees
+    heading = {p.row.row_id: float(p.row.heading) for p in query.passes}
+    return tree_advances(trees.row_id, trees.x, trees.y, heading)
+
+
+def tree_advances(
+    pass_id: np.ndarray, x: np.ndarray, y: np.ndarray, heading: Mapping[int, float]
+) -> np.ndarray:
+    """In-row odometry of a sequence of observed trees.
+
+    Parameters are those of :func:`tree_turns`.
+
+    Returns
+    -------
+    (K,) float64
+        At each tree on the same pass as the previous tree: the distance from that tree's
+        trunk to this one's along the pass's heading (metres, >= 0; the sign of the travel is
+        the gear's business); NaN at the first tree and at the first tree of each pass.
+    """
+    rid = np.asarray(pass_id)
+    out = np.full(rid.size, np.nan)
+    if rid.size < 2:
+        return out
+    same = np.flatnonzero(rid[1:] == rid[:-1]) + 1
+    yaw = np.array([heading[int(r)] for r in rid[same]], dtype=np.float64)
+    dx = np.asarray(x, dtype=np.float64)[same] - np.asarray(x, dtype=np.float64)[same - 1]
+    dy = np.asarray(y, dtype=np.float64)[same] - np.asarray(y, dtype=np.float64)[same - 1]
+    out[same] = np.abs(np.cos(yaw) * dx + np.sin(yaw) * dy)
     return out
 
 
@@ -472,13 +511,14 @@ class MapModel:
         return self.transition.with_clamped_ends()
 
     def step_transition(
-        self, turn: Turn | None, in_pass: bool
+        self, turn: Turn | None, in_pass: bool, advance_m: float | None = None
     ) -> tuple[BandTransition, Jump | None]:
         """The transition into a step: (band, jump or None).
 
         TURN: a ``turn`` (the step starts a new row pass) gives its :class:`TurnJump`; a step
-        known to stay in its pass (``in_pass``) the clamped band; otherwise, and with PAPER,
-        the band with the paper's even row-end spread.
+        known to stay in its pass (``in_pass``) the clamped band, weighted by the in-row
+        odometry ``advance_m`` when it is known (:class:`AdvanceJump`); otherwise, and with
+        PAPER, the band with the paper's even row-end spread.
         """
         if self.cfg.transitions is not Transitions.TURN:
             return self.transition, None
@@ -486,7 +526,33 @@ class MapModel:
             if self.geometry is None:
                 raise ValueError("turn transitions need the map's geometry (MapGeometry)")
             return self.transition, TurnJump(self, turn)
-        return (self.pass_transition if in_pass else self.transition), None
+        if not in_pass:
+            return self.transition, None
+        if (
+            advance_m is not None
+            and np.isfinite(advance_m)
+            and self.geometry is not None
+            and self.cfg.advance_sigma_m > 0
+        ):
+            return self.pass_transition, BandJump(self.advance_transition(advance_m))
+        return self.pass_transition, None
+
+    def advance_transition(self, advance_m: float) -> BandTransition:
+        """The clamped band of an in-row step whose odometry ``advance_m`` is known.
+
+        Each move from tree i to tree j of the row (next, a skip, staying on a split tree) is
+        weighted by the likelihood of the odometry from the last observed trunk given the map's
+        distance between the two trunks, ``floor + (1 - floor) exp(-(a - d)^2 / 2 sigma^2)``
+        (``advance_sigma_m``, ``advance_floor``): the odometry is an observation of the move as
+        the signature is of the tree, so a 2-tree skip needs about twice the tree spacing
+        travelled, a map gap of a missing tree is one move of twice the spacing, and uneven
+        planting localises even trees that look alike. The floor keeps every move possible (a
+        trunk estimate metres off, a split or merged tree).
+        """
+        assert self.geometry is not None
+        return self.pass_transition.with_advance(
+            self.geometry.trunk_xy, advance_m, self.cfg.advance_sigma_m, self.cfg.advance_floor
+        )
 
     def _start(self, row_prior: np.ndarray | None) -> np.ndarray:
         bounds = self.transition.row_bounds
@@ -673,6 +739,7 @@ class OnlineLocaliser:
         gear: int | None = None,
         turn: Turn | None = None,
         in_pass: bool = False,
+        advance_m: float | None = None,
     ) -> StepResult:
         """Assimilate one observed signature (L,).
 
@@ -687,11 +754,16 @@ class OnlineLocaliser:
             The tree is on the same row pass as the previous one (TURN: the vehicle stays in
             its row, no row-end spread). Leave False when pass changes are not known: the
             row-end mass is then spread as in the paper.
+        advance_m : float, optional
+            With ``in_pass``: the odometry along the pass from the previous observed trunk
+            (:func:`tree_advances`; TURN weights the moves by it, :class:`AdvanceJump`).
         """
         m = self.model
         obs = np.ascontiguousarray(obs_signature, dtype=np.float64)
         band, jump = (
-            m.step_transition(turn, in_pass) if self.last is not None else (m.transition, None)
+            m.step_transition(turn, in_pass, advance_m)
+            if self.last is not None
+            else (m.transition, None)
         )
         step = filter_step(
             self.last,
@@ -843,6 +915,15 @@ def _turn_list(turns: Sequence[Turn | None] | None, n: int) -> list[Turn | None]
     return out
 
 
+def _advance_list(advances: np.ndarray | None, n: int) -> list[float | None]:
+    if advances is None:
+        return [None] * n
+    a = np.asarray(advances, dtype=np.float64).ravel()
+    if a.size != n:
+        raise ValueError(f"advances has {a.size} entries for {n} observations")
+    return [float(v) if np.isfinite(v) else None for v in a]
+
+
 def localise_online(
     map_sigs: Signatures,
     row_starts: np.ndarray,
@@ -853,6 +934,7 @@ def localise_online(
     start_row_prior: np.ndarray | None = None,
     turns: Sequence[Turn | None] | None = None,
     geometry: MapGeometry | None = None,
+    advances: np.ndarray | None = None,
 ) -> Matches:
     """Online localisation by filtering: the :class:`OnlineLocaliser` run over a sequence.
 
@@ -872,6 +954,9 @@ def localise_online(
         The turn into each observation that starts a new row pass (:func:`survey_turns`).
     geometry : MapGeometry, optional
         Needed with ``turns`` for TURN transitions (otherwise the PAPER spread is used).
+    advances : (K,) float, optional
+        With ``turns``: the odometry along the pass from the previous observed trunk, NaN at
+        pass starts (:func:`survey_advances`; TURN weights the in-row moves by it).
 
     Returns
     -------
@@ -884,8 +969,9 @@ def localise_online(
     state = np.empty(k, dtype=np.int64)
     prob = np.empty(k)
     in_pass = turns is not None and loc.model.uses_turns
+    adv = _advance_list(advances, k)
     for t, (g, turn) in enumerate(zip(_gears(gear, k), _turn_list(turns, k), strict=True)):
-        r = loc.step(observations[t], g, turn if in_pass else None, in_pass)
+        r = loc.step(observations[t], g, turn if in_pass else None, in_pass, adv[t])
         best[t] = r.best_tree
         state[t] = r.best_state
         prob[t] = r.probability
@@ -902,6 +988,7 @@ def localise_offline(
     start_row_prior: np.ndarray | None = None,
     turns: Sequence[Turn | None] | None = None,
     geometry: MapGeometry | None = None,
+    advances: np.ndarray | None = None,
 ) -> Matches:
     """Offline localisation by forward-backward (smoothing), paper 3.3.
 
@@ -916,7 +1003,10 @@ def localise_offline(
     k = len(observations)
     gears = _gears(gear, k)
     in_pass = turns is not None and model.uses_turns
-    steps = [model.step_transition(tr, in_pass) for tr in _turn_list(turns, k)]
+    steps = [
+        model.step_transition(tr, in_pass, a)
+        for tr, a in zip(_turn_list(turns, k), _advance_list(advances, k), strict=True)
+    ]
     # one band for every step of the run (clamped when passes are known), jumps at pass changes
     band = model.pass_transition if in_pass else model.transition
     jumps = [j for _b, j in steps]
@@ -940,13 +1030,23 @@ def localise(
     start_row_prior: np.ndarray | None = None,
     turns: Sequence[Turn | None] | None = None,
     geometry: MapGeometry | None = None,
+    advances: np.ndarray | None = None,
 ) -> Matches:
     """Online (filtering) or offline (smoothing) localisation: the one switch between them."""
     run = localise_online if Mode(mode) is Mode.ONLINE else localise_offline
     if len(observations) == 0:
         return Matches.empty(len(map_sigs), Mode(mode))
     return run(
-        map_sigs, row_starts, observations, likelihood, cfg, gear, start_row_prior, turns, geometry
+        map_sigs,
+        row_starts,
+        observations,
+        likelihood,
+        cfg,
+        gear,
+        start_row_prior,
+        turns,
+        geometry,
+        advances,
     )
 
 
@@ -1017,9 +1117,10 @@ def localise_trees(
         gear_of_pass = {p.row.row_id: p.row.gear for p in query.passes}
         gear = np.array([gear_of_pass[int(r)] for r in query.trees.row_id], dtype=np.int64)
     prior = _start_row_prior(tree_map, start_row, lcfg.start_row_trust)
-    turns, geometry = None, None
+    turns, geometry, advances = None, None, None
     if lcfg.transitions is Transitions.TURN:
         turns, geometry = survey_turns(query), MapGeometry.from_map(tree_map)
+        advances = survey_advances(query)
     return localise(
         mode,
         tree_map.height_signature,
@@ -1031,6 +1132,7 @@ def localise_trees(
         start_row_prior=prior,
         turns=turns,
         geometry=geometry,
+        advances=advances,
     )
 
 

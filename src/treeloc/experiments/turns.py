@@ -130,6 +130,12 @@ class MappedSurvey:
         heading = self.heading if self.tree_yaw is None else self.tree_yaw
         return tree_turns(self.pass_id, self.trunk_xy[:, 0], self.trunk_xy[:, 1], heading)
 
+    def advances(self) -> np.ndarray:
+        """Per tree: the odometry along its pass from the previous tree (:func:`tree_advances`)."""
+        from treeloc.localise import tree_advances
+
+        return tree_advances(self.pass_id, self.trunk_xy[:, 0], self.trunk_xy[:, 1], self.heading)
+
 
 def _cache_key(scenario: str, orchard_seed: int, seed: int, small: bool) -> str:
     from treeloc.config import TreelocConfig
@@ -220,7 +226,7 @@ def score_turns(
     out: list[SurveyScore] = []
     for label, q in queries:
         query = query_from_rows(map_survey.rows, q.rows)
-        turns = q.turns()
+        turns, advances = q.turns(), q.advances()
         after, start = _positions(q.pass_id)
         for v in variants:
             cfg = LocaliserConfig(direction=DirectionModel.MIRRORED, transitions=v.transitions)
@@ -235,6 +241,7 @@ def score_turns(
                 gear=gear,
                 turns=turns,
                 geometry=geometry,
+                advances=advances,
             )
             out.append(
                 SurveyScore(label, v.name, query.is_correct(m.tree), query.scorable, after, start)
