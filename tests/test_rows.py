@@ -133,15 +133,19 @@ def test_reverse_gear_pass_alone() -> None:
     assert row.path_xy[0, 0] > 39.0 and row.path_xy[-1, 0] < 1.0
 
 
-def test_headland_u_turn_still_splits_by_heading() -> None:
-    # forward along y = 0, a half circle of radius 3.5 m, forward back along y = 7
+def _u_turn():  # type: ignore[no-untyped-def]
+    """Forward along y = 0, a half circle of radius 3.5 m at 1.2 m/s, forward back along y = 7."""
     v = 1.2
     a = np.arange(0.0, 40.0, v / RATE_HZ)
     arc = np.arange(0.0, np.pi, v / 3.5 / RATE_HZ)
     xs = np.concatenate([a, 40.0 + 3.5 * np.sin(arc), 40.0 - a])
     ys = np.concatenate([np.zeros_like(a), 3.5 - 3.5 * np.cos(arc), np.full_like(a, 7.0)])
     yaw = np.concatenate([np.zeros_like(a), arc, np.full_like(a, np.pi)])
-    rows = find_row_passes(_trajectory(xs, ys, yaw), CFG)
+    return _trajectory(xs, ys, yaw)
+
+
+def test_headland_u_turn_still_splits_by_heading() -> None:
+    rows = find_row_passes(_u_turn(), CFG)
     assert _gears(rows) == [1, 1]
     assert abs(np.cos(rows[0].heading - rows[1].heading) + 1.0) < 1e-6
 
@@ -263,21 +267,14 @@ def test_a_gently_bending_row_is_one_pass_however_far_its_heading_turns(gear: in
 
 
 def test_a_headland_u_turn_splits_passes_by_its_bend_even_at_a_low_yaw_rate() -> None:
-    # along y = 0, a half circle of radius 3.5 m, back along y = 7; the yaw-rate test is off,
-    # so only the bend (tighter than min_bend_radius_m) can split
-    v = 1.2
-    a = np.arange(0.0, 40.0, v / RATE_HZ)
-    arc = np.arange(0.0, np.pi, v / 3.5 / RATE_HZ)
-    xs = np.concatenate([a, 40.0 + 3.5 * np.sin(arc), 40.0 - a])
-    ys = np.concatenate([np.zeros_like(a), 3.5 - 3.5 * np.cos(arc), np.full_like(a, 7.0)])
-    yaw = np.concatenate([np.zeros_like(a), arc, np.full_like(a, np.pi)])
+    # the yaw-rate test is off, so only the bend (tighter than min_bend_radius_m) can split
     no_yaw_rate = RowConfig(max_yaw_rate_rad_s=50.0)
-    first, second = find_row_passes(_trajectory(xs, ys, yaw), no_yaw_rate)
+    first, second = find_row_passes(_u_turn(), no_yaw_rate)
     assert np.all(np.abs(first.path_xy[:, 1]) < 0.3) and first.length_m > 30.0
     assert np.all(np.abs(second.path_xy[:, 1] - 7.0) < 0.3) and second.length_m > 30.0
     # the same drive through a bend of the minimal radius (not a turn) is one pass
     bend = RowConfig(max_yaw_rate_rad_s=50.0, min_bend_radius_m=3.0)
-    assert len(find_row_passes(_trajectory(xs, ys, yaw), bend)) == 1
+    assert len(find_row_passes(_u_turn(), bend)) == 1
 
 
 @settings(max_examples=40, deadline=None)
