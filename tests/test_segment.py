@@ -238,7 +238,7 @@ def test_model_structure():
     cfg = SegmentationConfig()
     a, start = transition_log_probs(cfg)
     g, t, b, s = State.GAP, State.TREE, State.BOUNDARY, State.SMALL
-    allowed = {(g, g), (g, t), (g, s), (t, b), (t, g), (b, t), (s, g)}
+    allowed = {(g, g), (g, t), (g, s), (t, b), (t, g), (b, t), (s, g), (t, s), (s, t)}
     for i in State:
         for j in State:
             assert np.isfinite(a[i, j]) == ((i, j) in allowed)
@@ -251,6 +251,14 @@ def test_model_structure():
     w3 = SegmentationConfig(model=Model.WELLINGTON3)
     a3, start3 = transition_log_probs(w3)
     assert np.all(np.isneginf(a3[:, s])) and np.isneginf(start3[s])
+    np.testing.assert_allclose(np.logaddexp.reduce(a3[t]), 0.0, atol=1e-12)
+    for i in (g, t, s):  # every exit distribution sums to one (gap: besides gap -> gap)
+        row = a[i].copy()
+        row[g] = -np.inf if i == g else row[g]
+        np.testing.assert_allclose(np.logaddexp.reduce(row), 0.0, atol=1e-12)
+    gap_only = SegmentationConfig(p_tree_to_small_touching=0.0, p_small_to_tree_touching=0.0)
+    a0, _ = transition_log_probs(gap_only)
+    assert np.isneginf(a0[t, s]) and np.isneginf(a0[s, t]) and a0[s, g] == 0.0
     with pytest.raises(ValidationError):
         SegmentationConfig(gap_min_m=3.0, gap_max_m=2.0)
 
@@ -452,6 +460,52 @@ def test_segment_row_against_brute_force(seed, model):
     np.testing.assert_array_equal(seg.states, np.repeat(*np.array(ref_segs).T))
 
 
+def _touching_small_features(small_slices, tree_slices, rng):
+    """A tree, a small tree and a tree with no gap slice between them: the small tree's
+    slices are 1.5-2 m high with little volume, the trees' 4-6 m with full volume."""
+    kinds = ["tree"] * tree_slices + ["small"] * small_slices + ["tree"] * tree_slices
+    tree = np.array([k == "tree" for k in kinds])
+    n = tree.size
+    height = np.where(tree, rng.uniform(4.0, 6.0, n), rng.uniform(1.5, 2.0, n))
+    volume = np.where(tree, rng.uniform(0.4, 0.8, n), rng.uniform(0.03, 0.08, n))
+    dma = moving_average(volume, 1.2, W) - moving_average(volume, 0.6, W)
+    return SliceFeatures(0.0, W, height, volume, dma, np.full(n, 50, dtype=np.int64)), kinds
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_small_tree_between_touching_crowns_brute_force(seed):
+    """A small tree between two touching crowns (no gap) is decoded as a small tree, and the
+    decoded path is the best of every segmentation the model allows (enumerated)."""
+    rng = np.random.default_rng(50 + seed)
+    features, kinds = _touching_small_features(3, 4, rng)
+    # Tiny trees (<= 5 slices) hold little evidence against a prior: a likelier touching exit.
+    cfg = SegmentationConfig(**_TINY, p_tree_to_small_touching=0.05)
+    ref_score, ref_segs = _brute_force_segmentation(features, cfg)
+    seg = segment_row(features, cfg)
+    assert seg.log_score == pytest.approx(ref_score, abs=1e-9)
+    np.testing.assert_array_equal(seg.states, np.repeat(*np.array(ref_segs).T))
+    assert [s for s, _ in ref_segs] == [State.TREE, State.SMALL, State.TREE]
+    # The gap-only reading (small only after a gap) cannot find it.
+    gap_only = cfg.model_copy(
+        update={"p_tree_to_small_touching": 0.0, "p_small_to_tree_touching": 0.0}
+    )
+    _, small_seg = _brute_force_segmentation(features, gap_only)
+    assert State.SMALL not in {s for s, _ in small_seg}
+    assert not segment_row(features, gap_only).trees()[2].any()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_small_tree_between_touching_crowns_full_size(seed):
+    """The default model, full-size widths: tree (5 m), replant (1.6 m), tree (5 m), touching."""
+    rng = np.random.default_rng(70 + seed)
+    features, kinds = _touching_small_features(8, 25, rng)
+    start, end, small = segment_row(features).trees()
+    assert small.tolist() == [False, True, False]
+    assert abs(start[1] - 25) <= 1 and abs(end[1] - 33) <= 1
+    gap_only = SegmentationConfig(p_tree_to_small_touching=0.0, p_small_to_tree_touching=0.0)
+    assert not segment_row(features, gap_only).trees()[2].any()
+
+
 # --- on the simulator (treeloc.simulate), through the pipeline's stage 1-2 ---------------------
 
 
@@ -509,3 +563,39 @@ def test_on_simulator():
     # The height-only three-state baseline finds most trees, but no more than the paper's
     # four-state model.
     assert 0.7 <= rate_w3 <= rate_default
+
+
+def test_crowded_small_orchard_finds_small_trees():
+    """A small simulated crowded orchard (nearly all crowns touching, ~8% small trees), at the
+    full simulation's 20 Hz: every small tree is found as a small tree, no false tree, at most
+    one tree of 55 missed."""
+    from treeloc.experiments.segmentation_eval import SegmentationCounts, evaluate_pass, slice_truth
+    from treeloc.pipeline import map_survey
+    from treeloc.simulate import simulate
+
+    sim = simulate("crowded", orchard_seed=0, seed=0, small=True, rate_hz=20.0)
+    res = map_survey(sim.survey)
+    labels = np.asarray(sim.truth.point_tree_id)
+    kinds = np.asarray(sim.truth.trees["kind"])
+    small_ids = set(np.asarray(sim.truth.trees["tree_id"])[kinds == "small"].tolist())
+    total = SegmentationCounts()
+    n_small = n_small_found = 0
+    for p in res.passes:
+        truth = contiguous_labels(
+            slice_truth(p.point_slice, labels[p.point_index], p.features.n_slices)
+        )
+        start, end, small = p.segmentation.trees()
+        total += evaluate_pass(truth, start, end)
+        for t in set(truth[truth >= 0].tolist()) & small_ids:
+            idx = np.flatnonzero(truth == t)
+            if idx.size < 3:
+                continue
+            n_small += 1
+            n_small_found += bool(np.any(small & (start <= idx[-1]) & (end > idx[0])))
+    print(
+        f"trees={total.truth_trees} TP={total.true_positives} FP={total.false_positives} "
+        f"small {n_small_found}/{n_small}"
+    )
+    assert n_small >= 3 and n_small_found == n_small
+    assert total.false_positives == 0
+    assert total.true_positives >= total.truth_trees - 1

@@ -305,6 +305,15 @@ class SegmentationConfig(BaseModel):
         Uniform gap width (m); the minimum stops gap/small-tree flicker.
     p_gap_to_small : float
         Probability that a gap is followed by a small tree rather than a tree.
+    p_tree_to_small_touching : float
+        Probability that a tree is followed directly by a small tree, with no gap between
+        them (a replant or a stunted tree under the edge of its neighbour's crown, as in
+        crowded rows); the tree's other exits (boundary, gap) share the rest. A small tree is
+        likewise followed directly by a tree with ``p_small_to_tree_touching`` (else by a
+        gap). The paper's Fig. 3 is lost; set both to 0 for the gap-only reading
+        (gap -> small -> gap).
+    p_small_to_tree_touching : float
+        Probability that a small tree is followed directly by a tree rather than by a gap.
     p_tree_to_boundary : float
         Probability that a tree is followed by a touching tree (through a boundary slice)
         rather than by a gap.
@@ -353,6 +362,8 @@ class SegmentationConfig(BaseModel):
     gap_min_m: float = Field(0.6, gt=0)
     gap_max_m: float = Field(60.0, gt=0)
     p_gap_to_small: float = Field(0.15, gt=0, lt=1)
+    p_tree_to_small_touching: float = Field(0.002, ge=0, lt=1)
+    p_small_to_tree_touching: float = Field(0.3, ge=0, lt=1)
     p_tree_to_boundary: float = Field(0.7, gt=0, lt=1)
     gap_height_m: Likelihood = Likelihood(mean=0.15, std=0.25)
     small_height_m: Likelihood = Likelihood(mean=1.8, std=0.6)

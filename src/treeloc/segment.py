@@ -5,6 +5,9 @@ Two models share one explicit-duration HSMM kernel (:func:`treeloc.hsmm.hsmm_vit
 ``Model.FOUR_STATE`` (the paper's orchard model)
     States gap, tree, boundary, small tree. Transitions (paper Fig. 3 is lost; the natural
     reading): gap -> tree | small; tree -> boundary | gap; boundary -> tree; small -> gap.
+    Ours beside it: tree -> small and small -> tree directly (``p_tree_to_small_touching``,
+    ``p_small_to_tree_touching``), so a replant or a stunted tree between two touching crowns
+    needs no gap on either side; both 0 give the gap-only reading.
     Durations: tree ~ Gaussian around the expected tree width (truncated to
     ``[1, max_tree_width]`` slices and renormalised); small tree ~ short uniform; gap ~ uniform
     with a notable minimum (stops gap/small-tree flicker); boundary = exactly 1 slice.
@@ -150,7 +153,8 @@ def transition_log_probs(cfg: SegmentationConfig) -> tuple[np.ndarray, np.ndarra
     Returns
     -------
     log_trans : (4, 4) float64
-        ``log_trans[from, to]``; ``-inf`` where forbidden. The one allowed self-transition,
+        ``log_trans[from, to]``; ``-inf`` where forbidden (tree <-> small where their
+        probabilities are 0). The one allowed self-transition,
         gap -> gap at ``log 1e-3``, only serves gaps longer than ``gap_max_m``.
     log_start : (4,) float64
         Uniform over the states a row may start in (gap, tree, and small for the four-state
@@ -159,14 +163,19 @@ def transition_log_probs(cfg: SegmentationConfig) -> tuple[np.ndarray, np.ndarra
     g, t, b, s = State.GAP, State.TREE, State.BOUNDARY, State.SMALL
     a = np.full((4, 4), -np.inf)
     a[g, g] = _GAP_SPLIT_LOG_PROB
-    a[t, b] = np.log(cfg.p_tree_to_boundary)
-    a[t, g] = np.log1p(-cfg.p_tree_to_boundary)
+    # Exits of a tree: a small tree directly (four-state model only), else boundary or gap.
+    p_ts = cfg.p_tree_to_small_touching if cfg.model is Model.FOUR_STATE else 0.0
+    a[t, b] = np.log1p(-p_ts) + np.log(cfg.p_tree_to_boundary)
+    a[t, g] = np.log1p(-p_ts) + np.log1p(-cfg.p_tree_to_boundary)
     a[b, t] = 0.0
     start = np.full(4, -np.inf)
     if cfg.model is Model.FOUR_STATE:
         a[g, t] = np.log1p(-cfg.p_gap_to_small)
         a[g, s] = np.log(cfg.p_gap_to_small)
-        a[s, g] = 0.0
+        with np.errstate(divide="ignore"):
+            a[t, s] = np.log(p_ts)
+            a[s, t] = np.log(cfg.p_small_to_tree_touching)
+        a[s, g] = np.log1p(-cfg.p_small_to_tree_touching)
         start[[g, t, s]] = -np.log(3.0)
     else:
         a[g, t] = 0.0
