@@ -234,8 +234,11 @@ def test_slice_majority_label():
     np.testing.assert_array_equal(slice_majority_label(s, lab, f), [1, -1, 4, -1, 2])
 
 
+_TOUCHING = {"p_tree_to_small_touching": 0.002, "p_small_to_tree_touching": 0.3}
+
+
 def test_model_structure():
-    cfg = SegmentationConfig()
+    cfg = SegmentationConfig(**_TOUCHING)
     a, start = transition_log_probs(cfg)
     g, t, b, s = State.GAP, State.TREE, State.BOUNDARY, State.SMALL
     allowed = {(g, g), (g, t), (g, s), (t, b), (t, g), (b, t), (s, g), (t, s), (s, t)}
@@ -256,8 +259,7 @@ def test_model_structure():
         row = a[i].copy()
         row[g] = -np.inf if i == g else row[g]
         np.testing.assert_allclose(np.logaddexp.reduce(row), 0.0, atol=1e-12)
-    gap_only = SegmentationConfig(p_tree_to_small_touching=0.0, p_small_to_tree_touching=0.0)
-    a0, _ = transition_log_probs(gap_only)
+    a0, _ = transition_log_probs(SegmentationConfig())  # default: the gap-only reading
     assert np.isneginf(a0[t, s]) and np.isneginf(a0[s, t]) and a0[s, g] == 0.0
     with pytest.raises(ValidationError):
         SegmentationConfig(gap_min_m=3.0, gap_max_m=2.0)
@@ -443,12 +445,14 @@ def _brute_force_segmentation(features, cfg):
     return best[0], best[1]
 
 
+@pytest.mark.parametrize("touching", [False, True])
 @pytest.mark.parametrize("model", [Model.FOUR_STATE, Model.WELLINGTON3])
 @pytest.mark.parametrize("seed", range(6))
-def test_segment_row_against_brute_force(seed, model):
+def test_segment_row_against_brute_force(seed, model, touching):
     rng = np.random.default_rng(seed)
     features = _tiny_features(rng, int(rng.integers(9, 12)))
-    cfg = SegmentationConfig(model=model, **_TINY)
+    extra = {"p_tree_to_small_touching": 0.05, "p_small_to_tree_touching": 0.3} if touching else {}
+    cfg = SegmentationConfig(model=model, **_TINY, **extra)
     ref_score, ref_segs = _brute_force_segmentation(features, cfg)
     assert np.isfinite(ref_score)
     seg = segment_row(features, cfg)
@@ -479,7 +483,7 @@ def test_small_tree_between_touching_crowns_brute_force(seed):
     rng = np.random.default_rng(50 + seed)
     features, kinds = _touching_small_features(3, 4, rng)
     # Tiny trees (<= 5 slices) hold little evidence against a prior: a likelier touching exit.
-    cfg = SegmentationConfig(**_TINY, p_tree_to_small_touching=0.05)
+    cfg = SegmentationConfig(**_TINY, p_tree_to_small_touching=0.05, p_small_to_tree_touching=0.3)
     ref_score, ref_segs = _brute_force_segmentation(features, cfg)
     seg = segment_row(features, cfg)
     assert seg.log_score == pytest.approx(ref_score, abs=1e-9)
@@ -496,14 +500,14 @@ def test_small_tree_between_touching_crowns_brute_force(seed):
 
 @pytest.mark.parametrize("seed", range(3))
 def test_small_tree_between_touching_crowns_full_size(seed):
-    """The default model, full-size widths: tree (5 m), replant (1.6 m), tree (5 m), touching."""
+    """Full-size widths, the suggested touching probabilities: tree (5 m), replant (1.6 m),
+    tree (5 m), touching; the default gap-only model cannot find it."""
     rng = np.random.default_rng(70 + seed)
     features, kinds = _touching_small_features(8, 25, rng)
-    start, end, small = segment_row(features).trees()
+    start, end, small = segment_row(features, SegmentationConfig(**_TOUCHING)).trees()
     assert small.tolist() == [False, True, False]
     assert abs(start[1] - 25) <= 1 and abs(end[1] - 33) <= 1
-    gap_only = SegmentationConfig(p_tree_to_small_touching=0.0, p_small_to_tree_touching=0.0)
-    assert not segment_row(features, gap_only).trees()[2].any()
+    assert not segment_row(features).trees()[2].any()
 
 
 # --- on the simulator (treeloc.simulate), through the pipeline's stage 1-2 ---------------------
@@ -578,24 +582,25 @@ def test_crowded_small_orchard_finds_small_trees():
     labels = np.asarray(sim.truth.point_tree_id)
     kinds = np.asarray(sim.truth.trees["kind"])
     small_ids = set(np.asarray(sim.truth.trees["tree_id"])[kinds == "small"].tolist())
-    total = SegmentationCounts()
-    n_small = n_small_found = 0
-    for p in res.passes:
-        truth = contiguous_labels(
-            slice_truth(p.point_slice, labels[p.point_index], p.features.n_slices)
+    for cfg in (SegmentationConfig(), SegmentationConfig(**_TOUCHING)):
+        total = SegmentationCounts()
+        n_small = n_small_found = 0
+        for p in res.passes:
+            truth = contiguous_labels(
+                slice_truth(p.point_slice, labels[p.point_index], p.features.n_slices)
+            )
+            start, end, small = segment_row(p.features, cfg).trees()
+            total += evaluate_pass(truth, start, end)
+            for t in set(truth[truth >= 0].tolist()) & small_ids:
+                idx = np.flatnonzero(truth == t)
+                if idx.size < 3:
+                    continue
+                n_small += 1
+                n_small_found += bool(np.any(small & (start <= idx[-1]) & (end > idx[0])))
+        print(
+            f"trees={total.truth_trees} TP={total.true_positives} FP={total.false_positives} "
+            f"small {n_small_found}/{n_small}"
         )
-        start, end, small = p.segmentation.trees()
-        total += evaluate_pass(truth, start, end)
-        for t in set(truth[truth >= 0].tolist()) & small_ids:
-            idx = np.flatnonzero(truth == t)
-            if idx.size < 3:
-                continue
-            n_small += 1
-            n_small_found += bool(np.any(small & (start <= idx[-1]) & (end > idx[0])))
-    print(
-        f"trees={total.truth_trees} TP={total.true_positives} FP={total.false_positives} "
-        f"small {n_small_found}/{n_small}"
-    )
-    assert n_small >= 3 and n_small_found == n_small
-    assert total.false_positives == 0
-    assert total.true_positives >= total.truth_trees - 1
+        assert n_small >= 3 and n_small_found == n_small
+        assert total.false_positives == 0
+        assert total.true_positives >= total.truth_trees - 1

@@ -310,8 +310,11 @@ class SegmentationConfig(BaseModel):
         them (a replant or a stunted tree under the edge of its neighbour's crown, as in
         crowded rows); the tree's other exits (boundary, gap) share the rest. A small tree is
         likewise followed directly by a tree with ``p_small_to_tree_touching`` (else by a
-        gap). The paper's Fig. 3 is lost; set both to 0 for the gap-only reading
-        (gap -> small -> gap).
+        gap). The paper's Fig. 3 is lost; both 0 (the default) is the gap-only reading
+        (gap -> small -> gap). Suggested for rows where small trees touch their neighbours:
+        0.002 and 0.3 (finds a 1-2.4 m small tree between two touching 5 m crowns); on the
+        simulator's orchards, whose small trees all leave a gap, these find no more trees
+        and cost a false tree or a split in about 1600 trees (CHANGELOG.md), so not default.
     p_small_to_tree_touching : float
         Probability that a small tree is followed directly by a tree rather than by a gap.
     p_tree_to_boundary : float
@@ -362,8 +365,8 @@ class SegmentationConfig(BaseModel):
     gap_min_m: float = Field(0.6, gt=0)
     gap_max_m: float = Field(60.0, gt=0)
     p_gap_to_small: float = Field(0.15, gt=0, lt=1)
-    p_tree_to_small_touching: float = Field(0.002, ge=0, lt=1)
-    p_small_to_tree_touching: float = Field(0.3, ge=0, lt=1)
+    p_tree_to_small_touching: float = Field(0.0, ge=0, lt=1)
+    p_small_to_tree_touching: float = Field(0.0, ge=0, lt=1)
     p_tree_to_boundary: float = Field(0.7, gt=0, lt=1)
     gap_height_m: Likelihood = Likelihood(mean=0.15, std=0.25)
     small_height_m: Likelihood = Likelihood(mean=1.8, std=0.6)
