@@ -235,6 +235,7 @@ def test_slice_majority_label():
 
 
 _TOUCHING = {"p_tree_to_small_touching": 0.002, "p_small_to_tree_touching": 0.3}
+_GAP_ONLY = {"p_tree_to_small_touching": 0.0, "p_small_to_tree_touching": 0.0}
 
 
 def test_model_structure():
@@ -259,7 +260,7 @@ def test_model_structure():
         row = a[i].copy()
         row[g] = -np.inf if i == g else row[g]
         np.testing.assert_allclose(np.logaddexp.reduce(row), 0.0, atol=1e-12)
-    a0, _ = transition_log_probs(SegmentationConfig())  # default: the gap-only reading
+    a0, _ = transition_log_probs(SegmentationConfig(**_GAP_ONLY))
     assert np.isneginf(a0[t, s]) and np.isneginf(a0[s, t]) and a0[s, g] == 0.0
     with pytest.raises(ValidationError):
         SegmentationConfig(gap_min_m=3.0, gap_max_m=2.0)
@@ -308,7 +309,9 @@ def test_unscanned_slices_carry_no_evidence():
     assert abs(len(got[0]) - len(ts)) <= 1
     assert _match(ts, te, got[0], got[1], tol=2) >= 0.8 * len(ts)
     off = segment_row(sparse, SegmentationConfig(max_unscanned_m=0.0)).trees()
-    assert len(off[0]) > len(got[0])  # read as empty, holes cut trees apart
+    print(f"read as empty: {len(off[0])} trees")
+    # Read as empty, holes cut trees apart or merge them: the count moves off the truth.
+    assert abs(len(off[0]) - len(ts)) > abs(len(got[0]) - len(ts))
 
 
 def _tables(cfg, features):
@@ -500,14 +503,14 @@ def test_small_tree_between_touching_crowns_brute_force(seed):
 
 @pytest.mark.parametrize("seed", range(3))
 def test_small_tree_between_touching_crowns_full_size(seed):
-    """Full-size widths, the suggested touching probabilities: tree (5 m), replant (1.6 m),
-    tree (5 m), touching; the default gap-only model cannot find it."""
+    """The default model, full-size widths: tree (5 m), replant (1.6 m), tree (5 m),
+    touching; the gap-only reading cannot find it."""
     rng = np.random.default_rng(70 + seed)
     features, kinds = _touching_small_features(8, 25, rng)
-    start, end, small = segment_row(features, SegmentationConfig(**_TOUCHING)).trees()
+    start, end, small = segment_row(features).trees()
     assert small.tolist() == [False, True, False]
     assert abs(start[1] - 25) <= 1 and abs(end[1] - 33) <= 1
-    assert not segment_row(features).trees()[2].any()
+    assert not segment_row(features, SegmentationConfig(**_GAP_ONLY)).trees()[2].any()
 
 
 # --- on the simulator (treeloc.simulate), through the pipeline's stage 1-2 ---------------------
@@ -582,7 +585,7 @@ def test_crowded_small_orchard_finds_small_trees():
     labels = np.asarray(sim.truth.point_tree_id)
     kinds = np.asarray(sim.truth.trees["kind"])
     small_ids = set(np.asarray(sim.truth.trees["tree_id"])[kinds == "small"].tolist())
-    for cfg in (SegmentationConfig(), SegmentationConfig(**_TOUCHING)):
+    for cfg in (SegmentationConfig(), SegmentationConfig(**_GAP_ONLY)):
         total = SegmentationCounts()
         n_small = n_small_found = 0
         for p in res.passes:

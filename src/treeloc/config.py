@@ -296,11 +296,14 @@ class SegmentationConfig(BaseModel):
     model : Model
         Four-state orchard model (paper) or the three-state height-only baseline.
     tree_width_mean_m, tree_width_std_m : float
-        Gaussian tree-width duration (m).
+        Gaussian tree-width duration (m). Between two touching crowns a segment spans about
+        one planting spacing, which varies less than crown widths: a narrow std (0.7 m, was
+        0.9 m) keeps boundaries from slipping by half a tree in crowded rows (CHANGELOG.md).
     max_tree_width_m : float
         Longest tree segment (m); longer canopies are split by a boundary.
     small_width_min_m, small_width_max_m : float
-        Uniform small-tree width (m).
+        Uniform small-tree width (m). The minimum (1.0 m, was 0.8 m) keeps the narrow notch
+        between two crown edges, which may now be a small tree without a gap, a boundary.
     gap_min_m, gap_max_m : float
         Uniform gap width (m); the minimum stops gap/small-tree flicker.
     p_gap_to_small : float
@@ -310,11 +313,8 @@ class SegmentationConfig(BaseModel):
         them (a replant or a stunted tree under the edge of its neighbour's crown, as in
         crowded rows); the tree's other exits (boundary, gap) share the rest. A small tree is
         likewise followed directly by a tree with ``p_small_to_tree_touching`` (else by a
-        gap). The paper's Fig. 3 is lost; both 0 (the default) is the gap-only reading
-        (gap -> small -> gap). Suggested for rows where small trees touch their neighbours:
-        0.002 and 0.3 (finds a 1-2.4 m small tree between two touching 5 m crowns); on the
-        simulator's orchards, whose small trees all leave a gap, these find no more trees
-        and cost a false tree or a split in about 1600 trees (CHANGELOG.md), so not default.
+        gap). The paper's Fig. 3 is lost; both 0 is the gap-only reading
+        (gap -> small -> gap).
     p_small_to_tree_touching : float
         Probability that a small tree is followed directly by a tree rather than by a gap.
     p_tree_to_boundary : float
@@ -333,7 +333,8 @@ class SegmentationConfig(BaseModel):
         (m^3): where two crowns meet the volume is ~0.2-0.4 m^3 below its surroundings. The
         default mean lies above the maximum-likelihood fit to true boundary slices: a higher
         mean places each boundary at the deepest part of the dip, which places more trees
-        within two slices of the truth (CHANGELOG.md, Measurements).
+        within two slices of the truth (CHANGELOG.md, Measurements). Its std (0.12 m^3, was
+        0.15) sharpens the choice between the faint dips of overlapping crowns.
     tree_height_m, boundary_height_m : Likelihood
         Height likelihoods of tree and boundary, used by ``Model.WELLINGTON3`` only (m).
     gap_clutter_fraction, clutter_max_height_m : float
@@ -358,20 +359,20 @@ class SegmentationConfig(BaseModel):
     model: Model = Model.FOUR_STATE
     slice_width_m: float = Field(0.2, gt=0)
     tree_width_mean_m: float = Field(5.0, gt=0)
-    tree_width_std_m: float = Field(0.9, gt=0)
+    tree_width_std_m: float = Field(0.7, gt=0)
     max_tree_width_m: float = Field(8.0, gt=0)
-    small_width_min_m: float = Field(0.8, gt=0)
+    small_width_min_m: float = Field(1.0, gt=0)
     small_width_max_m: float = Field(2.6, gt=0)
     gap_min_m: float = Field(0.6, gt=0)
     gap_max_m: float = Field(60.0, gt=0)
     p_gap_to_small: float = Field(0.15, gt=0, lt=1)
-    p_tree_to_small_touching: float = Field(0.0, ge=0, lt=1)
-    p_small_to_tree_touching: float = Field(0.0, ge=0, lt=1)
+    p_tree_to_small_touching: float = Field(0.002, ge=0, lt=1)
+    p_small_to_tree_touching: float = Field(0.3, ge=0, lt=1)
     p_tree_to_boundary: float = Field(0.7, gt=0, lt=1)
     gap_height_m: Likelihood = Likelihood(mean=0.15, std=0.25)
     small_height_m: Likelihood = Likelihood(mean=1.8, std=0.6)
     tree_volume_m3: Likelihood = Likelihood(mean=0.55, std=0.25, family=Family.GAMMA)
-    boundary_dma_m3: Likelihood = Likelihood(mean=0.3, std=0.15)
+    boundary_dma_m3: Likelihood = Likelihood(mean=0.3, std=0.12)
     tree_height_m: Likelihood = Likelihood(mean=5.0, std=1.5)
     boundary_height_m: Likelihood = Likelihood(mean=3.0, std=1.2)
     log_likelihood_floor: float = -12.0
