@@ -503,11 +503,11 @@ def test_small_tree_between_touching_crowns_brute_force(seed):
 
 @pytest.mark.parametrize("seed", range(3))
 def test_small_tree_between_touching_crowns_full_size(seed):
-    """The default model, full-size widths: tree (5 m), replant (1.6 m), tree (5 m),
-    touching; the gap-only reading cannot find it."""
+    """Full-size widths, the suggested touching probabilities: tree (5 m), replant (1.6 m),
+    tree (5 m), touching; the default gap-only reading cannot find it."""
     rng = np.random.default_rng(70 + seed)
     features, kinds = _touching_small_features(8, 25, rng)
-    start, end, small = segment_row(features).trees()
+    start, end, small = segment_row(features, SegmentationConfig(**_TOUCHING)).trees()
     assert small.tolist() == [False, True, False]
     assert abs(start[1] - 25) <= 1 and abs(end[1] - 33) <= 1
     assert not segment_row(features, SegmentationConfig(**_GAP_ONLY)).trees()[2].any()
@@ -585,7 +585,7 @@ def test_crowded_small_orchard_finds_small_trees():
     labels = np.asarray(sim.truth.point_tree_id)
     kinds = np.asarray(sim.truth.trees["kind"])
     small_ids = set(np.asarray(sim.truth.trees["tree_id"])[kinds == "small"].tolist())
-    for cfg in (SegmentationConfig(), SegmentationConfig(**_GAP_ONLY)):
+    for cfg in (SegmentationConfig(), SegmentationConfig(**_TOUCHING)):
         total = SegmentationCounts()
         n_small = n_small_found = 0
         for p in res.passes:

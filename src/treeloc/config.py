@@ -303,7 +303,7 @@ class SegmentationConfig(BaseModel):
         Longest tree segment (m); longer canopies are split by a boundary.
     small_width_min_m, small_width_max_m : float
         Uniform small-tree width (m). The minimum (1.0 m, was 0.8 m) keeps the narrow notch
-        between two crown edges, which may now be a small tree without a gap, a boundary.
+        between two crown edges a boundary when a small tree may touch a tree (below).
     gap_min_m, gap_max_m : float
         Uniform gap width (m); the minimum stops gap/small-tree flicker.
     p_gap_to_small : float
@@ -313,8 +313,11 @@ class SegmentationConfig(BaseModel):
         them (a replant or a stunted tree under the edge of its neighbour's crown, as in
         crowded rows); the tree's other exits (boundary, gap) share the rest. A small tree is
         likewise followed directly by a tree with ``p_small_to_tree_touching`` (else by a
-        gap). The paper's Fig. 3 is lost; both 0 is the gap-only reading
-        (gap -> small -> gap).
+        gap). The paper's Fig. 3 is lost; both 0 (the default) is the gap-only reading
+        (gap -> small -> gap). Suggested where small trees touch their neighbours: 0.002 and
+        0.3. Not the default: on the simulator they find 5 more small trees of 235 in crowded
+        rows, but also take the low skirt of an individual tree beside a gap for a small tree
+        (8 extra trees in 2683 on individual-tree orchards; CHANGELOG.md).
     p_small_to_tree_touching : float
         Probability that a small tree is followed directly by a tree rather than by a gap.
     p_tree_to_boundary : float
@@ -366,8 +369,8 @@ class SegmentationConfig(BaseModel):
     gap_min_m: float = Field(0.6, gt=0)
     gap_max_m: float = Field(60.0, gt=0)
     p_gap_to_small: float = Field(0.15, gt=0, lt=1)
-    p_tree_to_small_touching: float = Field(0.002, ge=0, lt=1)
-    p_small_to_tree_touching: float = Field(0.3, ge=0, lt=1)
+    p_tree_to_small_touching: float = Field(0.0, ge=0, lt=1)
+    p_small_to_tree_touching: float = Field(0.0, ge=0, lt=1)
     p_tree_to_boundary: float = Field(0.7, gt=0, lt=1)
     gap_height_m: Likelihood = Likelihood(mean=0.15, std=0.25)
     small_height_m: Likelihood = Likelihood(mean=1.8, std=0.6)
