@@ -104,3 +104,19 @@ def test_hits_on_trunk_columns_are_the_trunks_not_the_skirt() -> None:
     in_band = trunks[:, 2] >= RowConfig().trunk_band_m[0]
     assert flag[: len(trunks)][in_band].mean() > 0.9
     assert flag[len(trunks) :].mean() < 0.2
+
+
+def test_trunk_centre_behind_its_near_face():
+    """Hits on the sensor-facing half of a round trunk (scan lines evenly along the row) are
+    put back at the trunk's centre: pi / 4 of the radius behind their mean."""
+    from treeloc.pipeline import _largest_trunk
+
+    r, centre_s, centre_lat = 0.12, 10.0, 3.6
+    x = np.linspace(-r, r, 25)  # scan lines across the trunk
+    lateral = centre_lat - np.sqrt(r**2 - x**2)  # lateral grows away from the sensor
+    s_hit, lat_hit = np.repeat(centre_s + x, 4), np.repeat(lateral, 4)
+    s0, l0 = _largest_trunk(s_hit, lat_hit, 0.4)
+    s1, l1 = _largest_trunk(s_hit, lat_hit, 0.4, near_face=True)
+    assert s0 == pytest.approx(centre_s) and s1 == pytest.approx(centre_s)
+    assert centre_lat - l0 > 0.08  # the face's mean: ~pi/4 r in front
+    assert l1 == pytest.approx(centre_lat, abs=0.01)

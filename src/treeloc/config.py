@@ -418,6 +418,10 @@ class TreeConfig(BaseModel):
     trunk_split_m : float
         Such hits farther apart along the row than this (m) belong to different trunks (a
         segment may hold two); the trunk with most hits is taken.
+    trunk_near_face : bool
+        Those hits are the sensor-facing half of a round trunk: its centre is put ``pi / 4``
+        of the radius (half the hits' along-row extent) farther from the sensor than their
+        mean (ours; without it trunks sit ~0.1-0.2 m towards the scanned side).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -427,6 +431,7 @@ class TreeConfig(BaseModel):
     trunk_min_hits: int = Field(3, ge=1)
     trunk_rising_only: bool = Field(True)
     trunk_split_m: float = Field(0.4, gt=0)
+    trunk_near_face: bool = Field(True)
 
 
 class DifferenceScale(StrEnum):

@@ -212,7 +212,10 @@ def pass_trees(
         rising = trunk & p.point_trunk[sel]
         if cfg.trunk_rising_only and np.count_nonzero(rising) >= cfg.trunk_min_hits:
             s_trunk[i], l_trunk[i] = _largest_trunk(
-                p.point_s[sel][rising], p.point_lateral[sel][rising], cfg.trunk_split_m
+                p.point_s[sel][rising],
+                p.point_lateral[sel][rising],
+                cfg.trunk_split_m,
+                cfg.trunk_near_face,
             )
         elif np.count_nonzero(trunk) >= cfg.trunk_min_hits:
             s_trunk[i] = float(np.median(p.point_s[sel][trunk]))
@@ -242,20 +245,29 @@ def pass_trees(
 
 
 def _largest_trunk(
-    s: NDArray[np.float64], lateral: NDArray[np.float64], split_m: float
+    s: NDArray[np.float64],
+    lateral: NDArray[np.float64],
+    split_m: float,
+    near_face: bool = False,
 ) -> tuple[float, float]:
     """Mean position of the largest group of trunk hits (groups split by gaps > ``split_m``).
 
     A segment may hold more than one trunk (crowns that touch): the one with most hits wins.
     Within it, the mean and not the median: a trunk's hits lie on a few scan lines across it,
     and the median of such clustered values jumps from one line to the next on a lost hit.
+    With ``near_face`` the hits are taken as the sensor-facing half of a round trunk whose
+    radius is half their along-row extent: scan lines cross it evenly along the row, so the
+    hits lie on average ``pi / 4`` of the radius in front of its centre, which is put there.
     """
     order = np.argsort(s, kind="stable")
     s, lateral = s[order], lateral[order]
     group = np.r_[0, np.cumsum(np.diff(s) > split_m)]
     best = int(np.argmax(np.bincount(group)))
     keep = group == best
-    return float(s[keep].mean()), float(lateral[keep].mean())
+    lat = float(lateral[keep].mean())
+    if near_face:
+        lat += 0.25 * np.pi * 0.5 * float(s[keep].max() - s[keep].min())
+    return float(s[keep].mean()), lat
 
 
 def build_tree_table(
