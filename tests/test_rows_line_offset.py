@@ -116,7 +116,11 @@ def test_trunk_centre_behind_its_near_face():
     lateral = centre_lat - np.sqrt(r**2 - x**2)  # lateral grows away from the sensor
     s_hit, lat_hit = np.repeat(centre_s + x, 4), np.repeat(lateral, 4)
     s0, l0 = _largest_trunk(s_hit, lat_hit, 0.4)
-    s1, l1 = _largest_trunk(s_hit, lat_hit, 0.4, near_face=True)
+    s1, l1 = _largest_trunk(s_hit, lat_hit, 0.4, max_radius_m=0.2)
     assert s0 == pytest.approx(centre_s) and s1 == pytest.approx(centre_s)
     assert centre_lat - l0 > 0.08  # the face's mean: ~pi/4 r in front
     assert l1 == pytest.approx(centre_lat, abs=0.01)
+    # A group wider than a trunk (a low branch beside it): the correction stops at 0.2 m.
+    wide = np.r_[s_hit, centre_s + 0.9]
+    _, l2 = _largest_trunk(wide, np.r_[lat_hit, lateral[0]], 1.0, max_radius_m=0.2)
+    assert l2 - lat_hit.mean() <= 0.25 * np.pi * 0.2 + 0.01

@@ -422,6 +422,9 @@ class TreeConfig(BaseModel):
         Those hits are the sensor-facing half of a round trunk: its centre is put ``pi / 4``
         of the radius (half the hits' along-row extent) farther from the sensor than their
         mean (ours; without it trunks sit ~0.1-0.2 m towards the scanned side).
+    trunk_max_radius_m : float
+        Largest trunk radius (m) that correction assumes: a wider group of hits holds more
+        than the trunk (a low branch, a lean).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -432,6 +435,7 @@ class TreeConfig(BaseModel):
     trunk_rising_only: bool = Field(True)
     trunk_split_m: float = Field(0.4, gt=0)
     trunk_near_face: bool = Field(True)
+    trunk_max_radius_m: float = Field(0.2, gt=0)
 
 
 class DifferenceScale(StrEnum):

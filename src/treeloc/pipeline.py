@@ -215,7 +215,7 @@ def pass_trees(
                 p.point_s[sel][rising],
                 p.point_lateral[sel][rising],
                 cfg.trunk_split_m,
-                cfg.trunk_near_face,
+                cfg.trunk_max_radius_m if cfg.trunk_near_face else 0.0,
             )
         elif np.count_nonzero(trunk) >= cfg.trunk_min_hits:
             s_trunk[i] = float(np.median(p.point_s[sel][trunk]))
@@ -248,16 +248,17 @@ def _largest_trunk(
     s: NDArray[np.float64],
     lateral: NDArray[np.float64],
     split_m: float,
-    near_face: bool = False,
+    max_radius_m: float = 0.0,
 ) -> tuple[float, float]:
     """Mean position of the largest group of trunk hits (groups split by gaps > ``split_m``).
 
     A segment may hold more than one trunk (crowns that touch): the one with most hits wins.
     Within it, the mean and not the median: a trunk's hits lie on a few scan lines across it,
     and the median of such clustered values jumps from one line to the next on a lost hit.
-    With ``near_face`` the hits are taken as the sensor-facing half of a round trunk whose
-    radius is half their along-row extent: scan lines cross it evenly along the row, so the
-    hits lie on average ``pi / 4`` of the radius in front of its centre, which is put there.
+    With ``max_radius_m > 0`` the hits are taken as the sensor-facing half of a round trunk
+    whose radius is half their along-row extent, at most ``max_radius_m`` (a wider group holds
+    more than the trunk): scan lines cross it evenly along the row, so the hits lie on average
+    ``pi / 4`` of the radius in front of its centre, which is put there.
     """
     order = np.argsort(s, kind="stable")
     s, lateral = s[order], lateral[order]
@@ -265,8 +266,9 @@ def _largest_trunk(
     best = int(np.argmax(np.bincount(group)))
     keep = group == best
     lat = float(lateral[keep].mean())
-    if near_face:
-        lat += 0.25 * np.pi * 0.5 * float(s[keep].max() - s[keep].min())
+    if max_radius_m > 0:
+        radius = min(0.5 * float(s[keep].max() - s[keep].min()), max_radius_m)
+        lat += 0.25 * np.pi * radius
     return float(s[keep].mean()), lat
 
 
