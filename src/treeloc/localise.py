@@ -691,7 +691,8 @@ class OnlineLocaliser:
         if m.n_blocks == 1:
             return best_state, float(step.values.max()), best_state
         tree, p = _best_tree(step.support, step.values, m.n_trees, self._tree_acc)
-        return int(tree), float(p), best_state
+        # Summed over the blocks of a normalised posterior: 1 + 2e-16 happens; a probability.
+        return int(tree), min(float(p), 1.0), best_state
 
 
 @numba.njit(cache=True)
