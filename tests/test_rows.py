@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from treeloc.rows import (
     RowConfig,
@@ -191,7 +193,9 @@ def _wobbly_pass(
         + 0.3 * np.sin(x / 11.0 + phase[2])
     )
     traj = _trajectory(x, y, np.arctan(np.gradient(y, x)) + rng.normal(0, 0.02, x.size))
-    (row,) = find_row_passes(traj, RowConfig(max_yaw_rate_rad_s=5.0, max_heading_deviation_rad=1.2))
+    # swerves of a few metres' radius: one pass only with the turn tests off
+    loose = RowConfig(max_yaw_rate_rad_s=5.0, max_heading_deviation_rad=1.2, min_bend_radius_m=0.1)
+    (row,) = find_row_passes(traj, loose)
     return traj, row
 
 
@@ -233,33 +237,88 @@ def test_projection_equals_the_kdtree_one_on_simulated_surveys() -> None:
                 assert np.abs(lat_fast - lat_ref).max() < 1e-3
 
 
-def _split_by_heading_reference(yaw: np.ndarray, tol: float) -> list[tuple[int, int]]:
-    """The pose-by-pose loop that :func:`treeloc.rows._split_by_heading` vectorises."""
-    out, start = [], 0
-    ref = float(np.median(yaw[: max(1, min(len(yaw), 100))]))
-    for i in range(len(yaw)):
-        if abs(yaw[i] - ref) > tol:
-            out.append((start, i))
-            start = i
-            ref = float(np.median(yaw[i : i + 100]))
-    out.append((start, len(yaw)))
-    return out
+# --- curved rows ------------------------------------------------------------------------------
+
+BEND_RADIUS_M = 150.0
 
 
-def test_split_by_heading_cuts_where_the_pose_loop_cuts() -> None:
-    from treeloc.rows import _split_by_heading
+def _arc_drive(length_m: float, gear: int = 1, v: float = 1.2) -> Trajectory:
+    """Along a circle of radius BEND_RADIUS_M centred on (0, R), bending left from the origin;
+    in reverse gear the vehicle faces against its motion."""
+    a = np.arange(0.0, length_m, v / RATE_HZ) / BEND_RADIUS_M
+    xs, ys = BEND_RADIUS_M * np.sin(a), BEND_RADIUS_M * (1.0 - np.cos(a))
+    return _trajectory(xs, ys, a + (0.0 if gear > 0 else np.pi))
 
-    rng = np.random.default_rng(11)
-    n_cuts = 0
-    for _ in range(60):
-        n = int(rng.integers(1, 12_000))  # across block boundaries (4096 poses)
-        drift = float(rng.choice([0.0005, 0.005, 0.05]))
-        yaw = np.cumsum(rng.normal(0, drift, n)) + rng.normal(0, 0.01, n)
-        tol = float(rng.choice([0.02, 0.1, 0.3]))
-        want = _split_by_heading_reference(yaw, tol)
-        assert _split_by_heading(yaw, tol) == want
-        n_cuts += len(want) - 1
-    assert n_cuts > 100  # the headings did drift past the tolerance, often
-    # a turn: one cut where the heading leaves the tolerance
-    yaw = np.concatenate([np.zeros(5000), np.full(5000, 1.5)])
-    assert _split_by_heading(yaw, 0.2) == [(0, 5000), (5000, 10000)]
+
+@pytest.mark.parametrize("gear", [1, -1])
+def test_a_gently_bending_row_is_one_pass_however_far_its_heading_turns(gear: int) -> None:
+    # 120 m along a 150 m radius: the heading turns 0.8 rad, more than twice the join tolerance
+    (row,) = find_row_passes(_arc_drive(120.0, gear), CFG)
+    assert row.gear == gear and row.length_m == pytest.approx(120.0, abs=0.5)
+    # the mean heading is the one half way (wrapped); the tangent turns with the bend
+    mid = 60.0 / BEND_RADIUS_M + (0.0 if gear > 0 else np.pi)
+    assert abs(np.sin(row.heading - mid)) < 0.01 and np.cos(row.heading - mid) > 0
+    t = row.tangent(np.array([10.0, 110.0]))
+    np.testing.assert_allclose(np.arctan2(t[:, 1], t[:, 0]), [10.0 / 150, 110.0 / 150], atol=0.01)
+
+
+def test_a_headland_u_turn_splits_passes_by_its_bend_even_at_a_low_yaw_rate() -> None:
+    # along y = 0, a half circle of radius 3.5 m, back along y = 7; the yaw-rate test is off,
+    # so only the bend (tighter than min_bend_radius_m) can split
+    v = 1.2
+    a = np.arange(0.0, 40.0, v / RATE_HZ)
+    arc = np.arange(0.0, np.pi, v / 3.5 / RATE_HZ)
+    xs = np.concatenate([a, 40.0 + 3.5 * np.sin(arc), 40.0 - a])
+    ys = np.concatenate([np.zeros_like(a), 3.5 - 3.5 * np.cos(arc), np.full_like(a, 7.0)])
+    yaw = np.concatenate([np.zeros_like(a), arc, np.full_like(a, np.pi)])
+    no_yaw_rate = RowConfig(max_yaw_rate_rad_s=50.0)
+    first, second = find_row_passes(_trajectory(xs, ys, yaw), no_yaw_rate)
+    assert np.all(np.abs(first.path_xy[:, 1]) < 0.3) and first.length_m > 30.0
+    assert np.all(np.abs(second.path_xy[:, 1] - 7.0) < 0.3) and second.length_m > 30.0
+    # the same drive through a bend of the minimal radius (not a turn) is one pass
+    bend = RowConfig(max_yaw_rate_rad_s=50.0, min_bend_radius_m=3.0)
+    assert len(find_row_passes(_trajectory(xs, ys, yaw), bend)) == 1
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    gear=st.sampled_from([1, -1]),
+    side=st.sampled_from([1, -1]),
+    timed=st.booleans(),
+)
+def test_to_xy_inverts_row_coordinates_on_a_curved_pass(
+    seed: int, gear: int, side: int, timed: bool
+) -> None:
+    (row,) = find_row_passes(_arc_drive(100.0, gear), CFG)
+    rng = np.random.default_rng(seed)
+    n = 500
+    # points near the arc (within the reach of a scan), inside and outside the bend
+    ang = rng.uniform(0.0, 100.0, n) / BEND_RADIUS_M
+    r = BEND_RADIUS_M + rng.uniform(-12.0, 12.0, n)
+    xy = np.column_stack([r * np.sin(ang), BEND_RADIUS_M - r * np.cos(ang)])
+    t = 1000.0 + ang * BEND_RADIUS_M / 1.2 if timed else None
+    s, lat = row_coordinates(xy, row, side, t)
+    np.testing.assert_allclose(row.to_xy(s, lat, side), xy, rtol=0, atol=0.01)
+    # s is arc length along the path in the direction of travel, lateral the distance across
+    # the bend: the right of the yaw is the outside of this left bend in forward gear, its
+    # inside in reverse gear (the vehicle faces against its motion)
+    np.testing.assert_allclose(s, ang * BEND_RADIUS_M, rtol=0, atol=0.1)
+    np.testing.assert_allclose(lat, side * gear * (r - BEND_RADIUS_M), rtol=0, atol=0.01)
+    # the local sensor normal is the one lateral is measured along
+    step = row.to_xy(s, lat + 1.0, side) - row.to_xy(s, lat, side)
+    np.testing.assert_allclose(step, row.sensor_normal(side, s), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("gear", [1, -1])
+def test_path_yaw_near_is_the_local_heading_along_a_bend(gear: int) -> None:
+    from treeloc.rows import path_yaw_near
+
+    (row,) = find_row_passes(_arc_drive(120.0, gear), CFG)
+    ang = np.array([5.0, 40.0, 80.0, 115.0]) / BEND_RADIUS_M
+    trunks = (BEND_RADIUS_M + 3.5) * np.column_stack([np.sin(ang), -np.cos(ang)])
+    trunks[:, 1] += BEND_RADIUS_M
+    yaw = path_yaw_near(row.path_xy, row.gear, trunks)
+    want = ang + (0.0 if gear > 0 else np.pi)
+    np.testing.assert_allclose(np.sin(yaw - want), 0.0, atol=0.01)
+    assert np.all(np.cos(yaw - want) > 0)

@@ -87,7 +87,19 @@ class RowConfig(BaseModel):
     heading_smoothing_s: float = Field(2.0, gt=0, description="window of the yaw-rate smoother")
     max_yaw_rate_rad_s: float = Field(0.06, gt=0, description="above this the vehicle is turning")
     max_heading_deviation_rad: float = Field(
-        0.35, gt=0, description="a pass's heading stays this close to its median"
+        0.35,
+        gt=0,
+        description="straight stretches either side of a stop or a wobble are one pass only if "
+        "their headings where they meet agree this closely",
+    )
+    min_bend_radius_m: float = Field(
+        30.0,
+        gt=0,
+        description="a pass follows bends of larger radius (a curved row: 150 m and more); where "
+        "the path bends tighter (a headland turn, 2-4 m, driven however slowly) the pass ends",
+    )
+    bend_window_m: float = Field(
+        10.0, gt=0, description="travel (m) over which the heading change of a bend is measured"
     )
     min_speed_m_s: float = Field(0.05, ge=0, description="slower than this counts as standing")
     stop_min_s: float = Field(
@@ -546,6 +558,13 @@ class LocaliserConfig(BaseModel):
         TURN: 1-sigma disagreement of the heading change.
     turn_cutoff_sigma : float
         TURN: map trees beyond this many sigmas get no odometry weight (only the floor).
+    advance_sigma_m : float
+        TURN, within a row pass: 1-sigma disagreement between the query's odometry from one
+        observed trunk to the next (along the pass) and the map's distance between the two
+        trees of a move (next, skip, stay); 0 turns the in-row odometry off.
+    advance_floor : float
+        TURN, within a row pass: the least weight a move keeps relative to the best-fitting one,
+        whatever the odometry says (a trunk estimate metres off, a split or merged tree).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -581,6 +600,15 @@ class LocaliserConfig(BaseModel):
     )
     turn_cutoff_sigma: float = Field(
         4.0, gt=0.0, description="map trees beyond this many sigmas get only the floor"
+    )
+    advance_sigma_m: float = Field(
+        0.6,
+        ge=0.0,
+        description="in a row: odometry between two trunks vs the map's distance of a move "
+        "(1 sigma; 0: off)",
+    )
+    advance_floor: float = Field(
+        0.05, gt=0.0, le=1.0, description="in a row: least relative weight of a move"
     )
 
 

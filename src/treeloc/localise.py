@@ -72,6 +72,7 @@ from treeloc.config import (
 )
 from treeloc.errors import InputError
 from treeloc.hmm import (
+    BandJump,
     BandTransition,
     EntryEmission,
     FilterStep,
@@ -109,7 +110,10 @@ __all__ = [
     "localise_online",
     "localise_trees",
     "motion_weights",
+    "survey_advances",
+    "survey_tree_yaw",
     "survey_turns",
+    "tree_advances",
     "tree_turns",
 ]
 
@@ -168,15 +172,27 @@ def _wrap(a: float | np.ndarray) -> float | np.ndarray:
 def survey_turns(query: SurveyTrees) -> list[Turn | None]:
     """Per observed tree of a query: its :class:`Turn` if it is the first tree of a new row pass.
 
-    See :func:`tree_turns`; the passes' headings come from ``query.passes``.
+    See :func:`tree_turns`; each tree's heading is the vehicle's where its pass's path passes
+    it (:func:`treeloc.rows.path_yaw_near`: along a curved row, the local heading).
     """
+    return tree_turns(query.trees.row_id, query.trees.x, query.trees.y, survey_tree_yaw(query))
+
+
+def survey_tree_yaw(query: SurveyTrees) -> np.ndarray:
+    """(K,) the vehicle's yaw (query frame, radians) where it passed each of a query's trees."""
+    from treeloc.rows import path_yaw_near
+
     trees = query.trees
-    heading = {p.row.row_id: float(p.row.heading) for p in query.passes}
-    return tree_turns(trees.row_id, trees.x, trees.y, heading)
+    yaw = np.zeros(trees.x.shape[0])
+    for p in query.passes:
+        sel = np.flatnonzero(trees.row_id == p.row.row_id)
+        xy = np.column_stack([trees.x[sel], trees.y[sel]])
+        yaw[sel] = path_yaw_near(p.row.path_xy, p.row.gear, xy)
+    return yaw
 
 
 def tree_turns(
-    pass_id: np.ndarray, x: np.ndarray, y: np.ndarray, heading: Mapping[int, float]
+    pass_id: np.ndarray, x: np.ndarray, y: np.ndarray, heading: Mapping[int, float] | np.ndarray
 ) -> list[Turn | None]:
     """Turns of a sequence of observed trees.
 
@@ -186,8 +202,8 @@ def tree_turns(
         Row pass of each observed tree, in observation order.
     x, y : (K,) float
         Trunk positions in the query's own frame (only their differences are used).
-    heading : mapping pass id -> float
-        Heading (yaw) of each pass, radians, in the same frame.
+    heading : mapping pass id -> float, or (K,) float
+        Heading (yaw) of each pass, or of the vehicle at each tree, radians, in the same frame.
 
     Returns
     -------
@@ -198,10 +214,47 @@ def tree_turns(
     rid = np.asarray(pass_id)
     out: list[Turn | None] = [None] * rid.size
     for t in np.flatnonzero(rid[1:] != rid[:-1]) + 1:
-        a, b = int(rid[t - 1]), int(rid[t])
-        out[t] = Turn.between(
-            np.array([x[t - 1], y[t - 1]]), heading[a], np.array([x[t], y[t]]), heading[b]
-        )
+        if isinstance(heading, np.ndarray):
+            h_from, h_to = float(heading[t - 1]), float(heading[t])
+        else:
+            h_from, h_to = heading[int(rid[t - 1])], heading[int(rid[t])]
+        out[t] = Turn.between(np.array([x[t - 1], y[t - 1]]), h_from, np.array([x[t], y[t]]), h_to)
+    return out
+
+
+def survey_advances(query: SurveyTrees) -> np.ndarray:
+    """Per observed tree of a query: the odometry along its row pass from the previous tree.
+
+    See :func:`tree_advances`; the passes' headings come from ``query.passes``.
+    """
+    trees = query.trees
+    heading = {p.row.row_id: float(p.row.heading) for p in query.passes}
+    return tree_advances(trees.row_id, trees.x, trees.y, heading)
+
+
+def tree_advances(
+    pass_id: np.ndarray, x: np.ndarray, y: np.ndarray, heading: Mapping[int, float]
+) -> np.ndarray:
+    """In-row odometry of a sequence of observed trees.
+
+    Parameters are those of :func:`tree_turns`.
+
+    Returns
+    -------
+    (K,) float64
+        At each tree on the same pass as the previous tree: the distance from that tree's
+        trunk to this one's along the pass's heading (metres, >= 0; the sign of the travel is
+        the gear's business); NaN at the first tree and at the first tree of each pass.
+    """
+    rid = np.asarray(pass_id)
+    out = np.full(rid.size, np.nan)
+    if rid.size < 2:
+        return out
+    same = np.flatnonzero(rid[1:] == rid[:-1]) + 1
+    yaw = np.array([heading[int(r)] for r in rid[same]], dtype=np.float64)
+    dx = np.asarray(x, dtype=np.float64)[same] - np.asarray(x, dtype=np.float64)[same - 1]
+    dy = np.asarray(y, dtype=np.float64)[same] - np.asarray(y, dtype=np.float64)[same - 1]
+    out[same] = np.abs(np.cos(yaw) * dx + np.sin(yaw) * dy)
     return out
 
 
@@ -215,10 +268,20 @@ class MapGeometry:
         Trunk position of every map tree (state order), map frame, metres.
     row_yaw : (R,) float64
         Heading (vehicle yaw) of each row of the map HMM (its row pass), radians.
+    tree_yaw : (N,) float64, optional
+        The vehicle's yaw where its pass passed each tree (along a curved row, the local
+        heading); where given it is used instead of the row's.
     """
 
     trunk_xy: np.ndarray
     row_yaw: np.ndarray
+    tree_yaw: np.ndarray | None = None
+
+    def yaw_of(self, tree: np.ndarray, row_of: np.ndarray) -> np.ndarray:
+        """The heading at map trees ``tree`` (any shape), each in row ``row_of[tree]``."""
+        if self.tree_yaw is not None:
+            return self.tree_yaw[tree]  # type: ignore[no-any-return]
+        return self.row_yaw[row_of[tree]]  # type: ignore[no-any-return]
 
     @classmethod
     def from_map(cls, tree_map: TreeMap) -> MapGeometry:
@@ -228,9 +291,25 @@ class MapGeometry:
             zip(tree_map.rows.row_id.tolist(), tree_map.rows.heading.tolist(), strict=True)
         )
         rows = trees.row_id[tree_map.row_starts]
+        tree_yaw = None
+        paths = tree_map.rows.paths
+        if len(paths) == len(tree_map.rows):
+            from treeloc.rows import path_yaw_near
+
+            tree_yaw = np.zeros(len(trees))
+            for r, gear, path in zip(
+                tree_map.rows.row_id.tolist(), tree_map.rows.gear.tolist(), paths, strict=True
+            ):
+                sel = np.flatnonzero(trees.row_id == r)
+                xy = np.column_stack([trees.x[sel], trees.y[sel]])
+                path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+                tree_yaw[sel] = (
+                    path_yaw_near(path, int(gear), xy) if path.shape[0] >= 2 else yaw_of[r]
+                )
         return cls(
             np.column_stack([trees.x, trees.y]).astype(np.float64),
             np.array([yaw_of[int(r)] for r in rows], dtype=np.float64),
+            tree_yaw,
         )
 
 
@@ -277,7 +356,7 @@ class TurnJump:
         cfg = m.cfg
         n = m.n_trees
         tree = states % n
-        yaw = geo.row_yaw[m.transition.row_of[tree]]
+        yaw = geo.yaw_of(tree, m.transition.row_of)
         c, s = np.cos(yaw), np.sin(yaw)
         f, lt = self.turn.forward_m, self.turn.left_m
         pred = geo.trunk_xy[tree] + np.column_stack([c * f - s * lt, s * f + c * lt])
@@ -292,7 +371,7 @@ class TurnJump:
         rel = geo.trunk_xy[j] - pred[:, None, :]
         d_f = (c[:, None] * rel[..., 0] + s[:, None] * rel[..., 1]) / s_f
         d_l = (-s[:, None] * rel[..., 0] + c[:, None] * rel[..., 1]) / s_l
-        d_y = _wrap(geo.row_yaw[m.transition.row_of[j]] - (yaw + self.turn.yaw_change_rad)[:, None])
+        d_y = _wrap(geo.yaw_of(j, m.transition.row_of) - (yaw + self.turn.yaw_change_rad)[:, None])
         q = d_f**2 + d_l**2 + (d_y / s_y) ** 2
         ok &= q <= cut * cut
         g = np.where(ok, np.exp(-0.5 * np.where(ok, q, 0.0)), 0.0)
@@ -400,7 +479,11 @@ class MapModel:
         self.start = self._start(start_row_prior)
         if geometry is not None:
             n_rows = self.transition.row_bounds.size - 1
-            if geometry.trunk_xy.shape != (self.n_trees, 2) or geometry.row_yaw.shape != (n_rows,):
+            if (
+                geometry.trunk_xy.shape != (self.n_trees, 2)
+                or geometry.row_yaw.shape != (n_rows,)
+                or (geometry.tree_yaw is not None and geometry.tree_yaw.shape != (self.n_trees,))
+            ):
                 raise ValueError(
                     f"geometry must hold ({self.n_trees}, 2) trunks and ({n_rows},) row headings"
                 )
@@ -428,13 +511,14 @@ class MapModel:
         return self.transition.with_clamped_ends()
 
     def step_transition(
-        self, turn: Turn | None, in_pass: bool
+        self, turn: Turn | None, in_pass: bool, advance_m: float | None = None
     ) -> tuple[BandTransition, Jump | None]:
         """The transition into a step: (band, jump or None).
 
         TURN: a ``turn`` (the step starts a new row pass) gives its :class:`TurnJump`; a step
-        known to stay in its pass (``in_pass``) the clamped band; otherwise, and with PAPER,
-        the band with the paper's even row-end spread.
+        known to stay in its pass (``in_pass``) the clamped band, weighted by the in-row
+        odometry ``advance_m`` when it is known (:class:`AdvanceJump`); otherwise, and with
+        PAPER, the band with the paper's even row-end spread.
         """
         if self.cfg.transitions is not Transitions.TURN:
             return self.transition, None
@@ -442,7 +526,33 @@ class MapModel:
             if self.geometry is None:
                 raise ValueError("turn transitions need the map's geometry (MapGeometry)")
             return self.transition, TurnJump(self, turn)
-        return (self.pass_transition if in_pass else self.transition), None
+        if not in_pass:
+            return self.transition, None
+        if (
+            advance_m is not None
+            and np.isfinite(advance_m)
+            and self.geometry is not None
+            and self.cfg.advance_sigma_m > 0
+        ):
+            return self.pass_transition, BandJump(self.advance_transition(advance_m))
+        return self.pass_transition, None
+
+    def advance_transition(self, advance_m: float) -> BandTransition:
+        """The clamped band of an in-row step whose odometry ``advance_m`` is known.
+
+        Each move from tree i to tree j of the row (next, a skip, staying on a split tree) is
+        weighted by the likelihood of the odometry from the last observed trunk given the map's
+        distance between the two trunks, ``floor + (1 - floor) exp(-(a - d)^2 / 2 sigma^2)``
+        (``advance_sigma_m``, ``advance_floor``): the odometry is an observation of the move as
+        the signature is of the tree, so a 2-tree skip needs about twice the tree spacing
+        travelled, a map gap of a missing tree is one move of twice the spacing, and uneven
+        planting localises even trees that look alike. The floor keeps every move possible (a
+        trunk estimate metres off, a split or merged tree).
+        """
+        assert self.geometry is not None
+        return self.pass_transition.with_advance(
+            self.geometry.trunk_xy, advance_m, self.cfg.advance_sigma_m, self.cfg.advance_floor
+        )
 
     def _start(self, row_prior: np.ndarray | None) -> np.ndarray:
         bounds = self.transition.row_bounds
@@ -629,6 +739,7 @@ class OnlineLocaliser:
         gear: int | None = None,
         turn: Turn | None = None,
         in_pass: bool = False,
+        advance_m: float | None = None,
     ) -> StepResult:
         """Assimilate one observed signature (L,).
 
@@ -643,11 +754,16 @@ class OnlineLocaliser:
             The tree is on the same row pass as the previous one (TURN: the vehicle stays in
             its row, no row-end spread). Leave False when pass changes are not known: the
             row-end mass is then spread as in the paper.
+        advance_m : float, optional
+            With ``in_pass``: the odometry along the pass from the previous observed trunk
+            (:func:`tree_advances`; TURN weights the moves by it, :class:`AdvanceJump`).
         """
         m = self.model
         obs = np.ascontiguousarray(obs_signature, dtype=np.float64)
         band, jump = (
-            m.step_transition(turn, in_pass) if self.last is not None else (m.transition, None)
+            m.step_transition(turn, in_pass, advance_m)
+            if self.last is not None
+            else (m.transition, None)
         )
         step = filter_step(
             self.last,
@@ -682,16 +798,17 @@ class OnlineLocaliser:
         )
 
     def _best(self, step: FilterStep) -> tuple[int, float, int]:
+        # a tree's posterior sums its blocks' (and the normalised posterior's sum rounds): it
+        # can come out a few ulps above 1, and a probability is reported within [0, 1]
         m = self.model
         if step.support is None:
             trees = m.tree_posterior(step.values)
             best_tree = int(np.argmax(trees))
-            return best_tree, float(trees[best_tree]), int(np.argmax(step.values))
+            return best_tree, min(float(trees[best_tree]), 1.0), int(np.argmax(step.values))
         best_state = int(step.support[np.argmax(step.values)])
         if m.n_blocks == 1:
-            return best_state, float(step.values.max()), best_state
+            return best_state, min(float(step.values.max()), 1.0), best_state
         tree, p = _best_tree(step.support, step.values, m.n_trees, self._tree_acc)
-        # Summed over the blocks of a normalised posterior: 1 + 2e-16 happens; a probability.
         return int(tree), min(float(p), 1.0), best_state
 
 
@@ -798,6 +915,15 @@ def _turn_list(turns: Sequence[Turn | None] | None, n: int) -> list[Turn | None]
     return out
 
 
+def _advance_list(advances: np.ndarray | None, n: int) -> list[float | None]:
+    if advances is None:
+        return [None] * n
+    a = np.asarray(advances, dtype=np.float64).ravel()
+    if a.size != n:
+        raise ValueError(f"advances has {a.size} entries for {n} observations")
+    return [float(v) if np.isfinite(v) else None for v in a]
+
+
 def localise_online(
     map_sigs: Signatures,
     row_starts: np.ndarray,
@@ -808,6 +934,7 @@ def localise_online(
     start_row_prior: np.ndarray | None = None,
     turns: Sequence[Turn | None] | None = None,
     geometry: MapGeometry | None = None,
+    advances: np.ndarray | None = None,
 ) -> Matches:
     """Online localisation by filtering: the :class:`OnlineLocaliser` run over a sequence.
 
@@ -827,6 +954,9 @@ def localise_online(
         The turn into each observation that starts a new row pass (:func:`survey_turns`).
     geometry : MapGeometry, optional
         Needed with ``turns`` for TURN transitions (otherwise the PAPER spread is used).
+    advances : (K,) float, optional
+        With ``turns``: the odometry along the pass from the previous observed trunk, NaN at
+        pass starts (:func:`survey_advances`; TURN weights the in-row moves by it).
 
     Returns
     -------
@@ -839,8 +969,9 @@ def localise_online(
     state = np.empty(k, dtype=np.int64)
     prob = np.empty(k)
     in_pass = turns is not None and loc.model.uses_turns
+    adv = _advance_list(advances, k)
     for t, (g, turn) in enumerate(zip(_gears(gear, k), _turn_list(turns, k), strict=True)):
-        r = loc.step(observations[t], g, turn if in_pass else None, in_pass)
+        r = loc.step(observations[t], g, turn if in_pass else None, in_pass, adv[t])
         best[t] = r.best_tree
         state[t] = r.best_state
         prob[t] = r.probability
@@ -857,6 +988,7 @@ def localise_offline(
     start_row_prior: np.ndarray | None = None,
     turns: Sequence[Turn | None] | None = None,
     geometry: MapGeometry | None = None,
+    advances: np.ndarray | None = None,
 ) -> Matches:
     """Offline localisation by forward-backward (smoothing), paper 3.3.
 
@@ -871,7 +1003,10 @@ def localise_offline(
     k = len(observations)
     gears = _gears(gear, k)
     in_pass = turns is not None and model.uses_turns
-    steps = [model.step_transition(tr, in_pass) for tr in _turn_list(turns, k)]
+    steps = [
+        model.step_transition(tr, in_pass, a)
+        for tr, a in zip(_turn_list(turns, k), _advance_list(advances, k), strict=True)
+    ]
     # one band for every step of the run (clamped when passes are known), jumps at pass changes
     band = model.pass_transition if in_pass else model.transition
     jumps = [j for _b, j in steps]
@@ -880,7 +1015,8 @@ def localise_offline(
         return model.emission(observations[t], gears[t])
 
     res = forward_backward_best(model.start, emission, k, band, n_groups=model.n_trees, jumps=jumps)
-    return Matches(res.best, res.probability, res.best_state, model.n_trees, Mode.OFFLINE)
+    prob = np.minimum(res.probability, 1.0)  # sums over blocks can round past 1
+    return Matches(res.best, prob, res.best_state, model.n_trees, Mode.OFFLINE)
 
 
 def localise(
@@ -894,13 +1030,23 @@ def localise(
     start_row_prior: np.ndarray | None = None,
     turns: Sequence[Turn | None] | None = None,
     geometry: MapGeometry | None = None,
+    advances: np.ndarray | None = None,
 ) -> Matches:
     """Online (filtering) or offline (smoothing) localisation: the one switch between them."""
     run = localise_online if Mode(mode) is Mode.ONLINE else localise_offline
     if len(observations) == 0:
         return Matches.empty(len(map_sigs), Mode(mode))
     return run(
-        map_sigs, row_starts, observations, likelihood, cfg, gear, start_row_prior, turns, geometry
+        map_sigs,
+        row_starts,
+        observations,
+        likelihood,
+        cfg,
+        gear,
+        start_row_prior,
+        turns,
+        geometry,
+        advances,
     )
 
 
@@ -971,9 +1117,10 @@ def localise_trees(
         gear_of_pass = {p.row.row_id: p.row.gear for p in query.passes}
         gear = np.array([gear_of_pass[int(r)] for r in query.trees.row_id], dtype=np.int64)
     prior = _start_row_prior(tree_map, start_row, lcfg.start_row_trust)
-    turns, geometry = None, None
+    turns, geometry, advances = None, None, None
     if lcfg.transitions is Transitions.TURN:
         turns, geometry = survey_turns(query), MapGeometry.from_map(tree_map)
+        advances = survey_advances(query)
     return localise(
         mode,
         tree_map.height_signature,
@@ -985,6 +1132,7 @@ def localise_trees(
         start_row_prior=prior,
         turns=turns,
         geometry=geometry,
+        advances=advances,
     )
 
 
