@@ -308,15 +308,30 @@ class SegmentationConfig(BaseModel):
     model : Model
         Four-state orchard model (paper) or the three-state height-only baseline.
     tree_width_mean_m, tree_width_std_m : float
-        Gaussian tree-width duration (m).
+        Gaussian tree-width duration (m). Between two touching crowns a segment spans about
+        one planting spacing, which varies less than crown widths: a narrow std (0.7 m, was
+        0.9 m) keeps boundaries from slipping by half a tree in crowded rows (CHANGELOG.md).
     max_tree_width_m : float
         Longest tree segment (m); longer canopies are split by a boundary.
     small_width_min_m, small_width_max_m : float
-        Uniform small-tree width (m).
+        Uniform small-tree width (m). The minimum (1.0 m, was 0.8 m) keeps the narrow notch
+        between two crown edges a boundary when a small tree may touch a tree (below).
     gap_min_m, gap_max_m : float
         Uniform gap width (m); the minimum stops gap/small-tree flicker.
     p_gap_to_small : float
         Probability that a gap is followed by a small tree rather than a tree.
+    p_tree_to_small_touching : float
+        Probability that a tree is followed directly by a small tree, with no gap between
+        them (a replant or a stunted tree under the edge of its neighbour's crown, as in
+        crowded rows); the tree's other exits (boundary, gap) share the rest. A small tree is
+        likewise followed directly by a tree with ``p_small_to_tree_touching`` (else by a
+        gap). The paper's Fig. 3 is lost; both 0 (the default) is the gap-only reading
+        (gap -> small -> gap). Suggested where small trees touch their neighbours: 0.002 and
+        0.3. Not the default: on the simulator they find 5 more small trees of 235 in crowded
+        rows, but also take the low skirt of an individual tree beside a gap for a small tree
+        (8 extra trees in 2683 on individual-tree orchards; CHANGELOG.md).
+    p_small_to_tree_touching : float
+        Probability that a small tree is followed directly by a tree rather than by a gap.
     p_tree_to_boundary : float
         Probability that a tree is followed by a touching tree (through a boundary slice)
         rather than by a gap.
@@ -333,7 +348,8 @@ class SegmentationConfig(BaseModel):
         (m^3): where two crowns meet the volume is ~0.2-0.4 m^3 below its surroundings. The
         default mean lies above the maximum-likelihood fit to true boundary slices: a higher
         mean places each boundary at the deepest part of the dip, which places more trees
-        within two slices of the truth (CHANGELOG.md, Measurements).
+        within two slices of the truth (CHANGELOG.md, Measurements). Its std (0.12 m^3, was
+        0.15) sharpens the choice between the faint dips of overlapping crowns.
     tree_height_m, boundary_height_m : Likelihood
         Height likelihoods of tree and boundary, used by ``Model.WELLINGTON3`` only (m).
     gap_clutter_fraction, clutter_max_height_m : float
@@ -358,18 +374,20 @@ class SegmentationConfig(BaseModel):
     model: Model = Model.FOUR_STATE
     slice_width_m: float = Field(0.2, gt=0)
     tree_width_mean_m: float = Field(5.0, gt=0)
-    tree_width_std_m: float = Field(0.9, gt=0)
+    tree_width_std_m: float = Field(0.7, gt=0)
     max_tree_width_m: float = Field(8.0, gt=0)
-    small_width_min_m: float = Field(0.8, gt=0)
+    small_width_min_m: float = Field(1.0, gt=0)
     small_width_max_m: float = Field(2.6, gt=0)
     gap_min_m: float = Field(0.6, gt=0)
     gap_max_m: float = Field(60.0, gt=0)
     p_gap_to_small: float = Field(0.15, gt=0, lt=1)
+    p_tree_to_small_touching: float = Field(0.0, ge=0, lt=1)
+    p_small_to_tree_touching: float = Field(0.0, ge=0, lt=1)
     p_tree_to_boundary: float = Field(0.7, gt=0, lt=1)
     gap_height_m: Likelihood = Likelihood(mean=0.15, std=0.25)
     small_height_m: Likelihood = Likelihood(mean=1.8, std=0.6)
     tree_volume_m3: Likelihood = Likelihood(mean=0.55, std=0.25, family=Family.GAMMA)
-    boundary_dma_m3: Likelihood = Likelihood(mean=0.3, std=0.15)
+    boundary_dma_m3: Likelihood = Likelihood(mean=0.3, std=0.12)
     tree_height_m: Likelihood = Likelihood(mean=5.0, std=1.5)
     boundary_height_m: Likelihood = Likelihood(mean=3.0, std=1.2)
     log_likelihood_floor: float = -12.0
@@ -412,6 +430,13 @@ class TreeConfig(BaseModel):
     trunk_split_m : float
         Such hits farther apart along the row than this (m) belong to different trunks (a
         segment may hold two); the trunk with most hits is taken.
+    trunk_near_face : bool
+        Those hits are the sensor-facing half of a round trunk: its centre is put ``pi / 4``
+        of the radius (half the hits' along-row extent) farther from the sensor than their
+        mean (ours; without it trunks sit ~0.1-0.2 m towards the scanned side).
+    trunk_max_radius_m : float
+        Largest trunk radius (m) that correction assumes: a wider group of hits holds more
+        than the trunk (a low branch, a lean).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -421,6 +446,8 @@ class TreeConfig(BaseModel):
     trunk_min_hits: int = Field(3, ge=1)
     trunk_rising_only: bool = Field(True)
     trunk_split_m: float = Field(0.4, gt=0)
+    trunk_near_face: bool = Field(True)
+    trunk_max_radius_m: float = Field(0.2, gt=0)
 
 
 class DifferenceScale(StrEnum):
