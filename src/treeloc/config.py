@@ -653,7 +653,7 @@ class PoseConfig(BaseModel):
         0.05, gt=0, description="heading change between keyframes (turning on the spot)"
     )
     tree_along_sigma_m: float = Field(
-        0.22, gt=0, description="1-sigma along-row disagreement of a matched trunk pair"
+        0.18, gt=0, description="1-sigma along-row disagreement of a matched trunk pair"
     )
     tree_lateral_sigma_m: float = Field(
         0.05, gt=0, description="1-sigma across-row disagreement of a matched trunk pair"

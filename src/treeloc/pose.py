@@ -98,7 +98,7 @@ _FLOOR_VAR = 1e-10
 #: fewer matches than this: the configured trunk noise is kept (not rescaled to the residuals)
 _MIN_TREES_FOR_NOISE = 20
 #: bounds of the factor by which a survey's own residuals rescale the configured trunk noise
-_NOISE_FACTOR_RANGE = (0.5, 2.0)
+_NOISE_FACTOR_RANGE = (0.25, 2.0)
 
 
 @dataclass(frozen=True)
