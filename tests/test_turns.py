@@ -613,3 +613,24 @@ def test_tree_advances_are_the_along_pass_odometry():
     x[3:], y[3:] = -x[3:], -y[3:]  # the second pass drives back (heading + pi)
     got = tree_advances(pass_id, x, y, {5: yaw, 8: yaw + np.pi})
     np.testing.assert_allclose(got, [np.nan, 4.0, 5.5, np.nan, 3.0], atol=1e-12)
+
+
+def test_the_live_loop_of_the_readme_is_localise_trees_online(orchard):
+    """OnlineLocaliser.from_map stepped with each tree's gear, turn and in-row advance (the
+    README's live loop) gives the same matches as localise_trees online."""
+    import treeloc as tl
+    from treeloc.config import Mode, TreelocConfig
+
+    tree_map = tl.read_map(orchard["gpkg"])
+    query = tl.map_survey(tl.load_survey(orchard["repeat"]), TreelocConfig())
+    gear_of = {p.row.row_id: p.row.gear for p in query.passes}
+    turns, advances = tl.survey_turns(query), tl.survey_advances(query)
+    assert np.isnan(advances[0]) and np.all(np.isnan(advances[[t is not None for t in turns]]))
+    loc = tl.OnlineLocaliser.from_map(tree_map)
+    live = []
+    for k, sig in enumerate(query.trees.height_signature):
+        gear = gear_of[int(query.trees.row_id[k])]
+        in_pass = k > 0 and turns[k] is None
+        live.append(loc.step(sig, gear, turns[k], in_pass, advance_m=advances[k]).best_tree)
+    batch = tl.localise_trees(tree_map, query, mode=Mode.ONLINE)
+    np.testing.assert_array_equal(live, batch.tree)

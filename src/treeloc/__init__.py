@@ -13,6 +13,7 @@ The public API, loaded lazily (``import treeloc as tl`` costs no numba import)::
     tl.localise_trees(tree_map, query)   # match a query's trees to a map (treeloc.localise)
     tl.OnlineLocaliser(...)              # one observation at a time      (treeloc.localise)
     tl.survey_turns(query)               # the turn into each new row pass (treeloc.localise)
+    tl.survey_advances(query)            # the odometry from tree to tree in a pass (localise)
     tl.load_config(path)                 # settings                       (treeloc.config)
     tl.associate_plants(trees, rows)     # per-side trees -> plants       (treeloc.plants)
     tl.update_inventory(map, query, m, id) # history, missing, new trees  (treeloc.inventory)
@@ -41,6 +42,7 @@ _EXPORTS = {
     "Matches": "treeloc.localise",
     "OnlineLocaliser": "treeloc.localise",
     "survey_turns": "treeloc.localise",
+    "survey_advances": "treeloc.localise",
     "load_config": "treeloc.config",
     "TreelocConfig": "treeloc.config",
     "Mode": "treeloc.config",
@@ -84,6 +86,7 @@ __all__ = [
     "read_history",
     "read_map",
     "self_calibrate",
+    "survey_advances",
     "survey_turns",
     "update_inventory",
     "write_map",
@@ -97,7 +100,14 @@ if TYPE_CHECKING:
     from treeloc.io.stream import open_stream
     from treeloc.io.survey import load_survey
     from treeloc.likelihood import MatchLikelihood
-    from treeloc.localise import Matches, OnlineLocaliser, localise, localise_trees, survey_turns
+    from treeloc.localise import (
+        Matches,
+        OnlineLocaliser,
+        localise,
+        localise_trees,
+        survey_advances,
+        survey_turns,
+    )
     from treeloc.pipeline import SurveyTrees, map_survey, map_survey_stream
     from treeloc.plants import PlantTable, associate_plants
     from treeloc.pose import Poses, platform_poses

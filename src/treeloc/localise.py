@@ -225,15 +225,14 @@ def tree_turns(
 def survey_advances(query: SurveyTrees) -> np.ndarray:
     """Per observed tree of a query: the odometry along its row pass from the previous tree.
 
-    See :func:`tree_advances`; the passes' headings come from ``query.passes``.
+    See :func:`tree_advances`; the heading at each tree as for :func:`survey_turns`.
     """
     trees = query.trees
-    heading = {p.row.row_id: float(p.row.heading) for p in query.passes}
-    return tree_advances(trees.row_id, trees.x, trees.y, heading)
+    return tree_advances(trees.row_id, trees.x, trees.y, survey_tree_yaw(query))
 
 
 def tree_advances(
-    pass_id: np.ndarray, x: np.ndarray, y: np.ndarray, heading: Mapping[int, float]
+    pass_id: np.ndarray, x: np.ndarray, y: np.ndarray, heading: Mapping[int, float] | np.ndarray
 ) -> np.ndarray:
     """In-row odometry of a sequence of observed trees.
 
@@ -243,15 +242,22 @@ def tree_advances(
     -------
     (K,) float64
         At each tree on the same pass as the previous tree: the distance from that tree's
-        trunk to this one's along the pass's heading (metres, >= 0; the sign of the travel is
-        the gear's business); NaN at the first tree and at the first tree of each pass.
+        trunk to this one's along the heading (the pass's, or the circular mean of the two
+        trees' headings; metres, >= 0: the sign of the travel is the gear's business); NaN at
+        the first tree and at the first tree of each pass.
     """
     rid = np.asarray(pass_id)
     out = np.full(rid.size, np.nan)
     if rid.size < 2:
         return out
     same = np.flatnonzero(rid[1:] == rid[:-1]) + 1
-    yaw = np.array([heading[int(r)] for r in rid[same]], dtype=np.float64)
+    if isinstance(heading, np.ndarray):
+        h = np.asarray(heading, dtype=np.float64)
+        yaw = np.arctan2(
+            np.sin(h[same]) + np.sin(h[same - 1]), np.cos(h[same]) + np.cos(h[same - 1])
+        )
+    else:
+        yaw = np.array([heading[int(r)] for r in rid[same]], dtype=np.float64)
     dx = np.asarray(x, dtype=np.float64)[same] - np.asarray(x, dtype=np.float64)[same - 1]
     dy = np.asarray(y, dtype=np.float64)[same] - np.asarray(y, dtype=np.float64)[same - 1]
     out[same] = np.abs(np.cos(yaw) * dx + np.sin(yaw) * dy)

@@ -134,7 +134,8 @@ class MappedSurvey:
         """Per tree: the odometry along its pass from the previous tree (:func:`tree_advances`)."""
         from treeloc.localise import tree_advances
 
-        return tree_advances(self.pass_id, self.trunk_xy[:, 0], self.trunk_xy[:, 1], self.heading)
+        heading = self.heading if self.tree_yaw is None else self.tree_yaw
+        return tree_advances(self.pass_id, self.trunk_xy[:, 0], self.trunk_xy[:, 1], heading)
 
 
 def _cache_key(scenario: str, orchard_seed: int, seed: int, small: bool) -> str:
