@@ -533,7 +533,7 @@ def test_advance_band_is_the_clamped_band_times_the_odometry_likelihood(directio
     """Oracle: each source's row of the dense clamped band (unit vectors through the plain
     band kernel) times the likelihood of the advance given each move's map distance; the
     dense, sparse and scatter kernels and the backward one agree with it."""
-    from treeloc.hmm import BandJump, FilterStep, FilterWorkspace, _scatter_predict
+    from treeloc.hmm import FilterStep, FilterWorkspace, _scatter_predict
 
     spacing = np.array([4.0, 6.0, 10.5, 5.0, 4.5, 6.5])
     mp, starts, geo, _prof, _x = _spaced_row_map(spacing)
@@ -559,7 +559,7 @@ def test_advance_band_is_the_clamped_band_times_the_odometry_likelihood(directio
             np.testing.assert_allclose(odo.predict_sparse(e, np.array([src])), want, atol=1e-12)
             ws = FilterWorkspace(s)
             n_t, pending = _scatter_predict(
-                FilterStep(np.array([1.0]), np.array([src]), 0.0, s), band, BandJump(odo), ws
+                FilterStep(np.array([1.0]), np.array([src]), 0.0, s), band, odo, ws
             )
             got = np.zeros(s)
             got[ws.touched[:n_t]] = ws.acc[ws.touched[:n_t]]

@@ -46,7 +46,10 @@ over the entries::
 
     A_t[s, s'] = J[s, s'] + (1 - sum_s'' J[s, s'']) [s' in E] / |E|
 
-(:class:`JumpStep`; rows sum to 1 by construction). The map model uses it where the query goes
+(:class:`JumpStep`; rows sum to 1 by construction). A step may instead bring its own band
+(:data:`StepJump`: a :class:`BandTransition`, e.g. one weighted by an observed advance, whose
+rows sum to at most 1: the lost mass is evidence the step's normaliser takes). The map model
+uses a jump where the query goes
 from one row pass to the next: the turn's odometry says where the vehicle went, and the rest
 is a floor on every entry (:mod:`treeloc.localise`).
 
@@ -104,6 +107,7 @@ __all__ = [
     "FilterStep",
     "FilterWorkspace",
     "Jump",
+    "StepJump",
     "JumpStep",
     "MotionWeights",
     "SmoothedBest",
@@ -569,9 +573,9 @@ class Jump(Protocol):
     """A one-step transition that replaces the band (module docstring, "Jumps").
 
     ``weights(states)`` gives, for each source state, sparse target states with weights summing
-    to at most 1; the rest of the source's mass is spread evenly over the entries, unless the
-    jump has ``spreads_rest = False``: then the rest is dropped (a sub-stochastic step whose
-    weights also carry evidence, e.g. an odometry likelihood; the step's normaliser takes it).
+    to at most 1; the rest of the source's mass is spread evenly over the entries. A step may
+    also bring its own :class:`BandTransition` in place of the run's (:data:`StepJump`, e.g. a
+    band whose advance is observed, :meth:`BandTransition.with_advance`).
     """
 
     def weights(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -652,11 +656,6 @@ class JumpStep:
     entries: np.ndarray
     n_states: int
 
-    @property
-    def spreads_rest(self) -> bool:
-        """Whether the rest of a source's mass goes to the entries (see :class:`Jump`)."""
-        return bool(getattr(self.jump, "spreads_rest", True))
-
     def predict_parts(self, alpha: np.ndarray) -> tuple[np.ndarray, float]:
         """``A^T alpha`` without the even spread over the entries, and the mass of that spread."""
         src = np.flatnonzero(alpha)
@@ -664,8 +663,6 @@ class JumpStep:
         counts = np.diff(indptr)
         a = np.repeat(alpha[src], counts)
         out = np.bincount(targets, weights=w * a, minlength=self.n_states).astype(np.float64)
-        if not self.spreads_rest:
-            return out, 0.0
         kept = np.bincount(np.repeat(np.arange(src.size), counts), weights=w, minlength=src.size)
         pending = float(np.dot(alpha[src], np.clip(1.0 - kept, 0.0, None)))
         return out, pending
@@ -682,46 +679,22 @@ class JumpStep:
         indptr, targets, w = self.jump.weights(np.arange(self.n_states, dtype=np.int64))
         src = np.repeat(np.arange(self.n_states), np.diff(indptr))
         out = np.bincount(src, weights=w * beta[targets], minlength=self.n_states)
-        if not self.spreads_rest:
-            return out
         kept = np.bincount(src, weights=w, minlength=self.n_states)
         mean_entry = float(beta[self.entries].sum()) / self.entries.size
         return out + np.clip(1.0 - kept, 0.0, None) * mean_entry
 
 
-@dataclass(frozen=True)
-class BandJump:
-    """A step's own band in place of the run's: a :class:`Jump` that is a
-    :class:`BandTransition` (e.g. one whose advance is observed,
-    :meth:`BandTransition.with_advance`); the filter and the smoother use the band itself."""
-
-    band: BandTransition
-    spreads_rest = False
-
-    def weights(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """CSR rows of ``states`` (M,) (see :meth:`Jump.weights`; a slow reference path)."""
-        states = np.asarray(states, dtype=np.int64)
-        indptr = np.zeros(states.size + 1, dtype=np.int64)
-        tgts, ws = [], []
-        for m, s in enumerate(states):
-            e = np.zeros(self.band.n_states)
-            e[s] = 1.0
-            row, _ = self.band.predict_parts(e)
-            nz = np.flatnonzero(row)
-            tgts.append(nz)
-            ws.append(row[nz])
-            indptr[m + 1] = indptr[m] + nz.size
-        cat = (lambda x: np.concatenate(x)) if tgts else (lambda x: np.zeros(0))
-        return indptr, cat(tgts).astype(np.int64), cat(ws).astype(np.float64)
+#: what may replace the band into one step: a :class:`Jump`, or the step's own band
+StepJump = Jump | BandTransition
 
 
-def step_operator(transition: TransitionOperator, jump: Jump | None) -> TransitionOperator:
-    """The transition into a step: ``transition``, the band of a :class:`BandJump`, or the
+def step_operator(transition: TransitionOperator, jump: StepJump | None) -> TransitionOperator:
+    """The transition into a step: ``transition``, the step's own band, or the
     :class:`JumpStep` of ``jump``."""
     if jump is None:
         return transition
-    if isinstance(jump, BandJump):
-        return jump.band
+    if isinstance(jump, BandTransition):
+        return jump
     entries = getattr(transition, "entries", None)
     if entries is None:
         raise ValueError("a jump needs a transition with entry states (BandTransition)")
@@ -817,7 +790,7 @@ def filter_step(
     allowed: tuple[int, int] | None = None,
     prune_mass: float = 0.0,
     t: int = 0,
-    jump: Jump | None = None,
+    jump: StepJump | None = None,
     workspace: FilterWorkspace | None = None,
     entry_emission: EntryEmission | None = None,
 ) -> FilterStep:
@@ -844,7 +817,7 @@ def filter_step(
     allowed : (lo, hi), optional; states outside get probability 0 (e.g. a known gear).
     prune_mass : float, bound on the step's total-variation error from pruning (0: exact).
     t : step number, for error messages.
-    jump : Jump, optional; replaces the band for this step (ignored on the first step).
+    jump : StepJump, optional; replaces the band for this step (ignored on the first step).
     workspace : FilterWorkspace, optional; scratch for sparse steps (made if needed).
     entry_emission : EntryEmission, optional; the emissions of ``transition.entries[a:b]``
         (a fast path for a pending spread that cannot be dropped; default ``emission``).
@@ -1028,13 +1001,13 @@ def _dense(
 
 
 def _scatter_predict(
-    prev: FilterStep, band: BandTransition, jump: Jump | None, ws: FilterWorkspace
+    prev: FilterStep, band: BandTransition, jump: StepJump | None, ws: FilterWorkspace
 ) -> tuple[int, float]:
     """Scatter ``A^T alpha`` of a sparse step into the workspace: (states touched, pending)."""
     support = prev.support
     assert support is not None
-    if isinstance(jump, BandJump):
-        band, jump = jump.band, None
+    if isinstance(jump, BandTransition):
+        band, jump = jump, None
     if jump is None:
         return _band_scatter(
             support,
@@ -1051,8 +1024,7 @@ def _scatter_predict(
             ws.touched,
         )
     indptr, targets, w = jump.weights(support)
-    n_t, pending = _jump_scatter(prev.values, indptr, targets, w, ws.acc, ws.mark, ws.touched)
-    return n_t, (pending if getattr(jump, "spreads_rest", True) else 0.0)
+    return _jump_scatter(prev.values, indptr, targets, w, ws.acc, ws.mark, ws.touched)
 
 
 @numba.njit(cache=True)
@@ -1193,7 +1165,7 @@ def _bucket_order(vals):
 # --- forward, backward, smoothing -----------------------------------------------------------
 
 
-def _jump_at(jumps: Sequence[Jump | None] | None, t: int) -> Jump | None:
+def _jump_at(jumps: Sequence[StepJump | None] | None, t: int) -> StepJump | None:
     return None if jumps is None or t == 0 else jumps[t]
 
 
@@ -1201,7 +1173,7 @@ def forward(
     startprob: np.ndarray,
     likelihood: np.ndarray,
     transition: TransitionOperator,
-    jumps: Sequence[Jump | None] | None = None,
+    jumps: Sequence[StepJump | None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Scaled forward algorithm (filtering) [Rabiner 1989].
 
@@ -1213,7 +1185,7 @@ def forward(
         Emission likelihoods ``p(o_t | state)`` (any positive scale per step).
     transition : TransitionOperator
         A, with rows summing to 1.
-    jumps : sequence of T Jump or None, optional
+    jumps : sequence of T StepJump or None, optional
         ``jumps[t]`` replaces the band into step t (see :class:`Jump`).
 
     Returns
@@ -1242,7 +1214,7 @@ def backward(
     likelihood: np.ndarray,
     transition: TransitionOperator,
     log_scale: np.ndarray,
-    jumps: Sequence[Jump | None] | None = None,
+    jumps: Sequence[StepJump | None] | None = None,
 ) -> np.ndarray:
     """Scaled backward pass: (T, S) beta with
     ``beta[t] = A_{t+1} (lik[t+1] beta[t+1]) / c[t+1]``."""
@@ -1261,7 +1233,7 @@ def forward_backward(
     startprob: np.ndarray,
     likelihood: np.ndarray,
     transition: TransitionOperator,
-    jumps: Sequence[Jump | None] | None = None,
+    jumps: Sequence[StepJump | None] | None = None,
 ) -> tuple[np.ndarray, float]:
     """Smoothed posteriors (forward-backward, Rabiner 1989), holding the (T, S) tables.
 
@@ -1270,7 +1242,7 @@ def forward_backward(
     startprob : (S,) float
     likelihood : (T, S) float
     transition : TransitionOperator
-    jumps : sequence of T Jump or None, optional
+    jumps : sequence of T StepJump or None, optional
 
     Returns
     -------
@@ -1290,7 +1262,7 @@ def smooth(
     n_steps: int,
     transition: TransitionOperator,
     visit: Callable[[int, np.ndarray], None],
-    jumps: Sequence[Jump | None] | None = None,
+    jumps: Sequence[StepJump | None] | None = None,
     checkpoint_every: int | None = None,
 ) -> float:
     """Forward-backward in O(sqrt(T) S) memory: a checkpointed forward pass.
@@ -1313,7 +1285,7 @@ def smooth(
     visit : callable (t, posterior (S,)) -> None
         Called with each smoothed posterior, t = T-1 down to 0 (the array is reused after the
         call returns).
-    jumps : sequence of T Jump or None, optional
+    jumps : sequence of T StepJump or None, optional
     checkpoint_every : int, optional
 
     Returns
@@ -1370,7 +1342,7 @@ def forward_backward_best(
     n_steps: int,
     transition: TransitionOperator,
     n_groups: int | None = None,
-    jumps: Sequence[Jump | None] | None = None,
+    jumps: Sequence[StepJump | None] | None = None,
     checkpoint_every: int | None = None,
 ) -> SmoothedBest:
     """Forward-backward keeping only the most probable state (and group) per step.
@@ -1388,7 +1360,7 @@ def forward_backward_best(
     n_groups : int, optional
         G, dividing S: states ``s`` with the same ``s mod G`` form a group (e.g. the two
         directions of a tree); the group posterior is their sum.
-    jumps : sequence of T Jump or None, optional
+    jumps : sequence of T StepJump or None, optional
     checkpoint_every : int, optional
         Checkpoint spacing of :func:`smooth`.
 

@@ -72,13 +72,12 @@ from treeloc.config import (
 )
 from treeloc.errors import InputError
 from treeloc.hmm import (
-    BandJump,
     BandTransition,
     EntryEmission,
     FilterStep,
     FilterWorkspace,
-    Jump,
     MotionWeights,
+    StepJump,
     TransitionKind,
     filter_step,
     forward_backward_best,
@@ -518,7 +517,7 @@ class MapModel:
 
     def step_transition(
         self, turn: Turn | None, in_pass: bool, advance_m: float | None = None
-    ) -> tuple[BandTransition, Jump | None]:
+    ) -> tuple[BandTransition, StepJump | None]:
         """The transition into a step: (band, jump or None).
 
         TURN: a ``turn`` (the step starts a new row pass) gives its :class:`TurnJump`; a step
@@ -540,7 +539,7 @@ class MapModel:
             and self.geometry is not None
             and self.cfg.advance_sigma_m > 0
         ):
-            return self.pass_transition, BandJump(self.advance_transition(advance_m))
+            return self.pass_transition, self.advance_transition(advance_m)
         return self.pass_transition, None
 
     def advance_transition(self, advance_m: float) -> BandTransition:
