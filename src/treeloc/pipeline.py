@@ -37,7 +37,7 @@ from treeloc.slices import (
     slice_of,
 )
 from treeloc.survey import Survey, Trajectory
-from treeloc.treemap import TreeTable
+from treeloc.treemap import TREE_COLUMNS, TreeTable
 
 #: ``progress(iterable, label, total)`` -> the iterable, wrapped in a progress bar (total may
 #: be None: unknown)
@@ -276,19 +276,8 @@ def build_tree_table(
     per_pass: list[dict[str, NDArray[np.generic] | list[NDArray[np.float64]]]], rows: list[int]
 ) -> TreeTable:
     """Concatenate the passes' trees into one table with ids in (row, index) order."""
-    cols = (
-        "x",
-        "y",
-        "s_m",
-        "width",
-        "height",
-        "volume",
-        "n_points",
-        "small",
-        "time",
-        "slice_start",
-        "slice_stop",
-    )
+    # every column of a tree but its ids (assigned below)
+    cols = tuple(c for c in TREE_COLUMNS if c not in ("tree_id", "row_id", "index"))
     dtypes = {
         "n_points": np.int64,
         "small": np.bool_,

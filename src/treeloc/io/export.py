@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from treeloc.io.atomic import open_output
+from treeloc.plants import PLANT_COLUMNS
 from treeloc.treemap import HistoryTable, TreeMap
 
 TREES_COLUMNS = (
@@ -41,18 +42,8 @@ ROWS_COLUMNS = (
     "line_id",
     "line_side",
 )
-PLANTS_COLUMNS = (
-    "plant_id",
-    "x",
-    "y",
-    "height",
-    "width",
-    "volume",
-    "n_sides",
-    "status",
-    "line_id",
-    "along_m",
-)
+#: PLANTS.csv columns: the plant table's
+PLANTS_COLUMNS = PLANT_COLUMNS
 MATCHES_COLUMNS = (
     "obs_id",
     "pass_id",

@@ -86,23 +86,12 @@ _SQLITE_MAGIC = b"SQLite format 3\x00"
 _GPKG_APPLICATION_ID = 0x47504B47
 _REQUIRED = ("trees", "side_trees", "rows", "signatures", "metadata", "surveys", "history")
 _REQUIRED_V1 = ("trees", "rows", "signatures", "metadata")
-#: side_trees columns in file order (TREE_COLUMNS with ``index`` named ``row_index``)
+#: side_trees columns in file order: TREE_COLUMNS with ``plant_id`` after ``tree_id`` and
+#: ``index`` named ``row_index``
 _SIDE_COLUMNS = (
     "tree_id",
     "plant_id",
-    "row_id",
-    "row_index",
-    "x",
-    "y",
-    "width",
-    "height",
-    "volume",
-    "n_points",
-    "small",
-    "time",
-    "s_m",
-    "slice_start",
-    "slice_stop",
+    *("row_index" if c == "index" else c for c in TREE_COLUMNS if c != "tree_id"),
 )
 _ROW_FILE_COLUMNS = (*ROW_COLUMNS, "line_id", "line_side")
 _NOW = "strftime('%Y-%m-%dT%H:%M:%fZ','now')"

@@ -495,12 +495,34 @@ def small_tree(
     n = int(rng.integers(1, 4))
     trunk_r = rng.uniform(0.03, 0.05)
     depth = w * rng.uniform(*cfg.depth_over_width)
-    crown_h = h - base
+    cen, ax = _clump_cloud(rng, n, (w, depth, h - base), base, (0.3, 0.45), (0.3, 0.45))
+    yaw = rng.uniform(-0.4, 0.4, n)
+    cen, ax = _fit_crown(cen, ax, yaw, w, depth, h, base)
+    lean = np.tan(abs(np.deg2rad(rng.normal(0.0, cfg.lean_sd_deg)))) * np.array([1.0, 0.0])
+    lean = lean * np.sign(rng.uniform(-1, 1))
+    cen[:, :2] += _lean_offset(cen[:, 2], base, lean, 1.0)
+    density = float(np.exp(rng.normal(0.0, cfg.density_sd)))
+    ext = rng.uniform(*cfg.foliage_extinction_per_m, n) * density
+    return _on_one_trunk(cen, ax, yaw, ext, float(trunk_r))
+
+
+def _clump_cloud(
+    rng: np.random.Generator,
+    n: int,
+    size: tuple[float, float, float],
+    base: float,
+    semi_xy: tuple[float, float],
+    semi_z: tuple[float, float],
+) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` foliage clumps inside a crown of ``size`` (width, depth, height above ``base``):
+    their semi-axes (n, 3), fractions ``semi_xy`` / ``semi_z`` of the size, and centres (n, 3)
+    drawn so each clump fits the box (the draws in the simulator's historical order)."""
+    w, depth, crown_h = size
     ax = np.column_stack(
         [
-            rng.uniform(0.3, 0.45, n) * w,
-            rng.uniform(0.3, 0.45, n) * depth,
-            rng.uniform(0.3, 0.45, n) * crown_h,
+            rng.uniform(*semi_xy, n) * w,
+            rng.uniform(*semi_xy, n) * depth,
+            rng.uniform(*semi_z, n) * crown_h,
         ]
     )
     cen = np.column_stack(
@@ -510,14 +532,7 @@ def small_tree(
             base + ax[:, 2] + rng.uniform(0, 1, n) * np.maximum(crown_h - 2 * ax[:, 2], 0.0),
         ]
     )
-    yaw = rng.uniform(-0.4, 0.4, n)
-    cen, ax = _fit_crown(cen, ax, yaw, w, depth, h, base)
-    lean = np.tan(abs(np.deg2rad(rng.normal(0.0, cfg.lean_sd_deg)))) * np.array([1.0, 0.0])
-    lean = lean * np.sign(rng.uniform(-1, 1))
-    cen[:, :2] += _lean_offset(cen[:, 2], base, lean, 1.0)
-    density = float(np.exp(rng.normal(0.0, cfg.density_sd)))
-    ext = rng.uniform(*cfg.foliage_extinction_per_m, n) * density
-    return _on_one_trunk(cen, ax, yaw, ext, float(trunk_r))
+    return cen, ax
 
 
 def simple_tree(
@@ -543,21 +558,7 @@ def simple_tree(
         n = int(rng.integers(cfg.clumps[0], cfg.clumps[1] + 1))
         trunk_r = rng.uniform(0.08, 0.15)
     depth = width * rng.uniform(*cfg.depth_over_width)
-    crown_h = height - base
-    ax = np.column_stack(
-        [
-            rng.uniform(0.22, 0.36, n) * width,
-            rng.uniform(0.22, 0.36, n) * depth,
-            rng.uniform(0.22, 0.4, n) * crown_h,
-        ]
-    )
-    cen = np.column_stack(
-        [
-            rng.uniform(-0.5, 0.5, n) * (width - 2 * ax[:, 0]),
-            rng.uniform(-0.5, 0.5, n) * (depth - 2 * ax[:, 1]),
-            base + ax[:, 2] + rng.uniform(0, 1, n) * np.maximum(crown_h - 2 * ax[:, 2], 0.0),
-        ]
-    )
+    cen, ax = _clump_cloud(rng, n, (width, depth, height - base), base, (0.22, 0.36), (0.22, 0.4))
     if n >= 3:
         cen[0, :2] = rng.normal(0, 0.1, 2)
         cen[0, 2] = height - ax[0, 2]
