@@ -514,7 +514,7 @@ def test_wrong_odometry_pruned_against_exact(direction, seed):
     assert 0.5 * np.abs(exact.alpha - fast.alpha).sum() < 1e-3
 
 
-# --- in-row odometry (AdvanceJump) ---------------------------------------------------------------
+# --- in-row odometry (MapModel.advance_transition) ---------------------------------------------
 
 
 def _spaced_row_map(spacing: np.ndarray, n_rows: int = 2):

@@ -522,7 +522,7 @@ class MapModel:
 
         TURN: a ``turn`` (the step starts a new row pass) gives its :class:`TurnJump`; a step
         known to stay in its pass (``in_pass``) the clamped band, weighted by the in-row
-        odometry ``advance_m`` when it is known (:class:`AdvanceJump`); otherwise, and with
+        odometry ``advance_m`` when it is known (:meth:`advance_transition`); otherwise, and with
         PAPER, the band with the paper's even row-end spread.
         """
         if self.cfg.transitions is not Transitions.TURN:
@@ -761,7 +761,8 @@ class OnlineLocaliser:
             row-end mass is then spread as in the paper.
         advance_m : float, optional
             With ``in_pass``: the odometry along the pass from the previous observed trunk
-            (:func:`tree_advances`; TURN weights the moves by it, :class:`AdvanceJump`).
+            (:func:`tree_advances`; TURN weights the moves by it,
+            :meth:`MapModel.advance_transition`).
         """
         m = self.model
         obs = np.ascontiguousarray(obs_signature, dtype=np.float64)
