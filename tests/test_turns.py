@@ -113,9 +113,12 @@ def test_turn_jump_weights(direction):
     turn = Turn.between(geo.trunk_xy[last], 0.0, geo.trunk_xy[starts[3]], np.pi)
     jump = TurnJump(model, turn)
     indptr, targets, w = jump.weights(np.array([last, 5, starts[5] + 3]))
-    # weights of a source sum to 1 - floor (a tree within the cutoff) and the best target is
-    # the entered row's first tree
-    np.testing.assert_allclose(np.add.reduceat(w, indptr[:-1]), 1 - cfg.turn_floor, atol=1e-12)
+    # weights of a source are the odometry's likelihood: at most 1 - floor, all of it where a
+    # tree sits exactly where the turn leads (the floor is a fixed share spread over the entries)
+    sums = np.add.reduceat(w, indptr[:-1])
+    assert jump.entry_share == cfg.turn_floor
+    assert np.all(sums <= 1 - cfg.turn_floor + 1e-12)
+    assert sums[0] == pytest.approx(1 - cfg.turn_floor, abs=1e-12)
     t0 = targets[indptr[0] : indptr[1]]
     w0 = w[indptr[0] : indptr[1]]
     assert t0[np.argmax(w0)] % n == starts[3]

@@ -46,12 +46,19 @@ over the entries::
 
     A_t[s, s'] = J[s, s'] + (1 - sum_s'' J[s, s'']) [s' in E] / |E|
 
-(:class:`JumpStep`; rows sum to 1 by construction). A step may instead bring its own band
+(:class:`JumpStep`; rows sum to 1 by construction). A jump may instead fix the share ``f`` of
+each source spread over the entries (``Jump.entry_share``)::
+
+    A_t[s, s'] = J[s, s'] + f [s' in E] / |E|,      sum_s' J[s, s'] <= 1 - f
+
+so a source whose jump weights sum to less than ``1 - f`` loses the difference: the jump is
+then an observation as well as a move (the lost mass is evidence the step's normaliser takes),
+not only a control input. A step may instead bring its own band
 (:data:`StepJump`: a :class:`BandTransition`, e.g. one weighted by an observed advance, whose
 rows sum to at most 1: the lost mass is evidence the step's normaliser takes). The map model
 uses a jump where the query goes
-from one row pass to the next: the turn's odometry says where the vehicle went, and the rest
-is a floor on every entry (:mod:`treeloc.localise`).
+from one row pass to the next: the turn's odometry says where the vehicle went (and how well
+each source explains it), and a fixed share is a floor on every entry (:mod:`treeloc.localise`).
 
 Sparse filtering and pruning (exact up to a stated bound)
 ---------------------------------------------------------
@@ -573,10 +580,15 @@ class Jump(Protocol):
     """A one-step transition that replaces the band (module docstring, "Jumps").
 
     ``weights(states)`` gives, for each source state, sparse target states with weights summing
-    to at most 1; the rest of the source's mass is spread evenly over the entries. A step may
-    also bring its own :class:`BandTransition` in place of the run's (:data:`StepJump`, e.g. a
-    band whose advance is observed, :meth:`BandTransition.with_advance`).
+    to at most 1; the rest of the source's mass is spread evenly over the entries, or, when
+    ``entry_share`` is a number f, exactly f of it (the weights then sum to at most 1 - f and
+    what they leave below it is lost: a sub-stochastic step). A step may also bring its own
+    :class:`BandTransition` in place of the run's (:data:`StepJump`, e.g. a band whose advance is
+    observed, :meth:`BandTransition.with_advance`).
     """
+
+    #: None: the rest of each source's mass goes to the entries; f in [0, 1]: exactly f does
+    entry_share: float | None
 
     def weights(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """CSR rows of the sources ``states`` (M,) int64.
@@ -601,25 +613,32 @@ class SparseJump:
     indptr : (S+1,) int64
     targets : (nnz,) int64
     weights : (nnz,) float64
-        Row s: ``targets[indptr[s]:indptr[s+1]]`` with ``weights[...]``, summing to <= 1.
+        Row s: ``targets[indptr[s]:indptr[s+1]]`` with ``weights[...]``, summing to <= 1
+        (to <= 1 - ``entry_share`` when it is given).
+    entry_share : float, optional
+        See :attr:`Jump.entry_share` (None: the rest of each source's mass).
     """
 
     indptr: np.ndarray
     targets: np.ndarray
     weights_: np.ndarray
+    entry_share: float | None = None
 
     @classmethod
-    def from_dense(cls, j: np.ndarray) -> SparseJump:
-        """From a dense (S, S) matrix of jump weights (rows summing to <= 1)."""
+    def from_dense(cls, j: np.ndarray, entry_share: float | None = None) -> SparseJump:
+        """From a dense (S, S) matrix of jump weights (rows summing to <= 1 - entry_share)."""
         j = np.asarray(j, dtype=np.float64)
         if j.ndim != 2 or j.shape[0] != j.shape[1] or np.any(j < 0):
             raise ValueError("a jump matrix must be (S, S) and >= 0")
-        if np.any(j.sum(axis=1) > 1 + 1e-12):
-            raise ValueError("jump weights must sum to at most 1 per source state")
+        if entry_share is not None and not 0.0 <= entry_share <= 1.0:
+            raise ValueError("entry_share must be in [0, 1]")
+        cap = 1.0 if entry_share is None else 1.0 - float(entry_share)
+        if np.any(j.sum(axis=1) > cap + 1e-12):
+            raise ValueError("jump weights must sum to at most 1 - entry_share per source state")
         rows, cols = np.nonzero(j)
         indptr = np.zeros(j.shape[0] + 1, dtype=np.int64)
         np.cumsum(np.bincount(rows, minlength=j.shape[0]), out=indptr[1:])
-        return cls(indptr, cols.astype(np.int64), j[rows, cols])
+        return cls(indptr, cols.astype(np.int64), j[rows, cols], entry_share)
 
     def weights(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """CSR rows of ``states`` (see :meth:`Jump.weights`)."""
@@ -641,7 +660,8 @@ def csr_rows(
 
 @dataclass(frozen=True)
 class JumpStep:
-    """The transition of a step with a jump: ``A[s] = J[s] + (1 - sum J[s]) u_E`` (module doc).
+    """The transition of a step with a jump: ``A[s] = J[s] + (1 - sum J[s]) u_E``, or
+    ``J[s] + f u_E`` with the jump's ``entry_share`` f (module docstring).
 
     Parameters
     ----------
@@ -664,7 +684,7 @@ class JumpStep:
         a = np.repeat(alpha[src], counts)
         out = np.bincount(targets, weights=w * a, minlength=self.n_states).astype(np.float64)
         kept = np.bincount(np.repeat(np.arange(src.size), counts), weights=w, minlength=src.size)
-        pending = float(np.dot(alpha[src], np.clip(1.0 - kept, 0.0, None)))
+        pending = float(np.dot(alpha[src], _spread_share(self.jump, kept)))
         return out, pending
 
     def predict(self, alpha: np.ndarray) -> np.ndarray:
@@ -681,7 +701,16 @@ class JumpStep:
         out = np.bincount(src, weights=w * beta[targets], minlength=self.n_states)
         kept = np.bincount(src, weights=w, minlength=self.n_states)
         mean_entry = float(beta[self.entries].sum()) / self.entries.size
-        return out + np.clip(1.0 - kept, 0.0, None) * mean_entry
+        return out + _spread_share(self.jump, kept) * mean_entry
+
+
+def _spread_share(jump: Jump, kept: np.ndarray) -> np.ndarray:
+    """(M,) share of each source's mass a jump spreads over the entries (``kept``: its weights'
+    sums): the rest, or the jump's fixed ``entry_share``."""
+    share = getattr(jump, "entry_share", None)
+    if share is None:
+        return np.clip(1.0 - kept, 0.0, None)
+    return np.full(kept.shape, float(share))
 
 
 #: what may replace the band into one step: a :class:`Jump`, or the step's own band
@@ -1024,7 +1053,9 @@ def _scatter_predict(
             ws.touched,
         )
     indptr, targets, w = jump.weights(support)
-    return _jump_scatter(prev.values, indptr, targets, w, ws.acc, ws.mark, ws.touched)
+    share = getattr(jump, "entry_share", None)
+    fixed = -1.0 if share is None else float(share)
+    return _jump_scatter(prev.values, indptr, targets, w, fixed, ws.acc, ws.mark, ws.touched)
 
 
 @numba.njit(cache=True)
@@ -1068,7 +1099,8 @@ def _band_scatter(
 
 
 @numba.njit(cache=True)
-def _jump_scatter(values, indptr, targets, w, acc, mark, touched):
+def _jump_scatter(values, indptr, targets, w, fixed, acc, mark, touched):
+    # fixed < 0: the rest of each source's mass is pending; else exactly `fixed` of it
     n_t = 0
     pending = 0.0
     for q in range(values.size):
@@ -1082,7 +1114,9 @@ def _jump_scatter(values, indptr, targets, w, acc, mark, touched):
                 n_t += 1
             acc[x] += w[k] * a
             kept += w[k]
-        if kept < 1.0:
+        if fixed >= 0.0:
+            pending += a * fixed
+        elif kept < 1.0:
             pending += a * (1.0 - kept)
     return n_t, pending
 

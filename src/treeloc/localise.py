@@ -28,9 +28,15 @@ Row transitions (:class:`Transitions`):
   heading ``yaw_r + dyaw``; every map tree j near that point gets the weight
   ``exp(-q / 2)``, ``q = (df / s_along)^2 + (dl / s_lat)^2 + (dyaw_j / s_yaw)^2`` (residuals of
   j's trunk and row heading, in the frame of ``yaw_r``; ``q <= cutoff^2``), split evenly over
-  the two directions of the mirrored model. The weights of a state are scaled to
-  ``1 - turn_floor``; the rest of its mass (all of it when no tree lies within the cutoff) is
-  spread evenly over the row entries, so no entry is ever ruled out. Comparing trunk with
+  the two directions of the mirrored model. The odometry is an observation of the turn, as the
+  in-row advance is of a move: ``exp(-q / 2)`` is its likelihood (at most 1), so a state keeps
+  ``(1 - turn_floor) min(1, sum_j exp(-q_j / 2))`` of its mass on those trees (normalised only
+  when several trees fit at once) and exactly ``turn_floor`` spread evenly over the row entries,
+  so no entry is ever ruled out; the rest is lost (a sub-stochastic step, ``Jump.entry_share``).
+  A state from which the turn leads to no map tree (the odometry contradicts it) keeps only the
+  floor: with the direction unknown, the other side of the same line driven in reverse gear
+  sees the same trees in the same order, and only the turn's geometry tells it from the truth.
+  Comparing trunk with
   trunk (rather than path ends) makes the weights independent of how far each driver went
   into the headland; a partial row, a missed end tree or reversing along the same side are
   the same rule. Between two trees of the same pass the vehicle cannot have left its row: the
@@ -330,6 +336,8 @@ class TurnJump:
 
     #: nearest map trees looked at around a predicted position
     NEIGHBOURS = 16
+    #: the floor is a fixed share of every source (:attr:`treeloc.hmm.Jump.entry_share`)
+    entry_share: float | None
     #: sources per KD-tree query batch (bounds the temporaries of a dense step)
     CHUNK = 65_536
 
@@ -338,6 +346,7 @@ class TurnJump:
             raise ValueError("turn transitions need the map's geometry")
         self.model = model
         self.turn = turn
+        self.entry_share = float(model.cfg.turn_floor)
 
     def weights(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """CSR jump weights of ``states`` (M,) (see :meth:`treeloc.hmm.Jump.weights`)."""
@@ -380,8 +389,9 @@ class TurnJump:
         q = d_f**2 + d_l**2 + (d_y / s_y) ** 2
         ok &= q <= cut * cut
         g = np.where(ok, np.exp(-0.5 * np.where(ok, q, 0.0)), 0.0)
-        total = g.sum(axis=1, keepdims=True)
-        w = np.divide(g, total, out=np.zeros_like(g), where=total > 0) * (1.0 - cfg.turn_floor)
+        # the odometry's likelihood, normalised only where several trees fit (sum > 1)
+        total = np.maximum(g.sum(axis=1, keepdims=True), 1.0)
+        w = g / total * (1.0 - cfg.turn_floor)
         w /= m.n_blocks  # the tree's weight split evenly over its directions of travel
         rows, cols = np.nonzero(ok)
         tgt = j[rows, cols]
