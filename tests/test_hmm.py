@@ -265,16 +265,19 @@ def test_predict_sparse_equals_dense(kind):
 # --- jumps, the sparse filter step, checkpointed smoothing ------------------------------------
 
 
-def random_jump(op: BandTransition, seed: int, density: float = 0.2) -> SparseJump:
-    """A random jump: each source keeps a random share (some none) on a few random targets."""
+def random_jump(
+    op: BandTransition, seed: int, density: float = 0.2, entry_share: float | None = None
+) -> SparseJump:
+    """A random jump: each source keeps a random share (some none) on a few random targets;
+    with ``entry_share`` f, within 1 - f (and exactly f of each source goes to the entries)."""
     rng = np.random.default_rng(seed)
     s = op.n_states
     j = np.where(rng.random((s, s)) < density, rng.random((s, s)), 0.0)
     j[rng.random(s) < 0.2] = 0.0  # sources with no target: all to the entries
     tot = j.sum(axis=1, keepdims=True)
-    keep = rng.uniform(0.3, 1.0, size=(s, 1))
+    keep = rng.uniform(0.3, 1.0, size=(s, 1)) * (1.0 - (entry_share or 0.0))
     j = np.divide(j, tot, out=np.zeros_like(j), where=tot > 0) * keep
-    return SparseJump.from_dense(j)
+    return SparseJump.from_dense(j, entry_share)
 
 
 def dense_oracle(start, lik, mats):
@@ -295,14 +298,16 @@ def dense_oracle(start, lik, mats):
     return alpha * beta, float(np.log(c).sum()), alpha
 
 
-def jump_problem(kind, seed, t_len=30, clamp=False):
+def jump_problem(kind, seed, t_len=30, clamp=False, entry_share=None):
     op, start, loglik = random_problem(kind, seed, t_len=t_len)
     if clamp:
         op = op.with_clamped_ends()
     lik = np.exp(loglik - loglik.max(axis=1, keepdims=True))
     rng = np.random.default_rng(seed + 100)
     jumps = [
-        random_jump(op, seed * 31 + t) if t > 0 and rng.random() < 0.3 else None
+        random_jump(op, seed * 31 + t, entry_share=entry_share)
+        if t > 0 and rng.random() < 0.3
+        else None
         for t in range(t_len)
     ]
     a_band = dense_from_operator(op)[1]
@@ -332,9 +337,33 @@ def test_jump_step_is_stochastic_and_ops_agree(kind):
 
 
 @pytest.mark.parametrize("kind", KINDS)
+def test_jump_with_entry_share_is_its_weights_plus_a_fixed_floor(kind):
+    """``entry_share`` f: each source sends its weights to their targets and exactly f evenly
+    to the entries (the rest is lost), by the operator's columns and rows alike."""
+    op, _, _ = random_problem(kind, 13)
+    f = 0.01
+    jump = random_jump(op, 13, entry_share=f)
+    js = JumpStep(jump, op.entries, op.n_states)
+    by_cols, by_rows = dense_from_operator(js)
+    j = np.zeros((op.n_states, op.n_states))
+    src = np.repeat(np.arange(op.n_states), np.diff(jump.indptr))
+    np.add.at(j, (src, jump.targets), jump.weights_)
+    expect = j.copy()
+    np.add.at(expect, (slice(None), op.entries), f / op.entries.size)
+    np.testing.assert_allclose(by_rows, expect, atol=1e-15)
+    np.testing.assert_allclose(by_cols, expect, atol=1e-15)
+    assert np.all(by_rows.sum(axis=1) < 1.0)  # sub-stochastic: keep < 1 - f for every source
+    empty = np.flatnonzero(np.diff(jump.indptr) == 0)
+    np.testing.assert_allclose(by_rows[empty].sum(axis=1), f)  # no target: only the floor
+    with pytest.raises(ValueError, match="entry_share"):
+        SparseJump.from_dense(j, entry_share=0.9)
+
+
+@pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize("clamp", [False, True])
-def test_forward_backward_with_jumps_equals_dense_oracle(kind, clamp):
-    op, start, lik, jumps, mats = jump_problem(kind, 4, clamp=clamp)
+@pytest.mark.parametrize("entry_share", [None, 0.01])
+def test_forward_backward_with_jumps_equals_dense_oracle(kind, clamp, entry_share):
+    op, start, lik, jumps, mats = jump_problem(kind, 4, clamp=clamp, entry_share=entry_share)
     post, ll, alpha_ref = dense_oracle(start, lik, mats)
     p2, l2 = forward_backward(start, lik, op, jumps)
     np.testing.assert_allclose(p2, post, atol=1e-12)
@@ -424,9 +453,10 @@ def always_sparse(monkeypatch):
 
 @pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize("clamp", [False, True])
-def test_sparse_step_equals_dense_step(kind, clamp, always_sparse):
+@pytest.mark.parametrize("entry_share", [None, 0.01])
+def test_sparse_step_equals_dense_step(kind, clamp, entry_share, always_sparse):
     # a negligible budget makes every step sparse but drops nothing of consequence
-    op, start, lik, jumps, _ = jump_problem(kind, 8, clamp=clamp)
+    op, start, lik, jumps, _ = jump_problem(kind, 8, clamp=clamp, entry_share=entry_share)
     alpha, _ = forward(start, lik, op, jumps)
     ws = FilterWorkspace(op.n_states)
     step = None

@@ -637,3 +637,56 @@ def test_the_live_loop_of_the_readme_is_localise_trees_online(orchard):
         live.append(loc.step(sig, gear, turns[k], in_pass, advance_m=advances[k]).best_tree)
     batch = tl.localise_trees(tree_map, query, mode=Mode.ONLINE)
     np.testing.assert_array_equal(live, batch.tree)
+
+
+def twin_orchard(seed: int, n_lines: int = 6, n_pos: int = 24):
+    """:func:`orchard` whose two sides of a line see the same trees: the side driven -x sees
+    each tree's profile mirrored (scanned the other way), so with the gear unknown a pass along
+    one side of a line and the other side driven in reverse gear fit the same observations."""
+    mp, starts, geo, _prof, rows = orchard(seed, n_lines, n_pos)
+    rng = np.random.default_rng(1000 + seed)
+    base = typical_profiles(n_lines * n_pos, rng)
+    prof = []
+    for a, d in rows:
+        line = a if d == 1 else a + 1
+        order = np.arange(n_pos) if d == 1 else np.arange(n_pos)[::-1]
+        prof += [base[line * n_pos + p] if d == 1 else base[line * n_pos + p][::-1] for p in order]
+    mp = Signatures.from_list([noisy_copy(p, rng) for p in prof])
+    return mp, starts, geo, prof, rows
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_turn_odometry_rules_out_the_reversed_other_side(seed):
+    """Gear unknown, kidnapped start: along the first pass (line 1 from alley 1, +x) the other
+    side of line 1 driven in reverse gear (alley 0, facing -x) explains every tree as well as
+    the truth. The U-turn left into alley 2 (-x, line 3) tells them apart: from the reversed
+    hypothesis the odometry points beyond the orchard's edge, where no tree is. That state must
+    lose its mass at the turn; it used to keep all of it, spread over every row entry, and so
+    reached the reversed other side of line 3, which then fitted every tree as well."""
+    rng = np.random.default_rng(200 + seed)
+    mp, starts, geo, prof, rows = twin_orchard(seed)
+    obs, states, turns, pass_id = route(geo, starts, prof, [2, 5], rng)
+    t = int(np.flatnonzero(np.diff(pass_id))[0]) + 1
+    loc = OnlineLocaliser(mp, starts, LIK, LocaliserConfig(direction="mirrored"), geometry=geo)
+    n = loc.model.n_trees
+    bounds = np.append(starts, n)
+    # the second pass's twin: the other side of line 3 (alley 3, +x) driven in reverse gear
+    twin = n + np.arange(bounds[6], bounds[7])
+    truth_row = np.arange(bounds[5], bounds[6])
+    p_row, p_twin = [], []
+    for k in range(len(obs)):
+        r = loc.step(obs[k], None, turns[k], in_pass=k > 0)
+        p_row.append(r.posterior[truth_row].sum())
+        p_twin.append(r.posterior[twin].sum())
+        if k == t - 1:  # the other side of line 1 in reverse gear, at the end of the first pass
+            p_twin_before = r.posterior[n + np.arange(bounds[1], bounds[2])].sum()
+        assert k < t + 2 or r.best_tree == states[k]
+    p_row, p_twin = np.array(p_row[t:]), np.array(p_twin[t:])
+    print(
+        f"seed={seed}: twin before the turn {p_twin_before:.3f}; after it: forward on the "
+        f"truth's row {p_row.round(3)}, the reversed other side {p_twin[:4]}"
+    )
+    # after the turn the filter is on the truth's row, driving forward, and the other side in
+    # reverse gear (which fits each tree as well from then on) starts from nothing
+    assert p_row[2:].min() > 0.95
+    assert p_twin[:4].max() < 1e-3
