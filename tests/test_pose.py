@@ -188,6 +188,45 @@ def test_online_std_m_stays_honest_with_trunk_outliers() -> None:
     assert np.median(med) < 0.25
 
 
+def test_bank_of_identical_filters_is_the_single_filter() -> None:
+    """Mixing filters that are all the same model gives that model back: the weights sum to one
+    and the spread between equal means adds nothing."""
+    sy = synthetic(seed=4)
+    one, _i, _e = _run(sy, Mode.ONLINE, cfg=PoseConfig(process_noise_scales=(1.0,)))
+    two, _i, _e = _run(sy, Mode.ONLINE, cfg=PoseConfig(process_noise_scales=(1.0, 1.0, 1.0)))
+    for c in POSES_COLUMNS:
+        np.testing.assert_allclose(two.poses.columns()[c], one.poses.columns()[c], atol=1e-12)
+
+
+def test_bank_of_random_walks_follows_the_survey_not_the_setting() -> None:
+    """Precise trunks and an odometry that does not wander: one filter with the configured random
+    walk is far too cautious (nearly every error within 1 std_m), the bank moves its weight to
+    the smaller walks the innovations support and is nearer the calibrated 63-68%, with errors
+    as small. On the default synthetic surveys (coarse trunks, a frame that drifts through the
+    U-turn) it stays in the band."""
+    single = PoseConfig(process_noise_scales=(1.0,))
+    bank = PoseConfig()
+    within: dict[str, list[np.ndarray]] = {"single": [], "bank": []}
+    errors: dict[str, list[np.ndarray]] = {"single": [], "bank": []}
+    for seed in range(8):
+        sy = synthetic(seed, along_sigma=0.04, lateral_sigma=0.01, spacing_m=3.0)
+        for name, cfg in (("single", single), ("bank", bank)):
+            est, _idx, err = _run(sy, Mode.ONLINE, cfg=cfg)
+            within[name].append(err <= est.poses.std_m)
+            errors[name].append(err)
+    frac = {k: float(np.concatenate(v).mean()) for k, v in within.items()}
+    med = {k: float(np.median(np.concatenate(v))) for k, v in errors.items()}
+    print(frac, med)
+    assert frac["single"] > 0.95
+    assert frac["bank"] < frac["single"] - 0.1
+    assert med["bank"] < 1.1 * med["single"]
+    coarse = []
+    for seed in range(12):
+        est, _idx, err = _run(synthetic(seed), Mode.ONLINE, cfg=bank)
+        coarse.append(err <= est.poses.std_m)
+    assert 0.58 <= float(np.concatenate(coarse).mean()) <= 0.76
+
+
 def test_mixture_update_is_continuous_and_widens_when_in_doubt() -> None:
     """The online update weighs a match by its inlier responsibility: the state moves
     continuously (no jump where a hard threshold would be) and hardly at all for a gross outlier,

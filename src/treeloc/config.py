@@ -17,7 +17,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PositiveFloat,
+    ValidationError,
+    model_validator,
+)
 
 from treeloc.errors import InputError
 
@@ -684,6 +691,12 @@ class PoseConfig(BaseModel):
     )
     scale_prior_sigma: float = Field(
         0.01, gt=0, description="prior 1-sigma of the log odometry scale (its relative error)"
+    )
+    process_noise_scales: tuple[PositiveFloat, ...] = Field(
+        (0.125, 0.25, 0.5, 1.0, 2.0),
+        min_length=1,
+        description="online: the odometry random walks above scaled by each of these, one "
+        "filter each, mixed by the likelihood of their innovations so far; (1.0,): one filter",
     )
     min_probability: float = Field(
         0.5, ge=0, le=1, description="matches less probable than this are not used"

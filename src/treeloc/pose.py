@@ -40,7 +40,10 @@ responsibility and collapses the two hypotheses to one Gaussian by their moments
 whose nature is in doubt widens the pose instead of pulling it with full confidence (a
 filter cannot revisit a decision, as the smoother does). A match whose innovation lies beyond
 ``gate_sigma`` (Mahalanobis) is rejected; ``reinit_after`` confident matches rejected in a row
-restart it from them (the localiser has changed its mind).
+restart it from them (the localiser has changed its mind). How far the odometry wanders between
+trees is the vehicle's and not known in advance, so the online pose is a bank of such filters,
+their per-metre random walks scaled by ``process_noise_scales``, mixed at each keyframe by the
+likelihood of their innovations so far (multiple-model adaptive estimation).
 
 Offline (smoothing, all the data): the same factors over all keyframes solved jointly, a pose
 graph. Its initial guess is a backward filter started where the forward filter of the smoothed
@@ -215,6 +218,7 @@ class _Problem:
     dq: NDArray[np.float64]  # (K-1, 2)
     phi: NDArray[np.float64]  # (K-1,) query-frame direction of travel of each edge (rad)
     var: NDArray[np.float64]  # (K-1, 4) random-walk variances: along, across, theta, lambda
+    var_travel: NDArray[np.float64]  # (K-1, 4) their share per metre travelled (not turned)
     tree_k: NDArray[np.int64]  # (J,) keyframe each tree is seen at
     lever: NDArray[np.float64]  # (J, 2) query trunk - keyframe position
     m: NDArray[np.float64]  # (J, 2) map trunk (relative)
@@ -322,19 +326,23 @@ def _problem(
     phi = np.where(
         np.hypot(dq[:, 0], dq[:, 1]) > 1e-3, np.arctan2(dq[:, 1], dq[:, 0]), traj_yaw[kf[:-1]]
     )
-    var = (
-        np.column_stack(
-            [
-                cfg.odometry_along_sigma_m_per_sqrt_m**2 * d,
-                cfg.odometry_across_sigma_m_per_sqrt_m**2 * d,
-                cfg.odometry_heading_sigma_rad_per_sqrt_m**2 * d
-                + cfg.odometry_turn_sigma_rad_per_sqrt_rad**2 * turned,
-                cfg.odometry_scale_sigma_per_sqrt_m**2 * d
-                + cfg.odometry_turn_scale_sigma_per_sqrt_rad**2 * turned,
-            ]
-        )
-        + _FLOOR_VAR
+    var_travel = np.column_stack(
+        [
+            cfg.odometry_along_sigma_m_per_sqrt_m**2 * d,
+            cfg.odometry_across_sigma_m_per_sqrt_m**2 * d,
+            cfg.odometry_heading_sigma_rad_per_sqrt_m**2 * d,
+            cfg.odometry_scale_sigma_per_sqrt_m**2 * d,
+        ]
     )
+    var_turn = np.column_stack(
+        [
+            np.zeros_like(d),
+            np.zeros_like(d),
+            cfg.odometry_turn_sigma_rad_per_sqrt_rad**2 * turned,
+            cfg.odometry_turn_scale_sigma_per_sqrt_rad**2 * turned,
+        ]
+    )
+    var = var_travel + var_turn + _FLOOR_VAR
     tree_k = np.searchsorted(kf, attach)
     ready_k = np.searchsorted(kf, ready)
     c, sn = np.cos(along), np.sin(along)
@@ -351,6 +359,7 @@ def _problem(
         dq=dq,
         phi=phi,
         var=var,
+        var_travel=var_travel,
         tree_k=tree_k.astype(np.int64),
         lever=tree_q - q[tree_k],
         m=tree_m,
@@ -451,6 +460,7 @@ class _FilterResult:
     valid: NDArray[np.bool_]  # (K,)
     used: NDArray[np.bool_]  # (J,)
     n_restarts: int
+    loglik: NDArray  # (K,) log-likelihood of the innovations up to each keyframe
 
 
 def _scaled_cov(whiten: NDArray, factor: NDArray) -> NDArray:
@@ -460,25 +470,33 @@ def _scaled_cov(whiten: NDArray, factor: NDArray) -> NDArray:
     return np.linalg.inv(w.T @ w)
 
 
-def _inlier_responsibility(
+def _match_evidence(
     nu: NDArray, hph: NDArray, r: NDArray, probability: float, cfg: PoseConfig
-) -> float:
-    """Posterior probability that a match is an inlier, given its innovation ``nu`` (2,).
+) -> tuple[float, float]:
+    """A match's inlier responsibility and the log-likelihood of its innovation ``nu`` (2,).
 
     Two hypotheses: the match is right and its trunk pair agrees within ``r`` (prior
     ``probability * (1 - trunk_outlier_probability)``), or it is an outlier (a wrong match, or
     a trunk estimate metres off: the rest), whose pair disagrees ``trunk_outlier_scale`` times
-    more; ``hph`` (2, 2) is the state's share of the innovation covariance.
+    more; ``hph`` (2, 2) is the state's share of the innovation covariance. Returns the
+    posterior probability of the first hypothesis and ``log p(nu)`` under the mixture of both.
     """
     prior = float(np.clip(probability * (1.0 - cfg.trunk_outlier_probability), 1e-9, 1 - 1e-9))
     s_in = hph + r
     s_out = hph + cfg.trunk_outlier_scale**2 * r
     d_in = float(nu @ np.linalg.solve(s_in, nu))
     d_out = float(nu @ np.linalg.solve(s_out, nu))
-    # log N(nu; 0, s_in) - log N(nu; 0, s_out)
-    log_ratio = 0.5 * (d_out - d_in) + 0.5 * np.log(np.linalg.det(s_out) / np.linalg.det(s_in))
-    odds = np.log(prior / (1.0 - prior)) + log_ratio
-    return float(0.5 * (1.0 + np.tanh(0.5 * odds)))  # the logistic of the log odds
+    log_in = np.log(prior) - 0.5 * (d_in + np.log(np.linalg.det(s_in))) - np.log(2.0 * np.pi)
+    log_out = np.log1p(-prior) - 0.5 * (d_out + np.log(np.linalg.det(s_out))) - np.log(2.0 * np.pi)
+    log_p = float(np.logaddexp(log_in, log_out))
+    return float(np.exp(log_in - log_p)), log_p
+
+
+def _inlier_responsibility(
+    nu: NDArray, hph: NDArray, r: NDArray, probability: float, cfg: PoseConfig
+) -> float:
+    """Posterior probability that a match is an inlier (:func:`_match_evidence`)."""
+    return _match_evidence(nu, hph, r, probability, cfg)[0]
 
 
 def _mixture_update(
@@ -531,6 +549,8 @@ def _filter(
     factor = np.ones(2)
     innov: list[NDArray] = []
     explained: list[NDArray] = []
+    loglik = np.zeros(k_all)
+    total = 0.0
     steps = range(k_all - 1, -1, -1) if backward else range(k_all)
     for n_step, k in enumerate(steps):
         if x is not None and n_step > 0:
@@ -556,8 +576,10 @@ def _filter(
                 # the trunk pair's own noise C (the match posterior enters as the prior
                 # probability that the pair is an inlier, not as a wider noise)
                 r = (_scaled_cov(pb.whiten[j], factor) if adapt else pb.cov[j]) * pb.probability[j]
-                s = h @ P @ h.T + r
-                d = float(np.sqrt(nu @ np.linalg.solve(s, nu)))
+                hph = h @ P @ h.T
+                d = float(np.sqrt(nu @ np.linalg.solve(hph + r, nu)))
+                beta, log_p = _match_evidence(nu, hph, r, float(pb.probability[j]), cfg)
+                total += log_p  # a rejected match is evidence too (of an outlier)
                 if d > cfg.gate_sigma:
                     if pb.confident[j]:
                         streak.append(int(j))
@@ -571,8 +593,6 @@ def _filter(
                     continue
                 if pb.confident[j]:
                     streak = []
-                hph = h @ P @ h.T
-                beta = _inlier_responsibility(nu, hph, r, float(pb.probability[j]), cfg)
                 if adapt and beta >= 0.5:
                     # the innovation in the configured trunk-noise units, and what the state's
                     # own uncertainty explains of it
@@ -588,7 +608,58 @@ def _filter(
                 used[j] = beta >= 0.5
         if x is not None:
             xs[k], ps[k], valid[k] = x, P, True
-    return _FilterResult(xs, ps, valid, used, restarts)
+        loglik[k] = total
+    return _FilterResult(xs, ps, valid, used, restarts, loglik)
+
+
+def _adaptive_filter(pb: _Problem, cfg: PoseConfig) -> _FilterResult:
+    """Online: a bank of filters whose odometry random walks are scaled by
+    ``cfg.process_noise_scales``, mixed at each keyframe by the likelihood of their innovations
+    up to it (multiple-model adaptive estimation).
+
+    How much the odometry drifts between trees is a property of the vehicle, not known in
+    advance; too large a random walk makes the filter follow every trunk (its innovations
+    anticorrelated, its ``std_m`` too wide), too small one lags behind the drift. Each filter's
+    weight is its prior (even) times the likelihood of the matches so far, so the mixture is
+    causal and moves to the walk the survey's own innovations support; the mixture's
+    covariance includes the spread of the filters' means.
+    """
+    scales = cfg.process_noise_scales
+    runs = [
+        _filter(
+            dataclasses.replace(pb, var=pb.var + (float(scale) - 1.0) * pb.var_travel),
+            cfg,
+            online=True,
+        )
+        for scale in scales
+    ]
+    if len(runs) == 1:
+        return runs[0]
+    valid = np.stack([r.valid for r in runs])  # (M, K)
+    ll = np.where(valid, np.stack([r.loglik for r in runs]), -np.inf)
+    any_valid: NDArray[np.bool_] = np.asarray(valid.any(axis=0))
+    top = np.where(any_valid, ll.max(axis=0), 0.0)
+    w_raw = np.where(valid, np.exp(ll - top), 0.0)
+    w = w_raw / np.where(any_valid, w_raw.sum(axis=0), 1.0)
+    xs = np.stack([np.where(r.valid[:, None], r.x, 0.0) for r in runs])  # (M, K, 4)
+    mean = np.einsum("mk,mka->ka", w, xs)
+    d = xs - mean[None]
+    cov = np.einsum(
+        "mk,mkab->kab",
+        w,
+        np.stack([np.where(r.valid[:, None, None], r.P, 0.0) for r in runs])
+        + d[..., :, None] * d[..., None, :],
+    )
+    best = runs[int(np.argmax(ll[:, -1]))]
+    evidence = np.maximum(w_raw.mean(axis=0), 1e-300)
+    return _FilterResult(
+        np.where(any_valid[:, None], mean, np.nan),
+        np.where(any_valid[:, None, None], cov, np.nan),
+        any_valid,
+        best.used,
+        best.n_restarts,
+        np.where(any_valid, top + np.log(evidence), 0.0),  # the bank's: the filters' mean
+    )
 
 
 # --- offline: the smoother ---------------------------------------------------------------------
@@ -1046,7 +1117,7 @@ def estimate_poses(
         cfg,
     )
     order = np.arange(sel.size)
-    fr = _filter(pb, cfg, online)
+    fr = _adaptive_filter(pb, cfg) if online else _filter(pb, cfg, online)
     if not fr.valid.any():
         return nothing
     if online:
