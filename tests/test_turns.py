@@ -429,6 +429,7 @@ def test_turns_experiment_scores(tmp_path):
     assert (
         "first 5 after turn" in text
         and "target: online turn, first 5 after each turn >= 95%: met" in text
+        and "target (gear unknown): online turn dir-unknown, whole surveys >= 98%:" in text
     )
     res.write(tmp_path)
     lines = (tmp_path / "turns.csv").read_text().splitlines()

@@ -10,7 +10,9 @@ kidnapped start (uniform prior over the map), with the mirrored model:
 * transitions PAPER (the row-end mass spread over every row entry) and TURN (the turn's
   odometry in the query's own frame against the map's trunks, :mod:`treeloc.localise`);
 * online (filtering) and offline (smoothing); direction of travel known (the gear of each
-  pass) and, online, unknown.
+  pass) and unknown (both directions open: along one pass the other side of the same line
+  driven in reverse gear sees the same trees in the same order; only a turn's odometry tells
+  the two apart, so online the first pass of a kidnapped start stays ambiguous).
 
 Correctness is that of the other localisation experiments (truth tree and row side agree,
 :func:`treeloc.experiments.perturb.query_from_rows`). Reported per variant, pooled over all
@@ -76,7 +78,9 @@ VARIANTS: tuple[TurnVariant, ...] = tuple(
     for mode in (Mode.ONLINE, Mode.OFFLINE)
     for tr in (Transitions.PAPER, Transitions.TURN)
 ) + tuple(
-    TurnVariant(tr, Mode.ONLINE, Direction.UNKNOWN) for tr in (Transitions.PAPER, Transitions.TURN)
+    TurnVariant(tr, mode, Direction.UNKNOWN)
+    for mode in (Mode.ONLINE, Mode.OFFLINE)
+    for tr in (Transitions.PAPER, Transitions.TURN)
 )
 
 
@@ -323,18 +327,22 @@ class TurnsResult:
                 f"{v:24s} {cells[0]:>19s} {cells[1]:>15s} {cells[2]:>15s} {cells[3]:>13s} "
                 f"{cells[4]:>13s} {cells[5]:>13s}"
             )
-        on = tab.get(TurnVariant(Transitions.TURN, Mode.ONLINE, Direction.KNOWN).name)
-        if on is not None:
+        for direction in (Direction.KNOWN, Direction.UNKNOWN):
+            v = TurnVariant(Transitions.TURN, Mode.ONLINE, direction)
+            on = tab.get(v.name)
+            if on is None:
+                continue
+            d = "" if direction is Direction.KNOWN else " (gear unknown)"
             checks = [
-                ("online turn, first 5 after each turn >= 95%", on["after_turn"][0] >= 0.95),
-                ("online turn, whole surveys >= 98%", on["overall"][0] >= 0.98),
+                (f"{v.name}, first 5 after each turn >= 95%", on["after_turn"][0] >= 0.95),
+                (f"{v.name}, whole surveys >= 98%", on["overall"][0] >= 0.98),
                 (
-                    "online turn, whole surveys after the kidnapped start (trees 6-) >= 98%",
+                    f"{v.name}, whole surveys after the kidnapped start (trees 6-) >= 98%",
                     on["after_start"][0] >= 0.98,
                 ),
-                ("online turn, kidnapped start trees 6-10 >= 90%", on["kidnap_6_10"][0] >= 0.90),
+                (f"{v.name}, kidnapped start trees 6-10 >= 90%", on["kidnap_6_10"][0] >= 0.90),
             ]
-            lines += [f"target: {name}: {'met' if ok else 'NOT met'}" for name, ok in checks]
+            lines += [f"target{d}: {name}: {'met' if ok else 'NOT met'}" for name, ok in checks]
         return "\n".join(lines)
 
     def write(self, out: Path) -> None:
