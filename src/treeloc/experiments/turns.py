@@ -328,19 +328,19 @@ class TurnsResult:
                 f"{cells[4]:>13s} {cells[5]:>13s}"
             )
         for direction in (Direction.KNOWN, Direction.UNKNOWN):
-            v = TurnVariant(Transitions.TURN, Mode.ONLINE, direction)
-            on = tab.get(v.name)
+            target = TurnVariant(Transitions.TURN, Mode.ONLINE, direction)
+            on = tab.get(target.name)
             if on is None:
                 continue
             d = "" if direction is Direction.KNOWN else " (gear unknown)"
             checks = [
-                (f"{v.name}, first 5 after each turn >= 95%", on["after_turn"][0] >= 0.95),
-                (f"{v.name}, whole surveys >= 98%", on["overall"][0] >= 0.98),
+                (f"{target.name}, first 5 after each turn >= 95%", on["after_turn"][0] >= 0.95),
+                (f"{target.name}, whole surveys >= 98%", on["overall"][0] >= 0.98),
                 (
-                    f"{v.name}, whole surveys after the kidnapped start (trees 6-) >= 98%",
+                    f"{target.name}, whole surveys after the kidnapped start (trees 6-) >= 98%",
                     on["after_start"][0] >= 0.98,
                 ),
-                (f"{v.name}, kidnapped start trees 6-10 >= 90%", on["kidnap_6_10"][0] >= 0.90),
+                (f"{target.name}, kidnapped start trees 6-10 >= 90%", on["kidnap_6_10"][0] >= 0.90),
             ]
             lines += [f"target{d}: {name}: {'met' if ok else 'NOT met'}" for name, ok in checks]
         return "\n".join(lines)
