@@ -185,6 +185,7 @@ def test_reverse_experiment_includes_the_stop_reverse_survey():
     from treeloc.experiments.localisation_runs import run_reverse
 
     res = run_reverse(1, small=True)
+    assert res.name == "reverse"  # written to reverse.txt (the variants' loop once renamed it)
     assert [r.split()[2] for r in res.per_rows] == ["reverse", "stoprev"]
     (_, n_reverse), (ratio, n_stoprev) = res.results["offline mirrored+gear"]
     assert n_stoprev > n_reverse  # three passes along the side against one

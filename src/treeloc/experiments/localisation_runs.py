@@ -623,10 +623,10 @@ def _run_variants(
                 continue
             query = query_from_rows(m, q)
             cells = []
-            for name, (direction, use_gear, online) in variants.items():
+            for variant, (direction, use_gear, online) in variants.items():
                 gear = query.gear.astype(np.int64) if use_gear else None
                 r = _ratio(query, _localise(states, query, lik, direction, gear, online))
-                res.setdefault(name, []).append(r)
+                res.setdefault(variant, []).append(r)
                 cells.append(_pct(r[0]))
             per_rows.append(
                 f"  orchard {k} {label:9s} (n={int(query.scorable.sum()):4d}) "
