@@ -172,3 +172,30 @@ def test_batch_map_through_an_external_scheduler(orchard: dict[str, Path], tmp_p
 def test_batch_usage_errors(tmp_path: Path, args: list[str], message: str) -> None:
     res = subprocess.run([*TREELOC, *args], capture_output=True, text=True, cwd=tmp_path)
     assert res.returncode == 2 and message in res.stderr
+
+
+def test_batch_takes_the_survey_options_of_one_survey(tmp_path: Path) -> None:
+    """--sensor-side (and the bag options) reach every survey of a batch, as for `treeloc map`:
+    a left-looking survey maps only with it (before: batch had no survey options at all)."""
+    from treeloc.simulate import Scenario, simulate, write_survey
+
+    left = write_survey(
+        tmp_path / "left",
+        simulate(Scenario.REPEAT, orchard_seed=3, seed=1, small=True, rate_hz=6.0, sensor_side=-1),
+    )
+    out = tmp_path / "out"
+    cmd = [*TREELOC, "batch", "map", str(left), "--workers", "1", "-q"]
+    res = subprocess.run(
+        [*cmd, "-o", str(out), "--sensor-side", "left"], capture_output=True, text=True, timeout=600
+    )
+    assert res.returncode == 0, res.stderr
+    assert int(_summary(out / "summary.csv")[0]["trees"]) > 10
+    assert (out / "left.gpkg").is_file()
+    right = subprocess.run([*cmd, "-o", str(tmp_path / "r")], capture_output=True, text=True)
+    assert right.returncode == 1
+    assert "--sensor-side left" in _summary(tmp_path / "r" / "summary.csv")[0]["error"]
+    bad = subprocess.run(
+        [*cmd, "-o", str(tmp_path / "x"), "--extrinsic", "1,2"], text=True, capture_output=True
+    )
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--extrinsic" in bad.stderr
+    assert not (tmp_path / "x").exists()

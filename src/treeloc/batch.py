@@ -106,12 +106,14 @@ def output_names(surveys: Sequence[Path]) -> list[str]:
 def _task(command: str, survey: str, output: str, options: dict[str, Any]) -> SurveyOutcome:
     """Run one survey (in a worker process). Never raises for a treeloc error: it is reported."""
     import treeloc.app as app
+    from treeloc.io.survey import SurveySource
 
     t0 = time.perf_counter()
     try:
+        source = SurveySource(Path(survey), **options.get("source", {}))
         if command == BatchCommand.MAP:
             res: Any = app.run_map(
-                Path(survey),
+                source,
                 Path(output),
                 overwrite=options["overwrite"],
                 config=options.get("config"),
@@ -120,7 +122,7 @@ def _task(command: str, survey: str, output: str, options: dict[str, Any]) -> Su
             trees = res.n_trees
         elif command == BatchCommand.LOCALISE:
             res = app.run_localise(
-                Path(survey),
+                source,
                 Path(options["map"]),
                 Path(output),
                 overwrite=options["overwrite"],

@@ -199,6 +199,10 @@ ExtrinsicOpt = Annotated[
 ]
 
 
+SURVEY_OPTIONS = ("scan_topic", "odom_topic", "extrinsic", "sensor_side")
+"""The :class:`treeloc.io.survey.SurveySource` fields a survey's options set (not its paths)."""
+
+
 def survey_source(
     survey: Path,
     trajectory: Path | None = None,
@@ -751,6 +755,10 @@ def batch_cmd(
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Replace existing outputs.")
     ] = False,
+    sensor_side: SideOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    extrinsic: ExtrinsicOpt = None,
     quiet: QuietOpt = False,
     json_out: JsonOpt = False,
     verbose: VerboseOpt = 0,
@@ -758,11 +766,17 @@ def batch_cmd(
 ) -> None:
     """Run map, localise or update on many surveys on a Dask cluster; one bad survey fails alone.
 
+    The survey options (--sensor-side, --scan-topic, --odom-topic, --extrinsic) apply to every
+    survey, as for one survey's command.
+
     Exit status 0 if every survey is ok, 1 if any failed, 2 if nothing ran.
     """
     try:
         from treeloc.batch import BatchCommand, run_batch
 
+        # every survey read as one survey's command reads it (a picklable dict for the workers)
+        one = survey_source(Path("."), None, sensor_side, scan_topic, odom_topic, extrinsic)
+        source = {k: getattr(one, k) for k in SURVEY_OPTIONS}
         result = run_batch(
             BatchCommand(command.value),
             surveys,
@@ -771,9 +785,15 @@ def batch_cmd(
             scheduler,
             workers,
             overwrite,
-            {"mode": mode, "direction": direction, "config": config, "overrides": overrides},
+            {
+                "mode": mode,
+                "direction": direction,
+                "config": config,
+                "overrides": overrides,
+                "source": source,
+            },
             _progress(),
-            _update_hook(),
+            _update_hook(source),
         )
     except TreelocError as exc:
         _fail(str(exc))
@@ -784,16 +804,19 @@ def batch_cmd(
     raise typer.Exit(result.exit_code)
 
 
-def _update_hook() -> Callable[[Path, Path, Path], int] | None:
-    """``batch update``'s per-survey step, where the inventory provides one."""
+def _update_hook(source: dict[str, Any]) -> Callable[[Path, Path, Path], int] | None:
+    """``batch update``'s per-survey step, where the inventory provides one; ``source``: the
+    survey options (:data:`SURVEY_OPTIONS`) every survey is read with."""
     import treeloc.app as app_mod
+    from treeloc.io.survey import SurveySource
 
     run_update = getattr(app_mod, "run_update", None)
     if run_update is None:
         return None
 
     def apply(map_path: Path, survey: Path, changes: Path) -> int:
-        return int(run_update(map_path, survey, changes=changes).n_trees)
+        src = SurveySource(Path(survey), **source)
+        return int(run_update(map_path, src, changes=changes).n_trees)
 
     return apply
 
