@@ -68,6 +68,23 @@ def test_spreadsheet_csv_with_bom_crlf_and_shuffled_columns(tmp_path: Path) -> N
     _same_trajectory(read_trajectory(tmp_path / "s.csv"), tr)
 
 
+def test_csv_with_extra_text_columns(tmp_path: Path) -> None:
+    """A GNSS/INS export's extra columns (a fix status, a speed) are not the pose's: text there
+    is fine; the pose's own columns must still be numbers."""
+    tr = _trajectory()
+    rows = _rows(np.column_stack([tr.time, tr.xyz, tr.rpy]))
+    body = ["fix,time,x,y,z,roll,pitch,yaw,speed"] + [f"RTK fixed,{r},1.5e0" for r in rows]
+    (tmp_path / "g.csv").write_text("\n".join(body) + "\n")
+    _same_trajectory(read_trajectory(tmp_path / "g.csv"), tr)
+    for lines, needle in (
+        (body[:2] + ["RTK," + rows[1]], "line 3 has 8 fields; the header has 9"),
+        (body[:2] + ["RTK,abc," + rows[1].split(",", 1)[1] + ",2"], "line 3, field 2: 'abc'"),
+    ):
+        (tmp_path / "b.csv").write_text("\n".join(lines) + "\n")
+        with pytest.raises(InputError, match=needle):
+            read_trajectory(tmp_path / "b.csv")
+
+
 def test_semicolon_csv(tmp_path: Path) -> None:
     tr = _trajectory()
     body = "\n".join(

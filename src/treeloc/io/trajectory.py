@@ -30,6 +30,7 @@ from treeloc.survey import Trajectory
 #: the columns :func:`write_trajectory` writes (the contract's Euler CSV)
 COLUMNS = ("time", "x", "y", "z", "roll", "pitch", "yaw")
 QUATERNION = ("qx", "qy", "qz", "qw")
+POSE_COLUMNS = (*COLUMNS, *QUATERNION)
 TUM_FIELDS = 8
 
 _NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^[+-]?(nan|inf)$", re.IGNORECASE)
@@ -99,8 +100,10 @@ def _loadtxt(
     skip_lines: int = 0,
     n_fields: int | None = None,
     fields_of: str = "the header",
+    usecols: list[int] | None = None,
 ) -> NDArray[np.float64]:
-    """The numbers of the lines ``body`` (the file from line ``skip_lines + 1`` on), as an array.
+    """The numbers of the lines ``body`` (the file from line ``skip_lines + 1`` on), as an array
+    (only the columns ``usecols``, when given: the others may hold anything).
 
     The lines are read as they are: joining them into one text for a StringIO (4 bytes a
     character) would hold several copies of a long trajectory at once.
@@ -111,13 +114,20 @@ def _loadtxt(
         with warnings.catch_warnings():  # comments alone are "no poses", said by the caller
             warnings.simplefilter("ignore", UserWarning)
             return np.loadtxt(
-                body, delimiter=delimiter, comments=comments, ndmin=2, dtype=np.float64
+                body,
+                delimiter=delimiter,
+                comments=comments,
+                ndmin=2,
+                dtype=np.float64,
+                usecols=usecols,
             )
     except ValueError:  # numpy's wording is about its own arguments: find the line instead
         if n_fields is None:
             first = next(line for line in body if line.strip())
             n_fields = len(first.strip().split(delimiter))
-        raise number_table_error(path, n_fields, skip_lines, delimiter, fields_of) from None
+        raise number_table_error(
+            path, n_fields, skip_lines, delimiter, fields_of, usecols
+        ) from None
 
 
 def trajectory_form(path: str | Path) -> str:
@@ -194,7 +204,16 @@ def _read_csv(path: Path, lines: list[str], first: int, origin: NDArray[np.float
             f"missing column(s) {', '.join(missing)} (need time,x,y and yaw, or time,x,y and "
             f"qx,qy,qz,qw; header: {','.join(header)})",
         )
-    data = _loadtxt(path, lines[first + 1 :], delim, None, first + 1, len(header))
+    body = lines[first + 1 :]
+    # only the pose's columns are read: others (a GNSS fix status, a comment) may be text
+    used = [i for i, h in enumerate(header) if h in POSE_COLUMNS]
+    if len(used) == len(header):
+        data = _loadtxt(path, body, delim, None, first + 1, len(header))
+    else:  # numpy does not check the other fields' count: every line must have the header's
+        data = _loadtxt(path, body, delim, None, first + 1, len(header), usecols=used)
+        if any(ln.count(delim) != len(header) - 1 for ln in body if ln.strip()):
+            raise number_table_error(path, len(header), first + 1, delim, usecols=used)
+        header = [header[i] for i in used]
     if data.size == 0:
         raise InputError(path, "needs at least two poses")
     if data.shape[1] != len(header):

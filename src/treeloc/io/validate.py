@@ -253,6 +253,7 @@ def number_table_error(
     skip_lines: int = 1,
     delimiter: str | None = ",",
     fields_of: str = "the header",
+    usecols: list[int] | None = None,
 ) -> InputError:
     """The first line of a table of numbers that cannot be read, as a message a user can act on.
 
@@ -265,6 +266,7 @@ def number_table_error(
     skip_lines : lines before the data (a header, comments).
     delimiter : the field separator; None: runs of white space.
     fields_of : what says how many fields a line has (for the message).
+    usecols : the (0-based) fields that must be numbers (default: all).
     """
     with path.open("r", encoding="utf-8-sig", errors="replace") as fh:
         for lineno, line in enumerate(fh, start=1):
@@ -278,6 +280,8 @@ def number_table_error(
                     path, f"line {lineno} has {len(fields)} fields; {fields_of} has {n_fields}"
                 )
             for k, f in enumerate(fields, start=1):
+                if usecols is not None and k - 1 not in usecols:
+                    continue
                 try:
                     float(f)
                 except ValueError:
