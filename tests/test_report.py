@@ -160,3 +160,30 @@ def test_plot_commands_on_a_converted_survey(orchard: dict[str, Path], tmp_path:
         app, ["plot", "row", str(orchard["gpkg"]), "--row", "999", "-o", str(tmp_path / "x.png")]
     )
     assert bad.exit_code == 2 and "no row pass 999" in bad.output
+
+
+def test_report_and_plot_points_take_the_survey_options(tmp_path: Path) -> None:
+    """--survey is read with the survey options of every command (-t, --sensor-side, bag
+    options): a left-looking survey's side views need --sensor-side left (before: no option)."""
+    from treeloc.simulate import Scenario, simulate, write_survey
+
+    left = write_survey(
+        tmp_path / "left",
+        simulate(Scenario.REPEAT, orchard_seed=3, seed=1, small=True, rate_hz=6.0, sensor_side=-1),
+    )
+    gpkg = tmp_path / "m.gpkg"
+    res = runner.invoke(app, ["map", str(left), "-o", str(gpkg), "--sensor-side", "left", "-q"])
+    assert res.exit_code == 0, res.output
+    pages = {}
+    for name, extra in (("plain", []), ("left", ["--survey", str(left), "--sensor-side", "left"])):
+        pages[name] = tmp_path / f"{name}.html"
+        res = runner.invoke(app, ["report", str(gpkg), "-o", str(pages[name]), "-q", *extra])
+        assert res.exit_code == 0, res.output
+    n_plain, n_left = (p.read_text().count("<figure>") for p in pages.values())
+    assert n_left >= n_plain + 2  # a side view of each of the two passes
+    png = tmp_path / "side.png"
+    res = runner.invoke(
+        app, ["plot", "points", str(left), "--row", "0", "--sensor-side", "left", "-o", str(png)]
+    )
+    assert res.exit_code == 0, res.output
+    assert png.stat().st_size > 1000

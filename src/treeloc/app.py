@@ -650,7 +650,7 @@ def run_report(
     map_path: Path,
     output: Path,
     matches: Path | None = None,
-    survey: Path | None = None,
+    survey: Path | SurveySource | None = None,
     overwrite: bool = False,
     progress: Progress = None,
 ) -> str:
@@ -681,7 +681,7 @@ def run_report(
 
 def run_plot(
     what: str,
-    source: Path,
+    source: Path | SurveySource,
     output: Path,
     row: int | None = None,
     map_path: Path | None = None,
@@ -693,8 +693,9 @@ def run_plot(
     from treeloc.io.mapfile import read_map
 
     check_output(output, overwrite)
+    path = source if isinstance(source, Path) else source.path  # a survey's options: points
     if what == "row":
-        tree_map = read_map(source)
+        tree_map = read_map(path)
         if row is None:
             raise InputError("--row", "give the row pass to plot (see `treeloc export --rows`)")
         fig = viz.row_figure(tree_map, row)
@@ -715,7 +716,7 @@ def run_plot(
     elif what == "matches":
         if map_path is None:
             raise InputError("-m", "plot matches needs the map: -m MAP.gpkg")
-        fig = viz.matches_figure(read_map(map_path), viz.read_matches(source))
+        fig = viz.matches_figure(read_map(map_path), viz.read_matches(path))
     else:
         raise InputError(what, "unknown plot (row, points, matches)")
     viz.save(fig, output)

@@ -841,16 +841,24 @@ def report_cmd(
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Replace an existing report.")
     ] = False,
+    trajectory: TrajOpt = None,
+    sensor_side: SideOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    extrinsic: ExtrinsicOpt = None,
     quiet: QuietOpt = False,
     verbose: VerboseOpt = 0,
     debug: DebugOpt = False,
 ) -> None:
     """Write one self-contained HTML page: plan view, each pass's profile and segmentation,
-    matches."""
+    matches. The survey options (-t, --sensor-side, ...) say how to read --survey."""
     try:
         from treeloc.app import run_report
 
-        summary = run_report(map_path, output, matches, survey, overwrite, _progress())
+        src = None
+        if survey is not None:
+            src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
+        summary = run_report(map_path, output, matches, src, overwrite, _progress())
     except TreelocError as exc:
         _fail(str(exc))
     if not _cli_log.state.quiet:
@@ -870,7 +878,7 @@ PlotOut = Annotated[Path, typer.Option("-o", "--output", help="Figure to write (
 
 def _plot(
     what: str,
-    source: Path,
+    source: Path | SurveySource,
     output: Path,
     row: int | None,
     map_path: Path | None,
@@ -916,12 +924,20 @@ def plot_points_cmd(
     map_path: Annotated[
         Path | None, typer.Option("-m", "--map", help="Segment as this map was (its config).")
     ] = None,
+    sensor_side: SideOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    extrinsic: ExtrinsicOpt = None,
     quiet: QuietOpt = False,
     verbose: VerboseOpt = 0,
     debug: DebugOpt = False,
 ) -> None:
     """A row pass's points coloured by segment (as Fig. 5)."""
-    _plot("points", survey, output, row, map_path, trajectory)
+    try:
+        src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
+    except TreelocError as exc:
+        _fail(str(exc))
+    _plot("points", src, output, row, map_path)
 
 
 @_command(
