@@ -277,3 +277,35 @@ def test_ctrl_c_in_the_real_command(tmp_path: Path) -> None:
     assert proc.returncode == 130, proc.stderr
     assert proc.stderr.strip() == "treeloc: interrupted, nothing written"
     assert list(tmp_path.iterdir()) == []
+
+
+def test_export_history_and_report_write_their_run_json(
+    orchard: dict[str, Path], tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """Contract: the provenance of an output FILE goes to FILE.run.json, written with FILE (all
+    or none), none for stdout. Before, only localise and update wrote one."""
+    import json
+
+    gpkg = str(orchard["gpkg"])
+    outs = {n: tmp_path / n for n in ("t.csv", "r.csv", "p.csv", "h.csv", "page.html")}
+    export = ["export", gpkg, "--trees", str(outs["t.csv"]), "--rows", str(outs["r.csv"])]
+    assert main([*export, "--plants", str(outs["p.csv"]), "-q"]) == 0
+    assert main(["history", gpkg, "-o", str(outs["h.csv"]), "-q"]) == 0
+    assert main(["report", gpkg, "-o", str(outs["page.html"]), "-q"]) == 0
+    for name, path in outs.items():
+        record = json.loads(path.with_name(name + ".run.json").read_text())
+        assert record["output"] == str(path) and record["inputs"][0]["path"] == gpkg
+        assert record["command"] in ("export", "history", "report")
+    # a stale run.json is an existing output: nothing is written, the CSV included
+    outs["t.csv"].unlink()
+    assert main(export[:4]) == 2
+    assert not outs["t.csv"].exists()
+    # stdout gets none
+    cwd = os.getcwd()
+    os.chdir(tmp_path / "..")
+    try:
+        assert main(["history", gpkg, "-o", "-", "-q"]) == 0
+    finally:
+        os.chdir(cwd)
+    assert not list(tmp_path.parent.glob("-*"))
+    capfd.readouterr()

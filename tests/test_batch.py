@@ -190,7 +190,7 @@ def test_batch_takes_the_survey_options_of_one_survey(tmp_path: Path) -> None:
     )
     assert res.returncode == 0, res.stderr
     assert int(_summary(out / "summary.csv")[0]["trees"]) > 10
-    assert (out / "left.gpkg").is_file()
+    assert (out / "left.gpkg").is_file() and (out / "summary.csv.run.json").is_file()
     right = subprocess.run([*cmd, "-o", str(tmp_path / "r")], capture_output=True, text=True)
     assert right.returncode == 1
     assert "--sensor-side left" in _summary(tmp_path / "r" / "summary.csv")[0]["error"]

@@ -628,15 +628,17 @@ def run_history(
     map_path: Path, output: Path, plant: int | None = None, overwrite: bool = False
 ) -> HistorySummary:
     """``treeloc history``: the map's history (or one plant's) as HISTORY.csv (``-``: stdout)."""
-    from treeloc.io.export import STDOUT, export_history
+    from treeloc.io.export import HISTORY_COLUMNS, STDOUT, csv_text
     from treeloc.io.mapfile import read_history
+    from treeloc.io.provenance import run_record, with_provenance
 
     to_stdout = str(output) == STDOUT
-    if not to_stdout:
-        check_output(output, overwrite)
+    with_run_json(output, overwrite)  # HISTORY.csv and its run.json, before reading the map
     log.info("reading the history of %s", map_path)
     h = read_history(map_path, plant)
-    export_history(output, h, overwrite=overwrite)
+    text = csv_text(HISTORY_COLUMNS, {c: h.column(c) for c in HISTORY_COLUMNS})
+    record = run_record("history", inputs=[map_path], plant=plant)
+    write_all(with_provenance([(output, text)], record, overwrite), overwrite)
     return HistorySummary(
         None if to_stdout else output,
         len(h),
@@ -655,12 +657,12 @@ def run_report(
     progress: Progress = None,
 ) -> str:
     """``treeloc report``: one self-contained HTML page of a map (and matches, survey)."""
-    from treeloc.io.atomic import write_text
     from treeloc.io.mapfile import read_map
+    from treeloc.io.provenance import run_record, with_provenance
     from treeloc.report import build_report
     from treeloc.viz import read_matches
 
-    check_output(output, overwrite)
+    with_run_json(output, overwrite)  # REPORT.html and its run.json, before any work
     tree_map = read_map(map_path)
     m = read_matches(matches) if matches is not None else None
     result = None
@@ -675,7 +677,11 @@ def run_report(
     h = read_history(map_path)
     history = {c: h.column(c) for c in ("plant_id", "survey_id", "height")}
     page = build_report(tree_map, m, result, history, title=f"treeloc report: {map_path.name}")
-    write_text(output, page, overwrite=overwrite)
+    inputs: list[str | Path] = [map_path, *([matches] if matches is not None else [])]
+    if result is not None:
+        inputs.extend(result.survey.sources)
+    record = run_record("report", inputs=inputs)
+    write_all(with_provenance([(output, page)], record, overwrite), overwrite)
     return f"{output}: report of {map_path} ({len(page) / 1e6:.1f} MB)"
 
 

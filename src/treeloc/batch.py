@@ -162,15 +162,18 @@ def _client(scheduler: str | None, workers: int) -> Any:
     return Client(cluster), cluster
 
 
-def _write_summary(path: Path, outcomes: list[SurveyOutcome], overwrite: bool) -> None:
-    from treeloc.io.atomic import write_text
+def _write_summary(
+    path: Path, outcomes: list[SurveyOutcome], overwrite: bool, record: dict[str, Any]
+) -> None:
+    from treeloc.io.atomic import write_all
+    from treeloc.io.provenance import with_provenance
 
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["survey", "status", "seconds", "trees", "error"])
     for o in outcomes:
         w.writerow([o.survey, o.status, f"{o.seconds:.3f}", o.trees, o.error])
-    write_text(path, buf.getvalue(), overwrite=overwrite)
+    write_all(with_provenance([(path, buf.getvalue())], record, overwrite), overwrite)
 
 
 def run_batch(
@@ -190,7 +193,8 @@ def run_batch(
     ``apply_update(map_path, survey, changes_csv) -> n_trees`` applies one survey to the map for
     ``batch update`` (called in command-line order in this process).
     """
-    from treeloc.io.atomic import check_output
+    from treeloc.io.atomic import check_output, run_json_path
+    from treeloc.io.provenance import run_record
 
     command = BatchCommand(command)
     t0 = time.perf_counter()
@@ -209,7 +213,7 @@ def run_batch(
     targets = [outdir / (n + SUFFIX[command]) for n in names]
     summary = outdir / "summary.csv"
     if outdir.is_dir():
-        for t in [*targets, summary]:
+        for t in [*targets, summary, run_json_path(summary)]:
             check_output(t, overwrite)  # fail before any work
     outdir.mkdir(exist_ok=True)
     opts = dict(options or {})
@@ -255,7 +259,13 @@ def run_batch(
             if cluster is not None:
                 cluster.close()
     log.info("writing %s", summary)
-    _write_summary(summary, outcomes, overwrite)
+    record = run_record(  # the surveys by path: each output's own run.json has checksums
+        f"batch {command.value}",
+        surveys=[str(s) for s in surveys],
+        map=None if map_path is None else str(map_path),
+        options={k: v for k, v in opts.items() if k != "map"},
+    )
+    _write_summary(summary, outcomes, overwrite, record)
     return BatchResult(outcomes, summary, time.perf_counter() - t0)
 
 

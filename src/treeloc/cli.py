@@ -303,9 +303,10 @@ def export_cmd(
     if trees is None and rows is None and plants is None:
         _fail("nothing to export: give --trees, --rows and/or --plants")
     try:
-        from treeloc.io.atomic import check_output, write_all
+        from treeloc.io.atomic import with_run_json, write_all
         from treeloc.io.export import plants_csv, rows_csv, trees_csv
         from treeloc.io.mapfile import read_map
+        from treeloc.io.provenance import run_record, with_provenance
 
         wanted = [
             (p, f)
@@ -313,9 +314,10 @@ def export_cmd(
             if p is not None
         ]
         for p, _ in wanted:
-            check_output(p, overwrite, stream=True)  # every output, before reading the map
+            with_run_json(p, overwrite)  # every output and its run.json, before reading the map
         m = read_map(map_path, history=False)
-        write_all([(p, f(m)) for p, f in wanted], overwrite)
+        record = run_record("export", inputs=[map_path])
+        write_all(with_provenance([(p, f(m)) for p, f in wanted], record, overwrite), overwrite)
     except TreelocError as exc:
         _fail(str(exc))
 

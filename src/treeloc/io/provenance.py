@@ -9,13 +9,13 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from treeloc import __version__
 
-__all__ = ["file_checksum", "run_record"]
+__all__ = ["file_checksum", "run_record", "with_provenance"]
 
 
 def file_checksum(path: str | Path) -> str:
@@ -68,3 +68,25 @@ def run_record(
         record["seeds"] = dict(seeds)
     record.update(extra)
     return json.loads(json.dumps(record, default=str))
+
+
+def with_provenance(
+    outputs: Sequence[tuple[str | Path, str | bytes]],
+    record: Mapping[str, Any],
+    overwrite: bool = False,
+) -> list[tuple[Path, str | bytes]]:
+    """Each ``(FILE, content)`` followed by ``(FILE.run.json, record)``, for
+    :func:`treeloc.io.atomic.write_all` (all or none); an output streamed to stdout, a device or
+    a pipe gets none. Every path is checked (an existing one needs ``overwrite``).
+
+    ``record``: :func:`run_record`'s; each run.json also names its own ``output``.
+    """
+    from treeloc.io.atomic import with_run_json
+
+    out: list[tuple[Path, str | bytes]] = []
+    for target, content in outputs:
+        paths = with_run_json(target, overwrite)
+        out.append((paths[0], content))
+        if len(paths) == 2:
+            out.append((paths[1], json.dumps({**record, "output": str(target)}, indent=1)))
+    return out
