@@ -85,6 +85,19 @@ def test_csv_with_extra_text_columns(tmp_path: Path) -> None:
             read_trajectory(tmp_path / "b.csv")
 
 
+def test_csv_with_quoted_numbers(tmp_path: Path) -> None:
+    """Some exports quote every field, numbers too."""
+    tr = _trajectory()
+    rows = _rows(np.column_stack([tr.time, tr.xyz, tr.rpy]))
+    quoted = [",".join(f'"{v}"' for v in r.split(",")) for r in rows]
+    (tmp_path / "q.csv").write_text("\n".join(['"time","x","y","z","roll","pitch","yaw"', *quoted]))
+    _same_trajectory(read_trajectory(tmp_path / "q.csv"), tr)
+    bad = quoted[:1] + ['"1.0","2.0","abc","0","0","0","0"']
+    (tmp_path / "b.csv").write_text("\n".join(["time,x,y,z,roll,pitch,yaw", *bad]))
+    with pytest.raises(InputError, match="line 3, field 3"):
+        read_trajectory(tmp_path / "b.csv")
+
+
 def test_semicolon_csv(tmp_path: Path) -> None:
     tr = _trajectory()
     body = "\n".join(

@@ -120,6 +120,7 @@ def _loadtxt(
                 ndmin=2,
                 dtype=np.float64,
                 usecols=usecols,
+                quotechar='"' if delimiter is not None else None,  # "1.5": a spreadsheet's
             )
     except ValueError:  # numpy's wording is about its own arguments: find the line instead
         if n_fields is None:

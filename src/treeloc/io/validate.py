@@ -283,7 +283,7 @@ def number_table_error(
                 if usecols is not None and k - 1 not in usecols:
                     continue
                 try:
-                    float(f)
+                    float(f.strip().strip('"'))  # a quoted number is a number
                 except ValueError:
                     what = repr(f.strip()) if f.strip() else "an empty field"
                     return InputError(path, f"line {lineno}, field {k}: {what} is not a number")
