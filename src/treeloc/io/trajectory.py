@@ -64,11 +64,15 @@ def _is_number(token: str) -> bool:
     return bool(_NUMBER.match(token))
 
 
-def _text(path: Path) -> str:
+def _bytes(path: Path) -> bytes:
     try:
-        raw = path.read_bytes()
+        return path.read_bytes()
     except OSError as exc:
         raise InputError(path, f"cannot read ({exc.strerror})") from None
+
+
+def _text(path: Path, raw: bytes | None = None) -> str:
+    raw = _bytes(path) if raw is None else raw
     try:
         text = raw.decode("utf-8-sig")  # drops a spreadsheet's byte-order mark
     except UnicodeDecodeError:
@@ -120,6 +124,57 @@ def _loadtxt(
         raise number_table_error(path, n_fields, skip_lines, delimiter, fields_of) from None
 
 
+def _fast_table(
+    body: bytes, offset: int, delimiter: str, n_fields: int
+) -> NDArray[np.float64] | None:
+    """The numbers of a plain table, ``body[offset:]``, parsed from its bytes; None if it is not
+    plain (blank lines, white space, comments, quotes, ``nan``, ragged lines...).
+
+    The same numbers as :func:`_loadtxt` (both correctly rounded), several times faster: a
+    numba kernel (:func:`treeloc.io._table_kernels.parse_table`) that hands the few numbers it
+    cannot prove back to ``float()``. Whatever it does not accept goes to :func:`_loadtxt`,
+    which reads it or says which line is wrong.
+    """
+    from treeloc.io._table_kernels import OK, parse_table
+
+    buf = np.frombuffer(body, dtype=np.uint8, offset=offset)
+    status, values, todo = parse_table(buf, ord(delimiter), n_fields)
+    if status != OK:
+        return None
+    flat = values.reshape(-1)
+    for k, a, b in todo.tolist():
+        flat[k] = float(body[offset + a : offset + b])
+    return values  # type: ignore[no-any-return]
+
+
+def _fast_csv(path: Path, raw: bytes, origin: NDArray[np.float64]) -> Trajectory | None:
+    """A CSV trajectory whose header is its first line and whose rows are plain numbers, read
+    without decoding the file into text (:func:`_fast_table`); None for any other file (which
+    :func:`read_trajectory`'s careful path reads, or rejects with its one-line error)."""
+    if raw.startswith(b"\xef\xbb\xbf"):  # a spreadsheet's UTF-8 byte-order mark
+        raw = raw[3:]
+    if b"\r" in raw:
+        raw = raw.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
+    end = raw.find(b"\n")
+    if end < 0:
+        return None
+    try:
+        first = raw[:end].decode("ascii")
+    except UnicodeDecodeError:
+        return None
+    tokens = first.replace(",", " ").split()
+    if not tokens or first.lstrip().startswith("#") or all(_is_number(t) for t in tokens):
+        return None  # blank or a comment first, or a TUM file
+    try:
+        header, has_quat = _csv_header(path, first)
+    except InputError:
+        return None  # the careful path says what is wrong, in its own order
+    data = _fast_table(raw, end + 1, _delimiter(first), len(header))
+    if data is None:
+        return None
+    return _csv_trajectory(path, header, has_quat, data, origin)
+
+
 def trajectory_form(path: str | Path) -> str:
     """Which accepted form a trajectory file is in (``TUM``, ``CSV (yaw)``,
     ``CSV (qx,qy,qz,qw)``)."""
@@ -156,7 +211,12 @@ def read_trajectory(path: str | Path, origin: NDArray[np.float64] | None = None)
     if not path.is_file():
         raise InputError(path, "is a folder, not a file" if path.is_dir() else "no such file")
     origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
-    lines = _text(path).split("\n")
+    raw = _bytes(path)
+    fast = _fast_csv(path, raw, origin)
+    if fast is not None:
+        return fast
+    lines = _text(path, raw).split("\n")
+    del raw
     first = _first_data_line(lines)
     if first is None:
         raise InputError(path, "is empty")
@@ -178,8 +238,21 @@ def read_trajectory(path: str | Path, origin: NDArray[np.float64] | None = None)
 
 
 def _read_csv(path: Path, lines: list[str], first: int, origin: NDArray[np.float64]) -> Trajectory:
+    header, has_quat = _csv_header(path, lines[first])
     delim = _delimiter(lines[first])
-    header = [h.strip().strip('"').strip("'").strip().lower() for h in lines[first].split(delim)]
+    data = _loadtxt(path, lines[first + 1 :], delim, None, first + 1, len(header))
+    if data.size == 0:
+        raise InputError(path, "needs at least two poses")
+    if data.shape[1] != len(header):
+        raise InputError(path, f"rows have {data.shape[1]} fields, header has {len(header)}")
+    return _csv_trajectory(path, header, has_quat, data, origin)
+
+
+def _csv_header(path: Path, line: str) -> tuple[list[str], bool]:
+    """A CSV header line's column names (lower case) and whether it holds a quaternion; checked
+    (no name twice; time,x,y and yaw or qx,qy,qz,qw present)."""
+    delim = _delimiter(line)
+    header = [h.strip().strip('"').strip("'").strip().lower() for h in line.split(delim)]
     dup = sorted({h for h in header if h and header.count(h) > 1})
     if dup:
         raise InputError(path, f"column(s) {', '.join(dup)} appear twice in the header")
@@ -194,11 +267,17 @@ def _read_csv(path: Path, lines: list[str], first: int, origin: NDArray[np.float
             f"missing column(s) {', '.join(missing)} (need time,x,y and yaw, or time,x,y and "
             f"qx,qy,qz,qw; header: {','.join(header)})",
         )
-    data = _loadtxt(path, lines[first + 1 :], delim, None, first + 1, len(header))
-    if data.size == 0:
-        raise InputError(path, "needs at least two poses")
-    if data.shape[1] != len(header):
-        raise InputError(path, f"rows have {data.shape[1]} fields, header has {len(header)}")
+    return header, has_quat
+
+
+def _csv_trajectory(
+    path: Path,
+    header: list[str],
+    has_quat: bool,
+    data: NDArray[np.float64],
+    origin: NDArray[np.float64],
+) -> Trajectory:
+    """The trajectory of a CSV's (M, len(header)) numbers."""
 
     def col(name: str) -> NDArray[np.float64]:
         return data[:, header.index(name)] if name in header else np.zeros(data.shape[0])
