@@ -41,7 +41,7 @@ def path_table(
     return table
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _can_stop(
     a: float, b: float, c: float, s: float, inv_c: float, inv_s: float, best: float
 ) -> bool:
@@ -74,7 +74,7 @@ def _can_stop(
     return True
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _segment(x: float, path: NDArray[np.float64], j: int) -> int:
     """Index ``j`` with ``s[j] <= x < s[j+1]`` (clamped to ``[0, P-2]``), walking from a hint."""
     last = path.shape[0] - 2
@@ -89,7 +89,7 @@ def _segment(x: float, path: NDArray[np.float64], j: int) -> int:
     return j
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _interp(x: float, path: NDArray[np.float64], k: int, j: int) -> float:
     """``np.interp(x, s, column k)`` on segment ``j`` (from :func:`_segment`), clamped."""
     if x <= path[0, S]:
@@ -99,7 +99,7 @@ def _interp(x: float, path: NDArray[np.float64], k: int, j: int) -> float:
     return path[j, k + SLOPE] * (x - path[j, S]) + path[j, k]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _project_one(
     qx: float,
     qy: float,
