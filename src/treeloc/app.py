@@ -138,20 +138,24 @@ def run_map(
     overrides: list[str] | None = None,
 ) -> MapSummary:
     """``treeloc map``: survey -> GeoPackage map."""
-    from treeloc.io.mapfile import write_map
-    from treeloc.io.provenance import run_record
     from treeloc.io.stream import open_stream
-    from treeloc.io.validate import no_trees_error
-    from treeloc.pipeline import map_survey_stream
-    from treeloc.treemap import TreeMap
 
     check_output(output, overwrite)  # fail before the long work, not after it
     crs = check_crs(crs)
     cfg = load_config(config, overrides)
     t0 = time.perf_counter()
     log.info("reading survey %s", getattr(survey, "path", survey))
+    # Opened first: a LAZ file's points are decoded in a thread from here on, while the
+    # trajectory is read and the pipeline's modules are imported.
+    stream = open_stream(survey, trajectory, sensor_side)
+    from treeloc.io.mapfile import write_map
+    from treeloc.io.provenance import run_record
+    from treeloc.io.validate import no_trees_error
+    from treeloc.pipeline import map_survey_stream
+    from treeloc.treemap import TreeMap
+
     # Streamed: each row pass is mapped once its points are read (memory bounded by a pass).
-    result = map_survey_stream(open_stream(survey, trajectory, sensor_side), cfg, progress)
+    result = map_survey_stream(stream, cfg, progress)
     s = result.survey
     t_read = result.timings["read"]
     _log_survey(s, t_read, result.n_points)

@@ -6,8 +6,11 @@ LAS stores scaled integers, so ``X * scale + (offset - origin)`` is exact to the
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import queue
+import threading
+from collections.abc import Generator, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -101,6 +104,160 @@ def read_points(
     return xyz, _times(path, las.points, time_name), origin
 
 
+#: chunks of :data:`CHUNK_POINTS` points a :class:`LazDecoder` decodes ahead of their use (its
+#: thread waits once that many are ready: at most ~4 x 60 MB of LAZ records at a time)
+DECODE_AHEAD_CHUNKS = 4
+
+
+def _selection(header):  # type: ignore[no-untyped-def]
+    """What a LAZ file's reader decompresses: coordinates and time (layered formats 6-10)."""
+    import laspy
+
+    sel = laspy.DecompressionSelection
+    selection = sel.XY_RETURNS_CHANNEL | sel.Z | sel.GPS_TIME
+    if _time_name(Path(), header) in header.point_format.extra_dimension_names:
+        selection |= sel.ALL_EXTRA_BYTES
+    return selection
+
+
+class LazDecoder:
+    """A LAZ file's point records, decoded in a thread of their own, chunk by chunk, ahead of use.
+
+    lazrs releases the GIL while it decodes LAZ chunks held in memory
+    (``lazrs.decompress_points_with_chunk_table``, itself parallel over the LAZ chunks), so the
+    decoding runs while the thread that made the decoder goes on: importing, reading the
+    trajectory, processing the passes already read. The records are those of laspy's chunk
+    iterator (the same decompression selection, the same chunk boundaries: ``chunk_points``
+    points each, the last one the rest); a decoding error comes out, in its place, as the
+    exception raised by the iteration.
+
+    Construct with :meth:`start`, which gives None for a file it cannot read this way (not LAZ,
+    no usable chunk table, a damaged header): :class:`LasChunks` then reads it with laspy, and
+    reports any problem as before. Iterate once; :meth:`close` stops the thread early.
+    """
+
+    def __init__(self, path: Path, header: Any, chunk_points: int) -> None:
+        import lazrs
+        from laspy.point.record import PackedPointRecord, ScaleAwarePointRecord
+
+        self.path = Path(path)
+        self.chunk_points = int(chunk_points)
+        self.n_points = int(header.point_count)
+        self._header = header
+        self._records = (PackedPointRecord, ScaleAwarePointRecord)
+        self._decompress = lazrs.decompress_points_with_chunk_table
+        vlr = header.vlrs[header.vlrs.index("LasZipVlr")]
+        self._vlr_data = vlr.record_data
+        laz = lazrs.LazVlr(vlr.record_data)
+        self._item = int(laz.item_size())
+        if self._item != header.point_format.size or self.n_points <= 0:
+            raise ValueError("LAZ items do not match the point format")
+        with self.path.open("rb") as fh:
+            fh.seek(int(header.offset_to_point_data))
+            table = [(int(c), int(b)) for c, b in lazrs.read_chunk_table(fh, laz)]
+            self._start = fh.tell()
+        if not table:
+            raise ValueError("no LAZ chunk")
+        if not laz.uses_variable_size_chunks():  # a fixed size: the last chunk holds the rest
+            table[-1] = (self.n_points - sum(c for c, _ in table[:-1]), table[-1][1])
+        if any(c <= 0 or b <= 0 for c, b in table) or sum(c for c, _ in table) != self.n_points:
+            raise ValueError("the LAZ chunk table does not add up to the header's points")
+        self._table = table
+        self._selection = _selection(header).to_lazrs()
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=DECODE_AHEAD_CHUNKS)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="treeloc-laz", daemon=True)
+        self._thread.start()
+
+    @classmethod
+    def start(cls, path: str | Path, chunk_points: int = CHUNK_POINTS) -> LazDecoder | None:
+        """A decoder of ``path`` at work, or None if it cannot read it (never raises)."""
+        path = Path(path)
+        if path.suffix.lower() != ".laz":
+            return None
+        try:
+            import laspy
+
+            with laspy.open(path) as reader:
+                header = reader.header
+            if not header.are_points_compressed:
+                return None
+            return cls(path, header, chunk_points)
+        except Exception:  # noqa: BLE001  (LasChunks reads it with laspy and says what is wrong)
+            return None
+
+    def __len__(self) -> int:
+        return -(-self.n_points // self.chunk_points)
+
+    def _put(self, item: Any) -> bool:
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _run(self) -> None:
+        item = self._item
+        try:
+            with self.path.open("rb") as fh:
+                fh.seek(self._start)
+                pending = np.empty(0, np.uint8)  # decoded records past the last chunk handed on
+                i = 0  # next LAZ chunk
+                for k in range(len(self)):
+                    need = min(self.chunk_points, self.n_points - k * self.chunk_points)
+                    got, j = pending.size // item, i
+                    while got < need:
+                        got += self._table[j][0]
+                        j += 1
+                    compressed = bytearray(sum(b for _, b in self._table[i:j]))
+                    if fh.readinto(compressed) != len(compressed):
+                        raise EOFError("the compressed point data ends early")
+                    buf = np.empty(got * item, np.uint8)
+                    buf[: pending.size] = pending
+                    if j > i:
+                        self._decompress(
+                            compressed,
+                            self._vlr_data,
+                            buf[pending.size :],
+                            self._table[i:j],
+                            self._selection,
+                        )
+                    del compressed
+                    pending = buf[need * item :].copy()
+                    i = j
+                    if not self._put(buf[: need * item]):
+                        return
+        except Exception as exc:  # noqa: BLE001  (raised by the iteration, in its place)
+            self._put(exc)
+
+    def __iter__(self) -> Iterator[Any]:
+        """The chunks' point records (laspy ``ScaleAwarePointRecord``), in file order."""
+        packed, scale_aware = self._records
+        fmt = self._header.point_format
+        try:
+            for _ in range(len(self)):
+                got = self._queue.get()
+                if isinstance(got, BaseException):
+                    raise got
+                r = packed.from_buffer(got, fmt)
+                yield scale_aware(
+                    r.array, r.point_format, self._header.scales, self._header.offsets
+                )
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Stop the thread (at its next chunk) and drop what it decoded."""
+        self._stop.set()
+        try:
+            while True:
+                self._queue.get_nowait()
+        except queue.Empty:
+            pass
+
+
 class LasChunks:
     """A LAS/LAZ file read in chunks of points: the same numbers as :func:`read_points`, in
     file order, with at most ``chunk_points`` points decoded at a time.
@@ -127,10 +284,10 @@ class LasChunks:
         path: str | Path,
         origin: NDArray[np.float64] | None = None,
         chunk_points: int = CHUNK_POINTS,
+        decoder: LazDecoder | None = None,
     ) -> None:
-        import laspy
-
         self.path = Path(path)
+        self._decoder = decoder
         if not self.path.is_file():
             raise InputError(
                 self.path, "is a folder, not a file" if self.path.is_dir() else "no such file"
@@ -148,22 +305,35 @@ class LasChunks:
             self.offsets.copy() if origin is None else np.asarray(origin, dtype=np.float64)
         )
         self.chunk_points = int(chunk_points)
-        sel = laspy.DecompressionSelection
-        self._selection = sel.XY_RETURNS_CHANNEL | sel.Z | sel.GPS_TIME
-        if self.time_name in header.point_format.extra_dimension_names:
-            self._selection |= sel.ALL_EXTRA_BYTES
+        self._selection = _selection(header)
 
     def __len__(self) -> int:
         """Number of chunks."""
         return -(-self.n_points // self.chunk_points)
 
-    def __iter__(self) -> Iterator[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+    def _point_chunks(self) -> Generator[Any, None, None]:
+        """The point records chunk by chunk: from a :class:`LazDecoder` (the one given on
+        construction, on the first iteration) where it can, else laspy's chunk iterator."""
+        decoder, self._decoder = self._decoder, None
+        if decoder is not None and decoder.chunk_points != self.chunk_points:
+            decoder.close()
+            decoder = None
+        decoder = decoder or LazDecoder.start(self.path, self.chunk_points)
+        if decoder is not None:
+            yield from decoder
+            return
         import laspy
 
-        try:
-            reader = laspy.open(self.path, decompression_selection=self._selection)
-        except Exception as exc:  # noqa: BLE001  (checked on construction; changed since?)
-            raise las_decode_error(self.path, self._header, exc) from None
+        with laspy.open(self.path, decompression_selection=self._selection) as reader:
+            yield from reader.chunk_iterator(self.chunk_points)
+
+    def close(self) -> None:
+        """Stop a decoder given on construction that no iteration has used."""
+        if self._decoder is not None:
+            self._decoder.close()
+            self._decoder = None
+
+    def __iter__(self) -> Iterator[tuple[NDArray[np.float64], NDArray[np.float64]]]:
         from treeloc.io._las_kernels import scaled_coordinates
 
         shift = self.offsets - self.origin
@@ -172,8 +342,8 @@ class LasChunks:
         n_read = 0
         finite = True  # coordinates so far
         bad_time = False
-        with reader:
-            chunks = reader.chunk_iterator(self.chunk_points)
+        chunks = self._point_chunks()
+        try:
             while n_read < self.n_points:
                 try:
                     points = next(chunks)
@@ -194,6 +364,8 @@ class LasChunks:
                 bad_time = bad_time or not bool(np.all(np.isfinite(gps_time)))
                 if finite and not bad_time and _plausible(lo, hi):
                     yield xyz, gps_time
+        finally:
+            chunks.close()
         if n_read < self.n_points:
             raise las_decode_error(self.path, self._header, None)
         # The errors of read_points, in its order.

@@ -60,18 +60,26 @@ class FileStream:
     """
 
     def __init__(self, src: SurveySource, chunk_points: int | None = None) -> None:
-        from treeloc.io.las import CHUNK_POINTS, LasChunks
+        from treeloc.io.las import CHUNK_POINTS, LasChunks, LazDecoder
 
         self.points_path, self.traj_path = resolve_survey(src.path, src.trajectory)
-        self.trajectory, self.origin = survey_trajectory(self.traj_path)
-        self.sensor_side = 1 if src.sensor_side is None else src.sensor_side
-        self.sources = (str(self.points_path), str(self.traj_path))
         self.chunk_points = chunk_points or CHUNK_POINTS
-        self._las: LasChunks | None = None
-        self.n_chunks: int | None = None
-        if self.points_path.suffix.lower() in (".las", ".laz"):
-            self._las = LasChunks(self.points_path, self.origin, self.chunk_points)
-            self.n_chunks = len(self._las)
+        # A LAZ file's points are decoded from now on, in a thread, while the trajectory is
+        # read and the caller imports what it needs (problems are reported as before, below).
+        decoder = LazDecoder.start(self.points_path, self.chunk_points)
+        try:
+            self.trajectory, self.origin = survey_trajectory(self.traj_path)
+            self.sensor_side = 1 if src.sensor_side is None else src.sensor_side
+            self.sources = (str(self.points_path), str(self.traj_path))
+            self._las: LasChunks | None = None
+            self.n_chunks: int | None = None
+            if self.points_path.suffix.lower() in (".las", ".laz"):
+                self._las = LasChunks(self.points_path, self.origin, self.chunk_points, decoder)
+                self.n_chunks = len(self._las)
+        except BaseException:
+            if decoder is not None:
+                decoder.close()
+            raise
 
     def _raw(self) -> Iterator[Chunk]:
         if self._las is not None:

@@ -1,0 +1,96 @@
+"""The LAZ decoding thread (:class:`treeloc.io.las.LazDecoder`): the records of laspy's chunk
+iterator, chunk for chunk; files it cannot read are left to laspy; it stops when told."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+
+from treeloc.errors import InputError
+from treeloc.io.las import LasChunks, LazDecoder, write_points
+
+SEED = 7
+N = 123_457  # three LAZ chunks of 50,000 points, the last one short
+
+
+@pytest.fixture(scope="module")
+def laz(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    rng = np.random.default_rng(SEED)
+    path = tmp_path_factory.mktemp("laz") / "points.laz"
+    xyz = rng.uniform(-50, 50, size=(N, 3))
+    write_points(path, xyz, np.sort(rng.uniform(100.0, 200.0, N)), origin=np.array([5e5, 6e6, 0]))
+    return path
+
+
+def _laspy_chunks(path: Path, chunk_points: int) -> list[np.ndarray]:
+    with laspy.open(path) as reader:
+        return [c.array.copy() for c in reader.chunk_iterator(chunk_points)]
+
+
+@pytest.mark.parametrize("chunk_points", [1_000, 49_999, 50_000, 77_777, 1 << 21])
+def test_same_records_and_chunks_as_laspy(laz: Path, chunk_points: int) -> None:
+    decoder = LazDecoder.start(laz, chunk_points)
+    assert decoder is not None
+    got = [r.array for r in decoder]
+    want = _laspy_chunks(laz, chunk_points)
+    assert [len(g) for g in got] == [len(w) for w in want]
+    for g, w in zip(got, want, strict=True):
+        for name in ("X", "Y", "Z", "gps_time"):
+            assert np.array_equal(g[name], w[name])
+
+
+def test_las_chunks_give_the_same_numbers_with_and_without_the_thread(
+    laz: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    origin = np.array([5e5, 6e6, 0.0])
+    threaded = list(LasChunks(laz, origin, 30_000))
+    monkeypatch.setattr(LazDecoder, "start", classmethod(lambda cls, *a, **k: None))
+    plain = list(LasChunks(laz, origin, 30_000))
+    assert len(threaded) == len(plain) == -(-N // 30_000)
+    for (xa, ta), (xb, tb) in zip(threaded, plain, strict=True):
+        assert np.array_equal(xa, xb) and np.array_equal(ta, tb)
+
+
+def test_files_it_cannot_read_are_left_to_laspy(laz: Path, tmp_path: Path) -> None:
+    las = tmp_path / "points.las"
+    write_points(las, np.zeros((10, 3)), np.arange(10.0))
+    assert LazDecoder.start(las) is None  # not compressed
+    cut = tmp_path / "cut.laz"
+    cut.write_bytes(laz.read_bytes()[: laz.stat().st_size // 2])  # no chunk table at the end
+    assert LazDecoder.start(cut) is None
+    with pytest.raises(InputError, match="truncated or incomplete"):
+        list(LasChunks(cut, None, 30_000))
+    assert LazDecoder.start(tmp_path / "missing.laz") is None
+
+
+def test_a_damaged_chunk_is_an_input_error_in_its_place(laz: Path, tmp_path: Path) -> None:
+    data = bytearray(laz.read_bytes())
+    with laspy.open(laz) as reader:
+        start = reader.header.offset_to_point_data
+    middle = start + (len(data) - start) // 2
+    data[middle : middle + 4096] = bytes(4096)  # zeros in the second LAZ chunk
+    bad = tmp_path / "bad.laz"
+    bad.write_bytes(bytes(data))
+    chunks = LasChunks(bad, None, 50_000)
+    got = []
+    with pytest.raises(InputError, match="truncated or incomplete|not a readable"):
+        for c in chunks:
+            got.append(c)
+    assert len(got) <= 1  # the first chunk, before the damage, may come out
+
+
+def test_close_stops_the_thread(laz: Path) -> None:
+    decoder = LazDecoder.start(laz, 1_000)  # 124 chunks: more than it decodes ahead
+    assert decoder is not None
+    next(iter(decoder))
+    decoder.close()
+    deadline = time.monotonic() + 10
+    while decoder._thread.is_alive() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not decoder._thread.is_alive()
+    assert all(t.name != "treeloc-laz" or not t.is_alive() for t in threading.enumerate())
