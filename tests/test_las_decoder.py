@@ -94,3 +94,22 @@ def test_close_stops_the_thread(laz: Path) -> None:
         time.sleep(0.01)
     assert not decoder._thread.is_alive()
     assert all(t.name != "treeloc-laz" or not t.is_alive() for t in threading.enumerate())
+
+
+def test_a_stream_dropped_unread_leaves_no_thread(laz: Path, tmp_path: Path) -> None:
+    from treeloc.io.stream import open_stream
+    from treeloc.io.trajectory import write_trajectory
+    from treeloc.survey import Trajectory
+
+    t = np.linspace(99.0, 201.0, 50)
+    traj = Trajectory(t, np.column_stack([t - 150.0, t * 0, t * 0]), np.zeros((50, 3)))
+    folder = tmp_path / "s"
+    folder.mkdir()
+    (folder / "points.laz").write_bytes(laz.read_bytes())
+    write_trajectory(folder / "trajectory.csv", traj, np.array([5e5, 6e6, 0.0]))
+    stream = open_stream(folder, chunk_points=1_000)  # more chunks than it decodes ahead
+    decoder = stream._las._decoder  # type: ignore[union-attr]
+    assert decoder is not None and decoder._thread.is_alive()
+    del stream
+    decoder._thread.join(timeout=10)
+    assert not decoder._thread.is_alive()

@@ -329,9 +329,12 @@ class LasChunks:
 
     def close(self) -> None:
         """Stop a decoder given on construction that no iteration has used."""
-        if self._decoder is not None:
-            self._decoder.close()
+        if getattr(self, "_decoder", None) is not None:
+            self._decoder.close()  # type: ignore[union-attr]
             self._decoder = None
+
+    def __del__(self) -> None:
+        self.close()  # a stream opened and dropped unread leaves no thread decoding
 
     def __iter__(self) -> Iterator[tuple[NDArray[np.float64], NDArray[np.float64]]]:
         from treeloc.io._las_kernels import scaled_coordinates
