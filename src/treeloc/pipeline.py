@@ -164,25 +164,25 @@ def process_pass(
     offset = cfg.rows.line_offset_m or estimate_line_offset(s, lateral, height, cfg.rows)
     band = (lateral > cfg.rows.band_near_m) & (lateral < cfg.rows.band_far_factor * offset)
     band &= (s >= 0.0) & (s <= row.length_m)
+    s_band, lateral_band, height_band = s[band], lateral[band], height[band]
     # 2. Slices of 0.2 m: max height, occupied-voxel volume, difference of moving averages.
     features = compute_slices(
-        s[band], lateral[band], height[band], cfg.slices, s_range=(0.0, row.length_m)
+        s_band, lateral_band, height_band, cfg.slices, s_range=(0.0, row.length_m)
     )
     features = fill_unobserved_slices(features, cfg.slices)
     # 3. Explicit-duration HSMM segmentation into tree / gap / boundary / small tree.
     segmentation = segment_row(features, cfg.segmentation)
-    kept_s = s[band]
     return PassResult(
         row=row,
         line_offset_m=float(offset),
         features=features,
         segmentation=segmentation,
         point_index=idx[band],
-        point_s=kept_s,
-        point_lateral=lateral[band],
-        point_height=height[band],
-        point_slice=np.asarray(slice_of(kept_s, features), dtype=np.int64),
-        point_trunk=on_trunk_columns(kept_s, lateral[band], height[band], cfg.rows),
+        point_s=s_band,
+        point_lateral=lateral_band,
+        point_height=height_band,
+        point_slice=np.asarray(slice_of(s_band, features), dtype=np.int64),
+        point_trunk=on_trunk_columns(s_band, lateral_band, height_band, cfg.rows),
     )
 
 

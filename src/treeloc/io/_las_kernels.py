@@ -16,8 +16,9 @@ def scaled_coordinates(x_raw, y_raw, z_raw, scales, shift):  # type: ignore[no-u
     their per-axis min and max, in one pass over the (strided) LAS integer columns."""
     n = x_raw.shape[0]
     xyz = np.empty((n, 3))
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
+    # the running bounds in scalars (registers), not in the arrays returned
+    lo_x = lo_y = lo_z = np.inf
+    hi_x = hi_y = hi_z = -np.inf
     for i in range(n):
         x = x_raw[i] * scales[0] + shift[0]
         y = y_raw[i] * scales[1] + shift[1]
@@ -25,10 +26,10 @@ def scaled_coordinates(x_raw, y_raw, z_raw, scales, shift):  # type: ignore[no-u
         xyz[i, 0] = x
         xyz[i, 1] = y
         xyz[i, 2] = z
-        lo[0] = min(lo[0], x)
-        hi[0] = max(hi[0], x)
-        lo[1] = min(lo[1], y)
-        hi[1] = max(hi[1], y)
-        lo[2] = min(lo[2], z)
-        hi[2] = max(hi[2], z)
-    return xyz, lo, hi
+        lo_x = min(lo_x, x)
+        hi_x = max(hi_x, x)
+        lo_y = min(lo_y, y)
+        hi_y = max(hi_y, y)
+        lo_z = min(lo_z, z)
+        hi_z = max(hi_z, z)
+    return xyz, np.array([lo_x, lo_y, lo_z]), np.array([hi_x, hi_y, hi_z])

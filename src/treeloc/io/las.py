@@ -306,6 +306,8 @@ class LasChunks:
         )
         self.chunk_points = int(chunk_points)
         self._selection = _selection(header)
+        #: per-axis (min, max) of the chunk last yielded (relative to ``origin``)
+        self.chunk_bounds: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
 
     def __len__(self) -> int:
         """Number of chunks."""
@@ -366,6 +368,7 @@ class LasChunks:
                 gps_time = np.asarray(points[self.time_name], dtype=np.float64)
                 bad_time = bad_time or not bool(np.all(np.isfinite(gps_time)))
                 if finite and not bad_time and _plausible(lo, hi):
+                    self.chunk_bounds = (c_lo, c_hi)
                     yield xyz, gps_time
         finally:
             chunks.close()

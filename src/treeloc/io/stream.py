@@ -32,8 +32,8 @@ from treeloc.io.survey import (
     _check_bag_options,
     as_source,
     bag_path,
+    count_outside_trajectory,
     outside_error,
-    outside_trajectory,
     resolve_survey,
     survey_form,
     survey_trajectory,
@@ -102,8 +102,9 @@ class FileStream:
         n_points = n_far = n_outside = 0
         for xyz, t in self._raw():
             n_points += t.shape[0]
-            n_far += count_far_from_trajectory(xyz, self.trajectory)
-            n_outside += int(np.count_nonzero(outside_trajectory(t, self.trajectory)))
+            bounds = self._las.chunk_bounds if self._las is not None else None
+            n_far += count_far_from_trajectory(xyz, self.trajectory, bounds)
+            n_outside += count_outside_trajectory(t, self.trajectory)
             if not (n_far or n_outside):
                 yield xyz, t
         if n_far:

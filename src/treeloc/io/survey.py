@@ -317,6 +317,14 @@ def outside_trajectory(gps_time: NDArray[np.float64], traj: Trajectory) -> NDArr
     return (gps_time < t0) | (gps_time > t1)  # type: ignore[no-any-return]
 
 
+def count_outside_trajectory(gps_time: NDArray[np.float64], traj: Trajectory) -> int:
+    """How many of :func:`outside_trajectory`'s points there are (two reductions when none)."""
+    t0, t1 = traj.time[0] - TIME_TOLERANCE_S, traj.time[-1] + TIME_TOLERANCE_S
+    if gps_time.size == 0 or (gps_time.min() >= t0 and gps_time.max() <= t1):
+        return 0  # the usual case, without a mask of every point (NaN: counted below)
+    return int(np.count_nonzero(outside_trajectory(gps_time, traj)))
+
+
 def outside_error(
     points_path: Path, n_outside: int, n_points: int, traj: Trajectory, traj_path: Path
 ) -> InputError:

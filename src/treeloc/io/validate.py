@@ -221,13 +221,18 @@ def check_points_near_trajectory(
         raise far_from_trajectory_error(points_path, n, xyz.shape[0], traj_path)
 
 
-def count_far_from_trajectory(xyz: NDArray[np.float64], traj: Trajectory) -> int:
-    """How many points lie beyond :func:`check_points_near_trajectory`'s reach."""
+def count_far_from_trajectory(
+    xyz: NDArray[np.float64],
+    traj: Trajectory,
+    bounds: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
+) -> int:
+    """How many points lie beyond :func:`check_points_near_trajectory`'s reach (``bounds``:
+    the points' per-axis min and max where known already, e.g. from the LAS reader)."""
     lo = traj.xyz[:, :2].min(axis=0) - MAX_POINT_DISTANCE_M
     hi = traj.xyz[:, :2].max(axis=0) + MAX_POINT_DISTANCE_M
     if xyz.shape[0] == 0:
         return 0
-    p_lo, p_hi = point_bounds(xyz[:, :2])
+    p_lo, p_hi = point_bounds(xyz[:, :2]) if bounds is None else (bounds[0][:2], bounds[1][:2])
     if bool(np.all(p_lo >= lo) and np.all(p_hi <= hi)):
         return 0  # the usual case, without a test of every point
     return int(np.count_nonzero(np.any((xyz[:, :2] < lo) | (xyz[:, :2] > hi), axis=1)))
