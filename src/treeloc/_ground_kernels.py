@@ -11,7 +11,7 @@ import numba as nb
 import numpy as np
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def lowest_per_cell(s, lateral, z, s0, l0, cell):  # type: ignore[no-untyped-def]
     """(Ns, Nl) lowest ``z`` per grid cell (inf where no point), cell ``(i, j)`` holding the
     points with ``int((s - s0) / cell) == i`` and ``int((lateral - l0) / cell) == j``; the grid
@@ -37,7 +37,7 @@ def lowest_per_cell(s, lateral, z, s0, l0, cell):  # type: ignore[no-untyped-def
     return low
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def bilinear_grid(z, s0, l0, cell, s, lateral):  # type: ignore[no-untyped-def]
     """Bilinear value of the (Ns, Nl) cell-centred grid ``z`` at each (s, lateral), clamped at
     the edges: ``scipy.ndimage.map_coordinates(z, ..., order=1, mode="nearest")`` on the cell

@@ -167,7 +167,7 @@ def _project_one(
     return s, side * ((qx - cx) * ty - (qy - cy) * tx) / np.hypot(tx, ty)
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def project_onto_path(
     x: NDArray[np.float64],
     y: NDArray[np.float64],

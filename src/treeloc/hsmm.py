@@ -78,7 +78,7 @@ def log_survival(log_dur: np.ndarray) -> np.ndarray:
     return _log_survival(np.ascontiguousarray(log_dur, dtype=np.float64))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _viterbi_kernel(log_obs, log_trans, log_dur, log_start, censor_ends):
     n_t, n_s = log_obs.shape
     d_max = log_dur.shape[1]

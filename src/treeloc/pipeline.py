@@ -9,8 +9,10 @@ that memory grows with the longest pass rather than with the survey. Both give t
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
@@ -49,6 +51,11 @@ def _no_progress(it: Iterable[Any], _label: str, _total: int | None) -> Iterable
 
 
 log = logging.getLogger(__name__)
+
+#: threads mapping the complete passes of a point stream while its reading goes on (the
+#: stages' kernels release the GIL; each pass is mapped alone, so the results do not depend
+#: on the number)
+PASS_THREADS = min(2, os.cpu_count() or 1)
 
 
 @dataclass(frozen=True)
@@ -563,41 +570,17 @@ def _stream_passes(
     buffers: list[list[tuple[NDArray[np.float64], NDArray[np.float64]]]] = [[] for _ in rows]
     processed = np.zeros(len(rows), dtype=bool)
     ends = np.array([r.t_end for r in rows])
-    done: list[tuple[PassResult, TreeColumns]] = []
+    mapping: list[Future[tuple[PassResult, TreeColumns, float]]] = []  # in pass order
     complete = 0  # passes [0, complete) have all their points (in time order) ...
     first_open = 0  # ... and [0, first_open) are processed
     n_points = 0
+    pool = ThreadPoolExecutor(max_workers=PASS_THREADS, thread_name_prefix="treeloc-pass")
 
     def process(k: int, side: int) -> None:
-        t_start = time.perf_counter()
         processed[k] = True
         parts, buffers[k] = buffers[k], []
-        if not parts:
-            return
-        if len(parts) == 1:  # already a copy of its own
-            xyz, t = parts[0]
-        else:
-            xyz = np.concatenate([x for x, _ in parts])
-            t = np.concatenate([tt for _, tt in parts])
-        del parts
-        if not bool(np.all(t[1:] >= t[:-1])):
-            order = np.argsort(t, kind="stable")
-            xyz, t = xyz[order], t[order]
-        # The pass's points as a survey of their own: the same stages, on the same numbers,
-        # as map_survey runs on its slice of the whole survey.
-        one = Survey(xyz, t, points.trajectory, points.origin, side)
-        p = process_pass(one, rows[k], np.arange(t.shape[0], dtype=np.int64), cfg)
-        done.append((_without_points(p), pass_trees(p, one, side, cfg.trees)))
-        log.debug(
-            "pass %d: %.1f m, gear %+d, %d points, %d slices, %d segments",
-            rows[k].row_id,
-            float(rows[k].path_s[-1]) if rows[k].path_s.size else 0.0,
-            rows[k].gear,
-            t.shape[0],
-            p.segmentation.states.size,
-            p.segmentation.start.size,
-        )
-        timings["passes"] += time.perf_counter() - t_start
+        if parts:
+            mapping.append(pool.submit(_map_pass, parts, rows[k], points, side, cfg))
 
     def process_complete() -> None:
         nonlocal first_open
@@ -608,23 +591,69 @@ def _stream_passes(
             process(k, side)
         first_open = max(first_open, complete)
 
-    chunks = _timed(points.chunks(), timings, "read")
-    for xyz, t in progress(chunks, "reading points", points.n_chunks):
-        n = t.shape[0]
-        n_points += n
-        if n == 0 or not rows:
-            continue
-        # The chunk's points of each pass, as map_survey cuts them (a binary search on the
-        # times of a chunk in time order: no per-point pass array).
-        groups = [(k, _as_slice(i)) for k, i in enumerate(pass_point_indices(t, rows)) if i.size]
-        if in_order and any(processed[k] for k, _ in groups):
-            raise _LatePoint
-        for k, sel in groups:
-            buffers[k].append((xyz[sel].copy(), t[sel].copy()))
-        if in_order:
-            # A pass is complete once a chunk starts after its end.
-            complete = max(complete, int(np.searchsorted(ends, float(t.min()), side="left")))
-            process_complete()
-    complete = len(rows)
-    process_complete()
+    try:
+        chunks = _timed(points.chunks(), timings, "read")
+        for xyz, t in progress(chunks, "reading points", points.n_chunks):
+            n = t.shape[0]
+            n_points += n
+            if n == 0 or not rows:
+                continue
+            # The chunk's points of each pass, as map_survey cuts them (a binary search on the
+            # times of a chunk in time order: no per-point pass array).
+            groups = [
+                (k, _as_slice(i)) for k, i in enumerate(pass_point_indices(t, rows)) if i.size
+            ]
+            if in_order and any(processed[k] for k, _ in groups):
+                raise _LatePoint
+            for k, sel in groups:
+                buffers[k].append((xyz[sel].copy(), t[sel].copy()))
+            if in_order:
+                # A pass is complete once a chunk starts after its end.
+                complete = max(complete, int(np.searchsorted(ends, float(t.min()), side="left")))
+                process_complete()
+        complete = len(rows)
+        process_complete()
+        done: list[tuple[PassResult, TreeColumns]] = []
+        for f in mapping:
+            p, trees, seconds = f.result()
+            done.append((p, trees))
+            timings["passes"] += seconds
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     return done, n_points
+
+
+def _map_pass(
+    parts: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+    row: RowPass,
+    points: PointStream,
+    side: int,
+    cfg: TreelocConfig,
+) -> tuple[PassResult, TreeColumns, float]:
+    """One complete pass of a stream, from its points' chunks: the pass (without its point
+    arrays), its trees, and the seconds it took."""
+    t_start = time.perf_counter()
+    if len(parts) == 1:  # already a copy of its own
+        xyz, t = parts[0]
+    else:
+        xyz = np.concatenate([x for x, _ in parts])
+        t = np.concatenate([tt for _, tt in parts])
+    del parts
+    if not bool(np.all(t[1:] >= t[:-1])):
+        order = np.argsort(t, kind="stable")
+        xyz, t = xyz[order], t[order]
+    # The pass's points as a survey of their own: the same stages, on the same numbers,
+    # as map_survey runs on its slice of the whole survey.
+    one = Survey(xyz, t, points.trajectory, points.origin, side)
+    p = process_pass(one, row, np.arange(t.shape[0], dtype=np.int64), cfg)
+    trees = pass_trees(p, one, side, cfg.trees)
+    log.debug(
+        "pass %d: %.1f m, gear %+d, %d points, %d slices, %d segments",
+        row.row_id,
+        float(row.path_s[-1]) if row.path_s.size else 0.0,
+        row.gear,
+        t.shape[0],
+        p.segmentation.states.size,
+        p.segmentation.start.size,
+    )
+    return _without_points(p), trees, time.perf_counter() - t_start

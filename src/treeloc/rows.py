@@ -37,6 +37,7 @@ vertex can be nearer (:mod:`treeloc._rows_kernels`).
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -509,6 +510,11 @@ def _path_cone(row: RowPass) -> tuple[NDArray[np.float64], float, float] | None:
     return d, cos_min, sin_max
 
 
+#: one caller at a time in the numba-parallel kernel (passes are mapped in threads; numba's
+#: fallback threading layer, workqueue, must not be entered concurrently)
+_PARALLEL_KERNEL = threading.Lock()
+
+
 def row_coordinates(
     xy: NDArray[np.float64],
     row: RowPass,
@@ -540,20 +546,21 @@ def row_coordinates(
     d, cos_min, sin_max = cone
     xy = np.asarray(xy, dtype=np.float64)
     path = path_table(row.path_s, row.path_xy, _path_tangents(row))
-    return project_onto_path(  # type: ignore[no-any-return]
-        xy[:, 0],
-        xy[:, 1],
-        np.asarray(gps_time, dtype=np.float64),
-        row.knot_time,
-        row.knot_index,
-        path,
-        float(d[0]),
-        float(d[1]),
-        cos_min,
-        sin_max,
-        float(sensor_side * row.gear),
-        NEWTON_STEPS,
-    )
+    with _PARALLEL_KERNEL:
+        return project_onto_path(  # type: ignore[no-any-return]
+            xy[:, 0],
+            xy[:, 1],
+            np.asarray(gps_time, dtype=np.float64),
+            row.knot_time,
+            row.knot_index,
+            path,
+            float(d[0]),
+            float(d[1]),
+            cos_min,
+            sin_max,
+            float(sensor_side * row.gear),
+            NEWTON_STEPS,
+        )
 
 
 def _rising_runs(

@@ -72,7 +72,7 @@ class SliceFeatures:
         return self.s0_m + (np.arange(self.n_slices) + 0.5) * self.slice_width_m
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _height_and_count(idx, height, n_slices):
     h = np.zeros(n_slices)
     n = np.zeros(n_slices, dtype=np.int64)
@@ -84,7 +84,7 @@ def _height_and_count(idx, height, n_slices):
     return h, n
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _count_occupied_dense(keys, per_slice, n_slices):
     occ = np.zeros(n_slices * per_slice, dtype=np.bool_)
     counts = np.zeros(n_slices, dtype=np.int64)
