@@ -131,15 +131,18 @@ class Recording:
 
 
 def _record_processing(monkeypatch: pytest.MonkeyPatch, stream: Recording) -> list[tuple[int, int]]:
-    """(row_id, points read when it was processed) of every processed pass."""
+    """(row_id, points read when it was handed on to be mapped) of every processed pass, in
+    the order the passes were mapped (by threads: sort by the second item for the order
+    handed on)."""
     seen: list[tuple[int, int]] = []
-    real = pipeline.process_pass
+    real = pipeline._map_pass
 
-    def spy(survey, row, idx, cfg):  # type: ignore[no-untyped-def]
-        seen.append((row.row_id, stream.read))
-        return real(survey, row, idx, cfg)
+    def spy(parts, row, points, side, cfg, n_read):  # type: ignore[no-untyped-def]
+        assert points is stream and n_read <= stream.read
+        seen.append((row.row_id, n_read))
+        return real(parts, row, points, side, cfg, n_read)
 
-    monkeypatch.setattr(pipeline, "process_pass", spy)
+    monkeypatch.setattr(pipeline, "_map_pass", spy)
     return seen
 
 
@@ -155,6 +158,7 @@ def test_a_pass_is_processed_once_a_chunk_starts_after_its_end(
     assert_same_map(want, got)
     rows = {p.row.row_id: p.row for p in got.passes}
     assert len(seen) == len(rows) >= 3
+    seen.sort(key=lambda r: (r[1], r[0]))  # the order handed on
     for row_id, read in seen[:-1]:
         first_after = int(np.searchsorted(s.gps_time, rows[row_id].t_end, side="right"))
         # read up to the chunk holding the first later point, and the chunk after it at most

@@ -580,7 +580,10 @@ def _stream_passes(
         processed[k] = True
         parts, buffers[k] = buffers[k], []
         if parts:
-            mapping.append(pool.submit(_map_pass, parts, rows[k], points, side, cfg))
+            mapping.append(pool.submit(_map_pass, parts, rows[k], points, side, cfg, n_points))
+        # At most two passes a thread in hand (their points in memory): wait for the oldest.
+        while sum(not f.done() for f in mapping) > 2 * PASS_THREADS:
+            next(f for f in mapping if not f.done()).exception()
 
     def process_complete() -> None:
         nonlocal first_open
@@ -629,9 +632,11 @@ def _map_pass(
     points: PointStream,
     side: int,
     cfg: TreelocConfig,
+    n_read: int,
 ) -> tuple[PassResult, TreeColumns, float]:
-    """One complete pass of a stream, from its points' chunks: the pass (without its point
-    arrays), its trees, and the seconds it took."""
+    """One complete pass of a stream, from its points' chunks (handed on when ``n_read``
+    points of the stream had been read): the pass (without its point arrays), its trees, and
+    the seconds it took."""
     t_start = time.perf_counter()
     if len(parts) == 1:  # already a copy of its own
         xyz, t = parts[0]
@@ -648,12 +653,14 @@ def _map_pass(
     p = process_pass(one, row, np.arange(t.shape[0], dtype=np.int64), cfg)
     trees = pass_trees(p, one, side, cfg.trees)
     log.debug(
-        "pass %d: %.1f m, gear %+d, %d points, %d slices, %d segments",
+        "pass %d: %.1f m, gear %+d, %d points, %d slices, %d segments (handed on after %d "
+        "points read)",
         row.row_id,
         float(row.path_s[-1]) if row.path_s.size else 0.0,
         row.gear,
         t.shape[0],
         p.segmentation.states.size,
         p.segmentation.start.size,
+        n_read,
     )
     return _without_points(p), trees, time.perf_counter() - t_start
