@@ -6,7 +6,13 @@ start and imports count, as a user sees them), alternately, ``--repeats`` times,
 median CPU seconds (user + sys) of each with theirs (on a shared machine the wall clock follows
 the load; the CPU seconds much less). A separate
 profiled run (cProfile, in a fresh process) gives the stage table, and another fresh process
-the import times (loading the config; whether numba got imported).
+the import times (loading the config; whether numba got imported). ``treeloc map`` decodes the
+LAZ in a thread of its own and maps passes in threads: the table's stages are summed over the
+main thread and the pass threads; the decoding thread's CPU is only in the CPU seconds.
+
+Measured 2026-12-18 (AMD EPYC, 2 cores shared with other jobs, load average 5-7),
+``NUMBA_CACHE_DIR=/tmp/numba_speed python benchmarks/bench_map.py --survey DIR --repeats 3`` on
+the simulated ``map`` survey (8.33 M points): see the README's Benchmarks section.
 
 Run: ``NUMBA_CACHE_DIR=/tmp/numba_cache python benchmarks/bench_map.py [--survey DIR]``; without
 ``--survey`` the full simulated ``map`` survey (orchard 0, seed 0) is simulated first.
@@ -15,7 +21,6 @@ Run: ``NUMBA_CACHE_DIR=/tmp/numba_cache python benchmarks/bench_map.py [--survey
 from __future__ import annotations
 
 import argparse
-import cProfile  # noqa: F401  (run as a module in the child)
 import os
 import platform
 import pstats
@@ -29,7 +34,7 @@ from pathlib import Path
 
 #: stages of the profile: (label, module file suffix, function name); cumulative seconds
 STAGES = (
-    ("read LAZ (laspy + lazrs)", "io/las.py", "read_points|__iter__"),
+    ("read LAZ (waiting for its thread)", "io/las.py", "read_points|__iter__"),
     ("read trajectory CSV", "io/trajectory.py", "read_trajectory"),
     ("rows: find passes", "treeloc/rows.py", "find_row_passes"),
     ("rows: points of each pass", "treeloc/rows.py", "pass_point_indices|pass_points"),
@@ -40,8 +45,39 @@ STAGES = (
     ("trees and signatures", "treeloc/pipeline.py", "pass_trees"),
     ("default match likelihood", "treeloc/likelihood.py", "default_match_likelihood"),
     ("GeoPackage write", "io/mapfile.py", "write_map"),
-    ("input checksums", "io/survey.py", "file_checksum"),
+    ("input checksums", "io/provenance.py", "file_checksum"),
+    ("numba first calls (in the above)", "numba/core/dispatcher.py", "_compile_for_args"),
 )
+
+#: one ``treeloc map`` under cProfile, in the main thread and in the threads that map the
+#: passes (one profile each, added up); the LAZ decoding thread (lazrs) is not profiled
+PROFILED_MAP = """
+import cProfile, pstats, sys
+import treeloc.pipeline as pipeline
+profiles = []
+real = pipeline._map_pass
+def profiled(*args):
+    pr = cProfile.Profile()
+    pr.enable()
+    try:
+        return real(*args)
+    finally:
+        pr.disable()
+        profiles.append(pr)
+pipeline._map_pass = profiled
+from treeloc.cli import main
+pr = cProfile.Profile()
+pr.enable()
+try:
+    main(sys.argv[2:])
+except SystemExit:
+    pass
+pr.disable()
+stats = pstats.Stats(pr)
+for p in profiles:
+    stats.add(p)
+stats.dump_stats(sys.argv[1])
+"""
 
 IMPORTS = """
 import sys, time
@@ -102,8 +138,9 @@ def _load() -> str:
 
 
 def stage_table(survey: Path, out: Path, prof: Path) -> list[tuple[str, float]]:
-    """Profile one ``treeloc map`` in a fresh process; cumulative seconds per stage + total."""
-    cmd = [sys.executable, "-m", "cProfile", "-o", str(prof), "-m", "treeloc", "map"]
+    """Profile one ``treeloc map`` in a fresh process; cumulative seconds per stage (summed
+    over the threads that map passes, so they may add up to more than the wall clock) + total."""
+    cmd = [sys.executable, "-c", PROFILED_MAP, str(prof), "map"]
     wall, _ = _wall([*cmd, str(survey), "-o", str(out), "--quiet", "--overwrite"])
     stats = pstats.Stats(str(prof)).stats  # type: ignore[attr-defined]
     rows = []
@@ -181,7 +218,7 @@ def main() -> None:
         f"{'yes' if numba_loaded else 'no'}); "
         f"everything treeloc map imports {imp_all:.2f} s"
     )
-    print("stages of one profiled treeloc map (cProfile, cumulative s):")
+    print("stages of one profiled treeloc map (cProfile, cumulative s, summed over threads):")
     for label, sec in stages:
         print(f"  {label:32s} {sec:6.2f}")
     print(f"load average after: {load_after} (a shared machine: compare runs at similar load)")
