@@ -357,3 +357,67 @@ def test_bad_shapes():
         hsmm_viterbi(np.zeros((4, 3)), np.zeros((2, 2)), np.zeros((3, 2)), np.zeros(3), True)
     with pytest.raises(ValueError):
         hsmm_viterbi(np.full((4, 3), np.nan), np.zeros((3, 3)), np.zeros((3, 2)), np.zeros(3), True)
+
+
+def _brute_force_events(params, censor_ends, pos, states, log_none, log_extra, sd, floor):
+    """Every segmentation scored with the event term written out from the module docstring."""
+    log_obs, log_trans, log_dur, log_start = params
+    n_t, n_s = log_obs.shape
+    d_max = log_dur.shape[1]
+    surv = np.array([[logsumexp(log_dur[s, d:]) for d in range(d_max)] for s in range(n_s)])
+    best_score, best_path = -np.inf, None
+    for n_seg in range(1, n_t + 1):
+        for durs in itertools.product(range(1, d_max + 1), repeat=n_seg):
+            if sum(durs) != n_t:
+                continue
+            for sts in itertools.product(range(n_s), repeat=n_seg):
+                score = log_start[sts[0]]
+                t = 0
+                for k, (s, d) in enumerate(zip(sts, durs, strict=True)):
+                    if k > 0:
+                        score += log_trans[sts[k - 1], s]
+                    cens = censor_ends and (k == 0 or k == n_seg - 1)
+                    score += surv[s, d - 1] if cens else log_dur[s, d - 1]
+                    score += log_obs[t : t + d, s].sum()
+                    if s in states:
+                        inside = [x for x in pos if t <= np.floor(x) < t + d]
+                        if len(inside) >= 2:
+                            score += (len(inside) - 1) * log_extra
+                        elif not cens and not inside:
+                            score += log_none
+                        elif not cens:
+                            z = (inside[0] - (t + 0.5 * d)) / sd
+                            score += max(-0.5 * z * z, floor)
+                    t += d
+                if score > best_score:
+                    best_score = score
+                    best_path = np.repeat(sts, durs)
+    return best_score, best_path
+
+
+@pytest.mark.parametrize("censor_ends", [False, True])
+@pytest.mark.parametrize("seed", range(16))
+def test_events_brute_force_tiny(seed, censor_ends):
+    """The point-event segment term (one event near the middle expected): the kernel finds the
+    enumeration's best path, and path_log_score rescores it to the same value."""
+    from treeloc.hsmm import Events
+
+    rng = np.random.default_rng(100 + seed)
+    n_t = int(rng.integers(4, 8))
+    n_s = int(rng.integers(2, 4))
+    d_max = int(rng.integers(2, 5))
+    params = _random_model(rng, n_t, n_s, d_max, diagonal=seed % 2 == 1)
+    pos = rng.uniform(-0.5, n_t + 0.5, size=int(rng.integers(0, 4)))
+    states = tuple(
+        int(s) for s in rng.choice(n_s, size=int(rng.integers(1, n_s + 1)), replace=False)
+    )
+    term = dict(log_none=-1.5, log_extra=-3.0, centre_std=0.8, centre_floor=-2.5)
+    ev = Events(position=pos, states=states, **term)
+    ref_score, ref_path = _brute_force_events(params, censor_ends, pos, states, *term.values())
+    path, score = hsmm_viterbi(*params, censor_ends=censor_ends, events=ev)
+    assert score == pytest.approx(ref_score, abs=1e-9)
+    np.testing.assert_array_equal(path, ref_path)
+    a, b, s = segments_from_states(path)
+    if seed % 2 == 0:  # no self-transitions: runs are segments
+        segs = [(int(k), int(y - x)) for x, y, k in zip(a, b, s, strict=True)]
+        assert path_log_score(segs, *params, censor_ends, events=ev) == pytest.approx(score)

@@ -367,6 +367,21 @@ class SegmentationConfig(BaseModel):
         without points are observations of emptiness (height 0, volume 0).
     censor_ends : bool
         Let the first and the last segment of the row be cut short.
+    trunk_evidence : bool
+        Ours (four-state model only; False is the paper's model): the trunks seen in the pass
+        (hits rising through the trunk band near the line, :func:`treeloc.segment.trunk_positions`)
+        weigh each tree segment: one trunk near its middle is expected. Where two crowns overlap
+        so far that the volume shows no dip between them, their two trunks still mark two
+        trees, and a boundary does not slip onto a trunk (README, crowded orchards).
+    trunk_none_log_weight : float
+        Log weight of a tree segment holding no trunk (the lowest canopy or weeds hide it).
+    trunk_extra_log_weight : float
+        Log weight of each trunk past the first in one tree segment (two trees merged).
+    trunk_offset_std_m : float
+        Standard deviation (m) of a single trunk's offset from its segment's middle (crowns
+        are not symmetric about their trunk).
+    trunk_offset_floor_log_weight : float
+        Lowest log weight of that offset (a leaning crown far off its trunk costs at most this).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -395,6 +410,11 @@ class SegmentationConfig(BaseModel):
     clutter_max_height_m: float = Field(8.0, gt=0)
     max_unscanned_m: float = Field(0.6, ge=0)
     censor_ends: bool = True
+    trunk_evidence: bool = True
+    trunk_none_log_weight: float = Field(-1.0, le=0)
+    trunk_extra_log_weight: float = Field(-5.0, le=0)
+    trunk_offset_std_m: float = Field(0.6, gt=0)
+    trunk_offset_floor_log_weight: float = Field(-4.0, le=0)
 
     @model_validator(mode="after")
     def _ranges(self) -> SegmentationConfig:

@@ -30,6 +30,14 @@ a short support costs only its support. Self-transitions are not part of the usu
 (pass ``-inf`` on the diagonal of ``log_trans``), but a finite diagonal is honoured: it lets a
 segment be followed by another of the same state.
 
+Point events (ours, optional, :class:`Events`): positions along the sequence (in steps, a
+point at ``x`` lies in step ``floor(x)``), such as the trunks of a row of trees. A segment of a
+state that the events concern, ``[u, t)`` holding ``n`` of them, adds to its score
+``log_none`` if ``n = 0``; ``max(-0.5 * ((x - (u + t) / 2) / centre_std) ** 2, centre_floor)``
+if ``n = 1`` (the event near the segment's middle); ``(n - 1) * log_extra`` if ``n >= 2``. An
+end-censored segment (cut short, its middle unknown) gets only the ``n >= 2`` term. Without
+events the model is the plain HSMM above.
+
 Cost: ``O(T * S * Dmax + T * S^2)`` time, ``O(T * S)`` memory, thanks to cumulative sums of
 ``log_obs`` that make each (end time, state, duration) candidate O(1). Entries of ``-inf`` in
 ``log_obs`` (a state impossible at a step) are exact: the sums run over the finite entries
@@ -38,12 +46,82 @@ only, and a separate running count of ``-inf`` entries excludes every segment th
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numba
 import numpy as np
 
-__all__ = ["hsmm_viterbi", "log_survival", "path_log_score", "segments_from_states"]
+__all__ = ["Events", "hsmm_viterbi", "log_survival", "path_log_score", "segments_from_states"]
 
 _NEG_INF = -np.inf
+
+
+@dataclass(frozen=True)
+class Events:
+    """Point events and the segment term they add (module docstring).
+
+    Attributes
+    ----------
+    position : (E,) float64
+        Event positions in steps (a point at ``x`` lies in step ``floor(x)``), any order.
+    states : tuple of int
+        The states whose segments the term concerns.
+    log_none : float
+        Log weight of such a segment holding no event (<= 0).
+    log_extra : float
+        Log weight of each event past the first in one segment (<= 0).
+    centre_std : float
+        Standard deviation (steps) of a single event's offset from the segment's middle.
+    centre_floor : float
+        Lowest log weight of that offset (an event far off the middle costs at most this).
+    """
+
+    position: np.ndarray
+    states: tuple[int, ...]
+    log_none: float = 0.0
+    log_extra: float = 0.0
+    centre_std: float = np.inf
+    centre_floor: float = -np.inf
+
+    def arrays(self, n_t: int, n_s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Kernel inputs: sorted positions, ``cum[t]`` (events in steps < t), state mask,
+        parameters ``[log_none, log_extra, centre_std, centre_floor]``."""
+        pos = np.sort(np.asarray(self.position, dtype=np.float64).ravel())
+        if not np.isfinite(pos).all():
+            raise ValueError("event positions must be finite")
+        step = np.floor(pos).astype(np.int64)
+        cum = np.searchsorted(step, np.arange(n_t + 1), side="left").astype(np.int64)
+        mask = np.zeros(n_s, dtype=np.bool_)
+        for s in self.states:
+            if not 0 <= s < n_s:
+                raise ValueError(f"event state {s} out of range for {n_s} states")
+            mask[s] = True
+        par = np.array([self.log_none, self.log_extra, self.centre_std, self.centre_floor])
+        if np.isnan(par).any() or par[0] > 0 or par[1] > 0 or not par[2] > 0:
+            raise ValueError("events need log_none, log_extra <= 0 and centre_std > 0")
+        return pos, cum, mask, par
+
+
+def _no_events(n_t: int, n_s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    return (
+        np.zeros(0),
+        np.zeros(n_t + 1, dtype=np.int64),
+        np.zeros(n_s, dtype=np.bool_),
+        np.array([0.0, 0.0, np.inf, -np.inf]),
+    )
+
+
+@numba.njit(cache=True)
+def _event_term(u, t, censored, ev_pos, ev_cum, ev_par):
+    n = ev_cum[t] - ev_cum[u]
+    if n >= 2:
+        return (n - 1) * ev_par[1]
+    if censored:
+        return 0.0
+    if n == 0:
+        return ev_par[0]
+    z = (ev_pos[ev_cum[u]] - 0.5 * (u + t)) / ev_par[2]
+    return max(-0.5 * z * z, ev_par[3])
 
 
 @numba.njit(cache=True)
@@ -79,7 +157,9 @@ def log_survival(log_dur: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _viterbi_kernel(log_obs, log_trans, log_dur, log_start, censor_ends):
+def _viterbi_kernel(
+    log_obs, log_trans, log_dur, log_start, censor_ends, ev_pos, ev_cum, ev_mask, ev_par
+):
     n_t, n_s = log_obs.shape
     d_max = log_dur.shape[1]
     log_surv = _log_survival(log_dur)
@@ -130,6 +210,8 @@ def _viterbi_kernel(log_obs, log_trans, log_dur, log_start, censor_ends):
                     dur = log_dur[s, d - 1]
                     prev = enter[u, s]
                 v = prev + dur + (cum[t, s] - cum[u, s])
+                if ev_mask[s]:
+                    v += _event_term(u, t, censor_ends and u == 0, ev_pos, ev_cum, ev_par)
                 if v > best:
                     best = v
                     arg = d
@@ -164,6 +246,8 @@ def _viterbi_kernel(log_obs, log_trans, log_dur, log_start, censor_ends):
                 break
             prev = log_start[s] if u == 0 else enter[u, s]
             v = prev + log_surv[s, d - 1] + (cum[n_t, s] - cum[u, s])
+            if ev_mask[s]:
+                v += _event_term(u, n_t, True, ev_pos, ev_cum, ev_par)
             if v > best:
                 best = v
                 arg = d
@@ -225,6 +309,7 @@ def hsmm_viterbi(
     log_dur: np.ndarray,
     log_start: np.ndarray,
     censor_ends: bool,
+    events: Events | None = None,
 ) -> tuple[np.ndarray, float]:
     """Most probable state sequence of an explicit-duration HSMM (segment-level Viterbi).
 
@@ -243,6 +328,8 @@ def hsmm_viterbi(
     censor_ends : bool
         If true, the first and the last segment may be cut short by the ends of the sequence
         and are weighted by the survival function ``log P(D >= d)`` (module docstring).
+    events : Events, optional
+        Point events and their segment term (module docstring); none by default.
 
     Returns
     -------
@@ -260,7 +347,9 @@ def hsmm_viterbi(
     log_obs, log_trans, log_dur, log_start = _as_inputs(log_obs, log_trans, log_dur, log_start)
     if log_obs.shape[0] == 0:
         return np.zeros(0, dtype=np.int64), 0.0
-    states, score = _viterbi_kernel(log_obs, log_trans, log_dur, log_start, bool(censor_ends))
+    n_t, n_s = log_obs.shape
+    ev = events.arrays(n_t, n_s) if events is not None else _no_events(n_t, n_s)
+    states, score = _viterbi_kernel(log_obs, log_trans, log_dur, log_start, bool(censor_ends), *ev)
     if not np.isfinite(score):
         raise ValueError(
             "no segmentation of the sequence has a finite score "
@@ -310,6 +399,7 @@ def path_log_score(
     log_dur: np.ndarray,
     log_start: np.ndarray,
     censor_ends: bool,
+    events: Events | None = None,
 ) -> float:
     """Log score of one explicit segmentation, by the formula of the module docstring.
 
@@ -317,7 +407,7 @@ def path_log_score(
     ----------
     segments : list of (state, duration)
         The segments in order; durations must sum to ``T``.
-    log_obs, log_trans, log_dur, log_start, censor_ends
+    log_obs, log_trans, log_dur, log_start, censor_ends, events
         As in :func:`hsmm_viterbi`.
 
     Returns
@@ -330,6 +420,10 @@ def path_log_score(
     if sum(d for _, d in segments) != log_obs.shape[0]:
         raise ValueError("segment durations do not sum to T")
     log_surv = log_survival(log_dur)
+    n_t, n_s = log_obs.shape
+    ev_pos, ev_cum, ev_mask, ev_par = (
+        events.arrays(n_t, n_s) if events is not None else _no_events(n_t, n_s)
+    )
     score = 0.0
     t = 0
     n_seg = len(segments)
@@ -343,5 +437,7 @@ def path_log_score(
         censored = censor_ends and (k == 0 or k == n_seg - 1)
         score += log_surv[s, d - 1] if censored else log_dur[s, d - 1]
         score += log_obs[t : t + d, s].sum()
+        if ev_mask[s]:
+            score += _event_term(t, t + d, censored, ev_pos, ev_cum, ev_par)
         t += d
     return float(score)

@@ -27,7 +27,7 @@ from treeloc.rows import (
     pass_point_indices,
     row_coordinates,
 )
-from treeloc.segment import Segmentation, segment_row
+from treeloc.segment import Segmentation, segment_row, trunk_positions
 from treeloc.signatures import Signatures
 from treeloc.slices import (
     SliceConfig,
@@ -68,6 +68,9 @@ class PassResult:
         (:func:`treeloc.rows.on_trunk_columns`).
     n_band_points : n, the points kept in the band (also when the per-point arrays are dropped,
         as :func:`map_survey_stream` drops them).
+    trunks_m : (E,) along-row positions (m) of the trunks seen in the pass
+        (:func:`treeloc.segment.trunk_positions`), the segmentation's trunk evidence (kept when
+        the per-point arrays are dropped).
     """
 
     row: RowPass
@@ -81,6 +84,7 @@ class PassResult:
     point_slice: NDArray[np.int64]
     point_trunk: NDArray[np.bool_]
     n_band_points: int = -1
+    trunks_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
         if self.n_band_points < 0:
@@ -169,9 +173,12 @@ def process_pass(
         s[band], lateral[band], height[band], cfg.slices, s_range=(0.0, row.length_m)
     )
     features = fill_unobserved_slices(features, cfg.slices)
-    # 3. Explicit-duration HSMM segmentation into tree / gap / boundary / small tree.
-    segmentation = segment_row(features, cfg.segmentation)
     kept_s = s[band]
+    trunk = on_trunk_columns(kept_s, lateral[band], height[band], cfg.rows)
+    trunks_m = trunk_positions(kept_s, lateral[band], height[band], trunk, offset, cfg.trees)
+    # 3. Explicit-duration HSMM segmentation into tree / gap / boundary / small tree (ours: the
+    #    trunks seen weigh the tree segments, SegmentationConfig.trunk_evidence).
+    segmentation = segment_row(features, cfg.segmentation, trunks_m)
     return PassResult(
         row=row,
         line_offset_m=float(offset),
@@ -182,7 +189,8 @@ def process_pass(
         point_lateral=lateral[band],
         point_height=height[band],
         point_slice=np.asarray(slice_of(kept_s, features), dtype=np.int64),
-        point_trunk=on_trunk_columns(kept_s, lateral[band], height[band], cfg.rows),
+        point_trunk=trunk,
+        trunks_m=trunks_m,
     )
 
 

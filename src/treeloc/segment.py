@@ -52,8 +52,10 @@ from enum import IntEnum
 
 import numpy as np
 
-from treeloc.config import Family, Likelihood, Model, SegmentationConfig
-from treeloc.hsmm import hsmm_viterbi, segments_from_states
+from numpy.typing import NDArray
+
+from treeloc.config import Family, Likelihood, Model, SegmentationConfig, TreeConfig
+from treeloc.hsmm import Events, hsmm_viterbi, segments_from_states
 from treeloc.slices import SliceFeatures
 
 __all__ = [
@@ -68,6 +70,7 @@ __all__ = [
     "observation_log_likelihoods",
     "segment_row",
     "transition_log_probs",
+    "trunk_positions",
 ]
 
 _GAP_SPLIT_LOG_PROB = float(np.log(1e-3))
@@ -239,7 +242,57 @@ def observation_log_likelihoods(features: SliceFeatures, cfg: SegmentationConfig
     return out
 
 
-def segment_row(features: SliceFeatures, cfg: SegmentationConfig | None = None) -> Segmentation:
+def trunk_positions(
+    s: NDArray[np.float64],
+    lateral: NDArray[np.float64],
+    height: NDArray[np.float64],
+    on_trunk: NDArray[np.bool_],
+    line_offset_m: float,
+    cfg: TreeConfig | None = None,
+) -> NDArray[np.float64]:
+    """Along-row positions (m) of the trunks seen in a pass, sorted.
+
+    The hits of the trunk band (``cfg.trunk_band_m``) within ``cfg.trunk_lateral_m`` of the
+    scanned line that lie on columns rising like a trunk (``on_trunk``,
+    :func:`treeloc.rows.on_trunk_columns`), grouped along the row where they are no more than
+    ``cfg.trunk_split_m`` apart; a group of at least ``cfg.trunk_min_hits`` hits is a trunk, at
+    their mean position. These are the trunks the trees' own estimates pick from; here they are
+    evidence for the segmentation (``SegmentationConfig.trunk_evidence``).
+    """
+    cfg = cfg or TreeConfig()
+    s = np.asarray(s, dtype=np.float64)
+    height = np.asarray(height, dtype=np.float64)
+    keep = np.asarray(on_trunk, dtype=bool) & (height > cfg.trunk_band_m[0])
+    keep &= height < cfg.trunk_band_m[1]
+    keep &= np.abs(np.asarray(lateral, dtype=np.float64) - line_offset_m) < cfg.trunk_lateral_m
+    hits = np.sort(s[keep])
+    if hits.size == 0:
+        return np.zeros(0)
+    group = np.r_[0, np.cumsum(np.diff(hits) > cfg.trunk_split_m)]
+    count = np.bincount(group)
+    mean = np.bincount(group, weights=hits) / count
+    return np.asarray(mean[count >= cfg.trunk_min_hits], dtype=np.float64)
+
+
+def trunk_events(
+    features: SliceFeatures, trunks_m: NDArray[np.float64], cfg: SegmentationConfig
+) -> Events:
+    """The trunk term of the tree segments (``SegmentationConfig.trunk_evidence``)."""
+    return Events(
+        position=(np.asarray(trunks_m, dtype=np.float64) - features.s0_m) / features.slice_width_m,
+        states=(int(State.TREE),),
+        log_none=cfg.trunk_none_log_weight,
+        log_extra=cfg.trunk_extra_log_weight,
+        centre_std=cfg.trunk_offset_std_m / cfg.slice_width_m,
+        centre_floor=cfg.trunk_offset_floor_log_weight,
+    )
+
+
+def segment_row(
+    features: SliceFeatures,
+    cfg: SegmentationConfig | None = None,
+    trunks_m: NDArray[np.float64] | None = None,
+) -> Segmentation:
     """Segment one row side into gaps, trees, boundaries and small trees (paper 3.1).
 
     Parameters
@@ -248,6 +301,10 @@ def segment_row(features: SliceFeatures, cfg: SegmentationConfig | None = None) 
         Slice features of the row side (``T`` slices).
     cfg : SegmentationConfig, optional
         Defaults to ``SegmentationConfig()``; its ``slice_width_m`` must match the features'.
+    trunks_m : (E,) float64, optional
+        Along-row positions (m) of the trunks seen in the pass (:func:`trunk_positions`):
+        with ``cfg.trunk_evidence`` (four-state model) each tree segment expects one trunk
+        near its middle. None: no trunk evidence (the paper's model).
 
     Returns
     -------
@@ -261,8 +318,16 @@ def segment_row(features: SliceFeatures, cfg: SegmentationConfig | None = None) 
         )
     log_obs = observation_log_likelihoods(features, cfg)
     log_trans, log_start = transition_log_probs(cfg)
+    events = None
+    if trunks_m is not None and cfg.trunk_evidence and cfg.model is Model.FOUR_STATE:
+        events = trunk_events(features, trunks_m, cfg)
     states, score = hsmm_viterbi(
-        log_obs, log_trans, duration_log_probs(cfg), log_start, censor_ends=cfg.censor_ends
+        log_obs,
+        log_trans,
+        duration_log_probs(cfg),
+        log_start,
+        censor_ends=cfg.censor_ends,
+        events=events,
     )
     start, end, state = segments_from_states(states)
     return Segmentation(states=states, start=start, end=end, state=state, log_score=score)

@@ -91,7 +91,7 @@ def evaluate(surveys: list[SurveyPasses], seg_cfg: SegmentationConfig) -> Segmen
     total = SegmentationCounts()
     for s in surveys:
         for p, truth in zip(s.passes, s.truth, strict=True):
-            seg = segment_row(p.features, seg_cfg)
+            seg = segment_row(p.features, seg_cfg, p.trunks_m)
             starts, stops, _small = seg.trees()
             total += evaluate_pass(truth, starts, stops)
     return total
