@@ -51,7 +51,6 @@ from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
-
 from numpy.typing import NDArray
 
 from treeloc.config import Family, Likelihood, Model, SegmentationConfig, TreeConfig
