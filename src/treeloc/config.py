@@ -325,11 +325,12 @@ class SegmentationConfig(BaseModel):
         them (a replant or a stunted tree under the edge of its neighbour's crown, as in
         crowded rows); the tree's other exits (boundary, gap) share the rest. A small tree is
         likewise followed directly by a tree with ``p_small_to_tree_touching`` (else by a
-        gap). The paper's Fig. 3 is lost; both 0 (the default) is the gap-only reading
-        (gap -> small -> gap). Suggested where small trees touch their neighbours: 0.002 and
-        0.3. Not the default: on the simulator they find 5 more small trees of 235 in crowded
-        rows, but also take the low skirt of an individual tree beside a gap for a small tree
-        (8 extra trees in 2683 on individual-tree orchards; CHANGELOG.md).
+        gap). The paper's Fig. 3 is lost; both 0 is the gap-only reading (gap -> small ->
+        gap). Defaults 0.002 and 0.3 (were 0): with ``trunk_evidence`` such a touching small
+        tree must show its trunk (``touching_small_trunk_none_log_weight``), which keeps the
+        low skirt of an individual tree beside a gap from being taken for one; without trunk
+        evidence 8 such skirts appeared in 2683 trees of individual-tree orchards, so there
+        set both to 0 for the paper's reading (README, crowded orchards).
     p_small_to_tree_touching : float
         Probability that a small tree is followed directly by a tree rather than by a gap.
     p_tree_to_boundary : float
@@ -374,7 +375,17 @@ class SegmentationConfig(BaseModel):
         so far that the volume shows no dip between them, their two trunks still mark two
         trees, and a boundary does not slip onto a trunk (README, crowded orchards).
     trunk_none_log_weight : float
-        Log weight of a tree segment holding no trunk (the lowest canopy or weeds hide it).
+        Log weight of a tree segment holding no trunk (the lowest canopy or weeds hide it). 0:
+        a trunk seen is evidence, a trunk not seen is none (where no trunk is seen at all the
+        segmentation is the paper's).
+    small_trunk_none_log_weight : float
+        The same for a small-tree segment (which, like a tree, expects one trunk near its
+        middle).
+    touching_small_trunk_none_log_weight : float
+        The same for a small tree that touches a tree (no gap between them): with trunk
+        evidence such a small tree is a state of its own that must show its trunk
+        (:func:`treeloc.segment.touching_small_model`), so the low skirt of a tree is not taken
+        for one.
     trunk_extra_log_weight : float
         Log weight of each trunk past the first in one tree segment (two trees merged).
     trunk_offset_std_m : float
@@ -396,8 +407,8 @@ class SegmentationConfig(BaseModel):
     gap_min_m: float = Field(0.6, gt=0)
     gap_max_m: float = Field(60.0, gt=0)
     p_gap_to_small: float = Field(0.15, gt=0, lt=1)
-    p_tree_to_small_touching: float = Field(0.0, ge=0, lt=1)
-    p_small_to_tree_touching: float = Field(0.0, ge=0, lt=1)
+    p_tree_to_small_touching: float = Field(0.002, ge=0, lt=1)
+    p_small_to_tree_touching: float = Field(0.3, ge=0, lt=1)
     p_tree_to_boundary: float = Field(0.7, gt=0, lt=1)
     gap_height_m: Likelihood = Likelihood(mean=0.15, std=0.25)
     small_height_m: Likelihood = Likelihood(mean=1.8, std=0.6)
@@ -411,7 +422,9 @@ class SegmentationConfig(BaseModel):
     max_unscanned_m: float = Field(0.6, ge=0)
     censor_ends: bool = True
     trunk_evidence: bool = True
-    trunk_none_log_weight: float = Field(-1.0, le=0)
+    trunk_none_log_weight: float = Field(0.0, le=0)
+    small_trunk_none_log_weight: float = Field(0.0, le=0)
+    touching_small_trunk_none_log_weight: float = Field(-10.0, le=0)
     trunk_extra_log_weight: float = Field(-5.0, le=0)
     trunk_offset_std_m: float = Field(0.6, gt=0)
     trunk_offset_floor_log_weight: float = Field(-4.0, le=0)

@@ -66,8 +66,9 @@ class Events:
         Event positions in steps (a point at ``x`` lies in step ``floor(x)``), any order.
     states : tuple of int
         The states whose segments the term concerns.
-    log_none : float
-        Log weight of such a segment holding no event (<= 0).
+    log_none : float or tuple of float
+        Log weight of such a segment holding no event (<= 0); a tuple gives one per state of
+        ``states``.
     log_extra : float
         Log weight of each event past the first in one segment (<= 0).
     centre_std : float
@@ -78,26 +79,29 @@ class Events:
 
     position: np.ndarray
     states: tuple[int, ...]
-    log_none: float = 0.0
+    log_none: float | tuple[float, ...] = 0.0
     log_extra: float = 0.0
     centre_std: float = np.inf
     centre_floor: float = -np.inf
 
     def arrays(self, n_t: int, n_s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Kernel inputs: sorted positions, ``cum[t]`` (events in steps < t), state mask,
-        parameters ``[log_none, log_extra, centre_std, centre_floor]``."""
+        per-state parameters ``[log_none, log_extra, centre_std, centre_floor]`` (S, 4)."""
         pos = np.sort(np.asarray(self.position, dtype=np.float64).ravel())
         if not np.isfinite(pos).all():
             raise ValueError("event positions must be finite")
         step = np.floor(pos).astype(np.int64)
         cum = np.searchsorted(step, np.arange(n_t + 1), side="left").astype(np.int64)
+        none = np.broadcast_to(np.asarray(self.log_none, dtype=np.float64), (len(self.states),))
         mask = np.zeros(n_s, dtype=np.bool_)
-        for s in self.states:
+        par = np.zeros((n_s, 4))
+        par[:, 2] = 1.0
+        for s, log_none in zip(self.states, none, strict=True):
             if not 0 <= s < n_s:
                 raise ValueError(f"event state {s} out of range for {n_s} states")
             mask[s] = True
-        par = np.array([self.log_none, self.log_extra, self.centre_std, self.centre_floor])
-        if np.isnan(par).any() or par[0] > 0 or par[1] > 0 or not par[2] > 0:
+            par[s] = (log_none, self.log_extra, self.centre_std, self.centre_floor)
+        if np.isnan(par).any() or (par[:, :2] > 0).any() or not (par[:, 2] > 0).all():
             raise ValueError("events need log_none, log_extra <= 0 and centre_std > 0")
         return pos, cum, mask, par
 
@@ -107,21 +111,21 @@ def _no_events(n_t: int, n_s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
         np.zeros(0),
         np.zeros(n_t + 1, dtype=np.int64),
         np.zeros(n_s, dtype=np.bool_),
-        np.array([0.0, 0.0, np.inf, -np.inf]),
+        np.tile(np.array([0.0, 0.0, 1.0, 0.0]), (n_s, 1)),
     )
 
 
 @numba.njit(cache=True)
-def _event_term(u, t, censored, ev_pos, ev_cum, ev_par):
+def _event_term(u, t, censored, ev_pos, ev_cum, par):
     n = ev_cum[t] - ev_cum[u]
     if n >= 2:
-        return (n - 1) * ev_par[1]
+        return (n - 1) * par[1]
     if censored:
         return 0.0
     if n == 0:
-        return ev_par[0]
-    z = (ev_pos[ev_cum[u]] - 0.5 * (u + t)) / ev_par[2]
-    return max(-0.5 * z * z, ev_par[3])
+        return par[0]
+    z = (ev_pos[ev_cum[u]] - 0.5 * (u + t)) / par[2]
+    return max(-0.5 * z * z, par[3])
 
 
 @numba.njit(cache=True)
@@ -211,7 +215,7 @@ def _viterbi_kernel(
                     prev = enter[u, s]
                 v = prev + dur + (cum[t, s] - cum[u, s])
                 if ev_mask[s]:
-                    v += _event_term(u, t, censor_ends and u == 0, ev_pos, ev_cum, ev_par)
+                    v += _event_term(u, t, censor_ends and u == 0, ev_pos, ev_cum, ev_par[s])
                 if v > best:
                     best = v
                     arg = d
@@ -247,7 +251,7 @@ def _viterbi_kernel(
             prev = log_start[s] if u == 0 else enter[u, s]
             v = prev + log_surv[s, d - 1] + (cum[n_t, s] - cum[u, s])
             if ev_mask[s]:
-                v += _event_term(u, n_t, True, ev_pos, ev_cum, ev_par)
+                v += _event_term(u, n_t, True, ev_pos, ev_cum, ev_par[s])
             if v > best:
                 best = v
                 arg = d
@@ -438,6 +442,6 @@ def path_log_score(
         score += log_surv[s, d - 1] if censored else log_dur[s, d - 1]
         score += log_obs[t : t + d, s].sum()
         if ev_mask[s]:
-            score += _event_term(t, t + d, censored, ev_pos, ev_cum, ev_par)
+            score += _event_term(t, t + d, censored, ev_pos, ev_cum, ev_par[s])
         t += d
     return float(score)

@@ -273,18 +273,75 @@ def trunk_positions(
     return np.asarray(mean[count >= cfg.trunk_min_hits], dtype=np.float64)
 
 
+#: Internal state of the decoding with trunk evidence and touching small trees: a small tree
+#: next to a tree with no gap between them (reported as ``State.SMALL``).
+_SMALL_TOUCHING = 4
+
+
 def trunk_events(
-    features: SliceFeatures, trunks_m: NDArray[np.float64], cfg: SegmentationConfig
+    features: SliceFeatures,
+    trunks_m: NDArray[np.float64],
+    cfg: SegmentationConfig,
+    touching: bool = False,
 ) -> Events:
-    """The trunk term of the tree segments (``SegmentationConfig.trunk_evidence``)."""
+    """The trunk term of the tree and small-tree segments (``SegmentationConfig.trunk_evidence``;
+    ``touching``: also of the touching small trees' state, :func:`touching_small_model`)."""
+    states: tuple[int, ...] = (int(State.TREE), int(State.SMALL))
+    log_none: tuple[float, ...] = (cfg.trunk_none_log_weight, cfg.small_trunk_none_log_weight)
+    if touching:
+        states += (_SMALL_TOUCHING,)
+        log_none += (cfg.touching_small_trunk_none_log_weight,)
     return Events(
         position=(np.asarray(trunks_m, dtype=np.float64) - features.s0_m) / features.slice_width_m,
-        states=(int(State.TREE),),
-        log_none=cfg.trunk_none_log_weight,
+        states=states,
+        log_none=log_none,
         log_extra=cfg.trunk_extra_log_weight,
         centre_std=cfg.trunk_offset_std_m / cfg.slice_width_m,
         centre_floor=cfg.trunk_offset_floor_log_weight,
     )
+
+
+def touching_small_model(
+    log_obs: np.ndarray, log_dur: np.ndarray, cfg: SegmentationConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The four-state model with trunk evidence and a fifth state, the touching small tree.
+
+    With trunk evidence a small tree that touches a tree (``p_tree_to_small_touching``,
+    ``p_small_to_tree_touching``) is a state of its own, observed and lasting as a small tree,
+    whose segment must show a trunk (``touching_small_trunk_none_log_weight``): a replant or a
+    stunted tree under its neighbour's crown has a trunk of its own, the low skirt of a tree
+    beside a gap has none. The small tree proper keeps the gap-only reading (gap -> small ->
+    gap). Transitions: tree -> touching small with ``p_tree_to_small_touching`` (the tree's
+    other exits share the rest); gap -> touching small with ``p_gap_to_small *
+    p_small_to_tree_touching``, gap -> small with ``p_gap_to_small`` times the rest; touching
+    small -> tree with ``p_small_to_tree_touching``, else -> gap.
+
+    Returns
+    -------
+    log_obs (T, 5), log_trans (5, 5), log_dur (5, Dmax), log_start (5,)
+    """
+    g, t, s, st = int(State.GAP), int(State.TREE), int(State.SMALL), _SMALL_TOUCHING
+    base = cfg.model_copy(update={"p_tree_to_small_touching": 0.0, "p_small_to_tree_touching": 0.0})
+    a4, start4 = transition_log_probs(base)
+    a = np.full((5, 5), -np.inf)
+    a[:4, :4] = a4
+    p_ts, p_st, p_gs = (
+        cfg.p_tree_to_small_touching,
+        cfg.p_small_to_tree_touching,
+        cfg.p_gap_to_small,
+    )
+    with np.errstate(divide="ignore"):
+        a[t, :4] += np.log1p(-p_ts)
+        a[t, st] = np.log(p_ts)
+        a[g, s] = np.log(p_gs) + np.log1p(-p_st)
+        a[g, st] = np.log(p_gs) + np.log(p_st)
+        a[st, t] = np.log(p_st)
+        a[st, g] = np.log1p(-p_st)
+    start = np.full(5, -np.log(4.0))
+    start[:4] = np.where(np.isfinite(start4), -np.log(4.0), -np.inf)
+    obs = np.concatenate([log_obs, log_obs[:, s : s + 1]], axis=1)
+    dur = np.concatenate([log_dur, log_dur[s : s + 1]], axis=0)
+    return obs, a, dur, start
 
 
 def segment_row(
@@ -317,17 +374,17 @@ def segment_row(
         )
     log_obs = observation_log_likelihoods(features, cfg)
     log_trans, log_start = transition_log_probs(cfg)
+    log_dur = duration_log_probs(cfg)
     events = None
     if trunks_m is not None and cfg.trunk_evidence and cfg.model is Model.FOUR_STATE:
-        events = trunk_events(features, trunks_m, cfg)
+        touching = cfg.p_tree_to_small_touching > 0 or cfg.p_small_to_tree_touching > 0
+        events = trunk_events(features, trunks_m, cfg, touching)
+        if touching:
+            log_obs, log_trans, log_dur, log_start = touching_small_model(log_obs, log_dur, cfg)
     states, score = hsmm_viterbi(
-        log_obs,
-        log_trans,
-        duration_log_probs(cfg),
-        log_start,
-        censor_ends=cfg.censor_ends,
-        events=events,
+        log_obs, log_trans, log_dur, log_start, censor_ends=cfg.censor_ends, events=events
     )
+    states[states == _SMALL_TOUCHING] = State.SMALL
     start, end, state = segments_from_states(states)
     return Segmentation(states=states, start=start, end=end, state=state, log_score=score)
 
