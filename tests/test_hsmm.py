@@ -384,7 +384,7 @@ def _brute_force_events(params, censor_ends, pos, states, log_none, log_extra, s
                         if len(inside) >= 2:
                             score += (len(inside) - 1) * log_extra
                         elif not cens and not inside:
-                            score += log_none
+                            score += log_none[states.index(s)]
                         elif not cens:
                             z = (inside[0] - (t + 0.5 * d)) / sd
                             score += max(-0.5 * z * z, floor)
@@ -411,7 +411,9 @@ def test_events_brute_force_tiny(seed, censor_ends):
     states = tuple(
         int(s) for s in rng.choice(n_s, size=int(rng.integers(1, n_s + 1)), replace=False)
     )
-    term = dict(log_none=-1.5, log_extra=-3.0, centre_std=0.8, centre_floor=-2.5)
+    # one log_none per state (the touching small tree's differs from the tree's)
+    log_none = tuple(-1.5 - 2.0 * k for k in range(len(states)))
+    term = dict(log_none=log_none, log_extra=-3.0, centre_std=0.8, centre_floor=-2.5)
     ev = Events(position=pos, states=states, **term)
     ref_score, ref_path = _brute_force_events(params, censor_ends, pos, states, *term.values())
     path, score = hsmm_viterbi(*params, censor_ends=censor_ends, events=ev)

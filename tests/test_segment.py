@@ -572,27 +572,31 @@ def test_on_simulator():
     assert 0.7 <= rate_w3 <= rate_default
 
 
-def test_crowded_small_orchard_finds_small_trees():
-    """A small simulated crowded orchard (nearly all crowns touching, ~8% small trees), at the
-    full simulation's 20 Hz: every small tree is found as a small tree, no false tree, at most
-    one tree of 55 missed."""
+_PAPER = {"trunk_evidence": False, **_GAP_ONLY}
+
+
+def _crowded_counts(orchard_seed: int, configs):
+    """Table 1 counts and (small trees found, small trees) of a small simulated crowded
+    orchard (nearly all crowns touching, ~8% small trees) at the full simulation's 20 Hz, each
+    pass segmented as the pipeline does (its slice features and trunks), per config."""
     from treeloc.experiments.segmentation_eval import SegmentationCounts, evaluate_pass, slice_truth
     from treeloc.pipeline import map_survey
     from treeloc.simulate import simulate
 
-    sim = simulate("crowded", orchard_seed=0, seed=0, small=True, rate_hz=20.0)
+    sim = simulate("crowded", orchard_seed=orchard_seed, seed=0, small=True, rate_hz=20.0)
     res = map_survey(sim.survey)
     labels = np.asarray(sim.truth.point_tree_id)
     kinds = np.asarray(sim.truth.trees["kind"])
     small_ids = set(np.asarray(sim.truth.trees["tree_id"])[kinds == "small"].tolist())
-    for cfg in (SegmentationConfig(), SegmentationConfig(**_TOUCHING)):
+    out = []
+    for cfg in configs:
         total = SegmentationCounts()
         n_small = n_small_found = 0
         for p in res.passes:
             truth = contiguous_labels(
                 slice_truth(p.point_slice, labels[p.point_index], p.features.n_slices)
             )
-            start, end, small = segment_row(p.features, cfg).trees()
+            start, end, small = segment_row(p.features, cfg, p.trunks_m).trees()
             total += evaluate_pass(truth, start, end)
             for t in set(truth[truth >= 0].tolist()) & small_ids:
                 idx = np.flatnonzero(truth == t)
@@ -601,9 +605,33 @@ def test_crowded_small_orchard_finds_small_trees():
                 n_small += 1
                 n_small_found += bool(np.any(small & (start <= idx[-1]) & (end > idx[0])))
         print(
-            f"trees={total.truth_trees} TP={total.true_positives} FP={total.false_positives} "
-            f"small {n_small_found}/{n_small}"
+            f"orchard {orchard_seed}: trees={total.truth_trees} TP={total.true_positives} "
+            f"FP={total.false_positives} merges={total.merges} small {n_small_found}/{n_small}"
         )
+        out.append((total, n_small_found, n_small))
+    return out
+
+
+def test_crowded_small_orchard_finds_small_trees():
+    """Crowded orchard 0: every small tree is found as a small tree, no false tree, at most
+    one tree of 55 missed, by the defaults and by the paper's model (no trunk evidence, small
+    trees after gaps only)."""
+    for total, n_small_found, n_small in _crowded_counts(
+        0, (SegmentationConfig(), SegmentationConfig(**_PAPER))
+    ):
         assert n_small >= 3 and n_small_found == n_small
         assert total.false_positives == 0
         assert total.true_positives >= total.truth_trees - 1
+
+
+def test_crowded_small_orchard_trunks_part_merged_crowns():
+    """Crowded orchard 4: two grown trees whose crowns overlap with no volume dip between them
+    are one segment for the paper's model; the trunks seen (trunk evidence, the default) part
+    them: every tree found, no false tree added, every small tree found."""
+    (default, small_found, n_small), (paper, _, _) = _crowded_counts(
+        4, (SegmentationConfig(), SegmentationConfig(**_PAPER))
+    )
+    assert default.true_positives == default.truth_trees and default.merges == 0
+    assert default.false_positives <= paper.false_positives
+    assert small_found == n_small
+    assert paper.merges >= 1  # the case this test is about (simulator orchard 4)
