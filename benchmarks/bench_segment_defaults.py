@@ -6,7 +6,8 @@ On small simulated orchards (20 Hz scans, truth from the simulator's point label
     (:func:`treeloc.segment.fit_likelihoods` on the training orchard);
   * the share of interior trees whose start and end both lie within 2 slices of the truth on
     the test orchards, for the default model, the default with its boundary dma likelihood set to
-    the fit, every likelihood fitted, and the three-state height-only baseline.
+    the fit, every likelihood fitted, the three-state height-only baseline, and the default
+    without trunk evidence (each pass segmented with the trunks it shows, as the pipeline does).
 
 Usage::
 
@@ -36,8 +37,9 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
-def labelled_passes(orchard_seed: int) -> list[tuple[object, np.ndarray]]:
-    """(slice features, true state per slice) of every row pass of a small simulated orchard."""
+def labelled_passes(orchard_seed: int) -> list[tuple[object, np.ndarray, np.ndarray]]:
+    """(slice features, true state per slice, trunks seen) of every row pass of a small
+    simulated orchard."""
     from treeloc.config import TreelocConfig
     from treeloc.experiments.truth import contiguous_labels, slice_majority_label, truth_states
     from treeloc.pipeline import process_pass
@@ -57,7 +59,7 @@ def labelled_passes(orchard_seed: int) -> list[tuple[object, np.ndarray]]:
             continue
         p = process_pass(sim.survey, row, idx, cfg)
         tid = slice_majority_label(p.point_s, sim.truth.point_tree_id[p.point_index], p.features)
-        out.append((p.features, truth_states(contiguous_labels(tid), small_ids)))
+        out.append((p.features, truth_states(contiguous_labels(tid), small_ids), p.trunks_m))
     return out
 
 
@@ -67,12 +69,12 @@ def recovered(passes, cfg, tol: int = 2) -> tuple[int, int]:
     from treeloc.segment import State, segment_row
 
     n_ok = n_true = 0
-    for features, states in passes:
+    for features, states, trunks_m in passes:
         a, b, s = segments_from_states(states)
         keep = (s == State.TREE) | (s == State.SMALL)
         interior = (a[keep] > 0) & (b[keep] < features.n_slices)
         ts, te = a[keep][interior], b[keep][interior]
-        ps, pe, _ = segment_row(features, cfg).trees()
+        ps, pe, _ = segment_row(features, cfg, trunks_m).trees()
         used = np.zeros(ps.size, dtype=bool)
         for x, y in zip(ts, te, strict=True):
             ok = (np.abs(ps - x) <= tol) & (np.abs(pe - y) <= tol) & ~used
@@ -94,10 +96,10 @@ def main() -> None:
 
     print(f"treeloc {__version__} on {machine()}")
     train = labelled_passes(args.train_seed)
-    feats = [f for f, _ in train]
-    states = [s for _, s in train]
-    volume = np.concatenate([f.volume[s == State.TREE] for f, s in train])
-    dma = np.concatenate([f.dma[s == State.BOUNDARY] for f, s in train])
+    feats = [f for f, _, _ in train]
+    states = [s for _, s, _ in train]
+    volume = np.concatenate([f.volume[s == State.TREE] for f, s, _ in train])
+    dma = np.concatenate([f.dma[s == State.BOUNDARY] for f, s, _ in train])
     default = SegmentationConfig()
     fitted = fit_likelihoods(feats, states, default)
     print(f"training orchard {args.train_seed}: {len(train)} passes")
@@ -119,6 +121,7 @@ def main() -> None:
         ),
         "all likelihoods fitted": fitted,
         "three-state baseline": SegmentationConfig(model=Model.WELLINGTON3),
+        "default, no trunk evidence": default.model_copy(update={"trunk_evidence": False}),
     }
     tests = {seed: labelled_passes(seed) for seed in args.test_seeds}
     print(f"interior trees within 2 slices, test orchards {args.test_seeds}:")
