@@ -422,3 +422,21 @@ def test_a_bad_map_is_one_line_naming_it(
     assert res.exit_code == 2
     assert len(res.output.strip().splitlines()) == 1 and "Traceback" not in res.output
     assert not out.exists()
+
+
+@pytest.mark.parametrize("name", ["map.csv", "map.shp", "map"])
+def test_a_map_named_without_gpkg_is_still_a_geopackage(
+    orchard: dict[str, Path], tmp_path: Path, name: str
+) -> None:
+    """GDAL picks a driver by the file name when it reopens the file to add a layer: `-o
+    map.csv` was an internal error (the CSV driver); the layers are written under a .gpkg name."""
+    from treeloc.io.mapfile import read_map, write_map
+
+    m = read_map(orchard["gpkg"])
+    out = tmp_path / name
+    write_map(out, m)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [name]  # no temporary left
+    back = read_map(out)
+    assert back.n_trees == m.n_trees and back.n_plants == m.n_plants
+    with sqlite3.connect(out) as conn:
+        assert conn.execute("PRAGMA application_id").fetchone()[0] == 0x47504B47  # 'GPKG'

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import sqlite3
 import struct
@@ -193,6 +194,16 @@ def _lines(paths: list[NDArray[np.float64]]) -> NDArray[np.object_]:
 
 
 def _write_layers(tmp: Path, m: TreeMap) -> None:
+    if tmp.suffix.lower() != ".gpkg":
+        # GDAL picks a driver by the name when it reopens the file to append a layer (map.csv:
+        # the CSV driver): the layers are written under a .gpkg name, then moved to ``tmp``
+        named = tmp.with_name(tmp.name + ".gpkg")
+        try:
+            _write_layers(named, m)
+            os.replace(named, tmp)
+        finally:
+            named.unlink(missing_ok=True)
+        return
     import pyogrio.raw
 
     layer_opts = {"SRID": "-1"} if m.crs is None else None
