@@ -309,3 +309,31 @@ def test_export_history_and_report_write_their_run_json(
         os.chdir(cwd)
     assert not list(tmp_path.parent.glob("-*"))
     capfd.readouterr()
+
+
+def test_an_output_that_is_an_input_is_refused_even_with_overwrite(
+    orchard: dict[str, Path], tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """`--overwrite` replaces outputs, never the survey or the map the command reads."""
+    import hashlib
+    import shutil
+
+    survey = tmp_path / "day"
+    shutil.copytree(orchard["repeat"], survey)
+    gpkg = tmp_path / "m.gpkg"
+    shutil.copy(orchard["gpkg"], gpkg)
+    files = [survey / "points.laz", survey / "trajectory.csv", gpkg]
+    before = [hashlib.sha256(p.read_bytes()).hexdigest() for p in files]
+    loc = ["localise", str(survey), "-m", str(gpkg), "--overwrite", "-q"]
+    for argv in (
+        ["map", str(survey), "-o", str(files[1]), "--overwrite", "-q"],
+        [*loc, "-o", str(files[0])],
+        [*loc, "-o", str(gpkg)],
+        [*loc, "-o", str(tmp_path / "m.csv"), "--poses", str(files[1])],
+        ["update", str(gpkg), str(survey), "--changes", str(files[0]), "--overwrite", "-q"],
+    ):
+        assert main(argv) == 2, argv
+        err = capfd.readouterr().err
+        assert err.count("\n") == 1 and "is an input of this command" in err
+    assert [hashlib.sha256(p.read_bytes()).hexdigest() for p in files] == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["day", "m.gpkg"]

@@ -12,6 +12,7 @@ import json
 import logging
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
@@ -27,7 +28,14 @@ from treeloc.config import (
     load_config,
 )
 from treeloc.errors import InputError
-from treeloc.io.atomic import atomic_paths, check_output, run_json_path, with_run_json, write_all
+from treeloc.io.atomic import (
+    atomic_paths,
+    check_not_input,
+    check_output,
+    run_json_path,
+    with_run_json,
+    write_all,
+)
 
 #: a ``progress(iterable, label, total)`` wrapper (a progress bar), or None
 Progress = Any
@@ -121,6 +129,15 @@ if TYPE_CHECKING:
     from treeloc.io.survey import SurveySource
 
 
+def _not_an_input(
+    outputs: Sequence[str | Path], survey: Any, trajectory: Path | None, *more: Path
+) -> None:
+    """No output is a file of the survey (or the map) the command reads."""
+    from treeloc.io.survey import survey_files
+
+    check_not_input(outputs, [*survey_files(survey, trajectory), *more])
+
+
 def _survey_path(survey: Path | SurveySource) -> Path:
     """The path a survey argument names (a bare path, or a :class:`SurveySource`'s)."""
     return Path(survey) if isinstance(survey, (str, Path)) else Path(survey.path)
@@ -141,6 +158,7 @@ def run_map(
     from treeloc.io.stream import open_stream
 
     check_output(output, overwrite)  # fail before the long work, not after it
+    _not_an_input([output], survey, trajectory)
     crs = check_crs(crs)
     cfg = load_config(config, overrides)
     t0 = time.perf_counter()
@@ -281,6 +299,7 @@ def run_localise(
         if {Path(o).resolve() for o in pose_outputs} & {Path(o).resolve() for o in outputs}:
             raise InputError(poses, "--poses must differ from -o")
         outputs = outputs + pose_outputs
+    _not_an_input(outputs, survey, trajectory, map_path)
     t0 = time.perf_counter()
     log.info("reading the map %s", map_path)
     tree_map = read_map(map_path)
@@ -529,6 +548,7 @@ def run_update(
     outputs = [] if changes is None or to_stdout else [changes, run_json_path(changes)]
     for o in outputs:
         check_output(o, overwrite)
+    _not_an_input(outputs, survey, trajectory, map_path)
     t0 = time.perf_counter()
     log.info("reading the map %s", map_path)
     tree_map = read_map(map_path, history=False)

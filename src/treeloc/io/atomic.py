@@ -222,6 +222,15 @@ def check_output(target: str | Path, overwrite: bool, stream: bool = False) -> N
     resolve_output(target, overwrite, stream)
 
 
+def check_not_input(outputs: Sequence[str | Path], inputs: Sequence[str | Path]) -> None:
+    """No output is one of the files the command reads (``--overwrite`` would replace a survey
+    or a map with the command's result): an :class:`InputError` naming it, before any work."""
+    real = {os.path.realpath(p) for p in inputs if Path(p).is_file()}
+    for o in outputs:
+        if not is_stdout(o) and os.path.realpath(o) in real:
+            raise InputError(o, "is an input of this command; choose another output")
+
+
 def _temp_affixes(name: str, marker: str = PART_MARKER) -> tuple[str, str]:
     """(prefix, suffix) of this process's temporary names for an output called ``name``."""
     p = Path(name)

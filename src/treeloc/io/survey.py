@@ -152,6 +152,22 @@ def resolve_survey(survey: str | Path, trajectory: str | Path | None = None) -> 
     return survey, Path(trajectory)
 
 
+def survey_files(
+    survey: str | Path | SurveySource, trajectory: str | Path | None = None
+) -> list[Path]:
+    """The files a survey is read from, as far as their names say (nothing for a survey that
+    cannot be read: its reader says why)."""
+    src = as_source(survey, trajectory)
+    try:
+        form = survey_form(src.path, src.trajectory)
+        if form in (SurveyForm.ROS1_BAG, SurveyForm.ROS2_BAG):
+            bag = bag_path(src.path)
+            return sorted(p for p in bag.rglob("*") if p.is_file()) if bag.is_dir() else [bag]
+        return list(resolve_survey(src.path, src.trajectory))
+    except InputError:
+        return []
+
+
 def in_time_order(
     xyz: NDArray[np.float64], time: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64] | None]:
