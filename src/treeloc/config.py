@@ -43,6 +43,7 @@ __all__ = [
     "TreeConfig",
     "TreelocConfig",
     "Transitions",
+    "TrunkMethod",
     "load_config",
     "parse_override",
 ]
@@ -411,8 +412,31 @@ class SegmentationConfig(BaseModel):
         return max(1, int(round(length_m / self.slice_width_m)))
 
 
+class TrunkMethod(StrEnum):
+    """How a segment's trunk is found (``TreeConfig.trunk_method``; the paper is silent)."""
+
+    #: the densest trunk-like column of hits near the pass's trunk line (ours, default)
+    COLUMN = "column"
+    #: the largest group of hits on rising columns (ours, before 2026-12-19)
+    RISING = "rising"
+
+
 class TreeConfig(BaseModel):
     """Per-tree characterisation (paper 3.2): the trunk estimate of each segment.
+
+    ``trunk_method`` COLUMN: a trunk is a narrow column of hits that stands on the ground and
+    fills the trunk band from bottom to top, at the lateral of the pass's other trunks. Each
+    window of ``2 trunk_window_along_m`` x ``2 trunk_window_lateral_m`` (along-row x lateral,
+    on a ``trunk_grid_m`` grid) over the segment's trunk-band hits is a candidate if its hits
+    fill at least ``trunk_min_cover`` of the band's ``trunk_cover_bin_m`` height bins, include
+    one below ``trunk_max_foot_m`` and number at least ``trunk_min_hits``. Low canopy and skirts
+    hanging in front of a trunk leave hits scattered in height and depth, or not reaching the
+    ground: they are not taken for the trunk. The pass's trunk line is the median lateral of
+    the candidates found within ``trunk_lateral_m`` of the estimated line offset; a segment's
+    trunk is its candidate with most hits within ``trunk_line_tolerance_m`` of that line (the
+    near-face correction below applied), else, where the trunk is hidden, the segment's centre
+    on the trunk line. ``trunk_method`` RISING: the earlier estimate (``trunk_rising_only``,
+    ``trunk_split_m``).
 
     Attributes
     ----------
@@ -437,6 +461,20 @@ class TreeConfig(BaseModel):
     trunk_max_radius_m : float
         Largest trunk radius (m) that correction assumes: a wider group of hits holds more
         than the trunk (a low branch, a lean).
+    trunk_method : TrunkMethod
+        COLUMN (default) or RISING (see above).
+    trunk_window_along_m, trunk_window_lateral_m : float
+        Half sizes (m) of a candidate trunk window, along the row and across it.
+    trunk_grid_m : float
+        Step (m) of the windows' centres, both ways.
+    trunk_cover_bin_m : float
+        Height bins (m) of the trunk band a trunk's hits must fill.
+    trunk_min_cover : float
+        Fraction of those bins a candidate's hits must fill.
+    trunk_max_foot_m : float
+        A candidate holds a hit below this height above ground (m): a trunk stands on it.
+    trunk_line_tolerance_m : float
+        A segment's trunk lies within this (m) of the pass's trunk line.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -448,6 +486,14 @@ class TreeConfig(BaseModel):
     trunk_split_m: float = Field(0.4, gt=0)
     trunk_near_face: bool = Field(True)
     trunk_max_radius_m: float = Field(0.2, gt=0)
+    trunk_method: TrunkMethod = TrunkMethod.COLUMN
+    trunk_window_along_m: float = Field(0.2, gt=0)
+    trunk_window_lateral_m: float = Field(0.1, gt=0)
+    trunk_grid_m: float = Field(0.05, gt=0)
+    trunk_cover_bin_m: float = Field(0.1, gt=0)
+    trunk_min_cover: float = Field(0.75, ge=0, le=1)
+    trunk_max_foot_m: float = Field(0.3, gt=0)
+    trunk_line_tolerance_m: float = Field(0.45, gt=0)
 
 
 class DifferenceScale(StrEnum):

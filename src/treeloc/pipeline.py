@@ -17,7 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from treeloc.config import TreeConfig, TreelocConfig
+from treeloc.config import TreeConfig, TreelocConfig, TrunkMethod
 from treeloc.ground import height_above_ground
 from treeloc.rows import (
     RowPass,
@@ -198,32 +198,16 @@ def pass_trees(
     sorted_slice = p.point_slice[order]
     lo = np.searchsorted(sorted_slice, starts, side="left")
     hi = np.searchsorted(sorted_slice, stops, side="left")
-    s_trunk = np.empty(k)
-    l_trunk = np.empty(k)
     n_points = (hi - lo).astype(np.int64)
     mean_time = np.empty(k)
-    for i in range(k):
-        sel = order[lo[i] : hi[i]]
-        h = p.point_height[sel]
-        centre = f.s0_m + 0.5 * (starts[i] + stops[i]) * f.slice_width_m
-        trunk = (h > cfg.trunk_band_m[0]) & (h < cfg.trunk_band_m[1])
-        trunk &= np.abs(p.point_lateral[sel] - p.line_offset_m) < cfg.trunk_lateral_m
-        # Low branches in front of the trunk do not rise like it: keep the hits that do.
-        rising = trunk & p.point_trunk[sel]
-        if cfg.trunk_rising_only and np.count_nonzero(rising) >= cfg.trunk_min_hits:
-            s_trunk[i], l_trunk[i] = _largest_trunk(
-                p.point_s[sel][rising],
-                p.point_lateral[sel][rising],
-                cfg.trunk_split_m,
-                cfg.trunk_max_radius_m if cfg.trunk_near_face else 0.0,
-            )
-        elif np.count_nonzero(trunk) >= cfg.trunk_min_hits:
-            s_trunk[i] = float(np.median(p.point_s[sel][trunk]))
-            l_trunk[i] = float(np.median(p.point_lateral[sel][trunk]))
-        else:
-            s_trunk[i] = centre
-            l_trunk[i] = p.line_offset_m
+    segments = [order[lo[i] : hi[i]] for i in range(k)]
+    for i, sel in enumerate(segments):
         mean_time[i] = float(survey.gps_time[p.point_index[sel]].mean()) if sel.size else np.nan
+    centre = f.s0_m + 0.5 * (starts + stops) * f.slice_width_m
+    if cfg.trunk_method is TrunkMethod.COLUMN:
+        s_trunk, l_trunk = _column_trunks(p, segments, centre, cfg)
+    else:
+        s_trunk, l_trunk = _rising_trunks(p, segments, centre, cfg)
     xy = p.row.to_xy(s_trunk, l_trunk, sensor_side)
     heights = [f.height[a:b].astype(np.float64) for a, b in zip(starts, stops, strict=True)]
     volumes = [f.volume[a:b].astype(np.float64) for a, b in zip(starts, stops, strict=True)]
@@ -244,32 +228,152 @@ def pass_trees(
     }
 
 
-def _largest_trunk(
+def _rising_trunks(
+    p: PassResult, segments: list[NDArray[np.int64]], centre: NDArray[np.float64], cfg: TreeConfig
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``TrunkMethod.RISING``: per segment, the largest group of hits on rising columns."""
+    s_trunk = np.empty(len(segments))
+    l_trunk = np.empty(len(segments))
+    for i, sel in enumerate(segments):
+        h = p.point_height[sel]
+        trunk = (h > cfg.trunk_band_m[0]) & (h < cfg.trunk_band_m[1])
+        trunk &= np.abs(p.point_lateral[sel] - p.line_offset_m) < cfg.trunk_lateral_m
+        # Low branches in front of the trunk do not rise like it: keep the hits that do.
+        rising = trunk & p.point_trunk[sel]
+        if cfg.trunk_rising_only and np.count_nonzero(rising) >= cfg.trunk_min_hits:
+            s_trunk[i], l_trunk[i] = _largest_trunk(
+                p.point_s[sel][rising],
+                p.point_lateral[sel][rising],
+                cfg.trunk_split_m,
+                cfg.trunk_max_radius_m if cfg.trunk_near_face else 0.0,
+            )
+        elif np.count_nonzero(trunk) >= cfg.trunk_min_hits:
+            s_trunk[i] = float(np.median(p.point_s[sel][trunk]))
+            l_trunk[i] = float(np.median(p.point_lateral[sel][trunk]))
+        else:
+            s_trunk[i] = centre[i]
+            l_trunk[i] = p.line_offset_m
+    return s_trunk, l_trunk
+
+
+@dataclass(frozen=True)
+class TrunkColumns:
+    """A segment's candidate trunk windows (see ``TreeConfig``), most hits first.
+
+    ``s_m``, ``lateral_m`` : (K,) mean along-row and lateral of each window's hits (m);
+    ``n_hits`` : (K,) their number; ``lo_m``, ``hi_m`` : (K,) the along-row bounds of its window.
+    """
+
+    s_m: NDArray[np.float64]
+    lateral_m: NDArray[np.float64]
+    n_hits: NDArray[np.int64]
+    lo_m: NDArray[np.float64]
+    hi_m: NDArray[np.float64]
+
+
+def _box_sum(a: NDArray[np.float64], half: tuple[int, int]) -> NDArray[np.float64]:
+    """Sum of ``a`` over the box of ``2 half + 1`` cells centred on each cell of its first two
+    axes (cells beyond the edges count as 0)."""
+    for axis, w in enumerate(half):
+        c = np.cumsum(a, axis=axis)
+        pad = [(0, 0)] * a.ndim
+        pad[axis] = (w + 1, w)
+        c = np.pad(c, pad, mode="edge")
+        c = np.moveaxis(c, axis, 0)
+        c[: w + 1] = 0.0
+        a = np.moveaxis(c[2 * w + 1 :] - c[: -(2 * w + 1)], 0, axis)
+    return a
+
+
+def trunk_columns(
     s: NDArray[np.float64],
     lateral: NDArray[np.float64],
-    split_m: float,
-    max_radius_m: float = 0.0,
-) -> tuple[float, float]:
-    """Mean position of the largest group of trunk hits (groups split by gaps > ``split_m``).
+    height: NDArray[np.float64],
+    cfg: TreeConfig | None = None,
+) -> TrunkColumns:
+    """Windows over the trunk-band hits ``s, lateral, height`` (m) of one segment that look
+    like a trunk: their hits fill ``trunk_min_cover`` of the band's height bins, one lies
+    below ``trunk_max_foot_m``, at least ``trunk_min_hits`` of them (``TreeConfig``)."""
+    cfg = cfg or TreeConfig()
+    lo_h, hi_h = cfg.trunk_band_m
+    band = (height > lo_h) & (height < hi_h)
+    s, lateral, height = s[band], lateral[band], height[band]
+    empty = TrunkColumns(np.zeros(0), np.zeros(0), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+    if s.size < cfg.trunk_min_hits:
+        return empty
+    g = cfg.trunk_grid_m
+    s0, l0 = float(s.min()), float(lateral.min())
+    i = np.floor((s - s0) / g).astype(np.int64)
+    j = np.floor((lateral - l0) / g).astype(np.int64)
+    n_bins = max(int(np.ceil((hi_h - lo_h) / cfg.trunk_cover_bin_m)), 1)
+    k = np.minimum(np.floor((height - lo_h) / cfg.trunk_cover_bin_m).astype(np.int64), n_bins - 1)
+    shape = (int(i.max()) + 1, int(j.max()) + 1)
+    cell = i * shape[1] + j
+    n_cells = shape[0] * shape[1]
+    occ = np.bincount(cell * n_bins + k, minlength=n_cells * n_bins).astype(np.float64)
+    occ = occ.reshape(*shape, n_bins)
+    foot = np.bincount(cell[height < cfg.trunk_max_foot_m], minlength=n_cells).astype(np.float64)
+    sum_s = np.bincount(cell, weights=s - s0, minlength=n_cells)
+    sum_l = np.bincount(cell, weights=lateral - l0, minlength=n_cells)
+    half = (
+        max(int(round(cfg.trunk_window_along_m / g)), 0),
+        max(int(round(cfg.trunk_window_lateral_m / g)), 0),
+    )
+    occ = _box_sum(occ, half)
+    n = occ.sum(axis=2)
+    cover = (occ > 0.5).sum(axis=2) / n_bins
+    ok = (cover >= cfg.trunk_min_cover - 1e-9) & (n >= cfg.trunk_min_hits - 0.5)
+    ok &= _box_sum(foot.reshape(shape), half) > 0.5
+    if not ok.any():
+        return empty
+    w_s = _box_sum(sum_s.reshape(shape), half)[ok]
+    w_l = _box_sum(sum_l.reshape(shape), half)[ok]
+    n_ok = n[ok]
+    ci = np.nonzero(ok)[0]
+    by = np.argsort(-n_ok, kind="stable")
+    lo_m = s0 + (ci - half[0]) * g
+    return TrunkColumns(
+        s_m=(s0 + w_s / n_ok)[by],
+        lateral_m=(l0 + w_l / n_ok)[by],
+        n_hits=np.rint(n_ok[by]).astype(np.int64),
+        lo_m=lo_m[by],
+        hi_m=(lo_m + (2 * half[0] + 1) * g)[by],
+    )
 
-    A segment may hold more than one trunk (crowns that touch): the one with most hits wins.
-    Within it, the mean and not the median: a trunk's hits lie on a few scan lines across it,
-    and the median of such clustered values jumps from one line to the next on a lost hit.
-    With ``max_radius_m > 0`` the hits are taken as the sensor-facing half of a round trunk
-    whose radius is half their along-row extent, at most ``max_radius_m`` (a wider group holds
-    more than the trunk): scan lines cross it evenly along the row, so the hits lie on average
-    ``pi / 4`` of the radius in front of its centre, which is put there.
-    """
-    order = np.argsort(s, kind="stable")
-    s, lateral = s[order], lateral[order]
-    group = np.r_[0, np.cumsum(np.diff(s) > split_m)]
-    best = int(np.argmax(np.bincount(group)))
-    keep = group == best
-    lat = float(lateral[keep].mean())
-    if max_radius_m > 0:
-        radius = min(0.5 * float(s[keep].max() - s[keep].min()), max_radius_m)
-        lat += 0.25 * np.pi * radius
-    return float(s[keep].mean()), lat
+
+def _column_trunks(
+    p: PassResult, segments: list[NDArray[np.int64]], centre: NDArray[np.float64], cfg: TreeConfig
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``TrunkMethod.COLUMN``: per segment, its trunk-like column nearest the pass's trunk
+    line with most hits; where none, the segment's centre on that line."""
+    cols: list[TrunkColumns] = []
+    for sel in segments:
+        lat = p.point_lateral[sel]
+        near = np.abs(lat - p.line_offset_m) < cfg.trunk_lateral_m
+        cols.append(
+            trunk_columns(p.point_s[sel][near], lat[near], p.point_height[sel][near], cfg)
+        )
+    # The trunk line: where the segments' best candidates stand (the line offset estimated for
+    # the band may be off by a trunk's depth or more).
+    firsts = np.array([c.lateral_m[0] for c in cols if c.n_hits.size])
+    line = float(np.median(firsts)) if firsts.size >= 3 else p.line_offset_m
+    s_trunk = centre.astype(np.float64).copy()
+    l_trunk = np.full(len(segments), line)
+    for i, (sel, c) in enumerate(zip(segments, cols, strict=True)):
+        on_line = np.flatnonzero(np.abs(c.lateral_m - line) < cfg.trunk_line_tolerance_m)
+        if on_line.size == 0:
+            continue
+        b = int(on_line[0])
+        s_trunk[i], l_trunk[i] = c.s_m[b], c.lateral_m[b]
+        if cfg.trunk_near_face:
+            hs, hl, hh = p.point_s[sel], p.point_lateral[sel], p.point_height[sel]
+            inside = (hs >= c.lo_m[b]) & (hs < c.hi_m[b])
+            inside &= np.abs(hl - c.lateral_m[b]) <= cfg.trunk_window_lateral_m + cfg.trunk_grid_m
+            inside &= (hh > cfg.trunk_band_m[0]) & (hh < cfg.trunk_band_m[1])
+            if np.any(inside):
+                extent = float(hs[inside].max() - hs[inside].min())
+                l_trunk[i] += 0.25 * np.pi * min(0.5 * extent, cfg.trunk_max_radius_m)
+    return s_trunk, l_trunk
 
 
 def build_tree_table(

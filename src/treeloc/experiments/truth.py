@@ -15,7 +15,7 @@ from both sides is two different sequences of states in the map (paper 3.3).
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -254,6 +254,9 @@ class SideRecall:
     n_found : of these, the ones a detection of the pass covering that side lies within reach
         of (a one-to-one assignment per side).
     error_m : (n_found,) trunk position error of each found tree, metres.
+    side : (n_found,) the truth pass (row side, index in ``truth/passes.csv``) of each.
+    along_m : (n_found,) the error's along-row part (along the tangent of the detection's
+        pass at its trunk), metres: the contract's "trunk error".
     """
 
     n_sides: int
@@ -261,6 +264,13 @@ class SideRecall:
     n_trees: int
     n_found: int
     error_m: NDArray[np.float64]
+    side: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    along_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+
+    def side_means(self, along: bool = True) -> dict[int, float]:
+        """Mean trunk error (along-row, or 2D) per truth row side with a found tree."""
+        err = np.abs(self.along_m) if along else self.error_m
+        return {int(j): float(err[self.side == j].mean()) for j in np.unique(self.side)}
 
 
 def side_recall(truth: Truth, result: SurveyTrees, reach_m: float = 1.5) -> SideRecall:
@@ -285,6 +295,9 @@ def side_recall(truth: Truth, result: SurveyTrees, reach_m: float = 1.5) -> Side
     origin = np.asarray(result.survey.origin, float)[:2]
     n_trees = 0
     errors: list[NDArray[np.float64]] = []
+    sides: list[NDArray[np.int64]] = []
+    along: list[NDArray[np.float64]] = []
+    pass_of = {p.row.row_id: p.row for p in result.passes}
     for j in range(len(t0)):
         sel = np.asarray(ob["pass_id"]) == j
         ids = np.asarray(ob["tree_id"])[sel].astype(int)
@@ -296,6 +309,22 @@ def side_recall(truth: Truth, result: SurveyTrees, reach_m: float = 1.5) -> Side
         d = np.hypot(trees.x[det][:, None] - xy[None, :, 0], trees.y[det][:, None] - xy[None, :, 1])
         r, c = linear_sum_assignment(np.where(d <= reach_m, d, 1e6))
         n_trees += len(ids)
-        errors.append(d[r, c][d[r, c] <= reach_m])
+        ok = d[r, c] <= reach_m
+        r, c = r[ok], c[ok]
+        errors.append(d[r, c])
+        sides.append(np.full(r.size, j, dtype=np.int64))
+        a = np.zeros(r.size)
+        for k, (i_det, i_tr) in enumerate(zip(det[r], c, strict=True)):
+            tang = pass_of[int(trees.row_id[i_det])].tangent(np.array([trees.s_m[i_det]]))[0]
+            a[k] = (trees.x[i_det] - xy[i_tr, 0]) * tang[0] + (trees.y[i_det] - xy[i_tr, 1]) * tang[1]
+        along.append(a)
     err = np.concatenate(errors) if errors else np.zeros(0)
-    return SideRecall(len(t0), len(result.passes), n_trees, int(err.size), err)
+    return SideRecall(
+        len(t0),
+        len(result.passes),
+        n_trees,
+        int(err.size),
+        err,
+        np.concatenate(sides) if sides else np.zeros(0, np.int64),
+        np.concatenate(along) if along else np.zeros(0),
+    )
