@@ -256,6 +256,34 @@ def _rising_trunks(
     return s_trunk, l_trunk
 
 
+def _largest_trunk(
+    s: NDArray[np.float64],
+    lateral: NDArray[np.float64],
+    split_m: float,
+    max_radius_m: float = 0.0,
+) -> tuple[float, float]:
+    """Mean position of the largest group of trunk hits (groups split by gaps > ``split_m``).
+
+    A segment may hold more than one trunk (crowns that touch): the one with most hits wins.
+    Within it, the mean and not the median: a trunk's hits lie on a few scan lines across it,
+    and the median of such clustered values jumps from one line to the next on a lost hit.
+    With ``max_radius_m > 0`` the hits are taken as the sensor-facing half of a round trunk
+    whose radius is half their along-row extent, at most ``max_radius_m`` (a wider group holds
+    more than the trunk): scan lines cross it evenly along the row, so the hits lie on average
+    ``pi / 4`` of the radius in front of its centre, which is put there.
+    """
+    order = np.argsort(s, kind="stable")
+    s, lateral = s[order], lateral[order]
+    group = np.r_[0, np.cumsum(np.diff(s) > split_m)]
+    best = int(np.argmax(np.bincount(group)))
+    keep = group == best
+    lat = float(lateral[keep].mean())
+    if max_radius_m > 0:
+        radius = min(0.5 * float(s[keep].max() - s[keep].min()), max_radius_m)
+        lat += 0.25 * np.pi * radius
+    return float(s[keep].mean()), lat
+
+
 @dataclass(frozen=True)
 class TrunkColumns:
     """A segment's candidate trunk windows (see ``TreeConfig``), most hits first.

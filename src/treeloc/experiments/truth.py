@@ -257,6 +257,7 @@ class SideRecall:
     side : (n_found,) the truth pass (row side, index in ``truth/passes.csv``) of each.
     along_m : (n_found,) the error's along-row part (along the tangent of the detection's
         pass at its trunk), metres: the contract's "trunk error".
+    tree_id : (n_found,) the truth tree of each.
     """
 
     n_sides: int
@@ -266,6 +267,7 @@ class SideRecall:
     error_m: NDArray[np.float64]
     side: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     along_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    tree_id: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def side_means(self, along: bool = True) -> dict[int, float]:
         """Mean trunk error (along-row, or 2D) per truth row side with a found tree."""
@@ -297,6 +299,7 @@ def side_recall(truth: Truth, result: SurveyTrees, reach_m: float = 1.5) -> Side
     errors: list[NDArray[np.float64]] = []
     sides: list[NDArray[np.int64]] = []
     along: list[NDArray[np.float64]] = []
+    found_ids: list[NDArray[np.int64]] = []
     pass_of = {p.row.row_id: p.row for p in result.passes}
     for j in range(len(t0)):
         sel = np.asarray(ob["pass_id"]) == j
@@ -318,6 +321,7 @@ def side_recall(truth: Truth, result: SurveyTrees, reach_m: float = 1.5) -> Side
             tang = pass_of[int(trees.row_id[i_det])].tangent(np.array([trees.s_m[i_det]]))[0]
             a[k] = (trees.x[i_det] - xy[i_tr, 0]) * tang[0] + (trees.y[i_det] - xy[i_tr, 1]) * tang[1]
         along.append(a)
+        found_ids.append(ids[c].astype(np.int64))
     err = np.concatenate(errors) if errors else np.zeros(0)
     return SideRecall(
         len(t0),
@@ -327,4 +331,5 @@ def side_recall(truth: Truth, result: SurveyTrees, reach_m: float = 1.5) -> Side
         err,
         np.concatenate(sides) if sides else np.zeros(0, np.int64),
         np.concatenate(along) if along else np.zeros(0),
+        np.concatenate(found_ids) if found_ids else np.zeros(0, np.int64),
     )
