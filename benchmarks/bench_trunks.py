@@ -39,7 +39,8 @@ def main() -> None:
     ap.add_argument("--scenario", default="map")
     args = ap.parse_args()
     cpu = platform.processor() or platform.machine()
-    print(f"treeloc {__version__} on {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}")
+    py = platform.python_version()
+    print(f"treeloc {__version__} on {cpu}, {os.cpu_count()} cores, Python {py}")
     print(f"full-size {args.scenario} surveys (survey seed 0); errors in m")
     print(
         f"{'trees':>10} {'orchard':>7} {'method':>7} {'found':>9} {'along':>6} {'worst':>6} "

@@ -205,7 +205,9 @@ def pass_trees(
         mean_time[i] = float(survey.gps_time[p.point_index[sel]].mean()) if sel.size else np.nan
     centre = f.s0_m + 0.5 * (starts + stops) * f.slice_width_m
     if cfg.trunk_method is TrunkMethod.COLUMN:
-        s_trunk, l_trunk = _column_trunks(p, segments, centre, cfg)
+        s_trunk, l_trunk = column_trunks(
+            p.point_s, p.point_lateral, p.point_height, segments, centre, p.line_offset_m, cfg
+        )
     else:
         s_trunk, l_trunk = _rising_trunks(p, segments, centre, cfg)
     xy = p.row.to_xy(s_trunk, l_trunk, sensor_side)
@@ -341,8 +343,8 @@ def trunk_columns(
     occ = np.bincount(cell * n_bins + k, minlength=n_cells * n_bins).astype(np.float64)
     occ = occ.reshape(*shape, n_bins)
     foot = np.bincount(cell[height < cfg.trunk_max_foot_m], minlength=n_cells).astype(np.float64)
-    sum_s = np.bincount(cell, weights=s - s0, minlength=n_cells)
-    sum_l = np.bincount(cell, weights=lateral - l0, minlength=n_cells)
+    sum_s = np.bincount(cell, weights=s - s0, minlength=n_cells).astype(np.float64)
+    sum_l = np.bincount(cell, weights=lateral - l0, minlength=n_cells).astype(np.float64)
     half = (
         max(int(round(cfg.trunk_window_along_m / g)), 0),
         max(int(round(cfg.trunk_window_lateral_m / g)), 0),
@@ -359,33 +361,44 @@ def trunk_columns(
     n_ok = n[ok]
     ci = np.nonzero(ok)[0]
     by = np.argsort(-n_ok, kind="stable")
-    lo_m = s0 + (ci - half[0]) * g
+    lo_m = np.asarray(s0 + (ci - half[0]) * g, dtype=np.float64)
     return TrunkColumns(
         s_m=(s0 + w_s / n_ok)[by],
         lateral_m=(l0 + w_l / n_ok)[by],
         n_hits=np.rint(n_ok[by]).astype(np.int64),
         lo_m=lo_m[by],
-        hi_m=(lo_m + (2 * half[0] + 1) * g)[by],
+        hi_m=np.asarray(lo_m + (2 * half[0] + 1) * g, dtype=np.float64)[by],
     )
 
 
-def _column_trunks(
-    p: PassResult, segments: list[NDArray[np.int64]], centre: NDArray[np.float64], cfg: TreeConfig
+def column_trunks(
+    s: NDArray[np.float64],
+    lateral: NDArray[np.float64],
+    height: NDArray[np.float64],
+    segments: list[NDArray[np.int64]],
+    centre_m: NDArray[np.float64],
+    line_offset_m: float,
+    cfg: TreeConfig | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``TrunkMethod.COLUMN``: per segment, its trunk-like column nearest the pass's trunk
-    line with most hits; where none, the segment's centre on that line."""
+    """``TrunkMethod.COLUMN``: the trunk ``(s, lateral)`` (m) of each segment of a pass.
+
+    ``s, lateral, height`` are the pass's points (row coordinates, height above ground),
+    ``segments`` the indices of each segment's points, ``centre_m`` the segments' centres
+    along the row and ``line_offset_m`` the estimated lateral of the scanned line. The pass's
+    trunk line is the median lateral of the segments' best candidates (:func:`trunk_columns`
+    within ``trunk_lateral_m`` of the line offset, which may be off by a trunk's depth or
+    more); a segment's trunk is its candidate with most hits within ``trunk_line_tolerance_m``
+    of that line, else (a hidden trunk) its centre on the line.
+    """
+    cfg = cfg or TreeConfig()
     cols: list[TrunkColumns] = []
     for sel in segments:
-        lat = p.point_lateral[sel]
-        near = np.abs(lat - p.line_offset_m) < cfg.trunk_lateral_m
-        cols.append(
-            trunk_columns(p.point_s[sel][near], lat[near], p.point_height[sel][near], cfg)
-        )
-    # The trunk line: where the segments' best candidates stand (the line offset estimated for
-    # the band may be off by a trunk's depth or more).
+        lat = lateral[sel]
+        near = np.abs(lat - line_offset_m) < cfg.trunk_lateral_m
+        cols.append(trunk_columns(s[sel][near], lat[near], height[sel][near], cfg))
     firsts = np.array([c.lateral_m[0] for c in cols if c.n_hits.size])
-    line = float(np.median(firsts)) if firsts.size >= 3 else p.line_offset_m
-    s_trunk = centre.astype(np.float64).copy()
+    line = float(np.median(firsts)) if firsts.size >= 3 else float(line_offset_m)
+    s_trunk = np.asarray(centre_m, dtype=np.float64).copy()
     l_trunk = np.full(len(segments), line)
     for i, (sel, c) in enumerate(zip(segments, cols, strict=True)):
         on_line = np.flatnonzero(np.abs(c.lateral_m - line) < cfg.trunk_line_tolerance_m)
@@ -394,7 +407,7 @@ def _column_trunks(
         b = int(on_line[0])
         s_trunk[i], l_trunk[i] = c.s_m[b], c.lateral_m[b]
         if cfg.trunk_near_face:
-            hs, hl, hh = p.point_s[sel], p.point_lateral[sel], p.point_height[sel]
+            hs, hl, hh = s[sel], lateral[sel], height[sel]
             inside = (hs >= c.lo_m[b]) & (hs < c.hi_m[b])
             inside &= np.abs(hl - c.lateral_m[b]) <= cfg.trunk_window_lateral_m + cfg.trunk_grid_m
             inside &= (hh > cfg.trunk_band_m[0]) & (hh < cfg.trunk_band_m[1])

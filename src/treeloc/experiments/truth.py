@@ -319,7 +319,9 @@ def side_recall(truth: Truth, result: SurveyTrees, reach_m: float = 1.5) -> Side
         a = np.zeros(r.size)
         for k, (i_det, i_tr) in enumerate(zip(det[r], c, strict=True)):
             tang = pass_of[int(trees.row_id[i_det])].tangent(np.array([trees.s_m[i_det]]))[0]
-            a[k] = (trees.x[i_det] - xy[i_tr, 0]) * tang[0] + (trees.y[i_det] - xy[i_tr, 1]) * tang[1]
+            a[k] = (trees.x[i_det] - xy[i_tr, 0]) * tang[0] + (trees.y[i_det] - xy[i_tr, 1]) * tang[
+                1
+            ]
         along.append(a)
         found_ids.append(ids[c].astype(np.int64))
     err = np.concatenate(errors) if errors else np.zeros(0)
