@@ -942,6 +942,15 @@ def experiment_cmd(
         bool,
         typer.Option("--small", help="Tiny orchards (a quick check, not the paper's numbers)."),
     ] = False,
+    trees: Annotated[
+        str,
+        typer.Option(
+            "--trees",
+            metavar="simple|individual",
+            help="The simulator's trees (table2, fig11, fig12, reverse, calibration, "
+            "localisation): simple (the README's numbers) or individual.",
+        ),
+    ] = "simple",
     quiet: QuietOpt = False,
     verbose: VerboseOpt = 0,
     debug: DebugOpt = False,
@@ -951,7 +960,9 @@ def experiment_cmd(
     try:
         from treeloc.experiments import run_experiment
 
-        run_experiment(name, output, seeds=seeds, small=small, quiet=_cli_log.state.quiet)
+        run_experiment(
+            name, output, seeds=seeds, small=small, quiet=_cli_log.state.quiet, trees=trees
+        )
     except TreelocError as exc:
         _fail(str(exc))
 

@@ -15,7 +15,9 @@ from pathlib import Path
 from treeloc.errors import InputError
 
 
-def _table1(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> None:
+def _table1(
+    out: Path, seeds: int, small: bool, say: Callable[[str], None], _trees: str = "simple"
+) -> None:
     from treeloc.experiments.table1 import format_table1, run_table1
 
     res = run_table1(seeds=seeds, small=small)
@@ -50,7 +52,9 @@ def _table1(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> N
     )
 
 
-def _figs45(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> None:
+def _figs45(
+    out: Path, seeds: int, small: bool, say: Callable[[str], None], _trees: str = "simple"
+) -> None:
     from treeloc.config import TreelocConfig
     from treeloc.experiments.plots import fig4, fig5
     from treeloc.experiments.table1 import simulated_passes
@@ -83,7 +87,8 @@ class ExperimentName(StrEnum):
     ALL = "all"
 
 
-Runner = Callable[[Path, int, bool, Callable[[str], None]], None]
+#: ``runner(out, seeds, small, say, trees)``
+Runner = Callable[[Path, int, bool, Callable[[str], None], str], None]
 
 
 def _lazy(module: str, name: str) -> Runner:
@@ -93,10 +98,14 @@ def _lazy(module: str, name: str) -> Runner:
     (``result.write(out)``); computing never prints or writes.
     """
 
-    def run(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> None:
+    def run(
+        out: Path, seeds: int, small: bool, say: Callable[[str], None], trees: str = "simple"
+    ) -> None:
         from importlib import import_module
 
-        result = getattr(import_module(module), name)(seeds, small, out / "rows_cache", say)
+        fn = getattr(import_module(module), name)
+        kw = {"trees": trees} if trees != "simple" else {}
+        result = fn(seeds, small, out / "rows_cache", say, **kw)
         say(result.format())
         result.write(out)
 
@@ -104,10 +113,16 @@ def _lazy(module: str, name: str) -> Runner:
     return run
 
 
+#: experiments that take another tree model than ``simple``
+TREE_MODEL_EXPERIMENTS = ("table2", "fig11", "fig12", "reverse", "calibration", "localisation")
+
+
 _RUNS = "treeloc.experiments.localisation_runs"
 
 
-def _inventory(out: Path, seeds: int, small: bool, say: Callable[[str], None]) -> None:
+def _inventory(
+    out: Path, seeds: int, small: bool, say: Callable[[str], None], _trees: str = "simple"
+) -> None:
     from treeloc.experiments.inventory import run_inventory
 
     result = run_inventory(out / "inventory", seeds=seeds, small=small, say=say)
@@ -133,14 +148,29 @@ EXPERIMENTS: dict[ExperimentName, Runner] = {
 
 
 def run_experiment(
-    name: ExperimentName | str, out: Path, seeds: int = 3, small: bool = False, quiet: bool = False
+    name: ExperimentName | str,
+    out: Path,
+    seeds: int = 3,
+    small: bool = False,
+    quiet: bool = False,
+    trees: str = "simple",
 ) -> None:
-    """Run one experiment (or ``all``), writing its outputs under ``out``."""
+    """Run one experiment (or ``all``), writing its outputs under ``out``.
+
+    ``trees``: the simulator's tree model (``simple``, the README's numbers, or
+    ``individual``), for the experiments of :data:`TREE_MODEL_EXPERIMENTS`.
+    """
     try:
         name = ExperimentName(name)
     except ValueError:
         choices = ", ".join(n.value for n in ExperimentName)
         raise InputError(Path(str(name)), f"unknown experiment (choose from {choices})") from None
+    if trees not in ("simple", "individual"):
+        raise InputError(Path("--trees"), f"must be simple or individual, not {trees!r}")
+    if trees != "simple" and name.value not in TREE_MODEL_EXPERIMENTS:
+        raise InputError(
+            Path("--trees"), f"only {', '.join(TREE_MODEL_EXPERIMENTS)} take --trees {trees}"
+        )
     if name is ExperimentName.ALL:
         runners = list(dict.fromkeys(EXPERIMENTS.values()))
     else:
@@ -153,7 +183,7 @@ def run_experiment(
 
     for fn in runners:
         t0 = time.perf_counter()
-        fn(out, seeds, small, say)
+        fn(out, seeds, small, say, trees)
         label = fn.__name__.strip("_")
         _write_run_json(out / f"{label}.run.json", label, seeds, small, time.perf_counter() - t0)
         say(f"[{label}: {time.perf_counter() - t0:.0f} s]")

@@ -163,29 +163,36 @@ def load_rows(
     small: bool,
     cache_dir: Path | None = None,
     say: Say | None = None,
+    trees: str = "simple",
 ) -> list[RowObservation]:
     """Simulate, map and convert one survey (cached in-process and, given ``cache_dir``, on
-    disk)."""
+    disk); ``trees`` is the simulator's tree model (``simple`` or ``individual``)."""
     from treeloc.config import TreelocConfig
     from treeloc.pipeline import map_survey
     from treeloc.simulate import Scenario, simulate
+    from treeloc.simulate.config import TreeModelName, default_orchard_config
 
     cfg = TreelocConfig()
     cfg_hash = hashlib.sha1((cfg.model_dump_json() + _code_version()).encode()).hexdigest()[:10]
-    key = (str(scenario), int(orchard_seed), int(seed), bool(small), cfg_hash)
+    trees = TreeModelName(trees).value
+    key = (str(scenario), int(orchard_seed), int(seed), bool(small), cfg_hash, trees)
     if key in _ROWS_CACHE:
         return _ROWS_CACHE[key]
     path = None
     if cache_dir is not None:
-        path = (
-            Path(cache_dir)
-            / f"{key[0]}_o{key[1]}_s{key[2]}_{'small' if small else 'full'}_{cfg_hash}.pkl"
+        path = Path(cache_dir) / (
+            f"{key[0]}_o{key[1]}_s{key[2]}_{'small' if small else 'full'}_{cfg_hash}"
+            + ("" if trees == "simple" else f"_{trees}")
+            + ".pkl"
         )
         if path.exists():
             rows = pickle.loads(path.read_bytes())
             _ROWS_CACHE[key] = rows
             return rows
-    sim = simulate(Scenario(scenario), orchard_seed=orchard_seed, seed=seed, small=small)
+    ocfg = default_orchard_config(Scenario(scenario), small, trees)
+    sim = simulate(
+        Scenario(scenario), orchard_seed=orchard_seed, seed=seed, small=small, orchard_config=ocfg
+    )
     rows = survey_rows(sim, map_survey(sim.survey, cfg))
     if say is not None:
         n = sum(r.n_trees for r in rows)
@@ -208,12 +215,13 @@ def _surveys(
     say: Say | None,
     scenario: str = "repeat",
     query_seeds: Sequence[int] = REPEAT_SEEDS,
+    trees: str = "simple",
 ) -> list[tuple[int, list[RowObservation], list[list[RowObservation]]]]:
     """Per orchard seed: (k, map rows, [query rows of each query survey])."""
     out_list = []
     for k in range(int(seeds)):
-        m = load_rows("map", k, 0, small, cache, say)
-        qs = [load_rows(scenario, k, s, small, cache, say) for s in query_seeds]
+        m = load_rows("map", k, 0, small, cache, say, trees)
+        qs = [load_rows(scenario, k, s, small, cache, say, trees) for s in query_seeds]
         out_list.append((k, m, qs))
     return out_list
 
@@ -243,12 +251,13 @@ class Table2Result:
     pooled: dict
     seeds: int
     dtw_max_windows: int
+    trees: str = "simple"
 
     def format(self) -> str:
         text = format_table2(self.pooled)
         return text + (
             f"\n(orchards {self.seeds}, repeat surveys {len(REPEAT_SEEDS)} each; dtw on "
-            f"<= {self.dtw_max_windows} windows per length per orchard)"
+            f"<= {self.dtw_max_windows} windows per length per orchard; {self.trees} trees)"
         )
 
     def write(self, out: Path) -> None:
@@ -268,10 +277,11 @@ def run_table2(
     cache: Path | None = None,
     say: Say | None = None,
     dtw_max_windows: int = 40,
+    trees: str = "simple",
 ) -> Table2Result:
     """Table 2: exhaustive sequence matching per descriptor and length, pooled over orchards
     (weighted by scorable windows), plus the DTW baseline (a seeded subset of windows)."""
-    data = _surveys(seeds, small, cache, say)
+    data = _surveys(seeds, small, cache, say, trees=trees)
     sums: dict = {}
     weights: dict = {}
     for _k, m, qs in data:
@@ -295,7 +305,7 @@ def run_table2(
     pooled = {d: {n: sums[d][n] / weights[d][n] for n in sums[d]} for d in sums}
     for d in list(PAPER_TABLE2) + ["dtw"]:
         pooled.setdefault(d, {})
-    return Table2Result(pooled, int(seeds), int(dtw_max_windows))
+    return Table2Result(pooled, int(seeds), int(dtw_max_windows), str(trees))
 
 
 # --- Fig. 11 ----------------------------------------------------------------------------------
@@ -359,10 +369,14 @@ class Fig11Result:
 
 
 def run_fig11(
-    seeds: int, small: bool, cache: Path | None = None, say: Say | None = None
+    seeds: int,
+    small: bool,
+    cache: Path | None = None,
+    say: Say | None = None,
+    trees: str = "simple",
 ) -> Fig11Result:
     """Fig. 11 (and Fig. 8): same-tree vs different-tree Eq. 2 differences, map vs repeats."""
-    same, diff = _self_similarity(_surveys(seeds, small, cache, say))
+    same, diff = _self_similarity(_surveys(seeds, small, cache, say, trees=trees))
     return Fig11Result(same, diff, int(seeds))
 
 
@@ -414,7 +428,11 @@ class CalibrationResult:
 
 
 def run_calibration(
-    seeds: int, small: bool, cache: Path | None = None, say: Say | None = None
+    seeds: int,
+    small: bool,
+    cache: Path | None = None,
+    say: Say | None = None,
+    trees: str = "simple",
 ) -> CalibrationResult:
     """Default (paper noise model) vs truth-calibrated (same-tree differences of Fig. 11,
     leave-one-orchard-out when there are >= 2 orchards, else the same orchard: an oracle) vs
@@ -424,7 +442,7 @@ def run_calibration(
     from treeloc.experiments.localisation import Variant, localise_variant
     from treeloc.likelihood import calibrate, default_match_likelihood
 
-    data = _surveys(seeds, small, cache, say)
+    data = _surveys(seeds, small, cache, say, trees=trees)
     per_orchard_same = {k: _self_similarity([(k, m, qs)])[0] for k, m, qs in data}
     results: dict[str, dict[str, list[tuple[float, int]]]] = {}
     lines = []
@@ -471,13 +489,18 @@ class Fig12Result:
 
 
 def run_fig12(
-    seeds: int, small: bool, cache: Path | None = None, say: Say | None = None, repeats: int = 2
+    seeds: int,
+    small: bool,
+    cache: Path | None = None,
+    say: Say | None = None,
+    repeats: int = 2,
+    trees: str = "simple",
 ) -> Fig12Result:
     """Fig. 12 panels a-d: (a) per real repeat survey with injected segmentation errors,
     (b-d) synthesised from the map rows; four HMM variants plus sequence matching and DTW."""
     from treeloc.experiments.localisation import DEFAULT_VARIANTS, Panel, fig12
 
-    data = _surveys(seeds, small, cache, say)
+    data = _surveys(seeds, small, cache, say, trees=trees)
     table: list[dict] = []
     for k, m, qs in data:
         for j, q in enumerate(qs):
@@ -636,7 +659,11 @@ def _run_variants(
 
 
 def run_reverse(
-    seeds: int, small: bool, cache: Path | None = None, say: Say | None = None
+    seeds: int,
+    small: bool,
+    cache: Path | None = None,
+    say: Say | None = None,
+    trees: str = "simple",
 ) -> VariantsResult:
     """Reverse-gear surveys: MIRRORED with the known gear vs the paper's UNDIRECTED vs MIRRORED
     without gear, offline and online; per orchard the ``reverse`` survey (one side of a line in
@@ -646,8 +673,10 @@ def run_reverse(
 
     data = []
     for k in range(int(seeds)):
-        m = load_rows("map", k, 0, small, cache, say)
-        qs = [load_rows(name, k, 1, small, cache, say) for name in ("reverse", "stopreverse")]
+        m = load_rows("map", k, 0, small, cache, say, trees)
+        qs = [
+            load_rows(name, k, 1, small, cache, say, trees) for name in ("reverse", "stopreverse")
+        ]
         data.append((k, m, qs, ["reverse", "stoprev"]))
     variants = {}
     for online in (False, True):
@@ -664,7 +693,11 @@ def run_reverse(
 
 
 def run_localisation(
-    seeds: int, small: bool, cache: Path | None = None, say: Say | None = None
+    seeds: int,
+    small: bool,
+    cache: Path | None = None,
+    say: Say | None = None,
+    trees: str = "simple",
 ) -> VariantsResult:
     """End to end: repeat (seeds 1-3) and kidnap (seed 1) surveys localised offline / online,
     directed (MIRRORED with the known gear) and undirected (paper's UNDIRECTED)."""
@@ -672,9 +705,9 @@ def run_localisation(
 
     data = []
     for k in range(int(seeds)):
-        m = load_rows("map", k, 0, small, cache, say)
-        qs = [load_rows("repeat", k, s, small, cache, say) for s in REPEAT_SEEDS]
-        qs.append(load_rows("kidnap", k, 1, small, cache, say))
+        m = load_rows("map", k, 0, small, cache, say, trees)
+        qs = [load_rows("repeat", k, s, small, cache, say, trees) for s in REPEAT_SEEDS]
+        qs.append(load_rows("kidnap", k, 1, small, cache, say, trees))
         data.append((k, m, qs, [f"repeat{s}" for s in REPEAT_SEEDS] + ["kidnap1"]))
     variants = {
         "offline directed": (D.MIRRORED, True, False),
