@@ -256,6 +256,24 @@ def usage_seeds_not_integer(e: Env) -> Expect:
 
 
 @case
+def usage_experiment_trees_not_taken(e: Env) -> Expect:
+    return Expect(
+        ["experiment", "table1", "--trees", "individual", "-o", str(e.tmp / "x")],
+        "--trees",
+        r"only table2, .* take --trees individual",
+    )
+
+
+@case
+def usage_experiment_trees_unknown(e: Env) -> Expect:
+    return Expect(
+        ["experiment", "table2", "--trees", "oak", "-o", str(e.tmp / "x")],
+        "--trees",
+        r"must be simple or individual",
+    )
+
+
+@case
 def usage_config_format(e: Env) -> Expect:
     return Expect(
         ["config", "show", "--format", "xml"], "--format", r"'xml' is not one of yaml, json"

@@ -60,3 +60,16 @@ def test_fig11_experiment_writes_its_files(tmp_path):
     assert "same tree" in text and "different tree" in text
     d = np.load(tmp_path / "fig11_differences.npz")
     assert d["same"].size > 10 and np.median(d["same"]) < np.median(d["different"])
+
+
+def test_table2_runs_on_individual_trees(tmp_path):
+    """``--trees individual``: the surveys are simulated with individual trees (their map
+    differs from the simple trees'), and the table says so."""
+    from treeloc.experiments.localisation_runs import load_rows
+
+    lines: list[str] = []
+    EXPERIMENTS[ExperimentName.TABLE2](tmp_path, 1, True, lines.append, "individual")
+    assert "individual trees" in (tmp_path / "table2.txt").read_text()
+    simple = load_rows("map", 0, 0, True)
+    individual = load_rows("map", 0, 0, True, trees="individual")
+    assert not np.array_equal(simple[0].heights, individual[0].heights)
