@@ -453,13 +453,13 @@ class TreeConfig(BaseModel):
     trunk_lateral_m : float
         Hits farther than this from the scanned line (m) are not trunk hits.
     trunk_min_hits : int
-        Fewer trunk hits: the trunk is put at the segment's centre.
+        Fewer trunk hits (COLUMN: in a window): the trunk is put at the segment's centre.
     trunk_rising_only : bool
-        Locate a trunk only from hits on columns that rise like a trunk (``RowConfig``'s
+        RISING: locate a trunk only from hits on columns that rise like a trunk (``RowConfig``'s
         ``trunk_min_extent_m``: low branches in front of it do not), where there are
         ``trunk_min_hits`` such hits; else from all the trunk band's hits near the line.
     trunk_split_m : float
-        Such hits farther apart along the row than this (m) belong to different trunks (a
+        RISING: such hits farther apart along the row than this (m) belong to different trunks (a
         segment may hold two); the trunk with most hits is taken.
     trunk_near_face : bool
         Those hits are the sensor-facing half of a round trunk: its centre is put ``pi / 4``
