@@ -120,3 +120,22 @@ def test_individual_trees_trunks_on_every_side(orchard_seed: int) -> None:
     along-row trunk error within 0.15 m (the earlier RISING estimate: 0.29 / 0.16 m worst)."""
     worst = max(_side_errors(orchard_seed, TrunkMethod.COLUMN).values())
     assert worst < 0.15
+
+
+def test_trunk_planted_off_the_line_is_kept() -> None:
+    """A trunk 0.6 m behind its line (beyond the tolerance) with as many hits as the pass's
+    other trunks is still the trunk, not its segment's centre."""
+    rng = np.random.default_rng(4)
+    trunks_s = [5.0, 11.2, 16.9, 23.0, 28.8]
+    parts, segs, n = [], [], 0
+    for i, s_c in enumerate(trunks_s):
+        block = np.vstack([_crown(rng, s_c), _trunk(s_c, line=LINE_M + (0.6 if i == 2 else 0.0))])
+        parts.append(block)
+        segs.append(np.arange(n, n + len(block)))
+        n += len(block)
+    s, lat, h = np.vstack(parts).T
+    centre = np.array(trunks_s) + 0.5
+    st, lt = column_trunks(s, lat, h, segs, centre, LINE_M)
+    assert abs(st[2] - 16.9) < 0.05 and abs(lt[2] - (LINE_M + 0.6)) < 0.08
+    off = TreeConfig(trunk_off_line_min_hits_ratio=0.0)
+    assert column_trunks(s, lat, h, segs, centre, LINE_M, off)[0][2] == pytest.approx(centre[2])

@@ -482,6 +482,10 @@ class TreeConfig(BaseModel):
         A candidate holds a hit below this height above ground (m): a trunk stands on it.
     trunk_line_tolerance_m : float
         A segment's trunk lies within this (m) of the pass's trunk line.
+    trunk_off_line_min_hits_ratio : float
+        ... unless no candidate does and its best one behind the line has at least this
+        times the median hits of the pass's trunks on the line (a trunk planted off the line;
+        in front of it low canopy hangs; 0: never).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -501,6 +505,7 @@ class TreeConfig(BaseModel):
     trunk_min_cover: float = Field(0.75, ge=0, le=1)
     trunk_max_foot_m: float = Field(0.3, gt=0)
     trunk_line_tolerance_m: float = Field(0.45, gt=0)
+    trunk_off_line_min_hits_ratio: float = Field(1.0, ge=0)
 
 
 class DifferenceScale(StrEnum):

@@ -388,7 +388,9 @@ def column_trunks(
     trunk line is the median lateral of the segments' best candidates (:func:`trunk_columns`
     within ``trunk_lateral_m`` of the line offset, which may be off by a trunk's depth or
     more); a segment's trunk is its candidate with most hits within ``trunk_line_tolerance_m``
-    of that line, else (a hidden trunk) its centre on the line.
+    of that line, else its best candidate behind the line if that has
+    ``trunk_off_line_min_hits_ratio`` times the median hits of the pass's trunks on the line,
+    else (a hidden trunk) its centre on the line.
     """
     cfg = cfg or TreeConfig()
     cols: list[TrunkColumns] = []
@@ -400,11 +402,23 @@ def column_trunks(
     line = float(np.median(firsts)) if firsts.size >= 3 else float(line_offset_m)
     s_trunk = np.asarray(centre_m, dtype=np.float64).copy()
     l_trunk = np.full(len(segments), line)
-    for i, (sel, c) in enumerate(zip(segments, cols, strict=True)):
+    chosen: list[int] = []
+    for c in cols:
         on_line = np.flatnonzero(np.abs(c.lateral_m - line) < cfg.trunk_line_tolerance_m)
-        if on_line.size == 0:
+        chosen.append(int(on_line[0]) if on_line.size else -1)
+    # A segment with no candidate on the line takes its best one behind the line (within
+    # ``trunk_lateral_m``) if it has as many hits as the pass's trunks have: a trunk planted
+    # off the line. In front of the line, low canopy hangs between the sensor and the trunks.
+    typical = [c.n_hits[b] for c, b in zip(cols, chosen, strict=True) if b >= 0]
+    ratio = cfg.trunk_off_line_min_hits_ratio
+    strong = float(np.median(typical)) * ratio if typical and ratio > 0 else np.inf
+    for i, (sel, c) in enumerate(zip(segments, cols, strict=True)):
+        b = chosen[i]
+        if b < 0:
+            behind = np.flatnonzero((c.lateral_m > line) & (c.n_hits >= strong))
+            b = int(behind[0]) if behind.size else -1
+        if b < 0:
             continue
-        b = int(on_line[0])
         s_trunk[i], l_trunk[i] = c.s_m[b], c.lateral_m[b]
         if cfg.trunk_near_face:
             hs, hl, hh = s[sel], lateral[sel], height[sel]
