@@ -51,9 +51,10 @@ from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
+from numpy.typing import NDArray
 
-from treeloc.config import Family, Likelihood, Model, SegmentationConfig
-from treeloc.hsmm import hsmm_viterbi, segments_from_states
+from treeloc.config import Family, Likelihood, Model, SegmentationConfig, TreeConfig
+from treeloc.hsmm import Events, hsmm_viterbi, segments_from_states
 from treeloc.slices import SliceFeatures
 
 __all__ = [
@@ -68,6 +69,7 @@ __all__ = [
     "observation_log_likelihoods",
     "segment_row",
     "transition_log_probs",
+    "trunk_positions",
 ]
 
 _GAP_SPLIT_LOG_PROB = float(np.log(1e-3))
@@ -239,7 +241,114 @@ def observation_log_likelihoods(features: SliceFeatures, cfg: SegmentationConfig
     return out
 
 
-def segment_row(features: SliceFeatures, cfg: SegmentationConfig | None = None) -> Segmentation:
+def trunk_positions(
+    s: NDArray[np.float64],
+    lateral: NDArray[np.float64],
+    height: NDArray[np.float64],
+    on_trunk: NDArray[np.bool_],
+    line_offset_m: float,
+    cfg: TreeConfig | None = None,
+) -> NDArray[np.float64]:
+    """Along-row positions (m) of the trunks seen in a pass, sorted.
+
+    The hits of the trunk band (``cfg.trunk_band_m``) within ``cfg.trunk_lateral_m`` of the
+    scanned line that lie on columns rising like a trunk (``on_trunk``,
+    :func:`treeloc.rows.on_trunk_columns`), grouped along the row where they are no more than
+    ``cfg.trunk_split_m`` apart; a group of at least ``cfg.trunk_min_hits`` hits is a trunk, at
+    their mean position. These are the trunks the trees' own estimates pick from; here they are
+    evidence for the segmentation (``SegmentationConfig.trunk_evidence``).
+    """
+    cfg = cfg or TreeConfig()
+    s = np.asarray(s, dtype=np.float64)
+    height = np.asarray(height, dtype=np.float64)
+    keep = np.asarray(on_trunk, dtype=bool) & (height > cfg.trunk_band_m[0])
+    keep &= height < cfg.trunk_band_m[1]
+    keep &= np.abs(np.asarray(lateral, dtype=np.float64) - line_offset_m) < cfg.trunk_lateral_m
+    hits = np.sort(s[keep])
+    if hits.size == 0:
+        return np.zeros(0)
+    group = np.r_[0, np.cumsum(np.diff(hits) > cfg.trunk_split_m)]
+    count = np.bincount(group)
+    mean = np.bincount(group, weights=hits) / count
+    return np.asarray(mean[count >= cfg.trunk_min_hits], dtype=np.float64)
+
+
+#: Internal state of the decoding with trunk evidence and touching small trees: a small tree
+#: next to a tree with no gap between them (reported as ``State.SMALL``).
+_SMALL_TOUCHING = 4
+
+
+def trunk_events(
+    features: SliceFeatures,
+    trunks_m: NDArray[np.float64],
+    cfg: SegmentationConfig,
+    touching: bool = False,
+) -> Events:
+    """The trunk term of the tree and small-tree segments (``SegmentationConfig.trunk_evidence``;
+    ``touching``: also of the touching small trees' state, :func:`touching_small_model`)."""
+    states: tuple[int, ...] = (int(State.TREE), int(State.SMALL))
+    log_none: tuple[float, ...] = (cfg.trunk_none_log_weight, cfg.small_trunk_none_log_weight)
+    if touching:
+        states += (_SMALL_TOUCHING,)
+        log_none += (cfg.touching_small_trunk_none_log_weight,)
+    return Events(
+        position=(np.asarray(trunks_m, dtype=np.float64) - features.s0_m) / features.slice_width_m,
+        states=states,
+        log_none=log_none,
+        log_extra=cfg.trunk_extra_log_weight,
+        centre_std=cfg.trunk_offset_std_m / cfg.slice_width_m,
+        centre_floor=cfg.trunk_offset_floor_log_weight,
+    )
+
+
+def touching_small_model(
+    log_obs: np.ndarray, log_dur: np.ndarray, cfg: SegmentationConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The four-state model with trunk evidence and a fifth state, the touching small tree.
+
+    With trunk evidence a small tree that touches a tree (``p_tree_to_small_touching``,
+    ``p_small_to_tree_touching``) is a state of its own, observed and lasting as a small tree,
+    whose segment must show a trunk (``touching_small_trunk_none_log_weight``): a replant or a
+    stunted tree under its neighbour's crown has a trunk of its own, the low skirt of a tree
+    beside a gap has none. The small tree proper keeps the gap-only reading (gap -> small ->
+    gap). Transitions: tree -> touching small with ``p_tree_to_small_touching`` (the tree's
+    other exits share the rest); gap -> touching small with ``p_gap_to_small *
+    p_small_to_tree_touching``, gap -> small with ``p_gap_to_small`` times the rest; touching
+    small -> tree with ``p_small_to_tree_touching``, else -> gap.
+
+    Returns
+    -------
+    log_obs (T, 5), log_trans (5, 5), log_dur (5, Dmax), log_start (5,)
+    """
+    g, t, s, st = int(State.GAP), int(State.TREE), int(State.SMALL), _SMALL_TOUCHING
+    base = cfg.model_copy(update={"p_tree_to_small_touching": 0.0, "p_small_to_tree_touching": 0.0})
+    a4, start4 = transition_log_probs(base)
+    a = np.full((5, 5), -np.inf)
+    a[:4, :4] = a4
+    p_ts, p_st, p_gs = (
+        cfg.p_tree_to_small_touching,
+        cfg.p_small_to_tree_touching,
+        cfg.p_gap_to_small,
+    )
+    with np.errstate(divide="ignore"):
+        a[t, :4] += np.log1p(-p_ts)
+        a[t, st] = np.log(p_ts)
+        a[g, s] = np.log(p_gs) + np.log1p(-p_st)
+        a[g, st] = np.log(p_gs) + np.log(p_st)
+        a[st, t] = np.log(p_st)
+        a[st, g] = np.log1p(-p_st)
+    start = np.full(5, -np.log(4.0))
+    start[:4] = np.where(np.isfinite(start4), -np.log(4.0), -np.inf)
+    obs = np.concatenate([log_obs, log_obs[:, s : s + 1]], axis=1)
+    dur = np.concatenate([log_dur, log_dur[s : s + 1]], axis=0)
+    return obs, a, dur, start
+
+
+def segment_row(
+    features: SliceFeatures,
+    cfg: SegmentationConfig | None = None,
+    trunks_m: NDArray[np.float64] | None = None,
+) -> Segmentation:
     """Segment one row side into gaps, trees, boundaries and small trees (paper 3.1).
 
     Parameters
@@ -248,6 +357,10 @@ def segment_row(features: SliceFeatures, cfg: SegmentationConfig | None = None) 
         Slice features of the row side (``T`` slices).
     cfg : SegmentationConfig, optional
         Defaults to ``SegmentationConfig()``; its ``slice_width_m`` must match the features'.
+    trunks_m : (E,) float64, optional
+        Along-row positions (m) of the trunks seen in the pass (:func:`trunk_positions`):
+        with ``cfg.trunk_evidence`` (four-state model) each tree segment expects one trunk
+        near its middle. None: no trunk evidence (the paper's model).
 
     Returns
     -------
@@ -261,9 +374,17 @@ def segment_row(features: SliceFeatures, cfg: SegmentationConfig | None = None) 
         )
     log_obs = observation_log_likelihoods(features, cfg)
     log_trans, log_start = transition_log_probs(cfg)
+    log_dur = duration_log_probs(cfg)
+    events = None
+    if trunks_m is not None and cfg.trunk_evidence and cfg.model is Model.FOUR_STATE:
+        touching = cfg.p_tree_to_small_touching > 0 or cfg.p_small_to_tree_touching > 0
+        events = trunk_events(features, trunks_m, cfg, touching)
+        if touching:
+            log_obs, log_trans, log_dur, log_start = touching_small_model(log_obs, log_dur, cfg)
     states, score = hsmm_viterbi(
-        log_obs, log_trans, duration_log_probs(cfg), log_start, censor_ends=cfg.censor_ends
+        log_obs, log_trans, log_dur, log_start, censor_ends=cfg.censor_ends, events=events
     )
+    states[states == _SMALL_TOUCHING] = State.SMALL
     start, end, state = segments_from_states(states)
     return Segmentation(states=states, start=start, end=end, state=state, log_score=score)
 
