@@ -50,6 +50,7 @@ __all__ = [
     "TreeConfig",
     "TreelocConfig",
     "Transitions",
+    "TrunkMethod",
     "load_config",
     "parse_override",
 ]
@@ -451,8 +452,31 @@ class SegmentationConfig(BaseModel):
         return max(1, int(round(length_m / self.slice_width_m)))
 
 
+class TrunkMethod(StrEnum):
+    """How a segment's trunk is found (``TreeConfig.trunk_method``; the paper is silent)."""
+
+    #: the densest trunk-like column of hits near the pass's trunk line (ours, default)
+    COLUMN = "column"
+    #: the largest group of hits on rising columns (ours, before 2026-12-19)
+    RISING = "rising"
+
+
 class TreeConfig(BaseModel):
     """Per-tree characterisation (paper 3.2): the trunk estimate of each segment.
+
+    ``trunk_method`` COLUMN: a trunk is a narrow column of hits that stands on the ground and
+    fills the trunk band from bottom to top, at the lateral of the pass's other trunks. Each
+    window of ``2 trunk_window_along_m`` x ``2 trunk_window_lateral_m`` (along-row x lateral,
+    on a ``trunk_grid_m`` grid) over the segment's trunk-band hits is a candidate if its hits
+    fill at least ``trunk_min_cover`` of the band's ``trunk_cover_bin_m`` height bins, include
+    one below ``trunk_max_foot_m`` and number at least ``trunk_min_hits``. Low canopy and skirts
+    hanging in front of a trunk leave hits scattered in height and depth, or not reaching the
+    ground: they are not taken for the trunk. The pass's trunk line is the median lateral of
+    the candidates found within ``trunk_lateral_m`` of the estimated line offset; a segment's
+    trunk is its candidate with most hits within ``trunk_line_tolerance_m`` of that line (the
+    near-face correction below applied), else, where the trunk is hidden, the segment's centre
+    on the trunk line. ``trunk_method`` RISING: the earlier estimate (``trunk_rising_only``,
+    ``trunk_split_m``).
 
     Attributes
     ----------
@@ -462,14 +486,15 @@ class TreeConfig(BaseModel):
     trunk_lateral_m : float
         Hits farther than this from the scanned line (m) are not trunk hits.
     trunk_min_hits : int
-        Fewer trunk hits: the trunk is put at the segment's centre.
+        Fewer trunk hits (COLUMN: in a window): the trunk is put at the segment's centre.
     trunk_rising_only : bool
-        Locate a trunk only from hits on columns that rise like a trunk (``RowConfig``'s
+        RISING: locate a trunk only from hits on columns that rise like a trunk (``RowConfig``'s
         ``trunk_min_extent_m``: low branches in front of it do not), where there are
         ``trunk_min_hits`` such hits; else from all the trunk band's hits near the line.
     trunk_split_m : float
-        Such hits farther apart along the row than this (m) belong to different trunks (a
-        segment may hold two); the trunk with most hits is taken.
+        RISING and the segmentation's trunk evidence (``segment.trunk_positions``): such hits
+        farther apart along the row than this (m) belong to different trunks (a segment may
+        hold two); the trunk with most hits is taken.
     trunk_near_face : bool
         Those hits are the sensor-facing half of a round trunk: its centre is put ``pi / 4``
         of the radius (half the hits' along-row extent) farther from the sensor than their
@@ -477,6 +502,24 @@ class TreeConfig(BaseModel):
     trunk_max_radius_m : float
         Largest trunk radius (m) that correction assumes: a wider group of hits holds more
         than the trunk (a low branch, a lean).
+    trunk_method : TrunkMethod
+        COLUMN (default) or RISING (see above).
+    trunk_window_along_m, trunk_window_lateral_m : float
+        Half sizes (m) of a candidate trunk window, along the row and across it.
+    trunk_grid_m : float
+        Step (m) of the windows' centres, both ways.
+    trunk_cover_bin_m : float
+        Height bins (m) of the trunk band a trunk's hits must fill.
+    trunk_min_cover : float
+        Fraction of those bins a candidate's hits must fill.
+    trunk_max_foot_m : float
+        A candidate holds a hit below this height above ground (m): a trunk stands on it.
+    trunk_line_tolerance_m : float
+        A segment's trunk lies within this (m) of the pass's trunk line.
+    trunk_off_line_min_hits_ratio : float
+        ... unless no candidate does and its best one behind the line has at least this
+        times the median hits of the pass's trunks on the line (a trunk planted off the line;
+        in front of it low canopy hangs; 0: never).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -488,6 +531,15 @@ class TreeConfig(BaseModel):
     trunk_split_m: float = Field(0.4, gt=0)
     trunk_near_face: bool = Field(True)
     trunk_max_radius_m: float = Field(0.2, gt=0)
+    trunk_method: TrunkMethod = TrunkMethod.COLUMN
+    trunk_window_along_m: float = Field(0.2, gt=0)
+    trunk_window_lateral_m: float = Field(0.1, gt=0)
+    trunk_grid_m: float = Field(0.05, gt=0)
+    trunk_cover_bin_m: float = Field(0.1, gt=0)
+    trunk_min_cover: float = Field(0.75, ge=0, le=1)
+    trunk_max_foot_m: float = Field(0.3, gt=0)
+    trunk_line_tolerance_m: float = Field(0.45, gt=0)
+    trunk_off_line_min_hits_ratio: float = Field(1.0, ge=0)
 
 
 class DifferenceScale(StrEnum):
