@@ -47,8 +47,10 @@ def _random_model(
     return log_obs, log_trans, log_dur, log_start
 
 
-def _brute_force(log_obs, log_trans, log_dur, log_start, censor_ends):
-    """Enumerate every segmentation; independent of the kernel and of path_log_score."""
+def _brute_force(log_obs, log_trans, log_dur, log_start, censor_ends, segment_term=None):
+    """Enumerate every segmentation; independent of the kernel and of path_log_score.
+
+    ``segment_term(state, start, duration, censored)``, if given, adds a score per segment."""
     n_t, n_s = log_obs.shape
     d_max = log_dur.shape[1]
     surv = np.array([[logsumexp(log_dur[s, d:]) for d in range(d_max)] for s in range(n_s)])
@@ -66,6 +68,8 @@ def _brute_force(log_obs, log_trans, log_dur, log_start, censor_ends):
                     cens = censor_ends and (k == 0 or k == n_seg - 1)
                     score += surv[s, d - 1] if cens else log_dur[s, d - 1]
                     score += log_obs[t : t + d, s].sum()
+                    if segment_term is not None:
+                        score += segment_term(s, t, d, cens)
                     t += d
                 if score > best_score:
                     best_score = score
@@ -361,38 +365,21 @@ def test_bad_shapes():
 
 def _brute_force_events(params, censor_ends, pos, states, log_none, log_extra, sd, floor):
     """Every segmentation scored with the event term written out from the module docstring."""
-    log_obs, log_trans, log_dur, log_start = params
-    n_t, n_s = log_obs.shape
-    d_max = log_dur.shape[1]
-    surv = np.array([[logsumexp(log_dur[s, d:]) for d in range(d_max)] for s in range(n_s)])
-    best_score, best_path = -np.inf, None
-    for n_seg in range(1, n_t + 1):
-        for durs in itertools.product(range(1, d_max + 1), repeat=n_seg):
-            if sum(durs) != n_t:
-                continue
-            for sts in itertools.product(range(n_s), repeat=n_seg):
-                score = log_start[sts[0]]
-                t = 0
-                for k, (s, d) in enumerate(zip(sts, durs, strict=True)):
-                    if k > 0:
-                        score += log_trans[sts[k - 1], s]
-                    cens = censor_ends and (k == 0 or k == n_seg - 1)
-                    score += surv[s, d - 1] if cens else log_dur[s, d - 1]
-                    score += log_obs[t : t + d, s].sum()
-                    if s in states:
-                        inside = [x for x in pos if t <= np.floor(x) < t + d]
-                        if len(inside) >= 2:
-                            score += (len(inside) - 1) * log_extra
-                        elif not cens and not inside:
-                            score += log_none[states.index(s)]
-                        elif not cens:
-                            z = (inside[0] - (t + 0.5 * d)) / sd
-                            score += max(-0.5 * z * z, floor)
-                    t += d
-                if score > best_score:
-                    best_score = score
-                    best_path = np.repeat(sts, durs)
-    return best_score, best_path
+
+    def term(s, t, d, cens):
+        if s not in states:
+            return 0.0
+        inside = [x for x in pos if t <= np.floor(x) < t + d]
+        if len(inside) >= 2:
+            return (len(inside) - 1) * log_extra
+        if cens:
+            return 0.0
+        if not inside:
+            return log_none[states.index(s)]
+        z = (inside[0] - (t + 0.5 * d)) / sd
+        return max(-0.5 * z * z, floor)
+
+    return _brute_force(*params, censor_ends, segment_term=term)
 
 
 @pytest.mark.parametrize("censor_ends", [False, True])
