@@ -457,7 +457,7 @@ class TrunkMethod(StrEnum):
 
     #: the densest trunk-like column of hits near the pass's trunk line (ours, default)
     COLUMN = "column"
-    #: the largest group of hits on rising columns (ours, before 2026-12-19)
+    #: the largest group of hits on rising columns (ours, the default until 2026-12-18)
     RISING = "rising"
 
 
