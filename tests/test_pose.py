@@ -597,3 +597,25 @@ def test_experiment_pools_runs_and_plots(tmp_path: Path) -> None:
     png = (tmp_path / "poses.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     assert (tmp_path / "poses.csv").read_text().splitlines()[1].startswith("repeat,offline,2,")
+
+
+def test_causal_heading_mean_and_spread_of_a_weaving_vehicle() -> None:
+    """The heading a one-match start uses is the circular mean of the yaw over the last metres,
+    and its spread there (a weave of amplitude A: about A / sqrt(2)) widens that start's
+    heading uncertainty; a vehicle that drives straight has none."""
+    from treeloc.pose import _causal_heading
+
+    s = np.linspace(0.0, 60.0, 6001)
+    at = np.array([3000, 6000])
+    straight = np.full(s.size, 3.1)
+    mean, spread = _causal_heading(s, straight, at, 15.0)
+    np.testing.assert_allclose(mean, 3.1, atol=1e-12)
+    np.testing.assert_allclose(spread, 0.0, atol=1e-5)
+    amp = np.radians(4.0)
+    weave = 3.1 + amp * np.sin(2 * np.pi * s / 7.5)  # two whole periods in the window
+    mean, spread = _causal_heading(s, weave, at, 15.0)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (mean - 3.1))), 0.0, atol=2e-3)
+    np.testing.assert_allclose(spread, amp / np.sqrt(2), rtol=0.02)
+    # across the +-pi cut the mean is the circular one
+    mean, _spread = _causal_heading(s, np.pi + amp * np.sin(2 * np.pi * s / 7.5), at, 15.0)
+    np.testing.assert_allclose(np.abs(np.angle(np.exp(1j * (mean - np.pi)))), 0.0, atol=2e-3)

@@ -800,10 +800,16 @@ class PoseConfig(BaseModel):
         "one, the heading comes from the map row's direction",
     )
     init_heading_window_m: float = Field(
-        5.0, gt=0, description="a one-match first pose takes the mean heading over this distance"
+        15.0,
+        gt=0,
+        description="a one-match first pose takes the mean heading over this distance (longer "
+        "than a vehicle's weave: over 5 m the mean was off the row by up to 5 deg)",
     )
     init_heading_sigma_rad: float = Field(
-        0.02, gt=0, description="1-sigma of that heading against the map row's direction"
+        0.02,
+        gt=0,
+        description="1-sigma of that heading against the map row's direction, added to the "
+        "spread of the yaw over the window",
     )
     init_min_span_m: float = Field(
         3.0, gt=0, description="the first pose's matches span at least this far"

@@ -230,6 +230,7 @@ class _Problem:
     s_kf: NDArray[np.float64]  # (K,)
     tree_q: NDArray[np.float64]  # (J, 2) query trunks (relative)
     heading_kf: NDArray[np.float64]  # (K,) mean query yaw over the last metres (causal)
+    heading_spread_kf: NDArray[np.float64]  # (K,) circular std of the yaw there (rad)
     along: NDArray[np.float64]  # (J,) map direction of travel of the map pass at the tree
     side: NDArray[np.float64]  # (J,) +1 tree left of that travel, -1 right, 0 unknown
     probability: NDArray[np.float64]  # (J,) posterior of each match
@@ -287,13 +288,18 @@ def _keyframes(
     return idx, s, a
 
 
-def _causal_heading(s: NDArray, yaw: NDArray, at: NDArray, window_m: float) -> NDArray:
-    """Circular mean of the yaw over the last ``window_m`` travelled before samples ``at``."""
+def _causal_heading(
+    s: NDArray, yaw: NDArray, at: NDArray, window_m: float
+) -> tuple[NDArray, NDArray]:
+    """Circular mean of the yaw over the last ``window_m`` travelled before samples ``at``, and
+    its circular standard deviation there (rad): how much the vehicle weaved about it."""
     cs = np.concatenate([[0.0], np.cumsum(np.cos(yaw))])
     sn = np.concatenate([[0.0], np.cumsum(np.sin(yaw))])
     lo = np.searchsorted(s, s[at] - window_m, side="left")
     hi = at + 1
-    return np.arctan2(sn[hi] - sn[lo], cs[hi] - cs[lo])
+    c, sn_w = cs[hi] - cs[lo], sn[hi] - sn[lo]
+    resultant = np.clip(np.hypot(c, sn_w) / (hi - lo), 1e-12, 1.0)
+    return np.arctan2(sn_w, c), np.sqrt(-2.0 * np.log(resultant))
 
 
 def _problem(
@@ -352,6 +358,7 @@ def _problem(
     cov = (
         np.linalg.inv(np.einsum("jki,jkl->jil", whiten, whiten)) if w.size else np.zeros((0, 2, 2))
     )
+    heading_kf, heading_spread_kf = _causal_heading(s, traj_yaw, kf, cfg.init_heading_window_m)
     prob = _Problem(
         kf_index=kf,
         kf_time=traj_time[kf],
@@ -370,7 +377,8 @@ def _problem(
         s_tree=np.interp(attach_time, traj_time, s),
         s_kf=s[kf],
         tree_q=tree_q,
-        heading_kf=_causal_heading(s, traj_yaw, kf, cfg.init_heading_window_m),
+        heading_kf=heading_kf,
+        heading_spread_kf=heading_spread_kf,
         along=along,
         side=side,
         probability=w,
@@ -412,7 +420,9 @@ def _init_state(
         lever = pb.tree_q[j] - pb.q[k]
         side_q = np.sign(np.cos(heading) * lever[1] - np.sin(heading) * lever[0])
         theta = pb.along[j] - heading + (0.0 if side_q == pb.side[j] else np.pi)
-        theta_sigma = cfg.init_heading_sigma_rad
+        # the row's direction against the mean heading of a vehicle that weaves: the mean of a
+        # few metres is off by about as much as the yaw spreads there
+        theta_sigma = float(np.hypot(cfg.init_heading_sigma_rad, pb.heading_spread_kf[k]))
         fit = Similarity2D(1.0, theta, pb.m[j] - _rot(theta) @ pb.tree_q[j])
     else:
         return None
