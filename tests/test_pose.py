@@ -231,7 +231,7 @@ def test_mixture_update_is_continuous_and_widens_when_in_doubt() -> None:
     """The online update weighs a match by its inlier responsibility: the state moves
     continuously (no jump where a hard threshold would be) and hardly at all for a gross outlier,
     and an innovation of doubtful nature leaves the pose less certain than a clean one."""
-    from treeloc.pose import _inlier_responsibility, _mixture_update
+    from treeloc.pose import _match_evidence, _mixture_update
 
     cfg = PoseConfig()
     x = np.array([0.0, 0.0, 0.1, 0.0])
@@ -243,7 +243,7 @@ def test_mixture_update_is_continuous_and_widens_when_in_doubt() -> None:
     moved, var = [], []
     for d in ds:
         nu = np.array([d * s_sd, 0.0])
-        beta = _inlier_responsibility(nu, h @ P @ h.T, r, 0.99, cfg)
+        beta = _match_evidence(nu, h @ P @ h.T, r, 0.99, cfg)[0]
         xn, pn = _mixture_update(x, P, h, nu, r, beta)
         moved.append(xn[0] - x[0])
         var.append(pn[0, 0])
@@ -257,8 +257,9 @@ def test_mixture_update_is_continuous_and_widens_when_in_doubt() -> None:
     assert var_a[-1] == pytest.approx(P[0, 0], rel=0.05)  # an outlier: nearly the prior
     # a less probable match is believed less
     nu = np.array([2.0 * s_sd, 0.0])
-    assert _inlier_responsibility(nu, h @ P @ h.T, r, 0.6, cfg) < _inlier_responsibility(
-        nu, h @ P @ h.T, r, 0.99, cfg
+    assert (
+        _match_evidence(nu, h @ P @ h.T, r, 0.6, cfg)[0]
+        < _match_evidence(nu, h @ P @ h.T, r, 0.99, cfg)[0]
     )
 
 

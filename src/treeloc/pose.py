@@ -502,13 +502,6 @@ def _match_evidence(
     return float(np.exp(log_in - log_p)), log_p
 
 
-def _inlier_responsibility(
-    nu: NDArray, hph: NDArray, r: NDArray, probability: float, cfg: PoseConfig
-) -> float:
-    """Posterior probability that a match is an inlier (:func:`_match_evidence`)."""
-    return _match_evidence(nu, hph, r, probability, cfg)[0]
-
-
 def _mixture_update(
     x: NDArray, P: NDArray, h: NDArray, nu: NDArray, r: NDArray, beta: float
 ) -> tuple[NDArray, NDArray]:
