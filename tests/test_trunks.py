@@ -139,3 +139,90 @@ def test_trunk_planted_off_the_line_is_kept() -> None:
     assert abs(st[2] - 16.9) < 0.05 and abs(lt[2] - (LINE_M + 0.6)) < 0.08
     off = TreeConfig(trunk_off_line_min_hits_ratio=0.0)
     assert column_trunks(s, lat, h, segs, centre, LINE_M, off)[0][2] == pytest.approx(centre[2])
+
+
+def _box_sum_reference(a: np.ndarray, half: tuple[int, int]) -> np.ndarray:
+    """Box sums by running sums over whole numpy grids (the tree stage's code until the
+    numba kernel; an independent way to the same numbers)."""
+    for axis, w in enumerate(half):
+        c = np.cumsum(a, axis=axis)
+        pad = [(0, 0)] * a.ndim
+        pad[axis] = (w + 1, w)
+        c = np.pad(c, pad, mode="edge")
+        c = np.moveaxis(c, axis, 0)
+        c[: w + 1] = 0.0
+        a = np.moveaxis(c[2 * w + 1 :] - c[: -(2 * w + 1)], 0, axis)
+    return a
+
+
+def _trunk_columns_reference(s, lat, h, cfg: TreeConfig):  # type: ignore[no-untyped-def]
+    """trunk_columns as numpy grids, bincounts and box sums: (s_m, lateral_m, n_hits, lo, hi)."""
+    lo_h, hi_h = cfg.trunk_band_m
+    band = (h > lo_h) & (h < hi_h)
+    s, lat, h = s[band], lat[band], h[band]
+    if s.size < cfg.trunk_min_hits:
+        return tuple(np.zeros(0) for _ in range(5))
+    g = cfg.trunk_grid_m
+    s0, l0 = float(s.min()), float(lat.min())
+    i = np.floor((s - s0) / g).astype(np.int64)
+    j = np.floor((lat - l0) / g).astype(np.int64)
+    n_bins = max(int(np.ceil((hi_h - lo_h) / cfg.trunk_cover_bin_m)), 1)
+    k = np.minimum(np.floor((h - lo_h) / cfg.trunk_cover_bin_m).astype(np.int64), n_bins - 1)
+    shape = (int(i.max()) + 1, int(j.max()) + 1)
+    cell = i * shape[1] + j
+    n_cells = shape[0] * shape[1]
+    occ = np.bincount(cell * n_bins + k, minlength=n_cells * n_bins).astype(np.float64)
+    occ = occ.reshape(*shape, n_bins)
+    foot = np.bincount(cell[h < cfg.trunk_max_foot_m], minlength=n_cells).astype(np.float64)
+    sum_s = np.bincount(cell, weights=s - s0, minlength=n_cells)
+    sum_l = np.bincount(cell, weights=lat - l0, minlength=n_cells)
+    half = (int(round(cfg.trunk_window_along_m / g)), int(round(cfg.trunk_window_lateral_m / g)))
+    occ = _box_sum_reference(occ, half)
+    n = occ.sum(axis=2)
+    cover = (occ > 0.5).sum(axis=2) / n_bins
+    ok = (cover >= cfg.trunk_min_cover - 1e-9) & (n >= cfg.trunk_min_hits - 0.5)
+    ok &= _box_sum_reference(foot.reshape(shape), half) > 0.5
+    w_s = _box_sum_reference(sum_s.reshape(shape), half)[ok]
+    w_l = _box_sum_reference(sum_l.reshape(shape), half)[ok]
+    n_ok = n[ok]
+    ci = np.nonzero(ok)[0]
+    by = np.argsort(-n_ok, kind="stable")
+    lo_m = s0 + (ci - half[0]) * g
+    return (
+        (s0 + w_s / n_ok)[by],
+        (l0 + w_l / n_ok)[by],
+        np.rint(n_ok[by]),
+        lo_m[by],
+        (lo_m + (2 * half[0] + 1) * g)[by],
+    )
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_trunk_columns_equal_the_numpy_grid_reference(seed: int) -> None:
+    """The numba trunk windows are the numbers of whole-grid numpy bincounts and box sums
+    (exactly, in the same order), on trunks, low canopy and crowns of random sizes, for
+    several grid and window settings."""
+    rng = np.random.default_rng(seed)
+    cfg = TreeConfig(
+        trunk_grid_m=float(rng.choice([0.03, 0.05, 0.1])),
+        trunk_window_along_m=float(rng.choice([0.1, 0.2, 0.35])),
+        trunk_window_lateral_m=float(rng.choice([0.05, 0.1, 0.2])),
+        trunk_min_cover=float(rng.choice([0.5, 0.75, 1.0])),
+        trunk_min_hits=int(rng.integers(1, 8)),
+    )
+    parts = [_trunk(10.0 + rng.uniform(-1, 1), r=rng.uniform(0.05, 0.2)) for _ in range(3)]
+    parts += [_low_canopy(rng, 10.5, int(rng.integers(0, 400)), LINE_M - 0.4, 0.1)]
+    parts += [_crown(rng, 10.0, int(rng.integers(0, 2000)))]
+    s, lat, h = np.vstack(parts).T
+    got = trunk_columns(s, lat, h, cfg)
+    want = _trunk_columns_reference(s, lat, h, cfg)
+    assert got.n_hits.size == want[0].size and got.n_hits.size > 0
+    for a, b in zip((got.s_m, got.lateral_m, got.n_hits, got.lo_m, got.hi_m), want, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_trunk_columns_of_too_few_hits_are_none() -> None:
+    s, lat, h = _trunk(5.0)[:2].T
+    assert trunk_columns(s, lat, h, TreeConfig(trunk_min_hits=3)).n_hits.size == 0
+    s, lat, h = _trunk(5.0).T
+    assert trunk_columns(s, lat, h + 5.0).n_hits.size == 0  # all above the trunk band

@@ -316,18 +316,46 @@ class TrunkColumns:
     hi_m: NDArray[np.float64]
 
 
-def _box_sum(a: NDArray[np.float64], half: tuple[int, int]) -> NDArray[np.float64]:
-    """Sum of ``a`` over the box of ``2 half + 1`` cells centred on each cell of its first two
-    axes (cells beyond the edges count as 0)."""
-    for axis, w in enumerate(half):
-        c = np.cumsum(a, axis=axis)
-        pad = [(0, 0)] * a.ndim
-        pad[axis] = (w + 1, w)
-        c = np.pad(c, pad, mode="edge")
-        c = np.moveaxis(c, axis, 0)
-        c[: w + 1] = 0.0
-        a = np.moveaxis(c[2 * w + 1 :] - c[: -(2 * w + 1)], 0, axis)
-    return a
+def _trunk_candidates(
+    s: NDArray[np.float64],
+    lateral: NDArray[np.float64],
+    height: NDArray[np.float64],
+    segments: list[NDArray[np.int64]],
+    line_m: float,
+    lateral_max_m: float,
+    cfg: TreeConfig,
+) -> list[TrunkColumns]:
+    """:func:`trunk_columns` of each segment's points within ``lateral_max_m`` of ``line_m``
+    (one numba call for the pass: :func:`treeloc._trees_kernels.trunk_candidates`)."""
+    from treeloc._trees_kernels import trunk_candidates
+
+    g = cfg.trunk_grid_m
+    sizes = np.array([sel.size for sel in segments], dtype=np.int64)
+    offsets = np.zeros(len(segments) + 1, dtype=np.int64)
+    np.cumsum(sizes, out=offsets[1:])
+    points = np.concatenate(segments).astype(np.int64) if segments else np.zeros(0, np.int64)
+    c_s, c_l, c_n, c_lo, c_hi, c_off = trunk_candidates(
+        np.ascontiguousarray(s, dtype=np.float64),
+        np.ascontiguousarray(lateral, dtype=np.float64),
+        np.ascontiguousarray(height, dtype=np.float64),
+        points,
+        offsets,
+        float(line_m),
+        float(lateral_max_m),
+        float(cfg.trunk_band_m[0]),
+        float(cfg.trunk_band_m[1]),
+        float(g),
+        float(cfg.trunk_cover_bin_m),
+        float(cfg.trunk_min_cover),
+        int(cfg.trunk_min_hits),
+        float(cfg.trunk_max_foot_m),
+        max(int(round(cfg.trunk_window_along_m / g)), 0),
+        max(int(round(cfg.trunk_window_lateral_m / g)), 0),
+    )
+    return [
+        TrunkColumns(c_s[a:b], c_l[a:b], c_n[a:b], c_lo[a:b], c_hi[a:b])
+        for a, b in zip(c_off[:-1], c_off[1:], strict=True)
+    ]
 
 
 def trunk_columns(
@@ -338,52 +366,15 @@ def trunk_columns(
 ) -> TrunkColumns:
     """Windows over the trunk-band hits ``s, lateral, height`` (m) of one segment that look
     like a trunk: their hits fill ``trunk_min_cover`` of the band's height bins, one lies
-    below ``trunk_max_foot_m``, at least ``trunk_min_hits`` of them (``TreeConfig``)."""
+    below ``trunk_max_foot_m``, at least ``trunk_min_hits`` of them (``TreeConfig``).
+
+    Windows of ``2 trunk_window_along_m`` x ``2 trunk_window_lateral_m`` are centred on the
+    cells of a ``trunk_grid_m`` grid from the hits' smallest ``s`` and lateral; a candidate's
+    ``s_m``, ``lateral_m`` are its hits' means, most hits first (ties in grid order).
+    """
     cfg = cfg or TreeConfig()
-    lo_h, hi_h = cfg.trunk_band_m
-    band = (height > lo_h) & (height < hi_h)
-    s, lateral, height = s[band], lateral[band], height[band]
-    empty = TrunkColumns(np.zeros(0), np.zeros(0), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
-    if s.size < cfg.trunk_min_hits:
-        return empty
-    g = cfg.trunk_grid_m
-    s0, l0 = float(s.min()), float(lateral.min())
-    i = np.floor((s - s0) / g).astype(np.int64)
-    j = np.floor((lateral - l0) / g).astype(np.int64)
-    n_bins = max(int(np.ceil((hi_h - lo_h) / cfg.trunk_cover_bin_m)), 1)
-    k = np.minimum(np.floor((height - lo_h) / cfg.trunk_cover_bin_m).astype(np.int64), n_bins - 1)
-    shape = (int(i.max()) + 1, int(j.max()) + 1)
-    cell = i * shape[1] + j
-    n_cells = shape[0] * shape[1]
-    occ = np.bincount(cell * n_bins + k, minlength=n_cells * n_bins).astype(np.float64)
-    occ = occ.reshape(*shape, n_bins)
-    foot = np.bincount(cell[height < cfg.trunk_max_foot_m], minlength=n_cells).astype(np.float64)
-    sum_s = np.bincount(cell, weights=s - s0, minlength=n_cells).astype(np.float64)
-    sum_l = np.bincount(cell, weights=lateral - l0, minlength=n_cells).astype(np.float64)
-    half = (
-        max(int(round(cfg.trunk_window_along_m / g)), 0),
-        max(int(round(cfg.trunk_window_lateral_m / g)), 0),
-    )
-    occ = _box_sum(occ, half)
-    n = occ.sum(axis=2)
-    cover = (occ > 0.5).sum(axis=2) / n_bins
-    ok = (cover >= cfg.trunk_min_cover - 1e-9) & (n >= cfg.trunk_min_hits - 0.5)
-    ok &= _box_sum(foot.reshape(shape), half) > 0.5
-    if not ok.any():
-        return empty
-    w_s = _box_sum(sum_s.reshape(shape), half)[ok]
-    w_l = _box_sum(sum_l.reshape(shape), half)[ok]
-    n_ok = n[ok]
-    ci = np.nonzero(ok)[0]
-    by = np.argsort(-n_ok, kind="stable")
-    lo_m = np.asarray(s0 + (ci - half[0]) * g, dtype=np.float64)
-    return TrunkColumns(
-        s_m=(s0 + w_s / n_ok)[by],
-        lateral_m=(l0 + w_l / n_ok)[by],
-        n_hits=np.rint(n_ok[by]).astype(np.int64),
-        lo_m=lo_m[by],
-        hi_m=np.asarray(lo_m + (2 * half[0] + 1) * g, dtype=np.float64)[by],
-    )
+    idx = [np.arange(np.asarray(s).shape[0], dtype=np.int64)]
+    return _trunk_candidates(s, lateral, height, idx, 0.0, np.inf, cfg)[0]
 
 
 def column_trunks(
@@ -407,12 +398,13 @@ def column_trunks(
     ``trunk_off_line_min_hits_ratio`` times the median hits of the pass's trunks on the line,
     else (a hidden trunk) its centre on the line.
     """
+    from treeloc._trees_kernels import window_extent
+
     cfg = cfg or TreeConfig()
-    cols: list[TrunkColumns] = []
-    for sel in segments:
-        lat = lateral[sel]
-        near = np.abs(lat - line_offset_m) < cfg.trunk_lateral_m
-        cols.append(trunk_columns(s[sel][near], lat[near], height[sel][near], cfg))
+    s, lateral, height = (np.ascontiguousarray(a, dtype=np.float64) for a in (s, lateral, height))
+    cols = _trunk_candidates(
+        s, lateral, height, segments, line_offset_m, cfg.trunk_lateral_m, cfg
+    )
     firsts = np.array([c.lateral_m[0] for c in cols if c.n_hits.size])
     line = float(np.median(firsts)) if firsts.size >= 3 else float(line_offset_m)
     s_trunk = np.asarray(centre_m, dtype=np.float64).copy()
@@ -435,13 +427,20 @@ def column_trunks(
         if b < 0:
             continue
         s_trunk[i], l_trunk[i] = c.s_m[b], c.lateral_m[b]
-        if cfg.trunk_near_face:
-            hs, hl, hh = s[sel], lateral[sel], height[sel]
-            inside = (hs >= c.lo_m[b]) & (hs < c.hi_m[b])
-            inside &= np.abs(hl - c.lateral_m[b]) <= cfg.trunk_window_lateral_m + cfg.trunk_grid_m
-            inside &= (hh > cfg.trunk_band_m[0]) & (hh < cfg.trunk_band_m[1])
-            if np.any(inside):
-                extent = float(hs[inside].max() - hs[inside].min())
+        if cfg.trunk_near_face:  # the hits of its window, over its whole band
+            extent = window_extent(
+                s,
+                lateral,
+                height,
+                np.asarray(sel, dtype=np.int64),
+                float(c.lo_m[b]),
+                float(c.hi_m[b]),
+                float(c.lateral_m[b]),
+                cfg.trunk_window_lateral_m + cfg.trunk_grid_m,
+                float(cfg.trunk_band_m[0]),
+                float(cfg.trunk_band_m[1]),
+            )
+            if extent >= 0.0:
                 l_trunk[i] += 0.25 * np.pi * min(0.5 * extent, cfg.trunk_max_radius_m)
     return s_trunk, l_trunk
 
