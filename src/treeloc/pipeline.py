@@ -660,8 +660,8 @@ def map_survey_stream(
     Row passes come from the trajectory alone, so they are found first; then each chunk's
     points are assigned to passes by time (points of turns and stops are dropped at once) and
     a pass is processed -- row coordinates, ground, slices, segmentation, trees -- as soon as a
-    chunk starts after its end. Peak memory is then about one chunk plus the points of the
-    passes not yet complete, not the survey's. Points out of time order within a pass are
+    chunk starts after its end. Peak memory is then about the chunks that hold the points of
+    the passes not yet processed (a pass keeps views of its chunks), not the survey's. Points out of time order within a pass are
     sorted (stably, as :func:`treeloc.io.survey.load_survey` sorts); a point that arrives for a
     pass already processed means the stream is not in time order, and the survey is read
     again with every pass kept until the end (memory then grows with the survey's pass points).
@@ -774,8 +774,8 @@ def _stream_passes(
             ]
             if in_order and any(processed[k] for k, _ in groups):
                 raise _LatePoint
-            for k, sel in groups:
-                buffers[k].append((xyz[sel].copy(), t[sel].copy()))
+            for k, sel in groups:  # views of the chunk (a copy where the times interleave)
+                buffers[k].append((xyz[sel], t[sel]))
             if in_order:
                 # A pass is complete once a chunk starts after its end.
                 complete = max(complete, int(np.searchsorted(ends, float(t.min()), side="left")))
@@ -804,7 +804,7 @@ def _map_pass(
     points of the stream had been read): the pass (without its point arrays), its trees, and
     the seconds it took."""
     t_start = time.perf_counter()
-    if len(parts) == 1:  # already a copy of its own
+    if len(parts) == 1:  # a view of its chunk, which it keeps alive until done
         xyz, t = parts[0]
     else:
         xyz = np.concatenate([x for x, _ in parts])
