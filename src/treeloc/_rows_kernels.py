@@ -164,7 +164,7 @@ def _project_one(
     over = s - min(max(s, path[0, S]), path[p - 1, S])
     cx += over * tx
     cy += over * ty
-    return s, side * ((qx - cx) * ty - (qy - cy) * tx) / np.hypot(tx, ty)
+    return s, side * ((qx - cx) * ty - (qy - cy) * tx) / np.sqrt(tx * tx + ty * ty)
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)

@@ -483,7 +483,7 @@ def _row_coordinates_kdtree(
     # Along the local normal (the tangent turned towards the sensor side: right of the yaw,
     # which is the travel direction times the gear), as RowPass.to_xy goes back.
     sign = float(sensor_side * row.gear)
-    lateral = sign * ((xy[:, 0] - cx) * ty - (xy[:, 1] - cy) * tx) / np.hypot(tx, ty)
+    lateral = sign * ((xy[:, 0] - cx) * ty - (xy[:, 1] - cy) * tx) / np.sqrt(tx * tx + ty * ty)
     return s, lateral
 
 
