@@ -9,6 +9,7 @@ JSON object on stdout, see docs/formats.md).
 
 from __future__ import annotations
 
+import gc
 import os
 import sys
 from collections.abc import Callable, Iterable
@@ -1084,6 +1085,10 @@ def completion_cmd(
     typer.echo(script)
 
 
+#: the commands' garbage-collection thresholds (Python's default: 700, 10, 10)
+GC_THRESHOLDS = (50_000, 20, 20)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Console entry point: run a command; return its exit status.
 
@@ -1093,6 +1098,10 @@ def main(argv: list[str] | None = None) -> int:
     """
     from treeloc import _cli_errors as ce
 
+    # A command imports ~10^5 long-lived objects (numba, scipy, pydantic) and makes little
+    # cyclic garbage: with the default thresholds the collector traverses them again and again
+    # (~0.1 s of a `treeloc map`). Collections are made rarer, not stopped.
+    gc.set_threshold(*GC_THRESHOLDS)
     args = sys.argv[1:] if argv is None else list(argv)
     if COMPLETE_VAR in os.environ:  # the shell asks for completions (`treeloc completion`)
         from typer._completion_classes import completion_init
