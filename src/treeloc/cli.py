@@ -1109,4 +1109,8 @@ def main(argv: list[str] | None = None) -> int:
         completion_init()
     with ce.guard(args) as status:
         status.code = app(args=args, prog_name="treeloc", standalone_mode=False) or 0
+    if argv is None:
+        # The console command ends here: the interpreter's exit collects garbage several times
+        # over every live object (~0.13 s). Frozen, they are left to the exit to free.
+        gc.freeze()
     return status.code
