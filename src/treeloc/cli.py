@@ -17,7 +17,12 @@ from enum import Enum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
-import typer
+# One BLAS thread unless told otherwise, set before numpy loads: treeloc's parallel work is in
+# its own threads and numba kernels, and each OpenBLAS loaded (numpy's, scipy's) otherwise
+# starts a worker that spins ~0.1 s of CPU at every command's start.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import typer  # noqa: E402
 
 from treeloc import __version__, _cli_log
 from treeloc.config import Direction, Mode, MotionModel, Transitions
