@@ -209,7 +209,10 @@ def pass_trees(
     f = p.features
     starts, stops, small = p.segmentation.trees()
     k = starts.shape[0]
-    order = np.argsort(p.point_slice, kind="stable")
+    key = p.point_slice
+    if key.size and int(key.min()) >= 0 and int(key.max()) < 1 << 16:
+        key = key.astype(np.uint16)  # the same stable order, by numpy's radix sort (~5x faster)
+    order = np.argsort(key, kind="stable")
     sorted_slice = p.point_slice[order]
     lo = np.searchsorted(sorted_slice, starts, side="left")
     hi = np.searchsorted(sorted_slice, stops, side="left")
