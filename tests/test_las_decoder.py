@@ -1,8 +1,13 @@
-"""The LAZ decoding thread (:class:`treeloc.io.las.LazDecoder`): the records of laspy's chunk
-iterator, chunk for chunk; files it cannot read are left to laspy; it stops when told."""
+"""The LAZ decoder (:class:`treeloc.io.las.LazDecoder`), in a child process and in a thread:
+the records of laspy's chunk iterator, chunk for chunk; files it cannot read are left to
+laspy; a damaged chunk is an error in its place; it stops when told, and when its parent dies."""
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -32,11 +37,15 @@ def _laspy_chunks(path: Path, chunk_points: int) -> list[np.ndarray]:
         return [c.array.copy() for c in reader.chunk_iterator(chunk_points)]
 
 
+BACKENDS = ["process", "thread"]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("chunk_points", [1_000, 49_999, 50_000, 77_777, 1 << 21])
-def test_same_records_and_chunks_as_laspy(laz: Path, chunk_points: int) -> None:
-    decoder = LazDecoder.start(laz, chunk_points)
-    assert decoder is not None
-    got = [r.array for r in decoder]
+def test_same_records_and_chunks_as_laspy(laz: Path, chunk_points: int, backend: str) -> None:
+    decoder = LazDecoder.start(laz, chunk_points, backend)
+    assert decoder is not None and decoder.backend == backend
+    got = [r.array.copy() for r in decoder]  # a chunk's records are valid until the next one
     want = _laspy_chunks(laz, chunk_points)
     assert [len(g) for g in got] == [len(w) for w in want]
     for g, w in zip(got, want, strict=True):
@@ -84,16 +93,69 @@ def test_a_damaged_chunk_is_an_input_error_in_its_place(laz: Path, tmp_path: Pat
     assert len(got) <= 1  # the first chunk, before the damage, may come out
 
 
-def test_close_stops_the_thread(laz: Path) -> None:
-    decoder = LazDecoder.start(laz, 1_000)  # 124 chunks: more than it decodes ahead
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_close_stops_the_decoding(laz: Path, backend: str) -> None:
+    decoder = LazDecoder.start(laz, 1_000, backend)  # 124 chunks: more than it decodes ahead
     assert decoder is not None
     next(iter(decoder))
     decoder.close()
     deadline = time.monotonic() + 10
-    while decoder._thread.is_alive() and time.monotonic() < deadline:
+    while decoder.alive() and time.monotonic() < deadline:
         time.sleep(0.01)
-    assert not decoder._thread.is_alive()
+    assert not decoder.alive()
     assert all(t.name != "treeloc-laz" or not t.is_alive() for t in threading.enumerate())
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_damaged_chunk_in_the_decoder_is_an_error_in_its_place(
+    laz: Path, tmp_path: Path, backend: str
+) -> None:
+    data = bytearray(laz.read_bytes())
+    with laspy.open(laz) as reader:
+        start = reader.header.offset_to_point_data
+    middle = start + (len(data) - start) // 2
+    data[middle : middle + 4096] = bytes(4096)
+    bad = tmp_path / "bad.laz"
+    bad.write_bytes(bytes(data))
+    decoder = LazDecoder.start(bad, 50_000, backend)
+    assert decoder is not None
+    got = 0
+    with pytest.raises(Exception):  # noqa: B017, PT011  (lazrs's own error, wrapped by LasChunks)
+        for _ in decoder:
+            got += 1
+    assert got <= 1
+    decoder.join(10)
+    assert not decoder.alive()
+
+
+def test_the_decoding_process_ends_with_its_parent(laz: Path, tmp_path: Path) -> None:
+    """A parent killed (SIGKILL) while its decoder waits for a free slot leaves no process."""
+    code = (
+        "import sys, time\n"
+        "from treeloc.io.las import LazDecoder\n"
+        f"d = LazDecoder.start({str(laz)!r}, 1_000, 'process')\n"
+        "next(iter(d))\n"
+        "print(d._child.pid, flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert parent.stdout is not None
+    with parent.stdout:
+        child_pid = int(parent.stdout.readline())
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait(10)
+    deadline = time.monotonic() + 10
+    while _running(child_pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _running(child_pid)
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split()[2] != "Z"  # a zombie has ended (its parent, init, reaps)
+    except FileNotFoundError:
+        return False
 
 
 def test_a_stream_dropped_unread_leaves_no_thread(laz: Path, tmp_path: Path) -> None:
@@ -109,7 +171,7 @@ def test_a_stream_dropped_unread_leaves_no_thread(laz: Path, tmp_path: Path) -> 
     write_trajectory(folder / "trajectory.csv", traj, np.array([5e5, 6e6, 0.0]))
     stream = open_stream(folder, chunk_points=1_000)  # more chunks than it decodes ahead
     decoder = stream._las._decoder  # type: ignore[union-attr]
-    assert decoder is not None and decoder._thread.is_alive()
+    assert decoder is not None and decoder.alive()
     del stream
-    decoder._thread.join(timeout=10)
-    assert not decoder._thread.is_alive()
+    decoder.join(timeout=10)
+    assert not decoder.alive()

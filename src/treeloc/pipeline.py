@@ -405,9 +405,7 @@ def column_trunks(
 
     cfg = cfg or TreeConfig()
     s, lateral, height = (np.ascontiguousarray(a, dtype=np.float64) for a in (s, lateral, height))
-    cols = _trunk_candidates(
-        s, lateral, height, segments, line_offset_m, cfg.trunk_lateral_m, cfg
-    )
+    cols = _trunk_candidates(s, lateral, height, segments, line_offset_m, cfg.trunk_lateral_m, cfg)
     firsts = np.array([c.lateral_m[0] for c in cols if c.n_hits.size])
     line = float(np.median(firsts)) if firsts.size >= 3 else float(line_offset_m)
     s_trunk = np.asarray(centre_m, dtype=np.float64).copy()
@@ -664,8 +662,9 @@ def map_survey_stream(
     points are assigned to passes by time (points of turns and stops are dropped at once) and
     a pass is processed -- row coordinates, ground, slices, segmentation, trees -- as soon as a
     chunk starts after its end. Peak memory is then about the chunks that hold the points of
-    the passes not yet processed (a pass keeps views of its chunks), not the survey's. Points out of time order within a pass are
-    sorted (stably, as :func:`treeloc.io.survey.load_survey` sorts); a point that arrives for a
+    the passes not yet processed (a pass keeps views of its chunks), not the survey's. Points
+    out of time order within a pass are sorted (stably, as
+    :func:`treeloc.io.survey.load_survey` sorts); a point that arrives for a
     pass already processed means the stream is not in time order, and the survey is read
     again with every pass kept until the end (memory then grows with the survey's pass points).
 

@@ -6,7 +6,14 @@ LAS stores scaled integers, so ``X * scale + (offset - origin)`` is exact to the
 
 from __future__ import annotations
 
+import contextlib
+import mmap
+import os
+import pickle
 import queue
+import struct
+import subprocess
+import sys
 import threading
 from collections.abc import Generator, Iterator
 from pathlib import Path
@@ -104,9 +111,12 @@ def read_points(
     return xyz, _times(path, las.points, time_name), origin
 
 
-#: chunks of :data:`CHUNK_POINTS` points a :class:`LazDecoder` decodes ahead of their use (its
-#: thread waits once that many are ready: at most ~4 x 60 MB of LAZ records at a time)
+#: chunks of :data:`CHUNK_POINTS` points a :class:`LazDecoder` decodes ahead of their use (at
+#: most ~4 x 60 MB of LAZ records at a time)
 DECODE_AHEAD_CHUNKS = 4
+
+#: how a :class:`LazDecoder` decodes: in a child process where it can (Linux), else a thread
+DECODER_BACKENDS = ("auto", "process", "thread")
 
 
 def _selection(header):  # type: ignore[no-untyped-def]
@@ -120,26 +130,44 @@ def _selection(header):  # type: ignore[no-untyped-def]
     return selection
 
 
-class LazDecoder:
-    """A LAZ file's point records, decoded in a thread of their own, chunk by chunk, ahead of use.
+def _lazrs_selection_bits(header) -> int:  # type: ignore[no-untyped-def]
+    """:func:`_selection` as lazrs's selection flags (an int a child process can be sent)."""
+    import lazrs
 
-    lazrs releases the GIL while it decodes LAZ chunks held in memory
-    (``lazrs.decompress_points_with_chunk_table``, itself parallel over the LAZ chunks), so the
-    decoding runs while the thread that made the decoder goes on: importing, reading the
-    trajectory, processing the passes already read. The records are those of laspy's chunk
+    bits = lazrs.SELECTIVE_DECOMPRESS_XY_RETURNS_CHANNEL
+    bits |= lazrs.SELECTIVE_DECOMPRESS_Z | lazrs.SELECTIVE_DECOMPRESS_GPS_TIME
+    if _time_name(Path(), header) in header.point_format.extra_dimension_names:
+        bits |= lazrs.SELECTIVE_DECOMPRESS_ALL_EXTRA_BYTES
+    return int(bits)
+
+
+class LazDecoder:
+    """A LAZ file's point records, decoded chunk by chunk ahead of their use, while the process
+    that made the decoder goes on: importing, reading the trajectory, processing the passes
+    already read.
+
+    lazrs decodes in parallel over the LAZ chunks but holds the GIL while it does, so a
+    decoding *thread* would stop every other thread of the process. The decoding is therefore
+    done by a child process (``backend`` "process", the default on Linux:
+    :mod:`treeloc.io._laz_child`) into a ring of :data:`DECODE_AHEAD_CHUNKS` + 1 slots of shared
+    memory (a memfd), each reused once its chunk has been handed on; elsewhere, or if the child
+    cannot start, by a thread (``backend`` "thread"). The records are those of laspy's chunk
     iterator (the same decompression selection, the same chunk boundaries: ``chunk_points``
     points each, the last one the rest); a decoding error comes out, in its place, as the
-    exception raised by the iteration.
+    exception raised by the iteration. A chunk's records are valid until the next one is asked
+    for (copy what is kept).
 
     Construct with :meth:`start`, which gives None for a file it cannot read this way (not LAZ,
     no usable chunk table, a damaged header): :class:`LasChunks` then reads it with laspy, and
-    reports any problem as before. Iterate once; :meth:`close` stops the thread early.
+    reports any problem as before. Iterate once; :meth:`close` stops the decoding early.
     """
 
-    def __init__(self, path: Path, header: Any, chunk_points: int) -> None:
+    def __init__(self, path: Path, header: Any, chunk_points: int, backend: str = "auto") -> None:
         import lazrs
         from laspy.point.record import PackedPointRecord, ScaleAwarePointRecord
 
+        if backend not in DECODER_BACKENDS:
+            raise ValueError(f"backend must be one of {DECODER_BACKENDS}")
         self.path = Path(path)
         self.chunk_points = int(chunk_points)
         self.n_points = int(header.point_count)
@@ -164,13 +192,26 @@ class LazDecoder:
             raise ValueError("the LAZ chunk table does not add up to the header's points")
         self._table = table
         self._selection = _selection(header).to_lazrs()
-        self._queue: queue.Queue[Any] = queue.Queue(maxsize=DECODE_AHEAD_CHUNKS)
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="treeloc-laz", daemon=True)
-        self._thread.start()
+        self._child: Any = None
+        self._thread: threading.Thread | None = None
+        if backend != "thread" and hasattr(os, "memfd_create"):
+            try:
+                self._start_child(header)
+            except OSError:
+                if backend == "process":
+                    raise
+        if self._child is None:
+            if backend == "process":
+                raise ValueError("no child process can decode here (needs os.memfd_create)")
+            self._queue: queue.Queue[Any] = queue.Queue(maxsize=DECODE_AHEAD_CHUNKS)
+            self._thread = threading.Thread(target=self._run, name="treeloc-laz", daemon=True)
+            self._thread.start()
 
     @classmethod
-    def start(cls, path: str | Path, chunk_points: int = CHUNK_POINTS) -> LazDecoder | None:
+    def start(
+        cls, path: str | Path, chunk_points: int = CHUNK_POINTS, backend: str = "auto"
+    ) -> LazDecoder | None:
         """A decoder of ``path`` at work, or None if it cannot read it (never raises)."""
         path = Path(path)
         if path.suffix.lower() != ".laz":
@@ -182,12 +223,100 @@ class LazDecoder:
                 header = reader.header
             if not header.are_points_compressed:
                 return None
-            return cls(path, header, chunk_points)
+            return cls(path, header, chunk_points, backend)
         except Exception:  # noqa: BLE001  (LasChunks reads it with laspy and says what is wrong)
             return None
 
+    @property
+    def backend(self) -> str:
+        """Where the decoding runs: "process" or "thread"."""
+        return "process" if self._child is not None else "thread"
+
     def __len__(self) -> int:
         return -(-self.n_points // self.chunk_points)
+
+    def alive(self) -> bool:
+        """Whether the decoding child process or thread is still running."""
+        if self._child is not None:
+            return bool(self._child.poll() is None)
+        return self._thread is not None and self._thread.is_alive()
+
+    def join(self, timeout: float) -> None:
+        """Wait up to ``timeout`` s for the decoding child or thread to end."""
+        if self._child is not None:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self._child.wait(timeout)
+        elif self._thread is not None:
+            self._thread.join(timeout)
+
+    # -- the child process ------------------------------------------------------------------
+
+    def _start_child(self, header: Any) -> None:
+        slots = DECODE_AHEAD_CHUNKS + 1
+        # a chunk and the rest of its last LAZ chunk (decoded in place, the next chunk's start)
+        slot_bytes = (self.chunk_points + max(c for c, _ in self._table)) * self._item
+        memfd = os.memfd_create("treeloc-laz")
+        pipes: list[int] = [memfd]
+        try:
+            os.ftruncate(memfd, slots * slot_bytes)
+            self._shared = mmap.mmap(memfd, slots * slot_bytes)
+            done_r, done_w = os.pipe()
+            free_r, free_w = os.pipe()
+            pipes += [done_r, done_w, free_r, free_w]
+            job = {
+                "path": str(self.path.resolve()),
+                "start": self._start,
+                "vlr": bytes(self._vlr_data),
+                "table": self._table,
+                "selection": _lazrs_selection_bits(header),
+                "item": self._item,
+                "chunk_points": self.chunk_points,
+                "n_points": self.n_points,
+                "slots": slots,
+                "slot_bytes": slot_bytes,
+                "memfd": memfd,
+                "done_fd": done_w,
+                "free_fd": free_r,
+            }
+            child = subprocess.Popen(
+                [sys.executable, "-m", "treeloc.io._laz_child"],
+                stdin=subprocess.PIPE,
+                pass_fds=(memfd, done_w, free_r),
+                close_fds=True,
+            )
+            assert child.stdin is not None
+            child.stdin.write(pickle.dumps(job))
+            child.stdin.close()
+        except BaseException:
+            for fd in pipes:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+            raise
+        for fd in (memfd, done_w, free_r):  # the child's ends (the mapping stays)
+            os.close(fd)
+        self._child, self._slots, self._slot_bytes = child, slots, slot_bytes
+        self._done_r, self._free_w = done_r, free_w
+
+    def _child_chunks(self) -> Iterator[Any]:
+        buf = np.frombuffer(self._shared, dtype=np.uint8)
+        item = self._item
+        for k in range(len(self)):
+            if k > 0 and k - 1 + self._slots < len(self):  # a later chunk goes into its slot
+                os.write(self._free_w, b"\0")  # the previous chunk is handed on: its slot is free
+            (got,) = struct.unpack("<q", _read_exact(self._done_r, 8))
+            if got < 0:
+                (n,) = struct.unpack("<q", _read_exact(self._done_r, 8))
+                yield RuntimeError(_read_exact(self._done_r, n).decode("utf-8", "replace"))
+                return
+            if got != k:
+                yield RuntimeError(f"the decoding process sent chunk {got}, not {k}")
+                return
+            need = min(self.chunk_points, self.n_points - k * self.chunk_points)
+            at = (k % self._slots) * self._slot_bytes
+            yield buf[at : at + need * item]
+        self._child.wait()  # its CPU seconds are the parent's children's; no zombie
+
+    # -- the thread -------------------------------------------------------------------------
 
     def _put(self, item: Any) -> bool:
         while not self._stop.is_set():
@@ -232,13 +361,19 @@ class LazDecoder:
         except Exception as exc:  # noqa: BLE001  (raised by the iteration, in its place)
             self._put(exc)
 
+    def _thread_chunks(self) -> Iterator[Any]:
+        for _ in range(len(self)):
+            yield self._queue.get()
+
+    # -- both -------------------------------------------------------------------------------
+
     def __iter__(self) -> Iterator[Any]:
         """The chunks' point records (laspy ``ScaleAwarePointRecord``), in file order."""
         packed, scale_aware = self._records
         fmt = self._header.point_format
+        chunks = self._child_chunks() if self._child is not None else self._thread_chunks()
         try:
-            for _ in range(len(self)):
-                got = self._queue.get()
+            for got in chunks:
                 if isinstance(got, BaseException):
                     raise got
                 r = packed.from_buffer(got, fmt)
@@ -249,13 +384,35 @@ class LazDecoder:
             self.close()
 
     def close(self) -> None:
-        """Stop the thread (at its next chunk) and drop what it decoded."""
+        """Stop the decoding (the thread at its next chunk; the child at once) and drop what
+        it decoded."""
         self._stop.set()
+        if self._child is not None:
+            for fd in (self._free_w, self._done_r):
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+            self._free_w = self._done_r = -1
+            if self._child.poll() is None:
+                self._child.kill()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self._child.wait(5)
+            return
         try:
             while True:
                 self._queue.get_nowait()
         except queue.Empty:
             pass
+
+
+def _read_exact(fd: int, n: int) -> bytes:
+    """``n`` bytes from a pipe (EOFError if it closes first)."""
+    out = b""
+    while len(out) < n:
+        got = os.read(fd, n - len(out))
+        if not got:
+            raise EOFError("the decoding process ended early")
+        out += got
+    return out
 
 
 class LasChunks:
@@ -365,7 +522,8 @@ class LasChunks:
                 finite = finite and bool(np.all(np.isfinite(c_lo) & np.isfinite(c_hi)))
                 lo = np.fmin(lo, c_lo + self.origin)
                 hi = np.fmax(hi, c_hi + self.origin)
-                gps_time = np.asarray(points[self.time_name], dtype=np.float64)
+                # a copy: a decoder's records are valid until the next chunk is asked for
+                gps_time = np.array(points[self.time_name], dtype=np.float64)
                 bad_time = bad_time or not bool(np.all(np.isfinite(gps_time)))
                 if finite and not bad_time and _plausible(lo, hi):
                     self.chunk_bounds = (c_lo, c_hi)
