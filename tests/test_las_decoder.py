@@ -135,7 +135,7 @@ def test_the_decoding_process_ends_with_its_parent(laz: Path, tmp_path: Path) ->
         "from treeloc.io.las import LazDecoder\n"
         f"d = LazDecoder.start({str(laz)!r}, 1_000, 'process')\n"
         "next(iter(d))\n"
-        "print(d._child.pid, flush=True)\n"
+        "print(d._child.child.pid, flush=True)\n"
         "time.sleep(60)\n"
     )
     parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
@@ -175,3 +175,107 @@ def test_a_stream_dropped_unread_leaves_no_thread(laz: Path, tmp_path: Path) -> 
     del stream
     decoder.join(timeout=10)
     assert not decoder.alive()
+
+
+def test_the_childs_layout_is_laspys(laz: Path, tmp_path: Path) -> None:
+    """The layout the child reads by itself (no laspy, no numpy) is the one laspy and lazrs
+    read: where the chunks start, the chunk table, the record size, the points."""
+    import lazrs
+
+    from treeloc.io._laz_child import read_layout
+
+    for fmt, extra in ((6, None), (1, None), (3, {"intensity_m": np.arange(N, dtype=np.float32)})):
+        path = tmp_path / f"f{fmt}.laz"
+        rng = np.random.default_rng(fmt)
+        xyz = rng.uniform(-50, 50, size=(N, 3))
+        write_points(path, xyz, np.sort(rng.uniform(0, 9, N)), extra=extra, point_format=fmt)
+        layout = read_layout(path)
+        with laspy.open(path) as reader:
+            header = reader.header
+        vlr = header.vlrs[header.vlrs.index("LasZipVlr")].record_data
+        laz_vlr = lazrs.LazVlr(vlr)
+        with path.open("rb") as fh:
+            fh.seek(header.offset_to_point_data)
+            table = [(int(c), int(b)) for c, b in lazrs.read_chunk_table(fh, laz_vlr)]
+            start = fh.tell()
+        assert (layout.n_points, layout.item) == (header.point_count, header.point_format.size)
+        assert (layout.start, layout.vlr) == (start, bytes(vlr))
+        assert [b for _, b in layout.table] == [b for _, b in table]
+        assert sum(c for c, _ in layout.table) == N
+        with_extra = bool(layout.selection & lazrs.SELECTIVE_DECOMPRESS_ALL_EXTRA_BYTES)
+        assert with_extra == (extra is not None)
+
+
+def test_files_the_child_cannot_lay_out_are_value_errors(laz: Path, tmp_path: Path) -> None:
+    from treeloc.io._laz_child import read_layout
+
+    las = tmp_path / "points.las"
+    write_points(las, np.zeros((10, 3)), np.arange(10.0))
+    cut = tmp_path / "cut.laz"
+    cut.write_bytes(laz.read_bytes()[: laz.stat().st_size // 2])
+    short = tmp_path / "short.laz"
+    short.write_bytes(b"LASF")
+    for path in (las, cut, short):
+        with pytest.raises(ValueError):
+            read_layout(path)
+
+
+def test_a_prelaunched_child_is_adopted_and_gives_laspys_records(laz: Path) -> None:
+    from treeloc.io import _laz_child
+
+    with _laz_child.prelaunched(laz), _laz_child.prelaunched(laz):  # one child
+        assert len(_laz_child._PRELAUNCHED) == 1
+        launched = next(iter(_laz_child._PRELAUNCHED.values()))
+        decoder = LazDecoder.start(laz)
+        assert decoder is not None and decoder._child is launched
+        assert not _laz_child._PRELAUNCHED  # taken
+    got = [r.array.copy() for r in decoder]  # the decoder's now: the block's end left it
+    want = _laspy_chunks(laz, _laz_child.CHUNK_POINTS)
+    assert [len(g) for g in got] == [len(w) for w in want]
+    for g, w in zip(got, want, strict=True):
+        for name in ("X", "Y", "Z", "gps_time"):
+            assert np.array_equal(g[name], w[name])
+
+
+def test_a_prelaunched_child_not_adopted_is_stopped(laz: Path, tmp_path: Path) -> None:
+    from treeloc.io import _laz_child
+
+    folder = tmp_path / "s"
+    folder.mkdir()
+    (folder / "points.laz").write_bytes(laz.read_bytes())
+    with _laz_child.prelaunched(folder):
+        (launched,) = _laz_child._PRELAUNCHED.values()
+        other = LazDecoder.start(folder / "points.laz", 2_000)  # other chunks: its own child
+        assert other is not None and other._child is not launched
+        other.close()
+    assert launched.child.poll() is not None and not _laz_child._PRELAUNCHED
+    las = tmp_path / "points.las"
+    write_points(las, np.zeros((10, 3)), np.arange(10.0))
+    for survey in (las, tmp_path, tmp_path / "missing.laz"):  # nothing to start
+        with _laz_child.prelaunched(survey):
+            assert not _laz_child._PRELAUNCHED
+
+
+def test_treeloc_map_decodes_with_the_child_it_started_first(
+    orchard: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`treeloc map` starts decoding a survey's points.laz before it imports the pipeline, and
+    its reader adopts that child."""
+    from treeloc.cli import main
+    from treeloc.io import _laz_child
+
+    adopted = []
+    real = _laz_child.adopt
+
+    def adopt(path: Path, chunk_points: int) -> _laz_child.Launch | None:
+        adopted.append(real(path, chunk_points))
+        return adopted[-1]
+
+    monkeypatch.setattr(_laz_child, "adopt", adopt)
+    assert main(["map", str(orchard["map"]), "-o", str(tmp_path / "m.gpkg"), "-q"]) == 0
+    assert len(adopted) == 1 and adopted[0] is not None
+    assert adopted[0].path == str((orchard["map"] / "points.laz").resolve())
+    assert not _laz_child._PRELAUNCHED
+    # a command that fails before it reads the survey leaves no child decoding
+    assert main(["map", str(orchard["map"]), "-o", str(tmp_path / "m.gpkg"), "-q"]) == 2
+    assert len(adopted) == 1 and not _laz_child._PRELAUNCHED

@@ -25,8 +25,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import typer  # noqa: E402
 
 from treeloc import __version__, _cli_log
-from treeloc.config import Direction, Mode, MotionModel, Transitions
 from treeloc.errors import InputError, TreelocError
+from treeloc.options import Direction, Mode, MotionModel, Transitions
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -263,13 +263,20 @@ def map_cmd(
 ) -> None:
     """Map a survey: row passes, 0.2 m slices, HSMM segmentation, one tree per segment ->
     GeoPackage."""
-    try:
-        from treeloc.app import run_map
+    from treeloc.io._laz_child import prelaunched
 
-        src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
-        summary = run_map(src, output, None, config, crs, None, overwrite, _progress(), overrides)
-    except TreelocError as exc:
-        _fail(str(exc))
+    # A LAZ survey's points are decoded from now on, while the map's modules are imported and
+    # the trajectory read (nothing else is done before the checks of run_map).
+    with prelaunched(survey, trajectory):
+        try:
+            from treeloc.app import run_map
+
+            src = survey_source(survey, trajectory, sensor_side, scan_topic, odom_topic, extrinsic)
+            summary = run_map(
+                src, output, None, config, crs, None, overwrite, _progress(), overrides
+            )
+        except TreelocError as exc:
+            _fail(str(exc))
     if json_out:
         _emit_json("map", summary)
     elif not _cli_log.state.quiet:

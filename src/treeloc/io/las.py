@@ -9,11 +9,9 @@ from __future__ import annotations
 import contextlib
 import mmap
 import os
-import pickle
 import queue
 import struct
 import subprocess
-import sys
 import threading
 from collections.abc import Generator, Iterator
 from pathlib import Path
@@ -23,6 +21,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from treeloc.errors import InputError
+from treeloc.io import _laz_child
+from treeloc.io._laz_child import CHUNK_POINTS, DECODE_AHEAD_CHUNKS
 from treeloc.io.atomic import atomic_path
 from treeloc.io.validate import (
     MAX_COORDINATE_M,
@@ -44,10 +44,6 @@ def _time_extra_dim(las) -> str | None:  # type: ignore[no-untyped-def]
     """The name of an extra dimension holding per-point time, if any."""
     names = {n.lower(): n for n in las.point_format.extra_dimension_names}
     return next((names[n] for n in EXTRA_TIME_NAMES if n in names), None)
-
-
-#: points per chunk of :class:`LasChunks` (bounds the reader's working memory: ~100 MB)
-CHUNK_POINTS = 1 << 21
 
 
 def _time_name(path: Path, las) -> str:  # type: ignore[no-untyped-def]
@@ -111,16 +107,12 @@ def read_points(
     return xyz, _times(path, las.points, time_name), origin
 
 
-#: chunks of :data:`CHUNK_POINTS` points a :class:`LazDecoder` decodes ahead of their use (at
-#: most ~4 x 60 MB of LAZ records at a time)
-DECODE_AHEAD_CHUNKS = 4
-
 #: how a :class:`LazDecoder` decodes: in a child process where it can (Linux), else a thread
 DECODER_BACKENDS = ("auto", "process", "thread")
 
 
 def _selection(header):  # type: ignore[no-untyped-def]
-    """What a LAZ file's reader decompresses: coordinates and time (layered formats 6-10)."""
+    """What laspy's LAZ reader decompresses: coordinates and time (layered formats 6-10)."""
     import laspy
 
     sel = laspy.DecompressionSelection
@@ -128,17 +120,6 @@ def _selection(header):  # type: ignore[no-untyped-def]
     if _time_name(Path(), header) in header.point_format.extra_dimension_names:
         selection |= sel.ALL_EXTRA_BYTES
     return selection
-
-
-def _lazrs_selection_bits(header) -> int:  # type: ignore[no-untyped-def]
-    """:func:`_selection` as lazrs's selection flags (an int a child process can be sent)."""
-    import lazrs
-
-    bits = lazrs.SELECTIVE_DECOMPRESS_XY_RETURNS_CHANNEL
-    bits |= lazrs.SELECTIVE_DECOMPRESS_Z | lazrs.SELECTIVE_DECOMPRESS_GPS_TIME
-    if _time_name(Path(), header) in header.point_format.extra_dimension_names:
-        bits |= lazrs.SELECTIVE_DECOMPRESS_ALL_EXTRA_BYTES
-    return int(bits)
 
 
 class LazDecoder:
@@ -149,13 +130,14 @@ class LazDecoder:
     lazrs decodes in parallel over the LAZ chunks but holds the GIL while it does, so a
     decoding *thread* would stop every other thread of the process. The decoding is therefore
     done by a child process (``backend`` "process", the default on Linux:
-    :mod:`treeloc.io._laz_child`) into a ring of :data:`DECODE_AHEAD_CHUNKS` + 1 slots of shared
-    memory (a memfd), each reused once its chunk has been handed on; elsewhere, or if the child
-    cannot start, by a thread (``backend`` "thread"). The records are those of laspy's chunk
-    iterator (the same decompression selection, the same chunk boundaries: ``chunk_points``
-    points each, the last one the rest); a decoding error comes out, in its place, as the
-    exception raised by the iteration. A chunk's records are valid until the next one is asked
-    for (copy what is kept).
+    :mod:`treeloc.io._laz_child`, perhaps started by :func:`treeloc.io._laz_child.prelaunched`
+    before this process imported laspy) into a ring of :data:`DECODE_AHEAD_CHUNKS` + 1 slots of
+    shared memory (a memfd), each reused once its chunk has been handed on; elsewhere, or if the
+    child cannot start, by a thread (``backend`` "thread"). The records are those of laspy's
+    chunk iterator in the fields treeloc reads (coordinates, time: the layout's selection), in
+    the same chunks (``chunk_points`` points each, the last one the rest); a decoding error
+    comes out, in its place, as the exception raised by the iteration. A chunk's records are
+    valid until the next one is asked for (copy what is kept).
 
     Construct with :meth:`start`, which gives None for a file it cannot read this way (not LAZ,
     no usable chunk table, a damaged header): :class:`LasChunks` then reads it with laspy, and
@@ -163,7 +145,6 @@ class LazDecoder:
     """
 
     def __init__(self, path: Path, header: Any, chunk_points: int, backend: str = "auto") -> None:
-        import lazrs
         from laspy.point.record import PackedPointRecord, ScaleAwarePointRecord
 
         if backend not in DECODER_BACKENDS:
@@ -171,42 +152,44 @@ class LazDecoder:
         self.path = Path(path)
         self.chunk_points = int(chunk_points)
         self.n_points = int(header.point_count)
+        self._item = int(header.point_format.size)
         self._header = header
         self._records = (PackedPointRecord, ScaleAwarePointRecord)
-        self._decompress = lazrs.decompress_points_with_chunk_table
-        vlr = header.vlrs[header.vlrs.index("LasZipVlr")]
-        self._vlr_data = vlr.record_data
-        laz = lazrs.LazVlr(vlr.record_data)
-        self._item = int(laz.item_size())
-        if self._item != header.point_format.size or self.n_points <= 0:
-            raise ValueError("LAZ items do not match the point format")
-        with self.path.open("rb") as fh:
-            fh.seek(int(header.offset_to_point_data))
-            table = [(int(c), int(b)) for c, b in lazrs.read_chunk_table(fh, laz)]
-            self._start = fh.tell()
-        if not table:
-            raise ValueError("no LAZ chunk")
-        if not laz.uses_variable_size_chunks():  # a fixed size: the last chunk holds the rest
-            table[-1] = (self.n_points - sum(c for c, _ in table[:-1]), table[-1][1])
-        if any(c <= 0 or b <= 0 for c, b in table) or sum(c for c, _ in table) != self.n_points:
-            raise ValueError("the LAZ chunk table does not add up to the header's points")
-        self._table = table
-        self._selection = _selection(header).to_lazrs()
         self._stop = threading.Event()
-        self._child: Any = None
+        self._child: _laz_child.Launch | None = None
         self._thread: threading.Thread | None = None
         if backend != "thread" and hasattr(os, "memfd_create"):
+            self._child = _laz_child.adopt(self.path, self.chunk_points)
             try:
-                self._start_child(header)
-            except OSError:
+                if self._child is None:
+                    self._child = _laz_child.Launch(self.path, self.chunk_points, self._slots)
+                n_points, item, self._slot_bytes = self._child.layout()
+                if (n_points, item) != (self.n_points, self._item):
+                    raise ValueError("the LAZ layout does not match the header")
+                self._shared = mmap.mmap(self._child.memfd, self._slots * self._slot_bytes)
+            except (OSError, EOFError):  # no child here: a thread decodes
+                self._close_child()
                 if backend == "process":
                     raise
+            except BaseException:  # not LAZ as the child reads it (ValueError), or stopped
+                self._close_child()
+                raise
         if self._child is None:
             if backend == "process":
                 raise ValueError("no child process can decode here (needs os.memfd_create)")
+            self._layout = _laz_child.read_layout(self.path)
+            if (self._layout.n_points, self._layout.item) != (self.n_points, self._item):
+                raise ValueError("the LAZ layout does not match the header")
             self._queue: queue.Queue[Any] = queue.Queue(maxsize=DECODE_AHEAD_CHUNKS)
             self._thread = threading.Thread(target=self._run, name="treeloc-laz", daemon=True)
             self._thread.start()
+
+    _slots = DECODE_AHEAD_CHUNKS + 1
+
+    def _close_child(self) -> None:
+        if self._child is not None:
+            self._child.close()
+            self._child = None
 
     @classmethod
     def start(
@@ -238,75 +221,28 @@ class LazDecoder:
     def alive(self) -> bool:
         """Whether the decoding child process or thread is still running."""
         if self._child is not None:
-            return bool(self._child.poll() is None)
+            return bool(self._child.child.poll() is None)
         return self._thread is not None and self._thread.is_alive()
 
     def join(self, timeout: float) -> None:
         """Wait up to ``timeout`` s for the decoding child or thread to end."""
         if self._child is not None:
             with contextlib.suppress(subprocess.TimeoutExpired):
-                self._child.wait(timeout)
+                self._child.child.wait(timeout)
         elif self._thread is not None:
             self._thread.join(timeout)
 
     # -- the child process ------------------------------------------------------------------
 
-    def _start_child(self, header: Any) -> None:
-        slots = DECODE_AHEAD_CHUNKS + 1
-        # a chunk and the rest of its last LAZ chunk (decoded in place, the next chunk's start)
-        slot_bytes = (self.chunk_points + max(c for c, _ in self._table)) * self._item
-        memfd = os.memfd_create("treeloc-laz")
-        pipes: list[int] = [memfd]
-        try:
-            os.ftruncate(memfd, slots * slot_bytes)
-            self._shared = mmap.mmap(memfd, slots * slot_bytes)
-            done_r, done_w = os.pipe()
-            free_r, free_w = os.pipe()
-            pipes += [done_r, done_w, free_r, free_w]
-            job = {
-                "path": str(self.path.resolve()),
-                "start": self._start,
-                "vlr": bytes(self._vlr_data),
-                "table": self._table,
-                "selection": _lazrs_selection_bits(header),
-                "item": self._item,
-                "chunk_points": self.chunk_points,
-                "n_points": self.n_points,
-                "slots": slots,
-                "slot_bytes": slot_bytes,
-                "memfd": memfd,
-                "done_fd": done_w,
-                "free_fd": free_r,
-            }
-            child = subprocess.Popen(
-                [sys.executable, "-m", "treeloc.io._laz_child"],
-                stdin=subprocess.PIPE,
-                pass_fds=(memfd, done_w, free_r),
-                close_fds=True,
-            )
-            assert child.stdin is not None
-            child.stdin.write(pickle.dumps(job))
-            child.stdin.close()
-        except BaseException:
-            for fd in pipes:
-                with contextlib.suppress(OSError):
-                    os.close(fd)
-            raise
-        for fd in (memfd, done_w, free_r):  # the child's ends (the mapping stays)
-            os.close(fd)
-        self._child, self._slots, self._slot_bytes = child, slots, slot_bytes
-        self._done_r, self._free_w = done_r, free_w
-
-    def _child_chunks(self) -> Iterator[Any]:
+    def _child_chunks(self, child: _laz_child.Launch) -> Iterator[Any]:
         buf = np.frombuffer(self._shared, dtype=np.uint8)
         item = self._item
         for k in range(len(self)):
             if k > 0 and k - 1 + self._slots < len(self):  # a later chunk goes into its slot
-                os.write(self._free_w, b"\0")  # the previous chunk is handed on: its slot is free
-            (got,) = struct.unpack("<q", _read_exact(self._done_r, 8))
+                os.write(child.free_w, b"\0")  # the previous chunk is handed on: its slot is free
+            (got,) = struct.unpack("<q", _laz_child.read_exact(child.done_r, 8))
             if got < 0:
-                (n,) = struct.unpack("<q", _read_exact(self._done_r, 8))
-                yield RuntimeError(_read_exact(self._done_r, n).decode("utf-8", "replace"))
+                yield RuntimeError(_laz_child.read_message(child.done_r))
                 return
             if got != k:
                 yield RuntimeError(f"the decoding process sent chunk {got}, not {k}")
@@ -314,7 +250,7 @@ class LazDecoder:
             need = min(self.chunk_points, self.n_points - k * self.chunk_points)
             at = (k % self._slots) * self._slot_bytes
             yield buf[at : at + need * item]
-        self._child.wait()  # its CPU seconds are the parent's children's; no zombie
+        child.child.wait()  # its CPU seconds are the parent's children's; no zombie
 
     # -- the thread -------------------------------------------------------------------------
 
@@ -328,30 +264,30 @@ class LazDecoder:
         return False
 
     def _run(self) -> None:
-        item = self._item
+        import lazrs
+
+        layout, item = self._layout, self._item
+        table = layout.table
+        selection = lazrs.DecompressionSelection(layout.selection)
         try:
             with self.path.open("rb") as fh:
-                fh.seek(self._start)
+                fh.seek(layout.start)
                 pending = np.empty(0, np.uint8)  # decoded records past the last chunk handed on
                 i = 0  # next LAZ chunk
                 for k in range(len(self)):
                     need = min(self.chunk_points, self.n_points - k * self.chunk_points)
                     got, j = pending.size // item, i
                     while got < need:
-                        got += self._table[j][0]
+                        got += table[j][0]
                         j += 1
-                    compressed = bytearray(sum(b for _, b in self._table[i:j]))
+                    compressed = bytearray(sum(b for _, b in table[i:j]))
                     if fh.readinto(compressed) != len(compressed):
                         raise EOFError("the compressed point data ends early")
                     buf = np.empty(got * item, np.uint8)
                     buf[: pending.size] = pending
                     if j > i:
-                        self._decompress(
-                            compressed,
-                            self._vlr_data,
-                            buf[pending.size :],
-                            self._table[i:j],
-                            self._selection,
+                        lazrs.decompress_points_with_chunk_table(
+                            compressed, layout.vlr, buf[pending.size :], table[i:j], selection
                         )
                     del compressed
                     pending = buf[need * item :].copy()
@@ -371,7 +307,8 @@ class LazDecoder:
         """The chunks' point records (laspy ``ScaleAwarePointRecord``), in file order."""
         packed, scale_aware = self._records
         fmt = self._header.point_format
-        chunks = self._child_chunks() if self._child is not None else self._thread_chunks()
+        child = self._child
+        chunks = self._child_chunks(child) if child is not None else self._thread_chunks()
         try:
             for got in chunks:
                 if isinstance(got, BaseException):
@@ -388,31 +325,13 @@ class LazDecoder:
         it decoded."""
         self._stop.set()
         if self._child is not None:
-            for fd in (self._free_w, self._done_r):
-                with contextlib.suppress(OSError):
-                    os.close(fd)
-            self._free_w = self._done_r = -1
-            if self._child.poll() is None:
-                self._child.kill()
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self._child.wait(5)
+            self._child.close()  # stays: the backend is still "process"
             return
         try:
             while True:
                 self._queue.get_nowait()
         except queue.Empty:
             pass
-
-
-def _read_exact(fd: int, n: int) -> bytes:
-    """``n`` bytes from a pipe (EOFError if it closes first)."""
-    out = b""
-    while len(out) < n:
-        got = os.read(fd, n - len(out))
-        if not got:
-            raise EOFError("the decoding process ended early")
-        out += got
-    return out
 
 
 class LasChunks:
