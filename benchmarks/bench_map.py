@@ -2,13 +2,16 @@
 
 Both are timed in one run, each in a fresh process (wall clock from the parent, so interpreter
 start and imports count, as a user sees them), alternately, ``--repeats`` times, after one
-``treeloc map`` that warms the numba cache; medians are printed with their ratio, and the
-median CPU seconds (user + sys) of each with theirs (on a shared machine the wall clock follows
-the load; the CPU seconds much less). A separate
-profiled run (cProfile, in a fresh process) gives the stage table, and another fresh process
-the import times (loading the config; whether numba got imported). ``treeloc map`` decodes the
-LAZ in a thread of its own and maps passes in threads: the table's stages are summed over the
-main thread and the pass threads; the decoding thread's CPU is only in the CPU seconds.
+``treeloc map`` that warms the numba cache and with treeloc's modules byte-compiled (as an
+installed package has them; an editable install under ``PYTHONDONTWRITEBYTECODE`` would compile
+them in every run); medians are printed with their ratio, the median of the pairs' ratios (a
+read and the map after it: robust to a machine whose speed drifts), and the median CPU seconds
+(user + sys, children included) of each with theirs (on a shared machine the wall clock follows
+the load; the CPU seconds much less). A separate profiled run (cProfile, in a fresh process)
+gives the stage table, and another fresh process the import times (loading the config; whether
+numba got imported). ``treeloc map`` decodes the LAZ in a child process (lazrs holds the GIL
+while it decodes) and maps passes in threads: the table's stages are summed over the main
+thread and the pass threads; the child's CPU is only in the CPU seconds.
 
 Measured 2026-12-18 (AMD EPYC, 2 cores shared with other jobs, load average 5-7),
 ``NUMBA_CACHE_DIR=/tmp/numba_speed python benchmarks/bench_map.py --survey DIR --repeats 3`` on
@@ -34,7 +37,7 @@ from pathlib import Path
 
 #: stages of the profile: (label, module file suffix, function name); cumulative seconds
 STAGES = (
-    ("read LAZ (waiting for its thread)", "io/las.py", "read_points|__iter__"),
+    ("read LAZ (waiting for its child)", "io/las.py", "read_points|__iter__"),
     ("read trajectory CSV", "io/trajectory.py", "read_trajectory"),
     ("rows: find passes", "treeloc/rows.py", "find_row_passes"),
     ("rows: points of each pass", "treeloc/rows.py", "pass_point_indices|pass_points"),
@@ -181,6 +184,11 @@ def main() -> None:
             str(tmp / "m.gpkg"),
         ]
         treeloc_map += ["--quiet", "--overwrite"]
+        import compileall
+
+        import treeloc
+
+        compileall.compile_dir(Path(treeloc.__file__).parent, quiet=2)
         print(f"treeloc {__version__} on {_machine()}; load average before: {_load()}")
         _wall(treeloc_map)  # warm the numba cache
         read_wall, read_inner, map_wall, read_cpu, map_cpu = [], [], [], [], []
@@ -206,9 +214,11 @@ def main() -> None:
     print(f"fresh processes, wall clock, median of {args.repeats}:")
     print(f"  laspy.read            {r:6.2f} s  (process; the read itself {ri:.2f} s)")
     print(f"  treeloc map           {m:6.2f} s  = {n_points / m:,.0f} points/s")
+    pairs = statistics.median(mw / rw for mw, rw in zip(map_wall, read_wall, strict=True))
     print(
         f"  ratio map / read      {m / r:6.2f}    (vs the read itself: {m / ri:.2f}; target <= 2)"
     )
+    print(f"  median of the pairs'  {pairs:6.2f}    (each map / the read just before it)")
     print(
         f"  CPU (user+sys)        read {rc:.2f} s, map {mc:.2f} s, ratio {mc / rc:.2f} "
         "(less sensitive to the machine's load than the wall clock)"

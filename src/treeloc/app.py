@@ -163,8 +163,9 @@ def run_map(
     cfg = load_config(config, overrides)
     t0 = time.perf_counter()
     log.info("reading survey %s", getattr(survey, "path", survey))
-    # Opened first: a LAZ file's points are decoded in a thread from here on, while the
-    # trajectory is read and the pipeline's modules are imported.
+    # Opened first: a LAZ file's points are decoded by a child process from here on (unless
+    # `treeloc map` started it already), while the trajectory is read and the pipeline's
+    # modules are imported.
     stream = open_stream(survey, trajectory, sensor_side)
     from treeloc.io.mapfile import write_map
     from treeloc.io.provenance import run_record

@@ -64,8 +64,9 @@ class FileStream:
 
         self.points_path, self.traj_path = resolve_survey(src.path, src.trajectory)
         self.chunk_points = chunk_points or CHUNK_POINTS
-        # A LAZ file's points are decoded from now on, in a thread, while the trajectory is
-        # read and the caller imports what it needs (problems are reported as before, below).
+        # A LAZ file's points are decoded from now on (by a child process, or a thread), while
+        # the trajectory is read and the caller imports what it needs (problems are reported
+        # as before, below).
         decoder = LazDecoder.start(self.points_path, self.chunk_points)
         try:
             self.trajectory, self.origin = survey_trajectory(self.traj_path)
