@@ -279,3 +279,20 @@ def test_treeloc_map_decodes_with_the_child_it_started_first(
     # a command that fails before it reads the survey leaves no child decoding
     assert main(["map", str(orchard["map"]), "-o", str(tmp_path / "m.gpkg"), "-q"]) == 2
     assert len(adopted) == 1 and not _laz_child._PRELAUNCHED
+
+
+def test_a_child_that_cannot_start_leaves_the_decoding_to_a_thread(
+    laz: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A child that dies before it says anything (here: no Python to run it) is no error: a
+    thread decodes (``auto``); asked for a process, it is one (``process``)."""
+    monkeypatch.setattr(sys, "executable", "/bin/false")
+    decoder = LazDecoder.start(laz, 49_999)
+    assert decoder is not None and decoder.backend == "thread"
+    got = [r.array.copy() for r in decoder]
+    want = _laspy_chunks(laz, 49_999)
+    assert all(np.array_equal(g["X"], w["X"]) for g, w in zip(got, want, strict=True))
+    with laspy.open(laz) as reader:
+        header = reader.header
+    with pytest.raises((EOFError, BrokenPipeError)):  # gone before or after it got its job
+        LazDecoder(laz, header, 49_999, "process")

@@ -156,6 +156,9 @@ class Launch:
             for fd in fds:
                 with contextlib.suppress(OSError):
                     os.close(fd)
+            if getattr(self, "child", None) is not None:  # started, then gone (or stopped)
+                self.child.kill()
+                self.child.wait()
             raise
         os.close(done_w)
         os.close(free_r)
