@@ -146,7 +146,7 @@ def _record_processing(monkeypatch: pytest.MonkeyPatch, stream: Recording) -> li
     return seen
 
 
-def test_a_pass_is_processed_once_a_chunk_starts_after_its_end(
+def test_a_pass_is_processed_once_a_chunk_reaches_past_its_end(
     sim, monkeypatch: pytest.MonkeyPatch
 ) -> None:  # type: ignore[no-untyped-def]
     s: Survey = sim.survey
@@ -160,9 +160,10 @@ def test_a_pass_is_processed_once_a_chunk_starts_after_its_end(
     assert len(seen) == len(rows) >= 3
     seen.sort(key=lambda r: (r[1], r[0]))  # the order handed on
     for row_id, read in seen[:-1]:
-        first_after = int(np.searchsorted(s.gps_time, rows[row_id].t_end, side="right"))
-        # read up to the chunk holding the first later point, and the chunk after it at most
-        assert read <= (first_after // chunk + 2) * chunk, (row_id, read, first_after)
+        end = rows[row_id].t_end
+        first_late = int(np.searchsorted(s.gps_time, end + pipeline.PASS_LATE_S, side="right"))
+        # read up to the chunk holding the first point PASS_LATE_S after its end, no further
+        assert read <= (first_late // chunk + 1) * chunk, (row_id, read, first_late)
     assert seen[0][1] < len(s) // 2  # the first pass is long done before the survey is read
 
 

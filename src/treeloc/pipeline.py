@@ -56,6 +56,10 @@ log = logging.getLogger(__name__)
 #: stages' kernels release the GIL; each pass is mapped alone, so the results do not depend
 #: on the number)
 PASS_THREADS = min(2, os.cpu_count() or 1)
+#: how late (s) a point may come in a stream in time order: a pass is complete, and is mapped,
+#: once a chunk starts after its end or reaches this far past it (a point that comes later
+#: still for a pass already mapped makes the survey be read again, every pass kept)
+PASS_LATE_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -661,12 +665,12 @@ def map_survey_stream(
     Row passes come from the trajectory alone, so they are found first; then each chunk's
     points are assigned to passes by time (points of turns and stops are dropped at once) and
     a pass is processed -- row coordinates, ground, slices, segmentation, trees -- as soon as a
-    chunk starts after its end. Peak memory is then about the chunks that hold the points of
-    the passes not yet processed (a pass keeps views of its chunks), not the survey's. Points
-    out of time order within a pass are sorted (stably, as
-    :func:`treeloc.io.survey.load_survey` sorts); a point that arrives for a
-    pass already processed means the stream is not in time order, and the survey is read
-    again with every pass kept until the end (memory then grows with the survey's pass points).
+    chunk starts after its end or reaches :data:`PASS_LATE_S` past it. Peak memory is then
+    about the chunks that hold the points of the passes not yet processed (a pass keeps views
+    of its chunks), not the survey's. Points out of time order within a pass are sorted
+    (stably, as :func:`treeloc.io.survey.load_survey` sorts); a point that arrives for a pass
+    already processed means the stream is not in time order, and the survey is read again with
+    every pass kept until the end (memory then grows with the survey's pass points).
 
     Parameters
     ----------
@@ -779,8 +783,10 @@ def _stream_passes(
             for k, sel in groups:  # views of the chunk (a copy where the times interleave)
                 buffers[k].append((xyz[sel], t[sel]))
             if in_order:
-                # A pass is complete once a chunk starts after its end.
-                complete = max(complete, int(np.searchsorted(ends, float(t.min()), side="left")))
+                # A pass is complete once a chunk starts after its end, or reaches PASS_LATE_S
+                # past it.
+                reached = max(float(t.min()), float(t.max()) - PASS_LATE_S)
+                complete = max(complete, int(np.searchsorted(ends, reached, side="left")))
                 process_complete()
         complete = len(rows)
         process_complete()
