@@ -174,9 +174,9 @@ def trunk_candidates(  # type: ignore[no-untyped-def]
 
 
 @nb.njit(cache=True, nogil=True)
-def window_extent(
+def window_extent(  # type: ignore[no-untyped-def]
     s, lateral, height, points, lo_m, hi_m, lateral_m, lateral_tol_m, band_lo, band_hi
-):  # type: ignore[no-untyped-def]  # noqa: E501
+):
     """Along-row extent (max - min of ``s``, m) of ``points`` in the window ``[lo_m, hi_m)``,
     within ``lateral_tol_m`` of ``lateral_m`` and strictly inside the height band; -1 if none."""
     lo = np.inf

@@ -40,6 +40,8 @@ CHUNK_POINTS = 1 << 21
 #: is this + 1 slots of ~65 MB (a chunk is copied out of its slot at once; with 4 ahead, the
 #: first touches of the larger ring cost ~0.6 s more CPU in page faults on the full map survey)
 DECODE_AHEAD_CHUNKS = 2
+#: slots of the child's ring: the chunks decoded ahead and the one handed on
+RING_SLOTS = DECODE_AHEAD_CHUNKS + 1
 #: the LASzip VLR (user id, record id)
 LASZIP_VLR = (b"laszip encoded", 22204)
 #: bytes per point record of each LAS point format without extra bytes
@@ -62,6 +64,21 @@ class LazLayout:
     item: int
     n_points: int
     selection: int
+
+    def chunk_plan(self, chunk_points: int) -> Iterator[tuple[int, int, int, int]]:
+        """How each chunk of ``chunk_points`` points (the last one the rest) is made:
+        ``(need, carried, i, j)``, its points, the records carried over from the previous
+        chunk's last LAZ chunk (decoded past it), and the LAZ chunks ``table[i:j]`` to decode
+        after them (``carried`` + their points >= ``need``; the excess is carried on)."""
+        carried, i = 0, 0
+        for k in range(-(-self.n_points // chunk_points)):
+            need = min(chunk_points, self.n_points - k * chunk_points)
+            got, j = carried, i
+            while got < need:
+                got += self.table[j][0]
+                j += 1
+            yield need, carried, i, j
+            carried, i = got - need, j
 
     def slot_bytes(self, chunk_points: int) -> int:
         """Bytes of a slot: a chunk and the rest of its last LAZ chunk (decoded in place, the
@@ -126,9 +143,9 @@ def read_layout(path: str | Path) -> LazLayout:
 class Launch:
     """A child decoding ``path`` into a memfd: started at once, its layout read on demand."""
 
-    def __init__(self, path: str | Path, chunk_points: int, slots: int) -> None:
+    def __init__(self, path: str | Path, chunk_points: int) -> None:
         self.path = str(Path(path).resolve())
-        self.chunk_points, self.slots = int(chunk_points), int(slots)
+        self.chunk_points = int(chunk_points)
         memfd = os.memfd_create("treeloc-laz")
         fds = [memfd]
         try:
@@ -138,7 +155,7 @@ class Launch:
             job = {
                 "path": self.path,
                 "chunk_points": self.chunk_points,
-                "slots": self.slots,
+                "slots": RING_SLOTS,
                 "memfd": memfd,
                 "done_fd": done_w,
                 "free_fd": free_r,
@@ -210,7 +227,7 @@ def prelaunched(survey: str | Path, trajectory: str | Path | None = None) -> Ite
     if points.suffix.lower() == ".laz" and hasattr(os, "memfd_create") and points.is_file():
         if key not in _PRELAUNCHED:
             with contextlib.suppress(OSError):
-                _PRELAUNCHED[key] = Launch(points, CHUNK_POINTS, DECODE_AHEAD_CHUNKS + 1)
+                _PRELAUNCHED[key] = Launch(points, CHUNK_POINTS)
                 started = True
     try:
         yield
@@ -265,24 +282,18 @@ def decode(job: dict[str, Any]) -> None:
     view = memoryview(shared)
     selection = lazrs.DecompressionSelection(layout.selection)
     os.write(done_fd, struct.pack("<qqq", n_points, item, slot_bytes))
-    n_chunks = -(-n_points // chunk_points)
     with open(job["path"], "rb") as fh:
         fh.seek(layout.start)
         # Records decoded past the chunk last handed on: the tail of the previous slot (a slot
         # holds a chunk and up to one LAZ chunk more).
         pending = view[0:0]
-        i = 0  # next LAZ chunk
-        for k in range(n_chunks):
+        for k, (need, carried, i, j) in enumerate(layout.chunk_plan(chunk_points)):
             if k >= slots:  # the parent released the slot's previous chunk (or is gone)
                 try:
                     read_exact(free_fd, 1)
                 except EOFError:
                     raise _ParentGone from None
-            need = min(chunk_points, n_points - k * chunk_points)
-            got, j = len(pending) // item, i
-            while got < need:
-                got += table[j][0]
-                j += 1
+            got = carried + sum(c for c, _ in table[i:j])
             at = (k % slots) * slot_bytes
             view[at : at + len(pending)] = pending
             if j > i:
@@ -297,7 +308,6 @@ def decode(job: dict[str, Any]) -> None:
                 out.release()
             pending.release()
             pending = view[at + need * item : at + got * item]
-            i = j
             os.write(done_fd, struct.pack("<q", k))
 
 

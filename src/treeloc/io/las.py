@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from treeloc.errors import InputError
 from treeloc.io import _laz_child
-from treeloc.io._laz_child import CHUNK_POINTS, DECODE_AHEAD_CHUNKS
+from treeloc.io._laz_child import CHUNK_POINTS, DECODE_AHEAD_CHUNKS, RING_SLOTS
 from treeloc.io.atomic import atomic_path
 from treeloc.io.validate import (
     MAX_COORDINATE_M,
@@ -127,17 +127,17 @@ class LazDecoder:
     that made the decoder goes on: importing, reading the trajectory, processing the passes
     already read.
 
-    lazrs decodes in parallel over the LAZ chunks but holds the GIL while it does, so a
-    decoding *thread* would stop every other thread of the process. The decoding is therefore
-    done by a child process (``backend`` "process", the default on Linux:
-    :mod:`treeloc.io._laz_child`, perhaps started by :func:`treeloc.io._laz_child.prelaunched`
-    before this process imported laspy) into a ring of :data:`DECODE_AHEAD_CHUNKS` + 1 slots of
-    shared memory (a memfd), each reused once its chunk has been handed on; elsewhere, or if the
-    child cannot start, by a thread (``backend`` "thread"). The records are those of laspy's
-    chunk iterator in the fields treeloc reads (coordinates, time: the layout's selection), in
-    the same chunks (``chunk_points`` points each, the last one the rest); a decoding error
-    comes out, in its place, as the exception raised by the iteration. A chunk's records are
-    valid until the next one is asked for (copy what is kept).
+    lazrs decodes in parallel over the LAZ chunks but holds the GIL while it does, so a decoding
+    *thread* would stop every other thread of the process. The decoding is therefore done by a
+    child process (``backend`` "process", the default on Linux: :mod:`treeloc.io._laz_child`,
+    perhaps started by :func:`treeloc.io._laz_child.prelaunched` before this process imported
+    laspy) into a ring of :data:`~treeloc.io._laz_child.RING_SLOTS` slots of shared memory (a
+    memfd), each reused once its chunk has been handed on; elsewhere, or if the child cannot
+    start, by a thread (``backend`` "thread"). The records are those of laspy's chunk iterator
+    in the fields treeloc reads (coordinates, time: the layout's selection), in the same chunks
+    (``chunk_points`` points each, the last one the rest); a decoding error comes out, in its
+    place, as the exception raised by the iteration. A chunk's records are valid until the next
+    one is asked for (copy what is kept).
 
     Construct with :meth:`start`, which gives None for a file it cannot read this way (not LAZ,
     no usable chunk table, a damaged header): :class:`LasChunks` then reads it with laspy, and
@@ -162,11 +162,10 @@ class LazDecoder:
             self._child = _laz_child.adopt(self.path, self.chunk_points)
             try:
                 if self._child is None:
-                    self._child = _laz_child.Launch(self.path, self.chunk_points, self._slots)
+                    self._child = _laz_child.Launch(self.path, self.chunk_points)
                 n_points, item, self._slot_bytes = self._child.layout()
-                if (n_points, item) != (self.n_points, self._item):
-                    raise ValueError("the LAZ layout does not match the header")
-                self._shared = mmap.mmap(self._child.memfd, self._slots * self._slot_bytes)
+                self._check_layout(n_points, item)
+                self._shared = mmap.mmap(self._child.memfd, RING_SLOTS * self._slot_bytes)
             except (OSError, EOFError):  # no child here: a thread decodes
                 self._close_child()
                 if backend == "process":
@@ -178,13 +177,15 @@ class LazDecoder:
             if backend == "process":
                 raise ValueError("no child process can decode here (needs os.memfd_create)")
             self._layout = _laz_child.read_layout(self.path)
-            if (self._layout.n_points, self._layout.item) != (self.n_points, self._item):
-                raise ValueError("the LAZ layout does not match the header")
+            self._check_layout(self._layout.n_points, self._layout.item)
             self._queue: queue.Queue[Any] = queue.Queue(maxsize=DECODE_AHEAD_CHUNKS)
             self._thread = threading.Thread(target=self._run, name="treeloc-laz", daemon=True)
             self._thread.start()
 
-    _slots = DECODE_AHEAD_CHUNKS + 1
+    def _check_layout(self, n_points: int, item: int) -> None:
+        """The layout read without laspy is the header's (ValueError otherwise)."""
+        if (n_points, item) != (self.n_points, self._item):
+            raise ValueError("the LAZ layout does not match the header")
 
     def _close_child(self) -> None:
         if self._child is not None:
@@ -238,7 +239,7 @@ class LazDecoder:
         buf = np.frombuffer(self._shared, dtype=np.uint8)
         item = self._item
         for k in range(len(self)):
-            if k > 0 and k - 1 + self._slots < len(self):  # a later chunk goes into its slot
+            if k > 0 and k - 1 + RING_SLOTS < len(self):  # a later chunk goes into its slot
                 os.write(child.free_w, b"\0")  # the previous chunk is handed on: its slot is free
             (got,) = struct.unpack("<q", _laz_child.read_exact(child.done_r, 8))
             if got < 0:
@@ -248,7 +249,7 @@ class LazDecoder:
                 yield RuntimeError(f"the decoding process sent chunk {got}, not {k}")
                 return
             need = min(self.chunk_points, self.n_points - k * self.chunk_points)
-            at = (k % self._slots) * self._slot_bytes
+            at = (k % RING_SLOTS) * self._slot_bytes
             yield buf[at : at + need * item]
         child.child.wait()  # its CPU seconds are the parent's children's; no zombie
 
@@ -273,17 +274,11 @@ class LazDecoder:
             with self.path.open("rb") as fh:
                 fh.seek(layout.start)
                 pending = np.empty(0, np.uint8)  # decoded records past the last chunk handed on
-                i = 0  # next LAZ chunk
-                for k in range(len(self)):
-                    need = min(self.chunk_points, self.n_points - k * self.chunk_points)
-                    got, j = pending.size // item, i
-                    while got < need:
-                        got += table[j][0]
-                        j += 1
+                for need, carried, i, j in layout.chunk_plan(self.chunk_points):
                     compressed = bytearray(sum(b for _, b in table[i:j]))
                     if fh.readinto(compressed) != len(compressed):
                         raise EOFError("the compressed point data ends early")
-                    buf = np.empty(got * item, np.uint8)
+                    buf = np.empty((carried + sum(c for c, _ in table[i:j])) * item, np.uint8)
                     buf[: pending.size] = pending
                     if j > i:
                         lazrs.decompress_points_with_chunk_table(
@@ -291,7 +286,6 @@ class LazDecoder:
                         )
                     del compressed
                     pending = buf[need * item :].copy()
-                    i = j
                     if not self._put(buf[: need * item]):
                         return
         except Exception as exc:  # noqa: BLE001  (raised by the iteration, in its place)
