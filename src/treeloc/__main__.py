@@ -1,3 +1,3 @@
-from treeloc.cli import main
+from treeloc._entry import main
 
 raise SystemExit(main())

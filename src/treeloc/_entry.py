@@ -1,0 +1,94 @@
+"""The ``treeloc`` console command's first module: for ``treeloc map`` it starts decoding the
+survey's LAZ before anything heavy is imported (typer and the command line build ~0.15 s of
+modules), then runs :func:`treeloc.cli.main`.
+
+The survey is guessed from the arguments with no parser: the command line's own parsing
+decides. A guess that is wrong costs only a child stopped at the end (a child the reader does
+not adopt is stopped, see :func:`treeloc.io._laz_child.prelaunched`); where nothing can be
+guessed (another command, an option this module does not know) nothing is started early and
+``treeloc map`` starts its child itself, as it does when called as a function.
+"""
+
+from __future__ import annotations
+
+import sys
+
+#: the options of ``treeloc map`` that take a value (a test keeps these in step with the CLI)
+MAP_VALUE_OPTIONS = frozenset(
+    {
+        "-o",
+        "--output",
+        "-t",
+        "--trajectory",
+        "--config",
+        "--set",
+        "--crs",
+        "--sensor-side",
+        "--scan-topic",
+        "--odom-topic",
+        "--extrinsic",
+    }
+)
+#: the options before the command (flags; ``-v`` may repeat, as ``-vv``)
+ROOT_FLAGS = frozenset({"-v", "--verbose", "--debug", "-q", "--quiet"})
+
+
+def map_survey(args: list[str]) -> tuple[str, str | None] | None:
+    """``(survey, trajectory)`` of a ``treeloc map`` command line, or None if it is not one (or
+    asks for help, or its survey cannot be told apart)."""
+    i = 0
+    while i < len(args) and (args[i] in ROOT_FLAGS or _short_flags(args[i])):
+        i += 1
+    if i >= len(args) or args[i] != "map":
+        return None
+    positional: list[str] = []
+    trajectory: str | None = None
+    rest = args[i + 1 :]
+    j = 0
+    while j < len(rest):
+        a = rest[j]
+        if a == "--":
+            positional.extend(rest[j + 1 :])
+            break
+        if a in ("--help", "-h", "--version"):
+            return None
+        name, eq, value = a.partition("=")
+        if a.startswith("--") and eq:
+            if name == "--trajectory":
+                trajectory = value
+            j += 1
+        elif a in MAP_VALUE_OPTIONS:
+            if j + 1 >= len(rest):
+                return None
+            if a in ("-t", "--trajectory"):
+                trajectory = rest[j + 1]
+            j += 2
+        elif a.startswith("-t") and not a.startswith("--"):
+            trajectory = a[2:]  # -tFILE
+            j += 1
+        elif a.startswith("-") and a != "-":
+            j += 1  # a flag, or a short option with its value attached (-oFILE)
+        else:
+            positional.append(a)
+            j += 1
+    return (positional[0], trajectory) if len(positional) == 1 else None
+
+
+def _short_flags(arg: str) -> bool:
+    """``-vv``, ``-qv``: short root flags run together."""
+    return len(arg) > 2 and arg[0] == "-" and arg[1] != "-" and set(arg[1:]) <= {"v", "q"}
+
+
+def main() -> int:
+    """The console command (``treeloc``)."""
+    guess = map_survey(sys.argv[1:])
+    if guess is None:
+        from treeloc.cli import main as cli_main
+
+        return cli_main()
+    from treeloc.io._laz_child import prelaunched
+
+    with prelaunched(*guess):
+        from treeloc.cli import main as cli_main
+
+        return cli_main()
