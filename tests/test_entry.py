@@ -1,4 +1,4 @@
-"""The console command's first module: the survey of a `treeloc map` guessed before the CLI loads."""
+"""The console command's first module: a `treeloc map` survey guessed before the CLI loads."""
 
 from __future__ import annotations
 
@@ -57,11 +57,11 @@ def test_the_guess_knows_every_option_of_the_map_command() -> None:
 def test_the_console_command_starts_the_decoding_before_the_cli_loads(tmp_path: Path) -> None:
     """`python -m treeloc map` (the console script's entry) has a child decoding the survey's
     points.laz when typer is imported, and the reader adopts it: one child in all."""
-    from treeloc.io.las import write_points
-
     import numpy as np
 
-    survey = tmp_path / "s"
+    from treeloc.io.las import write_points
+
+    survey, output = tmp_path / "s", tmp_path / "m.gpkg"
     survey.mkdir()
     write_points(survey / "points.laz", np.zeros((10, 3)), np.arange(10.0))
     probe = (
@@ -73,7 +73,7 @@ def test_the_console_command_starts_the_decoding_before_the_cli_loads(tmp_path: 
         "    return real(*a, **k)\n"
         "_laz_child.Launch = launch\n"
         "import treeloc._entry as e\n"
-        f"sys.argv = ['treeloc', '-q', 'map', {str(survey)!r}, '-o', {str(tmp_path / 'm.gpkg')!r}]\n"
+        f"sys.argv = ['treeloc', '-q', 'map', {str(survey)!r}, '-o', {str(output)!r}]\n"
         "try:\n"
         "    e.main()\n"
         "except BaseException as exc:\n"
