@@ -237,6 +237,20 @@ def test_a_prelaunched_child_is_adopted_and_gives_laspys_records(laz: Path) -> N
             assert np.array_equal(g[name], w[name])
 
 
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="reads /proc")
+def test_the_child_decodes_with_one_thread(laz: Path) -> None:
+    """lazrs's pool in the child has DECODE_THREADS threads (the parent's cores map passes)."""
+    from treeloc.io import _laz_child
+
+    launch = _laz_child.Launch(laz, 1000)
+    try:
+        env = Path(f"/proc/{launch.child.pid}/environ").read_bytes().split(b"\0")
+        assert f"RAYON_NUM_THREADS={_laz_child.DECODE_THREADS}".encode() in env
+        assert _laz_child.DECODE_THREADS == 1
+    finally:
+        launch.close()
+
+
 def test_a_prelaunched_child_not_adopted_is_stopped(laz: Path, tmp_path: Path) -> None:
     from treeloc.io import _laz_child
 

@@ -222,6 +222,10 @@ def test_projection_equals_the_kdtree_one_on_wobbly_paths(guess: str) -> None:
         s_ref, lat_ref = _row_coordinates_kdtree(xy, row, 1)
         np.testing.assert_allclose(s_fast, s_ref, rtol=0, atol=1e-3)
         np.testing.assert_allclose(lat_fast, lat_ref, rtol=0, atol=1e-3)
+        # the kernel in the calling thread alone (passes mapped side by side): same numbers
+        s_one, lat_one = row_coordinates(xy, row, 1, t, parallel=False)
+        np.testing.assert_array_equal(s_one, s_fast)
+        np.testing.assert_array_equal(lat_one, lat_fast)
 
 
 def test_projection_equals_the_kdtree_one_on_simulated_surveys() -> None:

@@ -3,8 +3,9 @@ row pass is processed once its points are read, and bad input fails the same way
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import laspy
@@ -109,8 +110,10 @@ class Recording:
 
     inner: ArrayStream
     side_after: int = 0  # sensor_side stays None until this many chunks were read
+    decoding_cores: int = 0
     read: int = 0
     chunks_read: int = 0
+    done: threading.Event = field(default_factory=threading.Event)  # the last chunk was read
 
     trajectory = property(lambda self: self.inner.trajectory)
     origin = property(lambda self: self.inner.origin)
@@ -128,6 +131,7 @@ class Recording:
             self.chunks_read += 1
             yield xyz, t
         self.chunks_read = 10**9
+        self.done.set()
 
 
 def _record_processing(monkeypatch: pytest.MonkeyPatch, stream: Recording) -> list[tuple[int, int]]:
@@ -165,6 +169,42 @@ def test_a_pass_is_processed_once_a_chunk_reaches_past_its_end(
         # read up to the chunk holding the first point PASS_LATE_S after its end, no further
         assert read <= (first_late // chunk + 1) * chunk, (row_id, read, first_late)
     assert seen[0][1] < len(s) // 2  # the first pass is long done before the survey is read
+
+
+@pytest.mark.parametrize("decoding_cores", [0, 1])
+def test_the_reading_keeps_its_cores_until_its_last_chunk(
+    sim, monkeypatch: pytest.MonkeyPatch, decoding_cores: int
+) -> None:  # type: ignore[no-untyped-def]
+    """With two pass threads and a reading that keeps a core busy (a LAZ decoder), one pass at a
+    time is mapped until the last chunk is read, then two; without, two from the start."""
+    s: Survey = sim.survey
+    monkeypatch.setattr(pipeline, "PASS_THREADS", 2)
+    monkeypatch.setattr(pipeline, "PASSES_IN_HAND", 1000)  # the reading never waits
+    stream = Recording(ArrayStream(s, 5000), decoding_cores=decoding_cores)
+    lock, side_by_side = threading.Lock(), threading.Event()
+    active, peak_while_reading = [0], [0]
+    real = pipeline._map_pass
+
+    def spy(*args):  # type: ignore[no-untyped-def]
+        with lock:
+            active[0] += 1
+            if not stream.done.is_set():
+                peak_while_reading[0] = max(peak_while_reading[0], active[0])
+            if active[0] >= 2:
+                side_by_side.set()
+        # hold the core until a second pass is mapped alongside, or the reading is done
+        while not (side_by_side.is_set() or stream.done.is_set()):
+            side_by_side.wait(0.01)
+        try:
+            return real(*args)
+        finally:
+            with lock:
+                active[0] -= 1
+
+    monkeypatch.setattr(pipeline, "_map_pass", spy)
+    assert_same_map(map_survey(s), map_survey_stream(stream))
+    assert peak_while_reading[0] == 2 - decoding_cores
+    assert side_by_side.is_set()  # two at a time, at the latest once the reading was done
 
 
 def test_passes_wait_for_the_sensor_side(sim, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]

@@ -10,6 +10,8 @@ import numba as nb
 import numpy as np
 from numpy.typing import NDArray
 
+from treeloc._kernels import sized_kernel
+
 #: points per task of the parallel loop (they share a walk along the time knots)
 CHUNK = 4096
 
@@ -167,7 +169,7 @@ def _project_one(
     return s, side * ((qx - cx) * ty - (qy - cy) * tx) / np.sqrt(tx * tx + ty * ty)
 
 
-@nb.njit(cache=True, parallel=True, nogil=True)
+@sized_kernel(nogil=True)
 def project_onto_path(
     x: NDArray[np.float64],
     y: NDArray[np.float64],

@@ -8,8 +8,10 @@ that memory grows with the longest pass rather than with the survey. Both give t
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -60,6 +62,10 @@ PASS_THREADS = min(2, os.cpu_count() or 1)
 #: once a chunk starts after its end or reaches this far past it (a point that comes later
 #: still for a pass already mapped makes the survey be read again, every pass kept)
 PASS_LATE_S = 1.0
+#: complete passes a stream holds at most, mapped or waiting to be (their points in memory):
+#: while fewer, the reading goes on at once, and a LAZ decoder keeps its core to itself
+#: (``decoding_cores``); once this many, the reading waits and every core maps passes
+PASSES_IN_HAND = 4 * PASS_THREADS
 
 
 @dataclass(frozen=True)
@@ -563,7 +569,10 @@ class PointStream(Protocol):
     start each time it is called and yields ``(xyz (n, 3), gps_time (n,))`` float64 chunks,
     ``xyz`` relative to ``origin``, in time order or nearly so (see :func:`map_survey_stream`).
     ``sensor_side`` may be None until the chunks read so far decide it (a bag's mounting); it is
-    an int once ``chunks()`` is exhausted. ``n_chunks`` is the number of chunks, or None.
+    an int once ``chunks()`` is exhausted. ``n_chunks`` is the number of chunks, or None. A
+    stream may say how many cores its reading keeps busy until the last chunk
+    (``decoding_cores``, e.g. 1 for a LAZ decoder; 0 if it has no such attribute): that many
+    fewer passes are mapped at a time until then.
     """
 
     @property
@@ -747,15 +756,27 @@ def _stream_passes(
     first_open = 0  # ... and [0, first_open) are processed
     n_points = 0
     pool = ThreadPoolExecutor(max_workers=PASS_THREADS, thread_name_prefix="treeloc-pass")
+    # The cores the reading keeps busy (a LAZ decoder) are left to it while it reads: the
+    # passes it has made complete are mapped on the other cores meanwhile, and on all of them
+    # once it is done, or while this thread waits for passes (the reading then stops too).
+    reserved = min(int(getattr(points, "decoding_cores", 0)), PASS_THREADS - 1)
+    cores = _Cores(PASS_THREADS - reserved)
+
+    def on_a_core(*args: Any) -> tuple[PassResult, TreeColumns, float]:
+        with cores.held():
+            return _map_pass(*args)
 
     def process(k: int, side: int) -> None:
         processed[k] = True
         parts, buffers[k] = buffers[k], []
         if parts:
-            mapping.append(pool.submit(_map_pass, parts, rows[k], points, side, cfg, n_points))
-        # At most two passes a thread in hand (their points in memory): wait for the oldest.
-        while sum(not f.done() for f in mapping) > 2 * PASS_THREADS:
-            next(f for f in mapping if not f.done()).exception()
+            mapping.append(pool.submit(on_a_core, parts, rows[k], points, side, cfg, n_points))
+        # At most PASSES_IN_HAND passes in hand (their points in memory): wait for the oldest.
+        if sum(not f.done() for f in mapping) > PASSES_IN_HAND:
+            cores.set_limit(PASS_THREADS)
+            while sum(not f.done() for f in mapping) > PASSES_IN_HAND:
+                next(f for f in mapping if not f.done()).exception()
+            cores.set_limit(PASS_THREADS - reserved)
 
     def process_complete() -> None:
         nonlocal first_open
@@ -788,6 +809,8 @@ def _stream_passes(
                 reached = max(float(t.min()), float(t.max()) - PASS_LATE_S)
                 complete = max(complete, int(np.searchsorted(ends, reached, side="left")))
                 process_complete()
+        reserved = 0  # the reading is done: its cores map passes too
+        cores.set_limit(PASS_THREADS)
         complete = len(rows)
         process_complete()
         done: list[tuple[PassResult, TreeColumns]] = []
@@ -796,8 +819,37 @@ def _stream_passes(
             done.append((p, trees))
             timings["passes"] += seconds
     finally:
+        cores.set_limit(PASS_THREADS)  # stopped early: no pass waits for the reading's cores
         pool.shutdown(wait=True, cancel_futures=True)
     return done, n_points
+
+
+class _Cores:
+    """How many passes may be mapped at a time (a limit that can change while they run)."""
+
+    def __init__(self, limit: int) -> None:
+        self._limit = limit
+        self._busy = 0
+        self._changed = threading.Condition()
+
+    def set_limit(self, limit: int) -> None:
+        """From now on at most ``limit`` at a time (those running above it finish)."""
+        with self._changed:
+            self._limit = limit
+            self._changed.notify_all()
+
+    @contextlib.contextmanager
+    def held(self) -> Iterator[None]:
+        """Wait for a free core, and hold it for the block."""
+        with self._changed:
+            self._changed.wait_for(lambda: self._busy < self._limit)
+            self._busy += 1
+        try:
+            yield
+        finally:
+            with self._changed:
+                self._busy -= 1
+                self._changed.notify_all()
 
 
 def _map_pass(

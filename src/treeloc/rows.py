@@ -37,6 +37,7 @@ vertex can be nearer (:mod:`treeloc._rows_kernels`).
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from dataclasses import dataclass, field
 
@@ -510,8 +511,8 @@ def _path_cone(row: RowPass) -> tuple[NDArray[np.float64], float, float] | None:
     return d, cos_min, sin_max
 
 
-#: one caller at a time in the numba-parallel kernel (passes are mapped in threads; numba's
-#: fallback threading layer, workqueue, must not be entered concurrently)
+#: one caller at a time in the numba-parallel kernel (numba's fallback threading layer,
+#: workqueue, must not be entered concurrently)
 _PARALLEL_KERNEL = threading.Lock()
 
 
@@ -520,6 +521,7 @@ def row_coordinates(
     row: RowPass,
     sensor_side: int,
     gps_time: NDArray[np.float64] | None = None,
+    parallel: bool = True,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Along-row ``s`` and ``lateral`` of points, by projection onto the smoothed path.
 
@@ -532,6 +534,9 @@ def row_coordinates(
         each point's search for its nearest path vertex starts at its scan's pose (a numba
         kernel, a few vertices per point), else a KD-tree over the path is used. Both give the
         same nearest vertex (up to ties) and the same refinement.
+    parallel : the kernel on numba's threads (large passes), or in the calling thread alone
+        (False: where passes are mapped side by side in threads, numba's threads would only
+        contend with them, and with the LAZ decoding, for the same cores). Same numbers.
 
     Returns
     -------
@@ -546,8 +551,9 @@ def row_coordinates(
     d, cos_min, sin_max = cone
     xy = np.asarray(xy, dtype=np.float64)
     path = path_table(row.path_s, row.path_xy, _path_tangents(row))
-    with _PARALLEL_KERNEL:
-        return project_onto_path(  # type: ignore[no-any-return]
+    kernel = project_onto_path.sized(xy.shape[0]) if parallel else project_onto_path.serial
+    with _PARALLEL_KERNEL if kernel is project_onto_path.parallel else contextlib.nullcontext():
+        return kernel(  # type: ignore[no-any-return]
             xy[:, 0],
             xy[:, 1],
             np.asarray(gps_time, dtype=np.float64),

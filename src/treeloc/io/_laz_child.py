@@ -42,6 +42,11 @@ CHUNK_POINTS = 1 << 21
 DECODE_AHEAD_CHUNKS = 2
 #: slots of the child's ring: the chunks decoded ahead and the one handed on
 RING_SLOTS = DECODE_AHEAD_CHUNKS + 1
+#: threads of lazrs's pool (rayon) in the child: the decoding keeps one core, the parent's
+#: mapping the others (see :attr:`treeloc.io.stream.FileStream.decoding_cores`); a pool of two
+#: decoded the same records for ~0.3 CPU s more on the full map survey, and took the core the
+#: parent needed to import the pipeline and read the trajectory
+DECODE_THREADS = 1
 #: the LASzip VLR (user id, record id)
 LASZIP_VLR = (b"laszip encoded", 22204)
 #: bytes per point record of each LAS point format without extra bytes
@@ -165,6 +170,7 @@ class Launch:
                 stdin=subprocess.PIPE,
                 pass_fds=(memfd, done_w, free_r),
                 close_fds=True,
+                env={**os.environ, "RAYON_NUM_THREADS": str(DECODE_THREADS)},
             )
             assert self.child.stdin is not None
             self.child.stdin.write(pickle.dumps(job))

@@ -57,6 +57,8 @@ class FileStream:
     trajectory : relative to ``origin``. origin : (3,) the first position rounded to the metre.
     sensor_side : +1 right (default), -1 left. sources : the two files.
     n_chunks : chunks of a LAS/LAZ file, None for the others.
+    decoding_cores : cores the reading keeps busy until its last chunk: 1 for a LAZ file (its
+        decoder, a child process or a thread, decodes on one core), 0 for the others.
     """
 
     def __init__(self, src: SurveySource, chunk_points: int | None = None) -> None:
@@ -68,6 +70,7 @@ class FileStream:
         # the trajectory is read and the caller imports what it needs (problems are reported
         # as before, below).
         decoder = LazDecoder.start(self.points_path, self.chunk_points)
+        self.decoding_cores = 0 if decoder is None else 1
         try:
             self.trajectory, self.origin = survey_trajectory(self.traj_path)
             self.sensor_side = 1 if src.sensor_side is None else src.sensor_side
