@@ -79,8 +79,36 @@ def _short_flags(arg: str) -> bool:
     return len(arg) > 2 and arg[0] == "-" and arg[1] != "-" and set(arg[1:]) <= {"v", "q"}
 
 
+#: glibc ``mallopt`` settings of a command: freed memory is kept for the next allocation (a
+#: page the kernel hands out anew costs a fault, 1-5 us on a virtual machine, and a map's
+#: passes allocate ~10^5 of them), in one arena (the pass threads' own arenas fault in 4 KiB
+#: pages), arrays up to 32 MiB (glibc's limit) from the heap, not mapped afresh each time
+MALLOC_OPTIONS = {
+    "M_TRIM_THRESHOLD": (-1, 1 << 30),
+    "M_MMAP_THRESHOLD": (-3, 32 << 20),
+    "M_ARENA_MAX": (-8, 1),
+}
+
+
+def tune_malloc() -> bool:
+    """Apply :data:`MALLOC_OPTIONS` where the C library is glibc (elsewhere nothing); whether
+    all were taken. Memory a command frees stays in the process: its peak, not more."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (e.g. musl)
+        return False
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    return all(mallopt(param, value) == 1 for param, value in MALLOC_OPTIONS.values())
+
+
 def main() -> int:
     """The console command (``treeloc``)."""
+    tune_malloc()
     guess = map_survey(sys.argv[1:])
     if guess is None:
         from treeloc.cli import main as cli_main

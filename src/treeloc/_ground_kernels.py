@@ -15,25 +15,24 @@ import numpy as np
 def lowest_per_cell(s, lateral, z, s0, l0, cell):  # type: ignore[no-untyped-def]
     """(Ns, Nl) lowest ``z`` per grid cell (inf where no point), cell ``(i, j)`` holding the
     points with ``int((s - s0) / cell) == i`` and ``int((lateral - l0) / cell) == j``; the grid
-    ends at the largest indices (``s0``, ``l0`` at or below the smallest coordinates)."""
+    ends at the largest indices (``s0``, ``l0`` at or below the smallest coordinates).
+
+    One pass over the points for the grid's extent (the largest coordinates: the index is
+    monotone in them) and one for the minima, with no per-point temporaries."""
     n = s.shape[0]
-    ci = np.empty(n, dtype=np.int64)
-    cj = np.empty(n, dtype=np.int64)
-    ni = 0
-    nj = 0
+    s_max = -np.inf
+    l_max = -np.inf
+    for k in range(n):
+        s_max = max(s_max, s[k])
+        l_max = max(l_max, lateral[k])
+    ni = int((s_max - s0) / cell) + 1 if n else 0
+    nj = int((l_max - l0) / cell) + 1 if n else 0
+    low = np.full((ni, nj), np.inf)
     for k in range(n):
         i = int((s[k] - s0) / cell)
         j = int((lateral[k] - l0) / cell)
-        ci[k] = i
-        cj[k] = j
-        if i + 1 > ni:
-            ni = i + 1
-        if j + 1 > nj:
-            nj = j + 1
-    low = np.full((ni, nj), np.inf)
-    for k in range(n):
-        if z[k] < low[ci[k], cj[k]]:
-            low[ci[k], cj[k]] = z[k]
+        if z[k] < low[i, j]:
+            low[i, j] = z[k]
     return low
 
 
