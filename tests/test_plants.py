@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from treeloc.config import InventoryConfig
-from treeloc.plants import PlantStatus, _greedy_clusters, associate_plants
+from treeloc.plants import PlantStatus, _greedy_clusters, associate_plants, pairs_within
 from treeloc.signatures import Signatures
 from treeloc.treemap import ROW_COLUMNS, TREE_COLUMNS, RowSlices, RowTable, TreeTable
 
@@ -252,3 +254,31 @@ def test_greedy_clusters_match_a_brute_force_oracle(seed: int) -> None:
     for lab in np.unique(got):  # at most one tree per pass in a cluster
         members = pass_of[got == lab]
         assert members.size == np.unique(members).size
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    n=st.integers(0, 120),
+    r=st.floats(0.05, 6.0),
+    offset=st.sampled_from([0.0, -350.0, 5.9e6]),
+    snap=st.booleans(),
+    dup=st.booleans(),
+    seed=st.integers(0, 2**31),
+)
+def test_pairs_within_are_the_kdtrees_pairs(
+    n: int, r: float, offset: float, snap: bool, dup: bool, seed: int
+) -> None:
+    """The grid pairs equal scipy's cKDTree.query_pairs, with points at exactly ``r`` (snapped to
+    a grid of ``r``), repeated points and map-sized coordinates."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-15, 15, (n, 2)) + offset
+    if snap:
+        xy = np.round(xy / r) * r
+    if dup and n:
+        xy[: n // 3] = xy[0]
+    got = pairs_within(xy, r)
+    want = sorted(cKDTree(xy).query_pairs(r)) if n > 1 else []
+    assert got.dtype == np.int64 and got.shape == (len(want), 2)
+    assert got.tolist() == [list(p) for p in want]

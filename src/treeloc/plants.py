@@ -34,7 +34,6 @@ from typing import TYPE_CHECKING, Any
 import numba
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from treeloc.config import InventoryConfig
 
@@ -49,6 +48,7 @@ __all__ = [
     "PlantStatus",
     "PlantTable",
     "associate_plants",
+    "pairs_within",
     "side_tree_extents",
 ]
 
@@ -314,6 +314,46 @@ def side_tree_extents(
     return along, np.minimum(a, b), np.maximum(a, b)
 
 
+#: the cells of a grid of edge ``r`` whose points may lie within ``r`` of a point of cell
+#: ``(0, 0)``, half of them (the other half's pairs are those cells' own)
+_HALF_NEIGHBOURHOOD = ((0, 0), (0, 1), (1, -1), (1, 0), (1, 1))
+
+
+def pairs_within(xy: NDArray[np.float64], r: float) -> NDArray[np.int64]:
+    """Every pair of points at most ``r`` apart, ``(K, 2)`` indices ``i < j`` in lexicographic
+    order: the pairs of ``scipy.spatial.cKDTree(xy).query_pairs(r)``, by a grid of ``r`` cells
+    (each point against its own cell and four neighbours'), in O(N + K) and without scipy's
+    spatial module (whose import is a tenth of a second of every ``treeloc map``)."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    n = xy.shape[0]
+    if n < 2:
+        return np.empty((0, 2), np.int64)
+    # cells a little wider than r: two points within r are never two cells apart, whatever
+    # the rounding of their cell coordinates
+    cell = np.floor((xy - xy.min(axis=0)) / (r * (1.0 + 1e-6))).astype(np.int64)
+    stride = int(cell[:, 1].max()) + 3  # column +-1 stays within a row of the key
+    key = cell[:, 0] * stride + cell[:, 1] + 1
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    found_i, found_j = [], []
+    for di, dj in _HALF_NEIGHBOURHOOD:
+        lo = np.searchsorted(sorted_key, sorted_key + di * stride + dj, side="left")
+        hi = np.searchsorted(sorted_key, sorted_key + di * stride + dj, side="right")
+        if di == 0 and dj == 0:
+            lo = np.maximum(lo, np.arange(n) + 1)  # own cell: the points after this one
+        count = np.maximum(hi - lo, 0)
+        a = np.repeat(np.arange(n), count)
+        b = np.repeat(lo - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
+        found_i.append(order[a])
+        found_j.append(order[b])
+    i, j = np.concatenate(found_i), np.concatenate(found_j)
+    d = xy[i] - xy[j]
+    near = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= r * r
+    i, j = i[near], j[near]
+    pairs = np.column_stack([np.minimum(i, j), np.maximum(i, j)])
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+
+
 def associate_plants(
     trees: TreeTable, rows: RowTable, cfg: InventoryConfig | None = None, first_plant_id: int = 0
 ) -> PlantAssociation:
@@ -346,12 +386,8 @@ def associate_plants(
     heading = rows.heading[row_pos] if n else np.zeros(0)
 
     # 1. Candidate pairs: trunks within reach, of different parallel passes.
-    pairs = (
-        cKDTree(xy).query_pairs(cfg.plant_reach_m, output_type="ndarray")
-        if n > 1
-        else np.empty((0, 2), np.int64)
-    )
-    i, j = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
+    pairs = pairs_within(xy, cfg.plant_reach_m)
+    i, j = pairs[:, 0], pairs[:, 1]
     keep = (row_pos[i] != row_pos[j]) & (
         np.abs(np.sin(heading[i] - heading[j])) <= np.sin(cfg.parallel_tolerance_rad)
     )
