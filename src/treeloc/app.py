@@ -7,10 +7,13 @@ CLI formats.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import importlib
 import json
 import logging
 import math
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -168,13 +171,24 @@ def run_map(
     # modules are imported.
     stream = open_stream(survey, trajectory, sensor_side)
     from treeloc.io.mapfile import write_map
-    from treeloc.io.provenance import run_record
+    from treeloc.io.provenance import checksums_in_background, run_record
     from treeloc.io.validate import no_trees_error
     from treeloc.pipeline import map_survey_stream
     from treeloc.treemap import TreeMap
 
     # Streamed: each row pass is mapped once its points are read (memory bounded by a pass).
-    result = map_survey_stream(stream, cfg, progress)
+    # Once the points are read, the inputs' checksums and the writer's modules are done
+    # alongside the last passes, on the cores the decoding leaves.
+    ahead: list[threading.Thread] = []
+
+    def after_reading() -> None:
+        if not ahead:
+            ahead.append(checksums_in_background(stream.sources))
+            ahead.append(_import_in_background("pyogrio.raw", "shapely"))
+
+    result = map_survey_stream(stream, cfg, progress, after_reading)
+    for thread in ahead:
+        thread.join()
     s = result.survey
     t_read = result.timings["read"]
     _log_survey(s, t_read, result.n_points)
@@ -201,6 +215,19 @@ def run_map(
         time.perf_counter() - t0,
         t_read,
     )
+
+
+def _import_in_background(*modules: str) -> threading.Thread:
+    """Import ``modules`` in a thread (errors are left to the import that needs them)."""
+
+    def work() -> None:
+        for name in modules:
+            with contextlib.suppress(ImportError):
+                importlib.import_module(name)
+
+    thread = threading.Thread(target=work, name="treeloc-imports", daemon=True)
+    thread.start()
+    return thread
 
 
 def _utc_now() -> str:

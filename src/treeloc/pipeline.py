@@ -666,7 +666,10 @@ def _as_slice(idx: NDArray[np.int64]) -> NDArray[np.int64] | slice:
 
 
 def map_survey_stream(
-    points: PointStream, cfg: TreelocConfig | None = None, progress: Progress | None = None
+    points: PointStream,
+    cfg: TreelocConfig | None = None,
+    progress: Progress | None = None,
+    after_reading: Callable[[], None] | None = None,
 ) -> SurveyTrees:
     """Survey -> trees, reading the points in chunks (paper 3.1-3.2; same trees as
     :func:`map_survey` on the whole survey).
@@ -687,6 +690,9 @@ def map_survey_stream(
     cfg : settings; paper defaults if None.
     progress : optional wrapper ``progress(iterable, label, total)`` for a progress bar over
         the chunks read.
+    after_reading : called once the last chunk has been read, while the last passes are
+        mapped (the reading's cores are free): e.g. to start the output's own work. Called
+        again if the survey is read again (points out of time order).
 
     Returns
     -------
@@ -700,10 +706,14 @@ def map_survey_stream(
     rows = find_row_passes(points.trajectory, cfg.rows)
     timings["rows"] = time.perf_counter() - t0
     try:
-        done, n_points = _stream_passes(points, rows, cfg, progress, timings, in_order=True)
+        done, n_points = _stream_passes(
+            points, rows, cfg, progress, timings, in_order=True, after_reading=after_reading
+        )
     except _LatePoint:
         timings.update(read=0.0, passes=0.0)
-        done, n_points = _stream_passes(points, rows, cfg, progress, timings, in_order=False)
+        done, n_points = _stream_passes(
+            points, rows, cfg, progress, timings, in_order=False, after_reading=after_reading
+        )
     side = points.sensor_side
     if side is None:
         raise ValueError("the point stream never decided the sensor side")
@@ -741,6 +751,7 @@ def _stream_passes(
     progress: Progress | None,
     timings: dict[str, float],
     in_order: bool,
+    after_reading: Callable[[], None] | None = None,
 ) -> tuple[list[tuple[PassResult, TreeColumns]], int]:
     """Read the stream once, processing each pass when complete (``in_order``) or at the end.
 
@@ -811,6 +822,8 @@ def _stream_passes(
                 process_complete()
         reserved = 0  # the reading is done: its cores map passes too
         cores.set_limit(PASS_THREADS)
+        if after_reading is not None:
+            after_reading()
         complete = len(rows)
         process_complete()
         done: list[tuple[PassResult, TreeColumns]] = []

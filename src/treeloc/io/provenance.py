@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import threading
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -15,16 +16,55 @@ from typing import Any
 
 from treeloc import __version__
 
-__all__ = ["file_checksum", "run_record", "with_provenance"]
+__all__ = ["checksums_in_background", "file_checksum", "run_record", "with_provenance"]
+
+#: checksums computed so far, by (resolved path, size, modification time in ns): a file that
+#: has changed since is read again
+_CHECKSUMS: dict[tuple[str, int, int], str] = {}
+_CHECKSUMS_LOCK = threading.Lock()
+
+
+def _identity(path: Path) -> tuple[str, int, int]:
+    st = path.stat()
+    return str(path.resolve()), st.st_size, st.st_mtime_ns
 
 
 def file_checksum(path: str | Path) -> str:
-    """SHA-256 of a file, hex."""
+    """SHA-256 of a file, hex (remembered while the file's size and modification time stay)."""
+    path = Path(path)
+    key = _identity(path)
+    with _CHECKSUMS_LOCK:
+        known = _CHECKSUMS.get(key)
+    if known is not None:
+        return known
     h = hashlib.sha256()
-    with Path(path).open("rb") as fh:
+    with path.open("rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):
             h.update(block)
-    return h.hexdigest()
+    digest = h.hexdigest()
+    with _CHECKSUMS_LOCK:
+        _CHECKSUMS[key] = digest
+    return digest
+
+
+def checksums_in_background(paths: Iterable[str | Path]) -> threading.Thread:
+    """Start computing the checksums of ``paths`` (files) in a thread (hashlib works without
+    the GIL), for :func:`file_checksum` to find later: e.g. while the last row passes of a map
+    are mapped. Join the thread before relying on it; a file it cannot read is left to the
+    caller's own call, which reports it."""
+
+    files = list(paths)
+
+    def work() -> None:
+        for p in files:
+            try:
+                file_checksum(p)
+            except OSError:
+                pass
+
+    thread = threading.Thread(target=work, name="treeloc-checksums", daemon=True)
+    thread.start()
+    return thread
 
 
 def _inputs(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
