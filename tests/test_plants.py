@@ -282,3 +282,13 @@ def test_pairs_within_are_the_kdtrees_pairs(
     want = sorted(cKDTree(xy).query_pairs(r)) if n > 1 else []
     assert got.dtype == np.int64 and got.shape == (len(want), 2)
     assert got.tolist() == [list(p) for p in want]
+
+
+def test_pairs_within_checks_its_input_and_spreads_wide() -> None:
+    with pytest.raises(ValueError, match="finite"):
+        pairs_within(np.array([[0.0, np.nan], [1.0, 1.0]]), 1.0)
+    with pytest.raises(ValueError, match="positive"):
+        pairs_within(np.zeros((3, 2)), 0.0)
+    # millimetre reach over a 5000 km spread: wider cells, the same pairs
+    spread = np.array([[0.0, 0.0], [1e-4, 0.0], [4e6, 3e6], [4e6, 3e6 + 2e-4], [4e6, 3e6 + 2e-3]])
+    assert pairs_within(spread, 1e-3).tolist() == [[0, 1], [2, 3]]

@@ -170,15 +170,21 @@ def fill_unobserved_slices(f: SliceFeatures, cfg: SliceConfig) -> SliceFeatures:
 
 
 def process_pass(
-    survey: Survey, row: RowPass, idx: NDArray[np.int64], cfg: TreelocConfig
+    survey: Survey,
+    row: RowPass,
+    idx: NDArray[np.int64],
+    cfg: TreelocConfig,
+    parallel: bool = True,
 ) -> PassResult:
-    """Stages 1-3 for one pass: row coordinates, ground, band, slices, segmentation."""
+    """Stages 1-3 for one pass: row coordinates, ground, band, slices, segmentation
+    (``parallel``: the per-point kernel on numba's threads, for a pass mapped alone; False
+    where passes are mapped side by side in threads; the same numbers either way)."""
     contiguous = idx.size > 0 and int(idx[-1]) - int(idx[0]) + 1 == idx.size
     xyz = survey.xyz[idx[0] : idx[-1] + 1] if contiguous else survey.xyz[idx]  # a view if it can
     t = survey.gps_time[idx[0] : idx[-1] + 1] if contiguous else survey.gps_time[idx]
     # 1. Along-row and lateral coordinates from the vehicle's own smoothed path (each point's
     #    search starts from its scan's pose, found by its time).
-    s, lateral = row_coordinates(xyz[:, :2], row, survey.sensor_side, t)
+    s, lateral = row_coordinates(xyz[:, :2], row, survey.sensor_side, t, parallel)
     # Height above a ground model of the pass, not raw z (terrain slopes and undulates).
     height, _ground = height_above_ground(s, lateral, xyz[:, 2], cfg.ground)
     # Keep the scanned line: a lateral band on the sensor side, estimated from the data.
@@ -889,7 +895,9 @@ def _map_pass(
     # The pass's points as a survey of their own: the same stages, on the same numbers,
     # as map_survey runs on its slice of the whole survey.
     one = Survey(xyz, t, points.trajectory, points.origin, side)
-    p = process_pass(one, row, np.arange(t.shape[0], dtype=np.int64), cfg)
+    # Passes are mapped side by side (PASS_THREADS) and beside the LAZ decoding: each in its
+    # thread alone, with no numba threads to contend with them for the cores.
+    p = process_pass(one, row, np.arange(t.shape[0], dtype=np.int64), cfg, parallel=False)
     trees = pass_trees(p, one, side, cfg.trees)
     log.debug(
         "pass %d: %.1f m, gear %+d, %d points, %d slices, %d segments (handed on after %d "

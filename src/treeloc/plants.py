@@ -326,11 +326,18 @@ def pairs_within(xy: NDArray[np.float64], r: float) -> NDArray[np.int64]:
     spatial module (whose import is a tenth of a second of every ``treeloc map``)."""
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     n = xy.shape[0]
+    if not (np.isfinite(r) and r > 0):
+        raise ValueError(f"the reach must be a positive distance, not {r}")
+    if not np.all(np.isfinite(xy)):
+        raise ValueError("the points must be finite")
     if n < 2:
         return np.empty((0, 2), np.int64)
+    low = xy.min(axis=0)
     # cells a little wider than r: two points within r are never two cells apart, whatever
-    # the rounding of their cell coordinates
-    cell = np.floor((xy - xy.min(axis=0)) / (r * (1.0 + 1e-6))).astype(np.int64)
+    # the rounding of their cell coordinates; wider still where the points spread over more
+    # than 2^30 cells an axis (the cell keys stay within int64)
+    edge = max(r * (1.0 + 1e-6), float((xy.max(axis=0) - low).max()) / 2**30)
+    cell = np.floor((xy - low) / edge).astype(np.int64)
     stride = int(cell[:, 1].max()) + 3  # column +-1 stays within a row of the key
     key = cell[:, 0] * stride + cell[:, 1] + 1
     order = np.argsort(key, kind="stable")
