@@ -237,18 +237,26 @@ def test_a_prelaunched_child_is_adopted_and_gives_laspys_records(laz: Path) -> N
             assert np.array_equal(g[name], w[name])
 
 
-@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="reads /proc")
-def test_the_child_decodes_with_one_thread(laz: Path) -> None:
-    """lazrs's pool in the child has DECODE_THREADS threads (the parent's cores map passes)."""
+def test_the_child_decodes_with_one_thread(laz: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """lazrs's pool in the child has DECODE_THREADS (1) threads: the parent's cores map passes."""
     from treeloc.io import _laz_child
 
+    envs = []
+    real = subprocess.Popen
+
+    def popen(*args, **kwargs):  # type: ignore[no-untyped-def]
+        envs.append(kwargs.get("env"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(_laz_child.subprocess, "Popen", popen)
+    monkeypatch.setenv("RAYON_NUM_THREADS", "7")  # the parent's own setting is not the child's
     launch = _laz_child.Launch(laz, 1000)
     try:
-        env = Path(f"/proc/{launch.child.pid}/environ").read_bytes().split(b"\0")
-        assert f"RAYON_NUM_THREADS={_laz_child.DECODE_THREADS}".encode() in env
-        assert _laz_child.DECODE_THREADS == 1
+        assert launch.layout()[0] > 0  # the child runs, with that environment
     finally:
         launch.close()
+    assert _laz_child.DECODE_THREADS == 1
+    assert envs[0]["RAYON_NUM_THREADS"] == "1" and envs[0]["PATH"] == os.environ["PATH"]
 
 
 def test_a_prelaunched_child_not_adopted_is_stopped(laz: Path, tmp_path: Path) -> None:
