@@ -171,14 +171,16 @@ def test_a_pass_is_processed_once_a_chunk_reaches_past_its_end(
     assert seen[0][1] < len(s) // 2  # the first pass is long done before the survey is read
 
 
-@pytest.mark.parametrize("decoding_cores", [0, 1])
+@pytest.mark.parametrize(("decoding_cores", "n_cores", "peak"), [(0, 2, 2), (1, 2, 1), (1, 3, 2)])
 def test_the_reading_keeps_its_cores_until_its_last_chunk(
-    sim, monkeypatch: pytest.MonkeyPatch, decoding_cores: int
+    sim, monkeypatch: pytest.MonkeyPatch, decoding_cores: int, n_cores: int, peak: int
 ) -> None:  # type: ignore[no-untyped-def]
-    """With two pass threads and a reading that keeps a core busy (a LAZ decoder), one pass at a
-    time is mapped until the last chunk is read, then two; without, two from the start."""
+    """With two pass threads on two cores and a reading that keeps a core busy (a LAZ decoder),
+    one pass at a time is mapped until the last chunk is read, then two; without, two from the
+    start (and on a third core too)."""
     s: Survey = sim.survey
     monkeypatch.setattr(pipeline, "PASS_THREADS", 2)
+    monkeypatch.setattr(pipeline, "CORES", n_cores)
     monkeypatch.setattr(pipeline, "PASSES_IN_HAND", 1000)  # the reading never waits
     stream = Recording(ArrayStream(s, 5000), decoding_cores=decoding_cores)
     lock, side_by_side = threading.Lock(), threading.Event()
@@ -203,7 +205,7 @@ def test_the_reading_keeps_its_cores_until_its_last_chunk(
 
     monkeypatch.setattr(pipeline, "_map_pass", spy)
     assert_same_map(map_survey(s), map_survey_stream(stream))
-    assert peak_while_reading[0] == 2 - decoding_cores
+    assert peak_while_reading[0] == peak
     assert side_by_side.is_set()  # two at a time, at the latest once the reading was done
 
 

@@ -58,6 +58,8 @@ log = logging.getLogger(__name__)
 #: stages' kernels release the GIL; each pass is mapped alone, so the results do not depend
 #: on the number)
 PASS_THREADS = min(2, os.cpu_count() or 1)
+#: cores this process may run on (its CPU affinity where the system tells it)
+CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 #: how late (s) a point may come in a stream in time order: a pass is complete, and is mapped,
 #: once a chunk starts after its end or reaches this far past it (a point that comes later
 #: still for a pass already mapped makes the survey be read again, every pass kept)
@@ -774,9 +776,11 @@ def _stream_passes(
     n_points = 0
     pool = ThreadPoolExecutor(max_workers=PASS_THREADS, thread_name_prefix="treeloc-pass")
     # The cores the reading keeps busy (a LAZ decoder) are left to it while it reads: the
-    # passes it has made complete are mapped on the other cores meanwhile, and on all of them
-    # once it is done, or while this thread waits for passes (the reading then stops too).
-    reserved = min(int(getattr(points, "decoding_cores", 0)), PASS_THREADS - 1)
+    # passes it has made complete are mapped on the other cores meanwhile (where there are
+    # too few for both), and on all of them once it is done, or while this thread waits for
+    # passes (the reading then stops too).
+    spare = CORES - int(getattr(points, "decoding_cores", 0))
+    reserved = PASS_THREADS - max(1, min(PASS_THREADS, spare))
     cores = _Cores(PASS_THREADS - reserved)
 
     def on_a_core(*args: Any) -> tuple[PassResult, TreeColumns, float]:
