@@ -54,12 +54,12 @@ def _no_progress(it: Iterable[Any], _label: str, _total: int | None) -> Iterable
 
 log = logging.getLogger(__name__)
 
+#: cores this process may run on (its CPU affinity where the system tells it)
+CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 #: threads mapping the complete passes of a point stream while its reading goes on (the
 #: stages' kernels release the GIL; each pass is mapped alone, so the results do not depend
 #: on the number)
-PASS_THREADS = min(2, os.cpu_count() or 1)
-#: cores this process may run on (its CPU affinity where the system tells it)
-CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+PASS_THREADS = min(2, CORES)
 #: how late (s) a point may come in a stream in time order: a pass is complete, and is mapped,
 #: once a chunk starts after its end or reaches this far past it (a point that comes later
 #: still for a pass already mapped makes the survey be read again, every pass kept)
@@ -579,8 +579,9 @@ class PointStream(Protocol):
     ``sensor_side`` may be None until the chunks read so far decide it (a bag's mounting); it is
     an int once ``chunks()`` is exhausted. ``n_chunks`` is the number of chunks, or None. A
     stream may say how many cores its reading keeps busy until the last chunk
-    (``decoding_cores``, e.g. 1 for a LAZ decoder; 0 if it has no such attribute): that many
-    fewer passes are mapped at a time until then.
+    (``decoding_cores``, e.g. 1 for a LAZ decoder; 0 if it has no such attribute): where the
+    process has too few cores for those and every pass thread, fewer passes are mapped at a
+    time until then.
     """
 
     @property
@@ -780,8 +781,8 @@ def _stream_passes(
     # too few for both), and on all of them once it is done, or while this thread waits for
     # passes (the reading then stops too).
     spare = CORES - int(getattr(points, "decoding_cores", 0))
-    reserved = PASS_THREADS - max(1, min(PASS_THREADS, spare))
-    cores = _Cores(PASS_THREADS - reserved)
+    reading_limit = max(1, min(PASS_THREADS, spare))
+    cores = _Cores(reading_limit)
 
     def on_a_core(*args: Any) -> tuple[PassResult, TreeColumns, float]:
         with cores.held():
@@ -797,7 +798,7 @@ def _stream_passes(
             cores.set_limit(PASS_THREADS)
             while sum(not f.done() for f in mapping) > PASSES_IN_HAND:
                 next(f for f in mapping if not f.done()).exception()
-            cores.set_limit(PASS_THREADS - reserved)
+            cores.set_limit(reading_limit)
 
     def process_complete() -> None:
         nonlocal first_open
@@ -830,8 +831,8 @@ def _stream_passes(
                 reached = max(float(t.min()), float(t.max()) - PASS_LATE_S)
                 complete = max(complete, int(np.searchsorted(ends, reached, side="left")))
                 process_complete()
-        reserved = 0  # the reading is done: its cores map passes too
-        cores.set_limit(PASS_THREADS)
+        reading_limit = PASS_THREADS  # the reading is done: its cores map passes too
+        cores.set_limit(reading_limit)
         if after_reading is not None:
             after_reading()
         complete = len(rows)
