@@ -318,3 +318,26 @@ def test_a_child_that_cannot_start_leaves_the_decoding_to_a_thread(
         header = reader.header
     with pytest.raises((EOFError, BrokenPipeError)):  # gone before or after it got its job
         LazDecoder(laz, header, 49_999, "process")
+
+
+def test_chunk_arrays_are_one_fresh_block_or_ordinary_memory(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from treeloc.io import las
+
+    for populated in (True, False):
+        if not populated:  # no anonymous mmap: the same arrays in ordinary memory
+
+            def no_mmap(*args: object, **kwargs: object) -> None:
+                raise OSError("no mmap here")
+
+            monkeypatch.setattr(las.mmap, "mmap", no_mmap)
+        xyz, t = las.chunk_arrays(1000)
+        assert xyz.shape == (1000, 3) and t.shape == (1000,)
+        assert xyz.dtype == t.dtype == np.float64 and xyz.flags.writeable and t.flags.writeable
+        assert xyz.flags.c_contiguous
+        xyz[:] = 1.0
+        t[:] = 2.0  # no overlap: writing one leaves the other
+        assert np.all(xyz == 1.0) and np.all(t == 2.0)
+        empty_xyz, empty_t = las.chunk_arrays(0)
+        assert empty_xyz.shape == (0, 3) and empty_t.shape == (0,)

@@ -440,3 +440,23 @@ def test_a_map_named_without_gpkg_is_still_a_geopackage(
     assert back.n_trees == m.n_trees and back.n_plants == m.n_plants
     with sqlite3.connect(out) as conn:
         assert conn.execute("PRAGMA application_id").fetchone()[0] == 0x47504B47  # 'GPKG'
+
+
+def test_writing_a_map_leaves_gdals_settings_as_they_were(
+    orchard: dict[str, Path], tmp_path: Path
+) -> None:
+    import pyogrio
+
+    from treeloc.io.mapfile import GDAL_WRITE_OPTIONS
+
+    m = read_map(orchard["gpkg"])
+    names = list(GDAL_WRITE_OPTIONS)
+    pyogrio.set_gdal_config_options({names[0]: "NORMAL", names[1]: None})
+    try:
+        write_map(tmp_path / "copy.gpkg", m)
+        assert pyogrio.get_gdal_config_option(names[0]) == "NORMAL"
+        assert pyogrio.get_gdal_config_option(names[1]) is None
+    finally:
+        pyogrio.set_gdal_config_options({names[0]: None})
+    _same(m, read_map(tmp_path / "copy.gpkg"))
+    validate(tmp_path / "copy.gpkg")

@@ -10,12 +10,12 @@ import numpy as np
 
 
 @nb.njit(cache=True)
-def scaled_coordinates(x_raw, y_raw, z_raw, scales, shift):  # type: ignore[no-untyped-def]
-    """``(xyz (n, 3), lo (3,), hi (3,))``: ``raw * scales[k] + shift[k]`` per axis in float64
-    (the numbers of :func:`treeloc.io.las._coordinates` with ``shift = offsets - origin``) and
-    their per-axis min and max, in one pass over the (strided) LAS integer columns."""
+def scaled_coordinates(x_raw, y_raw, z_raw, scales, shift, xyz):  # type: ignore[no-untyped-def]
+    """``(lo (3,), hi (3,))``: writes ``raw * scales[k] + shift[k]`` per axis in float64 into
+    ``xyz`` (n, 3) (the numbers of :func:`treeloc.io.las._coordinates` with
+    ``shift = offsets - origin``) and gives their per-axis min and max, in one pass over the
+    (strided) LAS integer columns."""
     n = x_raw.shape[0]
-    xyz = np.empty((n, 3))
     # the running bounds in scalars (registers), not in the arrays returned
     lo_x = lo_y = lo_z = np.inf
     hi_x = hi_y = hi_z = -np.inf
@@ -32,4 +32,4 @@ def scaled_coordinates(x_raw, y_raw, z_raw, scales, shift):  # type: ignore[no-u
         hi_y = max(hi_y, y)
         lo_z = min(lo_z, z)
         hi_z = max(hi_z, z)
-    return xyz, np.array([lo_x, lo_y, lo_z]), np.array([hi_x, hi_y, hi_z])
+    return np.array([lo_x, lo_y, lo_z]), np.array([hi_x, hi_y, hi_z])

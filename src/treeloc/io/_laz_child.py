@@ -37,9 +37,11 @@ from typing import Any
 #: ~100 MB)
 CHUNK_POINTS = 1 << 21
 #: chunks of :data:`CHUNK_POINTS` points a decoder decodes ahead of their use: the child's ring
-#: is this + 1 slots of ~65 MB (a chunk is copied out of its slot at once; with 4 ahead, the
-#: first touches of the larger ring cost ~0.6 s more CPU in page faults on the full map survey)
-DECODE_AHEAD_CHUNKS = 2
+#: is this + 1 slots of ~65 MB. A chunk is copied out of its slot at once, so one ahead keeps
+#: the decoding going; each slot more is ~16,000 first touches of fresh shared memory (page
+#: faults) on the decoding's critical path: on the full map survey, 2 ahead took ~0.07 s
+#: longer than 1, and 4 ahead ~0.6 CPU s more than 2
+DECODE_AHEAD_CHUNKS = 1
 #: slots of the child's ring: the chunks decoded ahead and the one handed on
 RING_SLOTS = DECODE_AHEAD_CHUNKS + 1
 #: threads of lazrs's pool (rayon) in the child: the decoding keeps one core, the parent's
@@ -288,12 +290,17 @@ def decode(job: dict[str, Any]) -> None:
     view = memoryview(shared)
     selection = lazrs.DecompressionSelection(layout.selection)
     os.write(done_fd, struct.pack("<qqq", n_points, item, slot_bytes))
+    # The compressed bytes of a chunk, read into one buffer reused for every chunk (fresh
+    # memory per chunk costs a page fault per 4 KiB, on the decoding's critical path).
+    plan = list(layout.chunk_plan(chunk_points))
+    largest = max((sum(b for _, b in table[i:j]) for _, _, i, j in plan), default=0)
+    compressed_buffer = memoryview(bytearray(largest))
     with open(job["path"], "rb") as fh:
         fh.seek(layout.start)
         # Records decoded past the chunk last handed on: the tail of the previous slot (a slot
         # holds a chunk and up to one LAZ chunk more).
         pending = view[0:0]
-        for k, (need, carried, i, j) in enumerate(layout.chunk_plan(chunk_points)):
+        for k, (need, carried, i, j) in enumerate(plan):
             if k >= slots:  # the parent released the slot's previous chunk (or is gone)
                 try:
                     read_exact(free_fd, 1)
@@ -304,14 +311,15 @@ def decode(job: dict[str, Any]) -> None:
             view[at : at + len(pending)] = pending
             if j > i:
                 size = sum(b for _, b in table[i:j])
-                compressed = fh.read(size)
-                if len(compressed) != size:
+                compressed = compressed_buffer[:size]
+                if fh.readinto(compressed) != size:
                     raise EOFError("the compressed point data ends early")
                 out = view[at + len(pending) : at + got * item]
                 lazrs.decompress_points_with_chunk_table(
                     compressed, layout.vlr, out, table[i:j], selection
                 )
                 out.release()
+                compressed.release()
             pending.release()
             pending = view[at + need * item : at + got * item]
             os.write(done_fd, struct.pack("<q", k))

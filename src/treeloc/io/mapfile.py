@@ -257,7 +257,7 @@ def _write_layers(tmp: Path, m: TreeMap) -> None:
             "lines of trees: the axis along_m is measured on",
         ),
     ]
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), _gdal_options(GDAL_WRITE_OPTIONS):
         # A survey frame may have no known CRS: the layers then use the undefined Cartesian SRS.
         warnings.filterwarnings("ignore", message=".*'crs' was not provided.*")
         for k, (name, gtype, geom, fields, description) in enumerate(layers):
@@ -275,6 +275,25 @@ def _write_layers(tmp: Path, m: TreeMap) -> None:
                 dataset_metadata=dataset_meta if k == 0 else None,
                 layer_metadata={"DESCRIPTION": description},
             )
+
+
+#: GDAL's settings while it writes the layers of a temporary copy: :func:`_fast`'s, for the
+#: same reason (the copy is synced and renamed into place once complete); a sync per layer
+#: was ~20 ms of each map written on the benchmark machine
+GDAL_WRITE_OPTIONS = {"OGR_SQLITE_SYNCHRONOUS": "OFF", "OGR_SQLITE_JOURNAL": "MEMORY"}
+
+
+@contextmanager
+def _gdal_options(options: Mapping[str, str]) -> Iterator[None]:
+    """GDAL configuration ``options`` within the block, the previous values restored after."""
+    import pyogrio
+
+    before = {k: pyogrio.get_gdal_config_option(k) for k in options}
+    pyogrio.set_gdal_config_options(dict(options))
+    try:
+        yield
+    finally:
+        pyogrio.set_gdal_config_options(before)
 
 
 def _create_tables(conn: sqlite3.Connection) -> None:
