@@ -341,3 +341,13 @@ def test_chunk_arrays_are_one_fresh_block_or_ordinary_memory(
         assert np.all(xyz == 1.0) and np.all(t == 2.0)
         empty_xyz, empty_t = las.chunk_arrays(0)
         assert empty_xyz.shape == (0, 3) and empty_t.shape == (0,)
+
+
+def test_a_small_files_ring_slots_hold_its_points_not_a_full_chunk(laz: Path) -> None:
+    from treeloc.io._laz_child import CHUNK_POINTS, read_layout
+
+    layout = read_layout(laz)
+    largest = max(c for c, _ in layout.table)
+    assert CHUNK_POINTS > N  # the file is smaller than one chunk
+    assert layout.slot_bytes(CHUNK_POINTS) == (N + largest) * layout.item
+    assert layout.slot_bytes(10_000) == (10_000 + largest) * layout.item

@@ -88,9 +88,9 @@ class LazLayout:
             carried, i = got - need, j
 
     def slot_bytes(self, chunk_points: int) -> int:
-        """Bytes of a slot: a chunk and the rest of its last LAZ chunk (decoded in place, the
-        start of the next chunk)."""
-        return (chunk_points + max(c for c, _ in self.table)) * self.item
+        """Bytes of a slot: a chunk (at most the file's points) and the rest of its last LAZ
+        chunk (decoded in place, the start of the next chunk)."""
+        return (min(chunk_points, self.n_points) + max(c for c, _ in self.table)) * self.item
 
 
 def read_layout(path: str | Path) -> LazLayout:
@@ -286,7 +286,10 @@ def decode(job: dict[str, Any]) -> None:
     item, n_points, table = layout.item, layout.n_points, layout.table
     slot_bytes = layout.slot_bytes(chunk_points)
     os.ftruncate(job["memfd"], slots * slot_bytes)
-    shared = mmap.mmap(job["memfd"], slots * slot_bytes)
+    # The ring's pages mapped at once (where the kernel can): ~25% less CPU than a fault per
+    # page at first touch, done before the parent needs the first chunk
+    populate = getattr(mmap, "MAP_POPULATE", 0)
+    shared = mmap.mmap(job["memfd"], slots * slot_bytes, flags=mmap.MAP_SHARED | populate)
     view = memoryview(shared)
     selection = lazrs.DecompressionSelection(layout.selection)
     os.write(done_fd, struct.pack("<qqq", n_points, item, slot_bytes))
