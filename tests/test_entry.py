@@ -84,3 +84,39 @@ def test_the_console_command_starts_the_decoding_before_the_cli_loads(tmp_path: 
     ).stdout
     assert out.splitlines()[0] == "launch typer=0"
     assert out.count("launch") == 1
+
+
+def test_a_finished_command_ends_at_once_with_its_handlers_run_and_its_output_flushed() -> None:
+    probe = (
+        "import atexit, sys, tempfile, threading\n"
+        "from pathlib import Path\n"
+        "from treeloc._entry import exit_at_once\n"
+        "atexit.register(lambda: print('handler ran'))\n"
+        "keep = tempfile.TemporaryDirectory()\n"
+        "print(keep.name)\n"
+        "sys.stdout.write('unflushed')\n"
+        "sys.stderr.write('to stderr')\n"
+        "exit_at_once(3)\n"
+        "print('never')\n"
+    )
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 3
+    lines = res.stdout.splitlines()
+    assert lines[1:] == ["unflushedhandler ran"] and "never" not in res.stdout
+    assert res.stderr == "to stderr"
+    assert not Path(lines[0]).exists()  # the temporary folder's finalizer ran
+
+
+def test_a_command_with_a_thread_still_running_ends_as_ever() -> None:
+    probe = (
+        "import threading, time\n"
+        "from treeloc._entry import exit_at_once\n"
+        "t = threading.Thread(target=time.sleep, args=(0.5,))\n"
+        "t.start()\n"
+        "print('returned', exit_at_once(4))\n"
+        "t.join()\n"
+        "print('joined')\n"
+    )
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0
+    assert res.stdout.splitlines() == ["returned 4", "joined"]

@@ -7,11 +7,18 @@ decides. A guess that is wrong costs only a child stopped at the end (a child th
 not adopt is stopped, see :func:`treeloc.io._laz_child.prelaunched`); where nothing can be
 guessed (another command, an option this module does not know) nothing is started early and
 ``treeloc map`` starts its child itself, as it does when called as a function.
+
+When the command is done the process ends at once (:func:`exit_at_once`): the interpreter's
+own finalization frees every module and object one by one, ~0.05 s after the last output of a
+``treeloc map``, for nothing.
 """
 
 from __future__ import annotations
 
+import atexit
+import os
 import sys
+import threading
 
 #: the options of ``treeloc map`` that take a value (a test keeps these in step with the CLI)
 MAP_VALUE_OPTIONS = frozenset(
@@ -106,17 +113,36 @@ def tune_malloc() -> bool:
     return all(mallopt(param, value) == 1 for param, value in MALLOC_OPTIONS.values())
 
 
+def exit_at_once(code: int) -> int:
+    """End the process with ``code`` now, as a finished command: the exit handlers run (files
+    flushed, temporary folders removed, children stopped) and the standard streams are
+    flushed, but the interpreter does not tear its modules down. Where a thread that the
+    interpreter would wait for is still running, nothing is cut short: ``code`` is returned
+    for the ordinary exit."""
+    main_thread = threading.main_thread()
+    if any(t is not main_thread and not t.daemon and t.is_alive() for t in threading.enumerate()):
+        return code
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing more can be said
+            pass
+    os._exit(code)
+
+
 def main() -> int:
-    """The console command (``treeloc``)."""
+    """The console command (``treeloc``): its exit status (the process ends at once)."""
     tune_malloc()
     guess = map_survey(sys.argv[1:])
     if guess is None:
         from treeloc.cli import main as cli_main
 
-        return cli_main()
+        return exit_at_once(cli_main())
     from treeloc.io._laz_child import prelaunched
 
     with prelaunched(*guess):
         from treeloc.cli import main as cli_main
 
-        return cli_main()
+        code = cli_main()
+    return exit_at_once(code)
