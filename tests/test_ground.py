@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import ndimage
 
 from treeloc.config import GroundConfig
@@ -58,3 +60,26 @@ def test_ground_follows_the_slope_under_the_canopy() -> None:
     truth = 0.05 * s + 0.1 * np.sin(lateral)
     inside = (s > 2) & (s < 38) & (lateral > 0) & (lateral < 4.5)
     assert np.abs(model.height_at(s, lateral) - truth)[inside].max() < 0.1
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    shape=st.tuples(st.integers(1, 12), st.integers(1, 12)),
+    size=st.integers(1, 9),
+    levels=st.integers(1, 50),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_the_median_filter_is_ndimages(
+    shape: tuple[int, int], size: int, levels: int, seed: int
+) -> None:
+    """Grids smaller and larger than the window, odd and even windows, many ties (few
+    levels) and none: scipy.ndimage's numbers, exactly."""
+    from treeloc.ground import median_filter_nearest
+
+    rng = np.random.default_rng(seed)
+    z = rng.integers(0, levels, shape).astype(np.float64) + rng.normal(
+        0, 1e-3 * (levels > 25), shape
+    )
+    z[rng.random(shape) < 0.1] = np.inf  # cells no point fell in, as the grid has them
+    want = ndimage.median_filter(z, size=size, mode="nearest")
+    np.testing.assert_array_equal(median_filter_nearest(z, size), want)
