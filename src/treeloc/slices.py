@@ -72,27 +72,73 @@ class SliceFeatures:
         return self.s0_m + (np.arange(self.n_slices) + 0.5) * self.slice_width_m
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _slice_index(s, s_lo, w, n_slices, clamp):  # type: ignore[no-untyped-def]
+    """``(rel, idx, kept)`` of one point: its position in slices, its slice (the last one
+    closing at the end where ``clamp``), and whether it falls in ``[0, n_slices)``."""
+    rel = (s - s_lo) / w
+    idx = np.int64(np.floor(rel))
+    if clamp:
+        idx = min(idx, n_slices - 1)
+    return rel, idx, 0 <= idx < n_slices
+
+
 @numba.njit(cache=True, nogil=True)
-def _height_and_count(idx, height, n_slices):
+def _slice_heights(s, lateral, height, s_lo, w, n_slices, clamp, vmin, edge):  # type: ignore[no-untyped-def]
+    """Per slice the largest height (0 where none is larger) and the points, over the points
+    in the slicing; and over those above ``vmin`` (the volume's points) their number and the
+    extent of their voxel indices: ``(h, n, n_vox, lat_lo, lat_hi, z_hi)``. The numbers of
+    :func:`compute_slices`'s array code, in one pass."""
     h = np.zeros(n_slices)
     n = np.zeros(n_slices, dtype=np.int64)
-    for i in range(idx.shape[0]):
-        k = idx[i]
+    n_vox = 0
+    lat_lo = np.int64(0)
+    lat_hi = np.int64(0)
+    z_hi = np.int64(0)
+    for i in range(s.shape[0]):
+        _rel, k, kept = _slice_index(s[i], s_lo, w, n_slices, clamp)
+        if not kept:
+            continue
         n[k] += 1
         if height[i] > h[k]:
             h[k] = height[i]
-    return h, n
+        if height[i] > vmin:
+            lat = np.int64(np.floor(lateral[i] / edge))
+            z = np.int64(np.floor(height[i] / edge))
+            if n_vox == 0:
+                lat_lo = lat
+                lat_hi = lat
+                z_hi = z
+            else:
+                lat_lo = min(lat_lo, lat)
+                lat_hi = max(lat_hi, lat)
+                z_hi = max(z_hi, z)
+            n_vox += 1
+    return h, n, n_vox, lat_lo, lat_hi, z_hi
 
 
 @numba.njit(cache=True, nogil=True)
-def _count_occupied_dense(keys, per_slice, n_slices):
+def _occupied_voxels(  # type: ignore[no-untyped-def]
+    s, lateral, height, s_lo, w, n_slices, clamp, vmin, edge, n_along, lat_lo, n_lat, n_z
+):
+    """Occupied voxels per slice, on a bitmap over the bounding voxel grid: the keys of
+    :func:`compute_slices` (slice, along-row voxel in it, lateral, height), computed point by
+    point as its array code computes them."""
+    per_slice = n_along * n_lat * n_z
     occ = np.zeros(n_slices * per_slice, dtype=np.bool_)
     counts = np.zeros(n_slices, dtype=np.int64)
-    for i in range(keys.shape[0]):
-        k = keys[i]
-        if not occ[k]:
-            occ[k] = True
-            counts[k // per_slice] += 1
+    for i in range(s.shape[0]):
+        rel, k, kept = _slice_index(s[i], s_lo, w, n_slices, clamp)
+        if not kept or not height[i] > vmin:
+            continue
+        a = np.int64((rel - k) * w / edge)
+        a = min(max(a, 0), n_along - 1)
+        lat = np.int64(np.floor(lateral[i] / edge)) - lat_lo
+        z = np.int64(np.floor(height[i] / edge))
+        key = ((k * n_along + a) * n_lat + lat) * n_z + z
+        if not occ[key]:
+            occ[key] = True
+            counts[k] += 1  # key // per_slice: every other part of the key is in its range
     return counts
 
 
@@ -221,43 +267,74 @@ def compute_slices(
         if not s_hi > s_lo:
             raise ValueError(f"s_range must be increasing, got {s_range}")
     n_slices = max(1, int(np.ceil((s_hi - s_lo) / w - 1e-9)))
-
-    rel = (s - s_lo) / w
-    idx = np.floor(rel).astype(np.int64)
-    if s_range is None:
-        np.minimum(idx, n_slices - 1, out=idx)  # the point at max(s) closes the last slice
-        keep = None
-    else:
-        keep = (idx >= 0) & (idx < n_slices)
-        if not keep.all():
-            idx, rel, lateral, height = idx[keep], rel[keep], lateral[keep], height[keep]
-
-    h_max, n_pts = _height_and_count(idx, height, n_slices)
-
     edge = cfg.voxel_edge_m
-    vox = height > cfg.volume_min_height_m
+    n_along = max(1, int(np.ceil(w / edge - 1e-9)))
+    vmin = float(cfg.volume_min_height_m)
+    clamp = s_range is None  # the point at max(s) closes the last slice
+    h_max, n_pts, n_vox, lat_lo, lat_hi, z_hi = _slice_heights(
+        s, lateral, height, s_lo, w, n_slices, clamp, vmin, edge
+    )
     volume = np.zeros(n_slices)
-    if vox.any():
-        n_along = max(1, int(np.ceil(w / edge - 1e-9)))
-        iv = idx[vox]
-        a = np.clip(((rel[vox] - iv) * w / edge).astype(np.int64), 0, n_along - 1)
-        lat_i = np.floor(lateral[vox] / edge).astype(np.int64)
-        lat_i -= lat_i.min()
-        z_i = np.floor(height[vox] / edge).astype(np.int64)
-        n_lat = int(lat_i.max()) + 1
-        n_z = int(z_i.max()) + 1
-        per_slice = n_along * n_lat * n_z
-        keys = ((iv * n_along + a) * n_lat + lat_i) * n_z + z_i
-        if n_slices * per_slice <= _DENSE_VOXEL_LIMIT:
-            counts = _count_occupied_dense(keys, per_slice, n_slices)
+    if n_vox:
+        n_lat, n_z = int(lat_hi - lat_lo) + 1, int(z_hi) + 1
+        if n_slices * n_along * n_lat * n_z <= _DENSE_VOXEL_LIMIT:
+            counts = _occupied_voxels(
+                s,
+                lateral,
+                height,
+                s_lo,
+                w,
+                n_slices,
+                clamp,
+                vmin,
+                edge,
+                n_along,
+                lat_lo,
+                n_lat,
+                n_z,
+            )
         else:
-            counts = np.bincount(np.unique(keys) // per_slice, minlength=n_slices)
+            counts = _occupied_voxels_sorted(s, lateral, height, s_lo, w, n_slices, clamp, cfg)
         volume = counts.astype(np.float64) * edge**3
-
     dma = difference_of_moving_averages(volume, n_pts > 0, cfg)
     return SliceFeatures(
         s0_m=s_lo, slice_width_m=w, height=h_max, volume=volume, dma=dma, n_points=n_pts
     )
+
+
+def _occupied_voxels_sorted(
+    s: np.ndarray,
+    lateral: np.ndarray,
+    height: np.ndarray,
+    s_lo: float,
+    w: float,
+    n_slices: int,
+    clamp: bool,
+    cfg: SliceConfig,
+) -> np.ndarray:
+    """Occupied voxels per slice by one sort of the voxel keys (``np.unique``), for a bounding
+    voxel grid too large for a bitmap: the reference array code of :func:`compute_slices`."""
+    rel = (s - s_lo) / w
+    idx = np.floor(rel).astype(np.int64)
+    if clamp:
+        np.minimum(idx, n_slices - 1, out=idx)
+    else:
+        keep = (idx >= 0) & (idx < n_slices)
+        if not keep.all():
+            idx, rel, lateral, height = idx[keep], rel[keep], lateral[keep], height[keep]
+    edge = cfg.voxel_edge_m
+    vox = height > cfg.volume_min_height_m
+    n_along = max(1, int(np.ceil(w / edge - 1e-9)))
+    iv = idx[vox]
+    a = np.clip(((rel[vox] - iv) * w / edge).astype(np.int64), 0, n_along - 1)
+    lat_i = np.floor(lateral[vox] / edge).astype(np.int64)
+    lat_i -= lat_i.min()
+    z_i = np.floor(height[vox] / edge).astype(np.int64)
+    n_lat = int(lat_i.max()) + 1
+    n_z = int(z_i.max()) + 1
+    per_slice = n_along * n_lat * n_z
+    keys = ((iv * n_along + a) * n_lat + lat_i) * n_z + z_i
+    return np.bincount(np.unique(keys) // per_slice, minlength=n_slices)
 
 
 def slice_of(s: float | np.ndarray, features: SliceFeatures) -> int | np.ndarray:
