@@ -228,8 +228,8 @@ def count_far_from_trajectory(
 ) -> int:
     """How many points lie beyond :func:`check_points_near_trajectory`'s reach (``bounds``:
     the points' per-axis min and max where known already, e.g. from the LAS reader)."""
-    lo = traj.xyz[:, :2].min(axis=0) - MAX_POINT_DISTANCE_M
-    hi = traj.xyz[:, :2].max(axis=0) + MAX_POINT_DISTANCE_M
+    t_lo, t_hi = point_bounds(traj.xyz[:, :2])
+    lo, hi = t_lo - MAX_POINT_DISTANCE_M, t_hi + MAX_POINT_DISTANCE_M
     if xyz.shape[0] == 0:
         return 0
     p_lo, p_hi = point_bounds(xyz[:, :2]) if bounds is None else (bounds[0][:2], bounds[1][:2])
@@ -301,8 +301,8 @@ def check_trajectory(path: Path, traj: Trajectory) -> None:
     Yaw may be unwrapped (a long survey's yaw can span more than 2 pi); yaw in degrees is told
     apart by the direction of travel: it follows the heading only when read as degrees.
     """
-    xy = traj.xyz[:, :2]
-    spread = float(np.ptp(xy, axis=0).max())
+    lo, hi = point_bounds(traj.xyz[:, :2])
+    spread = float((hi - lo).max())
     if spread < MIN_TRAJECTORY_SPREAD_M:
         duration = float(traj.time[-1] - traj.time[0])
         raise InputError(
@@ -313,6 +313,7 @@ def check_trajectory(path: Path, traj: Trajectory) -> None:
     span = float(np.ptp(yaw))
     if span <= 2 * np.pi + 0.1:
         return
+    xy = traj.xyz[:, :2]
     as_rad = _heading_misfit(traj.time, xy, yaw)
     as_deg = _heading_misfit(traj.time, xy, np.deg2rad(yaw))
     if as_rad is None or as_deg is None:
