@@ -323,3 +323,23 @@ def test_path_yaw_near_is_the_local_heading_along_a_bend(gear: int) -> None:
     want = ang + (0.0 if gear > 0 else np.pi)
     np.testing.assert_allclose(np.sin(yaw - want), 0.0, atol=0.01)
     assert np.all(np.cos(yaw - want) > 0)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    n=st.integers(0, 300),
+    span=st.sampled_from([1, 3, 40, 1000, 300_000, 2**40]),
+    levels=st.sampled_from([1, 4, 0]),  # 0: continuous secondary keys
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_the_column_sort_is_numpys_lexsort(n: int, span: int, levels: int, seed: int) -> None:
+    """Runs of equal columns short and long (insertion and merge sort), ties in height, wide
+    and negative column ranges (several radix passes): np.lexsort's order, exactly."""
+    from treeloc._rows_kernels import lexsort_int_float
+
+    rng = np.random.default_rng(seed)
+    col = rng.integers(-span // 2, span // 2 + 1, n)
+    if n and seed % 3 == 0:
+        col[: n // 2] = col[0]  # one long run
+    hh = rng.integers(0, levels, n).astype(np.float64) if levels else rng.normal(0, 1, n)
+    np.testing.assert_array_equal(lexsort_int_float(col, hh), np.lexsort((hh, col)))

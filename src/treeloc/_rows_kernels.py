@@ -234,3 +234,68 @@ def project_onto_path(
                 x[i], y[i], g, path, dir_x, dir_y, cos_min, sin_max, side, n_newton
             )
     return s_out, lat_out
+
+
+#: largest run of equal primary keys :func:`lexsort_int_float` sorts by insertion
+INSERTION_MAX = 32
+#: bits of the primary key per pass of :func:`lexsort_int_float`'s radix sort
+RADIX_BITS = 9
+
+
+@nb.njit(cache=True, nogil=True)
+def lexsort_int_float(
+    primary: NDArray[np.int64], secondary: NDArray[np.float64]
+) -> NDArray[np.int64]:
+    """``np.lexsort((secondary, primary))``: the stable order by ``primary`` (integers), then
+    by ``secondary`` (no NaN). A least-significant-digit radix sort of ``primary`` (stable,
+    O(n) per :data:`RADIX_BITS` of its range), then each run of equal ``primary`` stably by
+    ``secondary`` (insertion, or a merge sort for long runs), where numpy's lexsort makes two
+    indirect merge sorts of the whole."""
+    n = primary.shape[0]
+    order = np.arange(n)
+    if n == 0:
+        return order
+    lo = primary[0]
+    hi = primary[0]
+    for i in range(n):
+        lo = min(lo, primary[i])
+        hi = max(hi, primary[i])
+    n_buckets = 1 << RADIX_BITS
+    mask = n_buckets - 1
+    other = np.empty(n, dtype=np.int64)
+    counts = np.empty(n_buckets + 1, dtype=np.int64)
+    shift = 0
+    while shift == 0 or (hi - lo) >> shift:
+        counts[:] = 0
+        for i in range(n):
+            counts[((primary[order[i]] - lo) >> shift & mask) + 1] += 1
+        for k in range(1, n_buckets + 1):
+            counts[k] += counts[k - 1]
+        for i in range(n):
+            item = order[i]
+            k = (primary[item] - lo) >> shift & mask
+            other[counts[k]] = item
+            counts[k] += 1
+        order, other = other, order
+        shift += RADIX_BITS
+    a = 0
+    while a < n:
+        b = a + 1
+        while b < n and primary[order[b]] == primary[order[a]]:
+            b += 1
+        if b - a <= INSERTION_MAX:
+            for i in range(a + 1, b):
+                item = order[i]
+                key = secondary[item]
+                j = i - 1
+                while j >= a and secondary[order[j]] > key:
+                    order[j + 1] = order[j]
+                    j -= 1
+                order[j + 1] = item
+        else:
+            run = order[a:b].copy()
+            by_key = np.argsort(secondary[run], kind="mergesort")
+            for i in range(b - a):
+                order[a + i] = run[by_key[i]]
+        a = b
+    return order

@@ -610,7 +610,9 @@ def _rising_runs(
     col_s = np.tile(s_bin, widen)
     hit = np.tile(m, widen)
     col = col_lat * n_s + col_s
-    order = np.lexsort((hh, col))
+    from treeloc._rows_kernels import lexsort_int_float
+
+    order = lexsort_int_float(col, hh)  # np.lexsort((hh, col)), ~4x faster
     col, hh, col_lat, col_s, hit = col[order], hh[order], col_lat[order], col_s[order], hit[order]
     centre = near + step * col_lat
     max_gap = np.maximum(cfg.trunk_max_gap_m, cfg.trunk_max_gap_per_m * centre)
