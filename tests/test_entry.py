@@ -120,3 +120,27 @@ def test_a_command_with_a_thread_still_running_ends_as_ever() -> None:
     res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0
     assert res.stdout.splitlines() == ["returned 4", "joined"]
+
+
+@pytest.mark.parametrize(("command", "collecting"), [("map", False), ("config", True)])
+def test_a_map_from_the_console_runs_without_automatic_collections(
+    tmp_path: Path, command: str, collecting: bool
+) -> None:
+    """`treeloc map` makes little cyclic garbage and its collections only re-traverse what
+    its imports made: off for the command; other commands collect as ever."""
+    args = (
+        ["map", str(tmp_path), "-o", str(tmp_path / "m.gpkg")]
+        if command == "map"
+        else ["config", "show"]
+    )
+    probe = (
+        "import gc, sys\n"
+        "import treeloc.cli\n"
+        "treeloc.cli.main = lambda: print('collecting', gc.isenabled()) or 0\n"
+        "import treeloc._entry as e\n"
+        f"sys.argv = ['treeloc', *{args!r}]\n"
+        "e.main()\n"
+    )
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["collecting", str(collecting)]

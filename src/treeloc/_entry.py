@@ -16,6 +16,7 @@ own finalization frees every module and object one by one, ~0.05 s after the las
 from __future__ import annotations
 
 import atexit
+import gc
 import os
 import sys
 import threading
@@ -141,6 +142,10 @@ def main() -> int:
         return exit_at_once(cli_main())
     from treeloc.io._laz_child import prelaunched
 
+    # A map makes little cyclic garbage (~2,000 objects on the full map survey): the automatic
+    # collections only traverse the ~10^5 objects its imports make, again and again (~0.05 s,
+    # in the import phase). Off for the command (the process ends after it).
+    gc.disable()
     with prelaunched(*guess):
         from treeloc.cli import main as cli_main
 
