@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import importlib
 import json
 import logging
 import math
@@ -218,12 +217,15 @@ def run_map(
 
 
 def _import_in_background(*modules: str) -> threading.Thread:
-    """Import ``modules`` in a thread (errors are left to the import that needs them)."""
+    """Import ``modules`` in a thread (errors are left to the import that needs them), without
+    the pyproj that a map does not need (:mod:`treeloc._imports`)."""
+
+    from treeloc._imports import import_without_pyproj
 
     def work() -> None:
         for name in modules:
             with contextlib.suppress(ImportError):
-                importlib.import_module(name)
+                import_without_pyproj(name)
 
     thread = threading.Thread(target=work, name="treeloc-imports", daemon=True)
     thread.start()
