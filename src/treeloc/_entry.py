@@ -157,12 +157,12 @@ def main() -> int:
     # collections only traverse the ~10^5 objects its imports make, again and again (~0.05 s,
     # in the import phase). Off for the command (the process ends after it).
     gc.disable()
-    if _las_points(*guess):
-        from treeloc._imports import import_without_pyproj
-
-        with contextlib.suppress(ImportError):  # the reader says what is missing
-            import_without_pyproj("laspy")
     with prelaunched(*guess):
+        if _las_points(*guess):  # the decoding started first: laspy imports numpy
+            from treeloc._imports import import_without_pyproj
+
+            with contextlib.suppress(ImportError):  # the reader says what is missing
+                import_without_pyproj("laspy")
         from treeloc.cli import main as cli_main
 
         code = cli_main()
