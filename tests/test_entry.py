@@ -86,6 +86,11 @@ def test_the_console_command_starts_the_decoding_before_the_cli_loads(tmp_path: 
     assert out.count("launch") == 1
 
 
+def _python(code: str) -> subprocess.CompletedProcess[str]:
+    """``code`` run by a fresh interpreter (its exit code and output)."""
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+
+
 def test_a_finished_command_ends_at_once_with_its_handlers_run_and_its_output_flushed() -> None:
     probe = (
         "import atexit, sys, tempfile, threading\n"
@@ -99,7 +104,7 @@ def test_a_finished_command_ends_at_once_with_its_handlers_run_and_its_output_fl
         "exit_at_once(3)\n"
         "print('never')\n"
     )
-    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    res = _python(probe)
     assert res.returncode == 3
     lines = res.stdout.splitlines()
     assert lines[1:] == ["unflushedhandler ran"] and "never" not in res.stdout
@@ -117,7 +122,7 @@ def test_a_command_with_a_thread_still_running_ends_as_ever() -> None:
         "t.join()\n"
         "print('joined')\n"
     )
-    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    res = _python(probe)
     assert res.returncode == 0
     assert res.stdout.splitlines() == ["returned 4", "joined"]
 
@@ -141,6 +146,6 @@ def test_a_map_from_the_console_runs_without_automatic_collections(
         f"sys.argv = ['treeloc', *{args!r}]\n"
         "e.main()\n"
     )
-    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    res = _python(probe)
     assert res.returncode == 0, res.stderr
     assert res.stdout.split() == ["collecting", str(collecting)]
