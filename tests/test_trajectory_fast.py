@@ -112,14 +112,15 @@ def test_last_line_without_line_end() -> None:
 
 
 def _careful(path: Path) -> tr.Trajectory | InputError:
-    """read_trajectory without the fast path."""
-    fast, tr._fast_csv = tr._fast_csv, lambda *a: None  # type: ignore[assignment]
+    """read_trajectory without the fast paths (CSV and TUM)."""
+    fast = tr._fast_csv, tr._fast_tum
+    tr._fast_csv = tr._fast_tum = lambda *a: None  # type: ignore[assignment]
     try:
         return tr.read_trajectory(path)
     except InputError as exc:
         return exc
     finally:
-        tr._fast_csv = fast  # type: ignore[assignment]
+        tr._fast_csv, tr._fast_tum = fast  # type: ignore[assignment]
 
 
 def _either(path: Path) -> tr.Trajectory | InputError:
@@ -129,6 +130,11 @@ def _either(path: Path) -> tr.Trajectory | InputError:
         return exc
 
 
+TUM = (
+    "10.0 1.5 2.5 0.25 0 0.1 0.2 0.9\n"
+    "10.1 1.6 2.6 0.26 0.01 0.1 0.2 0.9\n"
+    "10.2 1.7 2.7 0.2 0 0.1 0.3 0.9\n"
+)
 BODY = "10.0,1.5,2.5,0.25,0.001,-0.002,1.25\n10.1,1.6,2.6,0.26,0.001,-0.002,1.30\n"
 HEADER = "time,x,y,z,roll,pitch,yaw\n"
 
@@ -157,6 +163,20 @@ HEADER = "time,x,y,z,roll,pitch,yaw\n"
         "time,x,y,z\n10,1,2,3\n11,1,2,3\n",  # no yaw
         "time,x,x,yaw\n10,1,2,3\n11,1,2,3\n",  # a name twice
         "1 2 3 4 0 0 0 1\n2 2 3 4 0 0 0 1\n",  # TUM
+        TUM,
+        "# timestamp tx ty tz qx qy qz qw\n# from a SLAM tool\n" + TUM,
+        TUM.replace(" ", "\t"),
+        TUM.replace(" ", ","),
+        TUM.replace("\n", "\r\n"),
+        TUM + "\n",
+        TUM.replace(" 0.1 ", "  0.1 "),  # two spaces: the careful path
+        TUM.replace("\n", " \n"),  # trailing spaces
+        TUM.split("\n")[0] + "\n# a comment between poses\n" + TUM.split("\n", 1)[1],
+        TUM.replace("0.9 0.1", "nan 0.1"),
+        TUM.replace("10.1 ", "10.0 "),  # duplicated time
+        TUM.replace("0 0.1 0.2 0.9", "0 0 0 0"),  # a zero quaternion
+        TUM.replace(" 0.9\n", "\n", 1),  # seven numbers on a line
+        "1 2 3 4 0 0 0\n2 2 3 4 0 0 0\n",  # seven numbers everywhere
     ],
 )
 def test_same_trajectory_or_error_as_the_careful_path(tmp_path: Path, content: str) -> None:
@@ -176,3 +196,37 @@ def test_not_utf8_body_is_the_careful_paths_error(tmp_path: Path) -> None:
     p.write_bytes((HEADER + BODY).encode() + b"\xff\xfe,1,2\n")
     got = _either(p)
     assert isinstance(got, InputError) and "not a text (UTF-8)" in str(got)
+
+
+def test_quaternions_give_scipys_zyx_angles() -> None:
+    """Roll, pitch and yaw from quaternions in closed form: scipy's ``as_euler("ZYX")`` (yaw
+    unwrapped), quaternions of any norm and sign, pitch up to 80 degrees."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(SEED)
+    rpy = np.column_stack(
+        [rng.uniform(-np.pi, np.pi, 5000), rng.uniform(-1.4, 1.4, 5000), rng.uniform(-20, 20, 5000)]
+    )
+    quat = Rotation.from_euler("ZYX", rpy[:, ::-1]).as_quat()
+    quat *= rng.choice([-1.0, 1.0], (5000, 1)) * rng.uniform(0.1, 10.0, (5000, 1))
+    want = Rotation.from_quat(quat).as_euler("ZYX")[:, ::-1]
+    got = tr.rpy_from_quaternions(quat)
+    np.testing.assert_allclose(got[:, :2], want[:, :2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got[:, 2], np.unwrap(want[:, 2]), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("content", "fast"),
+    [
+        (TUM, True),
+        ("# timestamp tx ty tz qx qy qz qw\n" + TUM, True),
+        (TUM.replace(" ", "\t"), True),
+        (TUM.replace(" 0.1 ", "  0.1 "), False),
+        (TUM.replace("\n", " \n"), False),
+    ],
+)
+def test_plain_tum_files_take_the_fast_path(tmp_path: Path, content: str, fast: bool) -> None:
+    p = tmp_path / "trajectory.txt"
+    p.write_bytes(content.encode())
+    got = tr._fast_tum(p, p.read_bytes(), np.zeros(3))
+    assert (got is not None) == fast

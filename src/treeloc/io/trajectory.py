@@ -48,10 +48,16 @@ def rpy_from_quaternions(quat: NDArray[np.float64]) -> NDArray[np.float64]:
     rpy : (M, 3) float64 radians, with ``R = Rz(yaw) Ry(pitch) Rx(roll)``; yaw unwrapped so it
         is continuous along the trajectory.
     """
-    from scipy.spatial.transform import Rotation
-
-    ypr = Rotation.from_quat(quat).as_euler("ZYX")
-    return np.column_stack([ypr[:, 2], ypr[:, 1], np.unwrap(ypr[:, 0])])
+    q = np.asarray(quat, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    # The ZYX angles in closed form (scipy's Rotation.as_euler("ZYX") to ~1e-15 rad, without
+    # importing scipy.spatial, ~0.12 s). At pitch +-90 deg (never a ground vehicle's) roll and
+    # yaw share one angle: scipy puts it all in yaw, this splits it by the formulas.
+    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return np.column_stack([roll, pitch, np.unwrap(yaw)])
 
 
 def quaternions_from_rpy(rpy: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -186,6 +192,36 @@ def _fast_csv(path: Path, raw: bytes, origin: NDArray[np.float64]) -> Trajectory
     return _csv_trajectory(path, header, has_quat, data, origin)
 
 
+def _fast_tum(path: Path, raw: bytes, origin: NDArray[np.float64]) -> Trajectory | None:
+    """A TUM trajectory of plain lines (after any ``#`` lines at its top: one delimiter, a
+    space, a tab or a comma, between its 8 numbers) read from its bytes (:func:`_fast_table`);
+    None for any other file, which :func:`read_trajectory`'s careful path reads or rejects."""
+    if b"\r" in raw:
+        raw = raw.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
+    start = 0
+    while raw.startswith(b"#", start):  # the comment lines TUM files often begin with
+        end = raw.find(b"\n", start)
+        if end < 0:
+            return None
+        start = end + 1
+    end = raw.find(b"\n", start)
+    line = raw[start : end if end >= 0 else len(raw)]
+    for delimiter in (" ", "\t", ","):
+        if line.count(delimiter.encode()) == TUM_FIELDS - 1:
+            break
+    else:
+        return None
+    try:
+        if not all(_is_number(t) for t in line.decode("ascii").split(delimiter)):
+            return None
+    except UnicodeDecodeError:
+        return None
+    data = _fast_table(raw, start, delimiter, TUM_FIELDS)
+    if data is None:
+        return None
+    return _build(path, data[:, 0], data[:, 1:4] - origin, quat=data[:, 4:8])
+
+
 def trajectory_form(path: str | Path) -> str:
     """Which accepted form a trajectory file is in (``TUM``, ``CSV (yaw)``,
     ``CSV (qx,qy,qz,qw)``)."""
@@ -224,6 +260,8 @@ def read_trajectory(path: str | Path, origin: NDArray[np.float64] | None = None)
     origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
     raw = _bytes(path)
     fast = _fast_csv(path, raw, origin)
+    if fast is None:
+        fast = _fast_tum(path, raw, origin)
     if fast is not None:
         return fast
     lines = _text(path, raw).split("\n")
