@@ -21,7 +21,6 @@ import gc
 import os
 import sys
 import threading
-from pathlib import Path
 
 #: the options of ``treeloc map`` that take a value (a test keeps these in step with the CLI)
 MAP_VALUE_OPTIONS = frozenset(
@@ -116,15 +115,6 @@ def tune_malloc() -> bool:
     return all(mallopt(param, value) == 1 for param, value in MALLOC_OPTIONS.values())
 
 
-def _las_points(survey: str, trajectory: str | None) -> bool:
-    """Whether a ``treeloc map`` survey's points are a LAS/LAZ file (as the reader will find
-    them: a folder's points.laz or points.las, or the file named)."""
-    p = Path(survey)
-    if trajectory is None and p.is_dir():
-        return any((p / name).is_file() for name in ("points.laz", "points.las"))
-    return p.suffix.lower() in (".las", ".laz")
-
-
 def exit_at_once(code: int) -> int:
     """End the process with ``code`` now, as a finished command: the exit handlers run (files
     flushed, temporary folders removed, children stopped) and the standard streams are
@@ -151,14 +141,16 @@ def main() -> int:
         from treeloc.cli import main as cli_main
 
         return exit_at_once(cli_main())
-    from treeloc.io._laz_child import prelaunched
+    from treeloc.io._laz_child import points_file, prelaunched
 
-    # A map makes little cyclic garbage (~2,000 objects on the full map survey): the automatic
+    # A map makes little cyclic garbage (~1,800 objects on the full map survey): the automatic
     # collections only traverse the ~10^5 objects its imports make, again and again (~0.05 s,
     # in the import phase). Off for the command (the process ends after it).
     gc.disable()
     with prelaunched(*guess):
-        if _las_points(*guess):  # the decoding started first: laspy imports numpy
+        points = points_file(*guess)
+        if points.suffix.lower() in (".las", ".laz") and points.is_file():  # laspy reads it
+            # after the decoding started: laspy imports numpy
             from treeloc._imports import import_without_pyproj
 
             with contextlib.suppress(ImportError):  # the reader says what is missing

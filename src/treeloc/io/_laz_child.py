@@ -49,6 +49,9 @@ RING_SLOTS = DECODE_AHEAD_CHUNKS + 1
 #: decoded the same records for ~0.3 CPU s more on the full map survey, and took the core the
 #: parent needed to import the pipeline and read the trajectory
 DECODE_THREADS = 1
+#: mmap's flag that maps a mapping's pages at once (Linux), else nothing: the first touch of a
+#: page costs a fault each, ~3x the CPU here (0.23 against 0.08 s per 200 MB)
+MAP_POPULATE = getattr(mmap, "MAP_POPULATE", 0)
 #: the LASzip VLR (user id, record id)
 LASZIP_VLR = (b"laszip encoded", 22204)
 #: bytes per point record of each LAS point format without extra bytes
@@ -219,6 +222,17 @@ class Launch:
 _PRELAUNCHED: dict[tuple[str, int], Launch] = {}
 
 
+def points_file(survey: str | Path, trajectory: str | Path | None = None) -> Path:
+    """The points file a ``treeloc map`` of ``survey`` reads, as guessed before anything is
+    imported: a folder's points.laz (points.las where only that is there), else the file
+    named (with ``trajectory`` given, ``survey`` names its points)."""
+    p = Path(survey)
+    if trajectory is None and p.is_dir():
+        laz = p / "points.laz"
+        return p / "points.las" if not laz.is_file() and (p / "points.las").is_file() else laz
+    return p
+
+
 @contextlib.contextmanager
 def prelaunched(survey: str | Path, trajectory: str | Path | None = None) -> Iterator[None]:
     """Within the block, a survey's points (a folder's ``points.laz``, or a ``.laz`` named
@@ -228,8 +242,7 @@ def prelaunched(survey: str | Path, trajectory: str | Path | None = None) -> Ite
     A guess made before anything is imported: a survey whose points are elsewhere is read as
     ever. Nothing is started where it cannot help: not a ``.laz`` file, no memfd, a child
     already started for the file."""
-    p = Path(survey)
-    points = p / "points.laz" if trajectory is None and p.is_dir() else p
+    points = points_file(survey, trajectory)
     key = (str(points.resolve()), CHUNK_POINTS)
     started = False
     if points.suffix.lower() == ".laz" and hasattr(os, "memfd_create") and points.is_file():
@@ -288,8 +301,7 @@ def decode(job: dict[str, Any]) -> None:
     os.ftruncate(job["memfd"], slots * slot_bytes)
     # The ring's pages mapped at once (where the kernel can): ~25% less CPU than a fault per
     # page at first touch, done before the parent needs the first chunk
-    populate = getattr(mmap, "MAP_POPULATE", 0)
-    shared = mmap.mmap(job["memfd"], slots * slot_bytes, flags=mmap.MAP_SHARED | populate)
+    shared = mmap.mmap(job["memfd"], slots * slot_bytes, flags=mmap.MAP_SHARED | MAP_POPULATE)
     view = memoryview(shared)
     selection = lazrs.DecompressionSelection(layout.selection)
     os.write(done_fd, struct.pack("<qqq", n_points, item, slot_bytes))

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from treeloc.errors import InputError
 from treeloc.io import _laz_child
-from treeloc.io._laz_child import CHUNK_POINTS, DECODE_AHEAD_CHUNKS, RING_SLOTS
+from treeloc.io._laz_child import CHUNK_POINTS, DECODE_AHEAD_CHUNKS, MAP_POPULATE, RING_SLOTS
 from treeloc.io.atomic import atomic_path
 from treeloc.io.validate import (
     MAX_COORDINATE_M,
@@ -462,16 +462,12 @@ def chunk_arrays(n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     against 0.08 s per 200 MB). The block is unmapped when the last view of it goes."""
     n_bytes = max(1, n) * 32
     try:
-        block = mmap.mmap(-1, n_bytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | _MAP_POPULATE)
+        block = mmap.mmap(-1, n_bytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | MAP_POPULATE)
     except (OSError, AttributeError):  # no anonymous mmap here: ordinary memory
         flat = np.empty(max(1, n) * 4)
     else:
         flat = np.frombuffer(block, dtype=np.float64)
     return flat[: 3 * n].reshape(n, 3), flat[3 * n : 4 * n]
-
-
-#: mmap's flag that maps the pages at once (Linux), else nothing
-_MAP_POPULATE = getattr(mmap, "MAP_POPULATE", 0)
 
 
 def _plausible(lo: NDArray[np.float64], hi: NDArray[np.float64]) -> bool:
